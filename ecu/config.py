@@ -1,0 +1,102 @@
+"""Configuration of the ECU core (pydantic): controller choice, gains, FD tuning, thresholds.
+
+Every field has the default the shipped scenarios were validated with; docs/fd.md and docs/ftc.md
+say how each was chosen. The process-level settings (bus, mode, realtime) live in
+:mod:`ecu.settings` and embed this model.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+__all__ = [
+    "PIConfig",
+    "ActuatorFDConfig",
+    "GLRConfig",
+    "PAMConfig",
+    "SupervisorConfig",
+    "SMCConfig",
+    "EcuConfig",
+]
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class PIConfig(_Strict):
+    """Paper Sec. 4.1 gains converted from kg/s to g/s (x 1000)."""
+
+    kp: float = Field(default=8.0e-3, ge=0.0, description="g/s per rpm")
+    ki: float = Field(default=2.0e-2, ge=0.0, description="g/s per rpm s")
+
+
+class ActuatorFDConfig(_Strict):
+    """Modified KF on [x; beta] (paper Eq. 20-27)."""
+
+    lam: float = Field(default=0.9, gt=0.0, le=1.0, description="forgetting factor lambda")
+    q_beta: float = Field(default=2.5e-3, gt=0.0, description="random-walk std of beta per tick")
+    q_state_scale: float = Field(default=1.0, gt=0.0, description="scales Q_x from the noise")
+    window: int = Field(default=5, ge=1, le=100, description="L of Eq. 27")
+    alpha: float | None = Field(default=1e-9, gt=0.0, lt=1.0)
+    threshold: float | None = Field(default=None, gt=0.0, description="l_beta set directly")
+
+
+class GLRConfig(_Strict):
+    """Robust KF (Eq. 41-47) with the GLR of Eq. 49-56."""
+
+    window: int = Field(default=5, ge=1, le=100, description="L of Eq. 48-51")
+    alpha: float | None = Field(default=1e-9, gt=0.0, lt=1.0)
+    threshold: float | None = Field(default=None, gt=0.0)
+    scale_floor: float = Field(default=1.0, gt=0.0, description="lower bound of S_k (Eq. 44)")
+
+
+class PAMConfig(_Strict):
+    """Pseudo-actuator model with modified KF (Eq. 58-63)."""
+
+    a_f: float = Field(default=0.45, gt=0.0, lt=1.0, description="A_f = a_f I")
+    lam: float = Field(default=0.9, gt=0.0, le=1.0)
+    q_tau: float = Field(default=2.5e-3, gt=0.0, description="random-walk std of tau, x nominal")
+    window: int = Field(default=5, ge=1, le=100)
+    alpha: float | None = Field(default=1e-9, gt=0.0, lt=1.0)
+    threshold: float | None = Field(default=None, gt=0.0)
+
+
+class SupervisorConfig(_Strict):
+    """Decision logic on the statistics (docs/fd.md, 'Supervisor')."""
+
+    confirm_ticks: int = Field(default=2, ge=1, le=50, description="consecutive ticks above")
+    clear_ticks: int = Field(default=50, ge=1, le=1000, description="ticks below to clear")
+    clear_fraction: float = Field(
+        default=0.1, gt=0.0, lt=1.0, description="estimate below this share of its latched value"
+    )
+
+
+class SMCConfig(_Strict):
+    """Integral sliding-mode controller (Eq. 28-37, Appendix A)."""
+
+    phi: float = Field(default=-30.0, description="reaching dynamics of s (rad/s, < 0)")
+    rho: float = Field(default=1.0, ge=0.0, description="unit-vector gain (g/s)")
+    boundary: float = Field(default=50.0, gt=0.0, description="boundary layer width on s")
+    q_integral: float = Field(default=1.0, gt=0.0)
+    q_rpm: float = Field(default=1e-2, gt=0.0)
+    beta_max: float = Field(default=0.8, gt=0.0, lt=1.0, description="bound on beta_hat")
+
+
+class EcuConfig(_Strict):
+    """All of the ECU core's configuration."""
+
+    controller: Literal["pi", "smc"] = "pi"
+    ftc: bool = True
+    sensor_fd: Literal["glr", "pam"] = "glr"
+    pi: PIConfig = PIConfig()
+    actuator_fd: ActuatorFDConfig = ActuatorFDConfig()
+    glr: GLRConfig = GLRConfig()
+    pam: PAMConfig = PAMConfig()
+    supervisor: SupervisorConfig = SupervisorConfig()
+    smc: SMCConfig = SMCConfig()
+    model_path: str | None = Field(default=None, description="design model file (default shipped)")
+    process_std: float = Field(default=0.0004, ge=0.0, description="design noise, x nominal")
+    measurement_std: float = Field(default=0.0004, gt=0.0, description="design noise, x nominal")

@@ -1,0 +1,1 @@
+"""Controllers of the ECU: the PI baseline and the integral sliding-mode controller."""

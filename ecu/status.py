@@ -1,0 +1,83 @@
+"""ECU status published every tick: mode, decisions, estimates, statistics, controller internals.
+
+Health and modes are small integer enums (the wire's value tables in dbc/turbojet.dbc carry the
+same numbers).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from enum import IntEnum
+
+import numpy as np
+from numpy.typing import NDArray
+
+from turbojet.model import SENSORS
+
+__all__ = ["Mode", "Isolated", "EcuStatus", "TARGETS"]
+
+#: Fault targets in the order of the wire's ``Isolated`` enum (after NONE).
+TARGETS: tuple[str, ...] = ("actuator", *SENSORS)
+
+
+class Mode(IntEnum):
+    """What the controller is doing (ECU_STATUS.Mode)."""
+
+    NOMINAL = 0
+    ACTUATOR_ACCOMMODATED = 1
+    SENSOR_RECONSTRUCTED = 2
+    ACTUATOR_AND_SENSOR = 3
+    DEGRADED_STALE_INPUT = 4
+
+
+class Isolated(IntEnum):
+    """Which target the supervisor names faulty (ECU_STATUS.Isolated)."""
+
+    NONE = 0
+    ACTUATOR = 1
+    RPM = 2
+    P2 = 3
+    T2 = 4
+    P4 = 5
+    T4 = 6
+
+    @classmethod
+    def of(cls, target: str) -> "Isolated":
+        return cls(TARGETS.index(target) + 1)
+
+    @property
+    def target(self) -> str | None:
+        return None if self is Isolated.NONE else TARGETS[self.value - 1]
+
+
+def _vec() -> NDArray[np.float64]:
+    return np.zeros(len(SENSORS))
+
+
+@dataclass(slots=True)
+class EcuStatus:
+    """Status of one tick. The core updates one instance in place and returns it: copy what
+    must outlive the next ``step``."""
+
+    k: int = 0
+    t: float = 0.0
+    rpm_ref: float = 0.0
+    fuel_cmd: float = 0.0
+    mode: Mode = Mode.NOMINAL
+    controller: str = "pi"
+    ftc_enabled: bool = True
+    sensor_fd: str = "glr"
+    act_detected: bool = False
+    sens_detected: bool = False
+    isolated: Isolated = Isolated.NONE  # the sensor (or actuator) named faulty now
+    beta_hat: float = 0.0
+    d_beta: float = 0.0
+    bias_glr: NDArray[np.float64] = field(default_factory=_vec)  # fraction of nominal
+    stat_glr: NDArray[np.float64] = field(default_factory=_vec)
+    bias_pam: NDArray[np.float64] = field(default_factory=_vec)
+    stat_pam: NDArray[np.float64] = field(default_factory=_vec)
+    y_corrected: NDArray[np.float64] = field(default_factory=_vec)  # reconstructed sensors
+    s: float = 0.0
+    u_l: float = 0.0
+    u_n: float = 0.0
+    events: list[tuple[str, str]] = field(default_factory=list)  # (event, target) this tick

@@ -1,0 +1,111 @@
+"""Plant core: fault semantics, noise statistics, limits and determinism."""
+
+import numpy as np
+import pytest
+
+from plant_sim.core import PlantCore
+from turbojet.model import TS, load_model
+
+
+@pytest.fixture(scope="module")
+def dm():
+    return load_model().discretize(TS)
+
+
+def quiet(dm, seed=0):
+    return PlantCore(dm, np.random.default_rng(seed), process_std=0.0, measurement_std=0.0)
+
+
+def settle(p, u, n=200):
+    s = None
+    for _ in range(n):
+        s = p.step(u)
+    return s
+
+
+def test_steady_state_at_operating_point(dm):
+    p = quiet(dm)
+    s0 = p.reset()
+    np.testing.assert_allclose(s0.y_meas, dm.y0)
+    s = settle(p, dm.u0)
+    np.testing.assert_allclose(s.y_meas, dm.y0, atol=1e-9)
+
+
+def test_fuel_step_reaches_dc_gain(dm):
+    p = quiet(dm)
+    p.reset()
+    s = settle(p, dm.u0 + 5.0)
+    np.testing.assert_allclose(s.y_meas - dm.y0, 5.0 * dm.dc_gain(), rtol=1e-6)
+
+
+def test_actuator_loss_scales_effective_fuel(dm):
+    p = quiet(dm)
+    p.reset()
+    p.set_actuator_loss(0.5)
+    s = settle(p, 2 * dm.u0)
+    assert s.fuel_effective == pytest.approx(dm.u0)
+    np.testing.assert_allclose(s.y_meas, dm.y0, atol=1e-6)  # (1 - 0.5) * 2 u0 = u0
+    p.set_actuator_loss(0.0)  # 0 clears
+    s = settle(p, dm.u0)
+    np.testing.assert_allclose(s.y_meas, dm.y0, atol=1e-6)
+    with pytest.raises(ValueError, match=r"\[0, 1\]"):
+        p.set_actuator_loss(1.5)
+
+
+@pytest.mark.parametrize("i,name", list(enumerate(["RPM", "P2", "T2", "P4", "T4"])))
+def test_sensor_bias_is_fraction_of_nominal_on_that_sensor_only(dm, i, name):
+    p = quiet(dm)
+    p.reset()
+    p.set_sensor_bias(name, -0.02)
+    s = p.step(dm.u0)
+    expect = dm.y0.copy()
+    expect[i] *= 0.98
+    np.testing.assert_allclose(s.y_meas, expect, atol=1e-9)
+    np.testing.assert_allclose(s.x_true, dm.x0, atol=1e-9)  # a sensor fault leaves the engine
+    p.set_sensor_bias(name, 0.0)
+    np.testing.assert_allclose(p.step(dm.u0).y_meas, dm.y0, atol=1e-9)
+
+
+def test_measurement_noise_statistics(dm):
+    p = PlantCore(dm, np.random.default_rng(3), process_std=0.0, measurement_std=0.0004)
+    p.reset()
+    ys = np.array([p.step(dm.u0).y_meas.copy() for _ in range(20000)])
+    rel = (ys - dm.y0) / dm.y0
+    np.testing.assert_allclose(rel.std(axis=0), 0.0004, rtol=0.03)
+    np.testing.assert_allclose(rel.mean(axis=0), 0.0, atol=3e-5)
+    assert np.abs(np.corrcoef(rel.T) - np.eye(5)).max() < 0.05
+
+
+def test_process_noise_statistics(dm):
+    # x[k+1] = Phi x + w: the RPM state's stationary variance solves the Lyapunov equation
+    from scipy.linalg import solve_discrete_lyapunov
+
+    p = PlantCore(dm, np.random.default_rng(4), process_std=0.0004, measurement_std=0.0)
+    p.reset()
+    xs = np.array([p.step(dm.u0).x_true.copy() for _ in range(40000)])[1000:]
+    W = np.diag((0.0004 * dm.x0) ** 2)
+    X = solve_discrete_lyapunov(dm.Phi, W)
+    np.testing.assert_allclose(xs.std(axis=0), np.sqrt(np.diag(X)), rtol=0.06)
+
+
+def test_same_seed_same_trace_other_seed_differs(dm):
+    def run(seed):
+        p = PlantCore(dm, np.random.default_rng(seed))
+        p.reset()
+        return np.array([p.step(dm.u0 + np.sin(k / 10)).y_meas.copy() for k in range(100)])
+
+    np.testing.assert_array_equal(run(7), run(7))
+    assert not np.array_equal(run(7), run(8))
+
+
+def test_fuel_limits_clip_and_slew(dm):
+    p = quiet(dm)
+    p.reset()
+    f = dm.fuel
+    assert p.step(1e6).fuel_applied == pytest.approx(dm.u0 + f.rate_max * TS)
+    s = settle(p, 1e6, 50)
+    assert s.fuel_applied == f.max
+    s = settle(p, -5.0, 50)
+    assert s.fuel_applied == f.min
+    s = p.step(float("nan"))  # a non-finite command holds the last fuel
+    assert s.fuel_applied == f.min

@@ -1,0 +1,5 @@
+import sys
+
+from turbojet.cli import main
+
+sys.exit(main())

@@ -1,0 +1,42 @@
+"""``turbojet``: the umbrella command line. A parser and a short ``main`` over the library."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from turbojet.commands import simulate
+from turbojet.scenario import ScenarioError
+
+__all__ = ["main", "build_parser"]
+
+COMMANDS = [simulate]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="turbojet",
+        description="Turbojet fault diagnosis and fault-tolerant control (Han 2023): "
+        "offline simulation, Monte Carlo, the CAN rig and drills.",
+    )
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for mod in COMMANDS:
+        mod.add_parser(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except ScenarioError as exc:
+        print(f"turbojet: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("turbojet: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

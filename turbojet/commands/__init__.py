@@ -1,0 +1,1 @@
+"""One module per ``turbojet`` subcommand; each offers ``add_parser(subparsers)`` and ``run(args)``."""

@@ -1,0 +1,42 @@
+"""``turbojet simulate``: plant core and ECU core in one process, as fast as the CPU allows."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from turbojet.report import write_outputs
+from turbojet.runs import build_config, offline_run
+from turbojet.scenario import load_scenario
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("simulate", help="offline closed loop (no CAN): metrics, trace, figures")
+    p.add_argument("--scenario", required=True, help="built-in name or path to a scenario TOML")
+    p.add_argument("--out", type=Path, default=None, help="output folder (default out/<scenario>)")
+    p.add_argument("--seed", type=int, default=None, help="override the scenario's seed")
+    add_ecu_options(p)
+    p.set_defaults(func=run)
+
+
+def add_ecu_options(p: argparse.ArgumentParser) -> None:
+    """Options shared by simulate, montecarlo and run."""
+    p.add_argument("--controller", choices=("smc", "pi"), default="pi")
+    p.add_argument("--no-ftc", action="store_true", help="SMC without reconfiguration/reconstruction")
+    p.add_argument("--sensor-fd", choices=("glr", "pam"), default="glr",
+                   help="estimator that feeds the supervisor's sensor decisions")
+    p.add_argument("--ecu-config", type=Path, default=None, help="ECU core config TOML")
+
+
+def run(args: argparse.Namespace) -> int:
+    scenario = load_scenario(args.scenario)
+    config = build_config(args)
+    out = args.out or Path("out") / scenario.name
+    seed = scenario.seed if args.seed is None else args.seed
+    cols = offline_run(scenario, config, seed=seed)
+    metrics = write_outputs(cols, scenario, config, seed, out)
+    print(json.dumps({"out": str(out), "tracking": metrics["tracking"],
+                      "faults": metrics["faults"], "false_alarms": metrics["false_alarms"]},
+                     indent=2))
+    return 0

@@ -1,0 +1,195 @@
+"""metrics.json from a run's columns (offline trace or decoded bus log alike).
+
+Only columns the wire carries are used (rpm_ref, rpm_true, fuel, true fault levels, ECU
+estimates and flags), so ``turbojet simulate`` and ``turbojet run``/``report`` compute the same
+numbers from the same (quantised) values. Definitions (docs/fd.md, docs/ftc.md):
+
+- ``tracking.rpm_rmse`` / ``rpm_max_abs_error``: true RPM against the reference over the run.
+- per actuator fault: ``peak_abs_error_rpm`` = max |true RPM - reference| within 3 s after onset;
+  ``settling_time_s`` = time from onset until |error| enters and stays inside
+  ``SETTLING_BAND_RPM`` up to the next change of reference or fault (null if never).
+- per fault entry: ``detected``, ``detection_delay_s`` (onset until the supervisor names the
+  target faulty and its estimate has moved at least half-way from the previous level to the new),
+  ``isolated_as``, ``estimate_rmse`` (true minus estimate, detection to the next change).
+- ``false_alarms``: detection events (rising edges of "target named faulty") on a target whose
+  true level is zero at that tick.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+from ecu.status import Isolated
+from turbojet.model import SENSORS, TS
+from turbojet.scenario import Fault, onset_tick
+
+__all__ = ["compute_metrics", "flagged", "SETTLING_BAND_RPM", "PEAK_WINDOW_S"]
+
+SETTLING_BAND_RPM = 100.0
+PEAK_WINDOW_S = 3.0
+
+Columns = dict[str, np.ndarray]
+
+
+def _level_col(target: str) -> str:
+    return "beta_true" if target == "actuator" else f"bias_true_{target}"
+
+
+def _estimate_col(target: str, method: str) -> str:
+    return "beta_hat" if target == "actuator" else f"bias_hat_{method}_{target}"
+
+
+def flagged(cols: Columns, target: str) -> np.ndarray:
+    """Boolean per tick: the supervisor names ``target`` faulty."""
+    if target == "actuator":
+        return np.nan_to_num(cols["act_detected"]) > 0.5
+    want = int(Isolated.of(target))
+    return (np.nan_to_num(cols["sens_detected"]) > 0.5) & (cols["isolated"] == want)
+
+
+def _round(x: float | None, nd: int = 6) -> float | None:
+    if x is None or not math.isfinite(x):
+        return None
+    return round(float(x), nd)
+
+
+def _change_ticks(cols: Columns, n: int) -> np.ndarray:
+    """Ticks where the reference or any true fault level changes."""
+    keys = ["rpm_ref", "beta_true", *(f"bias_true_{s}" for s in SENSORS)]
+    ch = np.zeros(n, dtype=bool)
+    for key in keys:
+        v = cols[key]
+        ch[1:] |= v[1:] != v[:-1]
+    return np.flatnonzero(ch)
+
+
+def _settling(err: np.ndarray, k0: int, k1: int) -> float | None:
+    inside = np.abs(err[k0:k1]) <= SETTLING_BAND_RPM
+    if not inside.any() or not inside[-1]:
+        return None
+    outside = np.flatnonzero(~inside)
+    first_in = 0 if outside.size == 0 else outside[-1] + 1
+    return first_in * TS
+
+
+def _fault_entry(cols: Columns, faults: list[Fault], j: int, method: str, n: int) -> dict:
+    f = faults[j]
+    k0 = min(onset_tick(f.onset_s), n - 1)
+    later = [onset_tick(g.onset_s) for g in faults if g.target == f.target and g.onset_s > f.onset_s]
+    k_end = min([n, *later])
+    level = cols[_level_col(f.target)]
+    prev = float(level[k0 - 1]) if k0 > 0 else 0.0
+    new = float(level[k0])
+    est = cols[_estimate_col(f.target, method)]
+    flag = flagged(cols, f.target)
+    entry: dict[str, Any] = {
+        "target": f.target,
+        "kind": f.kind,
+        "onset_s": f.onset_s,
+        "magnitude": f.magnitude,
+        "detected": False,
+        "detection_delay_s": None,
+        "isolated_as": None,
+        "estimate_rmse": None,
+    }
+    window = slice(k0, k_end)
+    if new == 0.0:
+        # a clearing entry: report when the supervisor stopped naming the target
+        still = flag[window]
+        entry["detected"] = None
+        entry["cleared_after_s"] = (
+            _round(float(np.argmin(still)) * TS) if (~still).any() else None
+        )
+        return entry
+    halfway = np.abs(est[window] - prev) >= 0.5 * abs(new - prev)
+    hits = np.flatnonzero(flag[window] & halfway)
+    named = _named_targets(cols, window)
+    if hits.size:
+        kd = k0 + int(hits[0])
+        entry["detected"] = True
+        entry["detection_delay_s"] = _round(hits[0] * TS)
+        entry["isolated_as"] = f.target
+        err = level[kd:k_end] - est[kd:k_end]
+        entry["estimate_rmse"] = _round(float(np.sqrt(np.mean(err**2))), 8)
+    elif named:
+        entry["isolated_as"] = named[0]
+    return entry
+
+
+def _named_targets(cols: Columns, window: slice) -> list[str]:
+    """Targets the supervisor named in ``window``, in order of first naming."""
+    first: list[tuple[int, str]] = []
+    for target in ("actuator", *SENSORS):
+        idx = np.flatnonzero(flagged(cols, target)[window])
+        if idx.size:
+            first.append((int(idx[0]), target))
+    return [t for _, t in sorted(first)]
+
+
+def false_alarm_events(cols: Columns) -> list[dict]:
+    """Rising edges of 'named faulty' on targets whose true level is zero at that tick."""
+    events = []
+    for target in ("actuator", *SENSORS):
+        fl = flagged(cols, target)
+        rise = np.flatnonzero(fl[1:] & ~fl[:-1]) + 1
+        if fl.size and fl[0]:
+            rise = np.concatenate([[0], rise])
+        level = cols[_level_col(target)]
+        for k in rise:
+            if level[k] == 0.0:
+                events.append({"t": _round(float(cols["t"][k])), "target": target})
+    return sorted(events, key=lambda e: e["t"])
+
+
+def compute_metrics(
+    cols: Columns,
+    *,
+    scenario: str,
+    seed: int,
+    faults: list[Fault],
+    method: str = "glr",
+    controller: str = "pi",
+    ftc: bool = True,
+) -> dict[str, Any]:
+    """Assemble metrics.json from run columns (see module docstring for every definition)."""
+    n = int(len(cols["t"]))
+    err = cols["rpm_true"] - cols["rpm_ref"]
+    changes = _change_ticks(cols, n)
+    per_fault = []
+    for f in faults:
+        if f.target != "actuator":
+            continue
+        k0 = onset_tick(f.onset_s)
+        if k0 >= n:
+            continue
+        k_peak = min(n, k0 + int(round(PEAK_WINDOW_S / TS)))
+        nxt = changes[changes > k0]
+        k1 = int(nxt[0]) if nxt.size else n
+        per_fault.append(
+            {
+                "onset_s": f.onset_s,
+                "magnitude": f.magnitude,
+                "peak_abs_error_rpm": _round(float(np.max(np.abs(err[k0:k_peak]))), 3),
+                "settling_time_s": _round(_settling(err, k0, k1)),
+            }
+        )
+    alarms = false_alarm_events(cols)
+    return {
+        "scenario": scenario,
+        "seed": seed,
+        "ticks": n,
+        "controller": controller,
+        "ftc": ftc,
+        "sensor_fd": method,
+        "tracking": {
+            "rpm_rmse": _round(float(np.sqrt(np.mean(err**2))), 4),
+            "rpm_max_abs_error": _round(float(np.max(np.abs(err))), 4),
+            "actuator_faults": per_fault,
+        },
+        "faults": [_fault_entry(cols, faults, j, method, n) for j in range(len(faults))],
+        "false_alarms": len(alarms),
+        "false_alarm_events": alarms,
+    }

@@ -1,0 +1,89 @@
+"""Figures of a run, in the spirit of the paper's Fig. 3-5 (one PNG per figure)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from turbojet.model import SENSORS  # noqa: E402
+from turbojet.scenario import Fault  # noqa: E402
+
+__all__ = ["plot_response", "plot_fd"]
+
+Columns = dict[str, np.ndarray]
+
+
+def _onsets(ax, faults: list[Fault]) -> None:
+    for f in faults:
+        ax.axvline(f.onset_s, color="0.5", ls=":", lw=0.8)
+
+
+def plot_response(cols: Columns, faults: list[Fault], path: Path, title: str) -> Path:
+    """RPM against reference, fuel, P4 and T4 over time, with fault onsets marked."""
+    t = cols["t"]
+    fig, axes = plt.subplots(4, 1, figsize=(9, 9), sharex=True)
+    ax = axes[0]
+    ax.plot(t, cols["rpm_ref"], "k--", lw=1, label="reference")
+    ax.plot(t, cols["rpm_true"], lw=1, label="true RPM")
+    ax.plot(t, cols["rpm_meas"], lw=0.5, alpha=0.5, label="measured RPM")
+    ax.set_ylabel("RPM [rpm]")
+    ax.legend(loc="best", fontsize=8)
+    axes[1].plot(t, cols["fuel_cmd"], lw=1)
+    axes[1].set_ylabel("fuel command [g/s]")
+    axes[2].plot(t, cols["p4_meas"], lw=0.8)
+    axes[2].set_ylabel("P4 [hPa]")
+    axes[3].plot(t, cols["t4_meas"], lw=0.8)
+    axes[3].set_ylabel("T4 [degC]")
+    axes[3].set_xlabel("time [s]")
+    for a in axes:
+        _onsets(a, faults)
+        a.grid(alpha=0.3)
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def plot_fd(
+    cols: Columns, faults: list[Fault], out: Path, title: str, thresholds: dict[str, float]
+) -> list[Path]:
+    """Estimate against true level and statistic against threshold (log scale) per faulty
+    target, like Fig. 3a-b, 4a-b and 5: ``fd_<target>.png``."""
+    t = cols["t"]
+    paths = []
+    for target in sorted({f.target for f in faults}, key=lambda s: ("actuator", *SENSORS).index(s)):
+        fig, (a1, a2) = plt.subplots(2, 1, figsize=(9, 6), sharex=True)
+        if target == "actuator":
+            a1.plot(t, cols["beta_true"], "k--", lw=1, label="true beta")
+            a1.plot(t, cols["beta_hat"], lw=1, label="estimated beta (modified KF)")
+            a1.set_ylabel("loss of effectiveness")
+            a2.semilogy(t, np.maximum(cols["d_beta"], 1e-3), lw=0.8, label="d_beta (Eq. 27)")
+            a2.axhline(thresholds["actuator"], color="r", lw=1, label="threshold")
+        else:
+            a1.plot(t, cols[f"bias_true_{target}"], "k--", lw=1, label="true bias")
+            a1.plot(t, cols[f"bias_hat_glr_{target}"], lw=1, label="GLR estimate")
+            a1.plot(t, cols[f"bias_hat_pam_{target}"], lw=1, label="PAM estimate")
+            a1.set_ylabel(f"{target} bias [fraction of nominal]")
+            a2.semilogy(t, np.maximum(cols[f"stat_glr_{target}"], 1e-3), lw=0.8, label="GLR l_i")
+            a2.semilogy(t, np.maximum(cols[f"stat_pam_{target}"], 1e-3), lw=0.8, label="PAM d_tau")
+            a2.axhline(thresholds["glr"], color="r", lw=1, label="GLR threshold")
+            a2.axhline(thresholds["pam"], color="m", lw=1, ls="--", label="PAM threshold")
+        a2.set_ylabel("test statistic")
+        a2.set_xlabel("time [s]")
+        for a in (a1, a2):
+            _onsets(a, faults)
+            a.grid(alpha=0.3)
+            a.legend(loc="best", fontsize=8)
+        fig.suptitle(f"{title}: fault diagnosis of {target}")
+        fig.tight_layout()
+        p = out / f"fd_{target}.png"
+        fig.savefig(p, dpi=110)
+        plt.close(fig)
+        paths.append(p)
+    return paths

@@ -1,0 +1,64 @@
+"""Writing a run's outputs: metrics.json, trace.csv and the figures."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ecu.config import EcuConfig
+from turbojet.metrics import compute_metrics
+from turbojet.plots import plot_fd, plot_response
+from turbojet.scenario import Scenario
+from turbojet.trace import COLUMNS, Trace
+
+__all__ = ["write_outputs", "thresholds_of"]
+
+
+def thresholds_of(config: EcuConfig) -> dict[str, float]:
+    """Decision thresholds of the configured FD (for the figures)."""
+    from ecu.fd.thresholds import resolved_thresholds
+
+    return resolved_thresholds(config)
+
+
+def write_trace(cols: dict[str, np.ndarray], path: Path) -> None:
+    n = len(cols["t"])
+    names = tuple(c for c in COLUMNS if c in cols) + tuple(c for c in cols if c not in COLUMNS)
+    tr = Trace(n, names)
+    for c in names:
+        tr[c][:] = cols[c]
+    tr.write_csv(path)
+
+
+def write_outputs(
+    cols: dict[str, np.ndarray],
+    scenario: Scenario,
+    config: EcuConfig,
+    seed: int,
+    out: Path,
+    extra: dict[str, Any] | None = None,
+) -> dict[str, Any]:
+    """metrics.json, trace.csv, response.png and fd_<target>.png into ``out``."""
+    out.mkdir(parents=True, exist_ok=True)
+    metrics = compute_metrics(
+        cols,
+        scenario=scenario.name,
+        seed=seed,
+        faults=list(scenario.faults),
+        method=config.sensor_fd,
+        controller=config.controller,
+        ftc=config.ftc,
+    )
+    if extra:
+        metrics.update(extra)
+    (out / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
+    write_trace(cols, out / "trace.csv")
+    title = f"{scenario.name} (seed {seed}, {config.controller.upper()}"
+    title += ", FTC)" if config.ftc else ", no FTC)"
+    plot_response(cols, list(scenario.faults), out / "response.png", title)
+    if scenario.faults and "beta_hat" in cols and np.isfinite(cols["beta_hat"]).any():
+        plot_fd(cols, list(scenario.faults), out, title, thresholds_of(config))
+    return metrics

@@ -1,0 +1,57 @@
+"""Glue between the CLI and the cores: building the ECU config, running offline with the wire's
+quantisation, so offline numbers equal what the CAN rig's processes see."""
+
+from __future__ import annotations
+
+import argparse
+import tomllib
+from pathlib import Path
+
+import numpy as np
+from pydantic import ValidationError
+
+from ecu.config import EcuConfig
+from turbojet.scenario import Scenario, ScenarioError
+from turbojet.sim import run_closed_loop
+from turbojet.wire.view import WireView
+
+__all__ = ["build_config", "load_ecu_config", "offline_run"]
+
+
+def load_ecu_config(path: Path | None) -> EcuConfig:
+    """ECU core configuration from a TOML file (``None``: defaults)."""
+    if path is None:
+        return EcuConfig()
+    try:
+        raw = tomllib.loads(Path(path).read_text(encoding="utf-8"))
+        return EcuConfig.model_validate(raw.get("core", raw))
+    except FileNotFoundError:
+        raise ScenarioError(f"ECU config file {path} does not exist") from None
+    except (tomllib.TOMLDecodeError, ValidationError) as exc:
+        raise ScenarioError(f"invalid ECU config {path}: {exc}") from None
+
+
+def build_config(args: argparse.Namespace) -> EcuConfig:
+    """The ECU config of a command: file (if any) with the command-line choices on top."""
+    base = load_ecu_config(getattr(args, "ecu_config", None))
+    return base.model_copy(
+        update={
+            "controller": args.controller,
+            "ftc": not args.no_ftc,
+            "sensor_fd": args.sensor_fd,
+        }
+    )
+
+
+def offline_run(scenario: Scenario, config: EcuConfig, *, seed: int) -> dict[str, np.ndarray]:
+    """Closed loop through the wire's quantisation; returns the columns as the wire shows them
+    (ECU columns quantised like the status frames), plus the offline-only true states."""
+    wire = WireView()
+    tr = run_closed_loop(
+        scenario,
+        config,
+        seed=seed,
+        quantize_meas=wire.sensors,
+        quantize_cmd=wire.fuel,
+    )
+    return wire.columns(tr.as_dict())

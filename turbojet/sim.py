@@ -1,0 +1,119 @@
+"""Offline closed loop: plant core and ECU core tick by tick at Ts, in one process, no CAN.
+
+The loop per sample k (the same order the CAN processes follow):
+
+1. the fault schedule sets the levels in force at k (a fault with onset t acts from the first
+   sample with k Ts >= t on);
+2. the plant's sample y[k] (noisy, faulty) passes through the wire's quantisation;
+3. the ECU core computes u[k] from y[k] at t = k Ts; u[k] passes through the wire's quantisation;
+4. the plant applies u[k] over [k, k+1) and produces y[k+1].
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from ecu.config import EcuConfig
+from ecu.core import EcuCore, design_model
+from ecu.status import EcuStatus
+from plant_sim.core import PlantCore
+from turbojet.model import SENSORS, TS, load_model
+from turbojet.scenario import FaultSchedule, Scenario
+from turbojet.trace import Trace
+
+__all__ = ["PlantOptions", "run_closed_loop", "record_status"]
+
+Quantize = Callable[[np.ndarray], np.ndarray]
+
+
+@dataclass(frozen=True)
+class PlantOptions:
+    """How the plant's truth model differs from the ECU's design model (default: not at all)."""
+
+    model_path: str | None = None
+    b_scale: float = 1.0
+
+
+def record_status(tr: Trace, k: int, st: EcuStatus) -> None:
+    """Write the ECU columns of row k from a status."""
+    tr["beta_hat"][k] = st.beta_hat
+    tr["d_beta"][k] = st.d_beta
+    for i, s in enumerate(SENSORS):
+        tr[f"bias_hat_glr_{s}"][k] = st.bias_glr[i]
+        tr[f"stat_glr_{s}"][k] = st.stat_glr[i]
+        tr[f"bias_hat_pam_{s}"][k] = st.bias_pam[i]
+        tr[f"stat_pam_{s}"][k] = st.stat_pam[i]
+    tr["act_detected"][k] = st.act_detected
+    tr["sens_detected"][k] = st.sens_detected
+    tr["isolated"][k] = int(st.isolated)
+    tr["mode"][k] = int(st.mode)
+    tr["s"][k] = st.s
+    tr["u_l"][k] = st.u_l
+    tr["u_n"][k] = st.u_n
+
+
+def run_closed_loop(
+    scenario: Scenario,
+    config: EcuConfig,
+    *,
+    seed: int | None = None,
+    plant: PlantOptions = PlantOptions(),
+    quantize_meas: Quantize | None = None,
+    quantize_cmd: Callable[[float], float] | None = None,
+    on_tick: Callable[[int, EcuStatus], None] | None = None,
+) -> Trace:
+    """Run ``scenario`` and return the full per-tick trace.
+
+    ``seed`` overrides the scenario's seed. ``quantize_meas``/``quantize_cmd`` apply the wire's
+    resolution (see :mod:`turbojet.wire.quantize`) so offline numbers equal the CAN rig's.
+    """
+    rng = np.random.default_rng(scenario.seed if seed is None else seed)
+    truth = load_model(plant.model_path, b_scale=plant.b_scale).discretize(TS)
+    pc = PlantCore(
+        truth,
+        rng,
+        process_std=scenario.noise.process_std,
+        measurement_std=scenario.noise.measurement_std,
+    )
+    ecu = EcuCore(design_model(config, TS), scenario.reference, config)
+    faults = FaultSchedule(scenario.faults)
+    n = scenario.ticks
+    tr = Trace(n)
+    cols = {c: tr[c] for c in tr.columns}
+    true_cols = [cols[c] for c in ("rpm_true", "p2_true", "t2_true", "p3_true", "t3_true",
+                                   "p4_true", "t4_true")]
+    meas_cols = [cols[f"{s.lower()}_meas"] for s in SENSORS]
+    bias_cols = [cols[f"bias_true_{s}"] for s in SENSORS]
+
+    faults.advance(0)
+    pc.bias[:] = faults.bias
+    sample = pc.reset()
+    for k in range(n):
+        t = k * TS
+        y = sample.y_meas if quantize_meas is None else quantize_meas(sample.y_meas)
+        u, st = ecu.step(y, t)
+        if quantize_cmd is not None:
+            u = quantize_cmd(u)
+        cols["t"][k], cols["k"][k] = t, k
+        cols["rpm_ref"][k] = st.rpm_ref
+        for col, v in zip(true_cols, sample.x_true):
+            col[k] = v
+        for col, v in zip(meas_cols, y):
+            col[k] = v
+        for i, col in enumerate(bias_cols):
+            col[k] = faults.bias[i]
+        cols["beta_true"][k] = faults.beta
+        cols["fuel_cmd"][k] = u
+        cols["fuel_applied"][k] = pc.limit(u)
+        record_status(tr, k, st)
+        if on_tick is not None:
+            on_tick(k, st)
+        # the loss in force at k acts over [k, k+1); the biases in force at k+1 act on y[k+1]
+        pc.set_actuator_loss(faults.beta)
+        faults.advance(k + 1)
+        pc.bias[:] = faults.bias
+        sample = pc.step(u)
+    return tr

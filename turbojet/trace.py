@@ -1,0 +1,102 @@
+"""Per-tick run record: named columns in preallocated arrays, written as trace.csv.
+
+Column names (units as the scenario: absolute physical units for signals, fractions of nominal
+for sensor biases, 0..1 for the actuator loss):
+
+- ``t, k, rpm_ref, fuel_cmd, fuel_applied, beta_true``
+- true states ``rpm_true, p2_true, t2_true, p3_true, t3_true, p4_true, t4_true``
+- measurements ``rpm_meas, p2_meas, t2_meas, p4_meas, t4_meas``
+- ``bias_true_<S>`` for S in RPM, P2, T2, P4, T4
+- ECU: ``beta_hat, d_beta, bias_hat_glr_<S>, stat_glr_<S>, bias_hat_pam_<S>, stat_pam_<S>``,
+  ``act_detected, sens_detected, isolated, mode, s, u_l, u_n``
+"""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+import numpy as np
+
+from turbojet.model import SENSORS, STATES
+
+__all__ = ["COLUMNS", "Trace", "TRUE_COLUMNS", "MEAS_COLUMNS"]
+
+TRUE_COLUMNS = tuple(f"{s.lower()}_true" for s in STATES)
+MEAS_COLUMNS = tuple(f"{s.lower()}_meas" for s in SENSORS)
+BIAS_TRUE = tuple(f"bias_true_{s}" for s in SENSORS)
+ECU_COLUMNS = (
+    "beta_hat",
+    "d_beta",
+    *(f"bias_hat_glr_{s}" for s in SENSORS),
+    *(f"stat_glr_{s}" for s in SENSORS),
+    *(f"bias_hat_pam_{s}" for s in SENSORS),
+    *(f"stat_pam_{s}" for s in SENSORS),
+    "act_detected",
+    "sens_detected",
+    "isolated",
+    "mode",
+    "s",
+    "u_l",
+    "u_n",
+)
+COLUMNS: tuple[str, ...] = (
+    "t",
+    "k",
+    "rpm_ref",
+    *TRUE_COLUMNS,
+    *MEAS_COLUMNS,
+    "fuel_cmd",
+    "fuel_applied",
+    "beta_true",
+    *BIAS_TRUE,
+    *ECU_COLUMNS,
+)
+
+
+class Trace:
+    """Columns of a run, preallocated for ``ticks`` rows (missing data stays NaN)."""
+
+    def __init__(self, ticks: int, columns: tuple[str, ...] = COLUMNS) -> None:
+        self.ticks = ticks
+        self.columns = columns
+        self._data = np.full((len(columns), ticks), np.nan)
+        self._index = {c: i for i, c in enumerate(columns)}
+
+    def __getitem__(self, name: str) -> np.ndarray:
+        return self._data[self._index[name]]
+
+    def __contains__(self, name: str) -> bool:
+        return name in self._index
+
+    def truncate(self, ticks: int) -> None:
+        """Keep the first ``ticks`` rows (a run that stopped early)."""
+        self._data = self._data[:, :ticks]
+        self.ticks = ticks
+
+    def as_dict(self) -> dict[str, np.ndarray]:
+        return {c: self._data[i] for c, i in self._index.items()}
+
+    def write_csv(self, path: str | Path) -> None:
+        """One row per tick; integers written without decimals, NaN as empty."""
+        ints = {"k", "act_detected", "sens_detected", "isolated", "mode"}
+        with Path(path).open("w", newline="") as fh:
+            w = csv.writer(fh)
+            w.writerow(self.columns)
+            cols = [self[c] for c in self.columns]
+            fmts = ["{:.0f}" if c in ints else "{:.10g}" for c in self.columns]
+            for r in range(self.ticks):
+                w.writerow(
+                    "" if np.isnan(col[r]) else f.format(col[r]) for col, f in zip(cols, fmts)
+                )
+
+    @classmethod
+    def read_csv(cls, path: str | Path) -> "Trace":
+        with Path(path).open(newline="") as fh:
+            rows = list(csv.reader(fh))
+        header, body = tuple(rows[0]), rows[1:]
+        tr = cls(len(body), header)
+        for r, row in enumerate(body):
+            for c, v in enumerate(row):
+                tr._data[c, r] = float(v) if v != "" else np.nan
+        return tr

@@ -1,0 +1,578 @@
+"""Pack and parse the turbojet CAN frames (dbc/turbojet.dbc) with E2E protection.
+
+Modelled on opendbc's packer/parser: a :class:`Packer` fills the alive counter
+and the CRC of every frame it builds; a :class:`Parser` keeps one
+:class:`MessageState` per message, drops frames with a wrong length, a wrong
+CRC or a bad counter (whole frame, counted per message and reason) and answers
+"is this message fresh?" against its ``GenMsgCycleTime``.
+
+Time is always passed in by the caller; nothing here reads a clock, so a replay
+of the same frames with the same timestamps gives the same results.
+"""
+
+from __future__ import annotations
+
+import functools
+import importlib.resources
+import math
+from collections import deque
+from collections.abc import Callable, Iterable, Iterator, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import can
+import cantools
+from cantools.database import Database, Message
+
+from turbojet.wire.e2e import (
+    COUNTER_MODULUS,
+    CRC8_INIT,
+    CRC8_XOR_OUT,
+    CounterCheck,
+    CounterStatus,
+    counter_delta,
+    crc8_update,
+    data_id_bytes,
+)
+
+__all__ = [
+    "DLC",
+    "EncodeValueError",
+    "Frame",
+    "MessageState",
+    "Packer",
+    "Parser",
+    "Rejection",
+    "dbc_path",
+    "decode_log",
+    "load_database",
+]
+
+DLC = 8
+"""Every frame of the contract is a classic 8-byte frame."""
+
+
+def dbc_path() -> Path:
+    """Locate ``turbojet.dbc``.
+
+    Returns
+    -------
+    Path
+        ``turbojet/data/turbojet.dbc`` inside the installed package (where the
+        wheel puts it) if present, else the repository's ``dbc/turbojet.dbc``.
+
+    Raises
+    ------
+    FileNotFoundError
+        If neither exists.
+    """
+    try:
+        res = importlib.resources.files("turbojet") / "data" / "turbojet.dbc"
+        if isinstance(res, Path) and res.is_file():
+            return res
+    except (ModuleNotFoundError, FileNotFoundError, NotADirectoryError):
+        pass
+    repo = Path(__file__).resolve().parents[2] / "dbc" / "turbojet.dbc"
+    if repo.is_file():
+        return repo
+    raise FileNotFoundError(f"turbojet.dbc found neither in the package data nor at {repo}")
+
+
+@functools.cache
+def load_database(path: str | Path | None = None) -> Database:
+    """Load the DBC (strict: overlapping signals raise), cached per path.
+
+    Parameters
+    ----------
+    path : str or Path, optional
+        DBC file; default :func:`dbc_path`.
+
+    Returns
+    -------
+    cantools.database.Database
+        Shared, cached instance: treat it as read-only.
+    """
+    return cantools.database.load_file(str(path or dbc_path()), strict=True)
+
+
+class EncodeValueError(ValueError):
+    """A frame could not be encoded; names the message and (if known) the signal."""
+
+    def __init__(self, message_name: str, signal_name: str | None, text: str) -> None:
+        where = message_name if signal_name is None else f"{message_name}.{signal_name}"
+        super().__init__(f"{where}: {text}")
+        self.message_name = message_name
+        self.signal_name = signal_name
+
+
+@dataclass(frozen=True, slots=True)
+class Frame:
+    """One accepted frame: decoded physical values (enums as plain ints).
+
+    Attributes
+    ----------
+    name : str
+        Message name from the DBC.
+    signals : dict
+        Signal name -> value (``Crc`` and ``Counter`` included).
+    t : float
+        Receive time as given by the caller.
+    counter : int
+        E2E alive counter of the frame.
+    """
+
+    name: str
+    signals: dict[str, float | int]
+    t: float
+    counter: int
+
+
+@dataclass(frozen=True, slots=True)
+class Rejection:
+    """A frame of a known, subscribed message that was dropped.
+
+    Attributes
+    ----------
+    name : str
+        Message name.
+    reason : str
+        ``"dlc"``, ``"crc"``, ``"counter_repeated"``, ``"counter_wrong_sequence"``
+        or ``"counter_invalid"``.
+    t : float
+        Receive time as given by the caller.
+    data : bytes
+        The raw payload.
+    """
+
+    name: str
+    reason: str
+    t: float
+    data: bytes
+
+
+_COUNTER_REASON = {
+    CounterStatus.REPEATED: "counter_repeated",
+    CounterStatus.WRONG_SEQUENCE: "counter_wrong_sequence",
+    CounterStatus.INVALID: "counter_invalid",
+}
+
+
+@dataclass(frozen=True, slots=True)
+class _Spec:
+    """What is fixed per message: computed once from the DBC."""
+
+    message: Message
+    name: str
+    frame_id: int
+    crc_seed: int  # CRC register after the two data-ID bytes
+    period_s: float | None
+    signal_names: frozenset[str]
+
+    @classmethod
+    def of(cls, message: Message) -> _Spec:
+        if message.is_extended_frame or message.length != DLC:
+            raise ValueError(f"{message.name}: the contract has 8-byte standard frames only")
+        names = frozenset(s.name for s in message.signals)
+        if not {"Crc", "Counter"} <= names:
+            raise ValueError(f"{message.name}: lacks the Crc/Counter E2E header")
+        cycle = message.cycle_time
+        return cls(
+            message=message,
+            name=message.name,
+            frame_id=message.frame_id,
+            crc_seed=crc8_update(CRC8_INIT, data_id_bytes(message.frame_id)),
+            period_s=cycle / 1000.0 if cycle else None,
+            signal_names=names,
+        )
+
+
+_ENCODE_ERRORS = (
+    cantools.errors.Error,
+    ValueError,
+    TypeError,
+    KeyError,
+    OverflowError,
+    AttributeError,
+)
+
+
+def _plain_numbers(data: dict[str, Any]) -> dict[str, Any] | None:
+    """`data` with numpy scalars turned into Python numbers, or None if there were none."""
+    if not any(hasattr(v, "item") and not isinstance(v, (int, float)) for v in data.values()):
+        return None
+    return {k: v.item() if hasattr(v, "item") else v for k, v in data.items()}
+
+
+def _explain(spec: _Spec, data: Mapping[str, Any], exc: Exception) -> EncodeValueError:
+    """Turn a cantools encode failure into an error naming message and signal."""
+    missing = sorted(spec.signal_names - data.keys())
+    if missing:
+        return EncodeValueError(spec.name, missing[0], f"missing signal(s) {', '.join(missing)}")
+    unknown = sorted(data.keys() - spec.signal_names)
+    if unknown:
+        return EncodeValueError(spec.name, unknown[0], f"no such signal(s) {', '.join(unknown)}")
+    for sig in spec.message.signals:
+        value = data[sig.name]
+        choices = sig.conversion.choices or {}
+        if isinstance(value, str):
+            if value not in {str(c) for c in choices.values()}:
+                return EncodeValueError(spec.name, sig.name, f"{value!r} is not one of its choices")
+            continue
+        if not isinstance(value, (int, float)):
+            return EncodeValueError(spec.name, sig.name, f"cannot encode a {type(value).__name__}")
+        if math.isnan(value) and not sig.is_float:
+            return EncodeValueError(spec.name, sig.name, "NaN cannot be encoded (integer signal)")
+        tol = abs(sig.scale) * 1e-6
+        lo = -math.inf if sig.minimum is None else sig.minimum - tol
+        hi = math.inf if sig.maximum is None else sig.maximum + tol
+        if not lo <= value <= hi and not math.isnan(value):
+            unit = f" {sig.unit}" if sig.unit else ""
+            return EncodeValueError(
+                spec.name,
+                sig.name,
+                f"value {value!r} outside [{sig.minimum}, {sig.maximum}]{unit}",
+            )
+    return EncodeValueError(spec.name, None, f"cannot encode: {exc}")
+
+
+class Packer:
+    """Builds E2E-protected :class:`can.Message` objects from physical values.
+
+    Parameters
+    ----------
+    db : cantools.database.Database, optional
+        Default :func:`load_database`.
+
+    Notes
+    -----
+    Each message has its own alive counter, starting at 0 and advancing by one
+    per successfully packed frame (0..14, wrapping). A caller-supplied
+    ``Counter`` is used as given and the sequence continues from it. ``Crc`` is
+    always computed here (a supplied value is overwritten). Bits that belong to
+    no signal are zero.
+    """
+
+    def __init__(self, db: Database | None = None) -> None:
+        self.db = db if db is not None else load_database()
+        self._specs = {m.name: _Spec.of(m) for m in self.db.messages}
+        self._counters = dict.fromkeys(self._specs, 0)
+
+    def pack(
+        self,
+        name: str,
+        values: Mapping[str, float | int | str],
+        timestamp: float | None = None,
+    ) -> can.Message:
+        """Encode one frame.
+
+        Parameters
+        ----------
+        name : str
+            Message name, e.g. ``"PLANT_SENS_RPM"``.
+        values : mapping
+            Every signal except ``Crc`` and ``Counter`` (both optional), in
+            physical units; enums as ints or choice names. Python or numpy
+            scalars (numpy ones take a slower path).
+        timestamp : float, optional
+            Stored in the returned message (default 0.0).
+
+        Returns
+        -------
+        can.Message
+            Standard-ID, 8-byte frame with Counter and Crc filled in.
+
+        Raises
+        ------
+        KeyError
+            Unknown message name.
+        EncodeValueError
+            (a ValueError) a value is out of its DBC range, not encodable, or a
+            signal is missing/unknown; the text names message and signal.
+        """
+        try:
+            spec = self._specs[name]
+        except KeyError:
+            raise KeyError(f"no message {name!r} in the DBC") from None
+        data = dict(values)
+        counter = data.setdefault("Counter", self._counters[name])
+        data["Crc"] = 0
+        try:
+            payload = spec.message.encode(data, scaling=True, padding=False, strict=True)
+        except _ENCODE_ERRORS as exc:
+            plain = _plain_numbers(data)  # numpy scalars: cantools takes int/float/str only
+            if plain is None:
+                raise _explain(spec, data, exc) from None
+            try:
+                payload = spec.message.encode(plain, scaling=True, padding=False, strict=True)
+            except _ENCODE_ERRORS as exc2:
+                raise _explain(spec, plain, exc2) from None
+        self._counters[name] = (int(counter) + 1) % COUNTER_MODULUS
+        buf = bytearray(payload)
+        buf[0] = crc8_update(spec.crc_seed, memoryview(buf)[1:]) ^ CRC8_XOR_OUT
+        return can.Message(
+            timestamp=0.0 if timestamp is None else timestamp,
+            arbitration_id=spec.frame_id,
+            is_extended_id=False,
+            dlc=DLC,
+            data=buf,
+        )
+
+    def next_counter(self, name: str) -> int:
+        """The Counter the next frame of `name` will carry."""
+        return self._counters[name]
+
+
+@dataclass(slots=True)
+class MessageState:
+    """Receive state of one message (like opendbc's MessageState).
+
+    Attributes
+    ----------
+    name : str
+        Message name.
+    period_s : float or None
+        ``GenMsgCycleTime`` in seconds; None for event-driven messages.
+    timeout_s : float or None
+        ``timeout_periods * period_s``; None for event-driven messages.
+    last : Frame or None
+        Last accepted frame.
+    last_good_t : float or None
+        Receive time of `last`.
+    received, accepted : int
+        Frames seen / accepted.
+    dlc_errors, crc_errors, counter_errors : int
+        Frames dropped per reason.
+    lost : int
+        Frames missed inside accepted OK_SOME_LOST steps (counter delta - 1).
+    """
+
+    name: str
+    period_s: float | None
+    timeout_s: float | None
+    counter_check: CounterCheck
+    last: Frame | None = None
+    last_good_t: float | None = None
+    received: int = 0
+    accepted: int = 0
+    dlc_errors: int = 0
+    crc_errors: int = 0
+    counter_errors: int = 0
+    lost: int = 0
+
+    def fresh(self, t: float) -> bool:
+        """True if a good frame arrived within the timeout before `t`.
+
+        For event-driven messages (no cycle time): True once any good frame arrived.
+        """
+        if self.last_good_t is None:
+            return False
+        return self.timeout_s is None or t - self.last_good_t <= self.timeout_s
+
+    def counts(self) -> dict[str, int]:
+        """The counters as a dict."""
+        return {
+            "received": self.received,
+            "accepted": self.accepted,
+            "dlc_errors": self.dlc_errors,
+            "crc_errors": self.crc_errors,
+            "counter_errors": self.counter_errors,
+            "lost": self.lost,
+        }
+
+
+_COUNT_KEYS = ("received", "accepted", "dlc_errors", "crc_errors", "counter_errors", "lost")
+
+
+class Parser:
+    """Checks and decodes received frames; keeps per-message receive state.
+
+    Parameters
+    ----------
+    db : cantools.database.Database, optional
+        Default :func:`load_database`.
+    names : iterable of str, optional
+        Messages to track (default: all in the DBC). Frames of other DBC
+        messages are counted as ``not_subscribed`` and ignored.
+    timeout_periods : float, default 2.5
+        A message is fresh if a good frame arrived within this many periods.
+    max_counter_delta : int, default 2
+        Largest accepted counter step (2 tolerates one lost frame).
+    on_reject : callable, optional
+        Called with each :class:`Rejection` (e.g. to log it).
+    max_rejections : int, default 1024
+        Length of the :attr:`rejections` ring buffer.
+
+    Notes
+    -----
+    Order of checks: ID (unknown: ignored, counted), DLC, CRC, counter. A frame
+    failing any check is dropped whole. The counter check runs only on frames
+    whose CRC is good, so corruption cannot desynchronise it; it re-synchronises
+    on every CRC-good frame (see :class:`~turbojet.wire.e2e.CounterCheck`).
+    """
+
+    def __init__(
+        self,
+        db: Database | None = None,
+        names: Iterable[str] | None = None,
+        timeout_periods: float = 2.5,
+        max_counter_delta: int = 2,
+        *,
+        on_reject: Callable[[Rejection], None] | None = None,
+        max_rejections: int = 1024,
+    ) -> None:
+        self.db = db if db is not None else load_database()
+        all_ids = {m.frame_id for m in self.db.messages}
+        wanted = None if names is None else set(names)
+        if wanted is not None:
+            missing = wanted - {m.name for m in self.db.messages}
+            if missing:
+                raise KeyError(f"no such message(s) in the DBC: {sorted(missing)}")
+        self._slots: dict[int, tuple[_Spec, MessageState]] = {}
+        self._by_name: dict[str, MessageState] = {}
+        for m in self.db.messages:
+            if wanted is not None and m.name not in wanted:
+                continue
+            spec = _Spec.of(m)
+            timeout = None if spec.period_s is None else timeout_periods * spec.period_s
+            st = MessageState(m.name, spec.period_s, timeout, CounterCheck(max_counter_delta))
+            self._slots[m.frame_id] = (spec, st)
+            self._by_name[m.name] = st
+        self._other_ids = frozenset(all_ids - self._slots.keys())
+        self.unknown = 0
+        self.not_subscribed = 0
+        self.on_reject = on_reject
+        self.rejections: deque[Rejection] = deque(maxlen=max_rejections)
+
+    def _reject(self, name: str, reason: str, t: float, data: bytes) -> None:
+        rej = Rejection(name, reason, t, data)
+        self.rejections.append(rej)
+        if self.on_reject is not None:
+            self.on_reject(rej)
+
+    def update(self, msg: can.Message, t: float) -> Frame | None:
+        """Check and decode one received frame.
+
+        Parameters
+        ----------
+        msg : can.Message
+            The received frame.
+        t : float
+            Receive time (the caller's clock; stored, never read here).
+
+        Returns
+        -------
+        Frame or None
+            The decoded frame, or None if it was unknown, not subscribed or dropped.
+        """
+        if msg.is_extended_id or msg.is_error_frame or msg.is_remote_frame:
+            self.unknown += 1
+            return None
+        slot = self._slots.get(msg.arbitration_id)
+        if slot is None:
+            if msg.arbitration_id in self._other_ids:
+                self.not_subscribed += 1
+            else:
+                self.unknown += 1
+            return None
+        spec, st = slot
+        st.received += 1
+        data = bytes(msg.data)
+        if len(data) != DLC:
+            st.dlc_errors += 1
+            self._reject(spec.name, "dlc", t, data)
+            return None
+        if crc8_update(spec.crc_seed, data[1:]) ^ CRC8_XOR_OUT != data[0]:
+            st.crc_errors += 1
+            self._reject(spec.name, "crc", t, data)
+            return None
+        counter = data[1] & 0x0F
+        previous = st.counter_check.last
+        status = st.counter_check.update(counter)
+        if not status.accepted:
+            st.counter_errors += 1
+            self._reject(spec.name, _COUNTER_REASON[status], t, data)
+            return None
+        if status is CounterStatus.OK_SOME_LOST and previous is not None:
+            st.lost += counter_delta(previous, counter) - 1
+        signals = spec.message.decode(data, decode_choices=False, scaling=True)
+        frame = Frame(spec.name, signals, t, counter)
+        st.last = frame
+        st.last_good_t = t
+        st.accepted += 1
+        return frame
+
+    def state(self, name: str) -> MessageState:
+        """Receive state of message `name` (KeyError if not tracked)."""
+        return self._by_name[name]
+
+    def fresh(self, name: str, t: float) -> bool:
+        """True if `name` had a good frame within its timeout before `t`."""
+        return self._by_name[name].fresh(t)
+
+    def last(self, name: str) -> Frame | None:
+        """Last accepted frame of `name`, or None."""
+        return self._by_name[name].last
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        """Tracked message names."""
+        return tuple(self._by_name)
+
+    def stats(self) -> dict[str, Any]:
+        """Counts: totals, ``unknown``, ``not_subscribed`` and per-message ``messages``.
+
+        Returns
+        -------
+        dict
+            ``{"unknown": int, "not_subscribed": int, "received": int, "accepted": int,
+            "dlc_errors": int, "crc_errors": int, "counter_errors": int, "lost": int,
+            "messages": {name: {...same per-message keys...}}}``
+        """
+        per = {name: st.counts() for name, st in self._by_name.items()}
+        out: dict[str, Any] = {"unknown": self.unknown, "not_subscribed": self.not_subscribed}
+        for key in _COUNT_KEYS:
+            out[key] = sum(c[key] for c in per.values())
+        out["messages"] = per
+        return out
+
+
+def decode_log(
+    messages: Iterable[can.Message],
+    db: Database | None = None,
+    *,
+    names: Iterable[str] | None = None,
+    max_counter_delta: int = 2,
+    parser: Parser | None = None,
+) -> Iterator[Frame]:
+    """Decode recorded frames (e.g. ``can.LogReader(path)``) with the same checks.
+
+    Parameters
+    ----------
+    messages : iterable of can.Message
+        Frames in recorded order; each message's ``timestamp`` is used as `t`.
+    db : cantools.database.Database, optional
+        Default :func:`load_database`.
+    names : iterable of str, optional
+        Messages to decode (default all).
+    max_counter_delta : int, default 2
+        As for :class:`Parser`.
+    parser : Parser, optional
+        Use this parser (e.g. to read its ``stats()`` and ``rejections``
+        afterwards); `db`, `names` and `max_counter_delta` are then ignored.
+
+    Yields
+    ------
+    Frame
+        Every accepted frame, in order. Rejected frames are skipped (counted in
+        the parser).
+    """
+    p = (
+        parser
+        if parser is not None
+        else Parser(db, names, max_counter_delta=max_counter_delta, max_rejections=0)
+    )
+    for msg in messages:
+        frame = p.update(msg, msg.timestamp)
+        if frame is not None:
+            yield frame
