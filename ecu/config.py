@@ -69,8 +69,9 @@ class SupervisorConfig(_Strict):
 
     confirm_ticks: int = Field(default=2, ge=1, le=50, description="consecutive ticks above")
     clear_ticks: int = Field(default=50, ge=1, le=1000, description="ticks below to clear")
-    clear_fraction: float = Field(
-        default=0.1, gt=0.0, lt=1.0, description="estimate below this share of its latched value"
+    holdoff_ticks: int = Field(default=30, ge=0, le=500, description="after an actuator transient")
+    bias_floor: float = Field(
+        default=0.002, gt=0.0, lt=0.3, description="accepted |bias| below which a sensor is healthy"
     )
 
 

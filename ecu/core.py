@@ -9,10 +9,16 @@ from __future__ import annotations
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy.stats import chi2
 
 from ecu.config import EcuConfig
 from ecu.control.pi import PIController
-from ecu.status import EcuStatus, Mode
+from ecu.fd.actuator import ActuatorFD
+from ecu.fd.glr import GLRBank, RobustKF
+from ecu.fd.pam import PAMFilter
+from ecu.fd.supervisor import Supervisor
+from ecu.fd.thresholds import resolved_thresholds
+from ecu.status import EcuStatus, Isolated, Mode
 from turbojet.model import DiscreteModel, load_model
 from turbojet.scenario import Reference
 
@@ -44,16 +50,46 @@ class EcuCore:
         self.status = EcuStatus(
             controller=config.controller, ftc_enabled=config.ftc, sensor_fd=config.sensor_fd
         )
+        self.thresholds = resolved_thresholds(config)
+        q_x = np.diag((config.process_std * model.x0) ** 2)
+        r = np.diag((config.measurement_std * model.y0) ** 2)
+        self._y0 = model.y0
         self._pi = PIController(
             kp=config.pi.kp, ki=config.pi.ki, ts=model.ts, fuel=model.fuel, u0=model.u0
         )
+        a, g, pm, sv = config.actuator_fd, config.glr, config.pam, config.supervisor
+        self.actuator_fd = ActuatorFD(
+            model, q_x * a.q_state_scale, r, q_beta=a.q_beta, lam=a.lam, window=a.window
+        )
+        self.rkf = RobustKF(
+            model, q_x, r, scale_floor=g.scale_floor, gate=float(chi2.ppf(0.999, model.p))
+        )
+        self.glr = GLRBank(model, g.window)
+        self.pam = PAMFilter(
+            model, q_x, r, a_f=pm.a_f, q_tau=pm.q_tau, lam=pm.lam, window=pm.window
+        )
+        self.supervisor = Supervisor(
+            thresholds=self.thresholds,
+            method=config.sensor_fd,
+            confirm_ticks=sv.confirm_ticks,
+            clear_ticks=sv.clear_ticks,
+            holdoff=sv.holdoff_ticks,
+            bias_floor=sv.bias_floor,
+        )
+        self.mu_acc = np.zeros(model.p)  # accepted GLR biases, fraction of nominal
+        self._y_dev = np.zeros(model.p)
+        self._y_fd = np.zeros(model.p)
+        self._bias_sel = np.zeros(model.p)
+        self._was_transient = False
         self._k = 0
         self._u_prev = model.u0
+        self._du_max = model.fuel.rate_max * model.ts
 
-    def reset(self) -> None:
-        self._pi.reset()
-        self._k = 0
-        self._u_prev = self.model.u0
+    def _limit(self, u: float) -> float:
+        """The actuator's limits, applied by the ECU too so that command = applied fuel."""
+        f = self.model.fuel
+        u = min(max(u, f.min), f.max)
+        return min(max(u, self._u_prev - self._du_max), self._u_prev + self._du_max)
 
     def step(self, y: NDArray[np.float64], t: float) -> tuple[float, EcuStatus]:
         """One control period at sample time ``t`` with measurement ``y`` (shape (5,))."""
@@ -61,12 +97,80 @@ class EcuCore:
         st.events.clear()
         st.k, st.t = self._k, t
         st.rpm_ref = self.reference.at(t)
-        st.y_corrected[:] = y
-        u = self._pi.update(st.rpm_ref, float(y[0]))
+        u_prev = self._u_prev
+        y0 = self._y0
+        np.subtract(y, y0, out=self._y_dev)
+        dec = self.supervisor.out
+        # -- estimators (Fig. 2): each sees the faults the supervisor has already confirmed
+        beta_acc = min(max(self.actuator_fd.beta_hat, 0.0), 0.95) if dec.act_detected else 0.0
+        du_eff = (1.0 - beta_acc) * u_prev - self.model.u0
+        np.multiply(self._bias_sel, y0, out=self._y_fd)
+        np.subtract(self._y_dev, self._y_fd, out=self._y_fd)
+        self.actuator_fd.step(self._y_fd, u_prev)
+        self.rkf.step(self._y_dev - self.mu_acc * y0, du_eff)
+        self.glr.step(self.rkf, u_prev)
+        self.pam.step(self._y_dev, du_eff)
+        # -- supervisor
+        dec = self.supervisor.step(
+            self.actuator_fd.d_beta, self.glr.ratio, self.mu_acc, self.pam.d_tau
+        )
+        if dec.accept_glr >= 0:
+            self._accept_glr(dec.accept_glr)
+        if self._was_transient and not dec.act_transient:
+            # re-arm the sensor FD after an actuator transient: its innovations were the
+            # actuator's, not evidence about the sensors
+            self.pam.reset_tau(~dec.sensor_faulty)
+            self.glr.restart()
+        self._was_transient = dec.act_transient
+        if self.config.sensor_fd == "glr":
+            self._bias_sel[:] = self.mu_acc
+        else:
+            np.multiply(self.pam.tau_hat, dec.sensor_faulty, out=self._bias_sel)
+        # -- reconstruction (Eq. 57 / 64) and control
+        np.multiply(self._bias_sel, y0, out=st.y_corrected)
+        np.subtract(y, st.y_corrected, out=st.y_corrected)
+        rpm_fb = float(st.y_corrected[0]) if self.config.ftc else float(y[0])
+        u = self._pi.update(st.rpm_ref, rpm_fb)
+        u = self._limit(u)
         if not np.isfinite(u):  # never let a non-finite command leave the core
-            u = self._u_prev
-        st.mode = Mode.NOMINAL
-        st.fuel_cmd = u
+            u = u_prev
+        self._fill_status(st, dec, u)
         self._u_prev = u
         self._k += 1
         return u, st
+
+    def _accept_glr(self, i: int) -> None:
+        """Compensation after a confirmed GLR detection on sensor i (docs/fd.md)."""
+        mu = float(self.glr.mu[i + 1])
+        self.mu_acc[i] += mu
+        self.rkf.x -= mu * self.glr.state_signature(i + 1)
+        self.glr.restart()
+        if not self.supervisor.out.act_detected:
+            self.actuator_fd.reset_beta()
+
+    def _fill_status(self, st: EcuStatus, dec, u: float) -> None:
+        st.fuel_cmd = u
+        st.act_detected = dec.act_detected
+        st.sens_detected = bool(dec.sensor_faulty.any())
+        if dec.isolated_sensor >= 0:
+            st.isolated = Isolated(dec.isolated_sensor + 2)
+        elif dec.act_detected:
+            st.isolated = Isolated.ACTUATOR
+        else:
+            st.isolated = Isolated.NONE
+        st.beta_hat = self.actuator_fd.beta_hat
+        st.d_beta = self.actuator_fd.d_beta
+        st.bias_glr[:] = self.mu_acc
+        st.stat_glr[:] = self.glr.ratio[1:]
+        st.bias_pam[:] = self.pam.tau_hat
+        st.stat_pam[:] = self.pam.d_tau
+        ftc = self.config.ftc
+        act = dec.act_detected and ftc
+        sens = bool(dec.sensor_faulty[0]) and ftc
+        st.mode = (
+            Mode.ACTUATOR_AND_SENSOR if act and sens
+            else Mode.ACTUATOR_ACCOMMODATED if act
+            else Mode.SENSOR_RECONSTRUCTED if sens
+            else Mode.NOMINAL
+        )
+        st.events.extend(dec.events)

@@ -10,9 +10,9 @@ from __future__ import annotations
 import numpy as np
 
 from turbojet.model import SENSORS
-from turbojet.wire.quantize import quantize_array
+from turbojet.wire.quantize import Quantizer, quantize_array
 
-__all__ = ["WireView", "SENSOR_SIGNALS", "COLUMN_SIGNALS"]
+__all__ = ["COLUMN_SIGNALS", "SENSOR_SIGNALS", "WireView"]
 
 #: (message, signal) carrying each sensor, in SENSORS order.
 SENSOR_SIGNALS: tuple[tuple[str, str], ...] = (
@@ -48,17 +48,17 @@ class WireView:
     """Quantisation of the offline path to the wire's resolution."""
 
     def __init__(self) -> None:
-        self._y = np.empty(len(SENSORS))
+        q = Quantizer()
+        self._sensors = q.vector(SENSOR_SIGNALS)
+        self._fuel = q.signal("ECU_FUEL_CMD", "FuelCmd")
 
     def sensors(self, y: np.ndarray) -> np.ndarray:
-        """The five sensor values as the ECU receives them (returns an internal buffer)."""
-        for i, (msg, sig) in enumerate(SENSOR_SIGNALS):
-            self._y[i] = quantize_array(msg, sig, y[i : i + 1])[0]
-        return self._y
+        """The five sensor values as the ECU receives them."""
+        return self._sensors(y)
 
     def fuel(self, u: float) -> float:
         """The fuel command as the plant receives it."""
-        return float(quantize_array("ECU_FUEL_CMD", "FuelCmd", np.array([u]))[0])
+        return float(self._fuel(u))
 
     @staticmethod
     def columns(cols: dict[str, np.ndarray]) -> dict[str, np.ndarray]:

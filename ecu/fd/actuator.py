@@ -1,0 +1,121 @@
+"""Actuator fault diagnosis: modified KF on the state augmented with beta (paper Eq. 18-27).
+
+Fault model (Eq. 18-19) with the multiplicative loss on the *absolute* fuel u (g/s)::
+
+    x[k+1] = Phi x[k] + Gamma (u[k] - u0) + Upsilon_f[k] beta[k] + w[k],  Upsilon_f = -Gamma u[k]
+    y[k]   = C x[k] + D (u[k-1] - u0) + Theta_f[k] beta[k] + v[k],         Theta_f  = -D u[k-1]
+
+(the sign follows from (1 - beta) u - u0 = (u - u0) - beta u). beta is a random walk
+(Eq. 20), so with z = [x; beta] (Eq. 21)::
+
+    Phi_xb[k] = [[Phi, -Gamma u[k]], [0, 1]],   C_xb[k] = [C, -D u[k-1]]
+
+rebuilt every tick from the fuel command. The modified KF (Eq. 22-26) uses the forgetting factor
+lambda as a *divisor*: P[k|k-1] = Phi P Phi^T / lambda + Q (docs/fd.md: the printed lambda*...
+with lambda = 0.9 would shrink the covariance, the opposite of "tuned to forget").
+
+The test statistic (Eq. 27) is d_beta[k] = sum_{j=k-L+1..k} beta_hat[j]^2 / P_beta[j|j].
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import NDArray
+
+from turbojet.model import DiscreteModel
+
+__all__ = ["ActuatorFD"]
+
+Array = NDArray[np.float64]
+
+
+class ActuatorFD:
+    """Modified Kalman filter on [x; beta] with the windowed chi-square statistic.
+
+    Parameters
+    ----------
+    model:
+        Design model (deviation form, fuel in g/s).
+    q_x:
+        Process noise covariance of the states (n x n).
+    r:
+        Measurement noise covariance (p x p).
+    q_beta:
+        Standard deviation of beta's random walk per tick.
+    lam:
+        Forgetting factor lambda in (0, 1]; 1 is the plain KF.
+    window:
+        L of Eq. 27.
+    """
+
+    def __init__(
+        self, model: DiscreteModel, q_x: Array, r: Array, *, q_beta: float, lam: float, window: int
+    ) -> None:
+        n, p = model.n, model.p
+        self.n, self.p, self.lam, self.window = n, p, lam, window
+        self.u0 = model.u0
+        self._phi = np.zeros((n + 1, n + 1))
+        self._phi[:n, :n] = model.Phi
+        self._phi[n, n] = 1.0
+        self._gamma = model.Gamma[:, 0].copy()
+        self._cz = np.zeros((p, n + 1))
+        self._cz[:, :n] = model.C
+        self._d = model.D[:, 0].copy()
+        self._q = np.zeros((n + 1, n + 1))
+        self._q[:n, :n] = q_x
+        self._q[n, n] = q_beta**2
+        self._r = r
+        self.z = np.zeros(n + 1)
+        self.P = self._q.copy() * 10.0
+        self.P[n, n] = 1e-4
+        self._ring = np.zeros(window)
+        self._i = 0
+        self.d_beta = 0.0
+        self.innovation = np.zeros(p)
+        self._eye = np.eye(n + 1)
+
+    @property
+    def beta_hat(self) -> float:
+        return float(self.z[-1])
+
+    @property
+    def x_hat(self) -> Array:
+        """State-deviation estimate (view)."""
+        return self.z[: self.n]
+
+    @property
+    def p_beta(self) -> float:
+        return float(self.P[-1, -1])
+
+    def step(self, y_dev: Array, u_prev: float) -> float:
+        """One filter cycle with y_dev = y[k] - y0 (corrected for isolated sensor faults) and
+        u_prev = u[k-1], the absolute fuel applied over [k-1, k). Returns d_beta[k]."""
+        n = self.n
+        # Eq. 21: Phi_xb with Upsilon_f = -Gamma u[k-1]; Eq. 24 prediction
+        self._phi[:n, n] = -self._gamma * u_prev
+        z_pred = self._phi @ self.z
+        z_pred[:n] += self._gamma * (u_prev - self.u0)
+        # Eq. 22 with lambda as divisor (docs/fd.md)
+        p_pred = self._phi @ self.P @ self._phi.T / self.lam + self._q
+        # Eq. 21, 25: C_xb = [C, Theta_f], Theta_f = -D u[k-1]
+        self._cz[:, n] = -self._d * u_prev
+        eps = y_dev - self._cz @ z_pred - self._d * (u_prev - self.u0)
+        pc = p_pred @ self._cz.T
+        s = self._cz @ pc + self._r
+        k_gain = np.linalg.solve(s, pc.T).T  # Eq. 23
+        self.z = z_pred + k_gain @ eps
+        ikc = self._eye - k_gain @ self._cz  # Eq. 26 in Joseph form (keeps P symmetric > 0)
+        self.P = ikc @ p_pred @ ikc.T + k_gain @ self._r @ k_gain.T
+        self.innovation[:] = eps
+        # Eq. 27
+        self._ring[self._i] = self.z[-1] ** 2 / self.P[-1, -1]
+        self._i = (self._i + 1) % self.window
+        self.d_beta = float(self._ring.sum())
+        return self.d_beta
+
+    def reset_beta(self) -> None:
+        """Re-arm after a transient that was not an actuator fault: beta_hat back to 0."""
+        self.z[-1] = 0.0
+        self.P[-1, :-1] = 0.0
+        self.P[:-1, -1] = 0.0
+        self._ring[:] = 0.0

@@ -1,0 +1,171 @@
+"""Sensor FD with a robust KF and the GLR (paper Eq. 41-56), with an actuator hypothesis.
+
+Robust KF (Eq. 41-47) on the state-deviation model, driven by the effective fuel the ECU
+believes in ((1 - beta_acc) u, beta_acc the accommodated actuator loss, 0 when none)::
+
+    P- = Phi P Phi^T + Q,   x- = Phi x + Gamma du,   eps = y - C x- - D du_prev
+    S_k = max(floor, (eps^T R^-1 eps - tr(C P- C^T R^-1)) / p)     (Eq. 44, whitened, see docs)
+          only when eps^T (C P- C^T + R)^-1 eps exceeds its chi2_p(0.999) gate, else 1
+    P_y = C P- C^T + S_k R,  K = P- C^T P_y^-1,  x = x- + K eps,  P = (I - K C) P-
+
+GLR (Eq. 49-56): for each hypothesis h and each hypothesised onset t in the moving window
+[k - L, k] the fault signatures are propagated with the filter's own gain K_k::
+
+    sensor i:  G_k(t) = f_i - C Phi J_{k-1}(t),   J_k(t) = Phi J_{k-1}(t) + K_k G_k(t)
+               f_i = y0_i e_i  (a bias of one unit of "fraction of nominal")
+    actuator:  nu_k = Phi nu_{k-1} - Gamma u_{k-1} (true-state signature of a unit beta step)
+               G_k = C (nu_k - Phi J_{k-1}) - D u_{k-1},  J_k = Phi J_{k-1} + K_k G_k
+
+with a(t) = sum G^T V^-1 G, b(t) = sum G^T V^-1 eps, l(t) = b^2 / a (Eq. 49-51), where
+V = C P- C^T + R is the innovation covariance of the *nominal* filter (S_k = 1): under H0 that
+is the innovation's covariance, so l is chi2(1); normalising by the robust P_y (S_k R) would
+divide the fault out of its own test statistic (docs/fd.md).
+mu_hat = b / a at k_hat = argmax_t l(t) (Eq. 55-56). The actuator hypothesis is our addition:
+without it, the first ticks of an actuator fault look like sensor biases to a bank that knows
+only sensors (Assumption 1 lets either occur; the bank must tell them apart).
+
+Detect-estimate-compensate (Willsky-Jones): once the supervisor confirms sensor i, the estimate
+is accepted (mu_acc[i] += mu_hat), the filter state is corrected by -mu_hat J_k(k_hat), the
+measurement fed to the filter is y - mu_acc * y0 from then on and the window restarts. The
+reported bias estimate is mu_acc (fractions of nominal), which also follows later changes
+(e.g. 2 % -> 1 %) and clearing (-> 0) as new accepted increments.
+
+The innovation statistic of Eq. 48, e = sum_{j=k-L..k} eps_j^T P_y,j^-1 eps_j, is kept too.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import NDArray
+
+from turbojet.model import DiscreteModel
+
+__all__ = ["RobustKF", "GLRBank", "HYPOTHESES"]
+
+Array = NDArray[np.float64]
+#: Hypothesis order of the bank: 0 = actuator, 1..5 = sensors RPM..T4.
+HYPOTHESES = ("actuator", "RPM", "P2", "T2", "P4", "T4")
+
+
+class RobustKF:
+    """Robust KF of Eq. 41-47 with the adaptive innovation-covariance scale S_k."""
+
+    def __init__(
+        self, model: DiscreteModel, q_x: Array, r: Array, *, scale_floor: float, gate: float
+    ) -> None:
+        self.model = model
+        self.n, self.p = model.n, model.p
+        self._phi, self._gamma = model.Phi, model.Gamma[:, 0].copy()
+        self._c, self._d = model.C, model.D[:, 0].copy()
+        self._q, self._r = q_x, r
+        self._r_inv = np.linalg.inv(r)
+        self.floor = scale_floor
+        self.gate = gate
+        self.x = np.zeros(self.n)
+        self.P = q_x * 10.0
+        self.eps = np.zeros(self.p)
+        self.py_inv = np.linalg.inv(r)
+        self.v_inv = np.linalg.inv(r)  # nominal innovation covariance, inverted
+        self.K = np.zeros((self.n, self.p))
+        self.scale = 1.0
+        self.nis = 0.0  # eps^T P_y^-1 eps
+        self._eye = np.eye(self.n)
+
+    def step(self, y_dev: Array, du_prev: float) -> None:
+        """y_dev = y[k] - y0 - accepted biases; du_prev = effective fuel deviation over [k-1,k)."""
+        p_pred = self._phi @ self.P @ self._phi.T + self._q  # Eq. 41
+        x_pred = self._phi @ self.x + self._gamma * du_prev  # Eq. 42
+        eps = y_dev - self._c @ x_pred - self._d * du_prev  # Eq. 43
+        cpc = self._c @ p_pred @ self._c.T
+        self.v_inv = np.linalg.inv(cpc + self._r)
+        self.nis = float(eps @ self.v_inv @ eps)
+        # Eq. 44, whitened so that RPM (rpm^2) does not drown the other channels; gated so that
+        # the gain drops below the nominal filter's only for an innovation H0 cannot explain
+        self.scale = 1.0
+        if self.nis > self.gate:
+            s = (eps @ self._r_inv @ eps - np.trace(cpc @ self._r_inv)) / self.p
+            self.scale = max(self.floor, float(s))
+        py = cpc + self.scale * self._r  # Eq. 45
+        self.py_inv = np.linalg.inv(py)
+        self.K = p_pred @ self._c.T @ self.py_inv
+        self.x = x_pred + self.K @ eps  # Eq. 46
+        self.P = (self._eye - self.K @ self._c) @ p_pred  # Eq. 47
+        self.P = 0.5 * (self.P + self.P.T)
+        self.eps = eps
+
+
+class GLRBank:
+    """GLR over a moving window of hypothesised onsets for the actuator and each sensor."""
+
+    def __init__(self, model: DiscreteModel, window: int) -> None:
+        self.L = window
+        self.H = len(HYPOTHESES)
+        self.n, self.p = model.n, model.p
+        self._phi = model.Phi
+        self._cphi = model.C @ model.Phi
+        self._c = model.C
+        self._gamma = model.Gamma[:, 0].copy()
+        self._d = model.D[:, 0].copy()
+        slots = window + 1
+        # signatures: f (H, p) constant part of G for sensors
+        self._f = np.zeros((self.H, self.p))
+        for i in range(self.p):
+            self._f[i + 1, i] = model.y0[i]
+        self.J = np.zeros((self.H, slots, self.n))
+        self.nu = np.zeros((slots, self.n))  # actuator true-state signature
+        self.a = np.zeros((self.H, slots))
+        self.b = np.zeros((self.H, slots))
+        self.age = np.full(slots, -1)  # ticks since onset; -1 = slot unused
+        self._next = 0
+        self.ratio = np.zeros(self.H)  # l_h = max_t b^2/a
+        self.mu = np.zeros(self.H)  # mu_hat at the best onset
+        self.best_slot = np.zeros(self.H, dtype=int)
+        self._e_ring = np.zeros(slots)
+        self._e_i = 0
+        self.e_stat = 0.0  # Eq. 48
+
+    def restart(self) -> None:
+        """Forget every hypothesised onset (after a compensation)."""
+        self.J[:] = 0.0
+        self.nu[:] = 0.0
+        self.a[:] = 0.0
+        self.b[:] = 0.0
+        self.age[:] = -1
+        self.ratio[:] = 0.0
+        self.mu[:] = 0.0
+
+    def step(self, kf: RobustKF, u_prev: float) -> None:
+        """Update every hypothesis with the filter's innovation, gain and P_y of this tick."""
+        s = self._next
+        self._next = (s + 1) % (self.L + 1)
+        self.J[:, s] = 0.0
+        self.nu[s] = 0.0
+        self.a[:, s] = 0.0
+        self.b[:, s] = 0.0
+        self.age[s] = 0
+        used = self.age >= 0
+        # actuator: true-state signature of a unit beta step
+        self.nu[used] = self.nu[used] @ self._phi.T - self._gamma * u_prev
+        # G (H, slots, p) = f - C Phi J_prev  (+ actuator: C nu - D u_prev)
+        g = self._f[:, None, :] - self.J @ self._cphi.T
+        g[0] += self.nu @ self._c.T - self._d * u_prev
+        g[:, ~used] = 0.0
+        gp = g @ kf.v_inv
+        self.a += np.einsum("hsp,hsp->hs", gp, g)
+        self.b += gp @ kf.eps
+        self.J = self.J @ self._phi.T + g @ kf.K.T
+        self.age[used] += 1
+        with np.errstate(divide="ignore", invalid="ignore"):
+            l_all = np.where(self.a > 0, self.b**2 / self.a, 0.0)
+        self.best_slot = np.argmax(l_all, axis=1)
+        idx = np.arange(self.H)
+        self.ratio = l_all[idx, self.best_slot]
+        a_best = self.a[idx, self.best_slot]
+        self.mu = np.where(a_best > 0, self.b[idx, self.best_slot] / np.maximum(a_best, 1e-300), 0.0)
+        self._e_ring[self._e_i] = kf.nis
+        self._e_i = (self._e_i + 1) % (self.L + 1)
+        self.e_stat = float(self._e_ring.sum())
+
+    def state_signature(self, h: int) -> Array:
+        """J_k(k_hat) of hypothesis h: the filter state's response to a unit fault."""
+        return self.J[h, self.best_slot[h]]

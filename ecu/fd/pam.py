@@ -1,0 +1,117 @@
+"""Sensor FD with the pseudo-actuator model and a modified KF (paper Eq. 58-63).
+
+The sensor is modelled as a low-pass filter whose state x_f stands in for y (Eq. 58). We use
+the unity-DC-gain form ``x_f[k+1] = A_f x_f[k] + (I - A_f) y[k]`` (the print's ``A_f y`` with
+A_f = 0.45 I would scale the steady state by 0.82; docs/fd.md). With the sensor fault tau as a
+random walk (Eq. 60) the augmented state z = [x; x_f; tau] (n + 2p) follows (Eq. 59, 61)::
+
+    x[k+1]   = Phi x + Gamma du[k] + w
+    x_f[k+1] = A_f x_f + (I - A_f)(C x + D du[k-1] + tau) + (I - A_f) v
+    tau[k+1] = tau + w_tau
+
+and the filter measures x_f itself (Eq. 62, C_p = [0 I 0]), which the ECU computes from the
+measured y. The sensor fault thus enters the filter like an actuator fault of x_f: that is the
+pseudo-actuator idea, and it costs one tick of lag (the paper's Remark 7).
+
+The KF is modified as the actuator's (Eq. 22-26, lambda as divisor); d_tau,i of Eq. 63 is the
+window sum of tau_hat_i^2 / P_tau,ii. tau is kept in fractions of nominal (tau_abs = tau y0).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import NDArray
+
+from turbojet.model import DiscreteModel
+
+__all__ = ["PAMFilter"]
+
+Array = NDArray[np.float64]
+
+
+class PAMFilter:
+    """Modified KF on [x; x_f; tau] with the per-sensor windowed statistics d_tau."""
+
+    def __init__(
+        self,
+        model: DiscreteModel,
+        q_x: Array,
+        r: Array,
+        *,
+        a_f: float,
+        q_tau: float,
+        lam: float,
+        window: int,
+    ) -> None:
+        n, p = model.n, model.p
+        self.n, self.p, self.lam, self.window = n, p, lam, window
+        self.a_f = a_f
+        y0 = model.y0
+        self._y0 = y0
+        m = n + 2 * p
+        af = a_f * np.eye(p)
+        ia = (1.0 - a_f) * np.eye(p)
+        A = np.zeros((m, m))
+        A[:n, :n] = model.Phi
+        A[n : n + p, :n] = ia @ model.C
+        A[n : n + p, n : n + p] = af
+        A[n : n + p, n + p :] = ia @ np.diag(y0)  # tau in fractions of nominal
+        A[n + p :, n + p :] = np.eye(p)
+        self._A = A
+        self._bu = np.zeros(m)  # input of du[k] (state x)
+        self._bu[:n] = model.Gamma[:, 0]
+        self._bd = np.zeros(m)  # input of du[k-1] (feed-through into x_f)
+        self._bd[n : n + p] = ia @ model.D[:, 0]
+        Q = np.zeros((m, m))
+        Q[:n, :n] = q_x
+        Q[n : n + p, n : n + p] = ia @ r @ ia.T
+        Q[n + p :, n + p :] = np.eye(p) * q_tau**2
+        self._Q = Q
+        self._H = np.zeros((p, m))
+        self._H[:, n : n + p] = np.eye(p)
+        self._R = np.diag((1e-6 * y0) ** 2)  # x_f is computed exactly; a floor keeps S > 0
+        self.z = np.zeros(m)
+        self.P = Q * 10.0
+        self.xf = np.zeros(p)  # the ECU's low-pass of the measured y (deviation)
+        self._ring = np.zeros((window, p))
+        self._i = 0
+        self.d_tau = np.zeros(p)
+        self._eye = np.eye(m)
+        self._du_prev = 0.0
+
+    @property
+    def tau_hat(self) -> Array:
+        """Sensor-fault estimate, fractions of nominal (view)."""
+        return self.z[self.n + self.p :]
+
+    def step(self, y_dev: Array, du_prev: float) -> Array:
+        """y_dev = y[k] - y0; du_prev = effective fuel deviation over [k-1, k).
+        Returns d_tau (view)."""
+        n, p = self.n, self.p
+        # predict z[k] from z[k-1] with du[k-1] and the feed-through du[k-2]
+        z_pred = self._A @ self.z + self._bu * du_prev + self._bd * self._du_prev
+        p_pred = self._A @ self.P @ self._A.T / self.lam + self._Q
+        # the measured pseudo-state x_f[k] = A_f x_f[k-1] + (I - A_f) y[k-1]
+        eps = self.xf - z_pred[n : n + p]
+        s = p_pred[n : n + p, n : n + p] + self._R
+        k_gain = np.linalg.solve(s, p_pred[n : n + p, :]).T
+        self.z = z_pred + k_gain @ eps
+        ikh = self._eye - k_gain @ self._H
+        self.P = ikh @ p_pred @ ikh.T + k_gain @ self._R @ k_gain.T
+        # advance the ECU's low-pass with this tick's measurement (used next tick)
+        self.xf = self.a_f * self.xf + (1.0 - self.a_f) * y_dev
+        self._du_prev = du_prev
+        var_tau = np.diagonal(self.P)[n + p :]
+        self._ring[self._i] = self.tau_hat**2 / var_tau
+        self._i = (self._i + 1) % self.window
+        self.d_tau = self._ring.sum(axis=0)
+        return self.d_tau
+
+    def reset_tau(self, mask: Array) -> None:
+        """Re-arm the sensors in ``mask`` (bool, (p,)): tau_hat back to 0, window cleared."""
+        idx = self.n + self.p + np.flatnonzero(mask)
+        self.z[idx] = 0.0
+        self.P[idx, :] = 0.0
+        self.P[:, idx] = 0.0
+        self.P[idx, idx] = self._Q[idx, idx] * 10.0
+        self._ring[:, mask] = 0.0

@@ -1,0 +1,349 @@
+"""Opening the CAN bus by name, the loopback broker, and sending contract frames safely.
+
+Bus specs (``--bus``):
+
+``socketcan:CHANNEL``
+    Linux SocketCAN, e.g. ``socketcan:vcan0`` (the primary target) or ``socketcan:can0``.
+``remote``
+    Start a python-can-remote broker (``python -m can_remote --interface virtual``) on
+    127.0.0.1 on a free port and connect to it; the broker is stopped by the cleanup.
+    For hosts without SocketCAN (this machine, macOS).
+``remote:ws://HOST:PORT``
+    Connect to a broker that is already running (the rig starts one and hands this spec to
+    both child processes).
+``virtual``
+    python-can's in-process virtual bus (one process only: tests).
+``auto``
+    ``socketcan:vcan0`` if ``/sys/class/net/vcan0`` exists and is up, else ``remote``.
+
+Anything else raises :class:`BusSpecError` naming the spec. ``udp_multicast`` is never used.
+
+:class:`Sender` packs frames with the wire's :class:`~turbojet.wire.codec.Packer` after making
+every value sendable: non-finite values replaced (NaN -> 0, +-inf -> the largest value the
+signal carries) and values clipped to the DBC range. Values already inside the range pass
+unchanged, so what the receiver decodes equals the offline quantisation
+(:mod:`turbojet.wire.quantize` clips the same way).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import os
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Iterator, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import IO
+
+import can
+
+from turbojet.wire.codec import Packer, load_database
+
+__all__ = [
+    "BusSpec",
+    "BusSpecError",
+    "Broker",
+    "Sender",
+    "SPEC_HELP",
+    "bus_context",
+    "free_port",
+    "open_bus",
+    "parse_bus_spec",
+    "resolve_spec",
+    "start_broker",
+    "vcan_up",
+]
+
+SPEC_HELP = "auto | remote | remote:ws://HOST:PORT | socketcan:CHANNEL | virtual"
+VIRTUAL_CHANNEL = "turbojet"
+IFF_UP = 0x1
+FLT32_MAX = 3.4028234663852886e38
+
+
+class BusSpecError(ValueError):
+    """A ``--bus`` value that names no supported bus, or a bus that could not be opened."""
+
+
+@dataclass(frozen=True)
+class BusSpec:
+    """A parsed bus spec: ``kind`` in socketcan/remote/virtual/auto; ``channel`` for socketcan
+    (interface name) and remote (ws:// URL, None = start a broker)."""
+
+    kind: str
+    channel: str | None = None
+
+    def __str__(self) -> str:
+        return self.kind if self.channel is None else f"{self.kind}:{self.channel}"
+
+
+def parse_bus_spec(spec: str) -> BusSpec:
+    """Parse a ``--bus`` value (see the module docstring); raise :class:`BusSpecError`."""
+    s = (spec or "").strip()
+    if s in ("auto", "remote", "virtual"):
+        return BusSpec(s)
+    kind, sep, rest = s.partition(":")
+    if sep and kind == "socketcan" and rest and "/" not in rest:
+        return BusSpec("socketcan", rest)
+    if sep and kind == "remote" and rest.startswith(("ws://", "wss://")) and len(rest) > 5:
+        return BusSpec("remote", rest)
+    raise BusSpecError(f"unsupported bus spec {spec!r}: use one of {SPEC_HELP}")
+
+
+def vcan_up(channel: str = "vcan0") -> bool:
+    """True if the network interface exists and is administratively up."""
+    try:
+        flags = int((Path("/sys/class/net") / channel / "flags").read_text().strip(), 16)
+    except (OSError, ValueError):
+        return False
+    return bool(flags & IFF_UP)
+
+
+def free_port(host: str = "127.0.0.1") -> int:
+    """A TCP port that was free a moment ago (the OS's pick)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind((host, 0))
+        return int(s.getsockname()[1])
+
+
+@dataclass
+class Broker:
+    """A python-can-remote server subprocess on a virtual bus."""
+
+    proc: subprocess.Popen
+    host: str
+    port: int
+    log: IO | None = field(default=None, repr=False)
+
+    @property
+    def url(self) -> str:
+        return f"ws://{self.host}:{self.port}"
+
+    @property
+    def spec(self) -> str:
+        return f"remote:{self.url}"
+
+    def stop(self, timeout: float = 5.0) -> None:
+        """Terminate the server (SIGTERM, then SIGKILL after ``timeout``)."""
+        if self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(timeout)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+        if self.log is not None and self.log is not subprocess.DEVNULL:
+            with contextlib.suppress(Exception):
+                self.log.close()
+
+
+def _wait_accepting(host: str, port: int, proc: subprocess.Popen, timeout: float) -> None:
+    deadline = time.monotonic() + timeout
+    while True:
+        if proc.poll() is not None:
+            raise BusSpecError(f"the can_remote broker exited with code {proc.returncode}")
+        try:
+            with socket.create_connection((host, port), timeout=0.2):
+                return
+        except OSError:
+            if time.monotonic() > deadline:
+                raise BusSpecError(
+                    f"the can_remote broker did not accept connections on {host}:{port} "
+                    f"within {timeout:.0f} s"
+                ) from None
+            time.sleep(0.05)
+
+
+def start_broker(
+    host: str = "127.0.0.1",
+    port: int | None = None,
+    *,
+    log_path: Path | None = None,
+    timeout: float = 15.0,
+) -> Broker:
+    """Start ``python -m can_remote --interface virtual`` bound to ``host`` and wait until it
+    accepts TCP connections. Its own log goes to ``log_path`` (default: discarded)."""
+    port = port or free_port(host)
+    log = open(log_path, "ab") if log_path is not None else subprocess.DEVNULL
+    cmd = [sys.executable, "-m", "can_remote", "--interface", "virtual",
+           "--channel", f"{VIRTUAL_CHANNEL}-{port}", "--host", host, "--port", str(port)]
+    kwargs: dict = {}
+    if sys.platform.startswith("linux"):
+        kwargs["preexec_fn"] = _die_with_parent
+    proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
+                            start_new_session=True, **kwargs)
+    broker = Broker(proc, host, port, log if log_path is not None else None)
+    try:
+        _wait_accepting(host, port, proc, timeout)
+    except BaseException:
+        broker.stop()
+        raise
+    return broker
+
+
+def _die_with_parent() -> None:  # pragma: no cover - runs in the child between fork and exec
+    """Linux: deliver SIGTERM to this child when the parent dies (no orphaned helpers)."""
+    import ctypes
+    import signal
+
+    with contextlib.suppress(Exception):
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+
+
+def _connect_remote(url: str, timeout: float = 10.0) -> can.BusABC:
+    deadline = time.monotonic() + timeout
+    while True:
+        try:
+            return can.Bus(interface="remote", channel=url)
+        except (OSError, can.CanError) as exc:
+            if time.monotonic() > deadline:
+                raise BusSpecError(f"cannot connect to the can_remote broker at {url}: {exc}") from exc
+            time.sleep(0.1)
+
+
+def resolve_spec(spec: str) -> BusSpec:
+    """``auto`` -> ``socketcan:vcan0`` if vcan0 is up, else ``remote``; others as parsed."""
+    bs = parse_bus_spec(spec)
+    if bs.kind == "auto":
+        return BusSpec("socketcan", "vcan0") if vcan_up("vcan0") else BusSpec("remote")
+    return bs
+
+
+def open_bus(spec: str, *, broker_log: Path | None = None) -> tuple[can.BusABC, Callable[[], None]]:
+    """Open the bus named by ``spec``; returns ``(bus, cleanup)``. ``cleanup()`` shuts the bus
+    down and stops a broker this call started (``remote``). Raises :class:`BusSpecError`."""
+    bs = resolve_spec(spec)
+    broker: Broker | None = None
+    try:
+        if bs.kind == "socketcan":
+            try:
+                bus = can.Bus(interface="socketcan", channel=bs.channel)
+            except (OSError, can.CanError, ImportError) as exc:
+                raise BusSpecError(f"cannot open bus {spec!r} ({bs}): {exc}") from exc
+        elif bs.kind == "virtual":
+            bus = can.Bus(interface="virtual", channel=VIRTUAL_CHANNEL)
+        else:  # remote
+            url = bs.channel
+            if url is None:
+                broker = start_broker(log_path=broker_log)
+                url = broker.url
+            bus = _connect_remote(url)
+    except BaseException:
+        if broker is not None:
+            broker.stop()
+        raise
+
+    def cleanup() -> None:
+        with contextlib.suppress(Exception):
+            bus.shutdown()
+        if broker is not None:
+            broker.stop()
+
+    return bus, cleanup
+
+
+@contextlib.contextmanager
+def bus_context(spec: str) -> Iterator[can.BusABC]:
+    """``with bus_context("remote:ws://127.0.0.1:5000") as bus: ...``"""
+    bus, cleanup = open_bus(spec)
+    try:
+        yield bus
+    finally:
+        cleanup()
+
+
+# --- sending contract frames ------------------------------------------------------------
+
+
+@dataclass(frozen=True, slots=True)
+class _Limit:
+    lo: float
+    hi: float
+    is_float: bool
+    is_int: bool
+
+
+class Sender:
+    """Packs and sends contract frames; every value made finite and in range first.
+
+    Parameters
+    ----------
+    bus:
+        Where to send (None: only :meth:`pack`).
+    on_fix:
+        Called as ``on_fix(message, signal, original_value)`` whenever a value had to be
+        replaced (non-finite) or clipped (outside the DBC range), e.g. to log it.
+    """
+
+    def __init__(
+        self,
+        bus: can.BusABC | None,
+        packer: Packer | None = None,
+        on_fix: Callable[[str, str, float], None] | None = None,
+    ) -> None:
+        self.bus = bus
+        self.packer = packer or Packer()
+        self.on_fix = on_fix
+        self.sent = 0
+        db = load_database()
+        self._limits: dict[str, dict[str, _Limit]] = {}
+        for m in db.messages:
+            lim = {}
+            for s in m.signals:
+                if s.name in ("Crc", "Counter"):
+                    continue
+                if s.is_float:
+                    lo, hi = -FLT32_MAX, FLT32_MAX
+                elif s.is_signed:
+                    lo = -(2 ** (s.length - 1)) * s.scale + s.offset
+                    hi = (2 ** (s.length - 1) - 1) * s.scale + s.offset
+                else:
+                    lo, hi = s.offset, (2**s.length - 1) * s.scale + s.offset
+                if s.minimum is not None:
+                    lo = max(lo, float(s.minimum))
+                if s.maximum is not None:
+                    hi = min(hi, float(s.maximum))
+                is_int = not s.is_float and s.scale == 1 and s.offset == 0
+                lim[s.name] = _Limit(float(lo), float(hi), bool(s.is_float), is_int)
+            self._limits[m.name] = lim
+
+    def safe(self, name: str, values: Mapping[str, float | int | bool]) -> dict[str, float | int]:
+        """``values`` made finite and clipped to the DBC range (integers stay integers)."""
+        lim = self._limits[name]
+        out: dict[str, float | int] = {}
+        for sig, v in values.items():
+            L = lim.get(sig)
+            if L is None:  # Counter given explicitly, or unknown (the Packer names it)
+                out[sig] = v
+                continue
+            x = float(v)
+            fixed = x
+            if not math.isfinite(x):
+                fixed = 0.0 if math.isnan(x) else (L.hi if x > 0 else L.lo)
+            if fixed < L.lo:
+                fixed = L.lo
+            elif fixed > L.hi:
+                fixed = L.hi
+            if (fixed != x or math.isnan(x)) and self.on_fix is not None:
+                self.on_fix(name, sig, x)
+            out[sig] = int(round(fixed)) if L.is_int else fixed
+        return out
+
+    def pack(self, name: str, values: Mapping[str, float | int | bool], timestamp: float | None = None
+             ) -> can.Message:
+        return self.packer.pack(name, self.safe(name, values), timestamp)
+
+    def send(self, name: str, values: Mapping[str, float | int | bool]) -> can.Message:
+        msg = self.pack(name, values)
+        assert self.bus is not None, "Sender without a bus can only pack"
+        self.bus.send(msg)
+        self.sent += 1
+        return msg
+
+
+def environ_bus_default() -> str:
+    """Default ``--bus``: ``$TURBOJET_BUS`` if set (scripts/vcan-vm sets it), else ``auto``."""
+    return os.environ.get("TURBOJET_BUS") or "auto"

@@ -1,0 +1,183 @@
+"""Process plumbing of the 100 Hz processes (openpilot style): realtime setup, rate keeping,
+JSON logging, stop signals.
+
+* :func:`config_realtime_process` -- garbage collector frozen and disabled; optionally
+  ``SCHED_FIFO`` at a priority and a CPU affinity. Where the OS does not permit it (no
+  CAP_SYS_NICE, a container), the failure is logged and the process runs on.
+* :class:`Ratekeeper` -- absolute next-frame deadlines (``deadline[n] = t0 + n * period``, no
+  drift), ``keep_time()`` sleeps to the deadline and returns how late the frame started.
+* :func:`configure_logging` -- structlog JSON lines on stderr.
+* :class:`StopFlag` -- SIGINT/SIGTERM set a flag the loops poll (so every tick's batch of frames
+  is finished before a process stops).
+"""
+
+from __future__ import annotations
+
+import gc
+import logging
+import os
+import signal
+import sys
+import time
+from collections.abc import Callable
+
+import structlog
+
+__all__ = [
+    "DT",
+    "Ratekeeper",
+    "StopFlag",
+    "config_realtime_process",
+    "configure_logging",
+    "percentiles",
+]
+
+#: Control period of the ECU and the plant (s): 100 Hz.
+DT = 0.01
+
+_LEVELS = {"debug": logging.DEBUG, "info": logging.INFO, "warning": logging.WARNING,
+           "error": logging.ERROR}
+
+
+def configure_logging(level: str = "info", process: str | None = None) -> structlog.BoundLogger:
+    """structlog: one JSON object per line on stderr (``event``, ``level``, ``timestamp``,
+    ``process`` and the event's keys). Returns a logger bound to ``process``."""
+    lvl = _LEVELS.get(level.lower())
+    if lvl is None:
+        raise ValueError(f"log level must be one of {', '.join(_LEVELS)}, got {level!r}")
+    structlog.configure(
+        processors=[
+            structlog.processors.add_log_level,
+            structlog.processors.TimeStamper(fmt="iso", utc=True),
+            structlog.processors.format_exc_info,
+            structlog.processors.JSONRenderer(),
+        ],
+        wrapper_class=structlog.make_filtering_bound_logger(lvl),
+        logger_factory=structlog.PrintLoggerFactory(sys.stderr),
+        cache_logger_on_first_use=False,
+    )
+    log = structlog.get_logger()
+    return log.bind(process=process) if process else log
+
+
+def config_realtime_process(
+    cores: list[int] | None,
+    priority: int | None,
+    log: structlog.BoundLogger | None = None,
+) -> dict[str, object]:
+    """Prepare this process for a periodic loop; returns what was applied.
+
+    The garbage collector is frozen (everything allocated so far is never scanned) and
+    disabled: the loops allocate no reference cycles, and a collection pause in the middle of a
+    tick is what this avoids. ``priority`` (1..99) asks for ``SCHED_FIFO``; ``cores`` pins the
+    process. Either is skipped with a logged warning when the OS refuses (no privilege).
+    """
+    log = log or structlog.get_logger()
+    gc.collect()
+    gc.freeze()
+    gc.disable()
+    applied: dict[str, object] = {"gc": "frozen+disabled", "sched_fifo": None, "cpus": None}
+    if priority is not None:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(int(priority)))
+            applied["sched_fifo"] = int(priority)
+        except (OSError, AttributeError, ValueError) as exc:
+            log.warning("realtime_priority_not_applied", priority=priority, error=str(exc))
+    if cores:
+        try:
+            os.sched_setaffinity(0, set(cores))
+            applied["cpus"] = sorted(cores)
+        except (OSError, AttributeError, ValueError) as exc:
+            log.warning("cpu_affinity_not_applied", cpus=cores, error=str(exc))
+    log.info("realtime_config", **applied)
+    return applied
+
+
+class Ratekeeper:
+    """Keeps a loop on absolute deadlines ``t0 + n * period``.
+
+    ``keep_time()`` sleeps until the current frame's deadline (if it is still ahead), advances
+    to the next one and returns the lateness of the frame start (s, >= 0). A frame that starts
+    more than one period after its deadline is an **overrun**: it is counted and the deadlines
+    skip forward by whole periods (the grid's phase is kept, no burst of catch-up frames).
+
+    ``remaining`` is the time left until the current deadline (negative when late), for a loop
+    that waits on the bus instead of sleeping: ``while rk.remaining > 0: bus.recv(rk.remaining)``.
+    Clock and sleep are injectable for tests.
+    """
+
+    def __init__(
+        self,
+        period: float = DT,
+        clock: Callable[[], float] = time.monotonic,
+        sleep: Callable[[float], None] = time.sleep,
+    ) -> None:
+        if not period > 0:
+            raise ValueError(f"period must be > 0, got {period}")
+        self.period = float(period)
+        self._clock = clock
+        self._sleep = sleep
+        self.t0 = clock()
+        self._next = self.t0 + self.period
+        self.frame = 0
+        self.overruns = 0
+        self.lateness = 0.0
+
+    @property
+    def deadline(self) -> float:
+        """Absolute (clock) time of the current frame's deadline."""
+        return self._next
+
+    @property
+    def remaining(self) -> float:
+        """Seconds until the current deadline (negative when past it)."""
+        return self._next - self._clock()
+
+    def keep_time(self) -> float:
+        """Sleep to the deadline; return the frame start's lateness (s)."""
+        left = self._next - self._clock()
+        if left > 0:
+            self._sleep(left)
+        now = self._clock()
+        lateness = max(0.0, now - self._next)
+        if lateness > self.period:
+            self.overruns += 1
+            self._next += (lateness // self.period) * self.period
+        self._next += self.period
+        self.frame += 1
+        self.lateness = lateness
+        return lateness
+
+
+class StopFlag:
+    """Set by SIGINT/SIGTERM (installed by :meth:`install`); loops poll ``flag.set``."""
+
+    def __init__(self) -> None:
+        self.set = False
+        self.signal: int | None = None
+
+    def __call__(self, signum: int, _frame: object) -> None:
+        self.set = True
+        self.signal = signum
+
+    def install(self) -> "StopFlag":
+        signal.signal(signal.SIGTERM, self)
+        signal.signal(signal.SIGINT, self)
+        return self
+
+
+def percentiles(values: list[float] | object) -> dict[str, float | int | None]:
+    """mean, p50, p99, max and n of a sequence (None entries when empty)."""
+    import numpy as np
+
+    v = np.asarray(values, dtype=float)
+    v = v[np.isfinite(v)]
+    if v.size == 0:
+        return {"n": 0, "mean": None, "p50": None, "p99": None, "max": None}
+    return {
+        "n": int(v.size),
+        "mean": round(float(v.mean()), 3),
+        "p50": round(float(np.percentile(v, 50)), 3),
+        "p99": round(float(np.percentile(v, 99)), 3),
+        "max": round(float(v.max()), 3),
+    }
