@@ -5,12 +5,12 @@ from __future__ import annotations
 import argparse
 import sys
 
-from turbojet.commands import simulate
+from turbojet.commands import montecarlo, simulate
 from turbojet.scenario import ScenarioError
 
 __all__ = ["main", "build_parser"]
 
-COMMANDS = [simulate]
+COMMANDS = [simulate, montecarlo]
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -1,0 +1,25 @@
+"""Monte Carlo pieces: one J_est against an independent computation, table and JSON shape."""
+
+import numpy as np
+
+from ecu.config import EcuConfig
+from turbojet.montecarlo import CHANNELS, PAPER_TABLE1, Job, format_table, j_est_one
+from turbojet.runs import offline_run
+from turbojet.scenario import load_scenario
+
+
+def test_j_est_is_the_rmse_in_sensor_units():
+    cfg = EcuConfig()
+    j = j_est_one(Job("glr", "P4", 3, cfg))
+    cols = offline_run(load_scenario("paper-sensor-P4"), cfg, seed=3)
+    t = cols["t"]
+    e = (cols["bias_true_P4"] - cols["bias_hat_glr_P4"])[t >= 7.0] * 1643.0
+    assert j == np.sqrt((e**2).mean())
+    assert 0 < j < 0.02 * 1643.0  # well below the bias itself
+
+
+def test_table_lists_ours_beside_the_paper():
+    fake = {"runs": 3, "J_est": {m: {c: {"mean": 1.0, "std": 0.1} for c in CHANNELS}
+                                 for m in ("glr", "pam")}}
+    text = format_table(fake)
+    assert "GLR" in text and "PAM" in text and f"({PAPER_TABLE1['glr']['RPM'][0]:.3g})" in text

@@ -1,0 +1,34 @@
+"""``turbojet montecarlo``: Table 1 of the paper (J_est of GLR and PAM over many seeds)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from turbojet.montecarlo import format_table, monte_carlo
+from turbojet.runs import build_config
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    from turbojet.commands.simulate import add_ecu_options
+
+    p = sub.add_parser("montecarlo", help="Table 1: J_est of GLR and PAM over many seeded runs")
+    p.add_argument("--runs", type=int, default=50, help="runs per channel and method")
+    p.add_argument("--out", type=Path, default=Path("out/montecarlo"))
+    p.add_argument("--seed", type=int, default=1, help="seed of the first run")
+    p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--scenario", help=argparse.SUPPRESS)  # channels use their paper scenarios
+    add_ecu_options(p)
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.runs < 2:
+        raise SystemExit("turbojet montecarlo: --runs must be at least 2 (a std needs two)")
+    result = monte_carlo(args.runs, build_config(args), base_seed=args.seed, workers=args.workers)
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "montecarlo.json").write_text(json.dumps(result, indent=2) + "\n")
+    print(format_table(result))
+    print(f"written {args.out / 'montecarlo.json'}")
+    return 0

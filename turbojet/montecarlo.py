@@ -1,0 +1,98 @@
+"""Monte Carlo of Table 1: J_est (paper Eq. 65) of GLR and PAM, mean and std over runs.
+
+J_est is taken as the *root* of the mean squared error (the print's Eq. 65 is garbled; the
+Table's values are of the size of the sensors' noise in their physical units, which fits an
+RMSE): for sensor S in its own ``paper-sensor-S`` scenario,
+
+    J_est(S) = sqrt(mean_k (bias_true_S[k] - bias_hat_S[k])^2) * y0_S   (k from the first onset)
+
+in the sensor's unit (rpm, hPa, degC). CFI (controlled fuel input) is our reading of the
+Table's last column: the RMS difference between the fuel command of ``paper-sensor-RPM`` and
+that of the fault-free run with the same seed, in kg/s (the paper's PI gains are per kg/s),
+i.e. how well the RPM-sensor reconstruction keeps the fuel what it would have been.
+"""
+
+from __future__ import annotations
+
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+
+import numpy as np
+from tqdm import tqdm
+
+from ecu.config import EcuConfig
+from turbojet.model import SENSORS, load_model
+from turbojet.runs import offline_run
+from turbojet.scenario import load_scenario
+
+__all__ = ["PAPER_TABLE1", "j_est_one", "monte_carlo"]
+
+#: Han (2023) Table 1: mean (std) over 50 runs.
+PAPER_TABLE1 = {
+    "glr": {"RPM": (2.757, 0.299), "P2": (0.593, 0.061), "T2": (0.036, 0.004),
+            "P4": (0.290, 0.023), "T4": (0.413, 0.017), "CFI": (7.1e-5, 3.6e-6)},
+    "pam": {"RPM": (3.963, 0.265), "P2": (0.846, 0.054), "T2": (0.051, 0.003),
+            "P4": (0.403, 0.022), "T4": (0.545, 0.024), "CFI": (9.6e-5, 4.3e-6)},
+}
+CHANNELS = (*SENSORS, "CFI")
+
+
+@dataclass(frozen=True)
+class Job:
+    method: str
+    channel: str
+    seed: int
+    config: EcuConfig
+
+
+def j_est_one(job: Job) -> float:
+    """J_est of one run (see module docstring)."""
+    cfg = job.config.model_copy(update={"sensor_fd": job.method})
+    y0 = load_model(cfg.model_path).y0
+    if job.channel == "CFI":
+        faulty = offline_run(load_scenario("paper-sensor-RPM"), cfg, seed=job.seed)
+        clean = offline_run(load_scenario("nominal"), cfg, seed=job.seed)
+        w = faulty["t"] >= 7.0
+        d = (faulty["fuel_cmd"][w] - clean["fuel_cmd"][w]) / 1000.0
+        return float(np.sqrt(np.mean(d**2)))
+    sc = load_scenario(f"paper-sensor-{job.channel}")
+    cols = offline_run(sc, cfg, seed=job.seed)
+    t0 = min(f.onset_s for f in sc.faults)
+    w = cols["t"] >= t0
+    err = cols[f"bias_true_{job.channel}"][w] - cols[f"bias_hat_{job.method}_{job.channel}"][w]
+    return float(np.sqrt(np.mean(err**2)) * y0[SENSORS.index(job.channel)])
+
+
+def monte_carlo(
+    runs: int, config: EcuConfig, *, base_seed: int = 1, workers: int = 2, progress: bool = True
+) -> dict:
+    """``{"J_est": {method: {channel: {"mean", "std"}}}, "runs": runs}``."""
+    jobs = [Job(m, ch, base_seed + r, config) for m in ("glr", "pam") for ch in CHANNELS
+            for r in range(runs)]
+    with ProcessPoolExecutor(max_workers=workers) as pool:
+        it = pool.map(j_est_one, jobs, chunksize=2)
+        values = list(tqdm(it, total=len(jobs), disable=not progress, desc="monte carlo"))
+    out: dict = {"J_est": {"glr": {}, "pam": {}}, "runs": runs, "base_seed": base_seed,
+                 "controller": config.controller, "ftc": config.ftc,
+                 "definition": "RMSE over t >= first onset; sensors in their units, CFI in kg/s"}
+    for job, v in zip(jobs, values):
+        out["J_est"][job.method].setdefault(job.channel, []).append(v)
+    for m in ("glr", "pam"):
+        for ch, vs in out["J_est"][m].items():
+            a = np.array(vs)
+            out["J_est"][m][ch] = {"mean": float(a.mean()), "std": float(a.std(ddof=1)) if len(a) > 1 else 0.0}
+    return out
+
+
+def format_table(result: dict) -> str:
+    """Ours beside the paper's, one row per method."""
+    head = f"{'method':<6} " + " ".join(f"{c:>20}" for c in CHANNELS)
+    lines = [f"J_est over {result['runs']} runs: ours (paper)", head]
+    for m in ("glr", "pam"):
+        cells = []
+        for c in CHANNELS:
+            r = result["J_est"][m][c]
+            p = PAPER_TABLE1[m][c]
+            cells.append(f"{r['mean']:.3g}±{r['std']:.2g} ({p[0]:.3g})".rjust(20))
+        lines.append(f"{m.upper():<6} " + " ".join(cells))
+    return "\n".join(lines)
