@@ -15,6 +15,7 @@ natively or through scripts/vcan-vm.
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import os
 import platform
@@ -50,7 +51,7 @@ def start_candump(channel: str, tx: can.BusABC) -> tuple[subprocess.Popen | None
     while time.monotonic() < deadline:
         tx.send(can.Message(arbitration_id=PROBE_ID, data=b"\x00", is_extended_id=False))
         time.sleep(0.1)
-        if f"#{PROBE_ID:03X}#".encode() in log.read_bytes():
+        if f" {PROBE_ID:03X}#".encode() in log.read_bytes():
             return proc, log
         if proc.poll() is not None:
             break
@@ -122,7 +123,7 @@ def main(argv: list[str] | None = None) -> int:
             report["in_order"] = not mismatches and len(received) == args.count
             report["first_mismatch"] = mismatches[0] if mismatches else None
             report["timestamps_monotonic"] = all(
-                b.timestamp >= a.timestamp for a, b in zip(received, received[1:])
+                b.timestamp >= a.timestamp for a, b in itertools.pairwise(received)
             )
 
             if dump is not None:
@@ -132,7 +133,7 @@ def main(argv: list[str] | None = None) -> int:
                 lines = [
                     ln
                     for ln in dump_log.read_text().splitlines()
-                    if ln.strip() and f"#{PROBE_ID:03X}#" not in ln
+                    if ln.strip() and f" {PROBE_ID:03X}#" not in ln
                 ]
                 report["candump"].update(frames=len(lines), sample=lines[:2])
             if dump_log is not None:
@@ -140,7 +141,7 @@ def main(argv: list[str] | None = None) -> int:
 
         candump_ok = report["candump"] is None or report["candump"].get("frames") == args.count
         ok = report["in_order"] and not report["tx_saw_own"] and candump_ok
-    except Exception as exc:  # report, don't just crash: the JSON is what the test reads
+    except Exception as exc:  # noqa: BLE001 -- report it: the JSON is what the test reads
         report["error"] = f"{type(exc).__name__}: {exc}"
     report["elapsed_s"] = round(time.perf_counter() - t0, 3)
     report["ok"] = bool(ok)

@@ -1,0 +1,45 @@
+# The ECU and the plant simulator as two containers on the HOST's vcan0.
+#
+#   sudo ip link add dev vcan0 type vcan && sudo ip link set up vcan0   # or systemd/vcan0.netdev
+#   docker compose up --build
+#
+# network_mode: host is what makes SocketCAN work: a CAN interface lives in a
+# network namespace, and the host's vcan0 is only visible from the host's.
+# Real-time for the ECU: SCHED_FIFO needs CAP_SYS_NICE (or an rtprio ulimit)
+# and, on cgroup v1 hosts with RT group scheduling, an RT runtime budget
+# (`cpu_rt_runtime`); cgroup v2 hosts normally need nothing more.
+# Same choices as the systemd units in systemd/ (see systemd/README.md).
+
+x-turbojet: &turbojet
+  build:
+    context: .
+    dockerfile: docker/Dockerfile
+  image: turbojet:latest
+  network_mode: host
+  restart: on-failure
+  environment:
+    PYTHONUNBUFFERED: "1"
+
+services:
+  plant:
+    <<: *turbojet
+    command: ["python", "-m", "plant_sim", "--bus", "socketcan:vcan0", "--mode", "realtime",
+              "--scenario", "nominal", "--drills"]
+    # Off the ECU's core.
+    cpuset: "0"
+
+  ecu:
+    <<: *turbojet
+    # No depends_on: plant -- the ECU must start and run without the plant.
+    command: ["python", "-m", "ecu", "--bus", "socketcan:vcan0", "--mode", "realtime",
+              "--config", "/etc/turbojet/ecu.toml"]
+    cap_add: [SYS_NICE]
+    cpuset: "1"
+    ulimits:
+      rtprio: 49        # SCHED_FIFO up to 49, just below PREEMPT_RT's IRQ threads (50)
+      memlock: -1       # lets the ECU mlockall()
+    volumes:
+      - type: bind
+        source: ${TURBOJET_ECU_CONFIG:-/etc/turbojet/ecu.toml}
+        target: /etc/turbojet/ecu.toml
+        read_only: true   # long syntax: a missing source is an error, not a new empty dir
