@@ -41,8 +41,10 @@ Riccati equation (the fixed point of Appendix A's recursion, ``scipy.linalg.solv
 ``S_r`` is the paper's ``K_r^-1 B_r^T A-11^-1 B_r``-choice in discrete form: the set point on
 the surface whose integral state is zero in steady state,
 ``e1^T (I - A-11)^-1 (A~12 S_r + B_r) = 0`` (the continuous A-11^-1 is replaced by -(I-A-11)^-1
-Ts). So the reference is carried by the feed-forward, the integrator only removes model error
-and faults (no integrator-induced overshoot).
+Ts; ``SMCDesign.Sr_paper``). Used (``SMCDesign.Sr``): the same condition for the measured RPM
+C_d x + D_d du that the integrator sees, S_r = S [0; x_ss] with x_ss the steady state at which the
+sensor reads the reference (identical to Sr_paper when D = 0). So the reference is carried by the
+feed-forward, the integrator only removes model error and faults.
 
 Control law (Eq. 35-37)
 -----------------------
@@ -65,8 +67,18 @@ u = u0 + u_L + u_N::
 
 The unit vector of Eq. 37 (scalar s: sign, P1 drops out) is replaced by the saturation
 ``sat(z) = clip(z, -1, 1)`` with boundary layer delta, so the fault-free command does not chatter.
-Inside the layer the reaching pole becomes Phi_s - rho/delta; the design requires
-rho/delta <= Phi_s when Phi_s > 0 (no sign-alternating quasi-sliding), else rho/delta < 1.
+Inside the layer the reaching pole becomes Phi_s - rho/delta; the constructor requires
+rho/delta <= Phi_s when Phi_s > 0.05 (no sign-alternating quasi-sliding), else rho/delta <= 1.
+
+Optional state-dependent switching gain (``kappa``, default 0 = the paper's constant rho). Eq. 37
+leaves rho_k "a scalar function to be chosen"; with
+
+    rho(sigma~) = rho + kappa (|sigma~| - delta)_+,       0 <= kappa <= Phi_s
+
+the reaching law is unchanged inside the layer (noise) and, outside it, becomes
+sigma~[k+1] = (Phi_s - kappa) sigma~ + (kappa delta - rho) sign(sigma~): with kappa = Phi_s a
+large sigma~ (fault onset, wrong beta^, reference step) is brought to the layer edge in one tick.
+docs/ftc.md compares both settings.
 
 Integral state, limits and anti-windup
 --------------------------------------
@@ -233,7 +245,8 @@ def design_smc(
     return SMCDesign(
         ts=ts, A_aug=A_aug, Bu_aug=Bu_aug, Br_aug=Br_aug, Tr=Tr,
         A11=A11, A12=A12, A21=A21, A22=A22, B2=B2, Br=Br, Q=Qd, P1_riccati=P1,
-        S1=S1, S=S, Sr=Sr, Sr_paper=Sr_paper, Abar11=Abar11, phi_s=math.exp(phi * ts), phi=phi, lambda0=B2,
+        S1=S1, S=S, Sr=Sr, Sr_paper=Sr_paper, Abar11=Abar11,
+        phi_s=math.exp(phi * ts), phi=phi, lambda0=B2,
     )  # fmt: skip
 
 
@@ -246,6 +259,7 @@ _DEFAULTS: dict[str, float] = {
     "q_rpm": 1e-2,
     "q_other": 1e-6,
     "beta_max": 0.8,
+    "kappa": 0.0,
 }
 
 
@@ -253,7 +267,7 @@ class IntegralSMC:
     """Integral SMC on RPM with reconfiguration by beta^ (see module docstring).
 
     ``IntegralSMC(model, config=None, **overrides)``: ``config`` is any object with some of the
-    attributes phi, rho, boundary, q_integral, q_rpm, q_other, beta_max (e.g.
+    attributes phi, rho, boundary, q_integral, q_rpm, q_other, beta_max, kappa (e.g.
     :class:`ecu.config.SMCConfig`); keyword arguments override it; missing ones take the defaults
     of ``_DEFAULTS``.
     """
@@ -278,6 +292,9 @@ class IntegralSMC:
             model, phi=p["phi"], q_integral=p["q_integral"], q_rpm=p["q_rpm"], q_other=p["q_other"]
         )
         self.rho, self.delta, self.beta_max = p["rho"], p["boundary"], p["beta_max"]
+        self.kappa = p["kappa"]
+        if not 0.0 <= self.kappa <= d.phi_s + 1e-12:
+            raise SMCDesignError(f"kappa must lie in [0, Phi_s = {d.phi_s:.4g}], got {self.kappa}")
         gain_in_layer = self.rho / self.delta
         limit = d.phi_s if d.phi_s > 0.05 else 1.0
         if gain_in_layer > limit + 1e-12:
@@ -319,8 +336,8 @@ class IntegralSMC:
 
     def _clip_beta(self, beta_hat: float) -> float:
         b = float(beta_hat)
-        if not math.isfinite(b):
-            b = 0.0
+        if math.isnan(b):  # no usable estimate: no reconfiguration
+            return 0.0
         return min(max(b, 0.0), self.beta_max)
 
     # -- run-time --------------------------------------------------------------------------
@@ -343,16 +360,30 @@ class IntegralSMC:
         xh = np.zeros(self.model.n) if x_hat is None else np.asarray(x_hat, dtype=float)
         r = 0.0 if rpm_ref is None else float(rpm_ref) - self._x0_rpm
         b = self._clip_beta(beta_hat)
-        # (1 - b) u = u0 + v_L (sigma~ set to zero by choosing e_r: solve both linear terms)
-        # v_L = -(k_er e_r + k_x.x + k_r r)/lam0 ; sigma~ = s_er e_r + s_x.x - Sr r.
-        # Choose e_r to match u with v_N evaluated at that e_r (v_N is small, iterate twice).
+        # (1 - b) u = u0 + v_L(e_r) + v_N(sigma~(e_r)) is piecewise linear and monotone in e_r:
+        # Newton with the exact local slope lands on the right piece in a few steps.
+        xs, xk = float(self._s_x @ xh), float(self._k_x @ xh)
+        v_target = (1.0 - b) * target - self._u0
         e_r = 0.0
-        for _ in range(3):
-            st = self._s_er * e_r + float(self._s_x @ xh) - self.design.Sr * r
-            vn = -self.rho / self._lam0 * min(max(st / self.delta, -1.0), 1.0)
-            v_target = (1.0 - b) * target - self._u0 - vn
-            e_r = (-v_target * self._lam0 - float(self._k_x @ xh) - self._k_r * r) / self._k_er
+        for _ in range(20):
+            st = self._s_er * e_r + xs - self.design.Sr * r
+            v = -(self._k_er * e_r + xk + self._k_r * r) / self._lam0 + self._v_n(st)
+            slope = -self._k_er / self._lam0
+            if abs(st) < self.delta:
+                slope -= self.rho / (self.delta * self._lam0) * self._s_er
+            elif self.kappa > 0.0:
+                slope -= self.kappa / self._lam0 * self._s_er
+            if abs(v - v_target) <= 1e-12 * max(1.0, abs(v_target)):
+                break
+            e_r += (v_target - v) / slope
         self.e_r = e_r
+
+    def _v_n(self, st: float) -> float:
+        """Nominal-gain switching part: -rho(st) / Lambda0 * sat(st / delta) (see module doc)."""
+        v = -self.rho / self._lam0 * min(max(st / self.delta, -1.0), 1.0)
+        if self.kappa > 0.0 and abs(st) > self.delta:
+            v -= self.kappa / self._lam0 * (st - math.copysign(self.delta, st))
+        return v
 
     def update(self, x_hat: Array, rpm_meas: float, rpm_ref: float, beta_hat: float = 0.0) -> float:
         """One control period; returns the absolute fuel command in g/s (within the limits).
@@ -376,8 +407,7 @@ class IntegralSMC:
         sigma = self._s_er * self.e_r + xs
         st = sigma - self.design.Sr * r
         v_l = -(self._k_er * self.e_r + xk + self._k_r * r) / self._lam0
-        z = st / self.delta
-        v_n = -self.rho / self._lam0 * min(max(z, -1.0), 1.0)
+        v_n = self._v_n(st)
         g = 1.0 - b
         u = (self._u0 + v_l + v_n) / g
         self.s, self.s_tilde = sigma, st
@@ -411,7 +441,9 @@ class IntegralSMC:
           With x~1[k+1] = A-11 x~1 + b y_r on the surface (b = A~12 S_r + B_r), the difference
           dV = -|x~1|^2 + 2 x~1^T A-11^T P2 b y_r + b^T P2 b y_r^2 < 0 outside the ball of radius
           r1 |y_r|, r1 = a + sqrt(a^2 + c), a = |A-11^T P2 b|, c = b^T P2 b (the continuous
-          statement |y_r| < |x~1| / (2 lambda_max(P2)) with A-11 -> discrete).
+          statement |y_r| < |x~1| / (2 lambda_max(P2)), ``theorem1_paper_radius_per_yr`` =
+          2 lambda_max(P2) |b|). The set point x~1_ss = (I - A-11)^-1 b y_r lies inside that
+          ball (``x1_ss_per_yr``), as it must.
         - reaching law: P1 (scalar) solves Phi_s^2 P1 - P1 = -1 (the discrete form of
           P1 phi + phi^T P1 = -I).
         - Theorem 2: the paper's bound rho >= |s| |S_r y_r| / (2 |P s|) + gamma evaluated with the
@@ -429,6 +461,7 @@ class IntegralSMC:
         a = float(np.linalg.norm(d.Abar11.T @ P2 @ bvec))
         c = float((bvec.T @ P2 @ bvec)[0, 0])
         r1 = a + math.sqrt(a * a + c)
+        x1_ss = np.linalg.solve(np.eye(k) - d.Abar11, bvec)
         P1 = float(sla.solve_discrete_lyapunov(np.array([[d.phi_s]]), np.eye(1))[0, 0])
         sr_yr = abs(d.Sr) * rpm_ref_max_dev
         return {
@@ -439,6 +472,7 @@ class IntegralSMC:
             "P2_positive_definite": bool(eig_P2[0] > 0.0),
             "theorem1_radius_per_yr": r1,
             "theorem1_paper_radius_per_yr": 2.0 * float(eig_P2[-1]) * float(np.linalg.norm(bvec)),
+            "x1_ss_per_yr": float(np.linalg.norm(x1_ss)),
             "P1": P1,
             "P1_positive": P1 > 0.0,
             "phi_s": d.phi_s,
@@ -446,4 +480,5 @@ class IntegralSMC:
             "rho_bound_paper": sr_yr / (2.0 * P1) + gamma,
             "rho_bound_ref_step": sr_yr + gamma,
             "Sr_yr_max": sr_yr,
+            "u_n_max_g_s": self.rho / self._lam0,  # |u_N| <= rho / Lambda0 fault-free
         }
