@@ -338,3 +338,55 @@ def test_vcan_vm_usage_errors(args, needle):
     )
     assert proc.returncode == 2, proc.stderr
     assert needle in proc.stderr
+
+
+VCAN_RIG_SCENARIO = """\
+name = "vcan-short"
+description = "vcan0 rig payload: actuator loss inside 3 s"
+duration_s = 3.0
+seed = 5
+
+[reference]
+rpm = [[0.0, 27000.0], [0.5, 28000.0]]
+
+[[faults]]
+target = "actuator"
+kind = "loss"
+onset_s = 1.5
+magnitude = 0.5
+"""
+
+
+def test_lockstep_rig_on_vcan0(tmp_path, vcan_backend, record_property):
+    """`turbojet run --bus socketcan:vcan0 --mode lockstep` on a real SocketCAN bus gives the
+    metrics of an offline `turbojet simulate` of the same scenario on the host."""
+    results = tmp_path / "vcan-results"
+    results.mkdir(parents=True, exist_ok=True)
+    scenario = results / "vcan-short.toml"  # in the shared folder: visible inside the VM
+    scenario.write_text(VCAN_RIG_SCENARIO)
+    run = run_on_vcan(
+        tmp_path,
+        [PY, "-m", "turbojet", "run", "--bus", f"socketcan:{CHANNEL}", "--mode", "lockstep",
+         "--scenario", str(scenario), "--out", "$VCAN_RESULTS/run"],
+        timeout=900,
+    )
+    record_property("vcan_mode", run.mode)
+    record_property("vcan_timing", run.timing)
+    metrics_file = run.results / "run" / "metrics.json"
+    assert run.rc == 0, run.diagnostics()
+    assert metrics_file.exists(), run.diagnostics()
+    rig = json.loads(metrics_file.read_text())
+
+    from turbojet.cli import main as turbojet_main
+
+    assert turbojet_main(["simulate", "--scenario", str(scenario), "--out",
+                          str(tmp_path / "sim")]) == 0
+    sim = json.loads((tmp_path / "sim" / "metrics.json").read_text())
+    assert rig["faults"] == sim["faults"], run.diagnostics()
+    assert rig["false_alarms"] == sim["false_alarms"]
+    assert rig["tracking"] == sim["tracking"]
+    assert rig["ticks"] == sim["ticks"] == 300
+    assert rig["frames"]["crc_errors"] == rig["frames"]["counter_errors"] == 0
+    assert rig["frames"]["ticks_missing_ecu"] == 0
+    log_lines = (run.results / "run" / "bus.log").read_text().splitlines()
+    assert log_lines and all(f" {CHANNEL} " in ln for ln in log_lines[:50])

@@ -44,11 +44,12 @@ import can
 from turbojet.wire.codec import Packer, load_database
 
 __all__ = [
+    "SPEC_HELP",
+    "Broker",
     "BusSpec",
     "BusSpecError",
-    "Broker",
+    "CandumpLogWriter",
     "Sender",
-    "SPEC_HELP",
     "bus_context",
     "free_port",
     "open_bus",
@@ -172,7 +173,7 @@ def start_broker(
            "--channel", f"{VIRTUAL_CHANNEL}-{port}", "--host", host, "--port", str(port)]
     kwargs: dict = {}
     if sys.platform.startswith("linux"):
-        kwargs["preexec_fn"] = _die_with_parent
+        kwargs["preexec_fn"] = die_with_parent
     proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
                             start_new_session=True, **kwargs)
     broker = Broker(proc, host, port, log if log_path is not None else None)
@@ -184,7 +185,7 @@ def start_broker(
     return broker
 
 
-def _die_with_parent() -> None:  # pragma: no cover - runs in the child between fork and exec
+def die_with_parent() -> None:  # pragma: no cover - runs in the child between fork and exec
     """Linux: deliver SIGTERM to this child when the parent dies (no orphaned helpers)."""
     import ctypes
     import signal
@@ -193,11 +194,14 @@ def _die_with_parent() -> None:  # pragma: no cover - runs in the child between 
         ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
 
 
-def _connect_remote(url: str, timeout: float = 10.0) -> can.BusABC:
+def _connect_remote(url: str, can_filters: list | None, timeout: float = 10.0) -> can.BusABC:
+    kwargs = {} if not can_filters else {"can_filters": can_filters}
     deadline = time.monotonic() + timeout
     while True:
         try:
-            return can.Bus(interface="remote", channel=url)
+            # the filters travel to the broker, whose bus applies them: unwanted frames never
+            # cross the websocket
+            return can.Bus(interface="remote", channel=url, **kwargs)
         except (OSError, can.CanError) as exc:
             if time.monotonic() > deadline:
                 raise BusSpecError(f"cannot connect to the can_remote broker at {url}: {exc}") from exc
@@ -212,25 +216,35 @@ def resolve_spec(spec: str) -> BusSpec:
     return bs
 
 
-def open_bus(spec: str, *, broker_log: Path | None = None) -> tuple[can.BusABC, Callable[[], None]]:
+def open_bus(
+    spec: str,
+    *,
+    receive: list[int] | None = None,
+    broker_log: Path | None = None,
+) -> tuple[can.BusABC, Callable[[], None]]:
     """Open the bus named by ``spec``; returns ``(bus, cleanup)``. ``cleanup()`` shuts the bus
-    down and stops a broker this call started (``remote``). Raises :class:`BusSpecError`."""
+    down and stops a broker this call started (``remote``). Raises :class:`BusSpecError`.
+
+    ``receive``: the standard IDs this process wants (None: all). They become the bus's
+    ``can_filters`` (in the kernel for SocketCAN, in the broker for ``remote``)."""
+    can_filters = None if receive is None else [
+        {"can_id": i, "can_mask": 0x7FF, "extended": False} for i in receive]
     bs = resolve_spec(spec)
     broker: Broker | None = None
     try:
         if bs.kind == "socketcan":
             try:
-                bus = can.Bus(interface="socketcan", channel=bs.channel)
+                bus = can.Bus(interface="socketcan", channel=bs.channel, can_filters=can_filters)
             except (OSError, can.CanError, ImportError) as exc:
                 raise BusSpecError(f"cannot open bus {spec!r} ({bs}): {exc}") from exc
         elif bs.kind == "virtual":
-            bus = can.Bus(interface="virtual", channel=VIRTUAL_CHANNEL)
+            bus = can.Bus(interface="virtual", channel=VIRTUAL_CHANNEL, can_filters=can_filters)
         else:  # remote
             url = bs.channel
             if url is None:
                 broker = start_broker(log_path=broker_log)
                 url = broker.url
-            bus = _connect_remote(url)
+            bus = _connect_remote(url, can_filters)
     except BaseException:
         if broker is not None:
             broker.stop()
@@ -246,9 +260,9 @@ def open_bus(spec: str, *, broker_log: Path | None = None) -> tuple[can.BusABC, 
 
 
 @contextlib.contextmanager
-def bus_context(spec: str) -> Iterator[can.BusABC]:
+def bus_context(spec: str, receive: list[int] | None = None) -> Iterator[can.BusABC]:
     """``with bus_context("remote:ws://127.0.0.1:5000") as bus: ...``"""
-    bus, cleanup = open_bus(spec)
+    bus, cleanup = open_bus(spec, receive=receive)
     try:
         yield bus
     finally:
@@ -329,7 +343,7 @@ class Sender:
                 fixed = L.hi
             if (fixed != x or math.isnan(x)) and self.on_fix is not None:
                 self.on_fix(name, sig, x)
-            out[sig] = int(round(fixed)) if L.is_int else fixed
+            out[sig] = round(fixed) if L.is_int else fixed
         return out
 
     def pack(self, name: str, values: Mapping[str, float | int | bool], timestamp: float | None = None
@@ -342,6 +356,36 @@ class Sender:
         self.bus.send(msg)
         self.sent += 1
         return msg
+
+
+class CandumpLogWriter(can.Listener):
+    """Records frames as candump ``-l`` lines: ``(1700000000.000000) vcan0 110#CD20070087D61200``.
+
+    python-can's own CanutilsLogWriter appends a direction flag (`` R``/`` T``); these lines
+    are the plain format of ``candump -l`` that canplayer, ``cantools decode`` and
+    ``can.LogReader`` all read. Timestamps never go backwards (a late one repeats the last).
+    """
+
+    def __init__(self, path: str | Path, channel: str = "vcan0") -> None:
+        self.channel = channel
+        self._file = open(path, "w", encoding="ascii", buffering=1 << 16)
+        self._last = 0.0
+        self.count = 0
+
+    def on_message_received(self, msg: can.Message) -> None:
+        ts = msg.timestamp if msg.timestamp and msg.timestamp >= self._last else self._last
+        self._last = ts
+        if msg.is_error_frame:
+            return
+        aid = f"{msg.arbitration_id:08X}" if msg.is_extended_id else f"{msg.arbitration_id:03X}"
+        body = "R" if msg.is_remote_frame else bytes(msg.data).hex().upper()
+        self._file.write(f"({ts:.6f}) {self.channel} {aid}#{body}\n")
+        self.count += 1
+
+    def stop(self) -> None:
+        if not self._file.closed:
+            self._file.flush()
+            self._file.close()
 
 
 def environ_bus_default() -> str:

@@ -5,12 +5,12 @@ from __future__ import annotations
 import argparse
 import sys
 
-from turbojet.commands import montecarlo, simulate
+from turbojet.commands import drill, montecarlo, report, run, simulate
 from turbojet.scenario import ScenarioError
 
 __all__ = ["main", "build_parser"]
 
-COMMANDS = [simulate, montecarlo]
+COMMANDS = [simulate, montecarlo, run, report, drill]
 
 
 def build_parser() -> argparse.ArgumentParser:

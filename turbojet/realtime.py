@@ -25,8 +25,10 @@ import structlog
 
 __all__ = [
     "DT",
+    "TICK_MODULUS",
     "Ratekeeper",
     "StopFlag",
+    "TickUnwrapper",
     "config_realtime_process",
     "configure_logging",
     "percentiles",
@@ -69,15 +71,18 @@ def config_realtime_process(
 
     The garbage collector is frozen (everything allocated so far is never scanned) and
     disabled: the loops allocate no reference cycles, and a collection pause in the middle of a
-    tick is what this avoids. ``priority`` (1..99) asks for ``SCHED_FIFO``; ``cores`` pins the
-    process. Either is skipped with a logged warning when the OS refuses (no privilege).
+    tick is what this avoids. ``priority`` (1..99) asks for ``SCHED_FIFO`` (and ``mlockall``
+    where the memlock limit is unlimited); ``cores`` pins the process. Each is skipped with a
+    logged warning when the OS refuses (no privilege).
     """
     log = log or structlog.get_logger()
     gc.collect()
     gc.freeze()
     gc.disable()
-    applied: dict[str, object] = {"gc": "frozen+disabled", "sched_fifo": None, "cpus": None}
+    applied: dict[str, object] = {"gc": "frozen+disabled", "sched_fifo": None, "cpus": None,
+                                  "mlockall": False}
     if priority is not None:
+        applied["mlockall"] = _mlockall(log)
         try:
             os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(int(priority)))
             applied["sched_fifo"] = int(priority)
@@ -91,6 +96,27 @@ def config_realtime_process(
             log.warning("cpu_affinity_not_applied", cpus=cores, error=str(exc))
     log.info("realtime_config", **applied)
     return applied
+
+
+def _mlockall(log: structlog.BoundLogger) -> bool:
+    """Lock current and future pages (no page faults in the loop), only where the memlock
+    limit is unlimited (systemd LimitMEMLOCK=infinity): with a finite limit MCL_FUTURE would
+    make later allocations fail."""
+    try:
+        import ctypes
+        import resource
+
+        if resource.getrlimit(resource.RLIMIT_MEMLOCK)[0] != resource.RLIM_INFINITY:
+            log.info("mlockall_skipped", reason="RLIMIT_MEMLOCK is not unlimited")
+            return False
+        libc = ctypes.CDLL(None, use_errno=True)
+        if libc.mlockall(1 | 2) != 0:  # MCL_CURRENT | MCL_FUTURE
+            log.warning("mlockall_failed", errno=ctypes.get_errno())
+            return False
+        return True
+    except (OSError, AttributeError, ImportError, ValueError) as exc:
+        log.warning("mlockall_failed", error=str(exc))
+        return False
 
 
 class Ratekeeper:
@@ -160,7 +186,7 @@ class StopFlag:
         self.set = True
         self.signal = signum
 
-    def install(self) -> "StopFlag":
+    def install(self) -> StopFlag:
         signal.signal(signal.SIGTERM, self)
         signal.signal(signal.SIGINT, self)
         return self
@@ -181,3 +207,33 @@ def percentiles(values: list[float] | object) -> dict[str, float | int | None]:
         "p99": round(float(np.percentile(v, 99)), 3),
         "max": round(float(v.max()), 3),
     }
+
+
+TICK_MODULUS = 65536
+
+
+class TickUnwrapper:
+    """Unwrap the wire's 16-bit ``Tick`` into the sample index k.
+
+    The first tick seen is taken as is (a run starts at 0); after that each tick is placed at
+    the signed distance (-32768..32767) from the last unwrapped one, so late frames of an
+    earlier tick and the 65535 -> 0 wrap both come out right.
+    """
+
+    __slots__ = ("last",)
+
+    def __init__(self) -> None:
+        self.last: int | None = None
+
+    def __call__(self, tick: int) -> int:
+        tick = int(tick) % TICK_MODULUS
+        if self.last is None:
+            k = tick
+        else:
+            d = (tick - self.last) % TICK_MODULUS
+            if d >= TICK_MODULUS // 2:
+                d -= TICK_MODULUS
+            k = self.last + d
+        if self.last is None or k > self.last:
+            self.last = k
+        return k

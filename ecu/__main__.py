@@ -1,0 +1,106 @@
+"""``python -m ecu``: the ECU process (see :mod:`ecu.process` and :mod:`ecu.settings`).
+
+    python -m ecu --bus remote:ws://127.0.0.1:54701 --mode lockstep --scenario paper-actuator
+    python -m ecu --config config/ecu.toml --realtime-priority 50 --cpu 1
+
+Options given here override the settings file and the ``TURBOJET_ECU_*`` environment.
+Exit codes: 0 stopped normally (signal or --duration), 1 bus or runtime error, 2 bad settings.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from turbojet.bus import SPEC_HELP, BusSpecError
+
+__all__ = ["build_parser", "main"]
+
+
+def _cpus(text: str) -> list[int]:
+    try:
+        return [int(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--cpu wants N or N,M,..., got {text!r}") from None
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m ecu", description="Turbojet ECU process (100 Hz).")
+    p.add_argument("--config", type=Path, default=None,
+                   help="settings file (TOML, or JSON by suffix); core config under [core]")
+    p.add_argument("--bus", default=None, help=SPEC_HELP)
+    p.add_argument("--mode", choices=("realtime", "lockstep"), default=None)
+    p.add_argument("--scenario", default=None, help="scenario whose RPM reference to track")
+    p.add_argument("--controller", choices=("pi", "smc"), default=None)
+    p.add_argument("--no-ftc", action="store_true", default=None,
+                   help="no reconfiguration/reconstruction")
+    p.add_argument("--sensor-fd", choices=("glr", "pam"), default=None)
+    p.add_argument("--duration", type=float, default=None, metavar="S",
+                   help="stop after S seconds (lockstep: after S/0.01 steps)")
+    p.add_argument("--realtime-priority", type=int, default=None, metavar="N",
+                   help="SCHED_FIFO priority 1..99 (needs CAP_SYS_NICE)")
+    p.add_argument("--cpu", type=_cpus, default=None, metavar="N[,M]", help="pin to CPU(s)")
+    p.add_argument("--log-level", choices=("debug", "info", "warning", "error"), default=None)
+    return p
+
+
+def overrides(args: argparse.Namespace) -> dict:
+    """The settings given on the command line (nothing for options left out)."""
+    out: dict = {}
+    for opt, key in (("bus", "bus"), ("mode", "mode"), ("scenario", "scenario"),
+                     ("duration", "duration_s"), ("realtime_priority", "realtime_priority"),
+                     ("cpu", "cpus"), ("log_level", "log_level")):
+        v = getattr(args, opt)
+        if v is not None:
+            out[key] = v
+    core: dict = {}
+    if args.controller is not None:
+        core["controller"] = args.controller
+    if args.no_ftc:
+        core["ftc"] = False
+    if args.sensor_fd is not None:
+        core["sensor_fd"] = args.sensor_fd
+    if core:
+        out["core"] = core
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    from ecu.settings import SettingsError, load_settings
+    from turbojet.scenario import ScenarioError, load_scenario
+
+    try:
+        settings = load_settings(args.config, **overrides(args))
+        scenario = load_scenario(settings.scenario)
+    except (SettingsError, ScenarioError) as exc:
+        print(f"ecu: {exc}", file=sys.stderr)
+        return 2
+
+    from turbojet.realtime import StopFlag, config_realtime_process, configure_logging
+
+    log = configure_logging(settings.log_level, "ecu")
+    stop = StopFlag().install()
+    config_realtime_process(settings.cpus, settings.realtime_priority, log)
+
+    from ecu.process import RECEIVE_IDS, EcuProcess
+    from turbojet.bus import open_bus
+
+    try:
+        bus, cleanup = open_bus(settings.bus, receive=RECEIVE_IDS)
+    except BusSpecError as exc:
+        log.error("bus_error", error=str(exc))
+        print(f"ecu: {exc}", file=sys.stderr)
+        return 1
+    try:
+        return EcuProcess(settings, bus, log, scenario).run(stop)
+    except Exception:
+        log.exception("crashed")
+        return 1
+    finally:
+        cleanup()
+
+
+if __name__ == "__main__":
+    sys.exit(main())

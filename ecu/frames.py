@@ -1,0 +1,169 @@
+"""What the ECU reads from and writes to the bus, as pure functions (no bus, no clock).
+
+Receive: :class:`SensorAssembler` collects the five ``PLANT_SENS_*`` frames of one ``Tick`` into
+a :class:`SensorSet` (the measurement vector in :data:`~turbojet.model.SENSORS` order, exactly
+the decoded values).
+
+Send, per control step, in this order (the order is part of the contract: a log decoder
+associates the frames without a ``Tick`` with the ``ECU_STATUS`` before them):
+
+``ECU_STATUS`` (Tick), ``ECU_FUEL_CMD`` (Tick), ``ECU_ACT_FD``, ``ECU_GLR_RPM..T4``,
+``ECU_PAM_RPM..T4``, ``ECU_TIMING``.
+
+A hold batch (realtime, stale input) is ``ECU_STATUS`` with Mode DEGRADED_STALE_INPUT and the
+last step's Tick, ``ECU_FUEL_CMD`` with the held command and CmdValid = 0, ``ECU_TIMING``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from ecu.status import EcuStatus, Mode
+from turbojet.model import SENSORS
+from turbojet.realtime import TICK_MODULUS
+from turbojet.wire.codec import Frame
+from turbojet.wire.view import SENSOR_SIGNALS
+
+__all__ = [
+    "SENSOR_MESSAGES",
+    "SensorAssembler",
+    "SensorSet",
+    "Values",
+    "heartbeat_frame",
+    "hold_frames",
+    "step_frames",
+    "timing_frame",
+]
+
+Values = tuple[str, dict[str, float | int]]
+
+SENSOR_MESSAGES: tuple[str, ...] = tuple(m for m, _ in SENSOR_SIGNALS)
+_SENSOR_INDEX = {m: (i, sig) for i, (m, sig) in enumerate(SENSOR_SIGNALS)}
+_CONTROLLER = {"pi": 0, "smc": 1}
+_SENSOR_FD = {"glr": 0, "pam": 1}
+
+
+@dataclass(slots=True)
+class SensorSet:
+    """The five sensor values of one plant Tick, as decoded from the wire."""
+
+    tick: int
+    y: NDArray[np.float64]
+    t_first: float  # receive time of the first of the five frames
+    t_last: float  # ... and of the last
+    fuel_cmd_stale: bool = False
+    drill_active: bool = False
+
+
+@dataclass
+class _Pending:
+    y: NDArray[np.float64] = field(default_factory=lambda: np.full(len(SENSORS), np.nan))
+    have: int = 0  # bit mask of sensors received
+    t_first: float = 0.0
+    stale: bool = False
+    drill: bool = False
+
+
+class SensorAssembler:
+    """Collects sensor frames per Tick; a set is complete when all five arrived.
+
+    Frames must already have passed the Parser's CRC/counter checks. At most ``keep``
+    incomplete ticks are held; older ones are dropped (counted in ``incomplete``).
+    """
+
+    FULL = (1 << len(SENSORS)) - 1
+
+    def __init__(self, keep: int = 8) -> None:
+        self.keep = keep
+        self._pending: dict[int, _Pending] = {}
+        self.incomplete = 0
+
+    def add(self, frame: Frame) -> SensorSet | None:
+        """Add one accepted sensor frame; return the set if this frame completed it."""
+        slot = _SENSOR_INDEX.get(frame.name)
+        if slot is None:
+            return None
+        i, sig = slot
+        sg = frame.signals
+        tick = int(sg["Tick"])
+        p = self._pending.get(tick)
+        if p is None:
+            if len(self._pending) >= self.keep:
+                oldest = next(iter(self._pending))
+                del self._pending[oldest]
+                self.incomplete += 1
+            p = self._pending[tick] = _Pending(t_first=frame.t)
+        p.y[i] = sg[sig]
+        p.have |= 1 << i
+        p.stale |= bool(sg["FuelCmdStale"])
+        p.drill |= bool(sg["DrillActive"])
+        if p.have != self.FULL:
+            return None
+        del self._pending[tick]
+        # ticks before this one that never completed will not complete now
+        for old in [t for t in self._pending if (tick - t) % TICK_MODULUS < TICK_MODULUS // 2]:
+            del self._pending[old]
+            self.incomplete += 1
+        return SensorSet(tick, p.y, p.t_first, frame.t, p.stale, p.drill)
+
+
+def _tick(tick: int) -> int:
+    return int(tick) % TICK_MODULUS
+
+
+def step_frames(tick: int, fuel_cmd: float, st: EcuStatus) -> list[Values]:
+    """The frames of one control step except ECU_TIMING, in contract order."""
+    tk = _tick(tick)
+    out: list[Values] = [
+        ("ECU_STATUS", {
+            "Tick": tk,
+            "Mode": int(st.mode),
+            "RpmRef": st.rpm_ref,
+            "ActFaultDetected": int(bool(st.act_detected)),
+            "SensFaultDetected": int(bool(st.sens_detected)),
+            "Isolated": int(st.isolated),
+            "Controller": _CONTROLLER.get(st.controller, 0),
+            "FtcEnabled": int(bool(st.ftc_enabled)),
+            "SensorFdMethod": _SENSOR_FD.get(st.sensor_fd, 0),
+        }),
+        ("ECU_FUEL_CMD", {"Tick": tk, "FuelCmd": fuel_cmd, "CmdValid": 1}),
+        ("ECU_ACT_FD", {"BetaHat": st.beta_hat, "DBeta": st.d_beta}),
+    ]
+    for i, s in enumerate(SENSORS):
+        out.append((f"ECU_GLR_{s}", {"BiasHat": float(st.bias_glr[i]),
+                                      "Stat": float(st.stat_glr[i])}))
+    for i, s in enumerate(SENSORS):
+        out.append((f"ECU_PAM_{s}", {"BiasHat": float(st.bias_pam[i]),
+                                      "Stat": float(st.stat_pam[i])}))
+    return out
+
+
+def hold_frames(tick: int, fuel_cmd: float, st: EcuStatus) -> list[Values]:
+    """Stale input: status in DEGRADED_STALE_INPUT for the last Tick, the held command
+    flagged invalid (the plant holds its last valid command)."""
+    status, fuel, *_ = step_frames(tick, fuel_cmd, st)
+    status[1]["Mode"] = int(Mode.DEGRADED_STALE_INPUT)
+    fuel[1]["CmdValid"] = 0
+    return [status, fuel]
+
+
+def timing_frame(lateness_s: float, compute_s: float, overruns: int) -> Values:
+    """ECU_TIMING in microseconds (the Sender clips to the u16 fields)."""
+    return ("ECU_TIMING", {
+        "LatenessUs": round(max(0.0, lateness_s) * 1e6),
+        "ComputeUs": round(max(0.0, compute_s) * 1e6),
+        "Overruns": int(overruns),
+    })
+
+
+def heartbeat_frame(state: int, uptime_s: float) -> Values:
+    """ECU_HEARTBEAT: State 0 INIT, 1 RUNNING, 2 STOPPING, 3 FAULT."""
+    return ("ECU_HEARTBEAT", {"State": int(state), "UptimeS": int(uptime_s) % 65536})
+
+
+def names(values: Iterable[Values]) -> list[str]:
+    return [n for n, _ in values]

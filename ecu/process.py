@@ -1,0 +1,288 @@
+"""The ECU process: the 100 Hz loop around :class:`~ecu.core.EcuCore` on a CAN bus.
+
+Modes:
+
+**lockstep** (frame-driven, deterministic): the core steps as soon as all five
+``PLANT_SENS_*`` frames of a Tick have arrived (CRC and counter good); there is no time
+freshness check (time is the Tick). A Tick whose set never completes is skipped (the plant,
+waiting for the answer, times out). Older or repeated Ticks are ignored.
+
+In both modes a Tick 3 or more behind the last step, or more than 100 ahead, means the plant
+restarted (``plant_restart`` event): the ECU starts afresh with a new core and unwraps Ticks
+from there, so a restarted plant (systemd ``Restart=``) is served without restarting the ECU.
+
+**realtime** (timer-driven): a :class:`~turbojet.realtime.Ratekeeper` on absolute 10 ms
+deadlines; until each deadline the process receives frames, at the deadline it steps the core
+once for every new complete, fresh sensor set (oldest first, normally exactly one; at most
+``max_catchup``, older ones are dropped and counted as ``skipped``). When no new set has arrived
+for more than ``stale_periods`` periods, it sends a hold batch every period (Mode
+DEGRADED_STALE_INPUT, the last command with CmdValid = 0) until sets arrive again.
+
+Either way the core gets exactly the decoded sensor values at t = k * 0.01 s, with k the
+unwrapped Tick, so lockstep results equal the offline simulator's. Every step sends the batch of
+:mod:`ecu.frames` (ECU_STATUS first); ECU_TIMING carries the lateness (realtime: frame start
+after its deadline; lockstep: first sensor frame received -> step start), the compute time of
+``EcuCore.step`` and the overrun count (realtime: Ratekeeper overruns; lockstep: steps whose
+compute time exceeded 10 ms).
+
+structlog JSON events: ``started``, ``fault_detected`` / ``fault_isolated`` / ``fault_cleared``
+(whatever the supervisor reports in ``status.events``), ``mode_changed``, ``overrun``,
+``frame_rejected``, ``value_fixed`` (a non-finite or out-of-range value made sendable),
+``stopped`` (with counts).
+"""
+
+from __future__ import annotations
+
+import time
+
+import can
+import structlog
+
+from ecu.core import EcuCore, design_model
+from ecu.frames import (
+    SENSOR_MESSAGES,
+    SensorAssembler,
+    SensorSet,
+    heartbeat_frame,
+    hold_frames,
+    step_frames,
+    timing_frame,
+)
+from ecu.settings import EcuSettings
+from ecu.status import Mode
+from turbojet.bus import Sender
+from turbojet.model import TS
+from turbojet.realtime import DT, Ratekeeper, StopFlag, TickUnwrapper
+from turbojet.scenario import Scenario, load_scenario
+from turbojet.wire.codec import Parser, Rejection, load_database
+
+__all__ = ["HB_INIT", "HB_RUNNING", "HB_STOPPING", "RECEIVE_IDS", "EcuProcess"]
+
+HB_INIT, HB_RUNNING, HB_STOPPING, HB_FAULT = 0, 1, 2, 3
+_PLANT_HB = "PLANT_HEARTBEAT"
+#: A set this many Ticks (or more) behind the last step, or more than JUMP_TICKS ahead,
+#: means the plant restarted: the ECU starts afresh.
+RESTART_TICKS = 3
+JUMP_TICKS = 100
+#: What the ECU listens to (bus filters): the five sensor frames and the plant heartbeat.
+RECEIVE_IDS = [load_database().get_message_by_name(n).frame_id
+               for n in (*SENSOR_MESSAGES, _PLANT_HB)]
+
+
+class _RateLimited:
+    """Log the first ``first`` occurrences of a kind, then every ``every``-th."""
+
+    def __init__(self, first: int = 20, every: int = 1000) -> None:
+        self.first, self.every = first, every
+        self.counts: dict[str, int] = {}
+
+    def __call__(self, key: str) -> bool:
+        n = self.counts.get(key, 0) + 1
+        self.counts[key] = n
+        return n <= self.first or n % self.every == 0
+
+
+class EcuProcess:
+    """ECU loop on ``bus`` with ``settings``; :meth:`run` until stopped or the duration ends."""
+
+    def __init__(
+        self,
+        settings: EcuSettings,
+        bus: can.BusABC,
+        log: structlog.BoundLogger | None = None,
+        scenario: Scenario | None = None,
+    ) -> None:
+        self.settings = settings
+        self.bus = bus
+        self.log = log or structlog.get_logger()
+        self._limited = _RateLimited()
+        scenario = scenario or load_scenario(settings.scenario)
+        cfg = settings.core
+        self.core = EcuCore(design_model(cfg, TS), scenario.reference, cfg)
+        self.u_hold = float(self.core.model.u0)
+        self.parser = Parser(names=[*SENSOR_MESSAGES, _PLANT_HB], on_reject=self._on_reject)
+        self.sender = Sender(bus, on_fix=self._on_fix)
+        self.assembler = SensorAssembler()
+        self.unwrap = TickUnwrapper()
+        self.last_k: int | None = None
+        self.last_tick = 0
+        self.last_set_t: float | None = None
+        self.mode: Mode | None = None
+        self.steps = 0
+        self.skipped = 0
+        self.holds = 0
+        self.restarts = 0
+        self.overruns = 0
+        self._started = time.monotonic()
+        self._next_hb = 0.0
+        self._hb_state = HB_INIT
+        self._ready: list[SensorSet] = []
+
+    # -- logging callbacks --------------------------------------------------------------
+    def _on_reject(self, rej: Rejection) -> None:
+        if self._limited("reject:" + rej.name + rej.reason):
+            self.log.warning("frame_rejected", message=rej.name, reason=rej.reason,
+                             data=rej.data.hex())
+
+    def _on_fix(self, message: str, signal: str, value: float) -> None:
+        if self._limited("fix:" + message + signal):
+            self.log.warning("value_fixed", message=message, signal=signal, value=repr(value))
+
+    # -- frames -------------------------------------------------------------------------
+    def _send(self, name: str, values: dict) -> None:
+        self.sender.send(name, values)
+
+    def heartbeat(self, now: float, state: int | None = None, force: bool = False) -> None:
+        if state is not None:
+            self._hb_state = state
+        if force or now >= self._next_hb:
+            self._send(*heartbeat_frame(self._hb_state, now - self._started))
+            self._next_hb = now + self.settings.heartbeat_s
+
+    def receive(self, msg: can.Message, now: float) -> None:
+        """Check one received frame; completed sensor sets are queued for stepping."""
+        frame = self.parser.update(msg, now)
+        if frame is None:
+            return
+        if frame.name == _PLANT_HB:
+            if int(frame.signals["State"]) == HB_INIT:  # a plant waiting for us: answer now
+                self.heartbeat(now, force=True)
+            return
+        sset = self.assembler.add(frame)
+        if sset is not None:
+            self._ready.append(sset)
+
+    # -- stepping -----------------------------------------------------------------------
+    def step(self, sset: SensorSet, lateness_s: float, now: float) -> bool:
+        """Step the core on one sensor set and send the batch; False if the set is old."""
+        k = self.unwrap(sset.tick)
+        if self.last_k is not None and not 0 < k - self.last_k <= JUMP_TICKS:
+            if self.last_k - RESTART_TICKS < k <= self.last_k:
+                return False  # a repeated or late set
+            self._restart(k)  # Tick went back (or far ahead): a restarted plant
+            k = self.unwrap(sset.tick)
+        t0 = time.perf_counter()
+        u, st = self.core.step(sset.y, k * TS)
+        compute = time.perf_counter() - t0
+        if self.settings.mode == "lockstep" and compute > DT:
+            self.overruns += 1
+        for event, target in st.events:
+            self.log.info(event, target=target, k=k, t=round(k * TS, 2))
+        if st.mode != self.mode:
+            self.log.info("mode_changed", mode=st.mode.name,
+                          previous=None if self.mode is None else self.mode.name, k=k)
+            self.mode = st.mode
+        self.u_hold = float(u)
+        self.last_k, self.last_tick, self.last_set_t = k, sset.tick, now
+        for name, values in step_frames(sset.tick, u, st):
+            self._send(name, values)
+        self._send(*timing_frame(lateness_s, compute, self.overruns))
+        self.steps += 1
+        return True
+
+    def _restart(self, k: int) -> None:
+        """The plant's Tick jumped: a restarted plant (at its trim point, Tick 0). The ECU
+        starts afresh too: new core (estimators, controller), Tick unwrapping from here."""
+        self.log.warning("plant_restart", last_k=self.last_k, tick=k)
+        cfg = self.settings.core
+        self.core = EcuCore(self.core.model, self.core.reference, cfg)
+        self.unwrap = TickUnwrapper()
+        self.last_k = None
+        self.mode = None
+        self.restarts += 1
+
+    def hold(self, lateness_s: float) -> None:
+        """Realtime, stale input: hold the last command, report DEGRADED_STALE_INPUT."""
+        if self.mode is not Mode.DEGRADED_STALE_INPUT:
+            age = None if self.last_set_t is None else round(time.monotonic() - self.last_set_t, 3)
+            self.log.warning("mode_changed", mode=Mode.DEGRADED_STALE_INPUT.name,
+                             previous=None if self.mode is None else self.mode.name,
+                             k=self.last_k, input_age_s=age)
+            self.mode = Mode.DEGRADED_STALE_INPUT
+        for name, values in hold_frames(self.last_tick, self.u_hold, self.core.status):
+            self._send(name, values)
+        self._send(*timing_frame(lateness_s, 0.0, self.overruns))
+        self.holds += 1
+
+    # -- loops --------------------------------------------------------------------------
+    def run(self, stop: StopFlag | None = None) -> int:
+        stop = stop or StopFlag()
+        s = self.settings
+        self.log.info("started", mode=s.mode, bus=s.bus, scenario=s.scenario,
+                      controller=s.core.controller, ftc=s.core.ftc, sensor_fd=s.core.sensor_fd)
+        self.heartbeat(time.monotonic(), HB_INIT, force=True)
+        try:
+            if s.mode == "lockstep":
+                self._run_lockstep(stop)
+            else:
+                self._run_realtime(stop)
+        finally:
+            self.heartbeat(time.monotonic(), HB_STOPPING, force=True)
+            self.log.info("stopped", steps=self.steps, skipped=self.skipped, holds=self.holds,
+                          overruns=self.overruns, plant_restarts=self.restarts,
+                          incomplete_ticks=self.assembler.incomplete,
+                          signal=stop.signal, frames=self.parser.stats())
+        return 0
+
+    def _max_steps(self) -> int | None:
+        d = self.settings.duration_s
+        return None if d is None else round(d / DT)
+
+    def _run_lockstep(self, stop: StopFlag) -> None:
+        bus, max_steps = self.bus, self._max_steps()
+        while not stop.set:
+            msg = bus.recv(timeout=0.1)
+            now = time.monotonic()
+            if msg is not None:
+                self.receive(msg, now)
+                while self._ready:
+                    sset = self._ready.pop(0)
+                    if self._hb_state != HB_RUNNING:
+                        self.heartbeat(now, HB_RUNNING, force=True)
+                    lateness = time.monotonic() - sset.t_first
+                    if not self.step(sset, lateness, now):
+                        self.skipped += 1
+            if max_steps is not None and self.steps >= max_steps:
+                break
+            self.heartbeat(now)
+
+    def _run_realtime(self, stop: StopFlag) -> None:
+        s, bus = self.settings, self.bus
+        rk = Ratekeeper(DT)
+        stale_after = s.stale_periods * DT
+        fresh_s = self.parser.state(SENSOR_MESSAGES[0]).timeout_s or stale_after
+        deadline_s = None if s.duration_s is None else time.monotonic() + s.duration_s
+        reported_overruns = 0
+        while not stop.set:
+            while (left := rk.remaining) > 0:
+                msg = bus.recv(timeout=left)
+                if msg is not None:
+                    self.receive(msg, time.monotonic())
+            lateness = rk.keep_time()
+            now = time.monotonic()
+            if rk.overruns != reported_overruns:
+                self.log.warning("overrun", lateness_ms=round(lateness * 1e3, 3),
+                                 overruns=rk.overruns, frame=rk.frame)
+                reported_overruns = rk.overruns
+            self.overruns = rk.overruns
+            ready, self._ready = self._ready, []
+            fresh = [x for x in ready if now - x.t_last <= fresh_s]
+            self.skipped += len(ready) - len(fresh)
+            ready = fresh
+            if len(ready) > s.max_catchup:
+                self.skipped += len(ready) - s.max_catchup
+                ready = ready[-s.max_catchup:]
+            stepped = False
+            for sset in ready:
+                if self.step(sset, lateness, now):
+                    stepped = True
+                else:
+                    self.skipped += 1
+            if stepped:
+                if self._hb_state != HB_RUNNING:
+                    self.heartbeat(now, HB_RUNNING, force=True)
+            elif self.last_set_t is not None and now - self.last_set_t > stale_after:
+                self.hold(lateness)
+            self.heartbeat(now)
+            if deadline_s is not None and now >= deadline_s:
+                break

@@ -1,0 +1,131 @@
+"""Process-level settings of the ECU (pydantic-settings): bus, mode, realtime, logging, and the
+core's :class:`~ecu.config.EcuConfig` nested under ``core``.
+
+Sources, highest priority first:
+
+1. command-line options of ``python -m ecu`` (only those given);
+2. environment variables ``TURBOJET_ECU_<FIELD>``; nested fields with ``__``, e.g.
+   ``TURBOJET_ECU_MODE=lockstep``, ``TURBOJET_ECU_CORE__CONTROLLER=smc``,
+   ``TURBOJET_ECU_CORE__PI__KP=0.01``; lists and whole models as JSON
+   (``TURBOJET_ECU_CPUS='[1]'``);
+3. the settings file (``--config FILE``): TOML, or JSON when the name ends in ``.json``
+   (``turbojet run`` writes one), with the core config under ``[core]``;
+4. the defaults below. See ``config/ecu.toml`` for an annotated example.
+
+``bus`` defaults to ``$TURBOJET_BUS`` when set (scripts/vcan-vm sets it), else ``auto``.
+Invalid settings raise :class:`SettingsError` whose message names each bad field.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from pathlib import Path
+from typing import Any, ClassVar, Literal
+
+from pydantic import Field, ValidationError, field_validator
+from pydantic_settings import (
+    BaseSettings,
+    JsonConfigSettingsSource,
+    PydanticBaseSettingsSource,
+    SettingsConfigDict,
+    TomlConfigSettingsSource,
+)
+
+from ecu.config import EcuConfig
+from turbojet.bus import environ_bus_default, parse_bus_spec
+
+__all__ = ["EcuSettings", "SettingsError", "load_settings"]
+
+ENV_PREFIX = "TURBOJET_ECU_"
+
+
+class SettingsError(ValueError):
+    """Invalid ECU settings; the message names the source and every bad field."""
+
+
+class EcuSettings(BaseSettings):
+    """Everything ``python -m ecu`` needs (see the module docstring for the sources)."""
+
+    model_config = SettingsConfigDict(
+        env_prefix=ENV_PREFIX, env_nested_delimiter="__", extra="forbid", frozen=True
+    )
+
+    bus: str = Field(default_factory=environ_bus_default,
+                     description="auto | remote | remote:ws://HOST:PORT | socketcan:CH | virtual")
+    mode: Literal["realtime", "lockstep"] = "realtime"
+    scenario: str = Field(default="nominal",
+                          description="scenario whose RPM reference schedule the ECU tracks")
+    duration_s: float | None = Field(default=None, gt=0.0,
+                                     description="stop after this long (None: until signalled)")
+    realtime_priority: int | None = Field(default=None, ge=1, le=99,
+                                          description="SCHED_FIFO priority (None: leave)")
+    cpus: list[int] | None = Field(default=None, description="CPU affinity (None: leave)")
+    log_level: Literal["debug", "info", "warning", "error"] = "info"
+    stale_periods: float = Field(default=3.0, gt=0.0, le=100.0,
+                                 description="realtime: input older than this -> DEGRADED")
+    max_catchup: int = Field(default=3, ge=1, le=20,
+                             description="realtime: most sensor sets stepped in one period")
+    heartbeat_s: float = Field(default=1.0, gt=0.0, le=60.0)
+    core: EcuConfig = EcuConfig()
+
+    _file: ClassVar[Path | None] = None
+
+    @field_validator("bus")
+    @classmethod
+    def _bus_spec(cls, v: str) -> str:
+        parse_bus_spec(v)  # BusSpecError is a ValueError: reported under 'bus'
+        return v
+
+    @classmethod
+    def settings_customise_sources(
+        cls,
+        settings_cls: type[BaseSettings],
+        init_settings: PydanticBaseSettingsSource,
+        env_settings: PydanticBaseSettingsSource,
+        dotenv_settings: PydanticBaseSettingsSource,
+        file_secret_settings: PydanticBaseSettingsSource,
+    ) -> tuple[PydanticBaseSettingsSource, ...]:
+        sources: list[PydanticBaseSettingsSource] = [init_settings, env_settings]
+        path = cls._file
+        if path is not None:
+            if path.suffix.lower() == ".json":
+                sources.append(JsonConfigSettingsSource(settings_cls, json_file=path))
+            else:
+                sources.append(TomlConfigSettingsSource(settings_cls, toml_file=path))
+        return tuple(sources)
+
+
+def _format(source: str, err: ValidationError) -> str:
+    lines = [f"invalid ECU settings ({source}):"]
+    for e in err.errors():
+        loc = ".".join(str(x) for x in e["loc"]) or "(top level)"
+        msg = e["msg"].removeprefix("Value error, ")
+        if e["type"] == "extra_forbidden":
+            msg = "unknown setting"
+        lines.append(f"  {loc}: {msg} (got {e.get('input')!r})")
+    return "\n".join(lines)
+
+
+def load_settings(path: Path | None = None, **overrides: Any) -> EcuSettings:
+    """Settings from ``path`` (TOML/JSON, optional), ``TURBOJET_ECU_*`` and ``overrides``
+    (e.g. the command line: ``mode="lockstep"``, ``core={"controller": "smc"}``; nested dicts
+    are merged into the file's values, not replacing them)."""
+    source = f"file {path}, env {ENV_PREFIX}*" if path else f"env {ENV_PREFIX}*"
+    if path is not None:
+        path = Path(path)
+        if not path.is_file():
+            raise SettingsError(f"ECU settings file {path} does not exist")
+        if path.suffix.lower() != ".json":
+            try:
+                tomllib.loads(path.read_text(encoding="utf-8"))
+            except tomllib.TOMLDecodeError as exc:
+                raise SettingsError(f"ECU settings file {path} is not valid TOML: {exc}") from None
+    EcuSettings._file = path
+    try:
+        return EcuSettings(**overrides)
+    except ValidationError as exc:
+        raise SettingsError(_format(source + ", command line", exc)) from None
+    except ValueError as exc:  # e.g. malformed JSON in an environment variable or file
+        raise SettingsError(f"invalid ECU settings ({source}): {exc}") from None
+    finally:
+        EcuSettings._file = None

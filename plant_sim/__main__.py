@@ -1,0 +1,106 @@
+"""``python -m plant_sim``: the plant-simulator process (see :mod:`plant_sim.process`).
+
+    python -m plant_sim --bus socketcan:vcan0 --mode realtime --scenario paper-actuator --drills
+    python -m plant_sim --bus remote:ws://127.0.0.1:54701 --mode lockstep --scenario nominal
+
+``--duration`` defaults to the scenario's; ``--duration 0`` runs until signalled (realtime; the
+schedule's last levels stay in force). Exit codes: 0 done or signalled, 1 bus/runtime error,
+2 bad arguments or scenario, 3 lockstep stopped (no ECU, or no answer within the timeout).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from turbojet.bus import SPEC_HELP, BusSpecError, environ_bus_default, parse_bus_spec
+
+__all__ = ["build_parser", "main"]
+
+
+def _cpus(text: str) -> list[int]:
+    try:
+        return [int(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--cpu wants N or N,M,..., got {text!r}") from None
+
+
+def _bus(text: str) -> str:
+    try:
+        parse_bus_spec(text)
+    except BusSpecError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+    return text
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m plant_sim",
+                                description="Turbojet plant simulator process (100 Hz).")
+    p.add_argument("--bus", type=_bus, default=environ_bus_default(),
+                   help=f"{SPEC_HELP} (default $TURBOJET_BUS or auto)")
+    p.add_argument("--mode", choices=("realtime", "lockstep"), default="realtime")
+    p.add_argument("--scenario", default="nominal", help="built-in name or scenario TOML")
+    p.add_argument("--seed", type=int, default=None, help="override the scenario's seed")
+    p.add_argument("--drills", action="store_true", help="accept TESTER_DRILL frames (once armed)")
+    p.add_argument("--duration", type=float, default=None, metavar="S",
+                   help="seconds of samples (default: the scenario's; 0: until signalled)")
+    p.add_argument("--lockstep-timeout", type=float, default=5.0, metavar="S",
+                   help="lockstep: stop when no fuel command answers a sample within S")
+    p.add_argument("--startup-timeout", type=float, default=60.0, metavar="S",
+                   help="lockstep: how long to wait for the ECU to appear")
+    p.add_argument("--stale-periods", type=float, default=3.0,
+                   help="realtime: hold + FuelCmdStale after this many periods without command")
+    p.add_argument("--realtime-priority", type=int, default=None, metavar="N")
+    p.add_argument("--cpu", type=_cpus, default=None, metavar="N[,M]")
+    p.add_argument("--log-level", choices=("debug", "info", "warning", "error"), default="info")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.duration is not None and args.duration < 0:
+        parser.error("--duration must be >= 0")
+    if args.duration == 0 and args.mode == "lockstep":
+        parser.error("--duration 0 (run until signalled) is for realtime mode")
+
+    from turbojet.realtime import DT, StopFlag, config_realtime_process, configure_logging
+    from turbojet.scenario import ScenarioError, load_scenario
+
+    try:
+        scenario = load_scenario(args.scenario)
+    except ScenarioError as exc:
+        print(f"plant_sim: {exc}", file=sys.stderr)
+        return 2
+    log = configure_logging(args.log_level, "plant")
+    stop = StopFlag().install()
+    config_realtime_process(args.cpu, args.realtime_priority, log)
+
+    from plant_sim.frames import DrillState
+    from plant_sim.process import RECEIVE_IDS, PlantLoop, PlantProcess
+    from turbojet.bus import open_bus
+
+    duration = scenario.duration_s if args.duration is None else args.duration
+    ticks = None if duration == 0 else max(1, round(duration / DT))
+    loop = PlantLoop(scenario, args.seed, DrillState(enabled=args.drills))
+    try:
+        bus, cleanup = open_bus(args.bus, receive=RECEIVE_IDS)
+    except BusSpecError as exc:
+        log.error("bus_error", error=str(exc))
+        print(f"plant_sim: {exc}", file=sys.stderr)
+        return 1
+    try:
+        proc = PlantProcess(loop, bus, mode=args.mode, ticks=ticks,
+                            lockstep_timeout=args.lockstep_timeout,
+                            startup_timeout=args.startup_timeout,
+                            stale_periods=args.stale_periods, log=log)
+        return proc.run(stop)
+    except Exception:
+        log.exception("crashed")
+        return 1
+    finally:
+        cleanup()
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,183 @@
+"""What the plant writes to and reads from the bus, and the drill state machine (pure: no bus,
+no clock).
+
+Per sample k the plant sends, in this order (a log decoder relies on it: the truth fault frames
+carry no Tick and belong to the ``PLANT_TRUTH_RPM`` before them):
+
+``PLANT_SENS_RPM, _P2, _T2, _P4, _T4`` (Tick = k mod 65536, FuelCmdStale, DrillActive),
+``PLANT_TRUTH_RPM`` (Tick, true RPM), ``PLANT_TRUTH_FAULT_A``, ``PLANT_TRUTH_FAULT_B`` (the
+actuator loss and sensor biases in force at k: the ``beta_true`` / ``bias_true_<S>`` columns of
+the offline trace).
+
+Drills (``TESTER_DRILL`` -> ``PLANT_DRILL_ACK``), see :class:`DrillState`.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from enum import IntEnum
+
+import numpy as np
+from numpy.typing import NDArray
+
+from turbojet.model import SENSORS
+from turbojet.realtime import TICK_MODULUS
+from turbojet.scenario import MAX_BIAS
+from turbojet.wire.view import SENSOR_SIGNALS
+
+__all__ = [
+    "Command",
+    "DrillResult",
+    "DrillState",
+    "Result",
+    "Values",
+    "ack_frame",
+    "heartbeat_frame",
+    "sample_frames",
+]
+
+Values = tuple[str, dict[str, float | int]]
+
+
+class Command(IntEnum):
+    """TESTER_DRILL.Command."""
+
+    ARM = 1
+    INJECT = 2
+    CLEAR = 3
+    DISARM = 4
+
+
+class Result(IntEnum):
+    """PLANT_DRILL_ACK.Result."""
+
+    ACCEPTED = 0
+    REFUSED_DRILLS_DISABLED = 1
+    REFUSED_NOT_ARMED = 2
+    REFUSED_INVALID = 3
+
+
+#: TESTER_DRILL.Target -> fault target (0 actuator, 1..5 the sensors).
+DRILL_TARGETS: tuple[str, ...] = ("actuator", *SENSORS)
+KIND_LOSS, KIND_BIAS = 0, 1
+
+
+def sample_frames(
+    tick: int,
+    y_meas: NDArray[np.float64],
+    rpm_true: float,
+    beta: float,
+    bias: NDArray[np.float64],
+    fuel_cmd_stale: bool,
+    drill_active: bool,
+) -> list[Values]:
+    """The eight frames of one sample, in contract order."""
+    tk = int(tick) % TICK_MODULUS
+    flags = {"FuelCmdStale": int(bool(fuel_cmd_stale)), "DrillActive": int(bool(drill_active))}
+    out: list[Values] = [
+        (msg, {"Tick": tk, **flags, sig: float(y_meas[i])})
+        for i, (msg, sig) in enumerate(SENSOR_SIGNALS)
+    ]
+    out.append(("PLANT_TRUTH_RPM", {"Tick": tk, "RpmTrue": float(rpm_true)}))
+    out.append(("PLANT_TRUTH_FAULT_A", {"BetaTrue": float(beta), "BiasRPM": float(bias[0]),
+                                        "BiasP2": float(bias[1])}))
+    out.append(("PLANT_TRUTH_FAULT_B", {"BiasT2": float(bias[2]), "BiasP4": float(bias[3]),
+                                        "BiasT4": float(bias[4])}))
+    return out
+
+
+def ack_frame(result: Result, command: int, armed: bool) -> Values:
+    return ("PLANT_DRILL_ACK", {"Result": int(result), "EchoCommand": int(command) & 0xF,
+                                "Armed": int(bool(armed))})
+
+
+def heartbeat_frame(state: int, uptime_s: float, drills_enabled: bool) -> Values:
+    """PLANT_HEARTBEAT: State 0 INIT, 1 RUNNING, 2 STOPPING, 3 FAULT."""
+    return ("PLANT_HEARTBEAT", {"State": int(state), "UptimeS": int(uptime_s) % 65536,
+                                "DrillsEnabled": int(bool(drills_enabled))})
+
+
+@dataclass(frozen=True, slots=True)
+class DrillResult:
+    result: Result
+    command: int
+    reason: str  # human-readable, for the log
+    changed: bool = False  # the effective fault levels may have changed
+
+
+@dataclass
+class DrillState:
+    """Drill handling: enabled at start (``--drills``), armed/disarmed over the bus.
+
+    * ARM: arms (accepted whenever drills are enabled).
+    * INJECT target/kind/magnitude: only when armed; sets an override of that target's fault
+      level (actuator: kind LOSS, 0..1; sensors: kind BIAS, |m| <= 0.3 of nominal), else
+      REFUSED_INVALID. Overrides win over the scenario's schedule until cleared.
+    * CLEAR: removes all overrides (the schedule's levels apply again); accepted armed or not.
+    * DISARM: clears and disarms.
+    * Drills disabled: every command is answered REFUSED_DRILLS_DISABLED and changes nothing.
+    """
+
+    enabled: bool = False
+    armed: bool = False
+    beta: float | None = None
+    bias: dict[int, float] = field(default_factory=dict)
+
+    @property
+    def active(self) -> bool:
+        return self.beta is not None or bool(self.bias)
+
+    def handle(self, command: int, target: int, kind: int, magnitude: float) -> DrillResult:
+        """Apply one decoded TESTER_DRILL; return what to acknowledge."""
+        if not self.enabled:
+            return DrillResult(Result.REFUSED_DRILLS_DISABLED, command,
+                               "drills are disabled (start the plant with --drills)")
+        try:
+            cmd = Command(int(command))
+        except ValueError:
+            return DrillResult(Result.REFUSED_INVALID, command, f"unknown command {command}")
+        if cmd is Command.ARM:
+            self.armed = True
+            return DrillResult(Result.ACCEPTED, cmd, "armed")
+        if cmd is Command.DISARM:
+            had = self.active
+            self.clear()
+            self.armed = False
+            return DrillResult(Result.ACCEPTED, cmd, "disarmed (drill faults cleared)", had)
+        if cmd is Command.CLEAR:
+            had = self.active
+            self.clear()
+            return DrillResult(Result.ACCEPTED, cmd, "drill faults cleared", had)
+        # INJECT
+        if not self.armed:
+            return DrillResult(Result.REFUSED_NOT_ARMED, cmd, "not armed (send ARM first)")
+        if not 0 <= int(target) < len(DRILL_TARGETS):
+            return DrillResult(Result.REFUSED_INVALID, cmd, f"unknown target {target}")
+        name = DRILL_TARGETS[int(target)]
+        m = float(magnitude)
+        if not math.isfinite(m):
+            return DrillResult(Result.REFUSED_INVALID, cmd, "magnitude not finite")
+        if name == "actuator":
+            if int(kind) != KIND_LOSS or not 0.0 <= m <= 1.0:
+                return DrillResult(Result.REFUSED_INVALID, cmd,
+                                   "actuator takes kind LOSS with magnitude in [0, 1]")
+            self.beta = m
+        else:
+            if int(kind) != KIND_BIAS or abs(m) > MAX_BIAS + 1e-12:
+                return DrillResult(Result.REFUSED_INVALID, cmd,
+                                   f"sensor {name} takes kind BIAS with |magnitude| <= {MAX_BIAS}")
+            self.bias[int(target) - 1] = m
+        return DrillResult(Result.ACCEPTED, cmd, f"injected {name} {m:g}", True)
+
+    def clear(self) -> None:
+        self.beta = None
+        self.bias.clear()
+
+    def effective_beta(self, scheduled: float) -> float:
+        return scheduled if self.beta is None else self.beta
+
+    def effective_bias(self, scheduled: NDArray[np.float64], out: NDArray[np.float64]) -> None:
+        out[:] = scheduled
+        for i, v in self.bias.items():
+            out[i] = v

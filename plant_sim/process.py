@@ -1,0 +1,315 @@
+"""The plant-simulator process: :class:`~plant_sim.core.PlantCore` on a CAN bus.
+
+:class:`PlantLoop` is the pure part and does, per sample, exactly what
+:func:`turbojet.sim.run_closed_loop` does (so a lockstep run equals the offline one):
+
+1. at k: the levels in force at k (schedule, overridden by drills) are published with
+   sample y[k] (sensor and truth frames);
+2. the fuel command u[k] (the decoded ``ECU_FUEL_CMD.FuelCmd``) is applied over [k, k+1) with
+   the actuator loss published at k; the schedule advances to k+1, the sensor biases in force
+   at k+1 act on y[k+1]. Drill frames received meanwhile take effect at this boundary.
+
+:class:`PlantProcess` is the shell:
+
+**lockstep**: waits until the ECU is there (ECU_HEARTBEAT; the plant's INIT heartbeats ask
+for one), then per k publishes the sample and waits for the ECU_FUEL_CMD whose Tick answers k
+(other Ticks are ignored). No answer within ``lockstep_timeout`` -> ``lockstep_timeout`` error
+event, the plant stops (exit 3): a lockstep run is only meaningful complete.
+
+**realtime**: a :class:`~turbojet.realtime.Ratekeeper` on absolute 10 ms deadlines; between
+deadlines it receives, at each deadline it applies the latest valid command (CmdValid = 1,
+CRC/counter good) and publishes the next sample. With no valid command for more than
+``stale_periods`` periods it holds the last one (initially the trim fuel u0) and sets
+FuelCmdStale in the sensor frames.
+
+Both: drills answered with PLANT_DRILL_ACK (see :class:`~plant_sim.frames.DrillState`);
+refusals also logged as warnings; PLANT_HEARTBEAT at 1 Hz; structlog JSON events on stderr.
+``TESTER_DRILL`` frames are checked for CRC only: every ``turbojet drill`` call is a new sender
+whose counter starts at 0, so the counter is not sequence-checked (any counter is accepted).
+"""
+
+from __future__ import annotations
+
+import time
+
+import can
+import numpy as np
+import structlog
+
+from plant_sim.core import PlantCore, PlantSample
+from plant_sim.frames import (
+    DRILL_TARGETS,
+    DrillState,
+    Result,
+    ack_frame,
+    heartbeat_frame,
+    sample_frames,
+)
+from turbojet.bus import Sender
+from turbojet.model import TS, load_model
+from turbojet.realtime import DT, TICK_MODULUS, Ratekeeper, StopFlag
+from turbojet.scenario import FaultSchedule, Scenario
+from turbojet.wire.codec import Frame, Parser, Rejection, load_database
+
+__all__ = ["RECEIVE_IDS", "LockstepTimeout", "PlantLoop", "PlantProcess"]
+
+HB_INIT, HB_RUNNING, HB_STOPPING, HB_FAULT = 0, 1, 2, 3
+_RECEIVES = ("ECU_FUEL_CMD", "TESTER_DRILL", "ECU_HEARTBEAT")
+#: What the plant listens to (bus filters).
+RECEIVE_IDS = [load_database().get_message_by_name(n).frame_id for n in _RECEIVES]
+
+
+class LockstepTimeout(RuntimeError):
+    """No fuel command answered a sample in time (lockstep)."""
+
+
+class PlantLoop:
+    """Pure per-sample stepping of the plant with the scenario's fault schedule and drills."""
+
+    def __init__(self, scenario: Scenario, seed: int | None = None,
+                 drills: DrillState | None = None) -> None:
+        self.scenario = scenario
+        rng = np.random.default_rng(scenario.seed if seed is None else seed)
+        truth = load_model(None).discretize(TS)
+        self.core = PlantCore(truth, rng, process_std=scenario.noise.process_std,
+                              measurement_std=scenario.noise.measurement_std)
+        self.faults = FaultSchedule(scenario.faults)
+        self.drills = drills or DrillState()
+        self.k = 0
+        self.beta = 0.0  # actuator loss published at k (acts over [k, k+1))
+        self.bias = np.zeros(len(DRILL_TARGETS) - 1)  # biases in force at k
+        self.sample: PlantSample | None = None
+
+    def start(self) -> PlantSample:
+        self.faults.advance(0)
+        self.drills.effective_bias(self.faults.bias, self.core.bias)
+        self.sample = self.core.reset()
+        self.k = 0
+        self._levels()
+        return self.sample
+
+    def _levels(self) -> None:
+        self.beta = self.drills.effective_beta(self.faults.beta)
+        self.bias[:] = self.core.bias
+
+    def frames(self, fuel_cmd_stale: bool = False) -> list:
+        """The frames of sample k (values of the current sample)."""
+        s = self.sample
+        assert s is not None, "start() first"
+        return sample_frames(self.k, s.y_meas, float(s.x_true[0]), self.beta, self.bias,
+                             fuel_cmd_stale, self.drills.active)
+
+    def step(self, fuel_cmd: float) -> PlantSample:
+        """Apply u[k] over [k, k+1); return sample k+1 (run_closed_loop's order)."""
+        self.core.set_actuator_loss(self.beta)
+        self.faults.advance(self.k + 1)
+        self.drills.effective_bias(self.faults.bias, self.core.bias)
+        self.sample = self.core.step(fuel_cmd)
+        self.k += 1
+        self._levels()
+        return self.sample
+
+
+class PlantProcess:
+    """Bus shell around :class:`PlantLoop`."""
+
+    def __init__(
+        self,
+        loop: PlantLoop,
+        bus: can.BusABC,
+        *,
+        mode: str = "realtime",
+        ticks: int | None = None,
+        lockstep_timeout: float = 5.0,
+        startup_timeout: float = 60.0,
+        stale_periods: float = 3.0,
+        log: structlog.BoundLogger | None = None,
+    ) -> None:
+        self.loop = loop
+        self.bus = bus
+        self.mode = mode
+        self.ticks = ticks
+        self.lockstep_timeout = lockstep_timeout
+        self.startup_timeout = startup_timeout
+        self.stale_periods = stale_periods
+        self.log = log or structlog.get_logger()
+        self.parser = Parser(names=_RECEIVES, on_reject=self._on_reject)
+        self.sender = Sender(bus, on_fix=self._on_fix)
+        self._drill_check = self.parser.state("TESTER_DRILL").counter_check
+        self._started = time.monotonic()
+        self._next_hb = 0.0
+        self._hb_state = HB_INIT
+        self._rejects = 0
+        self._fixes: set[tuple[str, str]] = set()
+        self.ecu_seen = False
+        self.u = float(loop.core.model.u0)  # fuel applied when no command ever came
+        self.cmd_tick: int | None = None  # Tick of the latest valid command
+        self.last_cmd_t: float | None = None
+        self.stale = False
+        self.stale_ticks = 0
+        self.published = 0
+
+    # -- callbacks -------------------------------------------------------------------------
+    def _on_reject(self, rej: Rejection) -> None:
+        self._rejects += 1
+        if self._rejects <= 20 or self._rejects % 1000 == 0:
+            self.log.warning("frame_rejected", message=rej.name, reason=rej.reason,
+                             data=rej.data.hex(), rejected=self._rejects)
+
+    def _on_fix(self, message: str, signal: str, value: float) -> None:
+        if (message, signal) not in self._fixes:
+            self._fixes.add((message, signal))
+            self.log.warning("value_fixed", message=message, signal=signal, value=repr(value))
+
+    # -- frames ----------------------------------------------------------------------------
+    def heartbeat(self, now: float, state: int | None = None, force: bool = False) -> None:
+        if state is not None:
+            self._hb_state = state
+        if force or now >= self._next_hb:
+            self.sender.send(*heartbeat_frame(self._hb_state, now - self._started,
+                                              self.loop.drills.enabled))
+            self._next_hb = now + (0.5 if self._hb_state == HB_INIT else 1.0)
+
+    def publish(self) -> None:
+        for name, values in self.loop.frames(self.stale):
+            self.sender.send(name, values)
+        self.published += 1
+
+    def receive(self, msg: can.Message, now: float) -> Frame | None:
+        """Check one frame; drills are handled here; returns accepted fuel-command frames."""
+        frame = self.parser.update(msg, now)
+        if frame is None:
+            return None
+        if frame.name == "ECU_FUEL_CMD":
+            return frame
+        if frame.name == "ECU_HEARTBEAT":
+            if not self.ecu_seen:
+                self.log.info("ecu_seen", state=int(frame.signals["State"]))
+            self.ecu_seen = True
+        elif frame.name == "TESTER_DRILL":
+            self._drill_check.reset()  # any counter accepted on drills (CRC still checked)
+            self._drill(frame)
+        return None
+
+    def _drill(self, frame: Frame) -> None:
+        sg = frame.signals
+        d = self.loop.drills
+        res = d.handle(int(sg["Command"]), int(sg["Target"]), int(sg["Kind"]),
+                       float(sg["Magnitude"]))
+        self.sender.send(*ack_frame(res.result, res.command, d.armed))
+        fields = {"command": int(sg["Command"]), "target": int(sg["Target"]), "kind": int(sg["Kind"]),
+                      "magnitude": float(sg["Magnitude"]), "result": res.result.name,
+                      "reason": res.reason, "armed": d.armed, "k": self.loop.k}
+        if res.result is Result.ACCEPTED:
+            self.log.info("drill", **fields)
+        else:
+            self.log.warning("drill_refused", **fields)
+
+    def _accept_cmd(self, frame: Frame, now: float) -> bool:
+        sg = frame.signals
+        if not int(sg["CmdValid"]):
+            return False
+        self.u = float(sg["FuelCmd"])
+        self.cmd_tick = int(sg["Tick"])
+        self.last_cmd_t = now
+        return True
+
+    # -- loops -----------------------------------------------------------------------------
+    def run(self, stop: StopFlag | None = None) -> int:
+        stop = stop or StopFlag()
+        sc = self.loop.scenario
+        self.log.info("started", mode=self.mode, scenario=sc.name, ticks=self.ticks,
+                      drills_enabled=self.loop.drills.enabled)
+        rc = 0
+        try:
+            if self.mode == "lockstep":
+                rc = self._run_lockstep(stop)
+            else:
+                rc = self._run_realtime(stop)
+        finally:
+            self.heartbeat(time.monotonic(), HB_STOPPING, force=True)
+            self.log.info("stopped", samples=self.published, k=self.loop.k,
+                          stale_ticks=self.stale_ticks, signal=stop.signal,
+                          frames=self.parser.stats())
+        return rc
+
+    def _wait_for_ecu(self, stop: StopFlag) -> bool:
+        deadline = time.monotonic() + self.startup_timeout
+        while not self.ecu_seen and not stop.set:
+            now = time.monotonic()
+            if now > deadline:
+                self.log.error("ecu_not_seen", waited_s=self.startup_timeout)
+                return False
+            self.heartbeat(now)
+            msg = self.bus.recv(timeout=0.05)
+            if msg is not None:
+                self.receive(msg, time.monotonic())
+        return self.ecu_seen
+
+    def _run_lockstep(self, stop: StopFlag) -> int:
+        self.heartbeat(time.monotonic(), HB_INIT, force=True)
+        if not self._wait_for_ecu(stop):
+            return 0 if stop.set else 3
+        self.heartbeat(time.monotonic(), HB_RUNNING, force=True)
+        loop, bus = self.loop, self.bus
+        loop.start()
+        n = self.ticks
+        while not stop.set:
+            self.publish()
+            want = loop.k % TICK_MODULUS
+            deadline = time.monotonic() + self.lockstep_timeout
+            while True:
+                msg = bus.recv(timeout=0.1)
+                now = time.monotonic()
+                if msg is not None:
+                    frame = self.receive(msg, now)
+                    if frame is not None and int(frame.signals["Tick"]) == want \
+                            and self._accept_cmd(frame, now):
+                        break
+                if stop.set:
+                    return 0
+                if now > deadline:
+                    self.log.error("lockstep_timeout", k=loop.k, waited_s=self.lockstep_timeout)
+                    return 3
+                self.heartbeat(now)
+            self.heartbeat(now)
+            if n is not None and loop.k + 1 >= n:
+                break
+            loop.step(self.u)
+        return 0
+
+    def _run_realtime(self, stop: StopFlag) -> int:
+        loop, bus = self.loop, self.bus
+        self.heartbeat(time.monotonic(), HB_RUNNING, force=True)
+        rk = Ratekeeper(DT)
+        stale_after = self.stale_periods * DT
+        self.last_cmd_t = time.monotonic()
+        loop.start()
+        self.publish()
+        n = self.ticks
+        reported = 0
+        while not stop.set and (n is None or loop.k + 1 < n):
+            while (left := rk.remaining) > 0:
+                msg = bus.recv(timeout=left)
+                if msg is not None:
+                    now = time.monotonic()
+                    frame = self.receive(msg, now)
+                    if frame is not None:
+                        self._accept_cmd(frame, now)
+            lateness = rk.keep_time()
+            now = time.monotonic()
+            if rk.overruns != reported:
+                reported = rk.overruns
+                self.log.warning("overrun", lateness_ms=round(lateness * 1e3, 3),
+                                 overruns=rk.overruns, k=loop.k)
+            stale = now - self.last_cmd_t > stale_after
+            if stale != self.stale:
+                (self.log.warning if stale else self.log.info)(
+                    "fuel_cmd_stale" if stale else "fuel_cmd_live", k=loop.k,
+                    last_cmd_tick=self.cmd_tick)
+                self.stale = stale
+            self.stale_ticks += stale
+            loop.step(self.u)
+            self.publish()
+            self.heartbeat(now)
+        return 0

@@ -1,0 +1,311 @@
+"""turbojet.bus (bus specs, broker, safe sending) and turbojet.realtime (Ratekeeper, ticks),
+plus the pure pieces of the processes: sensor assembly, frames, settings."""
+
+from __future__ import annotations
+
+import math
+import socket
+import subprocess
+import sys
+import time
+
+import can
+import numpy as np
+import pytest
+
+from ecu.frames import SENSOR_MESSAGES, SensorAssembler, hold_frames, step_frames
+from ecu.settings import SettingsError, load_settings
+from ecu.status import EcuStatus, Mode
+from turbojet.bus import (
+    BusSpec,
+    BusSpecError,
+    CandumpLogWriter,
+    Sender,
+    open_bus,
+    parse_bus_spec,
+    resolve_spec,
+    start_broker,
+    vcan_up,
+)
+from turbojet.realtime import Ratekeeper, TickUnwrapper, percentiles
+from turbojet.wire.codec import Packer, Parser
+
+PY = sys.executable
+
+
+def _frame(i: int = 0x123, data: bytes = b"\x01\x02\x03") -> can.Message:
+    return can.Message(arbitration_id=i, data=data, is_extended_id=False)
+
+
+# --- specs ---------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("spec, parsed", [
+    ("socketcan:vcan0", BusSpec("socketcan", "vcan0")),
+    ("socketcan:can1", BusSpec("socketcan", "can1")),
+    ("remote", BusSpec("remote")),
+    ("remote:ws://127.0.0.1:54701", BusSpec("remote", "ws://127.0.0.1:54701")),
+    ("virtual", BusSpec("virtual")),
+    ("auto", BusSpec("auto")),
+])
+def test_parse_bus_spec(spec, parsed):
+    assert parse_bus_spec(spec) == parsed
+    assert str(parse_bus_spec(spec)) == spec
+
+
+@pytest.mark.parametrize("spec", ["udp_multicast", "udp_multicast:239.0.0.1", "socketcan",
+                                  "socketcan:", "remote:http://x", "remote:ws://", "kvaser:0",
+                                  "", "vcan0"])
+def test_bad_spec_is_a_clear_error(spec):
+    with pytest.raises(BusSpecError) as exc:
+        open_bus(spec)
+    assert repr(spec) in str(exc.value)
+    assert "socketcan:CHANNEL" in str(exc.value)  # says what is accepted
+
+
+def test_auto_falls_back_to_remote_without_vcan0():
+    if vcan_up("vcan0"):
+        assert resolve_spec("auto") == BusSpec("socketcan", "vcan0")
+    else:
+        assert resolve_spec("auto") == BusSpec("remote")
+
+
+# --- buses ---------------------------------------------------------------------------------
+
+
+def test_virtual_bus_exchanges_a_frame():
+    a, ca = open_bus("virtual")
+    b, cb = open_bus("virtual")
+    try:
+        a.send(_frame())
+        got = b.recv(1.0)
+        assert got is not None and got.arbitration_id == 0x123 and bytes(got.data) == b"\x01\x02\x03"
+        assert a.recv(0.05) is None  # no own messages
+    finally:
+        ca()
+        cb()
+
+
+def test_remote_broker_two_clients_exchange_a_frame():
+    a, cleanup = open_bus("remote")  # starts a broker on 127.0.0.1, free port
+    url = a.channel
+    assert url.startswith("ws://127.0.0.1:")
+    b, cb = open_bus(f"remote:{url}")
+    try:
+        a.send(_frame(0x110, bytes(range(8))))
+        got = b.recv(2.0)
+        assert got is not None and got.arbitration_id == 0x110
+        assert bytes(got.data) == bytes(range(8))
+        b.send(_frame(0x200))
+        back = a.recv(2.0)
+        assert back is not None and back.arbitration_id == 0x200
+    finally:
+        cb()
+        cleanup()
+    # the broker started by open_bus is gone with the cleanup
+    port = int(url.rsplit(":", 1)[1])
+    with pytest.raises(OSError):
+        socket.create_connection(("127.0.0.1", port), timeout=0.5).close()
+
+
+def test_remote_filters_apply_in_the_broker():
+    broker = start_broker()
+    try:
+        tx, ctx = open_bus(broker.spec)
+        rx, crx = open_bus(broker.spec, receive=[0x200, 0x500])
+        try:
+            for i in (0x110, 0x200, 0x300, 0x500):
+                tx.send(_frame(i))
+            got = []
+            while (m := rx.recv(0.5)) is not None:
+                got.append(m.arbitration_id)
+            assert got == [0x200, 0x500]
+        finally:
+            ctx()
+            crx()
+    finally:
+        broker.stop()
+    assert broker.proc.poll() is not None
+
+
+def test_candump_writer_lines_read_back(tmp_path):
+    path = tmp_path / "x.log"
+    w = CandumpLogWriter(path, channel="vcan0")
+    msgs = [Packer().pack("ECU_FUEL_CMD", {"Tick": i, "FuelCmd": 100.0 + i, "CmdValid": 1})
+            for i in range(3)]
+    for i, m in enumerate(msgs):
+        m.timestamp = 1700000000.0 + i * 0.01
+        w.on_message_received(m)
+    w.stop()
+    lines = path.read_text().splitlines()
+    assert lines[0].startswith("(1700000000.000000) vcan0 200#")
+    back = list(can.LogReader(str(path)))
+    assert [bytes(m.data) for m in back] == [bytes(m.data) for m in msgs]
+
+
+# --- safe sending --------------------------------------------------------------------------
+
+
+def test_sender_makes_values_sendable():
+    fixes = []
+    s = Sender(None, on_fix=lambda m, sig, v: fixes.append((m, sig)))
+    v = s.safe("ECU_ACT_FD", {"BetaHat": float("nan"), "DBeta": float("inf")})
+    assert v["BetaHat"] == 0.0 and math.isfinite(v["DBeta"])
+    v = s.safe("ECU_GLR_P4", {"BiasHat": -0.8, "Stat": -float("inf")})
+    assert v["BiasHat"] == -0.32 and math.isfinite(v["Stat"])
+    v = s.safe("ECU_TIMING", {"LatenessUs": 1e9, "ComputeUs": -5, "Overruns": 70000})
+    assert v == {"LatenessUs": 65535, "ComputeUs": 0, "Overruns": 65535}
+    assert ("ECU_ACT_FD", "BetaHat") in fixes and ("ECU_TIMING", "Overruns") in fixes
+    # in-range values pass unchanged (what the offline quantisation assumes)
+    assert s.safe("PLANT_SENS_RPM", {"Tick": 7, "FuelCmdStale": 0, "DrillActive": 1,
+                                     "Rpm": 27000.123}) == {
+        "Tick": 7, "FuelCmdStale": 0, "DrillActive": 1, "Rpm": 27000.123}
+    msg = s.pack("ECU_ACT_FD", {"BetaHat": float("nan"), "DBeta": 1e300})
+    frame = Parser().update(msg, 0.0)
+    assert frame is not None and math.isfinite(frame.signals["DBeta"])
+
+
+# --- realtime ------------------------------------------------------------------------------
+
+
+class FakeClock:
+    def __init__(self) -> None:
+        self.t = 100.0
+
+    def __call__(self) -> float:
+        return self.t
+
+    def sleep(self, dt: float) -> None:
+        self.t += dt
+
+
+def test_ratekeeper_absolute_deadlines_and_overruns():
+    c = FakeClock()
+    rk = Ratekeeper(0.01, clock=c, sleep=c.sleep)
+    t0 = c.t
+    for n in range(1, 6):  # work of 3 ms per frame: wakes exactly on the grid
+        c.t += 0.003
+        assert rk.keep_time() == pytest.approx(0.0, abs=1e-12)
+        assert c.t == pytest.approx(t0 + n * 0.01)
+    assert rk.remaining == pytest.approx(0.01)
+    c.t += 0.015  # a late frame, less than a period behind: late, no overrun
+    assert rk.keep_time() == pytest.approx(0.005)
+    assert rk.overruns == 0
+    c.t += 0.035  # more than a period behind: an overrun, the grid skips forward (no burst)
+    late = rk.keep_time()
+    assert late > 0.01 and rk.overruns == 1
+    assert (rk.deadline - t0) / 0.01 == pytest.approx(round((rk.deadline - t0) / 0.01))
+    assert 0 < rk.remaining <= 0.01
+    assert rk.frame == 7
+
+
+def test_ratekeeper_real_clock_runs_at_rate():
+    rk = Ratekeeper(0.01)
+    t0 = time.monotonic()
+    late = [rk.keep_time() for _ in range(20)]
+    assert 0.18 <= time.monotonic() - t0 < 0.6
+    assert all(x >= 0 for x in late)
+
+
+def test_tick_unwrapper_wraps_and_tolerates_late_frames():
+    u = TickUnwrapper()
+    assert [u(t) for t in (65534, 65535, 0, 1)] == [65534, 65535, 65536, 65537]
+    assert u(65535) == 65535  # a late frame of an earlier tick
+    assert u(2) == 65538
+
+
+def test_percentiles():
+    p = percentiles([1, 2, 3, 4, 100])
+    assert p["n"] == 5 and p["max"] == 100 and p["p50"] == 3
+    assert percentiles([])["mean"] is None
+
+
+# --- ECU frames ----------------------------------------------------------------------------
+
+
+def _sensor_msgs(packer: Packer, tick: int, y=(27000.0, 4000.0, 150.0, 1500.0, 600.0)):
+    sigs = ("Rpm", "P2", "T2", "P4", "T4")
+    return [packer.pack(m, {"Tick": tick, "FuelCmdStale": 0, "DrillActive": 0, s: v})
+            for m, s, v in zip(SENSOR_MESSAGES, sigs, y)]
+
+
+def test_sensor_assembler_completes_sets_and_drops_stale_ticks():
+    packer, parser, asm = Packer(), Parser(), SensorAssembler()
+    sets = []
+    m1 = _sensor_msgs(packer, 1)
+    m2 = _sensor_msgs(packer, 2, (27001.0, 4001.0, 151.0, 1501.0, 601.0))
+    for m in m1[:3] + m2:  # tick 1 never completes
+        s = asm.add(parser.update(m, 0.0))
+        if s is not None:
+            sets.append(s)
+    assert [s.tick for s in sets] == [2]
+    assert sets[0].y.tolist() == [27001.0, 4001.0, 151.0, 1501.0, 601.0]
+    assert asm.incomplete == 1
+
+
+def test_step_frames_order_and_hold():
+    st = EcuStatus()
+    st.rpm_ref, st.beta_hat = 28000.0, 0.25
+    fr = step_frames(70000, 120.0, st)
+    names = [n for n, _ in fr]
+    assert names[:3] == ["ECU_STATUS", "ECU_FUEL_CMD", "ECU_ACT_FD"]
+    assert names[3:8] == [f"ECU_GLR_{s}" for s in ("RPM", "P2", "T2", "P4", "T4")]
+    assert names[8:] == [f"ECU_PAM_{s}" for s in ("RPM", "P2", "T2", "P4", "T4")]
+    assert fr[0][1]["Tick"] == 70000 % 65536
+    packer = Packer()
+    for n, v in fr:
+        packer.pack(n, v)  # every value encodable
+    hold = hold_frames(5, 99.0, st)
+    assert hold[0][1]["Mode"] == int(Mode.DEGRADED_STALE_INPUT)
+    assert hold[1][1]["CmdValid"] == 0 and hold[1][1]["FuelCmd"] == 99.0
+
+
+# --- ECU settings --------------------------------------------------------------------------
+
+
+def test_settings_file_env_and_overrides(tmp_path, monkeypatch):
+    f = tmp_path / "ecu.toml"
+    f.write_text('mode = "lockstep"\nbus = "virtual"\n[core]\nsensor_fd = "pam"\n'
+                 '[core.pi]\nkp = 0.01\n')
+    monkeypatch.setenv("TURBOJET_ECU_CORE__FTC", "false")
+    s = load_settings(f, core={"controller": "pi"})
+    assert s.mode == "lockstep" and s.bus == "virtual"
+    assert s.core.sensor_fd == "pam" and s.core.pi.kp == 0.01 and s.core.ftc is False
+    monkeypatch.setenv("TURBOJET_ECU_MODE", "realtime")
+    assert load_settings(f).mode == "realtime"  # env over file
+    assert load_settings(f, mode="lockstep").mode == "lockstep"  # command line over env
+
+
+def test_shipped_example_settings_load():
+    from pathlib import Path
+
+    s = load_settings(Path(__file__).resolve().parents[1] / "config" / "ecu.toml")
+    assert s.mode == "realtime" and s.core.controller == "pi"
+
+
+@pytest.mark.parametrize("text, field", [
+    ('[core]\nsensor_fd = "xyz"\n', "core.sensor_fd"),
+    ('bus = "udp_multicast"\n', "bus"),
+    ('max_catchup = 0\n', "max_catchup"),
+    ('bogus = 1\n', "bogus"),
+])
+def test_bad_settings_name_the_field(tmp_path, text, field):
+    f = tmp_path / "bad.toml"
+    f.write_text(text)
+    with pytest.raises(SettingsError) as exc:
+        load_settings(f)
+    assert f"{field}:" in str(exc.value)
+
+
+def test_ecu_main_exits_2_on_bad_settings(tmp_path):
+    f = tmp_path / "bad.toml"
+    f.write_text('[core]\ncontroller = "lqr"\n')
+    proc = subprocess.run([PY, "-m", "ecu", "--config", str(f)], capture_output=True,
+                          text=True, check=False, timeout=120)
+    assert proc.returncode == 2, proc.stderr
+    assert "core.controller" in proc.stderr
+
+
+def test_numpy_values_pack():
+    s = Sender(None)
+    s.pack("ECU_GLR_RPM", {"BiasHat": np.float64(0.01), "Stat": np.float64(3.5)})

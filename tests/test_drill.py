@@ -1,0 +1,176 @@
+"""Drills over CAN: the drill state machine, `turbojet drill` against a realtime plant on the
+loopback broker (refusals, arm, inject, clear), and the documented cansend lines."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import time
+from contextlib import contextmanager
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from plant_sim.frames import DrillState, Result
+from turbojet.bus import open_bus, start_broker
+from turbojet.cli import main as cli
+from turbojet.commands.drill import cansend_line, drill_values
+from turbojet.scenario import ScenarioError
+from turbojet.wire.codec import Parser
+
+PY = sys.executable
+REPO = Path(__file__).resolve().parents[1]
+
+
+# --- pure ----------------------------------------------------------------------------------
+
+
+def test_drill_state_machine():
+    d = DrillState(enabled=False)
+    assert d.handle(1, 0, 0, 0.0).result is Result.REFUSED_DRILLS_DISABLED
+    assert not d.armed
+    d = DrillState(enabled=True)
+    assert d.handle(2, 0, 0, 0.5).result is Result.REFUSED_NOT_ARMED
+    assert d.handle(1, 0, 0, 0.0).result is Result.ACCEPTED and d.armed
+    assert d.handle(2, 0, 1, 0.5).result is Result.REFUSED_INVALID  # actuator with BIAS
+    assert d.handle(2, 3, 0, 0.01).result is Result.REFUSED_INVALID  # sensor with LOSS
+    assert d.handle(2, 1, 1, 0.31).result is Result.REFUSED_INVALID  # too large a bias
+    assert d.handle(9, 0, 0, 0.0).result is Result.REFUSED_INVALID  # unknown command
+    assert d.handle(2, 0, 0, 0.5).result is Result.ACCEPTED
+    assert d.handle(2, 1, 1, 0.02).result is Result.ACCEPTED
+    assert d.effective_beta(0.2) == 0.5
+    out = np.zeros(5)
+    d.effective_bias(np.array([0.0, 0.01, 0.0, 0.0, 0.0]), out)
+    assert out.tolist() == [0.02, 0.01, 0.0, 0.0, 0.0]
+    assert d.handle(3, 0, 0, 0.0).result is Result.ACCEPTED and not d.active and d.armed
+    assert d.effective_beta(0.2) == 0.2
+    assert d.handle(4, 0, 0, 0.0).result is Result.ACCEPTED and not d.armed
+
+
+def test_drill_values_and_cansend_lines():
+    assert cansend_line(drill_values("arm", [])) == "cansend vcan0 500#FB10000000000000"
+    line = cansend_line(drill_values("actuator-loss", ["0.5"]))
+    assert line.startswith("cansend vcan0 500#") and len(line.split("#")[1]) == 16
+    v = drill_values("sensor-bias", ["rpm", "0.02"])
+    assert v == {"Command": 2, "Target": 1, "Kind": 1, "Magnitude": 0.02}
+    for cmd, args in (("actuator-loss", ["1.5"]), ("sensor-bias", ["EGT", "0.1"]),
+                      ("sensor-bias", ["RPM"]), ("arm", ["x"]), ("actuator-loss", ["half"])):
+        with pytest.raises(ScenarioError):
+            drill_values(cmd, args)
+
+
+def test_cansend_lines_parse_back():
+    """The documented lines decode, CRC-checked, to the intended drill (any counter)."""
+    import can
+
+    for cmd, args in (("arm", []), ("actuator-loss", ["0.5"]), ("sensor-bias", ["RPM", "0.02"]),
+                      ("clear", []), ("disarm", [])):
+        line = cansend_line(drill_values(cmd, args))
+        data = bytes.fromhex(line.split("#")[1])
+        frame = Parser(names=["TESTER_DRILL"]).update(
+            can.Message(arbitration_id=0x500, data=data, is_extended_id=False), 0.0)
+        assert frame is not None, line
+        assert frame.signals["Command"] == drill_values(cmd, args)["Command"]
+
+
+# --- against a running plant ---------------------------------------------------------------
+
+
+@contextmanager
+def plant(*extra: str):
+    broker = start_broker()
+    proc = subprocess.Popen(
+        [PY, "-m", "plant_sim", "--bus", broker.spec, "--mode", "realtime", "--scenario",
+         "nominal", "--duration", "0", *extra],
+        cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    bus, cleanup = open_bus(broker.spec, receive=[0x110, 0x401, 0x701])
+    try:
+        parser = Parser(names=["PLANT_HEARTBEAT", "PLANT_SENS_RPM", "PLANT_TRUTH_FAULT_A"])
+        deadline = time.monotonic() + 90
+        while True:  # until the plant is on the bus
+            assert proc.poll() is None, proc.stderr.read()
+            assert time.monotonic() < deadline, "plant did not come up"
+            msg = bus.recv(0.2)
+            if msg is not None and parser.update(msg, 0.0) is not None:
+                break
+        yield broker.spec, bus, proc
+    finally:
+        cleanup()
+        proc.terminate()
+        try:
+            proc.wait(10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+        broker.stop()
+
+
+def _drill(capsys, spec: str, *args: str) -> tuple[int, str]:
+    rc = cli(["drill", "--bus", spec, *args])
+    out = capsys.readouterr()
+    return rc, out.out + out.err
+
+
+def _truth(bus, n: int = 30) -> list[tuple[float, int]]:
+    """(BetaTrue, DrillActive) over the next n ticks."""
+    parser = Parser(names=["PLANT_TRUTH_FAULT_A", "PLANT_SENS_RPM"])
+    beta, out = None, []
+    while bus.recv(0) is not None:  # drop what was queued
+        pass
+    deadline = time.monotonic() + 10
+    while len(out) < n and time.monotonic() < deadline:
+        msg = bus.recv(0.5)
+        f = None if msg is None else parser.update(msg, 0.0)
+        if f is None:
+            continue
+        if f.name == "PLANT_TRUTH_FAULT_A":
+            beta = f.signals["BetaTrue"]
+        elif beta is not None:
+            out.append((beta, int(f.signals["DrillActive"])))
+    return out
+
+
+def test_plant_without_drills_refuses(capsys):
+    with plant() as (spec, bus, proc):
+        rc, text = _drill(capsys, spec, "arm")
+        assert rc == 1 and "REFUSED_DRILLS_DISABLED" in text
+        rc, text = _drill(capsys, spec, "actuator-loss", "0.5")
+        assert rc == 1 and "REFUSED_DRILLS_DISABLED" in text
+        assert all(b == 0.0 for b, _ in _truth(bus, 10))
+        proc.terminate()
+        err = proc.communicate(timeout=10)[1]
+    assert '"drill_refused"' in err and "REFUSED_DRILLS_DISABLED" in err
+
+
+def test_drills_arm_inject_clear(capsys):
+    with plant("--drills") as (spec, bus, _proc):
+        rc, text = _drill(capsys, spec, "actuator-loss", "0.5")
+        assert rc == 1 and "REFUSED_NOT_ARMED" in text
+        assert _drill(capsys, spec, "arm")[0] == 0
+        rc, text = _drill(capsys, spec, "actuator-loss", "0.5")
+        assert rc == 0 and "ACCEPTED" in text
+        seen = _truth(bus, 10)
+        assert seen[-1] == (0.5, 1), seen  # in force within a few ticks, flagged as a drill
+        rc, text = _drill(capsys, spec, "sensor-bias", "RPM", "0.5")  # outside the range
+        assert rc != 0
+        assert _drill(capsys, spec, "clear")[0] == 0
+        seen = _truth(bus, 10)
+        assert seen[-1] == (0.0, 0), seen
+        assert _drill(capsys, spec, "disarm")[0] == 0
+        rc, text = _drill(capsys, spec, "sensor-bias", "T4", "0.02")
+        assert rc == 1 and "REFUSED_NOT_ARMED" in text
+
+
+def test_drill_without_plant_times_out(capsys):
+    broker = start_broker()
+    try:
+        rc = cli(["drill", "--bus", broker.spec, "--timeout", "0.3", "arm"])
+        assert rc == 3
+        assert "no PLANT_DRILL_ACK" in capsys.readouterr().err
+    finally:
+        broker.stop()
+
+
+def test_drill_refuses_fresh_remote(capsys):
+    assert cli(["drill", "--bus", "remote", "arm"]) == 2
+    assert "remote:ws://" in capsys.readouterr().err

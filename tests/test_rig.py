@@ -1,0 +1,331 @@
+"""The CAN rig: plant and ECU processes on the loopback broker.
+
+* the pure per-tick path (PlantLoop -> frames -> Parser -> EcuCore -> frames -> PlantLoop)
+  gives exactly the offline simulator's columns;
+* `turbojet run --mode lockstep` (both processes as subprocesses on the broker) gives the same
+  metrics as `turbojet simulate`, bus.log is candump -l, and `turbojet report` reproduces them;
+* realtime mode runs and reports timing (printed, never asserted: this host is shared);
+* Ctrl-C stops everything, writes bus.log and leaves no child behind.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import can
+import numpy as np
+import pytest
+
+from ecu.config import EcuConfig
+from ecu.core import EcuCore, design_model
+from ecu.frames import SensorAssembler, step_frames
+from plant_sim.process import PlantLoop
+from turbojet.bus import Sender
+from turbojet.cli import main as cli
+from turbojet.logdecode import decode_bus_log, scenario_from_columns
+from turbojet.model import TS
+from turbojet.runs import offline_run
+from turbojet.scenario import load_scenario
+from turbojet.wire.codec import Parser
+
+PY = sys.executable
+REPO = Path(__file__).resolve().parents[1]
+CANDUMP_L = re.compile(r"^\(\d+\.\d{6}\) [A-Za-z0-9]+ [0-9A-F]{3}#([0-9A-F]{2}){0,8}$")
+
+SHORT = """\
+name = "rig-short"
+description = "rig test: actuator loss and a P2 bias inside 8 s"
+duration_s = 8.0
+seed = 3
+
+[reference]
+rpm = [[0.0, 27000.0], [1.0, 28000.0]]
+
+[[faults]]
+target = "actuator"
+kind = "loss"
+onset_s = 2.5
+magnitude = 0.5
+
+[[faults]]
+target = "P2"
+kind = "bias"
+onset_s = 5.0
+magnitude = 0.02
+
+[[faults]]
+target = "actuator"
+kind = "loss"
+onset_s = 6.5
+magnitude = 0.2
+"""
+
+
+@pytest.fixture(scope="module")
+def short_scenario(tmp_path_factory) -> Path:
+    p = tmp_path_factory.mktemp("scn") / "rig-short.toml"
+    p.write_text(SHORT)
+    return p
+
+
+def _turbojet(*args: str, timeout: float = 240) -> subprocess.CompletedProcess:
+    return subprocess.run([PY, "-m", "turbojet", *args], cwd=REPO, capture_output=True,
+                          check=False, text=True, timeout=timeout)
+
+
+# --- the per-tick path without processes ---------------------------------------------------
+
+
+def test_wire_path_equals_offline(short_scenario):
+    """Plant loop and ECU core joined through real frames (pack -> parse) equal offline_run."""
+    sc = load_scenario(short_scenario)
+    sc = sc.model_copy(update={"duration_s": 3.0, "faults": sc.faults[:1]})
+    cfg = EcuConfig()
+    off = offline_run(sc, cfg, seed=sc.seed)
+    loop = PlantLoop(sc, sc.seed)
+    loop.start()
+    core = EcuCore(design_model(cfg, TS), sc.reference, cfg)
+    plant_tx, ecu_tx = Sender(None), Sender(None)
+    ecu_rx, plant_rx, asm = Parser(), Parser(), SensorAssembler()
+    n = sc.ticks
+    got = {c: np.empty(n) for c in ("fuel_cmd", "rpm_true", "beta_true", "rpm_meas", "beta_hat")}
+    for k in range(n):
+        sset = None
+        for name, values in loop.frames():
+            f = ecu_rx.update(plant_tx.pack(name, values), k * TS)
+            if name == "PLANT_TRUTH_RPM":
+                got["rpm_true"][k] = f.signals["RpmTrue"]
+            elif name == "PLANT_TRUTH_FAULT_A":
+                got["beta_true"][k] = f.signals["BetaTrue"]
+            sset = asm.add(f) or sset
+        assert sset is not None and sset.tick == k
+        got["rpm_meas"][k] = sset.y[0]
+        u, st = core.step(sset.y, k * TS)
+        frames = {name: plant_rx.update(ecu_tx.pack(name, v), k * TS)
+                  for name, v in step_frames(k, u, st)}
+        got["fuel_cmd"][k] = frames["ECU_FUEL_CMD"].signals["FuelCmd"]
+        got["beta_hat"][k] = frames["ECU_ACT_FD"].signals["BetaHat"]
+        loop.step(got["fuel_cmd"][k])
+    for c, v in got.items():
+        np.testing.assert_array_equal(v, off[c], err_msg=c)
+
+
+# --- lockstep over the broker --------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def lockstep_run(short_scenario, tmp_path_factory):
+    out = tmp_path_factory.mktemp("lockstep")
+    t0 = time.monotonic()
+    proc = _turbojet("run", "--scenario", str(short_scenario), "--mode", "lockstep",
+                     "--bus", "remote", "--out", str(out / "run"))
+    wall = time.monotonic() - t0
+    print(f"\nlockstep rig, {load_scenario(short_scenario).ticks} ticks: {wall:.1f} s wall "
+          f"(incl. start-up and figures)")
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    return out, json.loads(proc.stdout)
+
+
+def test_lockstep_rig_metrics_equal_simulate(lockstep_run, short_scenario, capsys):
+    out, _summary = lockstep_run
+    assert cli(["simulate", "--scenario", str(short_scenario), "--out", str(out / "sim")]) == 0
+    capsys.readouterr()
+    sim = json.loads((out / "sim" / "metrics.json").read_text())
+    rig = json.loads((out / "run" / "metrics.json").read_text())
+    assert rig["faults"] == sim["faults"]
+    assert rig["false_alarms"] == sim["false_alarms"]
+    assert rig["false_alarm_events"] == sim["false_alarm_events"]
+    assert rig["tracking"] == sim["tracking"]
+    assert rig["ticks"] == sim["ticks"] == 800
+    assert any(f["detected"] for f in rig["faults"])  # the run is not trivially empty
+    for key in ("timing", "frames"):
+        assert key in rig
+    fr = rig["frames"]
+    assert fr["crc_errors"] == fr["counter_errors"] == fr["lost"] == 0
+    assert fr["ticks_missing_ecu"] == fr["ticks_missing_sensors"] == 0
+    assert fr["per_message"]["ECU_FUEL_CMD"] == 800
+    assert fr["per_message"]["PLANT_SENS_T4"] == 800
+    print("lockstep timing:", json.dumps(rig["timing"]))
+    for f in ("trace.csv", "response.png", "fd_actuator.png", "fd_P2.png", "ecu.log",
+              "plant.log", "ecu-settings.json"):
+        assert (out / "run" / f).exists(), f
+
+
+def test_lockstep_trace_equals_offline_trace(lockstep_run, short_scenario):
+    out, _ = lockstep_run
+    cols = decode_bus_log(out / "run" / "bus.log").cols
+    sc = load_scenario(short_scenario)
+    off = offline_run(sc, EcuConfig(), seed=sc.seed)
+    for c in ("rpm_ref", "fuel_cmd", "rpm_true", "rpm_meas", "t4_meas", "beta_true",
+              "bias_true_P2", "beta_hat", "bias_hat_glr_P2", "bias_hat_pam_P2",
+              "act_detected", "sens_detected", "isolated", "mode"):
+        np.testing.assert_array_equal(cols[c], off[c], err_msg=c)
+
+
+def test_bus_log_is_candump_format(lockstep_run):
+    out, _ = lockstep_run
+    log = out / "run" / "bus.log"
+    lines = log.read_text().splitlines()
+    assert len(lines) > 800 * 20
+    bad = [ln for ln in lines if not CANDUMP_L.match(ln)]
+    assert not bad, bad[:3]
+    msgs = list(can.LogReader(str(log)))
+    assert len(msgs) == len(lines)
+    assert {m.arbitration_id for m in msgs} >= {0x110, 0x114, 0x200, 0x300, 0x3F0, 0x400, 0x700}
+
+
+def test_report_reproduces_the_metrics(lockstep_run, short_scenario, capsys):
+    out, _ = lockstep_run
+    assert cli(["report", str(out / "run" / "bus.log"), "--scenario", str(short_scenario),
+                "--out", str(out / "rep")]) == 0
+    capsys.readouterr()
+    a = json.loads((out / "run" / "metrics.json").read_text())
+    b = json.loads((out / "rep" / "metrics.json").read_text())
+    assert a == b
+
+
+def test_report_without_scenario_reconstructs_faults(lockstep_run, capsys):
+    out, _ = lockstep_run
+    assert cli(["report", str(out / "run" / "bus.log"), "--out", str(out / "rep2")]) == 0
+    capsys.readouterr()
+    m = json.loads((out / "rep2" / "metrics.json").read_text())
+    assert [(f["target"], f["onset_s"]) for f in m["faults"]] == [
+        ("actuator", 2.5), ("P2", 5.0), ("actuator", 6.5)]
+    assert m["scenario"] == "bus"
+    cols = decode_bus_log(out / "run" / "bus.log").cols
+    sc = scenario_from_columns(cols)
+    assert sc.reference.rpm == [(0.0, 27000.0), (1.0, 28000.0)]
+
+
+# --- realtime --------------------------------------------------------------------------------
+
+
+def test_realtime_rig_runs_and_reports_timing(tmp_path):
+    out = tmp_path / "rt"
+    proc = _turbojet("run", "--scenario", "paper-actuator", "--mode", "realtime", "--bus",
+                     "remote", "--duration", "3", "--out", str(out))
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    m = json.loads((out / "metrics.json").read_text())
+    t = m["timing"]
+    print("\nrealtime timing (3 s on the broker):", json.dumps(t))
+    for key in ("lateness_us", "compute_us"):
+        for stat in ("mean", "p50", "p99", "max", "n"):
+            assert stat in t[key]
+        assert t[key]["n"] > 100
+        assert 0 <= t[key]["p50"] <= t[key]["max"]
+    assert t["overruns"] >= 0
+    assert m["ticks"] > 250  # 300 samples; the ECU may miss a few at the edges
+    assert m["frames"]["crc_errors"] == 0
+
+
+# --- Ctrl-C ----------------------------------------------------------------------------------
+
+
+def _children(pid: int) -> list[int]:
+    kids = []
+    for st in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = st.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == pid:
+            kids.append(int(st.parent.name))
+    return kids
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"
+
+
+def test_ctrl_c_stops_everything(tmp_path):
+    out = tmp_path / "cc"
+    rig = subprocess.Popen([PY, "-m", "turbojet", "run", "--scenario", "nominal", "--mode",
+                            "realtime", "--bus", "remote", "--out", str(out)], cwd=REPO,
+                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 90
+        kids: set[int] = set()
+        while time.monotonic() < deadline:  # until the plant runs (3 children)
+            kids |= set(_children(rig.pid))
+            plant_log = out / "plant.log"
+            if plant_log.exists() and '"started"' in plant_log.read_text():
+                break
+            assert rig.poll() is None, rig.communicate()
+            time.sleep(0.2)
+        time.sleep(3.0)
+        kids |= set(_children(rig.pid))
+        assert len(kids) >= 3, kids  # broker, ECU, plant
+        t0 = time.monotonic()
+        rig.send_signal(signal.SIGINT)
+        _stdout, stderr = rig.communicate(timeout=30)
+        took = time.monotonic() - t0
+    finally:
+        if rig.poll() is None:
+            rig.kill()
+    print(f"\nCtrl-C: rig exited in {took:.1f} s (outputs included)")
+    assert rig.returncode == 130, stderr
+    assert "interrupted" in stderr
+    assert took < 20
+    assert (out / "bus.log").stat().st_size > 0
+    assert all(CANDUMP_L.match(ln) for ln in (out / "bus.log").read_text().splitlines())
+    left = [p for p in kids if _alive(p)]
+    assert not left, left
+    assert (out / "metrics.json").exists()  # outputs of the partial run
+    plant_log = (out / "plant.log").read_text()
+    assert '"stopped"' in plant_log and '"stopped"' in (out / "ecu.log").read_text()
+
+
+def test_rig_refuses_virtual_bus(tmp_path, capsys):
+    assert cli(["run", "--scenario", "nominal", "--bus", "virtual", "--out",
+                str(tmp_path / "v")]) == 2
+    assert "one process only" in capsys.readouterr().err
+
+
+def test_rig_bad_bus_spec(tmp_path, capsys):
+    assert cli(["run", "--scenario", "nominal", "--bus", "udp_multicast", "--out",
+                str(tmp_path / "v")]) == 2
+    assert "udp_multicast" in capsys.readouterr().err
+
+
+if os.environ.get("TURBOJET_RIG_SLOW") == "1":  # measurement aid, not part of the suite
+    def test_lockstep_30s_paper_actuator(tmp_path):
+        t0 = time.monotonic()
+        proc = _turbojet("run", "--scenario", "paper-actuator", "--bus", "remote", "--out",
+                         str(tmp_path / "pa"), timeout=600)
+        assert proc.returncode == 0, proc.stderr
+        print(f"\npaper-actuator lockstep (3000 ticks): {time.monotonic() - t0:.1f} s wall",
+              json.loads(proc.stdout)["wall_s"])
+
+
+def test_ecu_serves_a_restarted_plant():
+    """Tick going back (a restarted plant) -> fresh core, served at once; late sets ignored."""
+    from ecu.frames import SensorSet
+    from ecu.process import EcuProcess
+    from ecu.settings import load_settings
+    from turbojet.bus import open_bus
+
+    bus, cleanup = open_bus("virtual")
+    try:
+        proc = EcuProcess(load_settings(None, bus="virtual", mode="realtime"), bus)
+        y0 = proc.core.model.y0.copy()
+        for tick in range(10):
+            assert proc.step(SensorSet(tick, y0.copy(), 0.0, 0.0), 0.0, 0.0)
+        assert not proc.step(SensorSet(9, y0.copy(), 0.0, 0.0), 0.0, 0.0)  # repeated
+        assert proc.step(SensorSet(0, y0.copy(), 0.0, 0.0), 0.0, 0.0)  # restart
+        assert proc.restarts == 1 and proc.last_k == 0 and proc.core.status.k == 0
+        assert proc.step(SensorSet(1, y0.copy(), 0.0, 0.0), 0.0, 0.0)
+        assert proc.step(SensorSet(40000, y0.copy(), 0.0, 0.0), 0.0, 0.0)  # far jump
+        assert proc.restarts == 2 and proc.last_k == 40000
+    finally:
+        cleanup()

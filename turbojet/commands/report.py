@@ -1,0 +1,110 @@
+"""``turbojet report LOG --out DIR``: metrics.json, trace.csv and figures from a recorded bus log.
+
+The log alone gives the columns (:mod:`turbojet.logdecode`). For the metrics:
+
+* the scenario (name and fault entries the per-fault metrics are computed for) comes from
+  ``--scenario`` (cut to the log's length); without it, it is reconstructed from the log's
+  truth frames: one entry per change of a true fault level (drills included), name = the log
+  file's stem, so any log gets metrics;
+* controller, FTC and sensor-FD method come from the log's ECU_STATUS bits (what ran); the rest
+  of the ECU config (thresholds drawn in the figures) from ``--ecu-config`` or the defaults;
+* the seed is ``--seed``, else the scenario's (a log does not carry it).
+
+``metrics.json`` has the keys of ``turbojet simulate`` plus ``timing`` (ECU_TIMING statistics)
+and ``frames`` (counts per message, CRC/counter errors, lost frames, missing ticks).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+from typing import Any
+
+from ecu.config import EcuConfig
+from turbojet.logdecode import DecodedLog, decode_bus_log, scenario_from_columns
+from turbojet.model import TS
+from turbojet.report import write_outputs
+from turbojet.runs import load_ecu_config
+from turbojet.scenario import Scenario, ScenarioError, load_scenario
+
+__all__ = ["add_parser", "outputs_from_log", "run", "summary", "truncate_scenario"]
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("report", help="metrics, trace and figures from a recorded bus log")
+    p.add_argument("log", type=Path, help="bus log (candump -l format, e.g. DIR/bus.log)")
+    p.add_argument("--out", type=Path, default=None, help="output folder (default: the log's)")
+    p.add_argument("--scenario", default=None,
+                   help="scenario the log ran (name/faults for the metrics); default: "
+                        "reconstructed from the truth frames")
+    p.add_argument("--seed", type=int, default=None, help="seed to report (default: scenario's)")
+    p.add_argument("--ecu-config", type=Path, default=None, help="ECU core config TOML")
+    p.set_defaults(func=run)
+
+
+def truncate_scenario(scenario: Scenario, duration_s: float) -> Scenario:
+    """The scenario cut to ``duration_s``: faults from then on dropped (what a shorter run,
+    ``--duration`` or an interrupted one, actually went through)."""
+    if duration_s >= scenario.duration_s - 1e-9:
+        return scenario
+    return scenario.model_copy(update={
+        "duration_s": duration_s,
+        "faults": [f for f in scenario.faults if f.onset_s < duration_s - 1e-9],
+    })
+
+
+def outputs_from_log(
+    log: Path,
+    out: Path,
+    scenario: Scenario | None,
+    config: EcuConfig,
+    seed: int | None,
+    extra: dict[str, Any] | None = None,
+    decoded: DecodedLog | None = None,
+) -> tuple[dict[str, Any], DecodedLog]:
+    """Decode ``log`` (unless ``decoded`` is given) and write the outputs into ``out``;
+    returns (metrics, decoded)."""
+    dec = decoded if decoded is not None else decode_bus_log(log)
+    n = len(dec.cols["t"])
+    if n == 0:
+        raise ScenarioError(f"{log}: no complete tick (ECU_STATUS and PLANT_TRUTH_RPM) in the log")
+    if scenario is None:
+        scenario = scenario_from_columns(dec.cols, name=log.stem, seed=seed or 0)
+    else:
+        scenario = truncate_scenario(scenario, n * TS)
+    seed = scenario.seed if seed is None else seed
+    metrics = write_outputs(dec.cols, scenario, config, seed, out,
+                            {"timing": dec.timing, "frames": dec.frames, **(extra or {})})
+    return metrics, dec
+
+
+def summary(metrics: dict[str, Any], **more: Any) -> str:
+    t = metrics.get("timing", {})
+    fr = metrics.get("frames", {})
+    return json.dumps({
+        **more,
+        "ticks": metrics["ticks"],
+        "tracking": metrics["tracking"],
+        "faults": metrics["faults"],
+        "false_alarms": metrics["false_alarms"],
+        "timing": {k: t.get(k) for k in ("lateness_us", "compute_us", "overruns", "log_span_s",
+                                         "ticks_per_s")},
+        "frames": {k: fr.get(k) for k in ("total", "crc_errors", "counter_errors", "lost",
+                                          "ticks_missing_ecu", "ecu_hold_batches")},
+    }, indent=2)
+
+
+def run(args: argparse.Namespace) -> int:
+    log: Path = args.log
+    if not log.is_file():
+        raise ScenarioError(f"bus log {log} does not exist")
+    out = args.out or log.parent
+    scenario = load_scenario(args.scenario) if args.scenario else None
+    config = load_ecu_config(args.ecu_config)
+    dec = decode_bus_log(log)
+    if dec.ecu:  # what ran, from ECU_STATUS
+        config = config.model_copy(update=dec.ecu)
+    metrics, _ = outputs_from_log(log, out, scenario, config, args.seed, decoded=dec)
+    print(summary(metrics, out=str(out), log=str(log)))
+    return 0

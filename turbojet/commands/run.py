@@ -1,0 +1,268 @@
+"""``turbojet run``: the CAN rig -- plant and ECU as separate processes on one bus, the whole bus
+recorded to ``DIR/bus.log``, metrics computed from that log alone.
+
+Sequence: resolve ``--bus`` (``auto``: vcan0 if up, else a loopback broker); start the broker
+if needed (``DIR/broker.log``); open the recorder (an in-process bus + python-can's candump-format
+writer); write the ECU's settings to ``DIR/ecu-settings.json`` and start ``python -m ecu``
+(``DIR/ecu.log``); once its heartbeat is on the bus, start ``python -m plant_sim``
+(``DIR/plant.log``), which runs the scenario's ticks (or ``--duration``). When the plant is
+done, the ECU is stopped (SIGTERM), the recorder drains until both processes' STOPPING
+heartbeats are in, then everything is closed. On Ctrl-C (or SIGTERM) the same happens at once;
+children run in their own sessions and get SIGTERM when the rig dies, so none is left behind.
+
+Then ``DIR/metrics.json`` (the keys of ``turbojet simulate`` plus ``timing`` and ``frames``),
+``DIR/trace.csv`` and the figures are computed from ``DIR/bus.log`` (see ``turbojet report``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import can
+
+from turbojet.bus import (
+    SPEC_HELP,
+    Broker,
+    BusSpecError,
+    CandumpLogWriter,
+    die_with_parent,
+    environ_bus_default,
+    open_bus,
+    resolve_spec,
+    start_broker,
+)
+from turbojet.commands.report import outputs_from_log, summary, truncate_scenario
+from turbojet.commands.simulate import add_ecu_options
+from turbojet.runs import build_config
+from turbojet.scenario import ScenarioError, load_scenario
+
+__all__ = ["add_parser", "run"]
+
+ECU_HB, PLANT_HB, ECU_STATUS_ID = 0x700, 0x701, 0x300
+HB_STOPPING = 2
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("run", help="the CAN rig: plant and ECU processes on a bus, bus.log, "
+                                   "metrics from the log")
+    p.add_argument("--scenario", required=True, help="built-in name or path to a scenario TOML")
+    p.add_argument("--out", type=Path, default=None, help="output folder (default out/<scenario>)")
+    p.add_argument("--bus", default=environ_bus_default(),
+                   help=f"{SPEC_HELP} (default $TURBOJET_BUS or auto)")
+    p.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep",
+                   help="lockstep: deterministic, equals `turbojet simulate`; realtime: 100 Hz")
+    p.add_argument("--duration", type=float, default=None, metavar="S",
+                   help="run only the first S seconds of the scenario")
+    p.add_argument("--seed", type=int, default=None, help="override the scenario's seed")
+    p.add_argument("--drills", action="store_true", help="plant accepts drills (turbojet drill)")
+    p.add_argument("--lockstep-timeout", type=float, default=10.0, metavar="S",
+                   help="plant stops when the ECU does not answer a sample within S")
+    p.add_argument("--startup-timeout", type=float, default=300.0, metavar="S",
+                   help="how long the ECU may take to come up (slow emulated VMs need minutes)")
+    p.add_argument("--realtime-priority", type=int, default=None, metavar="N",
+                   help="ECU SCHED_FIFO priority (needs CAP_SYS_NICE)")
+    p.add_argument("--cpu", default=None, metavar="N[,M]", help="pin the ECU to CPU(s)")
+    add_ecu_options(p)
+    p.set_defaults(func=run)
+
+
+class _Watch(can.Listener):
+    """Recorder-side view of the processes: heartbeats and progress, from raw bytes."""
+
+    def __init__(self) -> None:
+        self.last_rx = time.monotonic()
+        self.state: dict[int, int | None] = {ECU_HB: None, PLANT_HB: None}
+        self.status_frames = 0
+        self.frames = 0
+
+    def on_message_received(self, msg: can.Message) -> None:
+        self.last_rx = time.monotonic()
+        self.frames += 1
+        aid = msg.arbitration_id
+        if aid == ECU_STATUS_ID:
+            self.status_frames += 1
+        elif aid in self.state and len(msg.data) >= 2:
+            self.state[aid] = msg.data[1] >> 4
+
+
+def _spawn(cmd: list[str], log_path: Path) -> subprocess.Popen:
+    log = open(log_path, "ab")
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    kwargs: dict = {"preexec_fn": die_with_parent} if sys.platform.startswith("linux") else {}
+    try:
+        return subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
+                                env=env, start_new_session=True, **kwargs)
+    finally:
+        log.close()
+
+
+def _stop(proc: subprocess.Popen | None, timeout: float = 5.0) -> int | None:
+    """SIGTERM, wait, SIGKILL if it does not go. Returns the exit code."""
+    if proc is None:
+        return None
+    if proc.poll() is None:
+        with contextlib.suppress(ProcessLookupError):
+            proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+    return proc.returncode
+
+
+def _tail(path: Path, lines: int = 8) -> str:
+    try:
+        return "\n".join(path.read_text(errors="replace").splitlines()[-lines:])
+    except OSError:
+        return ""
+
+
+class RigError(RuntimeError):
+    pass
+
+
+def run(args: argparse.Namespace) -> int:
+    scenario = load_scenario(args.scenario)
+    if args.duration is not None:
+        if not args.duration > 0:
+            raise ScenarioError("--duration must be > 0")
+        scenario = truncate_scenario(scenario, args.duration)
+    config = build_config(args)
+    seed = scenario.seed if args.seed is None else args.seed
+    out: Path = args.out or Path("out") / scenario.name
+    out.mkdir(parents=True, exist_ok=True)
+    try:
+        spec = resolve_spec(args.bus)
+    except BusSpecError as exc:
+        raise ScenarioError(str(exc)) from None
+    if spec.kind == "virtual":
+        raise ScenarioError("--bus virtual is one process only; the rig needs remote or socketcan")
+    cpus = None
+    if args.cpu:
+        try:
+            cpus = [int(x) for x in str(args.cpu).split(",") if x.strip()]
+        except ValueError:
+            raise ScenarioError(f"--cpu wants N or N,M,..., got {args.cpu!r}") from None
+
+    log_path = out / "bus.log"
+    for name in ("bus.log", "ecu.log", "plant.log", "broker.log"):
+        (out / name).unlink(missing_ok=True)
+    broker: Broker | None = None
+    rec_bus = rec_cleanup = notifier = writer = None
+    ecu = plant = None
+    interrupted = False
+    error: str | None = None
+    t_start = time.monotonic()
+    t_plant = None
+    previous = {s: signal.getsignal(s) for s in (signal.SIGTERM,)}
+
+    def _term(signum, frame):  # SIGTERM to the rig: same as Ctrl-C
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, _term)
+    try:
+        try:
+            if spec.kind == "remote" and spec.channel is None:
+                broker = start_broker(log_path=out / "broker.log")
+                child_spec = broker.spec
+            else:
+                child_spec = str(spec)
+            rec_bus, rec_cleanup = open_bus(child_spec)
+            channel = spec.channel if spec.kind == "socketcan" else "vcan0"
+            writer = CandumpLogWriter(log_path, channel=channel)
+            watch = _Watch()
+            notifier = can.Notifier(rec_bus, [writer, watch], timeout=0.1)
+
+            settings = {
+                "bus": child_spec, "mode": args.mode, "scenario": str(args.scenario),
+                "core": config.model_dump(mode="json"), "log_level": "info",
+                "realtime_priority": args.realtime_priority, "cpus": cpus,
+            }
+            settings_path = out / "ecu-settings.json"
+            settings_path.write_text(json.dumps(settings, indent=2) + "\n")
+            ecu = _spawn([sys.executable, "-m", "ecu", "--config", str(settings_path)],
+                         out / "ecu.log")
+            deadline = time.monotonic() + args.startup_timeout
+            while watch.state[ECU_HB] is None:
+                if ecu.poll() is not None:
+                    raise RigError(f"the ECU exited ({ecu.returncode}) before it was up:\n"
+                                   + _tail(out / "ecu.log"))
+                if time.monotonic() > deadline:
+                    raise RigError(f"the ECU sent no heartbeat within {args.startup_timeout:g} s")
+                time.sleep(0.05)
+
+            plant_cmd = [sys.executable, "-m", "plant_sim", "--bus", child_spec,
+                         "--mode", args.mode, "--scenario", str(args.scenario),
+                         "--seed", str(seed), "--duration", repr(scenario.duration_s),
+                         "--lockstep-timeout", repr(args.lockstep_timeout),
+                         "--startup-timeout", repr(args.startup_timeout)]
+            if args.drills:
+                plant_cmd.append("--drills")
+            t_plant = time.monotonic()
+            plant = _spawn(plant_cmd, out / "plant.log")
+            while plant.poll() is None:
+                if ecu.poll() is not None:
+                    raise RigError(f"the ECU exited ({ecu.returncode}) during the run:\n"
+                                   + _tail(out / "ecu.log"))
+                time.sleep(0.05)
+            if plant.returncode != 0:
+                error = f"the plant exited with code {plant.returncode}:\n" + _tail(out / "plant.log")
+        except KeyboardInterrupt:
+            interrupted = True
+    except (RigError, BusSpecError) as exc:
+        error = str(exc)
+    finally:
+        # no second Ctrl-C in the middle of the clean-up (children would be left behind)
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
+        try:
+            t_end = time.monotonic()
+            plant_rc = _stop(plant)
+            ecu_rc = _stop(ecu)
+            if notifier is not None:
+                drain = time.monotonic() + 3.0
+                while time.monotonic() < drain and (
+                    (ecu is not None and watch.state[ECU_HB] != HB_STOPPING)
+                    or (plant is not None and watch.state[PLANT_HB] != HB_STOPPING)
+                ):
+                    time.sleep(0.02)
+                while time.monotonic() - watch.last_rx < 0.2 and time.monotonic() < drain + 2:
+                    time.sleep(0.02)
+                notifier.stop()
+            if writer is not None:
+                writer.stop()
+            if rec_cleanup is not None:
+                rec_cleanup()
+            if broker is not None:
+                broker.stop()
+        finally:
+            signal.signal(signal.SIGINT, signal.default_int_handler)
+            signal.signal(signal.SIGTERM, previous[signal.SIGTERM])
+
+    wall = round(t_end - (t_plant or t_start), 3)
+    info = {"out": str(out), "mode": args.mode, "bus": str(spec), "wall_s": wall,
+            "plant_rc": plant_rc, "ecu_rc": ecu_rc}
+    if interrupted:
+        print("turbojet run: interrupted; stopped plant, ECU and recorder", file=sys.stderr)
+    if error:
+        print(f"turbojet run: {error}", file=sys.stderr)
+    if not log_path.exists():
+        return 130 if interrupted else 1
+    try:
+        metrics, _ = outputs_from_log(log_path, out, scenario, config, seed)
+    except ScenarioError as exc:
+        print(f"turbojet run: no outputs: {exc}", file=sys.stderr)
+        return 130 if interrupted else 1
+    print(summary(metrics, **info))
+    if interrupted:
+        return 130
+    return 1 if error else 0

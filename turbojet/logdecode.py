@@ -1,0 +1,258 @@
+"""A recorded bus log (candump ``-l`` format, ``can.LogReader``) -> per-tick run columns.
+
+Frames are checked and decoded with :func:`turbojet.wire.codec.decode_log` (CRC, counter:
+rejected frames are counted, never used) and assembled into rows keyed by the unwrapped
+``Tick`` k, at t = k * 0.01 s:
+
+* ``PLANT_SENS_<S>`` (Tick): ``<s>_meas``, flags ``fuel_cmd_stale``, ``drill_active``;
+* ``PLANT_TRUTH_RPM`` (Tick): ``rpm_true``; ``PLANT_TRUTH_FAULT_A``/``_B`` carry no Tick and
+  belong to the ``PLANT_TRUTH_RPM`` sent before them: ``beta_true``, ``bias_true_<S>``;
+* ``ECU_STATUS`` (Tick): ``rpm_ref``, ``mode``, ``act_detected``, ``sens_detected``,
+  ``isolated``; ``ECU_FUEL_CMD`` (Tick): ``fuel_cmd``, ``cmd_valid``;
+* ``ECU_ACT_FD``, ``ECU_GLR_<S>``, ``ECU_PAM_<S>``, ``ECU_TIMING`` carry no Tick and belong to
+  the ``ECU_STATUS`` the ECU sent before them (the ECU sends ECU_STATUS first in each batch):
+  ``beta_hat``, ``d_beta``, ``bias_hat_glr_<S>``, ``stat_glr_<S>``, ``bias_hat_pam_<S>``,
+  ``stat_pam_<S>``, ``lateness_us``, ``compute_us``.
+
+Only the first ECU batch of a Tick fills its row (a realtime hold batch repeats the last Tick:
+counted as ``ecu_hold_batches``). The rows run from the first Tick to the last one that has
+both the plant's truth and the ECU's status (a run cut short ends with a sample the ECU never
+answered); gaps inside are forward-filled and counted (``frames.ticks_filled``).
+
+The result has every trace column the wire carries (``turbojet.wire.view.COLUMN_SIGNALS``),
+so :func:`turbojet.report.write_outputs` computes the same metrics as the offline simulator.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import can
+import numpy as np
+
+from turbojet.model import SENSORS, TS
+from turbojet.realtime import TickUnwrapper, percentiles
+from turbojet.scenario import MAX_BIAS, Fault, Reference, Scenario
+from turbojet.wire.codec import Parser, decode_log
+from turbojet.wire.view import COLUMN_SIGNALS
+
+__all__ = ["DecodedLog", "decode_bus_log", "log_to_columns", "scenario_from_columns"]
+
+_SENS = {f"PLANT_SENS_{s}": (f"{s.lower()}_meas", sig)
+         for s, (_, sig) in zip(SENSORS, [COLUMN_SIGNALS[f"{s.lower()}_meas"] for s in SENSORS])}
+_FD = {}
+for _s in SENSORS:
+    _FD[f"ECU_GLR_{_s}"] = (f"bias_hat_glr_{_s}", f"stat_glr_{_s}")
+    _FD[f"ECU_PAM_{_s}"] = (f"bias_hat_pam_{_s}", f"stat_pam_{_s}")
+
+#: columns the ECU's batch fills (forward-filled as a group)
+ECU_COLS = ("rpm_ref", "mode", "act_detected", "sens_detected", "isolated", "fuel_cmd",
+            "cmd_valid", "beta_hat", "d_beta", *(c for pair in _FD.values() for c in pair),
+            "lateness_us", "compute_us")
+PLANT_COLS = ("rpm_true", "beta_true", *(f"bias_true_{s}" for s in SENSORS),
+              *(f"{s.lower()}_meas" for s in SENSORS), "fuel_cmd_stale", "drill_active")
+CONTROLLERS = ("pi", "smc")
+SENSOR_FD = ("glr", "pam")
+
+
+@dataclass
+class DecodedLog:
+    """Columns of a bus log and what was learnt on the way."""
+
+    cols: dict[str, np.ndarray]
+    timing: dict[str, Any]
+    frames: dict[str, Any]
+    ecu: dict[str, Any] = field(default_factory=dict)  # controller/ftc/sensor_fd from ECU_STATUS
+    drills: list[dict[str, Any]] = field(default_factory=list)
+
+
+def decode_bus_log(path: str | Path) -> DecodedLog:
+    """Decode a bus log into run columns, timing statistics and frame counts."""
+    parser = Parser(max_rejections=100_000)
+    unwrap = TickUnwrapper()
+    rows: dict[str, dict[int, float]] = {c: {} for c in (*ECU_COLS, *PLANT_COLS)}
+    status_ticks: set[int] = set()
+    truth_ticks: set[int] = set()
+    sensor_ticks: dict[int, int] = {}
+    plant_k: int | None = None
+    ecu_k: int | None = None
+    hold_batches = 0
+    lateness: list[float] = []
+    compute: list[float] = []
+    overruns = 0
+    ecu: dict[str, Any] = {}
+    drills: list[dict[str, Any]] = []
+    t_first = t_last = None
+    frames_total = 0
+
+    with can.LogReader(str(path)) as reader:
+        for f in decode_log(reader, parser=parser):
+            frames_total += 1
+            t_first = f.t if t_first is None else t_first
+            t_last = f.t
+            name, sg = f.name, f.signals
+            if name in _SENS:
+                k = unwrap(sg["Tick"])
+                col, sig = _SENS[name]
+                rows[col][k] = sg[sig]
+                rows["fuel_cmd_stale"][k] = max(rows["fuel_cmd_stale"].get(k, 0), sg["FuelCmdStale"])
+                rows["drill_active"][k] = max(rows["drill_active"].get(k, 0), sg["DrillActive"])
+                sensor_ticks[k] = sensor_ticks.get(k, 0) + 1
+            elif name == "PLANT_TRUTH_RPM":
+                plant_k = unwrap(sg["Tick"])
+                rows["rpm_true"][plant_k] = sg["RpmTrue"]
+                truth_ticks.add(plant_k)
+            elif name == "PLANT_TRUTH_FAULT_A" and plant_k is not None:
+                rows["beta_true"][plant_k] = sg["BetaTrue"]
+                rows["bias_true_RPM"][plant_k] = sg["BiasRPM"]
+                rows["bias_true_P2"][plant_k] = sg["BiasP2"]
+            elif name == "PLANT_TRUTH_FAULT_B" and plant_k is not None:
+                rows["bias_true_T2"][plant_k] = sg["BiasT2"]
+                rows["bias_true_P4"][plant_k] = sg["BiasP4"]
+                rows["bias_true_T4"][plant_k] = sg["BiasT4"]
+            elif name == "ECU_STATUS":
+                k = unwrap(sg["Tick"])
+                if k in status_ticks:
+                    ecu_k = None
+                    hold_batches += 1
+                    continue
+                status_ticks.add(k)
+                ecu_k = k
+                rows["rpm_ref"][k] = sg["RpmRef"]
+                rows["mode"][k] = sg["Mode"]
+                rows["act_detected"][k] = sg["ActFaultDetected"]
+                rows["sens_detected"][k] = sg["SensFaultDetected"]
+                rows["isolated"][k] = sg["Isolated"]
+                ecu = {"controller": CONTROLLERS[int(sg["Controller"])],
+                       "ftc": bool(sg["FtcEnabled"]),
+                       "sensor_fd": SENSOR_FD[int(sg["SensorFdMethod"])]}
+            elif name == "ECU_FUEL_CMD":
+                k = unwrap(sg["Tick"])
+                if k not in rows["fuel_cmd"] and ecu_k == k:
+                    rows["fuel_cmd"][k] = sg["FuelCmd"]
+                    rows["cmd_valid"][k] = sg["CmdValid"]
+            elif name == "ECU_TIMING":
+                lateness.append(sg["LatenessUs"])
+                compute.append(sg["ComputeUs"])
+                overruns = max(overruns, int(sg["Overruns"]))
+                if ecu_k is not None:
+                    rows["lateness_us"][ecu_k] = sg["LatenessUs"]
+                    rows["compute_us"][ecu_k] = sg["ComputeUs"]
+            elif name == "ECU_ACT_FD":
+                if ecu_k is not None:
+                    rows["beta_hat"][ecu_k] = sg["BetaHat"]
+                    rows["d_beta"][ecu_k] = sg["DBeta"]
+            elif name in _FD:
+                if ecu_k is not None:
+                    bias_col, stat_col = _FD[name]
+                    rows[bias_col][ecu_k] = sg["BiasHat"]
+                    rows[stat_col][ecu_k] = sg["Stat"]
+            elif name in ("TESTER_DRILL", "PLANT_DRILL_ACK"):
+                drills.append({"t": f.t, "message": name,
+                               **{k: v for k, v in sg.items() if k not in ("Crc", "Counter")}})
+
+    both = status_ticks & truth_ticks
+    if both:
+        k0 = min(min(status_ticks), min(truth_ticks))
+        k1 = max(both)
+    else:
+        k0, k1 = 0, -1
+    n = k1 - k0 + 1
+    cols: dict[str, np.ndarray] = {}
+    ks = np.arange(k0, k0 + n)
+    cols["t"] = ks * TS
+    cols["k"] = ks.astype(float)
+    filled: dict[str, int] = {}
+    for c, data in rows.items():
+        a = np.full(n, np.nan)
+        for k, v in data.items():
+            if k0 <= k <= k1:
+                a[k - k0] = v
+        miss = np.isnan(a)
+        if miss.any() and (~miss).any() and c not in ("lateness_us", "compute_us"):
+            filled[c] = int(miss.sum())
+            idx = np.where(~miss, np.arange(n), 0)
+            np.maximum.accumulate(idx, out=idx)
+            a = a[idx]
+            first = int(np.flatnonzero(~np.isnan(a))[0])
+            a[:first] = a[first]
+        cols[c] = a
+    stats = parser.stats()
+    span = None if t_first is None else round(float(t_last - t_first), 3)
+    frames = {
+        "total": stats["received"],
+        "accepted": stats["accepted"],
+        "crc_errors": stats["crc_errors"],
+        "counter_errors": stats["counter_errors"],
+        "dlc_errors": stats["dlc_errors"],
+        "lost": stats["lost"],
+        "unknown": stats["unknown"],
+        "ticks": n,
+        "ticks_missing_sensors": int(sum(1 for k in range(k0, k1 + 1)
+                                         if sensor_ticks.get(k, 0) < len(SENSORS))),
+        "ticks_missing_ecu": int(sum(1 for k in range(k0, k1 + 1) if k not in status_ticks)),
+        "ticks_missing_truth": int(sum(1 for k in range(k0, k1 + 1) if k not in truth_ticks)),
+        "ticks_filled": filled,
+        "ecu_hold_batches": hold_batches,
+        "per_message": {m: c["received"] for m, c in stats["messages"].items() if c["received"]},
+        "rejected_per_message": {
+            m: c["crc_errors"] + c["counter_errors"] + c["dlc_errors"]
+            for m, c in stats["messages"].items()
+            if c["crc_errors"] + c["counter_errors"] + c["dlc_errors"]
+        },
+    }
+    timing = {
+        "lateness_us": percentiles(lateness),
+        "compute_us": percentiles(compute),
+        "overruns": overruns,
+        "timing_frames": len(lateness),
+        "log_span_s": span,
+        "ticks_per_s": round(n / span, 2) if span else None,
+    }
+    return DecodedLog(cols, timing, frames, ecu, drills)
+
+
+def log_to_columns(path: str | Path) -> dict[str, np.ndarray]:
+    """Just the per-tick columns of :func:`decode_bus_log`."""
+    return decode_bus_log(path).cols
+
+
+def _changes(v: np.ndarray) -> list[int]:
+    """Indices where ``v`` takes a new value (index 0 if nonzero)."""
+    out = [0] if v.size and v[0] != 0.0 else []
+    out += [int(i) for i in np.flatnonzero(v[1:] != v[:-1]) + 1]
+    return out
+
+
+def scenario_from_columns(cols: dict[str, np.ndarray], name: str = "bus-log",
+                          seed: int = 0) -> Scenario:
+    """A scenario that describes a decoded log: the reference steps of ``rpm_ref`` and one fault
+    entry per change of a true fault level (onset at that tick, magnitude the new level), so
+    logs without a scenario file (drills, hand-made runs) get metrics too."""
+    n = len(cols["t"])
+    t = cols["t"] - cols["t"][0] if n else cols["t"]
+    ref = cols["rpm_ref"]
+    steps: list[tuple[float, float]] = []
+    if n and np.isfinite(ref).any():
+        steps = [(0.0, float(ref[0]))] + [(round(float(t[i]), 6), float(ref[i]))
+                                         for i in np.flatnonzero(ref[1:] != ref[:-1]) + 1]
+    steps = [(tt, r) for tt, r in steps if 0.0 < r < 60000.0] or [(0.0, 27000.0)]
+    steps[0] = (0.0, steps[0][1])
+    faults: list[Fault] = []
+    for target in ("actuator", *SENSORS):
+        col = "beta_true" if target == "actuator" else f"bias_true_{target}"
+        v = np.nan_to_num(cols[col])
+        for i in _changes(v):
+            mag = float(v[i])
+            if target == "actuator":
+                faults.append(Fault(target=target, kind="loss", onset_s=round(float(t[i]), 6),
+                                    magnitude=min(max(mag, 0.0), 1.0)))
+            else:
+                faults.append(Fault(target=target, kind="bias", onset_s=round(float(t[i]), 6),
+                                    magnitude=min(max(mag, -MAX_BIAS), MAX_BIAS)))
+    faults.sort(key=lambda f: f.onset_s)
+    return Scenario(name=name, description="reconstructed from a bus log",
+                    duration_s=max(n, 1) * TS, seed=seed, reference=Reference(rpm=steps),
+                    faults=faults)
