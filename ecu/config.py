@@ -67,7 +67,8 @@ class PAMConfig(_Strict):
 class SupervisorConfig(_Strict):
     """Decision logic on the statistics (docs/fd.md, 'Supervisor')."""
 
-    confirm_ticks: int = Field(default=2, ge=1, le=50, description="consecutive ticks above")
+    confirm_ticks: int = Field(default=2, ge=1, le=50, description="sensor: consecutive ticks above")
+    act_confirm_ticks: int = Field(default=1, ge=1, le=50, description="actuator: ticks above")
     clear_ticks: int = Field(default=50, ge=1, le=1000, description="ticks below to clear")
     holdoff_ticks: int = Field(default=30, ge=0, le=500, description="after an actuator transient")
     bias_floor: float = Field(
@@ -76,20 +77,22 @@ class SupervisorConfig(_Strict):
 
 
 class SMCConfig(_Strict):
-    """Integral sliding-mode controller (Eq. 28-37, Appendix A)."""
+    """Integral sliding-mode controller (Eq. 28-37, Appendix A); docs/ftc.md for each value."""
 
-    phi: float = Field(default=-30.0, description="reaching dynamics of s (rad/s, < 0)")
+    phi: float = Field(default=-45.0, lt=0.0, description="reaching rate of s (rad/s)")
     rho: float = Field(default=1.0, ge=0.0, description="unit-vector gain (g/s)")
-    boundary: float = Field(default=50.0, gt=0.0, description="boundary layer width on s")
-    q_integral: float = Field(default=1.0, gt=0.0)
+    boundary: float = Field(default=100.0, gt=0.0, description="boundary layer width on s")
+    q_integral: float = Field(default=1e-2, gt=0.0)
     q_rpm: float = Field(default=1e-2, gt=0.0)
+    q_other: float = Field(default=1e-6, gt=0.0)
     beta_max: float = Field(default=0.8, gt=0.0, lt=1.0, description="bound on beta_hat")
+    kappa: float = Field(default=0.0, ge=0.0, description="state-dependent part of rho")
 
 
 class EcuConfig(_Strict):
     """All of the ECU core's configuration."""
 
-    controller: Literal["pi", "smc"] = "pi"
+    controller: Literal["pi", "smc"] = "smc"
     ftc: bool = True
     sensor_fd: Literal["glr", "pam"] = "glr"
     pi: PIConfig = PIConfig()

@@ -13,6 +13,7 @@ from scipy.stats import chi2
 
 from ecu.config import EcuConfig
 from ecu.control.pi import PIController
+from ecu.control.smc import IntegralSMC
 from ecu.fd.actuator import ActuatorFD
 from ecu.fd.glr import GLRBank, RobustKF
 from ecu.fd.pam import PAMFilter
@@ -57,6 +58,9 @@ class EcuCore:
         self._pi = PIController(
             kp=config.pi.kp, ki=config.pi.ki, ts=model.ts, fuel=model.fuel, u0=model.u0
         )
+        self._smc = IntegralSMC(model, config.smc) if config.controller == "smc" else None
+        if self._smc is not None:
+            self._smc.reset(model.u0, rpm_ref=reference.at(0.0))
         a, g, pm, sv = config.actuator_fd, config.glr, config.pam, config.supervisor
         self.actuator_fd = ActuatorFD(
             model, q_x * a.q_state_scale, r, q_beta=a.q_beta, lam=a.lam, window=a.window
@@ -72,6 +76,7 @@ class EcuCore:
             thresholds=self.thresholds,
             method=config.sensor_fd,
             confirm_ticks=sv.confirm_ticks,
+            act_confirm_ticks=sv.act_confirm_ticks,
             clear_ticks=sv.clear_ticks,
             holdoff=sv.holdoff_ticks,
             bias_floor=sv.bias_floor,
@@ -129,8 +134,15 @@ class EcuCore:
         # -- reconstruction (Eq. 57 / 64) and control
         np.multiply(self._bias_sel, y0, out=st.y_corrected)
         np.subtract(y, st.y_corrected, out=st.y_corrected)
-        rpm_fb = float(st.y_corrected[0]) if self.config.ftc else float(y[0])
-        u = self._pi.update(st.rpm_ref, rpm_fb)
+        ftc = self.config.ftc
+        rpm_fb = float(st.y_corrected[0]) if ftc else float(y[0])
+        if self._smc is None:
+            u = self._pi.update(st.rpm_ref, rpm_fb)
+        else:
+            # reconfiguration (Eq. 29, 34): beta_hat only once the supervisor confirmed it
+            beta_c = self.actuator_fd.beta_hat if (ftc and dec.act_detected) else 0.0
+            u = self._smc.update(self.actuator_fd.x_hat, rpm_fb, st.rpm_ref, beta_c)
+            st.s, st.u_l, st.u_n = self._smc.s, self._smc.u_l, self._smc.u_n
         u = self._limit(u)
         if not np.isfinite(u):  # never let a non-finite command leave the core
             u = u_prev

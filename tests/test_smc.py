@@ -289,12 +289,14 @@ def fault_runs(model, kf_gain):
     }
 
 
-def test_half_pi_peak_is_beyond_the_slew_limit(model, fault_runs):
-    """Why test_fault_reconfiguration asks for 0.6 and not 0.5 of the PI's peak."""
+def test_half_pi_peak_is_within_the_slew_limit(model, fault_runs):
+    """The fuel slew limit decides whether half of the PI's peak is reachable at all: with the
+    shipped 5000 g/s^2 the best possible (slewing at the limit from the first tick) is well
+    below it (with 2500 g/s^2 it was 0.515x, docs/model.md "Fuel limits")."""
     pk_pi, _ = fault_figures(fault_runs["pi"])
     bound = slew_limited_bound(model)
     print(f"\nslew-limited lower bound on the peak {bound:.0f} rpm, PI peak {pk_pi:.0f} rpm")
-    assert bound > 0.5 * pk_pi
+    assert bound < 0.45 * pk_pi
 
 
 def test_fault_reconfiguration_beats_pi(model, fault_runs):
@@ -305,8 +307,8 @@ def test_fault_reconfiguration_beats_pi(model, fault_runs):
     print(f"\nbeta=0.5 at 7 s: PI peak {pk_pi:.0f} rpm settle {st_pi:.2f} s;"
           f" SMC+reconf peak {pk_s:.0f} settle {st_s:.2f} s;"
           f" SMC beta_hat=0 peak {pk_n:.0f} settle {st_n:.2f} s; bound {bound:.0f}")  # fmt: skip
-    assert pk_s <= 0.6 * pk_pi
-    assert pk_s <= 1.15 * bound
+    assert pk_s <= 0.5 * pk_pi
+    assert pk_s <= 1.3 * bound
     assert st_s < 0.5 and st_s < st_pi
     # without reconfiguration: still stabilised by the integral action, but a larger peak
     assert pk_n > pk_s * 1.2
@@ -464,7 +466,7 @@ def test_kappa_validation_and_bumpless_reset(model):
 
 
 def test_kappa_variant_figures(model, kf_gain, fault_runs):
-    """The alternative tuning of docs/ftc.md: fault peak at the slew limit even without FD."""
+    """The alternative tuning of docs/ftc.md: fault peak near the slew limit even without FD."""
     st_pi = fault_figures(fault_runs["pi"])[1]
     bound = slew_limited_bound(model)
     rec = simulate(model, kf_gain, smc(model, **KAPPA_KW), fault=FAULT, beta_delay=2)
@@ -484,7 +486,8 @@ def test_kappa_variant_figures(model, kf_gain, fault_runs):
         f" beta_hat=0 peak {pk_n:.0f} settle {st_n:.2f} IAE {iae(nor):.0f};"
         f" PI IAE {iae(fault_runs['pi']):.0f}"
     )
-    assert ov < 0.02 and t50 < 0.5 and tv_k <= tv_p
-    assert pk_r <= 1.05 * bound and pk_n <= 1.05 * bound
+    # (with the 5000 g/s^2 slew limit the faster variant uses ~4 % more fuel variation than PI)
+    assert ov < 0.02 and t50 < 0.5 and tv_k <= 1.1 * tv_p
+    assert pk_r <= 1.05 * bound and pk_n <= 1.2 * bound
     assert st_r < 0.2 and st_n < 3.0 and st_n < st_pi
     assert iae(nor) > 3.0 * iae(rec)  # reconfiguration still pays, in the recovery

@@ -4,7 +4,7 @@ Rules (docs/fd.md, 'Supervisor'):
 
 - **Actuator.** Candidate when d_beta > l_beta and the GLR bank does not explain the tick
   better by a sensor (l_sensor > l_actuator with l_sensor above its threshold). Detected after
-  ``confirm_ticks`` consecutive candidate ticks; latched while d_beta stays above l_beta;
+  ``act_confirm_ticks`` consecutive candidate ticks; latched while d_beta stays above l_beta;
   cleared after ``clear_ticks`` consecutive ticks below.
 - **Actuator transient.** While the GLR's actuator hypothesis is the bank's best and above its
   threshold (the first ticks of a loss, or of a change of the loss), and for ``holdoff`` ticks
@@ -52,6 +52,7 @@ class Supervisor:
         thresholds: dict[str, float],
         method: str,
         confirm_ticks: int,
+        act_confirm_ticks: int | None = None,
         clear_ticks: int,
         holdoff: int,
         bias_floor: float,
@@ -59,6 +60,7 @@ class Supervisor:
         self.thr = thresholds
         self.method = method
         self.confirm, self.clear, self.holdoff = confirm_ticks, clear_ticks, holdoff
+        self.act_confirm = confirm_ticks if act_confirm_ticks is None else act_confirm_ticks
         self.bias_floor = bias_floor
         self.out = Decision()
         self._act_count = 0
@@ -101,7 +103,7 @@ class Supervisor:
                 self._act_count += 1
             else:
                 self._act_count = 0
-            if self._act_count >= self.confirm:
+            if self._act_count >= self.act_confirm:
                 o.act_detected = True
                 self._act_below = 0
                 o.events.append(("fault_detected", "actuator"))

@@ -1,0 +1,103 @@
+"""Issue 4 acceptance: SMC-FTC against PI and against SMC without FTC, in the full closed loop
+(plant core, FD, supervisor, controller), on the paper's and on other scenarios."""
+
+import numpy as np
+import pytest
+
+from fdutil import make_scenario, run
+
+ACTUATOR_CASES = [
+    "paper-actuator",
+    make_scenario([("actuator", 4.3, 0.3), ("actuator", 9.77, 0.45)], duration=15.0, seed=4,
+                  name="act-a"),
+    make_scenario([("actuator", 5.0, 0.15)], ref=[[0.0, 27000.0], [2.0, 27600.0]],
+                  duration=10.0, seed=7, name="act-b"),
+    make_scenario([("actuator", 3.5, 0.4), ("actuator", 8.0, 0.0)],
+                  ref=[[0.0, 27000.0], [6.0, 26500.0]], duration=12.0, seed=9, name="act-c"),
+]
+
+
+@pytest.fixture(scope="module", params=range(len(ACTUATOR_CASES)))
+def actuator_runs(request):
+    sc = ACTUATOR_CASES[request.param]
+    return {c: run(sc, controller=c)[1] for c in ("pi", "smc")}
+
+
+def test_smc_ftc_halves_the_peak_and_settles_sooner(actuator_runs):
+    pi = actuator_runs["pi"]["tracking"]["actuator_faults"]
+    smc = actuator_runs["smc"]["tracking"]["actuator_faults"]
+    assert len(pi) == len(smc) > 0
+    for p, s in zip(pi, smc):
+        assert s["peak_abs_error_rpm"] <= 0.5 * p["peak_abs_error_rpm"], (p, s)
+        assert s["settling_time_s"] is not None
+        assert p["settling_time_s"] is None or s["settling_time_s"] < p["settling_time_s"]
+    assert actuator_runs["smc"]["false_alarms"] == 0
+
+
+def test_without_ftc_the_smc_is_worse_than_with_it():
+    _, on = run("paper-actuator")
+    _, off = run("paper-actuator", ftc=False)
+    for a, b in zip(on["tracking"]["actuator_faults"], off["tracking"]["actuator_faults"]):
+        assert b["peak_abs_error_rpm"] > 1.5 * a["peak_abs_error_rpm"]
+    assert off["controller"] == "smc" and off["ftc"] is False
+
+
+RPM_CASES = [
+    "paper-sensor-RPM",
+    make_scenario([("RPM", 4.0, -0.03), ("RPM", 10.0, 0.015)],
+                  ref=[[0.0, 27000.0], [2.0, 27500.0]], duration=16.0, seed=3, name="rpm-a"),
+]
+
+
+def _offsets(cols, faults, settle=1.0, last=None):
+    """Mean true-RPM offset from the reference per bias entry, once the estimate settled
+    (``last``: only over the last ``last`` seconds before the next change)."""
+    t, e = cols["t"], cols["rpm_true"] - cols["rpm_ref"]
+    ends = [f.onset_s for f in faults[1:]] + [t[-1] + 0.01]
+    out = []
+    for f, end in zip(faults, ends):
+        start = f.onset_s + settle if last is None else end - last
+        w = (t >= start) & (t < end)
+        out.append((f.magnitude * 27000.0, float(e[w].mean()), float(np.abs(e[w]).max())))
+    return out
+
+
+@pytest.mark.parametrize("case", range(len(RPM_CASES)))
+def test_rpm_sensor_reconstruction_removes_the_offset(case):
+    from turbojet.scenario import load_scenario
+
+    sc = RPM_CASES[case]
+    faults = list((load_scenario(sc) if isinstance(sc, str) else sc).faults)
+    cols_on, m_on = run(sc)
+    cols_off, _ = run(sc, ftc=False)
+    for bias, mean, _ in _offsets(cols_on, faults):
+        assert abs(mean) < 0.10 * abs(bias), (bias, mean)
+    for bias, mean, _ in _offsets(cols_off, faults, last=1.0):
+        # without reconstruction the loop holds the *measured* RPM at the reference (the
+        # integral action needs a few seconds to get there)
+        assert abs(mean + bias) < 0.15 * abs(bias), (bias, mean)
+    assert m_on["false_alarms"] == 0
+    assert (cols_on["mode"][cols_on["t"] > faults[0].onset_s + 0.5] == 2).all()
+
+
+def test_no_chattering_in_nominal():
+    """Bound: the SMC's fuel total variation over the 30 s nominal run is at most the PI's,
+    and its tick-to-tick fuel changes stay below 1 g/s outside the reference steps."""
+    cols_s, _ = run("nominal")
+    cols_p, _ = run("nominal", controller="pi")
+    tv_s = np.abs(np.diff(cols_s["fuel_cmd"])).sum()
+    tv_p = np.abs(np.diff(cols_p["fuel_cmd"])).sum()
+    assert tv_s <= tv_p
+    t = cols_s["t"][1:]
+    quiet = ((t > 3.0) & (t < 15.0)) | (t > 16.0)
+    assert np.abs(np.diff(cols_s["fuel_cmd"]))[quiet].max() < 1.0
+
+
+def test_trace_has_controller_internals():
+    cols, m = run("paper-actuator")
+    for c in ("s", "u_l", "u_n", "mode"):
+        assert np.isfinite(cols[c]).all()
+    t = cols["t"]
+    assert (cols["mode"][(t > 7.1) & (t < 22.9)] == 1).all()  # ACTUATOR_ACCOMMODATED
+    assert (cols["mode"][t < 6.9] == 0).all()
+    assert m["controller"] == "smc"
