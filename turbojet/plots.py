@@ -13,7 +13,7 @@ import numpy as np  # noqa: E402
 from turbojet.model import SENSORS  # noqa: E402
 from turbojet.scenario import Fault  # noqa: E402
 
-__all__ = ["plot_response", "plot_fd"]
+__all__ = ["plot_compare", "plot_fd", "plot_response"]
 
 Columns = dict[str, np.ndarray]
 
@@ -87,3 +87,30 @@ def plot_fd(
         plt.close(fig)
         paths.append(p)
     return paths
+
+
+def plot_compare(
+    runs: dict[str, Columns], faults: list[Fault], path: Path, title: str
+) -> Path:
+    """Fuel, RPM, P4 and T4 of several runs of one scenario and seed overlaid, like the paper's
+    Fig. 3c-f / 4c-f (SMC-FTC against PI, and FTC on against off)."""
+    fig, axes = plt.subplots(4, 1, figsize=(9, 10), sharex=True)
+    first = next(iter(runs.values()))
+    axes[1].plot(first["t"], first["rpm_ref"], "k--", lw=1, label="reference")
+    for label, c in runs.items():
+        axes[0].plot(c["t"], c["fuel_cmd"], lw=0.9, label=label)
+        axes[1].plot(c["t"], c["rpm_true"], lw=0.9, label=label)
+        axes[2].plot(c["t"], c["p4_meas"], lw=0.7, label=label)
+        axes[3].plot(c["t"], c["t4_meas"], lw=0.7, label=label)
+    for a, lab in zip(axes, ("fuel command [g/s]", "true RPM [rpm]", "P4 [hPa]", "T4 [degC]")):
+        a.set_ylabel(lab)
+        _onsets(a, faults)
+        a.grid(alpha=0.3)
+    axes[0].legend(loc="best", fontsize=8)
+    axes[1].legend(loc="best", fontsize=8)
+    axes[3].set_xlabel("time [s]")
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

@@ -6,6 +6,7 @@ import argparse
 import json
 from pathlib import Path
 
+from turbojet.plots import plot_compare
 from turbojet.report import write_outputs
 from turbojet.runs import build_config, offline_run
 from turbojet.scenario import load_scenario
@@ -16,13 +17,20 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--scenario", required=True, help="built-in name or path to a scenario TOML")
     p.add_argument("--out", type=Path, default=None, help="output folder (default out/<scenario>)")
     p.add_argument("--seed", type=int, default=None, help="override the scenario's seed")
+    p.add_argument(
+        "--compare",
+        action="store_true",
+        help="also run the PI baseline and the SMC without FTC on the same seed and write "
+        "ftc_compare.png (the paper's Fig. 3c-f / 4c-f)",
+    )
     add_ecu_options(p)
     p.set_defaults(func=run)
 
 
 def add_ecu_options(p: argparse.ArgumentParser) -> None:
     """Options shared by simulate, montecarlo and run."""
-    p.add_argument("--controller", choices=("smc", "pi"), default="pi")
+    p.add_argument("--controller", choices=("smc", "pi"), default="smc",
+                   help="integral SMC (default) or the PI baseline")
     p.add_argument("--no-ftc", action="store_true", help="SMC without reconfiguration/reconstruction")
     p.add_argument("--sensor-fd", choices=("glr", "pam"), default="glr",
                    help="estimator that feeds the supervisor's sensor decisions")
@@ -36,7 +44,24 @@ def run(args: argparse.Namespace) -> int:
     seed = scenario.seed if args.seed is None else args.seed
     cols = offline_run(scenario, config, seed=seed)
     metrics = write_outputs(cols, scenario, config, seed, out)
+    if args.compare:
+        runs = {_label(config.controller, config.ftc): cols}
+        for ctrl, ftc in (("smc", True), ("smc", False), ("pi", True)):
+            label = _label(ctrl, ftc)
+            if label not in runs:
+                other = config.model_copy(update={"controller": ctrl, "ftc": ftc})
+                runs[label] = offline_run(scenario, other, seed=seed)
+        order = ("PI", "SMC, no FTC", "SMC-FTC")  # SMC-FTC drawn last, on top
+        runs = {k: runs[k] for k in sorted(runs, key=lambda k: order.index(k) if k in order else 9)}
+        plot_compare(runs, list(scenario.faults), out / "ftc_compare.png",
+                     f"{scenario.name} (seed {seed}): fault-tolerant control compared")
     print(json.dumps({"out": str(out), "tracking": metrics["tracking"],
                       "faults": metrics["faults"], "false_alarms": metrics["false_alarms"]},
                      indent=2))
     return 0
+
+
+def _label(controller: str, ftc: bool) -> str:
+    if controller == "pi":
+        return "PI"
+    return "SMC-FTC" if ftc else "SMC, no FTC"
