@@ -174,3 +174,20 @@ def test_drill_without_plant_times_out(capsys):
 def test_drill_refuses_fresh_remote(capsys):
     assert cli(["drill", "--bus", "remote", "arm"]) == 2
     assert "remote:ws://" in capsys.readouterr().err
+
+
+def test_plant_flags_stale_fuel_commands_when_no_ecu_answers():
+    """Without an ECU the plant holds the last (trim) fuel and flags it in every sensor frame."""
+    with plant() as (_spec, bus, proc):
+        parser = Parser()
+        flags = []
+        deadline = time.monotonic() + 10
+        while len(flags) < 20 and time.monotonic() < deadline:
+            msg = bus.recv(0.5)
+            f = None if msg is None else parser.update(msg, 0.0)
+            if f is not None and f.name == "PLANT_SENS_RPM":
+                flags.append(int(f.signals["FuelCmdStale"]))
+        proc.terminate()
+        err = proc.communicate(timeout=10)[1]
+    assert len(flags) == 20 and flags[-1] == 1, flags
+    assert '"fuel_cmd_stale"' in err
