@@ -24,7 +24,7 @@ services:
   plant:
     <<: *turbojet
     command: ["python", "-m", "plant_sim", "--bus", "socketcan:vcan0", "--mode", "realtime",
-              "--scenario", "nominal", "--drills"]
+              "--scenario", "nominal", "--drills", "--duration", "0"]
     # Off the ECU's core.
     cpuset: "0"
 

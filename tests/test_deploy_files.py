@@ -41,6 +41,8 @@ PLANT_ARGS = [
     "--scenario",
     "nominal",
     "--drills",
+    "--duration",
+    "0",
 ]
 ECU_ARGS = [
     "-m",
@@ -383,3 +385,14 @@ def test_dockerfile_copy_set_builds_the_wheel(tmp_path):
         "turbojet/data/turbojet.dbc",
     ):
         assert needed in names, needed
+
+
+def test_deployed_command_lines_parse_with_the_real_parsers():
+    """The arguments the unit files and compose pass are accepted by the processes' CLIs."""
+    import ecu.__main__ as ecu_main
+    import plant_sim.__main__ as plant_main
+
+    plant_ns = plant_main.build_parser().parse_args(PLANT_ARGS[2:])
+    assert plant_ns.drills and plant_ns.duration == 0 and plant_ns.mode == "realtime"
+    ecu_ns = ecu_main.build_parser().parse_args(ECU_ARGS[2:])
+    assert ecu_ns.bus == "socketcan:vcan0" and str(ecu_ns.config) == "/etc/turbojet/ecu.toml"
