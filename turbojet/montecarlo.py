@@ -8,8 +8,12 @@ RMSE): for sensor S in its own ``paper-sensor-S`` scenario,
 
 in the sensor's unit (rpm, hPa, degC). CFI (controlled fuel input) is our reading of the
 Table's last column: the RMS difference between the fuel command of ``paper-sensor-RPM`` and
-that of the fault-free run with the same seed, in kg/s (the paper's PI gains are per kg/s),
-i.e. how well the RPM-sensor reconstruction keeps the fuel what it would have been.
+that of the same scenario without its faults and with the same seed, in kg/s (the paper's PI
+gains are per kg/s), i.e. how well the RPM-sensor reconstruction keeps the fuel what it would
+have been.
+
+With a scenario given (``turbojet montecarlo --scenario S``) the channels are the sensors that
+S biases, each evaluated on S, and CFI compares S with its fault-free copy.
 """
 
 from __future__ import annotations
@@ -23,7 +27,7 @@ from tqdm import tqdm
 from ecu.config import EcuConfig
 from turbojet.model import SENSORS, load_model
 from turbojet.runs import offline_run
-from turbojet.scenario import load_scenario
+from turbojet.scenario import Scenario, load_scenario
 
 __all__ = ["PAPER_TABLE1", "j_est_one", "monte_carlo"]
 
@@ -43,36 +47,60 @@ class Job:
     channel: str
     seed: int
     config: EcuConfig
+    scenario: Scenario | None = None  # None: the channel's paper scenario
+
+
+def _paper_scenario(channel: str) -> Scenario:
+    return load_scenario("paper-sensor-RPM" if channel == "CFI" else f"paper-sensor-{channel}")
 
 
 def j_est_one(job: Job) -> float:
     """J_est of one run (see module docstring)."""
     cfg = job.config.model_copy(update={"sensor_fd": job.method})
     y0 = load_model(cfg.model_path).y0
+    sc = job.scenario or _paper_scenario(job.channel)
+    t0 = min(f.onset_s for f in sc.faults)
     if job.channel == "CFI":
-        faulty = offline_run(load_scenario("paper-sensor-RPM"), cfg, seed=job.seed)
-        clean = offline_run(load_scenario("nominal"), cfg, seed=job.seed)
-        w = faulty["t"] >= 7.0
+        faulty = offline_run(sc, cfg, seed=job.seed)
+        clean = offline_run(sc.model_copy(update={"faults": []}), cfg, seed=job.seed)
+        w = faulty["t"] >= t0
         d = (faulty["fuel_cmd"][w] - clean["fuel_cmd"][w]) / 1000.0
         return float(np.sqrt(np.mean(d**2)))
-    sc = load_scenario(f"paper-sensor-{job.channel}")
     cols = offline_run(sc, cfg, seed=job.seed)
-    t0 = min(f.onset_s for f in sc.faults)
     w = cols["t"] >= t0
     err = cols[f"bias_true_{job.channel}"][w] - cols[f"bias_hat_{job.method}_{job.channel}"][w]
     return float(np.sqrt(np.mean(err**2)) * y0[SENSORS.index(job.channel)])
 
 
+def channels_of(scenario: Scenario) -> tuple[str, ...]:
+    """The J_est channels of a scenario: the sensors it biases, then CFI."""
+    biased = {f.target for f in scenario.faults if f.target != "actuator"}
+    if not biased:
+        raise ValueError(
+            f"scenario {scenario.name!r} biases no sensor: J_est needs a sensor fault"
+        )
+    return (*(s for s in SENSORS if s in biased), "CFI")
+
+
 def monte_carlo(
-    runs: int, config: EcuConfig, *, base_seed: int = 1, workers: int = 2, progress: bool = True
+    runs: int,
+    config: EcuConfig,
+    *,
+    base_seed: int = 1,
+    workers: int = 2,
+    progress: bool = True,
+    scenario: Scenario | None = None,
 ) -> dict:
-    """``{"J_est": {method: {channel: {"mean", "std"}}}, "runs": runs}``."""
-    jobs = [Job(m, ch, base_seed + r, config) for m in ("glr", "pam") for ch in CHANNELS
-            for r in range(runs)]
+    """``{"J_est": {method: {channel: {"mean", "std"}}}, "runs": runs}``; the paper's channels
+    on their paper scenarios, or ``scenario``'s biased sensors on ``scenario``."""
+    channels = CHANNELS if scenario is None else channels_of(scenario)
+    jobs = [Job(m, ch, base_seed + r, config, scenario) for m in ("glr", "pam")
+            for ch in channels for r in range(runs)]
     with ProcessPoolExecutor(max_workers=workers) as pool:
         it = pool.map(j_est_one, jobs, chunksize=2)
         values = list(tqdm(it, total=len(jobs), disable=not progress, desc="monte carlo"))
     out: dict = {"J_est": {"glr": {}, "pam": {}}, "runs": runs, "base_seed": base_seed,
+                 "scenario": "paper-sensor-<S>" if scenario is None else scenario.name,
                  "controller": config.controller, "ftc": config.ftc,
                  "definition": "RMSE over t >= first onset; sensors in their units, CFI in kg/s"}
     for job, v in zip(jobs, values):
@@ -86,13 +114,18 @@ def monte_carlo(
 
 def format_table(result: dict) -> str:
     """Ours beside the paper's, one row per method."""
-    head = f"{'method':<6} " + " ".join(f"{c:>20}" for c in CHANNELS)
-    lines = [f"J_est over {result['runs']} runs: ours (paper)", head]
+    channels = [c for c in CHANNELS if c in result["J_est"]["glr"]]
+    paper = result.get("scenario", "paper-sensor-<S>") == "paper-sensor-<S>"
+    head = f"{'method':<6} " + " ".join(f"{c:>20}" for c in channels)
+    what = "ours (paper)" if paper else f"on {result['scenario']}"
+    lines = [f"J_est over {result['runs']} runs: {what}", head]
     for m in ("glr", "pam"):
         cells = []
-        for c in CHANNELS:
+        for c in channels:
             r = result["J_est"][m][c]
-            p = PAPER_TABLE1[m][c]
-            cells.append(f"{r['mean']:.3g}±{r['std']:.2g} ({p[0]:.3g})".rjust(20))
+            cell = f"{r['mean']:.3g}±{r['std']:.2g}"
+            if paper:
+                cell += f" ({PAPER_TABLE1[m][c][0]:.3g})"
+            cells.append(cell.rjust(20))
         lines.append(f"{m.upper():<6} " + " ".join(cells))
     return "\n".join(lines)

@@ -8,6 +8,7 @@ from pathlib import Path
 
 from turbojet.montecarlo import format_table, monte_carlo
 from turbojet.runs import build_config
+from turbojet.scenario import ScenarioError, load_scenario
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -18,7 +19,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", type=Path, default=Path("out/montecarlo"))
     p.add_argument("--seed", type=int, default=1, help="seed of the first run")
     p.add_argument("--workers", type=int, default=2)
-    p.add_argument("--scenario", help=argparse.SUPPRESS)  # channels use their paper scenarios
+    p.add_argument("--scenario", default=None,
+                   help="evaluate the sensors this scenario biases on it (default: each "
+                   "channel on its paper-sensor-<S> scenario, as Table 1)")
     add_ecu_options(p)
     p.set_defaults(func=run)
 
@@ -26,7 +29,12 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     if args.runs < 2:
         raise SystemExit("turbojet montecarlo: --runs must be at least 2 (a std needs two)")
-    result = monte_carlo(args.runs, build_config(args), base_seed=args.seed, workers=args.workers)
+    scenario = None if args.scenario is None else load_scenario(args.scenario)
+    try:
+        result = monte_carlo(args.runs, build_config(args), base_seed=args.seed,
+                             workers=args.workers, scenario=scenario)
+    except ValueError as exc:
+        raise ScenarioError(str(exc)) from None
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "montecarlo.json").write_text(json.dumps(result, indent=2) + "\n")
     print(format_table(result))
