@@ -70,6 +70,9 @@ class SupervisorConfig(_Strict):
     confirm_ticks: int = Field(default=2, ge=1, le=50, description="sensor: consecutive ticks above")
     act_confirm_ticks: int = Field(default=1, ge=1, le=50, description="actuator: ticks above")
     clear_ticks: int = Field(default=50, ge=1, le=1000, description="ticks below to clear")
+    clear_ratio: float = Field(
+        default=0.2, gt=0.0, le=1.0, description="level statistics clear below this x threshold"
+    )
     holdoff_ticks: int = Field(default=30, ge=0, le=500, description="after an actuator transient")
     bias_floor: float = Field(
         default=0.002, gt=0.0, lt=0.3, description="accepted |bias| below which a sensor is healthy"

@@ -80,6 +80,7 @@ class EcuCore:
             clear_ticks=sv.clear_ticks,
             holdoff=sv.holdoff_ticks,
             bias_floor=sv.bias_floor,
+            clear_ratio=sv.clear_ratio,
         )
         self.mu_acc = np.zeros(model.p)  # accepted GLR biases, fraction of nominal
         self._y_dev = np.zeros(model.p)
@@ -107,7 +108,7 @@ class EcuCore:
         np.subtract(y, y0, out=self._y_dev)
         dec = self.supervisor.out
         # -- estimators (Fig. 2): each sees the faults the supervisor has already confirmed
-        beta_acc = min(max(self.actuator_fd.beta_hat, 0.0), 0.95) if dec.act_detected else 0.0
+        beta_acc = self._beta_confirmed(dec)
         du_eff = (1.0 - beta_acc) * u_prev - self.model.u0
         np.multiply(self._bias_sel, y0, out=self._y_fd)
         np.subtract(self._y_dev, self._y_fd, out=self._y_fd)
@@ -140,7 +141,7 @@ class EcuCore:
             u = self._pi.update(st.rpm_ref, rpm_fb)
         else:
             # reconfiguration (Eq. 29, 34): beta_hat only once the supervisor confirmed it
-            beta_c = self.actuator_fd.beta_hat if (ftc and dec.act_detected) else 0.0
+            beta_c = self._beta_confirmed(dec) if ftc else 0.0
             u = self._smc.update(self.actuator_fd.x_hat, rpm_fb, st.rpm_ref, beta_c)
             st.s, st.u_l, st.u_n = self._smc.s, self._smc.u_l, self._smc.u_n
         u = self._limit(u)
@@ -150,6 +151,13 @@ class EcuCore:
         self._u_prev = u
         self._k += 1
         return u, st
+
+    def _beta_confirmed(self, dec) -> float:
+        """beta_hat once the supervisor confirmed the actuator fault, else 0; bounded to
+        [0, smc.beta_max] for the estimators and the controller alike."""
+        if not dec.act_detected:
+            return 0.0
+        return min(max(self.actuator_fd.beta_hat, 0.0), self.config.smc.beta_max)
 
     def _accept_glr(self, i: int) -> None:
         """Compensation after a confirmed GLR detection on sensor i (docs/fd.md)."""
@@ -175,10 +183,12 @@ class EcuCore:
         st.bias_glr[:] = self.mu_acc
         st.stat_glr[:] = self.glr.ratio[1:]
         st.bias_pam[:] = self.pam.tau_hat
+        st.innov_stat = self.glr.e_stat
+        st.innov_alarm = self.glr.e_stat > self.thresholds["innovation"]
         st.stat_pam[:] = self.pam.d_tau
         ftc = self.config.ftc
         act = dec.act_detected and ftc
-        sens = bool(dec.sensor_faulty[0]) and ftc
+        sens = bool(dec.sensor_faulty.any()) and ftc
         st.mode = (
             Mode.ACTUATOR_AND_SENSOR if act and sens
             else Mode.ACTUATOR_ACCOMMODATED if act

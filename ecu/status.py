@@ -25,7 +25,7 @@ class Mode(IntEnum):
 
     NOMINAL = 0
     ACTUATOR_ACCOMMODATED = 1
-    SENSOR_RECONSTRUCTED = 2
+    SENSOR_RECONSTRUCTED = 2  # Isolated names the sensor
     ACTUATOR_AND_SENSOR = 3
     DEGRADED_STALE_INPUT = 4
 
@@ -76,6 +76,8 @@ class EcuStatus:
     stat_glr: NDArray[np.float64] = field(default_factory=_vec)
     bias_pam: NDArray[np.float64] = field(default_factory=_vec)
     stat_pam: NDArray[np.float64] = field(default_factory=_vec)
+    innov_stat: float = 0.0  # Eq. 48 over the last L + 1 ticks (robust KF)
+    innov_alarm: bool = False  # Eq. 48 above its chi2(p (L + 1)) threshold
     y_corrected: NDArray[np.float64] = field(default_factory=_vec)  # reconstructed sensors
     s: float = 0.0
     u_l: float = 0.0

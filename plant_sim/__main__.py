@@ -14,6 +14,7 @@ import argparse
 import sys
 
 from turbojet.bus import SPEC_HELP, BusSpecError, environ_bus_default, parse_bus_spec
+from turbojet.scenario import seed_arg
 
 __all__ = ["build_parser", "main"]
 
@@ -40,7 +41,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"{SPEC_HELP} (default $TURBOJET_BUS or auto)")
     p.add_argument("--mode", choices=("realtime", "lockstep"), default="realtime")
     p.add_argument("--scenario", default="nominal", help="built-in name or scenario TOML")
-    p.add_argument("--seed", type=int, default=None, help="override the scenario's seed")
+    p.add_argument("--seed", type=seed_arg, default=None, help="override the scenario's seed")
     p.add_argument("--drills", action="store_true", help="accept TESTER_DRILL frames (once armed)")
     p.add_argument("--duration", type=float, default=None, metavar="S",
                    help="seconds of samples (default: the scenario's; 0: until signalled)")

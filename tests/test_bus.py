@@ -280,7 +280,7 @@ def test_shipped_example_settings_load():
     from pathlib import Path
 
     s = load_settings(Path(__file__).resolve().parents[1] / "config" / "ecu.toml")
-    assert s.mode == "realtime" and s.core.controller == "pi"
+    assert s.mode == "realtime" and s.core.controller == "smc" and s.bus == "socketcan:vcan0"
 
 
 @pytest.mark.parametrize("text, field", [

@@ -101,3 +101,30 @@ def test_trace_has_controller_internals():
     assert (cols["mode"][(t > 7.1) & (t < 22.9)] == 1).all()  # ACTUATOR_ACCOMMODATED
     assert (cols["mode"][t < 6.9] == 0).all()
     assert m["controller"] == "smc"
+
+
+@pytest.mark.parametrize("method", ["glr", "pam"])
+def test_rpm_reconstruction_switches_in_and_out_bumplessly(method):
+    """Switching the reconstruction in (bias detected) and out (bias cleared) adds no transient
+    of its own: the integral state is never reset (only its integrand changes), the fuel command
+    is back at its fault-free level within 0.1 s of the switch, and the engine feels at most a
+    quarter of the bias for the few ticks before detection (without FTC: the whole bias)."""
+    sc = make_scenario([("RPM", 3.0, 0.02), ("RPM", 8.0, 0.0)], ref=[[0.0, 27300.0]],
+                       duration=12.0, seed=5)
+    cols, m = run(sc, sensor_fd=method)
+    u, mode, t = cols["fuel_cmd"], cols["mode"], cols["t"]
+    e = cols["rpm_true"] - cols["rpm_ref"]
+    switches = np.flatnonzero(np.diff(mode) != 0) + 1
+    assert list(mode[switches]) == [2, 0], switches
+    bias_rpm = 0.02 * 27000.0
+    # in within 0.05 s; out within 0.05 s (GLR: an accepted -2 % increment) or after the
+    # clear_ticks latch (PAM: its tau_hat follows the bias back to 0 meanwhile)
+    latest_out = 5 if method == "glr" else 50 + 10
+    for k_sw, onset, latest in zip(switches, (3.0, 8.0), (5, latest_out)):
+        k_on = int(round(onset / 0.01))
+        assert k_sw - k_on <= latest
+        u_pre = u[k_on - 50 : k_on].mean()
+        assert abs(u[k_sw + 10 : k_sw + 30].mean() - u_pre) < 0.3
+        w = (t >= onset) & (t < onset + 1.0)
+        assert np.abs(e[w]).max() < 0.25 * bias_rpm
+    assert m["false_alarms"] == 0

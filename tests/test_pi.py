@@ -49,3 +49,12 @@ def test_pi_reacts_to_actuator_fault():
     t, e = tr["t"], tr["rpm_true"] - tr["rpm_ref"]
     assert np.abs(e[(t > 7) & (t < 10)]).max() > 1000  # the loss hits hard
     assert np.abs(e[(t > 14) & (t < 15)]).max() < 100  # and the integrator recovers it
+
+
+def test_pi_does_not_integrate_while_slew_limited():
+    m = load_model()
+    pi = PIController(kp=8e-3, ki=2e-2, ts=0.01, fuel=m.fuel, u0=m.u0)
+    du_max = m.fuel.rate_max * 0.01
+    u = pi.update(27000.0 + 1e5, 27000.0)  # a huge error: the command moves one slew step
+    assert u == pytest.approx(m.u0 + du_max)
+    assert pi.saturated and pi.integral == m.u0  # clamped: no integration this tick

@@ -491,3 +491,37 @@ def test_kappa_variant_figures(model, kf_gain, fault_runs):
     assert pk_r <= 1.05 * bound and pk_n <= 1.2 * bound
     assert st_r < 0.2 and st_n < 3.0 and st_n < st_pi
     assert iae(nor) > 3.0 * iae(rec)  # reconfiguration still pays, in the recovery
+
+
+def test_theorem2_bound_and_reaching_condition(model):
+    """Theorem 2 numerically: the bounds are what the formulas give, and with rho above the
+    discrete bound for a reference step the sliding variable shrinks every tick outside the
+    boundary layer; with the shipped rho = 1 (inside the paper's "adjusted within the design
+    limits", docs/ftc.md) the check reports the bound as not met."""
+    c = smc(model)
+    chk = c.lyapunov_checks(rpm_ref_max_dev=1000.0)
+    sr_yr = abs(c.design.Sr) * 1000.0
+    assert chk["rho_bound_paper"] == pytest.approx(sr_yr * (1.0 - c.design.phi_s**2) / 2.0)
+    assert chk["rho_bound_ref_step"] == pytest.approx(sr_yr)
+    assert c.rho < chk["rho_bound_ref_step"]  # shipped tuning: linear part does the work
+
+    rho = 1.05 * chk["rho_bound_ref_step"]
+    strong = smc(model, rho=rho, boundary=rho / c.design.phi_s * 1.01)
+    strong.reset(model.u0, rpm_ref=27000.0)
+    x = np.zeros(model.n)
+    x[0] = -4000.0  # start far below the set point: sigma~ well outside the layer
+    u_prev = model.u0
+    sig = []
+    for k in range(200):
+        ref = 27000.0 if k < 20 else 28000.0
+        rpm = model.x0[0] + x[0] + model.D[0, 0] * (u_prev - model.u0)
+        u = strong.update(x, rpm, ref)
+        sig.append((abs(strong.s_tilde), strong.saturated))
+        x = model.Phi @ x + model.Gamma[:, 0] * (u - model.u0)
+        u_prev = u
+    outside = [(a, b) for (a, sat), (b, _) in zip(sig, sig[1:]) if a > strong.delta and not sat]
+    assert len(outside) >= 1, "the start must put sigma~ outside the layer"
+    assert all(b < a for a, b in outside)
+    # once inside, the reference step (a matched disturbance S_r dy_r < rho) never leaves it
+    first_in = next(i for i, (a, _) in enumerate(sig) if a <= strong.delta)
+    assert all(a <= strong.delta for a, _ in sig[first_in:])

@@ -44,6 +44,7 @@ __all__ = [
     "builtin_scenarios",
     "FaultSchedule",
     "onset_tick",
+    "seed_arg",
 ]
 
 Target = Literal["actuator", "RPM", "P2", "T2", "P4", "T4"]
@@ -213,6 +214,19 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
         return Scenario.model_validate(raw)
     except ValidationError as exc:
         raise ScenarioError(_format_error(str(path), exc)) from None
+
+
+def seed_arg(text: str) -> int:
+    """argparse type for ``--seed``: a whole number >= 0 (numpy's generators need that)."""
+    import argparse
+
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"seed must be a whole number, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"seed must be >= 0, got {value}")
+    return value
 
 
 def onset_tick(onset_s: float, ts: float = TS) -> int:

@@ -46,6 +46,8 @@ def record_status(tr: Trace, k: int, st: EcuStatus) -> None:
         tr[f"stat_glr_{s}"][k] = st.stat_glr[i]
         tr[f"bias_hat_pam_{s}"][k] = st.bias_pam[i]
         tr[f"stat_pam_{s}"][k] = st.stat_pam[i]
+        tr[f"{s.lower()}_rec"][k] = st.y_corrected[i]
+    tr["stat_innovation"][k] = st.innov_stat
     tr["act_detected"][k] = st.act_detected
     tr["sens_detected"][k] = st.sens_detected
     tr["isolated"][k] = int(st.isolated)

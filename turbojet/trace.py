@@ -8,7 +8,9 @@ for sensor biases, 0..1 for the actuator loss):
 - measurements ``rpm_meas, p2_meas, t2_meas, p4_meas, t4_meas``
 - ``bias_true_<S>`` for S in RPM, P2, T2, P4, T4
 - ECU: ``beta_hat, d_beta, bias_hat_glr_<S>, stat_glr_<S>, bias_hat_pam_<S>, stat_pam_<S>``,
-  ``act_detected, sens_detected, isolated, mode, s, u_l, u_n``
+  ``stat_innovation`` (Eq. 48), ``act_detected, sens_detected, isolated, mode, s, u_l, u_n``,
+  reconstructed sensors ``rpm_rec, p2_rec, t2_rec, p4_rec, t4_rec`` (Eq. 57 / 64; offline only:
+  the wire carries the estimates, from which a log's reader can rebuild them)
 """
 
 from __future__ import annotations
@@ -32,6 +34,7 @@ ECU_COLUMNS = (
     *(f"stat_glr_{s}" for s in SENSORS),
     *(f"bias_hat_pam_{s}" for s in SENSORS),
     *(f"stat_pam_{s}" for s in SENSORS),
+    "stat_innovation",
     "act_detected",
     "sens_detected",
     "isolated",
@@ -39,6 +42,7 @@ ECU_COLUMNS = (
     "s",
     "u_l",
     "u_n",
+    *(f"{s.lower()}_rec" for s in SENSORS),
 )
 COLUMNS: tuple[str, ...] = (
     "t",

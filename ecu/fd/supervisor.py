@@ -4,8 +4,8 @@ Rules (docs/fd.md, 'Supervisor'):
 
 - **Actuator.** Candidate when d_beta > l_beta and the GLR bank does not explain the tick
   better by a sensor (l_sensor > l_actuator with l_sensor above its threshold). Detected after
-  ``act_confirm_ticks`` consecutive candidate ticks; latched while d_beta stays above l_beta;
-  cleared after ``clear_ticks`` consecutive ticks below.
+  ``act_confirm_ticks`` consecutive candidate ticks; latched until d_beta has stayed below
+  ``clear_ratio`` x l_beta (hysteresis) for ``clear_ticks`` consecutive ticks.
 - **Actuator transient.** While the GLR's actuator hypothesis is the bank's best and above its
   threshold (the first ticks of a loss, or of a change of the loss), and for ``holdoff`` ticks
   after, sensor decisions are held: the innovations are the actuator's (Assumption 1).
@@ -15,7 +15,9 @@ Rules (docs/fd.md, 'Supervisor'):
   accepted bias is at least ``bias_floor`` (fraction of nominal); cleared when an accepted
   change brings it below.
 - **Sensor, PAM.** Candidate i = argmax of d_tau above l_tau; detected after ``confirm_ticks``;
-  latched while d_tau,i stays above; cleared after ``clear_ticks`` below.
+  latched until d_tau,i has stayed below ``clear_ratio`` x l_tau for ``clear_ticks`` ticks.
+- The GLR's detect-estimate-compensate loop runs whichever method feeds the decisions, so the
+  trace always carries both methods' estimates.
 - Two sensors at once (outside Assumption 1): each sensor's estimate is kept and used for the
   reconstruction; the status names the one detected last.
 """
@@ -43,6 +45,24 @@ class Decision:
     events: list[tuple[str, str]] = field(default_factory=list)
 
 
+class _Debounce:
+    """Counts consecutive ticks with the same candidate (-1: none)."""
+
+    __slots__ = ("cand", "count")
+
+    def __init__(self) -> None:
+        self.cand, self.count = -1, 0
+
+    def update(self, cand: int) -> None:
+        if cand >= 0 and cand == self.cand:
+            self.count += 1
+        else:
+            self.cand, self.count = cand, (1 if cand >= 0 else 0)
+
+    def reset(self) -> None:
+        self.cand, self.count = -1, 0
+
+
 class Supervisor:
     """Debounced, latched decisions from the FD statistics."""
 
@@ -56,19 +76,22 @@ class Supervisor:
         clear_ticks: int,
         holdoff: int,
         bias_floor: float,
+        clear_ratio: float = 0.2,
     ) -> None:
         self.thr = thresholds
         self.method = method
         self.confirm, self.clear, self.holdoff = confirm_ticks, clear_ticks, holdoff
         self.act_confirm = confirm_ticks if act_confirm_ticks is None else act_confirm_ticks
         self.bias_floor = bias_floor
+        self.clear_ratio = clear_ratio
         self.out = Decision()
         self._act_count = 0
         self._act_below = 0
         self._hold = 0
-        self._sens_cand = -1
-        self._sens_count = 0
+        self._glr = _Debounce()
+        self._pam = _Debounce()
         self._pam_below = np.zeros(len(SENSORS), dtype=int)
+        self._pam_faulty = np.zeros(len(SENSORS), dtype=bool)
 
     def step(
         self,
@@ -108,38 +131,36 @@ class Supervisor:
                 self._act_below = 0
                 o.events.append(("fault_detected", "actuator"))
         else:
-            self._act_below = self._act_below + 1 if d_beta <= thr_a else 0
+            low = d_beta <= self.clear_ratio * thr_a
+            self._act_below = self._act_below + 1 if low else 0
             if self._act_below >= self.clear:
                 o.act_detected = False
                 self._act_count = 0
                 o.events.append(("fault_cleared", "actuator"))
 
-        # -- sensors
+        # -- GLR: its own detect-estimate-compensate loop runs whichever method decides
+        cand = best_s if (sensor_explains and not o.act_transient) else -1
+        self._glr.update(cand)
+        if self._glr.count >= self.confirm and cand >= 0:
+            o.accept_glr = cand
+            self._glr.reset()
+        # -- PAM candidate (debounced the same way)
+        best_p = int(np.argmax(d_tau))
+        cand_p = best_p if (d_tau[best_p] > thr_p and not o.act_transient) else -1
+        self._pam.update(cand_p)
+        low_p = d_tau <= self.clear_ratio * thr_p
+        self._pam_below[:] = np.where(low_p, self._pam_below + 1, 0)
+        self._pam_faulty[self._pam_below >= self.clear] = False
+        if cand_p >= 0 and self._pam.count >= self.confirm:
+            self._pam_faulty[cand_p] = True
+            self._pam_below[cand_p] = 0
+        # -- the sensor decisions come from the configured method
         if self.method == "glr":
-            cand = best_s if (sensor_explains and not o.act_transient) else -1
-            self._debounce(cand)
-            if self._sens_count >= self.confirm and cand >= 0:
-                o.accept_glr = cand
-                self._sens_cand, self._sens_count = -1, 0
             faulty = np.abs(glr_acc) >= self.bias_floor
         else:
-            best_p = int(np.argmax(d_tau))
-            cand = best_p if (d_tau[best_p] > thr_p and not o.act_transient) else -1
-            self._debounce(cand)
-            faulty = o.sensor_faulty.copy()
-            if cand >= 0 and self._sens_count >= self.confirm:
-                faulty[cand] = True
-            self._pam_below = np.where(d_tau <= thr_p, self._pam_below + 1, 0)
-            faulty &= self._pam_below < self.clear
+            faulty = self._pam_faulty
         self._update_sensors(faulty)
         return o
-
-    def _debounce(self, cand: int) -> None:
-        if cand >= 0 and cand == self._sens_cand:
-            self._sens_count += 1
-        else:
-            self._sens_cand = cand
-            self._sens_count = 1 if cand >= 0 else 0
 
     def _update_sensors(self, faulty: np.ndarray) -> None:
         o = self.out

@@ -8,7 +8,7 @@ from pathlib import Path
 
 from turbojet.montecarlo import format_table, monte_carlo
 from turbojet.runs import build_config
-from turbojet.scenario import ScenarioError, load_scenario
+from turbojet.scenario import ScenarioError, load_scenario, seed_arg
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -17,7 +17,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("montecarlo", help="Table 1: J_est of GLR and PAM over many seeded runs")
     p.add_argument("--runs", type=int, default=50, help="runs per channel and method")
     p.add_argument("--out", type=Path, default=Path("out/montecarlo"))
-    p.add_argument("--seed", type=int, default=1, help="seed of the first run")
+    p.add_argument("--seed", type=seed_arg, default=1, help="seed of the first run")
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--scenario", default=None,
                    help="evaluate the sensors this scenario biases on it (default: each "

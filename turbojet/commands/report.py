@@ -26,7 +26,7 @@ from turbojet.logdecode import DecodedLog, decode_bus_log, scenario_from_columns
 from turbojet.model import TS
 from turbojet.report import write_outputs
 from turbojet.runs import load_ecu_config
-from turbojet.scenario import Scenario, ScenarioError, load_scenario
+from turbojet.scenario import Scenario, ScenarioError, load_scenario, seed_arg
 
 __all__ = ["add_parser", "outputs_from_log", "run", "summary", "truncate_scenario"]
 
@@ -38,7 +38,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--scenario", default=None,
                    help="scenario the log ran (name/faults for the metrics); default: "
                         "reconstructed from the truth frames")
-    p.add_argument("--seed", type=int, default=None, help="seed to report (default: scenario's)")
+    p.add_argument("--seed", type=seed_arg, default=None, help="seed to report (default: scenario's)")
     p.add_argument("--ecu-config", type=Path, default=None, help="ECU core config TOML")
     p.set_defaults(func=run)
 
@@ -102,7 +102,14 @@ def run(args: argparse.Namespace) -> int:
     out = args.out or log.parent
     scenario = load_scenario(args.scenario) if args.scenario else None
     config = load_ecu_config(args.ecu_config)
-    dec = decode_bus_log(log)
+    try:
+        dec = decode_bus_log(log)
+    except (ValueError, OSError, UnicodeDecodeError) as exc:
+        raise ScenarioError(
+            f"bus log {log} is not a readable candump -l / python-can log: {exc}"
+        ) from None
+    if not dec.cols or len(next(iter(dec.cols.values()), [])) == 0:
+        raise ScenarioError(f"bus log {log} holds no complete tick of the turbojet DBC")
     if dec.ecu:  # what ran, from ECU_STATUS
         config = config.model_copy(update=dec.ecu)
     metrics, _ = outputs_from_log(log, out, scenario, config, args.seed, decoded=dec)

@@ -42,7 +42,7 @@ from turbojet.bus import (
 from turbojet.commands.report import outputs_from_log, summary, truncate_scenario
 from turbojet.commands.simulate import add_ecu_options
 from turbojet.runs import build_config
-from turbojet.scenario import ScenarioError, load_scenario
+from turbojet.scenario import ScenarioError, load_scenario, seed_arg
 
 __all__ = ["add_parser", "run"]
 
@@ -61,7 +61,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="lockstep: deterministic, equals `turbojet simulate`; realtime: 100 Hz")
     p.add_argument("--duration", type=float, default=None, metavar="S",
                    help="run only the first S seconds of the scenario")
-    p.add_argument("--seed", type=int, default=None, help="override the scenario's seed")
+    p.add_argument("--seed", type=seed_arg, default=None, help="override the scenario's seed")
     p.add_argument("--drills", action="store_true", help="plant accepts drills (turbojet drill)")
     p.add_argument("--lockstep-timeout", type=float, default=10.0, metavar="S",
                    help="plant stops when the ECU does not answer a sample within S")

@@ -9,14 +9,14 @@ from pathlib import Path
 from turbojet.plots import plot_compare
 from turbojet.report import write_outputs
 from turbojet.runs import build_config, offline_run
-from turbojet.scenario import load_scenario
+from turbojet.scenario import load_scenario, seed_arg
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("simulate", help="offline closed loop (no CAN): metrics, trace, figures")
     p.add_argument("--scenario", required=True, help="built-in name or path to a scenario TOML")
     p.add_argument("--out", type=Path, default=None, help="output folder (default out/<scenario>)")
-    p.add_argument("--seed", type=int, default=None, help="override the scenario's seed")
+    p.add_argument("--seed", type=seed_arg, default=None, help="override the scenario's seed")
     p.add_argument(
         "--compare",
         action="store_true",

@@ -1,0 +1,89 @@
+"""The `turbojet` command line: outputs of simulate and clear errors for bad input."""
+
+import csv
+import json
+import textwrap
+
+import pytest
+
+from turbojet.cli import main
+from turbojet.model import SENSORS
+
+SHORT = """
+name = "short"
+duration_s = 4.0
+seed = 3
+[reference]
+rpm = [[0.0, 27000.0], [1.0, 27800.0]]
+[[faults]]
+target = "T4"
+kind = "bias"
+onset_s = 2.0
+magnitude = -0.02
+"""
+
+
+@pytest.fixture(scope="module")
+def sim_out(tmp_path_factory):
+    d = tmp_path_factory.mktemp("sim")
+    sc = d / "short.toml"
+    sc.write_text(textwrap.dedent(SHORT))
+    assert main(["simulate", "--scenario", str(sc), "--out", str(d / "out"), "--compare"]) == 0
+    return d / "out"
+
+
+def test_simulate_writes_metrics_trace_and_figures(sim_out):
+    m = json.loads((sim_out / "metrics.json").read_text())
+    assert m["scenario"] == "short" and m["seed"] == 3 and m["ticks"] == 400
+    assert {"rpm_rmse", "rpm_max_abs_error", "actuator_faults"} <= set(m["tracking"])
+    (f,) = m["faults"]
+    assert f["target"] == "T4" and f["kind"] == "bias" and f["onset_s"] == 2.0
+    assert f["detected"] and f["isolated_as"] == "T4" and f["detection_delay_s"] <= 0.2
+    assert m["false_alarms"] == 0 and m["controller"] == "smc"
+    with (sim_out / "trace.csv").open() as fh:
+        rows = list(csv.DictReader(fh))
+    assert len(rows) == 400
+    need = {"t", "rpm_ref", "rpm_true", "rpm_meas", "fuel_cmd", "beta_true", "beta_hat",
+            "d_beta", "s", "u_l", "u_n", "mode", "stat_innovation"}
+    need |= {f"bias_true_{s}" for s in SENSORS} | {f"bias_hat_glr_{s}" for s in SENSORS}
+    need |= {f"bias_hat_pam_{s}" for s in SENSORS} | {f"stat_glr_{s}" for s in SENSORS}
+    need |= {"p2_true", "t2_true", "p3_true", "t3_true", "p4_true", "t4_true", "t4_rec"}
+    assert need <= set(rows[0])
+    assert float(rows[250]["bias_true_T4"]) == -0.02 and float(rows[150]["bias_true_T4"]) == 0.0
+    for png in ("response.png", "fd_T4.png", "ftc_compare.png"):
+        assert (sim_out / png).stat().st_size > 10_000
+
+
+def test_simulate_seed_override_changes_the_run(sim_out, tmp_path):
+    sc = tmp_path / "short.toml"
+    sc.write_text(textwrap.dedent(SHORT))
+    assert main(["simulate", "--scenario", str(sc), "--out", str(tmp_path / "o"), "--seed", "9"]) == 0
+    m = json.loads((tmp_path / "o" / "metrics.json").read_text())
+    assert m["seed"] == 9
+    assert m["tracking"] != json.loads((sim_out / "metrics.json").read_text())["tracking"]
+
+
+@pytest.mark.parametrize(
+    "argv,words",
+    [
+        (["simulate", "--scenario", "nominal", "--seed", "-1"], "seed must be >= 0"),
+        (["simulate", "--scenario", "nominal", "--controller", "lqr"], "invalid choice"),
+        (["simulate", "--scenario", "no-such"], "unknown scenario"),
+    ],
+)
+def test_bad_arguments_are_named(argv, words, capsys, tmp_path):
+    try:
+        rc = main([*argv, "--out", str(tmp_path / "o")])
+    except SystemExit as e:  # argparse
+        rc = e.code
+    assert rc == 2
+    assert words in capsys.readouterr().err
+
+
+def test_report_on_a_garbage_log_is_a_clear_error(tmp_path, capsys):
+    log = tmp_path / "bad.log"
+    log.write_text("garbage line\n")
+    assert main(["report", str(log), "--out", str(tmp_path / "o")]) == 2
+    assert "not a readable candump" in capsys.readouterr().err
+    assert main(["report", str(tmp_path / "missing.log")]) == 2
+    assert "does not exist" in capsys.readouterr().err
