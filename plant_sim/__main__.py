@@ -43,6 +43,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scenario", default="nominal", help="built-in name or scenario TOML")
     p.add_argument("--seed", type=seed_arg, default=None, help="override the scenario's seed")
     p.add_argument("--drills", action="store_true", help="accept TESTER_DRILL frames (once armed)")
+    p.add_argument("--model", default=None, metavar="TOML",
+                   help="truth model file (default: the shipped one, as the ECU's)")
+    p.add_argument("--b-scale", type=float, default=1.0, metavar="X",
+                   help="scale the truth model's fuel gain B, D by X (a plant unlike the ECU)")
     p.add_argument("--duration", type=float, default=None, metavar="S",
                    help="seconds of samples (default: the scenario's; 0: until signalled)")
     p.add_argument("--lockstep-timeout", type=float, default=5.0, metavar="S",
@@ -83,7 +87,14 @@ def main(argv: list[str] | None = None) -> int:
 
     duration = scenario.duration_s if args.duration is None else args.duration
     ticks = None if duration == 0 else max(1, round(duration / DT))
-    loop = PlantLoop(scenario, args.seed, DrillState(enabled=args.drills))
+    from turbojet.model import ModelError
+
+    try:
+        loop = PlantLoop(scenario, args.seed, DrillState(enabled=args.drills),
+                         model_path=args.model, b_scale=args.b_scale)
+    except ModelError as exc:
+        print(f"plant_sim: {exc}", file=sys.stderr)
+        return 2
     try:
         bus, cleanup = open_bus(args.bus, receive=RECEIVE_IDS)
     except BusSpecError as exc:

@@ -67,10 +67,12 @@ class PlantLoop:
     """Pure per-sample stepping of the plant with the scenario's fault schedule and drills."""
 
     def __init__(self, scenario: Scenario, seed: int | None = None,
-                 drills: DrillState | None = None) -> None:
+                 drills: DrillState | None = None, *, model_path: str | None = None,
+                 b_scale: float = 1.0) -> None:
         self.scenario = scenario
         rng = np.random.default_rng(scenario.seed if seed is None else seed)
-        truth = load_model(None).discretize(TS)
+        # the plant's truth model, configured apart from the ECU's design model
+        truth = load_model(model_path, b_scale=b_scale).discretize(TS)
         self.core = PlantCore(truth, rng, process_std=scenario.noise.process_std,
                               measurement_std=scenario.noise.measurement_std)
         self.faults = FaultSchedule(scenario.faults)

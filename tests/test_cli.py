@@ -87,3 +87,27 @@ def test_report_on_a_garbage_log_is_a_clear_error(tmp_path, capsys):
     assert "not a readable candump" in capsys.readouterr().err
     assert main(["report", str(tmp_path / "missing.log")]) == 2
     assert "does not exist" in capsys.readouterr().err
+
+
+def test_plant_can_differ_from_the_ecu_model(tmp_path, capsys):
+    """--plant-b-scale: a plant whose fuel gain is 20 % lower than the ECU's design model still
+    tracks (integral action) but needs more fuel; a bad model file is named."""
+    outs = {}
+    for scale in ("1.0", "0.8"):
+        d = tmp_path / scale
+        assert main(["simulate", "--scenario", "nominal", "--out", str(d),
+                     "--plant-b-scale", scale]) == 0
+        with (d / "trace.csv").open() as fh:
+            rows = list(csv.DictReader(fh))
+        outs[scale] = (float(rows[-1]["fuel_cmd"]), json.loads((d / "metrics.json").read_text()))
+    # the same rpm above the operating point needs 1/0.8 of the fuel deviation (u0 = 100 g/s)
+    ratio = (outs["0.8"][0] - 100.0) / (outs["1.0"][0] - 100.0)
+    assert ratio == pytest.approx(1 / 0.8, rel=0.1)
+    for _, m in outs.values():
+        assert m["tracking"]["rpm_rmse"] < 100.0
+    bad = tmp_path / "bad.toml"
+    bad.write_text('name = "x"\n')
+    capsys.readouterr()
+    assert main(["simulate", "--scenario", "nominal", "--out", str(tmp_path / "b"),
+                 "--plant-model", str(bad)]) == 2
+    assert "invalid engine model" in capsys.readouterr().err

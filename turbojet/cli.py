@@ -6,6 +6,7 @@ import argparse
 import sys
 
 from turbojet.commands import drill, montecarlo, report, run, simulate
+from turbojet.model import ModelError
 from turbojet.scenario import ScenarioError
 
 __all__ = ["main", "build_parser"]
@@ -30,7 +31,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         return int(args.func(args) or 0)
-    except ScenarioError as exc:
+    except (ScenarioError, ModelError) as exc:
         print(f"turbojet: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 from numpy.typing import NDArray
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 from scipy.signal import cont2discrete
 
 __all__ = [
@@ -38,6 +38,7 @@ __all__ = [
     "EngineData",
     "ContinuousModel",
     "DiscreteModel",
+    "ModelError",
     "load_engine_data",
     "load_model",
     "default_model_path",
@@ -128,12 +129,33 @@ def default_model_path() -> Path:
     return Path(str(resources.files("turbojet") / "data" / "engine.toml"))
 
 
+class ModelError(ValueError):
+    """An engine model file is missing or invalid; the message names the file and field."""
+
+
 def load_engine_data(path: str | Path | None = None) -> EngineData:
-    """Read and validate an engine model TOML file (default: the shipped one)."""
+    """Read and validate an engine model TOML file (default: the shipped one).
+
+    Raises
+    ------
+    ModelError
+        Missing file, bad TOML, or a field that breaks the schema (named in the message).
+    """
     p = Path(path) if path is not None else default_model_path()
-    with p.open("rb") as fh:
-        raw = tomllib.load(fh)
-    return EngineData.model_validate(raw)
+    try:
+        with p.open("rb") as fh:
+            raw = tomllib.load(fh)
+        return EngineData.model_validate(raw)
+    except FileNotFoundError:
+        raise ModelError(f"engine model file {p} does not exist") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ModelError(f"engine model file {p} is not valid TOML: {exc}") from None
+    except ValidationError as exc:
+        lines = [f"invalid engine model {p}:"]
+        for e in exc.errors():
+            loc = ".".join(str(x) for x in e["loc"]) or "(top level)"
+            lines.append(f"  {loc}: {e['msg'].removeprefix('Value error, ')}")
+        raise ModelError("\n".join(lines)) from None
 
 
 @dataclass(frozen=True)
@@ -238,6 +260,8 @@ def load_model(path: str | Path | None = None, *, b_scale: float = 1.0) -> Conti
     b_scale:
         Multiplies B (and D): a plant whose fuel gain differs from the ECU's design model.
     """
+    if not b_scale > 0.0:
+        raise ModelError(f"b_scale must be > 0, got {b_scale}")
     data = load_engine_data(path)
     return ContinuousModel(
         A=np.array(data.A, dtype=float),

@@ -12,10 +12,10 @@ from pydantic import ValidationError
 
 from ecu.config import EcuConfig
 from turbojet.scenario import Scenario, ScenarioError
-from turbojet.sim import run_closed_loop
+from turbojet.sim import PlantOptions, run_closed_loop
 from turbojet.wire.view import WireView
 
-__all__ = ["build_config", "load_ecu_config", "offline_run"]
+__all__ = ["build_config", "load_ecu_config", "offline_run", "plant_options"]
 
 
 def load_ecu_config(path: Path | None) -> EcuConfig:
@@ -43,7 +43,17 @@ def build_config(args: argparse.Namespace) -> EcuConfig:
     )
 
 
-def offline_run(scenario: Scenario, config: EcuConfig, *, seed: int) -> dict[str, np.ndarray]:
+def plant_options(args: argparse.Namespace) -> PlantOptions:
+    """The plant's truth-model options of a command (``--plant-model``, ``--plant-b-scale``)."""
+    return PlantOptions(
+        model_path=getattr(args, "plant_model", None),
+        b_scale=getattr(args, "plant_b_scale", 1.0),
+    )
+
+
+def offline_run(
+    scenario: Scenario, config: EcuConfig, *, seed: int, plant: PlantOptions = PlantOptions()
+) -> dict[str, np.ndarray]:
     """Closed loop through the wire's quantisation; returns the columns as the wire shows them
     (ECU columns quantised like the status frames), plus the offline-only true states."""
     wire = WireView()
@@ -51,6 +61,7 @@ def offline_run(scenario: Scenario, config: EcuConfig, *, seed: int) -> dict[str
         scenario,
         config,
         seed=seed,
+        plant=plant,
         quantize_meas=wire.sensors,
         quantize_cmd=wire.fuel,
     )

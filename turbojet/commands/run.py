@@ -40,7 +40,7 @@ from turbojet.bus import (
     start_broker,
 )
 from turbojet.commands.report import outputs_from_log, summary, truncate_scenario
-from turbojet.commands.simulate import add_ecu_options
+from turbojet.commands.simulate import add_ecu_options, add_plant_options
 from turbojet.runs import build_config
 from turbojet.scenario import ScenarioError, load_scenario, seed_arg
 
@@ -71,6 +71,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="ECU SCHED_FIFO priority (needs CAP_SYS_NICE)")
     p.add_argument("--cpu", default=None, metavar="N[,M]", help="pin the ECU to CPU(s)")
     add_ecu_options(p)
+    add_plant_options(p)
     p.set_defaults(func=run)
 
 
@@ -207,6 +208,10 @@ def run(args: argparse.Namespace) -> int:
                          "--startup-timeout", repr(args.startup_timeout)]
             if args.drills:
                 plant_cmd.append("--drills")
+            if args.plant_model is not None:
+                plant_cmd += ["--model", str(args.plant_model)]
+            if args.plant_b_scale != 1.0:
+                plant_cmd += ["--b-scale", repr(args.plant_b_scale)]
             t_plant = time.monotonic()
             plant = _spawn(plant_cmd, out / "plant.log")
             while plant.poll() is None:

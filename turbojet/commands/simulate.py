@@ -8,7 +8,7 @@ from pathlib import Path
 
 from turbojet.plots import plot_compare
 from turbojet.report import write_outputs
-from turbojet.runs import build_config, offline_run
+from turbojet.runs import build_config, offline_run, plant_options
 from turbojet.scenario import load_scenario, seed_arg
 
 
@@ -24,6 +24,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "ftc_compare.png (the paper's Fig. 3c-f / 4c-f)",
     )
     add_ecu_options(p)
+    add_plant_options(p)
     p.set_defaults(func=run)
 
 
@@ -37,12 +38,21 @@ def add_ecu_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--ecu-config", type=Path, default=None, help="ECU core config TOML")
 
 
+def add_plant_options(p: argparse.ArgumentParser) -> None:
+    """The plant's truth model, configured apart from the ECU's (simulate and run)."""
+    p.add_argument("--plant-model", default=None, metavar="TOML",
+                   help="the plant's truth model file (default: the ECU's design model)")
+    p.add_argument("--plant-b-scale", type=float, default=1.0, metavar="X",
+                   help="scale the plant's fuel gain by X: a plant that differs from the ECU")
+
+
 def run(args: argparse.Namespace) -> int:
     scenario = load_scenario(args.scenario)
     config = build_config(args)
     out = args.out or Path("out") / scenario.name
     seed = scenario.seed if args.seed is None else args.seed
-    cols = offline_run(scenario, config, seed=seed)
+    plant = plant_options(args)
+    cols = offline_run(scenario, config, seed=seed, plant=plant)
     metrics = write_outputs(cols, scenario, config, seed, out)
     if args.compare:
         runs = {_label(config.controller, config.ftc): cols}
@@ -50,7 +60,7 @@ def run(args: argparse.Namespace) -> int:
             label = _label(ctrl, ftc)
             if label not in runs:
                 other = config.model_copy(update={"controller": ctrl, "ftc": ftc})
-                runs[label] = offline_run(scenario, other, seed=seed)
+                runs[label] = offline_run(scenario, other, seed=seed, plant=plant)
         order = ("PI", "SMC, no FTC", "SMC-FTC")  # SMC-FTC drawn last, on top
         runs = {k: runs[k] for k in sorted(runs, key=lambda k: order.index(k) if k in order else 9)}
         plot_compare(runs, list(scenario.faults), out / "ftc_compare.png",
