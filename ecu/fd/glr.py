@@ -85,8 +85,11 @@ class RobustKF:
         if self.nis > self.gate:
             s = (eps @ self._r_inv @ eps - np.trace(cpc @ self._r_inv)) / self.p
             self.scale = max(self.floor, float(s))
-        py = cpc + self.scale * self._r  # Eq. 45
-        self.py_inv = np.linalg.inv(py)
+        # Eq. 45; with S_k = 1 (almost every tick) P_y is the nominal V, already inverted
+        if self.scale == 1.0:
+            self.py_inv = self.v_inv
+        else:
+            self.py_inv = np.linalg.inv(cpc + self.scale * self._r)
         self.K = p_pred @ self._c.T @ self.py_inv
         self.x = x_pred + self.K @ eps  # Eq. 46
         self.P = (self._eye - self.K @ self._c) @ p_pred  # Eq. 47
