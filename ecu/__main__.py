@@ -14,15 +14,9 @@ import sys
 from pathlib import Path
 
 from turbojet.bus import SPEC_HELP, BusSpecError
+from turbojet.cliargs import cpus_arg
 
 __all__ = ["build_parser", "main"]
-
-
-def _cpus(text: str) -> list[int]:
-    try:
-        return [int(x) for x in text.split(",") if x.strip()]
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"--cpu wants N or N,M,..., got {text!r}") from None
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -40,7 +34,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="stop after S seconds (lockstep: after S/0.01 steps)")
     p.add_argument("--realtime-priority", type=int, default=None, metavar="N",
                    help="SCHED_FIFO priority 1..99 (needs CAP_SYS_NICE)")
-    p.add_argument("--cpu", type=_cpus, default=None, metavar="N[,M]", help="pin to CPU(s)")
+    p.add_argument("--cpu", type=cpus_arg, default=None, metavar="N[,M]", help="pin to CPU(s)")
     p.add_argument("--log-level", choices=("debug", "info", "warning", "error"), default=None)
     return p
 

@@ -89,13 +89,10 @@ class EcuCore:
         self._was_transient = False
         self._k = 0
         self._u_prev = model.u0
-        self._du_max = model.fuel.rate_max * model.ts
 
     def _limit(self, u: float) -> float:
         """The actuator's limits, applied by the ECU too so that command = applied fuel."""
-        f = self.model.fuel
-        u = min(max(u, f.min), f.max)
-        return min(max(u, self._u_prev - self._du_max), self._u_prev + self._du_max)
+        return self.model.fuel.clamp(u, self._u_prev, self.model.ts)
 
     def step(self, y: NDArray[np.float64], t: float) -> tuple[float, EcuStatus]:
         """One control period at sample time ``t`` with measurement ``y`` (shape (5,))."""

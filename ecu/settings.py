@@ -33,6 +33,7 @@ from pydantic_settings import (
 
 from ecu.config import EcuConfig
 from turbojet.bus import environ_bus_default, parse_bus_spec
+from turbojet.cliargs import format_validation_error
 
 __all__ = ["EcuSettings", "SettingsError", "load_settings"]
 
@@ -95,17 +96,6 @@ class EcuSettings(BaseSettings):
         return tuple(sources)
 
 
-def _format(source: str, err: ValidationError) -> str:
-    lines = [f"invalid ECU settings ({source}):"]
-    for e in err.errors():
-        loc = ".".join(str(x) for x in e["loc"]) or "(top level)"
-        msg = e["msg"].removeprefix("Value error, ")
-        if e["type"] == "extra_forbidden":
-            msg = "unknown setting"
-        lines.append(f"  {loc}: {msg} (got {e.get('input')!r})")
-    return "\n".join(lines)
-
-
 def load_settings(path: Path | None = None, **overrides: Any) -> EcuSettings:
     """Settings from ``path`` (TOML/JSON, optional), ``TURBOJET_ECU_*`` and ``overrides``
     (e.g. the command line: ``mode="lockstep"``, ``core={"controller": "smc"}``; nested dicts
@@ -124,7 +114,9 @@ def load_settings(path: Path | None = None, **overrides: Any) -> EcuSettings:
     try:
         return EcuSettings(**overrides)
     except ValidationError as exc:
-        raise SettingsError(_format(source + ", command line", exc)) from None
+        raise SettingsError(format_validation_error(
+            f"invalid ECU settings ({source}, command line):", exc, unknown="unknown setting",
+            show_input=True)) from None
     except ValueError as exc:  # e.g. malformed JSON in an environment variable or file
         raise SettingsError(f"invalid ECU settings ({source}): {exc}") from None
     finally:

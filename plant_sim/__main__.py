@@ -13,31 +13,16 @@ from __future__ import annotations
 import argparse
 import sys
 
-from turbojet.bus import SPEC_HELP, BusSpecError, environ_bus_default, parse_bus_spec
-from turbojet.scenario import seed_arg
+from turbojet.bus import SPEC_HELP, BusSpecError, environ_bus_default
+from turbojet.cliargs import bus_arg, cpus_arg, seed_arg
 
 __all__ = ["build_parser", "main"]
-
-
-def _cpus(text: str) -> list[int]:
-    try:
-        return [int(x) for x in text.split(",") if x.strip()]
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"--cpu wants N or N,M,..., got {text!r}") from None
-
-
-def _bus(text: str) -> str:
-    try:
-        parse_bus_spec(text)
-    except BusSpecError as exc:
-        raise argparse.ArgumentTypeError(str(exc)) from None
-    return text
 
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m plant_sim",
                                 description="Turbojet plant simulator process (100 Hz).")
-    p.add_argument("--bus", type=_bus, default=environ_bus_default(),
+    p.add_argument("--bus", type=bus_arg, default=environ_bus_default(),
                    help=f"{SPEC_HELP} (default $TURBOJET_BUS or auto)")
     p.add_argument("--mode", choices=("realtime", "lockstep"), default="realtime")
     p.add_argument("--scenario", default="nominal", help="built-in name or scenario TOML")
@@ -56,7 +41,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--stale-periods", type=float, default=3.0,
                    help="realtime: hold + FuelCmdStale after this many periods without command")
     p.add_argument("--realtime-priority", type=int, default=None, metavar="N")
-    p.add_argument("--cpu", type=_cpus, default=None, metavar="N[,M]")
+    p.add_argument("--cpu", type=cpus_arg, default=None, metavar="N[,M]")
     p.add_argument("--log-level", choices=("debug", "info", "warning", "error"), default="info")
     return p
 

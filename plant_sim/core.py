@@ -81,7 +81,6 @@ class PlantCore:
         self._noise_v = np.empty(m.p)
         self._u_applied = m.u0
         self._u_eff = m.u0
-        self._du_max = m.fuel.rate_max * m.ts
 
     # -- faults ----------------------------------------------------------------------------
     def set_actuator_loss(self, beta: float) -> None:
@@ -109,14 +108,9 @@ class PlantCore:
 
     def limit(self, fuel_cmd: float) -> float:
         """Actuator limits: range clip, then slew against the last applied fuel."""
-        f = self.model.fuel
-        u = min(max(fuel_cmd, f.min), f.max) if np.isfinite(fuel_cmd) else self._u_applied
-        du = u - self._u_applied
-        if du > self._du_max:
-            u = self._u_applied + self._du_max
-        elif du < -self._du_max:
-            u = self._u_applied - self._du_max
-        return u
+        if not np.isfinite(fuel_cmd):
+            return self._u_applied
+        return self.model.fuel.clamp(fuel_cmd, self._u_applied, self.model.ts)
 
     def step(self, fuel_cmd: float) -> PlantSample:
         """Apply ``fuel_cmd`` (g/s, absolute) over one period; return the sample at k + 1."""

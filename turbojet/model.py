@@ -63,6 +63,13 @@ class FuelLimits(BaseModel):
     max: float = Field(gt=0.0)
     rate_max: float = Field(gt=0.0)
 
+    def clamp(self, u: float, u_prev: float, ts: float) -> float:
+        """The actuator's limits: range [min, max], then the slew window around ``u_prev``.
+        Applied by the plant (physics) and by the ECU (so that command = applied fuel)."""
+        u = min(max(u, self.min), self.max)
+        du = self.rate_max * ts
+        return min(max(u, u_prev - du), u_prev + du)
+
     @model_validator(mode="after")
     def _ordered(self) -> "FuelLimits":
         if not self.min < self.max:
@@ -151,11 +158,9 @@ def load_engine_data(path: str | Path | None = None) -> EngineData:
     except tomllib.TOMLDecodeError as exc:
         raise ModelError(f"engine model file {p} is not valid TOML: {exc}") from None
     except ValidationError as exc:
-        lines = [f"invalid engine model {p}:"]
-        for e in exc.errors():
-            loc = ".".join(str(x) for x in e["loc"]) or "(top level)"
-            lines.append(f"  {loc}: {e['msg'].removeprefix('Value error, ')}")
-        raise ModelError("\n".join(lines)) from None
+        from turbojet.cliargs import format_validation_error
+
+        raise ModelError(format_validation_error(f"invalid engine model {p}:", exc)) from None
 
 
 @dataclass(frozen=True)

@@ -32,6 +32,7 @@ from typing import Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+from turbojet.cliargs import format_validation_error
 from turbojet.model import SENSORS, TS
 
 __all__ = [
@@ -44,7 +45,6 @@ __all__ = [
     "builtin_scenarios",
     "FaultSchedule",
     "onset_tick",
-    "seed_arg",
 ]
 
 Target = Literal["actuator", "RPM", "P2", "T2", "P4", "T4"]
@@ -174,19 +174,6 @@ def builtin_scenarios() -> list[str]:
     return sorted(p.stem for p in builtin_dir().glob("*.toml"))
 
 
-def _format_error(source: str, err: ValidationError) -> str:
-    lines = [f"invalid scenario {source}:"]
-    for e in err.errors():
-        loc = ".".join(str(x) for x in e["loc"]) or "(top level)"
-        msg = e["msg"].removeprefix("Value error, ")
-        if e["type"] == "extra_forbidden":
-            msg = "unknown field (not part of the scenario schema)"
-        elif e["type"] == "literal_error":
-            msg = f"{msg}, got {e.get('input')!r}"
-        lines.append(f"  {loc}: {msg}")
-    return "\n".join(lines)
-
-
 def load_scenario(name_or_path: str | Path) -> Scenario:
     """Load a built-in scenario by name, or any scenario file by path.
 
@@ -213,20 +200,10 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
     try:
         return Scenario.model_validate(raw)
     except ValidationError as exc:
-        raise ScenarioError(_format_error(str(path), exc)) from None
-
-
-def seed_arg(text: str) -> int:
-    """argparse type for ``--seed``: a whole number >= 0 (numpy's generators need that)."""
-    import argparse
-
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"seed must be a whole number, got {text!r}") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"seed must be >= 0, got {value}")
-    return value
+        msg = format_validation_error(
+            f"invalid scenario {path}:", exc, unknown="unknown field (not part of the scenario schema)"
+        )
+        raise ScenarioError(msg) from None
 
 
 def onset_tick(onset_s: float, ts: float = TS) -> int:

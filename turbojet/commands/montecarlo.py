@@ -8,7 +8,8 @@ from pathlib import Path
 
 from turbojet.montecarlo import format_table, monte_carlo
 from turbojet.runs import build_config
-from turbojet.scenario import ScenarioError, load_scenario, seed_arg
+from turbojet.cliargs import seed_arg
+from turbojet.scenario import ScenarioError, load_scenario
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:

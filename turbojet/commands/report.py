@@ -26,7 +26,8 @@ from turbojet.logdecode import DecodedLog, decode_bus_log, scenario_from_columns
 from turbojet.model import TS
 from turbojet.report import write_outputs
 from turbojet.runs import load_ecu_config
-from turbojet.scenario import Scenario, ScenarioError, load_scenario, seed_arg
+from turbojet.cliargs import seed_arg
+from turbojet.scenario import Scenario, ScenarioError, load_scenario
 
 __all__ = ["add_parser", "outputs_from_log", "run", "summary", "truncate_scenario"]
 

@@ -1,0 +1,56 @@
+"""Argument types and error formatting shared by every command line of the project
+(``turbojet``, ``python -m ecu``, ``python -m plant_sim``): one wording for one mistake."""
+
+from __future__ import annotations
+
+import argparse
+
+from pydantic import ValidationError
+
+__all__ = ["bus_arg", "cpus_arg", "format_validation_error", "seed_arg"]
+
+
+def seed_arg(text: str) -> int:
+    """``--seed``: a whole number >= 0 (numpy's generators need that)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"seed must be a whole number, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"seed must be >= 0, got {value}")
+    return value
+
+
+def cpus_arg(text: str) -> list[int]:
+    """``--cpu``: ``N`` or ``N,M,...``."""
+    try:
+        return [int(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--cpu wants N or N,M,..., got {text!r}") from None
+
+
+def bus_arg(text: str) -> str:
+    """``--bus``: a bus spec :func:`turbojet.bus.parse_bus_spec` accepts (kept as text)."""
+    from turbojet.bus import BusSpecError, parse_bus_spec
+
+    try:
+        parse_bus_spec(text)
+    except BusSpecError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+    return text
+
+
+def format_validation_error(
+    title: str, err: ValidationError, *, unknown: str = "unknown field", show_input: bool = False
+) -> str:
+    """One line per problem: ``  field.path: what is wrong`` under ``title``."""
+    lines = [title]
+    for e in err.errors():
+        loc = ".".join(str(x) for x in e["loc"]) or "(top level)"
+        msg = e["msg"].removeprefix("Value error, ")
+        if e["type"] == "extra_forbidden":
+            msg = unknown
+        elif e["type"] == "literal_error" or show_input:
+            msg = f"{msg}, got {e.get('input')!r}"
+        lines.append(f"  {loc}: {msg}")
+    return "\n".join(lines)
