@@ -13,7 +13,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from turbojet.bus import SPEC_HELP, BusSpecError
+from turbojet.bus import SPEC_HELP
 from turbojet.cliargs import cpus_arg
 
 __all__ = ["build_parser", "main"]
@@ -79,21 +79,10 @@ def main(argv: list[str] | None = None) -> int:
     config_realtime_process(settings.cpus, settings.realtime_priority, log)
 
     from ecu.process import RECEIVE_IDS, EcuProcess
-    from turbojet.bus import open_bus
+    from turbojet.bus import run_on_bus
 
-    try:
-        bus, cleanup = open_bus(settings.bus, receive=RECEIVE_IDS)
-    except BusSpecError as exc:
-        log.error("bus_error", error=str(exc))
-        print(f"ecu: {exc}", file=sys.stderr)
-        return 1
-    try:
-        return EcuProcess(settings, bus, log, scenario).run(stop)
-    except Exception:
-        log.exception("crashed")
-        return 1
-    finally:
-        cleanup()
+    return run_on_bus("ecu", settings.bus, RECEIVE_IDS, log,
+                      lambda bus: EcuProcess(settings, bus, log, scenario).run(stop))
 
 
 if __name__ == "__main__":

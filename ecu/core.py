@@ -85,6 +85,7 @@ class EcuCore:
         self.mu_acc = np.zeros(model.p)  # accepted GLR biases, fraction of nominal
         self._y_dev = np.zeros(model.p)
         self._y_fd = np.zeros(model.p)
+        self._y_glr = np.zeros(model.p)
         self._bias_sel = np.zeros(model.p)
         self._was_transient = False
         self._k = 0
@@ -110,7 +111,9 @@ class EcuCore:
         np.multiply(self._bias_sel, y0, out=self._y_fd)
         np.subtract(self._y_dev, self._y_fd, out=self._y_fd)
         self.actuator_fd.step(self._y_fd, u_prev)
-        self.rkf.step(self._y_dev - self.mu_acc * y0, du_eff)
+        np.multiply(self.mu_acc, y0, out=self._y_glr)
+        np.subtract(self._y_dev, self._y_glr, out=self._y_glr)
+        self.rkf.step(self._y_glr, du_eff)
         self.glr.step(self.rkf, u_prev)
         self.pam.step(self._y_dev, du_eff)
         # -- supervisor

@@ -13,7 +13,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from turbojet.bus import SPEC_HELP, BusSpecError, environ_bus_default
+from turbojet.bus import SPEC_HELP, environ_bus_default
 from turbojet.cliargs import bus_arg, cpus_arg, seed_arg
 
 __all__ = ["build_parser", "main"]
@@ -68,7 +68,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from plant_sim.frames import DrillState
     from plant_sim.process import RECEIVE_IDS, PlantLoop, PlantProcess
-    from turbojet.bus import open_bus
+    from turbojet.bus import run_on_bus
 
     duration = scenario.duration_s if args.duration is None else args.duration
     ticks = None if duration == 0 else max(1, round(duration / DT))
@@ -80,24 +80,14 @@ def main(argv: list[str] | None = None) -> int:
     except ModelError as exc:
         print(f"plant_sim: {exc}", file=sys.stderr)
         return 2
-    try:
-        bus, cleanup = open_bus(args.bus, receive=RECEIVE_IDS)
-    except BusSpecError as exc:
-        log.error("bus_error", error=str(exc))
-        print(f"plant_sim: {exc}", file=sys.stderr)
-        return 1
-    try:
+    def body(bus) -> int:
         proc = PlantProcess(loop, bus, mode=args.mode, ticks=ticks,
                             lockstep_timeout=args.lockstep_timeout,
                             startup_timeout=args.startup_timeout,
                             stale_periods=args.stale_periods, log=log)
         return proc.run(stop)
-    except Exception:
-        log.exception("crashed")
-        return 1
-    finally:
-        cleanup()
 
+    return run_on_bus("plant_sim", args.bus, RECEIVE_IDS, log, body)
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -93,10 +93,6 @@ class PlantCore:
         """Additive bias on ``sensor`` as a fraction of its nominal value (0 clears)."""
         self.bias[SENSORS.index(sensor)] = float(fraction)
 
-    def clear_faults(self) -> None:
-        self.beta = 0.0
-        self.bias[:] = 0.0
-
     # -- stepping --------------------------------------------------------------------------
     def reset(self) -> PlantSample:
         """Start at the operating point in steady state; return the sample at k = 0."""
@@ -146,9 +142,3 @@ class PlantCore:
             fuel_applied=self._u_applied,
             fuel_effective=self._u_eff,
         )
-
-    @property
-    def y_true(self) -> Array:
-        """Noise-free, fault-free sensor values at the current sample (absolute)."""
-        du = self._u_eff - self.model.u0
-        return self._y0 + self._c @ self._x + self._d * du

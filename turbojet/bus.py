@@ -37,7 +37,7 @@ import time
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import IO
+from typing import IO, Any
 
 import can
 
@@ -55,6 +55,7 @@ __all__ = [
     "open_bus",
     "parse_bus_spec",
     "resolve_spec",
+    "run_on_bus",
     "start_broker",
     "vcan_up",
 ]
@@ -257,6 +258,30 @@ def open_bus(
             broker.stop()
 
     return bus, cleanup
+
+
+def run_on_bus(
+    prog: str,
+    spec: str,
+    receive: list[int] | None,
+    log: Any,
+    body: Callable[[can.BusABC], int],
+) -> int:
+    """The process shell of ``python -m ecu`` / ``python -m plant_sim``: open the bus, run
+    ``body(bus)``, log a crash, always clean up. Exit code 1 on a bus error or a crash."""
+    try:
+        bus, cleanup = open_bus(spec, receive=receive)
+    except BusSpecError as exc:
+        log.error("bus_error", error=str(exc))
+        print(f"{prog}: {exc}", file=sys.stderr)
+        return 1
+    try:
+        return body(bus)
+    except Exception:
+        log.exception("crashed")
+        return 1
+    finally:
+        cleanup()
 
 
 @contextlib.contextmanager

@@ -20,7 +20,7 @@ another file or scale its input gain) so that a drill can run a plant that diffe
 from __future__ import annotations
 
 import tomllib
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from functools import cached_property
 from importlib import resources
 from pathlib import Path
@@ -218,7 +218,6 @@ class DiscreteModel:
     u0: float
     fuel: FuelLimits
     name: str = ""
-    _cache: dict = field(default_factory=dict, repr=False, compare=False)
 
     @property
     def n(self) -> int:

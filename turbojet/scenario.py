@@ -116,13 +116,6 @@ class Reference(BaseModel):
                 break
         return value
 
-    def sampled(self, ticks: int, ts: float = TS) -> np.ndarray:
-        """Reference at every tick k = 0..ticks-1 (shape (ticks,))."""
-        out = np.empty(ticks)
-        for k in range(ticks):
-            out[k] = self.at(k * ts)
-        return out
-
 
 class Noise(BaseModel):
     """Noise levels as fractions of nominal values (paper Sec. 4: 0.0004, read as 0.04 %)."""

@@ -22,7 +22,7 @@ from ecu.status import EcuStatus
 from plant_sim.core import PlantCore
 from turbojet.model import SENSORS, TS, load_model
 from turbojet.scenario import FaultSchedule, Scenario
-from turbojet.trace import Trace
+from turbojet.trace import BIAS_TRUE, MEAS_COLUMNS, TRUE_COLUMNS, Trace
 
 __all__ = ["PlantOptions", "run_closed_loop", "record_status"]
 
@@ -85,10 +85,9 @@ def run_closed_loop(
     n = scenario.ticks
     tr = Trace(n)
     cols = {c: tr[c] for c in tr.columns}
-    true_cols = [cols[c] for c in ("rpm_true", "p2_true", "t2_true", "p3_true", "t3_true",
-                                   "p4_true", "t4_true")]
-    meas_cols = [cols[f"{s.lower()}_meas"] for s in SENSORS]
-    bias_cols = [cols[f"bias_true_{s}"] for s in SENSORS]
+    true_cols = [cols[c] for c in TRUE_COLUMNS]
+    meas_cols = [cols[c] for c in MEAS_COLUMNS]
+    bias_cols = [cols[c] for c in BIAS_TRUE]
 
     faults.advance(0)
     pc.bias[:] = faults.bias
@@ -109,7 +108,6 @@ def run_closed_loop(
             col[k] = faults.bias[i]
         cols["beta_true"][k] = faults.beta
         cols["fuel_cmd"][k] = u
-        cols["fuel_applied"][k] = pc.limit(u)
         record_status(tr, k, st)
         if on_tick is not None:
             on_tick(k, st)
@@ -118,4 +116,5 @@ def run_closed_loop(
         faults.advance(k + 1)
         pc.bias[:] = faults.bias
         sample = pc.step(u)
+        cols["fuel_applied"][k] = sample.fuel_applied  # applied over [k, k+1)
     return tr

@@ -22,7 +22,7 @@ import numpy as np
 
 from turbojet.model import SENSORS, STATES
 
-__all__ = ["COLUMNS", "Trace", "TRUE_COLUMNS", "MEAS_COLUMNS"]
+__all__ = ["BIAS_TRUE", "COLUMNS", "MEAS_COLUMNS", "TRUE_COLUMNS", "Trace"]
 
 TRUE_COLUMNS = tuple(f"{s.lower()}_true" for s in STATES)
 MEAS_COLUMNS = tuple(f"{s.lower()}_meas" for s in SENSORS)
@@ -73,11 +73,6 @@ class Trace:
     def __contains__(self, name: str) -> bool:
         return name in self._index
 
-    def truncate(self, ticks: int) -> None:
-        """Keep the first ``ticks`` rows (a run that stopped early)."""
-        self._data = self._data[:, :ticks]
-        self.ticks = ticks
-
     def as_dict(self) -> dict[str, np.ndarray]:
         return {c: self._data[i] for c, i in self._index.items()}
 
@@ -93,14 +88,3 @@ class Trace:
                 w.writerow(
                     "" if np.isnan(col[r]) else f.format(col[r]) for col, f in zip(cols, fmts)
                 )
-
-    @classmethod
-    def read_csv(cls, path: str | Path) -> "Trace":
-        with Path(path).open(newline="") as fh:
-            rows = list(csv.reader(fh))
-        header, body = tuple(rows[0]), rows[1:]
-        tr = cls(len(body), header)
-        for r, row in enumerate(body):
-            for c, v in enumerate(row):
-                tr._data[c, r] = float(v) if v != "" else np.nan
-        return tr

@@ -149,7 +149,8 @@ class Supervisor:
         cand_p = best_p if (d_tau[best_p] > thr_p and not o.act_transient) else -1
         self._pam.update(cand_p)
         low_p = d_tau <= self.clear_ratio * thr_p
-        self._pam_below[:] = np.where(low_p, self._pam_below + 1, 0)
+        self._pam_below += 1
+        self._pam_below[~low_p] = 0
         self._pam_faulty[self._pam_below >= self.clear] = False
         if cand_p >= 0 and self._pam.count >= self.confirm:
             self._pam_faulty[cand_p] = True
