@@ -14,8 +14,8 @@ import numpy as np
 from ecu.config import EcuConfig
 from ecu.core import EcuCore, design_model
 from plant_sim.core import PlantCore
-from turbojet.model import TS, load_model
-from turbojet.scenario import FaultSchedule, load_scenario
+from turbojet_shared.model import TS, load_model
+from turbojet_shared.scenario import FaultSchedule, load_scenario
 
 
 def main() -> None:

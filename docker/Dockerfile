@@ -17,9 +17,10 @@ WORKDIR /opt/turbojet
 COPY pyproject.toml README.md ./
 COPY dbc/ dbc/
 COPY scenarios/ scenarios/
+COPY turbojet_shared/ turbojet_shared/
 COPY turbojet/ turbojet/
 COPY ecu/ ecu/
 COPY plant_sim/ plant_sim/
 
 RUN pip install . \
- && python -c "import ecu, plant_sim, turbojet, can, cantools, numpy, scipy"
+ && python -c "import turbojet_shared, ecu, plant_sim, turbojet, can, cantools, numpy, scipy"

@@ -13,8 +13,8 @@ import argparse
 import sys
 from pathlib import Path
 
-from turbojet.bus import SPEC_HELP
-from turbojet.cliargs import cpus_arg
+from turbojet_shared.bus import SPEC_HELP
+from turbojet_shared.cliargs import cpus_arg
 
 __all__ = ["build_parser", "main"]
 
@@ -63,7 +63,7 @@ def overrides(args: argparse.Namespace) -> dict:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     from ecu.settings import SettingsError, load_settings
-    from turbojet.scenario import ScenarioError, load_scenario
+    from turbojet_shared.scenario import ScenarioError, load_scenario
 
     try:
         settings = load_settings(args.config, **overrides(args))
@@ -72,14 +72,14 @@ def main(argv: list[str] | None = None) -> int:
         print(f"ecu: {exc}", file=sys.stderr)
         return 2
 
-    from turbojet.realtime import StopFlag, config_realtime_process, configure_logging
+    from turbojet_shared.realtime import StopFlag, config_realtime_process, configure_logging
 
     log = configure_logging(settings.log_level, "ecu")
     stop = StopFlag().install()
     config_realtime_process(settings.cpus, settings.realtime_priority, log)
 
     from ecu.process import RECEIVE_IDS, EcuProcess
-    from turbojet.bus import run_on_bus
+    from turbojet_shared.bus import run_on_bus
 
     return run_on_bus("ecu", settings.bus, RECEIVE_IDS, log,
                       lambda bus: EcuProcess(settings, bus, log, scenario).run(stop))

@@ -20,8 +20,8 @@ from ecu.fd.pam import PAMFilter
 from ecu.fd.supervisor import Supervisor
 from ecu.fd.thresholds import resolved_thresholds
 from ecu.status import EcuStatus, Isolated, Mode
-from turbojet.model import DiscreteModel, load_model
-from turbojet.scenario import Reference
+from turbojet_shared.model import DiscreteModel, load_model
+from turbojet_shared.scenario import Reference
 
 __all__ = ["EcuCore", "design_model"]
 

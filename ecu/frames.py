@@ -1,7 +1,7 @@
 """What the ECU reads from and writes to the bus, as pure functions (no bus, no clock).
 
 Receive: :class:`SensorAssembler` collects the five ``PLANT_SENS_*`` frames of one ``Tick`` into
-a :class:`SensorSet` (the measurement vector in :data:`~turbojet.model.SENSORS` order, exactly
+a :class:`SensorSet` (the measurement vector in :data:`~turbojet_shared.model.SENSORS` order, exactly
 the decoded values).
 
 Send, per control step, in this order (the order is part of the contract: a log decoder
@@ -23,10 +23,10 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ecu.status import EcuStatus, Mode
-from turbojet.model import SENSORS
-from turbojet.realtime import TICK_MODULUS
-from turbojet.wire.codec import Frame
-from turbojet.wire.view import SENSOR_SIGNALS
+from turbojet_shared.model import SENSORS
+from turbojet_shared.realtime import TICK_MODULUS
+from turbojet_shared.wire.codec import Frame
+from turbojet_shared.wire.view import SENSOR_SIGNALS
 
 __all__ = [
     "SENSOR_MESSAGES",

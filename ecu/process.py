@@ -11,7 +11,7 @@ In both modes a Tick 3 or more behind the last step, or more than 100 ahead, mea
 restarted (``plant_restart`` event): the ECU starts afresh with a new core and unwraps Ticks
 from there, so a restarted plant (systemd ``Restart=``) is served without restarting the ECU.
 
-**realtime** (timer-driven): a :class:`~turbojet.realtime.Ratekeeper` on absolute 10 ms
+**realtime** (timer-driven): a :class:`~turbojet_shared.realtime.Ratekeeper` on absolute 10 ms
 deadlines; until each deadline the process receives frames, at the deadline it steps the core
 once for every new complete, fresh sensor set (oldest first, normally exactly one; at most
 ``max_catchup``, older ones are dropped and counted as ``skipped``). When no new set has arrived
@@ -50,11 +50,11 @@ from ecu.frames import (
 )
 from ecu.settings import EcuSettings
 from ecu.status import Mode
-from turbojet.bus import Sender
-from turbojet.model import TS
-from turbojet.realtime import DT, Ratekeeper, StopFlag, TickUnwrapper
-from turbojet.scenario import Scenario, load_scenario
-from turbojet.wire.codec import Parser, Rejection, load_database
+from turbojet_shared.bus import Sender
+from turbojet_shared.model import TS
+from turbojet_shared.realtime import DT, Ratekeeper, StopFlag, TickUnwrapper
+from turbojet_shared.scenario import Scenario, load_scenario
+from turbojet_shared.wire.codec import Parser, Rejection, load_database
 
 __all__ = ["HB_INIT", "HB_RUNNING", "HB_STOPPING", "RECEIVE_IDS", "EcuProcess"]
 

@@ -32,8 +32,8 @@ from pydantic_settings import (
 )
 
 from ecu.config import EcuConfig
-from turbojet.bus import environ_bus_default, parse_bus_spec
-from turbojet.cliargs import format_validation_error
+from turbojet_shared.bus import environ_bus_default, parse_bus_spec
+from turbojet_shared.cliargs import format_validation_error
 
 __all__ = ["EcuSettings", "SettingsError", "load_settings"]
 

@@ -12,7 +12,7 @@ from enum import IntEnum
 import numpy as np
 from numpy.typing import NDArray
 
-from turbojet.model import SENSORS
+from turbojet_shared.model import SENSORS
 
 __all__ = ["Mode", "Isolated", "EcuStatus", "TARGETS"]
 

@@ -13,8 +13,8 @@ from __future__ import annotations
 import argparse
 import sys
 
-from turbojet.bus import SPEC_HELP, environ_bus_default
-from turbojet.cliargs import bus_arg, cpus_arg, seed_arg
+from turbojet_shared.bus import SPEC_HELP, environ_bus_default
+from turbojet_shared.cliargs import bus_arg, cpus_arg, seed_arg
 
 __all__ = ["build_parser", "main"]
 
@@ -54,8 +54,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.duration == 0 and args.mode == "lockstep":
         parser.error("--duration 0 (run until signalled) is for realtime mode")
 
-    from turbojet.realtime import DT, StopFlag, config_realtime_process, configure_logging
-    from turbojet.scenario import ScenarioError, load_scenario
+    from turbojet_shared.realtime import DT, StopFlag, config_realtime_process, configure_logging
+    from turbojet_shared.scenario import ScenarioError, load_scenario
 
     try:
         scenario = load_scenario(args.scenario)
@@ -68,11 +68,11 @@ def main(argv: list[str] | None = None) -> int:
 
     from plant_sim.frames import DrillState
     from plant_sim.process import RECEIVE_IDS, PlantLoop, PlantProcess
-    from turbojet.bus import run_on_bus
+    from turbojet_shared.bus import run_on_bus
 
     duration = scenario.duration_s if args.duration is None else args.duration
     ticks = None if duration == 0 else max(1, round(duration / DT))
-    from turbojet.model import ModelError
+    from turbojet_shared.model import ModelError
 
     try:
         loop = PlantLoop(scenario, args.seed, DrillState(enabled=args.drills),

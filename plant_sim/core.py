@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from turbojet.model import SENSORS, DiscreteModel
+from turbojet_shared.model import SENSORS, DiscreteModel
 
 __all__ = ["PlantCore", "PlantSample"]
 

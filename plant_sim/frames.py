@@ -21,10 +21,10 @@ from enum import IntEnum
 import numpy as np
 from numpy.typing import NDArray
 
-from turbojet.model import SENSORS
-from turbojet.realtime import TICK_MODULUS
-from turbojet.scenario import MAX_BIAS
-from turbojet.wire.view import SENSOR_SIGNALS
+from turbojet_shared.model import SENSORS
+from turbojet_shared.realtime import TICK_MODULUS
+from turbojet_shared.scenario import MAX_BIAS
+from turbojet_shared.wire.view import SENSOR_SIGNALS
 
 __all__ = [
     "Command",

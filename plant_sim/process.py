@@ -16,7 +16,7 @@ for one), then per k publishes the sample and waits for the ECU_FUEL_CMD whose T
 (other Ticks are ignored). No answer within ``lockstep_timeout`` -> ``lockstep_timeout`` error
 event, the plant stops (exit 3): a lockstep run is only meaningful complete.
 
-**realtime**: a :class:`~turbojet.realtime.Ratekeeper` on absolute 10 ms deadlines; between
+**realtime**: a :class:`~turbojet_shared.realtime.Ratekeeper` on absolute 10 ms deadlines; between
 deadlines it receives, at each deadline it applies the latest valid command (CmdValid = 1,
 CRC/counter good) and publishes the next sample. With no valid command for more than
 ``stale_periods`` periods it holds the last one (initially the trim fuel u0) and sets
@@ -45,11 +45,11 @@ from plant_sim.frames import (
     heartbeat_frame,
     sample_frames,
 )
-from turbojet.bus import Sender
-from turbojet.model import TS, load_model
-from turbojet.realtime import DT, TICK_MODULUS, Ratekeeper, StopFlag
-from turbojet.scenario import FaultSchedule, Scenario
-from turbojet.wire.codec import Frame, Parser, Rejection, load_database
+from turbojet_shared.bus import Sender
+from turbojet_shared.model import TS, load_model
+from turbojet_shared.realtime import DT, TICK_MODULUS, Ratekeeper, StopFlag
+from turbojet_shared.scenario import FaultSchedule, Scenario
+from turbojet_shared.wire.codec import Frame, Parser, Rejection, load_database
 
 __all__ = ["RECEIVE_IDS", "LockstepTimeout", "PlantLoop", "PlantProcess"]
 

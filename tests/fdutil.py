@@ -5,7 +5,7 @@ from __future__ import annotations
 from ecu.config import EcuConfig
 from turbojet.metrics import compute_metrics
 from turbojet.runs import offline_run
-from turbojet.scenario import Scenario, load_scenario
+from turbojet_shared.scenario import Scenario, load_scenario
 
 PAPER_REF = [[0.0, 27000.0], [2.0, 28000.0], [15.0, 27500.0]]
 

@@ -1,4 +1,4 @@
-"""turbojet.bus (bus specs, broker, safe sending) and turbojet.realtime (Ratekeeper, ticks),
+"""turbojet_shared.bus (bus specs, broker, safe sending) and turbojet_shared.realtime (Ratekeeper, ticks),
 plus the pure pieces of the processes: sensor assembly, frames, settings."""
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ import pytest
 from ecu.frames import SENSOR_MESSAGES, SensorAssembler, hold_frames, step_frames
 from ecu.settings import SettingsError, load_settings
 from ecu.status import EcuStatus, Mode
-from turbojet.bus import (
+from turbojet_shared.bus import (
     BusSpec,
     BusSpecError,
     CandumpLogWriter,
@@ -27,8 +27,8 @@ from turbojet.bus import (
     start_broker,
     vcan_up,
 )
-from turbojet.realtime import Ratekeeper, TickUnwrapper, percentiles
-from turbojet.wire.codec import Packer, Parser
+from turbojet_shared.realtime import Ratekeeper, TickUnwrapper, percentiles
+from turbojet_shared.wire.codec import Packer, Parser
 
 PY = sys.executable
 

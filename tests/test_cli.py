@@ -7,7 +7,7 @@ import textwrap
 import pytest
 
 from turbojet.cli import main
-from turbojet.model import SENSORS
+from turbojet_shared.model import SENSORS
 
 SHORT = """
 name = "short"

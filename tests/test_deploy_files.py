@@ -382,7 +382,9 @@ def test_dockerfile_copy_set_builds_the_wheel(tmp_path):
         "ecu/__init__.py",
         "plant_sim/__init__.py",
         "turbojet/__init__.py",
-        "turbojet/data/turbojet.dbc",
+        "turbojet_shared/__init__.py",
+        "turbojet_shared/data/engine.toml",
+        "turbojet_shared/data/turbojet.dbc",
     ):
         assert needed in names, needed
 

@@ -13,11 +13,11 @@ import numpy as np
 import pytest
 
 from plant_sim.frames import DrillState, Result
-from turbojet.bus import open_bus, start_broker
+from turbojet_shared.bus import open_bus, start_broker
 from turbojet.cli import main as cli
 from turbojet.commands.drill import cansend_line, drill_values
-from turbojet.scenario import ScenarioError
-from turbojet.wire.codec import Parser
+from turbojet_shared.scenario import ScenarioError
+from turbojet_shared.wire.codec import Parser
 
 PY = sys.executable
 REPO = Path(__file__).resolve().parents[1]

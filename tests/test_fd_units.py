@@ -10,7 +10,7 @@ from ecu.fd.glr import GLRBank, RobustKF
 from ecu.fd.pam import PAMFilter
 from ecu.fd.supervisor import Supervisor
 from ecu.fd.thresholds import chi2_threshold, resolved_thresholds
-from turbojet.model import TS, load_model
+from turbojet_shared.model import TS, load_model
 
 
 @pytest.fixture(scope="module")

@@ -64,7 +64,7 @@ def _offsets(cols, faults, settle=1.0, last=None):
 
 @pytest.mark.parametrize("case", range(len(RPM_CASES)))
 def test_rpm_sensor_reconstruction_removes_the_offset(case):
-    from turbojet.scenario import load_scenario
+    from turbojet_shared.scenario import load_scenario
 
     sc = RPM_CASES[case]
     faults = list((load_scenario(sc) if isinstance(sc, str) else sc).faults)

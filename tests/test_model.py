@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from scipy.linalg import expm
 
-from turbojet.model import SENSORS, TS, EngineData, load_engine_data, load_model
+from turbojet_shared.model import SENSORS, TS, EngineData, load_engine_data, load_model
 
 
 @pytest.fixture(scope="module")

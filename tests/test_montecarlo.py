@@ -5,7 +5,7 @@ import numpy as np
 from ecu.config import EcuConfig
 from turbojet.montecarlo import CHANNELS, PAPER_TABLE1, Job, format_table, j_est_one
 from turbojet.runs import offline_run
-from turbojet.scenario import load_scenario
+from turbojet_shared.scenario import load_scenario
 
 
 def test_j_est_is_the_rmse_in_sensor_units():

@@ -5,8 +5,8 @@ import pytest
 
 from ecu.config import EcuConfig
 from ecu.control.pi import PIController
-from turbojet.model import load_model
-from turbojet.scenario import load_scenario
+from turbojet_shared.model import load_model
+from turbojet_shared.scenario import load_scenario
 from turbojet.sim import run_closed_loop
 
 

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from plant_sim.core import PlantCore
-from turbojet.model import TS, load_model
+from turbojet_shared.model import TS, load_model
 
 
 @pytest.fixture(scope="module")

@@ -27,13 +27,13 @@ from ecu.config import EcuConfig
 from ecu.core import EcuCore, design_model
 from ecu.frames import SensorAssembler, step_frames
 from plant_sim.process import PlantLoop
-from turbojet.bus import Sender
+from turbojet_shared.bus import Sender
 from turbojet.cli import main as cli
 from turbojet.logdecode import decode_bus_log, scenario_from_columns
-from turbojet.model import TS
+from turbojet_shared.model import TS
 from turbojet.runs import offline_run
-from turbojet.scenario import load_scenario
-from turbojet.wire.codec import Parser
+from turbojet_shared.scenario import load_scenario
+from turbojet_shared.wire.codec import Parser
 
 PY = sys.executable
 REPO = Path(__file__).resolve().parents[1]
@@ -313,7 +313,7 @@ def test_ecu_serves_a_restarted_plant():
     from ecu.frames import SensorSet
     from ecu.process import EcuProcess
     from ecu.settings import load_settings
-    from turbojet.bus import open_bus
+    from turbojet_shared.bus import open_bus
 
     bus, cleanup = open_bus("virtual")
     try:

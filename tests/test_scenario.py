@@ -5,7 +5,7 @@ import textwrap
 import numpy as np
 import pytest
 
-from turbojet.scenario import FaultSchedule, ScenarioError, builtin_scenarios, load_scenario
+from turbojet_shared.scenario import FaultSchedule, ScenarioError, builtin_scenarios, load_scenario
 
 GOOD = """
 name = "x"

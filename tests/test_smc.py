@@ -26,7 +26,7 @@ import scipy.linalg as sla
 from ecu.config import SMCConfig
 from ecu.control.pi import PIController
 from ecu.control.smc import IntegralSMC, SMCDesignError, design_smc
-from turbojet.model import load_model
+from turbojet_shared.model import load_model
 
 TS = 0.01
 NOISE = 4e-4

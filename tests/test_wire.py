@@ -12,8 +12,8 @@ import can
 import numpy as np
 import pytest
 
-from turbojet.wire import codec, e2e, quantize
-from turbojet.wire.codec import EncodeValueError, Packer, Parser, decode_log, load_database
+from turbojet_shared.wire import codec, e2e, quantize
+from turbojet_shared.wire.codec import EncodeValueError, Packer, Parser, decode_log, load_database
 
 DB = load_database()
 ROOT = Path(__file__).resolve().parents[1]

@@ -6,8 +6,8 @@ import argparse
 import sys
 
 from turbojet.commands import drill, montecarlo, report, run, simulate
-from turbojet.model import ModelError
-from turbojet.scenario import ScenarioError
+from turbojet_shared.model import ModelError
+from turbojet_shared.scenario import ScenarioError
 
 __all__ = ["main", "build_parser"]
 

@@ -1,6 +1,6 @@
 """A recorded bus log (candump ``-l`` format, ``can.LogReader``) -> per-tick run columns.
 
-Frames are checked and decoded with :func:`turbojet.wire.codec.decode_log` (CRC, counter:
+Frames are checked and decoded with :func:`turbojet_shared.wire.codec.decode_log` (CRC, counter:
 rejected frames are counted, never used) and assembled into rows keyed by the unwrapped
 ``Tick`` k, at t = k * 0.01 s:
 
@@ -19,7 +19,7 @@ counted as ``ecu_hold_batches``). The rows run from the first Tick to the last o
 both the plant's truth and the ECU's status (a run cut short ends with a sample the ECU never
 answered); gaps inside are forward-filled and counted (``frames.ticks_filled``).
 
-The result has every trace column the wire carries (``turbojet.wire.view.COLUMN_SIGNALS``),
+The result has every trace column the wire carries (``turbojet_shared.wire.view.COLUMN_SIGNALS``),
 so :func:`turbojet.report.write_outputs` computes the same metrics as the offline simulator.
 """
 
@@ -32,11 +32,11 @@ from typing import Any
 import can
 import numpy as np
 
-from turbojet.model import SENSORS, TS
-from turbojet.realtime import TickUnwrapper, percentiles
-from turbojet.scenario import MAX_BIAS, Fault, Reference, Scenario
-from turbojet.wire.codec import Parser, decode_log
-from turbojet.wire.view import COLUMN_SIGNALS
+from turbojet_shared.model import SENSORS, TS
+from turbojet_shared.realtime import TickUnwrapper, percentiles
+from turbojet_shared.scenario import MAX_BIAS, Fault, Reference, Scenario
+from turbojet_shared.wire.codec import Parser, decode_log
+from turbojet_shared.wire.view import COLUMN_SIGNALS
 
 __all__ = ["DecodedLog", "decode_bus_log", "log_to_columns", "scenario_from_columns"]
 

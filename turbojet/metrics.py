@@ -23,8 +23,8 @@ from typing import Any
 import numpy as np
 
 from ecu.status import Isolated
-from turbojet.model import SENSORS, TS
-from turbojet.scenario import Fault, onset_tick
+from turbojet_shared.model import SENSORS, TS
+from turbojet_shared.scenario import Fault, onset_tick
 
 __all__ = ["compute_metrics", "flagged", "SETTLING_BAND_RPM", "PEAK_WINDOW_S"]
 

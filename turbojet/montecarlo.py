@@ -25,9 +25,9 @@ import numpy as np
 from tqdm import tqdm
 
 from ecu.config import EcuConfig
-from turbojet.model import SENSORS, load_model
+from turbojet_shared.model import SENSORS, load_model
 from turbojet.runs import offline_run
-from turbojet.scenario import Scenario, load_scenario
+from turbojet_shared.scenario import Scenario, load_scenario
 
 __all__ = ["PAPER_TABLE1", "j_est_one", "monte_carlo"]
 

@@ -10,8 +10,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from turbojet.model import SENSORS  # noqa: E402
-from turbojet.scenario import Fault  # noqa: E402
+from turbojet_shared.model import SENSORS  # noqa: E402
+from turbojet_shared.scenario import Fault  # noqa: E402
 
 __all__ = ["plot_compare", "plot_fd", "plot_response"]
 

@@ -11,7 +11,7 @@ import numpy as np
 from ecu.config import EcuConfig
 from turbojet.metrics import compute_metrics
 from turbojet.plots import plot_fd, plot_response
-from turbojet.scenario import Scenario
+from turbojet_shared.scenario import Scenario
 from turbojet.trace import COLUMNS, Trace
 
 __all__ = ["write_outputs", "thresholds_of"]

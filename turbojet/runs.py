@@ -11,9 +11,9 @@ import numpy as np
 from pydantic import ValidationError
 
 from ecu.config import EcuConfig
-from turbojet.scenario import Scenario, ScenarioError
+from turbojet_shared.scenario import Scenario, ScenarioError
 from turbojet.sim import PlantOptions, run_closed_loop
-from turbojet.wire.view import WireView
+from turbojet_shared.wire.view import WireView
 
 __all__ = ["build_config", "load_ecu_config", "offline_run", "plant_options"]
 

@@ -20,8 +20,8 @@ from ecu.config import EcuConfig
 from ecu.core import EcuCore, design_model
 from ecu.status import EcuStatus
 from plant_sim.core import PlantCore
-from turbojet.model import SENSORS, TS, load_model
-from turbojet.scenario import FaultSchedule, Scenario
+from turbojet_shared.model import SENSORS, TS, load_model
+from turbojet_shared.scenario import FaultSchedule, Scenario
 from turbojet.trace import BIAS_TRUE, MEAS_COLUMNS, TRUE_COLUMNS, Trace
 
 __all__ = ["PlantOptions", "run_closed_loop", "record_status"]
@@ -70,7 +70,7 @@ def run_closed_loop(
     """Run ``scenario`` and return the full per-tick trace.
 
     ``seed`` overrides the scenario's seed. ``quantize_meas``/``quantize_cmd`` apply the wire's
-    resolution (see :mod:`turbojet.wire.quantize`) so offline numbers equal the CAN rig's.
+    resolution (see :mod:`turbojet_shared.wire.quantize`) so offline numbers equal the CAN rig's.
     """
     rng = np.random.default_rng(scenario.seed if seed is None else seed)
     truth = load_model(plant.model_path, b_scale=plant.b_scale).discretize(TS)

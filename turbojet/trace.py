@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from turbojet.model import SENSORS, STATES
+from turbojet_shared.model import SENSORS, STATES
 
 __all__ = ["BIAS_TRUE", "COLUMNS", "MEAS_COLUMNS", "TRUE_COLUMNS", "Trace"]
 

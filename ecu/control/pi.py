@@ -16,7 +16,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from turbojet.model import FuelLimits
+from turbojet_shared.model import FuelLimits
 
 __all__ = ["PIController"]
 

@@ -99,7 +99,7 @@ import numpy as np
 import scipy.linalg as sla
 from numpy.typing import NDArray
 
-from turbojet.model import DiscreteModel
+from turbojet_shared.model import DiscreteModel
 
 __all__ = ["IntegralSMC", "SMCDesign", "SMCDesignError", "design_smc"]
 

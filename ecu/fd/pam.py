@@ -22,7 +22,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
-from turbojet.model import DiscreteModel
+from turbojet_shared.model import DiscreteModel
 
 __all__ = ["PAMFilter"]
 

@@ -28,7 +28,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from turbojet.model import SENSORS
+from turbojet_shared.model import SENSORS
 
 __all__ = ["Supervisor", "Decision"]
 

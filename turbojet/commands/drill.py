@@ -19,10 +19,10 @@ import sys
 import time
 
 from plant_sim.frames import DRILL_TARGETS, KIND_BIAS, KIND_LOSS, Command, Result
-from turbojet.bus import SPEC_HELP, BusSpecError, environ_bus_default, open_bus, resolve_spec
-from turbojet.model import SENSORS
-from turbojet.scenario import ScenarioError
-from turbojet.wire.codec import Packer, Parser, load_database
+from turbojet_shared.bus import SPEC_HELP, BusSpecError, environ_bus_default, open_bus, resolve_spec
+from turbojet_shared.model import SENSORS
+from turbojet_shared.scenario import ScenarioError
+from turbojet_shared.wire.codec import Packer, Parser, load_database
 
 __all__ = ["add_parser", "cansend_line", "drill_values", "run"]
 

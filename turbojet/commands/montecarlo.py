@@ -8,8 +8,8 @@ from pathlib import Path
 
 from turbojet.montecarlo import format_table, monte_carlo
 from turbojet.runs import build_config
-from turbojet.cliargs import seed_arg
-from turbojet.scenario import ScenarioError, load_scenario
+from turbojet_shared.cliargs import seed_arg
+from turbojet_shared.scenario import ScenarioError, load_scenario
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:

@@ -23,11 +23,11 @@ from typing import Any
 
 from ecu.config import EcuConfig
 from turbojet.logdecode import DecodedLog, decode_bus_log, scenario_from_columns
-from turbojet.model import TS
+from turbojet_shared.model import TS
 from turbojet.report import write_outputs
 from turbojet.runs import load_ecu_config
-from turbojet.cliargs import seed_arg
-from turbojet.scenario import Scenario, ScenarioError, load_scenario
+from turbojet_shared.cliargs import seed_arg
+from turbojet_shared.scenario import Scenario, ScenarioError, load_scenario
 
 __all__ = ["add_parser", "outputs_from_log", "run", "summary", "truncate_scenario"]
 

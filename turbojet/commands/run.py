@@ -28,7 +28,7 @@ from pathlib import Path
 
 import can
 
-from turbojet.bus import (
+from turbojet_shared.bus import (
     SPEC_HELP,
     Broker,
     BusSpecError,
@@ -42,8 +42,8 @@ from turbojet.bus import (
 from turbojet.commands.report import outputs_from_log, summary, truncate_scenario
 from turbojet.commands.simulate import add_ecu_options, add_plant_options
 from turbojet.runs import build_config
-from turbojet.cliargs import seed_arg
-from turbojet.scenario import ScenarioError, load_scenario
+from turbojet_shared.cliargs import seed_arg
+from turbojet_shared.scenario import ScenarioError, load_scenario
 
 __all__ = ["add_parser", "run"]
 

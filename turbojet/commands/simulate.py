@@ -9,8 +9,8 @@ from pathlib import Path
 from turbojet.plots import plot_compare
 from turbojet.report import write_outputs
 from turbojet.runs import build_config, offline_run, plant_options
-from turbojet.cliargs import seed_arg
-from turbojet.scenario import load_scenario
+from turbojet_shared.cliargs import seed_arg
+from turbojet_shared.scenario import load_scenario
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:

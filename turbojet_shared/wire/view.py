@@ -9,8 +9,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from turbojet.model import SENSORS
-from turbojet.wire.quantize import Quantizer, quantize_array
+from turbojet_shared.model import SENSORS
+from turbojet_shared.wire.quantize import Quantizer, quantize_array
 
 __all__ = ["COLUMN_SIGNALS", "SENSOR_SIGNALS", "WireView"]
 

@@ -32,8 +32,8 @@ from typing import Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from turbojet.cliargs import format_validation_error
-from turbojet.model import SENSORS, TS
+from turbojet_shared.cliargs import format_validation_error
+from turbojet_shared.model import SENSORS, TS
 
 __all__ = [
     "Fault",
@@ -156,7 +156,7 @@ class Scenario(BaseModel):
 
 def builtin_dir() -> Path:
     """Folder of the shipped scenarios (the repo's scenarios/, or the wheel's copy)."""
-    packaged = Path(str(resources.files("turbojet") / "data" / "scenarios"))
+    packaged = Path(str(resources.files("turbojet_shared") / "data" / "scenarios"))
     if packaged.is_dir():
         return packaged
     return Path(__file__).resolve().parents[1] / "scenarios"

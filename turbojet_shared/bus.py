@@ -18,11 +18,11 @@ Bus specs (``--bus``):
 
 Anything else raises :class:`BusSpecError` naming the spec. ``udp_multicast`` is never used.
 
-:class:`Sender` packs frames with the wire's :class:`~turbojet.wire.codec.Packer` after making
+:class:`Sender` packs frames with the wire's :class:`~turbojet_shared.wire.codec.Packer` after making
 every value sendable: non-finite values replaced (NaN -> 0, +-inf -> the largest value the
 signal carries) and values clipped to the DBC range. Values already inside the range pass
 unchanged, so what the receiver decodes equals the offline quantisation
-(:mod:`turbojet.wire.quantize` clips the same way).
+(:mod:`turbojet_shared.wire.quantize` clips the same way).
 """
 
 from __future__ import annotations
@@ -41,7 +41,7 @@ from typing import IO, Any
 
 import can
 
-from turbojet.wire.codec import Packer, load_database
+from turbojet_shared.wire.codec import Packer, load_database
 
 __all__ = [
     "SPEC_HELP",

@@ -1,12 +1,12 @@
 """The CAN wire contract: DBC access, E2E protection, packing/parsing, offline quantisation.
 
-* :mod:`turbojet.wire.e2e` -- CRC-8 SAE J1850 and the 0..14 alive counter (pure functions).
-* :mod:`turbojet.wire.codec` -- :class:`Packer` / :class:`Parser` over ``dbc/turbojet.dbc``.
-* :mod:`turbojet.wire.quantize` -- the numbers the wire carries, without building frames
+* :mod:`turbojet_shared.wire.e2e` -- CRC-8 SAE J1850 and the 0..14 alive counter (pure functions).
+* :mod:`turbojet_shared.wire.codec` -- :class:`Packer` / :class:`Parser` over ``dbc/turbojet.dbc``.
+* :mod:`turbojet_shared.wire.quantize` -- the numbers the wire carries, without building frames
   (its scalar ``quantize`` function is not re-exported here: the name is the submodule's).
 """
 
-from turbojet.wire.codec import (
+from turbojet_shared.wire.codec import (
     EncodeValueError,
     Frame,
     MessageState,
@@ -17,8 +17,8 @@ from turbojet.wire.codec import (
     decode_log,
     load_database,
 )
-from turbojet.wire.e2e import CounterCheck, CounterStatus, compute_crc, crc8_j1850
-from turbojet.wire.quantize import Quantizer, quantize_array
+from turbojet_shared.wire.e2e import CounterCheck, CounterStatus, compute_crc, crc8_j1850
+from turbojet_shared.wire.quantize import Quantizer, quantize_array
 
 __all__ = [
     "CounterCheck",

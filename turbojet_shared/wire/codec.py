@@ -25,7 +25,7 @@ import can
 import cantools
 from cantools.database import Database, Message
 
-from turbojet.wire.e2e import (
+from turbojet_shared.wire.e2e import (
     COUNTER_MODULUS,
     CRC8_INIT,
     CRC8_XOR_OUT,
@@ -59,7 +59,7 @@ def dbc_path() -> Path:
     Returns
     -------
     Path
-        ``turbojet/data/turbojet.dbc`` inside the installed package (where the
+        ``turbojet_shared/data/turbojet.dbc`` inside the installed package (where the
         wheel puts it) if present, else the repository's ``dbc/turbojet.dbc``.
 
     Raises
@@ -68,7 +68,7 @@ def dbc_path() -> Path:
         If neither exists.
     """
     try:
-        res = importlib.resources.files("turbojet") / "data" / "turbojet.dbc"
+        res = importlib.resources.files("turbojet_shared") / "data" / "turbojet.dbc"
         if isinstance(res, Path) and res.is_file():
             return res
     except (ModuleNotFoundError, FileNotFoundError, NotADirectoryError):
@@ -408,7 +408,7 @@ class Parser:
     Order of checks: ID (unknown: ignored, counted), DLC, CRC, counter. A frame
     failing any check is dropped whole. The counter check runs only on frames
     whose CRC is good, so corruption cannot desynchronise it; it re-synchronises
-    on every CRC-good frame (see :class:`~turbojet.wire.e2e.CounterCheck`).
+    on every CRC-good frame (see :class:`~turbojet_shared.wire.e2e.CounterCheck`).
     """
 
     def __init__(

@@ -15,7 +15,7 @@ What cantools 45 does, and so what is reproduced here:
   float64.
 
 One deliberate difference, for the offline path only: values are **clipped to
-the DBC minimum/maximum** first (the wire's :class:`~turbojet.wire.codec.Packer`
+the DBC minimum/maximum** first (the wire's :class:`~turbojet_shared.wire.codec.Packer`
 raises instead). Signals with no DBC range are clipped to what their raw field
 can hold (integers) or not at all (floats). NaN raises ValueError for integer
 signals (cantools cannot encode it either) and passes through float signals.
@@ -33,7 +33,7 @@ from cantools.database import Database
 from cantools.database.can.signal import Signal
 from cantools.database.conversion import IdentityConversion
 
-from turbojet.wire.codec import load_database
+from turbojet_shared.wire.codec import load_database
 
 __all__ = [
     "Quantizer",
@@ -168,7 +168,7 @@ class Quantizer:
     Parameters
     ----------
     db : cantools.database.Database, optional
-        Default :func:`turbojet.wire.codec.load_database`.
+        Default :func:`turbojet_shared.wire.codec.load_database`.
     """
 
     def __init__(self, db: Database | None = None) -> None:

@@ -11,7 +11,7 @@ and its zero-order-hold discretisation at ``Ts`` is paper Eq. 15-16::
 with ``Phi = e^{A Ts}`` and ``Gamma = int_0^Ts e^{A tau} d tau B`` (computed by
 :func:`scipy.signal.cont2discrete`, method ``"zoh"``).
 
-The numbers live in ``turbojet/data/engine.toml``; docs/model.md records every choice made
+The numbers live in ``turbojet_shared/data/engine.toml``; docs/model.md records every choice made
 while reconstructing them from the garbled print. Both the ECU's design model and the plant's
 truth model are built by :func:`load_model`; they are configured separately (a plant may load
 another file or scale its input gain) so that a drill can run a plant that differs from the ECU.
@@ -78,7 +78,7 @@ class FuelLimits(BaseModel):
 
 
 class EngineData(BaseModel):
-    """Contents of an engine model file (see ``turbojet/data/engine.toml``)."""
+    """Contents of an engine model file (see ``turbojet_shared/data/engine.toml``)."""
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
@@ -133,7 +133,7 @@ class EngineData(BaseModel):
 
 def default_model_path() -> Path:
     """Path of the engine model shipped with the package."""
-    return Path(str(resources.files("turbojet") / "data" / "engine.toml"))
+    return Path(str(resources.files("turbojet_shared") / "data" / "engine.toml"))
 
 
 class ModelError(ValueError):
@@ -158,7 +158,7 @@ def load_engine_data(path: str | Path | None = None) -> EngineData:
     except tomllib.TOMLDecodeError as exc:
         raise ModelError(f"engine model file {p} is not valid TOML: {exc}") from None
     except ValidationError as exc:
-        from turbojet.cliargs import format_validation_error
+        from turbojet_shared.cliargs import format_validation_error
 
         raise ModelError(format_validation_error(f"invalid engine model {p}:", exc)) from None
 

@@ -30,8 +30,8 @@ def cpus_arg(text: str) -> list[int]:
 
 
 def bus_arg(text: str) -> str:
-    """``--bus``: a bus spec :func:`turbojet.bus.parse_bus_spec` accepts (kept as text)."""
-    from turbojet.bus import BusSpecError, parse_bus_spec
+    """``--bus``: a bus spec :func:`turbojet_shared.bus.parse_bus_spec` accepts (kept as text)."""
+    from turbojet_shared.bus import BusSpecError, parse_bus_spec
 
     try:
         parse_bus_spec(text)
