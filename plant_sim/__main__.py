@@ -14,7 +14,7 @@ import argparse
 import sys
 
 from turbojet_shared.bus import SPEC_HELP, environ_bus_default
-from turbojet_shared.cliargs import bus_arg, cpus_arg, seed_arg
+from turbojet_shared.cliargs import bus_arg, cpus_arg, positive_float_arg, seed_arg
 
 __all__ = ["build_parser", "main"]
 
@@ -28,10 +28,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scenario", default="nominal", help="built-in name or scenario TOML")
     p.add_argument("--seed", type=seed_arg, default=None, help="override the scenario's seed")
     p.add_argument("--drills", action="store_true", help="accept TESTER_DRILL frames (once armed)")
-    p.add_argument("--model", default=None, metavar="TOML",
-                   help="truth model file (default: the shipped one, as the ECU's)")
-    p.add_argument("--b-scale", type=float, default=1.0, metavar="X",
-                   help="scale the truth model's fuel gain B, D by X (a plant unlike the ECU)")
+    p.add_argument("--model", default="linear", metavar="linear|clm|TOML",
+                   help="truth model: 'linear' (the ECU's design model, default), 'clm' (the "
+                   "component-level model, trimmed at the scenario's first reference speed) or "
+                   "an engine TOML (linear)")
+    p.add_argument("--b-scale", type=positive_float_arg, default=1.0, metavar="X",
+                   help="fuel-path gain of the plant (default 1): linear, B and D times X; "
+                   "clm, the fuel reaching the burner times X")
     p.add_argument("--duration", type=float, default=None, metavar="S",
                    help="seconds of samples (default: the scenario's; 0: until signalled)")
     p.add_argument("--lockstep-timeout", type=float, default=5.0, metavar="S",
@@ -75,8 +78,10 @@ def main(argv: list[str] | None = None) -> int:
     from turbojet_shared.model import ModelError
 
     try:
+        from plant_sim.build import PlantOptions
+
         loop = PlantLoop(scenario, args.seed, DrillState(enabled=args.drills),
-                         model_path=args.model, b_scale=args.b_scale)
+                         plant=PlantOptions(model=args.model, b_scale=args.b_scale))
     except ModelError as exc:
         print(f"plant_sim: {exc}", file=sys.stderr)
         return 2

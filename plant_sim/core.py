@@ -18,16 +18,28 @@ caller), so equal seeds give equal traces.
 
 from __future__ import annotations
 
+import enum
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
 
-from turbojet_shared.model import SENSORS, DiscreteModel
+from turbojet_shared.model import SENSORS, DiscreteModel, FuelLimits
 
-__all__ = ["PlantCore", "PlantSample"]
+__all__ = ["EngineFlags", "PlantBase", "PlantCore", "PlantSample"]
 
 Array = NDArray[np.float64]
+
+
+class EngineFlags(enum.IntFlag):
+    """What the truth model says of the engine's health at a sample (``PLANT_TRUTH_ENGINE``)."""
+
+    NONE = 0
+    SURGE = 1  # surge margin K_p <= 1 (paper Eq. 1)
+    FLAMEOUT = 2  # fuel-air ratio below the lean limit
+    OVERSPEED = 4  # spool speed above the mechanical limit
+    SOLVER_FAIL = 8  # the gas-path Newton iteration did not converge (last good one held)
 
 
 @dataclass(slots=True)
@@ -41,12 +53,51 @@ class PlantSample:
     beta: float  # actuator loss in force over the interval ending at k
     bias: Array  # (p,) sensor biases in force at k, fraction of nominal
     fuel_applied: float  # fuel after limits, g/s (interval ending at k)
-    fuel_effective: float  # (1 - beta) * fuel_applied, g/s
+    fuel_effective: float  # fuel reaching the burner, (1 - beta) * fuel_applied (* b_scale, CLM)
+    surge_margin: float = math.nan  # K_p of the component-level model; NaN: not modelled
+    thrust_n: float = math.nan  # net thrust, N; NaN: not modelled
+    flags: EngineFlags = EngineFlags.NONE
+
+
+@dataclass(kw_only=True)
+class PlantBase:
+    """What every truth model shares: fault levels, the fuel actuator's limits, the trim fuel.
+
+    Subclasses implement ``reset() -> PlantSample`` and ``step(fuel_cmd) -> PlantSample``.
+    """
+
+    beta: float = 0.0
+    bias: Array = field(default_factory=lambda: np.zeros(len(SENSORS)))
+    k: int = 0
+
+    #: set by subclasses: actuator limits, sampling period, fuel at the start (trim)
+    fuel: FuelLimits = field(init=False, repr=False)
+    ts: float = field(init=False, repr=False)
+    u_trim: float = field(init=False, repr=False)
+
+    def set_actuator_loss(self, beta: float) -> None:
+        """Loss of fuel-control effectiveness beta in [0, 1] (0: healthy, 1: no fuel)."""
+        if not 0.0 <= beta <= 1.0:
+            raise ValueError(f"actuator loss must be in [0, 1], got {beta}")
+        self.beta = float(beta)
+
+    def set_sensor_bias(self, sensor: str, fraction: float) -> None:
+        """Additive bias on ``sensor`` as a fraction of its nominal value (0 clears)."""
+        self.bias[SENSORS.index(sensor)] = float(fraction)
+
+    def limit(self, fuel_cmd: float) -> float:
+        """Actuator limits: range clip, then slew against the last applied fuel (a non-finite
+        command holds the last applied fuel)."""
+        if not math.isfinite(fuel_cmd):
+            return self._u_applied
+        return self.fuel.clamp(fuel_cmd, self._u_applied, self.ts)
+
+    _u_applied: float = field(init=False, repr=False, default=0.0)
 
 
 @dataclass
-class PlantCore:
-    """Pure step model of the engine with noise, actuator and sensor faults, fuel limits.
+class PlantCore(PlantBase):
+    """Pure step model of the linear engine with noise, actuator and sensor faults, fuel limits.
 
     Parameters
     ----------
@@ -62,12 +113,10 @@ class PlantCore:
     rng: np.random.Generator
     process_std: float = 0.0004
     measurement_std: float = 0.0004
-    beta: float = 0.0
-    bias: Array = field(default_factory=lambda: np.zeros(len(SENSORS)))
-    k: int = 0
 
     def __post_init__(self) -> None:
         m = self.model
+        self.fuel, self.ts, self.u_trim = m.fuel, m.ts, m.u0
         self._phi, self._gamma = m.Phi, m.Gamma[:, 0].copy()
         self._c, self._d = m.C, m.D[:, 0].copy()
         self._x0, self._y0 = m.x0, m.y0
@@ -82,17 +131,6 @@ class PlantCore:
         self._u_applied = m.u0
         self._u_eff = m.u0
 
-    # -- faults ----------------------------------------------------------------------------
-    def set_actuator_loss(self, beta: float) -> None:
-        """Loss of fuel-control effectiveness beta in [0, 1] (0: healthy, 1: no fuel)."""
-        if not 0.0 <= beta <= 1.0:
-            raise ValueError(f"actuator loss must be in [0, 1], got {beta}")
-        self.beta = float(beta)
-
-    def set_sensor_bias(self, sensor: str, fraction: float) -> None:
-        """Additive bias on ``sensor`` as a fraction of its nominal value (0 clears)."""
-        self.bias[SENSORS.index(sensor)] = float(fraction)
-
     # -- stepping --------------------------------------------------------------------------
     def reset(self) -> PlantSample:
         """Start at the operating point in steady state; return the sample at k = 0."""
@@ -101,12 +139,6 @@ class PlantCore:
         self._u_applied = self.model.u0
         self._u_eff = self.model.u0
         return self._measure()
-
-    def limit(self, fuel_cmd: float) -> float:
-        """Actuator limits: range clip, then slew against the last applied fuel."""
-        if not np.isfinite(fuel_cmd):
-            return self._u_applied
-        return self.model.fuel.clamp(fuel_cmd, self._u_applied, self.model.ts)
 
     def step(self, fuel_cmd: float) -> PlantSample:
         """Apply ``fuel_cmd`` (g/s, absolute) over one period; return the sample at k + 1."""

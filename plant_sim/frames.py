@@ -7,7 +7,9 @@ carry no Tick and belong to the ``PLANT_TRUTH_RPM`` before them):
 ``PLANT_SENS_RPM, _P2, _T2, _P4, _T4`` (Tick = k mod 65536, FuelCmdStale, DrillActive),
 ``PLANT_TRUTH_RPM`` (Tick, true RPM), ``PLANT_TRUTH_FAULT_A``, ``PLANT_TRUTH_FAULT_B`` (the
 actuator loss and sensor biases in force at k: the ``beta_true`` / ``bias_true_<S>`` columns of
-the offline trace).
+the offline trace), ``PLANT_TRUTH_ENGINE`` (Tick, surge margin, thrust, the engine flags of
+:class:`~plant_sim.core.EngineFlags`: the ``surge_margin``, ``thrust_n``, ``engine_flags``
+columns).
 
 Drills (``TESTER_DRILL`` -> ``PLANT_DRILL_ACK``), see :class:`DrillState`.
 """
@@ -21,6 +23,7 @@ from enum import IntEnum
 import numpy as np
 from numpy.typing import NDArray
 
+from plant_sim.core import EngineFlags, PlantSample
 from turbojet_shared.model import SENSORS
 from turbojet_shared.realtime import TICK_MODULUS
 from turbojet_shared.scenario import MAX_BIAS
@@ -65,26 +68,44 @@ KIND_LOSS, KIND_BIAS = 0, 1
 
 def sample_frames(
     tick: int,
-    y_meas: NDArray[np.float64],
-    rpm_true: float,
+    sample: PlantSample,
     beta: float,
     bias: NDArray[np.float64],
     fuel_cmd_stale: bool,
     drill_active: bool,
 ) -> list[Values]:
-    """The eight frames of one sample, in contract order."""
+    """The nine frames of one sample, in contract order (``beta``, ``bias``: the levels in
+    force at k, which the sample's own fields do not all carry)."""
     tk = int(tick) % TICK_MODULUS
     flags = {"FuelCmdStale": int(bool(fuel_cmd_stale)), "DrillActive": int(bool(drill_active))}
+    y_meas = sample.y_meas
     out: list[Values] = [
         (msg, {"Tick": tk, **flags, sig: float(y_meas[i])})
         for i, (msg, sig) in enumerate(SENSOR_SIGNALS)
     ]
-    out.append(("PLANT_TRUTH_RPM", {"Tick": tk, "RpmTrue": float(rpm_true)}))
+    out.append(("PLANT_TRUTH_RPM", {"Tick": tk, "RpmTrue": float(sample.x_true[0])}))
     out.append(("PLANT_TRUTH_FAULT_A", {"BetaTrue": float(beta), "BiasRPM": float(bias[0]),
                                         "BiasP2": float(bias[1])}))
     out.append(("PLANT_TRUTH_FAULT_B", {"BiasT2": float(bias[2]), "BiasP4": float(bias[3]),
                                         "BiasT4": float(bias[4])}))
+    out.append(("PLANT_TRUTH_ENGINE", engine_signals(tk, sample)))
     return out
+
+
+def engine_signals(tick: int, sample: PlantSample) -> dict[str, float | int]:
+    """``PLANT_TRUTH_ENGINE`` of a sample (a linear model: ComponentModel 0, no margin)."""
+    modelled = math.isfinite(sample.surge_margin)
+    f = sample.flags
+    return {
+        "Tick": tick,
+        "Surge": int(EngineFlags.SURGE in f),
+        "Flameout": int(EngineFlags.FLAMEOUT in f),
+        "Overspeed": int(EngineFlags.OVERSPEED in f),
+        "SolverFail": int(EngineFlags.SOLVER_FAIL in f),
+        "SurgeMargin": min(max(sample.surge_margin, 0.0), 6.5535) if modelled else 0.0,
+        "ThrustN": min(max(sample.thrust_n, 0.0), 16383.5) if modelled else 0.0,
+        "ComponentModel": int(modelled),
+    }
 
 
 def ack_frame(result: Result, command: int, armed: bool) -> Values:

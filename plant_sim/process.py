@@ -36,7 +36,8 @@ import can
 import numpy as np
 import structlog
 
-from plant_sim.core import PlantCore, PlantSample
+from plant_sim.build import PlantOptions, build_plant
+from plant_sim.core import EngineFlags, PlantSample
 from plant_sim.frames import (
     DRILL_TARGETS,
     DrillState,
@@ -46,7 +47,6 @@ from plant_sim.frames import (
     sample_frames,
 )
 from turbojet_shared.bus import Sender
-from turbojet_shared.model import TS, load_model
 from turbojet_shared.realtime import DT, TICK_MODULUS, Ratekeeper, StopFlag
 from turbojet_shared.scenario import FaultSchedule, Scenario
 from turbojet_shared.wire.codec import Frame, Parser, Rejection, load_database
@@ -67,20 +67,21 @@ class PlantLoop:
     """Pure per-sample stepping of the plant with the scenario's fault schedule and drills."""
 
     def __init__(self, scenario: Scenario, seed: int | None = None,
-                 drills: DrillState | None = None, *, model_path: str | None = None,
-                 b_scale: float = 1.0) -> None:
+                 drills: DrillState | None = None, *,
+                 plant: PlantOptions = PlantOptions()) -> None:
         self.scenario = scenario
         rng = np.random.default_rng(scenario.seed if seed is None else seed)
         # the plant's truth model, configured apart from the ECU's design model
-        truth = load_model(model_path, b_scale=b_scale).discretize(TS)
-        self.core = PlantCore(truth, rng, process_std=scenario.noise.process_std,
-                              measurement_std=scenario.noise.measurement_std)
+        self.core = build_plant(plant, scenario, rng)
         self.faults = FaultSchedule(scenario.faults)
         self.drills = drills or DrillState()
         self.k = 0
         self.beta = 0.0  # actuator loss published at k (acts over [k, k+1))
         self.bias = np.zeros(len(DRILL_TARGETS) - 1)  # biases in force at k
         self.sample: PlantSample | None = None
+        self.flags = EngineFlags.NONE  # engine flags of the current sample
+        #: flags that rose or fell, oldest first; the shell logs and empties it
+        self.engine_events: list[dict] = []
 
     def start(self) -> PlantSample:
         self.faults.advance(0)
@@ -98,8 +99,8 @@ class PlantLoop:
         """The frames of sample k (values of the current sample)."""
         s = self.sample
         assert s is not None, "start() first"
-        return sample_frames(self.k, s.y_meas, float(s.x_true[0]), self.beta, self.bias,
-                             fuel_cmd_stale, self.drills.active)
+        return sample_frames(self.k, s, self.beta, self.bias, fuel_cmd_stale,
+                             self.drills.active)
 
     def step(self, fuel_cmd: float) -> PlantSample:
         """Apply u[k] over [k, k+1); return sample k+1 (run_closed_loop's order)."""
@@ -109,7 +110,19 @@ class PlantLoop:
         self.sample = self.core.step(fuel_cmd)
         self.k += 1
         self._levels()
+        if self.sample.flags != self.flags:
+            self._engine_changed(self.sample)
         return self.sample
+
+    def _engine_changed(self, s: PlantSample) -> None:
+        """Each engine flag that rose or fell at this sample: one ``engine_event``."""
+        for flag in EngineFlags:
+            if flag and (flag in s.flags) != (flag in self.flags):
+                self.engine_events.append({
+                    "k": self.k, "event": flag.name.lower(), "active": flag in s.flags,
+                    "rpm": round(float(s.x_true[0]), 1),
+                    "surge_margin": round(s.surge_margin, 4), "fuel": s.fuel_effective})
+        self.flags = s.flags
 
 
 class PlantProcess:
@@ -144,7 +157,7 @@ class PlantProcess:
         self._rejects = 0
         self._fixes: set[tuple[str, str]] = set()
         self.ecu_seen = False
-        self.u = float(loop.core.model.u0)  # fuel applied when no command ever came
+        self.u = float(loop.core.u_trim)  # fuel applied when no command ever came (the trim)
         self.cmd_tick: int | None = None  # Tick of the latest valid command
         self.last_cmd_t: float | None = None
         self.stale = False
@@ -216,6 +229,15 @@ class PlantProcess:
         self.last_cmd_t = now
         return True
 
+    def _step(self, u: float) -> None:
+        """One plant step; the engine's surge, flameout, overspeed and solver failures are
+        logged as they start and end (never silent, never an exception out of the loop)."""
+        self.loop.step(u)
+        events = self.loop.engine_events
+        while events:
+            ev = events.pop(0)
+            (self.log.warning if ev["active"] else self.log.info)("engine_event", **ev)
+
     # -- loops -----------------------------------------------------------------------------
     def run(self, stop: StopFlag | None = None) -> int:
         stop = stop or StopFlag()
@@ -277,7 +299,7 @@ class PlantProcess:
             self.heartbeat(now)
             if n is not None and loop.k + 1 >= n:
                 break
-            loop.step(self.u)
+            self._step(self.u)
         return 0
 
     def _run_realtime(self, stop: StopFlag) -> int:
@@ -311,7 +333,7 @@ class PlantProcess:
                     last_cmd_tick=self.cmd_tick)
                 self.stale = stale
             self.stale_ticks += stale
-            loop.step(self.u)
+            self._step(self.u)
             self.publish()
             self.heartbeat(now)
         return 0

@@ -5,6 +5,8 @@ rejected frames are counted, never used) and assembled into rows keyed by the un
 ``Tick`` k, at t = k * 0.01 s:
 
 * ``PLANT_SENS_<S>`` (Tick): ``<s>_meas``, flags ``fuel_cmd_stale``, ``drill_active``;
+* ``PLANT_TRUTH_ENGINE`` (Tick): ``surge_margin``, ``thrust_n`` (NaN when ComponentModel = 0),
+  ``engine_flags``;
 * ``PLANT_TRUTH_RPM`` (Tick): ``rpm_true``; ``PLANT_TRUTH_FAULT_A``/``_B`` carry no Tick and
   belong to the ``PLANT_TRUTH_RPM`` sent before them: ``beta_true``, ``bias_true_<S>``;
 * ``ECU_STATUS`` (Tick): ``rpm_ref``, ``mode``, ``act_detected``, ``sens_detected``,
@@ -52,6 +54,7 @@ ECU_COLS = ("rpm_ref", "mode", "act_detected", "sens_detected", "isolated", "fue
             "cmd_valid", "beta_hat", "d_beta", *(c for pair in _FD.values() for c in pair),
             "lateness_us", "compute_us")
 PLANT_COLS = ("rpm_true", "beta_true", *(f"bias_true_{s}" for s in SENSORS),
+              "surge_margin", "thrust_n", "engine_flags",
               *(f"{s.lower()}_meas" for s in SENSORS), "fuel_cmd_stale", "drill_active")
 CONTROLLERS = ("pi", "smc")
 SENSOR_FD = ("glr", "pam")
@@ -112,6 +115,13 @@ def decode_bus_log(path: str | Path) -> DecodedLog:
                 rows["bias_true_T2"][plant_k] = sg["BiasT2"]
                 rows["bias_true_P4"][plant_k] = sg["BiasP4"]
                 rows["bias_true_T4"][plant_k] = sg["BiasT4"]
+            elif name == "PLANT_TRUTH_ENGINE":
+                k = unwrap(sg["Tick"])
+                modelled = bool(sg["ComponentModel"])
+                rows["surge_margin"][k] = sg["SurgeMargin"] if modelled else np.nan
+                rows["thrust_n"][k] = sg["ThrustN"] if modelled else np.nan
+                rows["engine_flags"][k] = (sg["Surge"] | sg["Flameout"] << 1
+                                           | sg["Overspeed"] << 2 | sg["SolverFail"] << 3)
             elif name == "ECU_STATUS":
                 k = unwrap(sg["Tick"])
                 if k in status_ticks:

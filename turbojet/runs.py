@@ -12,7 +12,8 @@ from pydantic import ValidationError
 
 from ecu.config import EcuConfig
 from turbojet_shared.scenario import Scenario, ScenarioError
-from turbojet.sim import PlantOptions, run_closed_loop
+from plant_sim.build import PlantOptions
+from turbojet.sim import run_closed_loop
 from turbojet_shared.wire.view import WireView
 
 __all__ = ["build_config", "load_ecu_config", "offline_run", "plant_options"]
@@ -46,7 +47,7 @@ def build_config(args: argparse.Namespace) -> EcuConfig:
 def plant_options(args: argparse.Namespace) -> PlantOptions:
     """The plant's truth-model options of a command (``--plant-model``, ``--plant-b-scale``)."""
     return PlantOptions(
-        model_path=getattr(args, "plant_model", None),
+        model=getattr(args, "plant_model", "linear"),
         b_scale=getattr(args, "plant_b_scale", 1.0),
     )
 

@@ -12,29 +12,20 @@ The loop per sample k (the same order the CAN processes follow):
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
 
 import numpy as np
 
 from ecu.config import EcuConfig
 from ecu.core import EcuCore, design_model
 from ecu.status import EcuStatus
-from plant_sim.core import PlantCore
-from turbojet_shared.model import SENSORS, TS, load_model
+from plant_sim.build import PlantOptions, build_plant
+from turbojet_shared.model import SENSORS, TS
 from turbojet_shared.scenario import FaultSchedule, Scenario
 from turbojet.trace import BIAS_TRUE, MEAS_COLUMNS, TRUE_COLUMNS, Trace
 
 __all__ = ["PlantOptions", "run_closed_loop", "record_status"]
 
 Quantize = Callable[[np.ndarray], np.ndarray]
-
-
-@dataclass(frozen=True)
-class PlantOptions:
-    """How the plant's truth model differs from the ECU's design model (default: not at all)."""
-
-    model_path: str | None = None
-    b_scale: float = 1.0
 
 
 def record_status(tr: Trace, k: int, st: EcuStatus) -> None:
@@ -73,13 +64,7 @@ def run_closed_loop(
     resolution (see :mod:`turbojet_shared.wire.quantize`) so offline numbers equal the CAN rig's.
     """
     rng = np.random.default_rng(scenario.seed if seed is None else seed)
-    truth = load_model(plant.model_path, b_scale=plant.b_scale).discretize(TS)
-    pc = PlantCore(
-        truth,
-        rng,
-        process_std=scenario.noise.process_std,
-        measurement_std=scenario.noise.measurement_std,
-    )
+    pc = build_plant(plant, scenario, rng)
     ecu = EcuCore(design_model(config, TS), scenario.reference, config)
     faults = FaultSchedule(scenario.faults)
     n = scenario.ticks
@@ -107,6 +92,9 @@ def run_closed_loop(
         for i, col in enumerate(bias_cols):
             col[k] = faults.bias[i]
         cols["beta_true"][k] = faults.beta
+        cols["surge_margin"][k] = sample.surge_margin
+        cols["thrust_n"][k] = sample.thrust_n
+        cols["engine_flags"][k] = int(sample.flags)
         cols["fuel_cmd"][k] = u
         record_status(tr, k, st)
         if on_tick is not None:

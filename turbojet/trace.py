@@ -7,6 +7,9 @@ for sensor biases, 0..1 for the actuator loss):
 - true states ``rpm_true, p2_true, t2_true, p3_true, t3_true, p4_true, t4_true``
 - measurements ``rpm_meas, p2_meas, t2_meas, p4_meas, t4_meas``
 - ``bias_true_<S>`` for S in RPM, P2, T2, P4, T4
+- the truth model's engine health: ``surge_margin`` (K_p, paper Eq. 1), ``thrust_n`` (N) -- NaN
+  for the linear model, which has neither -- and ``engine_flags`` (bits of
+  ``plant_sim.core.EngineFlags``: 1 surge, 2 flameout, 4 overspeed, 8 solver not converged)
 - ECU: ``beta_hat, d_beta, bias_hat_glr_<S>, stat_glr_<S>, bias_hat_pam_<S>, stat_pam_<S>``,
   ``stat_innovation`` (Eq. 48), ``act_detected, sens_detected, isolated, mode, s, u_l, u_n``,
   reconstructed sensors ``rpm_rec, p2_rec, t2_rec, p4_rec, t4_rec`` (Eq. 57 / 64; offline only:
@@ -22,11 +25,12 @@ import numpy as np
 
 from turbojet_shared.model import SENSORS, STATES
 
-__all__ = ["BIAS_TRUE", "COLUMNS", "MEAS_COLUMNS", "TRUE_COLUMNS", "Trace"]
+__all__ = ["BIAS_TRUE", "COLUMNS", "ENGINE_COLUMNS", "MEAS_COLUMNS", "TRUE_COLUMNS", "Trace"]
 
 TRUE_COLUMNS = tuple(f"{s.lower()}_true" for s in STATES)
 MEAS_COLUMNS = tuple(f"{s.lower()}_meas" for s in SENSORS)
 BIAS_TRUE = tuple(f"bias_true_{s}" for s in SENSORS)
+ENGINE_COLUMNS = ("surge_margin", "thrust_n", "engine_flags")
 ECU_COLUMNS = (
     "beta_hat",
     "d_beta",
@@ -54,6 +58,7 @@ COLUMNS: tuple[str, ...] = (
     "fuel_applied",
     "beta_true",
     *BIAS_TRUE,
+    *ENGINE_COLUMNS,
     *ECU_COLUMNS,
 )
 
@@ -78,7 +83,7 @@ class Trace:
 
     def write_csv(self, path: str | Path) -> None:
         """One row per tick; integers written without decimals, NaN as empty."""
-        ints = {"k", "act_detected", "sens_detected", "isolated", "mode"}
+        ints = {"k", "act_detected", "sens_detected", "isolated", "mode", "engine_flags"}
         with Path(path).open("w", newline="") as fh:
             w = csv.writer(fh)
             w.writerow(self.columns)

@@ -4,10 +4,11 @@
 from __future__ import annotations
 
 import argparse
+import math
 
 from pydantic import ValidationError
 
-__all__ = ["bus_arg", "cpus_arg", "format_validation_error", "seed_arg"]
+__all__ = ["bus_arg", "cpus_arg", "format_validation_error", "positive_float_arg", "seed_arg"]
 
 
 def seed_arg(text: str) -> int:
@@ -18,6 +19,17 @@ def seed_arg(text: str) -> int:
         raise argparse.ArgumentTypeError(f"seed must be a whole number, got {text!r}") from None
     if value < 0:
         raise argparse.ArgumentTypeError(f"seed must be >= 0, got {value}")
+    return value
+
+
+def positive_float_arg(text: str) -> float:
+    """A finite number > 0 (scale factors)."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not (math.isfinite(value) and value > 0.0):
+        raise argparse.ArgumentTypeError(f"expected a finite number > 0, got {text!r}")
     return value
 
 

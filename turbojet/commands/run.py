@@ -209,7 +209,7 @@ def run(args: argparse.Namespace) -> int:
                          "--startup-timeout", repr(args.startup_timeout)]
             if args.drills:
                 plant_cmd.append("--drills")
-            if args.plant_model is not None:
+            if args.plant_model != "linear":
                 plant_cmd += ["--model", str(args.plant_model)]
             if args.plant_b_scale != 1.0:
                 plant_cmd += ["--b-scale", repr(args.plant_b_scale)]

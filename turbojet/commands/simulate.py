@@ -9,7 +9,7 @@ from pathlib import Path
 from turbojet.plots import plot_compare
 from turbojet.report import write_outputs
 from turbojet.runs import build_config, offline_run, plant_options
-from turbojet_shared.cliargs import seed_arg
+from turbojet_shared.cliargs import positive_float_arg, seed_arg
 from turbojet_shared.scenario import load_scenario
 
 
@@ -41,10 +41,13 @@ def add_ecu_options(p: argparse.ArgumentParser) -> None:
 
 def add_plant_options(p: argparse.ArgumentParser) -> None:
     """The plant's truth model, configured apart from the ECU's (simulate and run)."""
-    p.add_argument("--plant-model", default=None, metavar="TOML",
-                   help="the plant's truth model file (default: the ECU's design model)")
-    p.add_argument("--plant-b-scale", type=float, default=1.0, metavar="X",
-                   help="scale the plant's fuel gain by X: a plant that differs from the ECU")
+    p.add_argument("--plant-model", default="linear", metavar="linear|clm|TOML",
+                   help="the plant's truth model: 'linear' (the ECU's design model, default), "
+                   "'clm' (the nonlinear component-level model, trimmed at the scenario's first "
+                   "reference speed) or an engine TOML (linear)")
+    p.add_argument("--plant-b-scale", type=positive_float_arg, default=1.0, metavar="X",
+                   help="fuel-path gain of the plant (default 1): linear, B and D times X; clm, "
+                   "the fuel reaching the burner times X")
 
 
 def run(args: argparse.Namespace) -> int:

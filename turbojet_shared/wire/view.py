@@ -34,6 +34,8 @@ COLUMN_SIGNALS: dict[str, tuple[str, str]] = {
     "bias_true_T2": ("PLANT_TRUTH_FAULT_B", "BiasT2"),
     "bias_true_P4": ("PLANT_TRUTH_FAULT_B", "BiasP4"),
     "bias_true_T4": ("PLANT_TRUTH_FAULT_B", "BiasT4"),
+    "surge_margin": ("PLANT_TRUTH_ENGINE", "SurgeMargin"),
+    "thrust_n": ("PLANT_TRUTH_ENGINE", "ThrustN"),
     "beta_hat": ("ECU_ACT_FD", "BetaHat"),
     "d_beta": ("ECU_ACT_FD", "DBeta"),
     **{f"{s.lower()}_meas": sig for s, sig in zip(SENSORS, SENSOR_SIGNALS)},

@@ -1,0 +1,80 @@
+"""Which truth model the plant runs, and building its core (one place for the offline simulator,
+the Monte Carlo and the plant process).
+
+* ``linear`` (default): the ECU's own reconstructed linear model (``engine.toml``), or another
+  engine TOML given as a path; ``b_scale`` multiplies its B and D (paper Eq. 13-14): the fuel
+  *deviation* gain. It starts at the paper's operating point. The paper's scenarios and Table 1
+  are computed on it.
+* ``clm``: the component-level model (:mod:`plant_sim.clm`); ``b_scale`` multiplies the fuel that
+  reaches the burner (a metering gain unlike the design); it starts trimmed at the scenario's
+  first reference speed.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+from plant_sim.core import PlantBase, PlantCore
+from turbojet_shared.model import TS, ModelError, load_engine_data, load_model
+from turbojet_shared.scenario import Scenario
+
+__all__ = ["PLANT_MODELS", "PlantOptions", "build_plant"]
+
+#: named truth models; anything else is a path to an engine TOML (linear)
+PLANT_MODELS = ("linear", "clm")
+
+
+class PlantOptions(BaseModel):
+    """How the plant's truth model is chosen (``--plant-model``, ``--plant-b-scale``)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    model: str = Field("linear", description="'linear', 'clm', or a path to an engine TOML")
+    b_scale: float = Field(1.0, gt=0.0, description="fuel-path gain of the plant (1: as designed)")
+
+    @field_validator("b_scale")
+    @classmethod
+    def _finite(cls, v: float) -> float:
+        if not math.isfinite(v):
+            raise ValueError("must be a finite number")
+        return v
+
+    @property
+    def is_clm(self) -> bool:
+        return self.model == "clm"
+
+    @property
+    def model_path(self) -> str | None:
+        """The engine TOML of a linear plant (None: the shipped one)."""
+        return None if self.model in PLANT_MODELS else self.model
+
+
+def build_plant(options: PlantOptions, scenario: Scenario, rng: np.random.Generator) -> PlantBase:
+    """The plant core for ``scenario`` with noise from ``rng``.
+
+    Raises
+    ------
+    ModelError
+        A model file is missing or invalid, or the CLM cannot be trimmed at the scenario's
+        first reference speed.
+    """
+    noise = scenario.noise
+    if not options.is_clm:
+        truth = load_model(options.model_path, b_scale=options.b_scale).discretize(TS)
+        return PlantCore(truth, rng, process_std=noise.process_std,
+                         measurement_std=noise.measurement_std)
+    from plant_sim.clm import ClmError, load_clm
+    from plant_sim.clm_core import ClmPlantCore
+
+    data = load_engine_data()
+    rpm0 = float(scenario.reference.rpm[0][1])
+    try:
+        return ClmPlantCore(clm=load_clm(), rng=rng, fuel=data.fuel,
+                            x_nominal=np.array(data.x0, dtype=float), rpm0=rpm0,
+                            b_scale=options.b_scale, process_std=noise.process_std,
+                            measurement_std=noise.measurement_std)
+    except (ClmError, ValueError) as exc:
+        raise ModelError(f"component-level plant for scenario {scenario.name!r}: {exc}") from None

@@ -1,0 +1,150 @@
+"""Plant core on the component-level model (CLM, :mod:`plant_sim.clm`): the engine as a
+nonlinear gas path instead of the ECU's linear design model. Pure step object (no I/O, no clock).
+
+Per sample k, given the fuel command u[k] (absolute, g/s), the same order as the linear
+:class:`~plant_sim.core.PlantCore`:
+
+1. actuator: clip u to the fuel limits and slew-limit it against the last applied value;
+2. fault (paper Eq. 18) and fuel-path gain: the burner receives b (1 - beta) u, where b is the
+   plant's ``b_scale`` (a metering gain unlike the ECU's design model; 1 by default);
+3. dynamics: one CLM step over Ts (gas path solved by Newton, rotor integrated; paper Sec.
+   2.1-2.2), then process noise: the rotor speed receives w_N ~ N(0, (process_std RPM0)^2)
+   in its state (so it is carried on, as the linear model's slow mode carries it) and the
+   gas-path states white noise of the same relative size (the linear model's gas-path modes
+   forget theirs within one step too);
+4. sensors: y[k+1] = x[k+1][RPM, P2, T2, P4, T4] + bias y0 + v,
+   v ~ N(0, diag(measurement_std y0)^2).
+
+Noise and biases are fractions of the *paper's* nominal values (``engine.toml`` x0, y0), as for
+the linear plant, so a 2 % bias is the same number of hPa whatever the truth model. The plant
+starts trimmed (steady state) at ``rpm0``, the scenario's first reference value.
+Surge, flameout, overspeed and a gas path that did not converge are flags of the sample, never
+an exception: the CLM holds its last good gas path and keeps the state finite.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from plant_sim.clm import ClmOutputs, ComponentLevelModel
+from plant_sim.core import Array, EngineFlags, PlantBase, PlantSample
+from turbojet_shared.model import SENSORS, TS, FuelLimits
+
+__all__ = ["ClmPlantCore", "SENSOR_STATES"]
+
+#: state index of each sensor (y = [RPM, P2, T2, P4, T4] = states 1, 2, 3, 6, 7; paper Eq. 12)
+SENSOR_STATES = np.array([0, 1, 2, 5, 6])
+
+
+def engine_flags(out: ClmOutputs) -> EngineFlags:
+    f = EngineFlags.NONE
+    if out.surge:
+        f |= EngineFlags.SURGE
+    if out.flameout:
+        f |= EngineFlags.FLAMEOUT
+    if out.overspeed:
+        f |= EngineFlags.OVERSPEED
+    if not out.converged:
+        f |= EngineFlags.SOLVER_FAIL
+    return f
+
+
+@dataclass(kw_only=True)
+class ClmPlantCore(PlantBase):
+    """The CLM as the plant's truth, with noise, faults and the fuel actuator's limits.
+
+    Parameters
+    ----------
+    clm:
+        The component-level model.
+    rng:
+        Seeded generator for process and measurement noise.
+    fuel:
+        The fuel actuator's limits (``engine.toml [fuel]``, as the linear plant's).
+    x_nominal:
+        The paper's operating point (engine.toml x0): the scale of noise and biases.
+    rpm0:
+        Speed at which the plant starts trimmed.
+    b_scale:
+        Fuel-path gain of this plant (1: as designed).
+    """
+
+    clm: ComponentLevelModel
+    rng: np.random.Generator
+    fuel: FuelLimits
+    x_nominal: Array
+    rpm0: float = 27000.0
+    b_scale: float = 1.0
+    process_std: float = 0.0004
+    measurement_std: float = 0.0004
+    ts: float = TS
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.b_scale) and self.b_scale > 0.0):
+            raise ValueError(f"b_scale must be a finite number > 0, got {self.b_scale}")
+        self._state0, fuel0, self._out0 = self.clm.trim(self.rpm0)
+        #: the valve position that holds the trim: b u = fuel at the burner
+        self.u_trim = fuel0 / self.b_scale
+        if not self.fuel.min <= self.u_trim <= self.fuel.max:
+            raise ValueError(
+                f"the engine needs {self.u_trim:.1f} g/s at {self.rpm0:g} rpm (b_scale "
+                f"{self.b_scale:g}), outside the fuel limits [{self.fuel.min:g}, {self.fuel.max:g}]")
+        y0 = self.x_nominal[SENSOR_STATES]
+        self._w_std = self.process_std * np.abs(self.x_nominal)
+        self._v_std = self.measurement_std * np.abs(y0)
+        self._y0 = y0
+        self._y = np.empty(len(SENSORS))
+        self._x = np.empty(len(self.x_nominal))
+        self._noise_w = np.empty(len(self.x_nominal))
+        self._noise_v = np.empty(len(SENSORS))
+        self._state = self._state0
+        self._u_applied = self.u_trim
+        self._u_eff = fuel0
+
+    def reset(self) -> PlantSample:
+        """Start trimmed at ``rpm0``; return the sample at k = 0."""
+        self.k = 0
+        self._state = self._state0
+        self._u_applied = self.u_trim
+        self._u_eff = self.u_trim * self.b_scale
+        return self._measure(self._out0, self._out0.x)
+
+    def step(self, fuel_cmd: float) -> PlantSample:
+        """Apply ``fuel_cmd`` (g/s, absolute) over one period; return the sample at k + 1."""
+        u = self.limit(float(fuel_cmd))
+        self._u_applied = u
+        self._u_eff = self.b_scale * (1.0 - self.beta) * u
+        state, out = self.clm.step(self._state, self._u_eff, self.ts)
+        self.rng.standard_normal(out=self._noise_w)
+        self._noise_w *= self._w_std
+        # the rotor carries its noise on; the gas path's is white (see the module docstring)
+        self._state = dataclasses.replace(state, rpm=max(state.rpm + self._noise_w[0], 0.0))
+        np.add(out.x, self._noise_w, out=self._x)
+        self._x[0] = self._state.rpm
+        self.k += 1
+        return self._measure(out, self._x)
+
+    def _measure(self, out: ClmOutputs, x: Array) -> PlantSample:
+        np.take(x, SENSOR_STATES, out=self._y)
+        self._y += self._y0 * self.bias
+        self.rng.standard_normal(out=self._noise_v)
+        self._noise_v *= self._v_std
+        self._y += self._noise_v
+        if x is not self._x:
+            self._x[:] = x
+        return PlantSample(
+            k=self.k,
+            y_meas=self._y,
+            x_true=self._x,
+            beta=self.beta,
+            bias=self.bias,
+            fuel_applied=self._u_applied,
+            fuel_effective=self._u_eff,
+            surge_margin=float(out.surge_margin),
+            thrust_n=float(out.thrust_n),
+            flags=engine_flags(out),
+        )
