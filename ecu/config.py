@@ -105,5 +105,11 @@ class EcuConfig(_Strict):
     supervisor: SupervisorConfig = SupervisorConfig()
     smc: SMCConfig = SMCConfig()
     model_path: str | None = Field(default=None, description="design model file (default shipped)")
+    ecu_model: Literal["paper", "envelope"] = Field(
+        default="paper",
+        description="paper: the one linear model of model_path; envelope: the hybrid KF on the "
+        "CLM-derived bank and on-board model of envelope_dir (ecu/schedule.py)")
+    envelope_dir: str | None = Field(default=None, description="bank + quasi_steady.toml folder "
+                                     "(default: the shipped turbojet_shared/data/envelope)")
     process_std: float = Field(default=0.0004, ge=0.0, description="design noise, x nominal")
     measurement_std: float = Field(default=0.0004, gt=0.0, description="design noise, x nominal")

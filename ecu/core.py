@@ -19,7 +19,9 @@ from ecu.fd.glr import GLRBank, RobustKF
 from ecu.fd.pam import PAMFilter
 from ecu.fd.supervisor import Supervisor
 from ecu.fd.thresholds import resolved_thresholds
+from ecu.schedule import DesignSchedule
 from ecu.status import EcuStatus, Isolated, Mode
+from turbojet_shared.envelope import load_envelope
 from turbojet_shared.model import DiscreteModel, load_model
 from turbojet_shared.scenario import Reference
 
@@ -45,6 +47,13 @@ class EcuCore:
     """
 
     def __init__(self, model: DiscreteModel, reference: Reference, config: EcuConfig) -> None:
+        rpm0 = reference.at(0.0)
+        if config.ecu_model == "envelope":
+            bank, table = load_envelope(config.envelope_dir, model.ts)
+            self.schedule = DesignSchedule(model, bank, table, rpm0)
+        else:
+            self.schedule = DesignSchedule(model)
+        sched = self.schedule
         self.model = model
         self.reference = reference
         self.config = config
@@ -54,23 +63,26 @@ class EcuCore:
         self.thresholds = resolved_thresholds(config)
         q_x = np.diag((config.process_std * model.x0) ** 2)
         r = np.diag((config.measurement_std * model.y0) ** 2)
-        self._y0 = model.y0
+        self._y0 = model.y0  # the scale of sensor faults ("fraction of nominal")
         self._pi = PIController(
-            kp=config.pi.kp, ki=config.pi.ki, ts=model.ts, fuel=model.fuel, u0=model.u0
+            kp=config.pi.kp, ki=config.pi.ki, ts=model.ts, fuel=model.fuel, u0=sched.u0
         )
         self._smc = IntegralSMC(model, config.smc) if config.controller == "smc" else None
         if self._smc is not None:
-            self._smc.reset(model.u0, rpm_ref=reference.at(0.0))
+            self._smc.reset(sched.u0, rpm_ref=rpm0)
         a, g, pm, sv = config.actuator_fd, config.glr, config.pam, config.supervisor
         self.actuator_fd = ActuatorFD(
-            model, q_x * a.q_state_scale, r, q_beta=a.q_beta, lam=a.lam, window=a.window
+            model, q_x * a.q_state_scale, r, q_beta=a.q_beta, lam=a.lam, window=a.window,
+            schedule=sched,
         )
         self.rkf = RobustKF(
-            model, q_x, r, scale_floor=g.scale_floor, gate=float(chi2.ppf(0.999, model.p))
+            model, q_x, r, scale_floor=g.scale_floor, gate=float(chi2.ppf(0.999, model.p)),
+            schedule=sched,
         )
-        self.glr = GLRBank(model, g.window)
+        self.glr = GLRBank(model, g.window, schedule=sched)
         self.pam = PAMFilter(
-            model, q_x, r, a_f=pm.a_f, q_tau=pm.q_tau, lam=pm.lam, window=pm.window
+            model, q_x, r, a_f=pm.a_f, q_tau=pm.q_tau, lam=pm.lam, window=pm.window,
+            schedule=sched,
         )
         self.supervisor = Supervisor(
             thresholds=self.thresholds,
@@ -89,7 +101,9 @@ class EcuCore:
         self._bias_sel = np.zeros(model.p)
         self._was_transient = False
         self._k = 0
-        self._u_prev = model.u0
+        self._u_prev = sched.u0
+        self._y_frame = sched.y0  # y0 of this tick's frame (view; the paper's: fixed)
+        self._x_smc = np.zeros(model.n)  # the SMC's state: deviation from its design point
 
     def _limit(self, u: float) -> float:
         """The actuator's limits, applied by the ECU too so that command = applied fuel."""
@@ -102,12 +116,15 @@ class EcuCore:
         st.k, st.t = self._k, t
         st.rpm_ref = self.reference.at(t)
         u_prev = self._u_prev
+        sched = self.schedule
+        if sched.scheduled:  # this tick's frame at the speed estimated last tick
+            sched.update(sched.x0[0] + self.actuator_fd.x_hat[0])
         y0 = self._y0
-        np.subtract(y, y0, out=self._y_dev)
+        np.subtract(y, self._y_frame, out=self._y_dev)
         dec = self.supervisor.out
         # -- estimators (Fig. 2): each sees the faults the supervisor has already confirmed
         beta_acc = self._beta_confirmed(dec)
-        du_eff = (1.0 - beta_acc) * u_prev - self.model.u0
+        du_eff = (1.0 - beta_acc) * u_prev - sched.u0
         np.multiply(self._bias_sel, y0, out=self._y_fd)
         np.subtract(self._y_dev, self._y_fd, out=self._y_fd)
         self.actuator_fd.step(self._y_fd, u_prev)
@@ -142,7 +159,12 @@ class EcuCore:
         else:
             # reconfiguration (Eq. 29, 34): beta_hat only once the supervisor confirmed it
             beta_c = self._beta_confirmed(dec) if ftc else 0.0
-            u = self._smc.update(self.actuator_fd.x_hat, rpm_fb, st.rpm_ref, beta_c)
+            x_smc = self.actuator_fd.x_hat
+            if sched.scheduled:  # its deviation from the SMC's own design point
+                np.add(x_smc, sched.x0, out=self._x_smc)
+                self._x_smc -= self.model.x0
+                x_smc = self._x_smc
+            u = self._smc.update(x_smc, rpm_fb, st.rpm_ref, beta_c)
             st.s, st.u_l, st.u_n = self._smc.s, self._smc.u_l, self._smc.u_n
         u = self._limit(u)
         if not np.isfinite(u):  # never let a non-finite command leave the core

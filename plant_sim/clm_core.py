@@ -145,6 +145,6 @@ class ClmPlantCore(PlantBase):
             fuel_applied=self._u_applied,
             fuel_effective=self._u_eff,
             surge_margin=float(out.surge_margin),
-            thrust_n=float(out.thrust_n),
+            thrust_n=float(out.thrust_N),
             flags=engine_flags(out),
         )

@@ -5,13 +5,13 @@ from __future__ import annotations
 import argparse
 import sys
 
-from turbojet.commands import drill, montecarlo, report, run, simulate
+from turbojet.commands import drill, envelope, linearize, montecarlo, report, run, simulate
 from turbojet_shared.model import ModelError
 from turbojet_shared.scenario import ScenarioError
 
 __all__ = ["main", "build_parser"]
 
-COMMANDS = [simulate, montecarlo, run, report, drill]
+COMMANDS = [simulate, montecarlo, run, report, drill, linearize, envelope]
 
 
 def build_parser() -> argparse.ArgumentParser:

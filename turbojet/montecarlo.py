@@ -26,6 +26,7 @@ from tqdm import tqdm
 
 from ecu.config import EcuConfig
 from turbojet_shared.model import SENSORS, load_model
+from plant_sim.build import PlantOptions
 from turbojet.runs import offline_run
 from turbojet_shared.scenario import Scenario, load_scenario
 
@@ -48,6 +49,7 @@ class Job:
     seed: int
     config: EcuConfig
     scenario: Scenario | None = None  # None: the channel's paper scenario
+    plant: PlantOptions = PlantOptions()
 
 
 def _paper_scenario(channel: str) -> Scenario:
@@ -61,12 +63,13 @@ def j_est_one(job: Job) -> float:
     sc = job.scenario or _paper_scenario(job.channel)
     t0 = min(f.onset_s for f in sc.faults)
     if job.channel == "CFI":
-        faulty = offline_run(sc, cfg, seed=job.seed)
-        clean = offline_run(sc.model_copy(update={"faults": []}), cfg, seed=job.seed)
+        faulty = offline_run(sc, cfg, seed=job.seed, plant=job.plant)
+        clean = offline_run(sc.model_copy(update={"faults": []}), cfg, seed=job.seed,
+                            plant=job.plant)
         w = faulty["t"] >= t0
         d = (faulty["fuel_cmd"][w] - clean["fuel_cmd"][w]) / 1000.0
         return float(np.sqrt(np.mean(d**2)))
-    cols = offline_run(sc, cfg, seed=job.seed)
+    cols = offline_run(sc, cfg, seed=job.seed, plant=job.plant)
     w = cols["t"] >= t0
     err = cols[f"bias_true_{job.channel}"][w] - cols[f"bias_hat_{job.method}_{job.channel}"][w]
     return float(np.sqrt(np.mean(err**2)) * y0[SENSORS.index(job.channel)])
@@ -90,11 +93,12 @@ def monte_carlo(
     workers: int = 2,
     progress: bool = True,
     scenario: Scenario | None = None,
+    plant: PlantOptions = PlantOptions(),
 ) -> dict:
     """``{"J_est": {method: {channel: {"mean", "std"}}}, "runs": runs}``; the paper's channels
     on their paper scenarios, or ``scenario``'s biased sensors on ``scenario``."""
     channels = CHANNELS if scenario is None else channels_of(scenario)
-    jobs = [Job(m, ch, base_seed + r, config, scenario) for m in ("glr", "pam")
+    jobs = [Job(m, ch, base_seed + r, config, scenario, plant) for m in ("glr", "pam")
             for ch in channels for r in range(runs)]
     with ProcessPoolExecutor(max_workers=workers) as pool:
         it = pool.map(j_est_one, jobs, chunksize=2)
@@ -102,6 +106,7 @@ def monte_carlo(
     out: dict = {"J_est": {"glr": {}, "pam": {}}, "runs": runs, "base_seed": base_seed,
                  "scenario": "paper-sensor-<S>" if scenario is None else scenario.name,
                  "controller": config.controller, "ftc": config.ftc,
+                 "plant": plant.model_dump(),
                  "definition": "RMSE over t >= first onset; sensors in their units, CFI in kg/s"}
     for job, v in zip(jobs, values):
         out["J_est"][job.method].setdefault(job.channel, []).append(v)

@@ -35,13 +35,13 @@ def load_ecu_config(path: Path | None) -> EcuConfig:
 def build_config(args: argparse.Namespace) -> EcuConfig:
     """The ECU config of a command: file (if any) with the command-line choices on top."""
     base = load_ecu_config(getattr(args, "ecu_config", None))
-    return base.model_copy(
-        update={
-            "controller": args.controller,
-            "ftc": not args.no_ftc,
-            "sensor_fd": args.sensor_fd,
-        }
-    )
+    update = {"controller": args.controller, "ftc": not args.no_ftc, "sensor_fd": args.sensor_fd}
+    ecu_model = getattr(args, "ecu_model", None)
+    if ecu_model is None and getattr(args, "plant_model", "linear") == "clm":
+        ecu_model = "envelope"  # a plant over the envelope wants the ECU's envelope models
+    if ecu_model is not None:
+        update["ecu_model"] = ecu_model
+    return base.model_copy(update=update)
 
 
 def plant_options(args: argparse.Namespace) -> PlantOptions:

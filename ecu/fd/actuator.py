@@ -15,6 +15,10 @@ lambda as a *divisor*: P[k|k-1] = Phi P Phi^T / lambda + Q (docs/fd.md: the prin
 with lambda = 0.9 would shrink the covariance, the opposite of "tuned to forget").
 
 The test statistic (Eq. 27) is d_beta[k] = sum_{j=k-L+1..k} beta_hat[j]^2 / P_beta[j|j].
+
+With an envelope schedule (:mod:`ecu.schedule`) the matrices are the bank's at the estimated
+speed, the estimate is moved into each tick's frame and the prediction of x is the on-board
+model's from the estimate with the effective fuel (1 - beta_hat) u[k-1] (hybrid KF).
 """
 
 from __future__ import annotations
@@ -22,6 +26,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
+from ecu.schedule import DesignSchedule
 from turbojet_shared.model import DiscreteModel
 
 __all__ = ["ActuatorFD"]
@@ -46,11 +51,15 @@ class ActuatorFD:
         Forgetting factor lambda in (0, 1]; 1 is the plain KF.
     window:
         L of Eq. 27.
+    schedule:
+        Envelope mode: the design model of each tick (None: ``model``, fixed).
     """
 
     def __init__(
-        self, model: DiscreteModel, q_x: Array, r: Array, *, q_beta: float, lam: float, window: int
+        self, model: DiscreteModel, q_x: Array, r: Array, *, q_beta: float, lam: float,
+        window: int, schedule: DesignSchedule | None = None,
     ) -> None:
+        self.schedule = schedule if schedule is not None and schedule.scheduled else None
         n, p = model.n, model.p
         self.n, self.p, self.lam, self.window = n, p, lam, window
         self.u0 = model.u0
@@ -73,6 +82,7 @@ class ActuatorFD:
         self.d_beta = 0.0
         self.innovation = np.zeros(p)
         self._eye = np.eye(n + 1)
+        self._d_off = np.zeros(n)
 
     @property
     def beta_hat(self) -> float:
@@ -91,10 +101,18 @@ class ActuatorFD:
         """One filter cycle with y_dev = y[k] - y0 (corrected for isolated sensor faults) and
         u_prev = u[k-1], the absolute fuel applied over [k-1, k). Returns d_beta[k]."""
         n = self.n
+        sc = self.schedule
+        if sc is not None:  # this tick's frame: matrices of the bank, estimate moved into it
+            self._phi[:n, :n] = sc.Phi
+            self._gamma, self._d, self.u0 = sc.Gamma, sc.D, sc.u0
+            self.z[:n] += sc.dx0
         # Eq. 21: Phi_xb with Upsilon_f = -Gamma u[k-1]; Eq. 24 prediction
         self._phi[:n, n] = -self._gamma * u_prev
         z_pred = self._phi @ self.z
         z_pred[:n] += self._gamma * (u_prev - self.u0)
+        if sc is not None:  # the on-board model's prediction (hybrid KF)
+            u_eff = (1.0 - self.z[n]) * u_prev
+            z_pred[:n] += sc.offset(self.z[:n], u_eff, z_pred[:n], self._d_off)
         # Eq. 22 with lambda as divisor (docs/fd.md)
         p_pred = self._phi @ self.P @ self._phi.T / self.lam + self._q
         # Eq. 21, 25: C_xb = [C, Theta_f], Theta_f = -D u[k-1]

@@ -31,6 +31,10 @@ reported bias estimate is mu_acc (fractions of nominal), which also follows late
 (e.g. 2 % -> 1 %) and clearing (-> 0) as new accepted increments.
 
 The innovation statistic of Eq. 48, e = sum_{j=k-L..k} eps_j^T P_y,j^-1 eps_j, is kept too.
+
+With an envelope schedule (:mod:`ecu.schedule`) both take each tick's matrices from it; the
+robust KF moves its estimate into the tick's frame and predicts with the on-board model (hybrid
+KF); the signatures are deviations and need no moving.
 """
 
 from __future__ import annotations
@@ -38,6 +42,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
+from ecu.schedule import DesignSchedule
 from turbojet_shared.model import DiscreteModel
 
 __all__ = ["RobustKF", "GLRBank", "HYPOTHESES"]
@@ -51,9 +56,11 @@ class RobustKF:
     """Robust KF of Eq. 41-47 with the adaptive innovation-covariance scale S_k."""
 
     def __init__(
-        self, model: DiscreteModel, q_x: Array, r: Array, *, scale_floor: float, gate: float
+        self, model: DiscreteModel, q_x: Array, r: Array, *, scale_floor: float, gate: float,
+        schedule: DesignSchedule | None = None,
     ) -> None:
         self.model = model
+        self.schedule = schedule if schedule is not None and schedule.scheduled else None
         self.n, self.p = model.n, model.p
         self._phi, self._gamma = model.Phi, model.Gamma[:, 0].copy()
         self._c, self._d = model.C, model.D[:, 0].copy()
@@ -70,11 +77,20 @@ class RobustKF:
         self.scale = 1.0
         self.nis = 0.0  # eps^T P_y^-1 eps
         self._eye = np.eye(self.n)
+        self._d_off = np.zeros(self.n)
+        if self.schedule is not None:
+            sc = self.schedule
+            self._phi, self._gamma, self._d = sc.Phi, sc.Gamma, sc.D
 
     def step(self, y_dev: Array, du_prev: float) -> None:
         """y_dev = y[k] - y0 - accepted biases; du_prev = effective fuel deviation over [k-1,k)."""
+        sc = self.schedule
+        if sc is not None:
+            self.x += sc.dx0
         p_pred = self._phi @ self.P @ self._phi.T + self._q  # Eq. 41
         x_pred = self._phi @ self.x + self._gamma * du_prev  # Eq. 42
+        if sc is not None:  # the on-board model's prediction (hybrid KF)
+            x_pred += sc.offset(self.x, du_prev + sc.u0, x_pred, self._d_off)
         eps = y_dev - self._c @ x_pred - self._d * du_prev  # Eq. 43
         cpc = self._c @ p_pred @ self._c.T
         self.v_inv = np.linalg.inv(cpc + self._r)
@@ -100,7 +116,9 @@ class RobustKF:
 class GLRBank:
     """GLR over a moving window of hypothesised onsets for the actuator and each sensor."""
 
-    def __init__(self, model: DiscreteModel, window: int) -> None:
+    def __init__(self, model: DiscreteModel, window: int,
+                 schedule: DesignSchedule | None = None) -> None:
+        self.schedule = schedule if schedule is not None and schedule.scheduled else None
         self.L = window
         self.H = len(HYPOTHESES)
         self.n, self.p = model.n, model.p
@@ -126,6 +144,10 @@ class GLRBank:
         self._e_ring = np.zeros(slots)
         self._e_i = 0
         self.e_stat = 0.0  # Eq. 48
+        if self.schedule is not None:
+            sc = self.schedule
+            self._phi, self._gamma, self._d = sc.Phi, sc.Gamma, sc.D
+            self._cphi = sc.Phi[sc.sel].copy()
 
     def restart(self) -> None:
         """Forget every hypothesised onset (after a compensation)."""
@@ -139,6 +161,8 @@ class GLRBank:
 
     def step(self, kf: RobustKF, u_prev: float) -> None:
         """Update every hypothesis with the filter's innovation, gain and P_y of this tick."""
+        if self.schedule is not None:
+            np.take(self._phi, self.schedule.sel, axis=0, out=self._cphi)
         s = self._next
         self._next = (s + 1) % (self.L + 1)
         self.J[:, s] = 0.0

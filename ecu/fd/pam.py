@@ -15,6 +15,10 @@ pseudo-actuator idea, and it costs one tick of lag (the paper's Remark 7).
 
 The KF is modified as the actuator's (Eq. 22-26, lambda as divisor); d_tau,i of Eq. 63 is the
 window sum of tau_hat_i^2 / P_tau,ii. tau is kept in fractions of nominal (tau_abs = tau y0).
+
+With an envelope schedule (:mod:`ecu.schedule`) the x-blocks take each tick's matrices, the
+estimate and the low-pass x_f are moved into the tick's frame, and the prediction of x is the
+on-board model's (hybrid KF); tau stays a fraction of the paper's nominal values.
 """
 
 from __future__ import annotations
@@ -22,6 +26,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
+from ecu.schedule import DesignSchedule
 from turbojet_shared.model import DiscreteModel
 
 __all__ = ["PAMFilter"]
@@ -42,7 +47,9 @@ class PAMFilter:
         q_tau: float,
         lam: float,
         window: int,
+        schedule: DesignSchedule | None = None,
     ) -> None:
+        self.schedule = schedule if schedule is not None and schedule.scheduled else None
         n, p = model.n, model.p
         self.n, self.p, self.lam, self.window = n, p, lam, window
         self.a_f = a_f
@@ -78,6 +85,7 @@ class PAMFilter:
         self.d_tau = np.zeros(p)
         self._eye = np.eye(m)
         self._du_prev = 0.0
+        self._d_off = np.zeros(n)
 
     @property
     def tau_hat(self) -> Array:
@@ -88,8 +96,18 @@ class PAMFilter:
         """y_dev = y[k] - y0; du_prev = effective fuel deviation over [k-1, k).
         Returns d_tau (view)."""
         n, p = self.n, self.p
+        sc = self.schedule
+        if sc is not None:  # this tick's frame
+            self._A[:n, :n] = sc.Phi
+            self._bu[:n] = sc.Gamma
+            self._bd[n : n + p] = (1.0 - self.a_f) * sc.D
+            self.z[:n] += sc.dx0
+            self.z[n : n + p] += sc.dy0
+            self.xf += sc.dy0
         # predict z[k] from z[k-1] with du[k-1] and the feed-through du[k-2]
         z_pred = self._A @ self.z + self._bu * du_prev + self._bd * self._du_prev
+        if sc is not None:  # the on-board model's prediction of x (hybrid KF)
+            z_pred[:n] += sc.offset(self.z[:n], du_prev + sc.u0, z_pred[:n], self._d_off)
         p_pred = self._A @ self.P @ self._A.T / self.lam + self._Q
         # the measured pseudo-state x_f[k] = A_f x_f[k-1] + (I - A_f) y[k-1]
         eps = self.xf - z_pred[n : n + p]

@@ -7,13 +7,13 @@ import json
 from pathlib import Path
 
 from turbojet.montecarlo import format_table, monte_carlo
-from turbojet.runs import build_config
+from turbojet.runs import build_config, plant_options
 from turbojet_shared.cliargs import seed_arg
 from turbojet_shared.scenario import ScenarioError, load_scenario
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
-    from turbojet.commands.simulate import add_ecu_options
+    from turbojet.commands.simulate import add_ecu_options, add_plant_options
 
     p = sub.add_parser("montecarlo", help="Table 1: J_est of GLR and PAM over many seeded runs")
     p.add_argument("--runs", type=int, default=50, help="runs per channel and method")
@@ -24,6 +24,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="evaluate the sensors this scenario biases on it (default: each "
                    "channel on its paper-sensor-<S> scenario, as Table 1)")
     add_ecu_options(p)
+    add_plant_options(p)
     p.set_defaults(func=run)
 
 
@@ -33,7 +34,8 @@ def run(args: argparse.Namespace) -> int:
     scenario = None if args.scenario is None else load_scenario(args.scenario)
     try:
         result = monte_carlo(args.runs, build_config(args), base_seed=args.seed,
-                             workers=args.workers, scenario=scenario)
+                             workers=args.workers, scenario=scenario,
+                             plant=plant_options(args))
     except ValueError as exc:
         raise ScenarioError(str(exc)) from None
     args.out.mkdir(parents=True, exist_ok=True)

@@ -37,6 +37,9 @@ def add_ecu_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--sensor-fd", choices=("glr", "pam"), default="glr",
                    help="estimator that feeds the supervisor's sensor decisions")
     p.add_argument("--ecu-config", type=Path, default=None, help="ECU core config TOML")
+    p.add_argument("--ecu-model", choices=("paper", "envelope"), default=None,
+                   help="the ECU's design model: the paper's linear model, or the hybrid KF "
+                   "over the envelope (default: envelope when --plant-model is clm, else paper)")
 
 
 def add_plant_options(p: argparse.ArgumentParser) -> None:

@@ -1,0 +1,197 @@
+"""The engine over its envelope as data: a bank of linear models and a quasi-steady table.
+
+Both are produced from the component-level model by ``turbojet linearize --grid`` and shipped
+in ``turbojet_shared/data/envelope/``; the ECU reads them as data (it never imports the plant).
+
+* :class:`ModelBank` -- linear models (engine.toml schema, one file per steady-state speed,
+  ``linear_<rpm>.toml``) discretised at Ts; :meth:`ModelBank.interpolate` gives the model at
+  any speed by linear interpolation between the two neighbouring grid models (continuous in
+  the speed, so a scheduled filter changes model without a bump).
+* :class:`QuasiSteadyTable` -- the on-board engine model (OBEM) of the hybrid Kalman filter
+  (Kobayashi & Simon): the rotor acceleration dN/dt and the six gas-path states as functions
+  of speed and fuel, tabulated on a grid of speeds x fuel ratios r = u / u_ss(N)
+  (``quasi_steady.toml``), bilinear in between. :meth:`QuasiSteadyTable.predict` is one step of
+  the engine from (N, u): RK4 on the rotor, the gas path quasi-steady at the new speed -- the
+  same singular-perturbation reading of the paper's Eq. 8-10 as the plant's CLM.
+
+Everything here is pure (no I/O after loading, no clock).
+"""
+
+from __future__ import annotations
+
+import tomllib
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import NDArray
+from pydantic import BaseModel, ConfigDict, ValidationError, model_validator
+
+from turbojet_shared.model import TS, DiscreteModel, ModelError, load_model
+
+__all__ = ["ModelBank", "QuasiSteadyTable", "default_envelope_dir", "load_envelope"]
+
+Array = NDArray[np.float64]
+N_GAS = 6  # P2, T2, P3, T3, P4, T4
+
+
+def default_envelope_dir() -> Path:
+    """The shipped envelope data (``turbojet_shared/data/envelope``)."""
+    return Path(str(resources.files("turbojet_shared") / "data" / "envelope"))
+
+
+class ModelBank:
+    """Linear design models at grid speeds, interpolated in speed.
+
+    Parameters
+    ----------
+    models:
+        Discrete models sorted by their operating speed ``x0[0]`` (at least two).
+    """
+
+    def __init__(self, models: list[DiscreteModel]) -> None:
+        if len(models) < 2:
+            raise ModelError("a model bank needs at least two grid models")
+        models = sorted(models, key=lambda m: m.x0[0])
+        self.models = models
+        self.rpm = np.array([m.x0[0] for m in models])
+        if np.any(np.diff(self.rpm) <= 0):
+            raise ModelError("the bank's grid speeds must differ")
+        self.Phi = np.stack([m.Phi for m in models])
+        self.Gamma = np.stack([m.Gamma[:, 0] for m in models])
+        self.C = models[0].C
+        self.D = np.stack([m.D[:, 0] for m in models])
+        self.x0 = np.stack([m.x0 for m in models])
+        self.u0 = np.array([m.u0 for m in models])
+        self.fuel = models[0].fuel
+        self.ts = models[0].ts
+
+    @classmethod
+    def load(cls, folder: str | Path | None = None, ts: float = TS) -> "ModelBank":
+        d = Path(folder) if folder is not None else default_envelope_dir()
+        files = sorted(d.glob("linear_*.toml"))
+        if not files:
+            raise ModelError(f"no linear_*.toml model files in {d} (turbojet linearize --grid)")
+        return cls([load_model(f).discretize(ts) for f in files])
+
+    def weights(self, rpm: float) -> tuple[int, float]:
+        """Lower grid index i and weight w of grid i + 1 (clamped to the grid's ends)."""
+        g = self.rpm
+        r = min(max(rpm, g[0]), g[-1])
+        i = min(int(np.searchsorted(g, r, side="right")) - 1, len(g) - 2)
+        return i, (r - g[i]) / (g[i + 1] - g[i])
+
+    def interpolate(self, rpm: float, phi: Array, gamma: Array, d: Array, x0: Array) -> float:
+        """Write the model at ``rpm`` into the given buffers; return its u0 (g/s)."""
+        i, w = self.weights(rpm)
+        np.multiply(self.Phi[i], 1.0 - w, out=phi)
+        phi += w * self.Phi[i + 1]
+        np.multiply(self.Gamma[i], 1.0 - w, out=gamma)
+        gamma += w * self.Gamma[i + 1]
+        np.multiply(self.D[i], 1.0 - w, out=d)
+        d += w * self.D[i + 1]
+        np.multiply(self.x0[i], 1.0 - w, out=x0)
+        x0 += w * self.x0[i + 1]
+        return float((1.0 - w) * self.u0[i] + w * self.u0[i + 1])
+
+
+class _TableFile(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    description: str = ""
+    rpm: list[float]
+    u_ss: list[float]
+    ratio: list[float]
+    ndot: list[list[float]]
+    gas: list[list[list[float]]]  # [rpm][ratio][P2, T2, P3, T3, P4, T4]
+
+    @model_validator(mode="after")
+    def _shapes(self) -> "_TableFile":
+        n, m = len(self.rpm), len(self.ratio)
+        if n < 2 or m < 2:
+            raise ValueError("rpm and ratio need at least two grid values each")
+        if len(self.u_ss) != n or np.shape(self.ndot) != (n, m) or np.shape(self.gas) != (n, m, N_GAS):
+            raise ValueError(f"u_ss ({n},), ndot ({n}, {m}), gas ({n}, {m}, {N_GAS}) expected")
+        if np.any(np.diff(self.rpm) <= 0) or np.any(np.diff(self.ratio) <= 0):
+            raise ValueError("rpm and ratio must increase")
+        if not np.all(np.isfinite(self.ndot)) or not np.all(np.isfinite(self.gas)):
+            raise ValueError("table values must be finite")
+        return self
+
+
+@dataclass(frozen=True)
+class QuasiSteadyTable:
+    """dN/dt and the gas path of the engine as functions of (N, u), tabulated (the OBEM)."""
+
+    rpm: Array  # (n,)
+    u_ss: Array  # (n,) steady fuel at each grid speed, g/s
+    ratio: Array  # (m,) fuel / u_ss
+    ndot: Array  # (n, m) rpm/s
+    gas: Array  # (n, m, 6) P2, T2, P3, T3, P4, T4
+
+    @classmethod
+    def load(cls, folder: str | Path | None = None) -> "QuasiSteadyTable":
+        d = Path(folder) if folder is not None else default_envelope_dir()
+        p = d / "quasi_steady.toml"
+        try:
+            raw = _TableFile.model_validate(tomllib.loads(p.read_text(encoding="utf-8")))
+        except FileNotFoundError:
+            raise ModelError(f"quasi-steady table {p} does not exist (turbojet linearize --grid)"
+                             ) from None
+        except (tomllib.TOMLDecodeError, ValidationError) as exc:
+            raise ModelError(f"invalid quasi-steady table {p}: {exc}") from None
+        return cls(np.array(raw.rpm), np.array(raw.u_ss), np.array(raw.ratio),
+                   np.array(raw.ndot), np.array(raw.gas))
+
+    def _cell(self, rpm: float, u: float) -> tuple[int, float, int, float]:
+        g = self.rpm
+        r = min(max(rpm, g[0]), g[-1])
+        i = min(int(np.searchsorted(g, r, side="right")) - 1, len(g) - 2)
+        w = (r - g[i]) / (g[i + 1] - g[i])
+        uss = (1.0 - w) * self.u_ss[i] + w * self.u_ss[i + 1]
+        q = min(max(u / uss, self.ratio[0]), self.ratio[-1])
+        j = min(int(np.searchsorted(self.ratio, q, side="right")) - 1, len(self.ratio) - 2)
+        v = (q - self.ratio[j]) / (self.ratio[j + 1] - self.ratio[j])
+        return i, w, j, v
+
+    def rotor_rate(self, rpm: float, u: float) -> float:
+        """dN/dt (rpm/s) at speed ``rpm`` and fuel ``u`` (bilinear; clamped to the table)."""
+        i, w, j, v = self._cell(rpm, u)
+        t = self.ndot
+        return float((1 - w) * ((1 - v) * t[i, j] + v * t[i, j + 1])
+                     + w * ((1 - v) * t[i + 1, j] + v * t[i + 1, j + 1]))
+
+    def gas_path(self, rpm: float, u: float, out: Array) -> Array:
+        """The six gas-path states at (rpm, u) into ``out`` (bilinear; clamped to the table)."""
+        i, w, j, v = self._cell(rpm, u)
+        t = self.gas
+        np.multiply(t[i, j], (1 - w) * (1 - v), out=out)
+        out += ((1 - w) * v) * t[i, j + 1]
+        out += (w * (1 - v)) * t[i + 1, j]
+        out += (w * v) * t[i + 1, j + 1]
+        return out
+
+    def predict(self, rpm: float, u: float, ts: float, out: Array) -> Array:
+        """The engine's state one period on from speed ``rpm`` with fuel ``u`` over it:
+        RK4 on the rotor, the gas path quasi-steady at the new speed. ``out``: (7,)."""
+        k1 = self.rotor_rate(rpm, u)
+        k2 = self.rotor_rate(rpm + 0.5 * ts * k1, u)
+        k3 = self.rotor_rate(rpm + 0.5 * ts * k2, u)
+        k4 = self.rotor_rate(rpm + ts * k3, u)
+        n1 = max(rpm + ts / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4), 0.0)
+        out[0] = n1
+        self.gas_path(n1, u, out[1:])
+        return out
+
+    def steady_fuel(self, rpm: float) -> float:
+        """u_ss at ``rpm`` (linear in the grid; clamped)."""
+        return float(np.interp(rpm, self.rpm, self.u_ss))
+
+
+def load_envelope(folder: str | Path | None = None, ts: float = TS
+                  ) -> tuple[ModelBank, QuasiSteadyTable]:
+    """The shipped (or given) bank and table."""
+    return ModelBank.load(folder, ts), QuasiSteadyTable.load(folder)
+
+
