@@ -4,7 +4,9 @@
     python -m ecu --config config/ecu.toml --realtime-priority 50 --cpu 1
 
 Options given here override the settings file and the ``TURBOJET_ECU_*`` environment.
-Exit codes: 0 stopped normally (signal or --duration), 1 bus or runtime error, 2 bad settings.
+Exit codes: 0 stopped normally (signal or --duration), 1 bus could not be opened or runtime
+error, 2 bad settings (a bad field, an unknown ``TURBOJET_*`` variable, a bad key file or DBC),
+4 the bus died during the run (one line, ``bus_lost`` event).
 """
 
 from __future__ import annotations
@@ -36,6 +38,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="SCHED_FIFO priority 1..99 (needs CAP_SYS_NICE)")
     p.add_argument("--cpu", type=cpus_arg, default=None, metavar="N[,M]", help="pin to CPU(s)")
     p.add_argument("--log-level", choices=("debug", "info", "warning", "error"), default=None)
+    p.add_argument("--key-file", default=None, metavar="FILE",
+                   help="SecOC bus key (32 hex digits); default $TURBOJET_KEY_FILE, systemd "
+                   "credential turbojet-secoc.key, else the per-user development key")
     return p
 
 
@@ -44,7 +49,7 @@ def overrides(args: argparse.Namespace) -> dict:
     out: dict = {}
     for opt, key in (("bus", "bus"), ("mode", "mode"), ("scenario", "scenario"),
                      ("duration", "duration_s"), ("realtime_priority", "realtime_priority"),
-                     ("cpu", "cpus"), ("log_level", "log_level")):
+                     ("cpu", "cpus"), ("log_level", "log_level"), ("key_file", "key_file")):
         v = getattr(args, opt)
         if v is not None:
             out[key] = v
@@ -62,27 +67,48 @@ def overrides(args: argparse.Namespace) -> dict:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    from ecu.settings import SettingsError, load_settings
+    from turbojet_shared.environ import environment_error
+    from turbojet_shared.keys import KeyFileError, load_keyring
+    from turbojet_shared.model import ModelError
     from turbojet_shared.scenario import ScenarioError, load_scenario
+    from turbojet_shared.wire.codec import DbcError
+
+    env_error = environment_error()
+    if env_error:
+        print(f"ecu: {env_error}", file=sys.stderr)
+        return 2
+    from ecu.plausibility import PlausibilityError, load_limits
+    from ecu.settings import SettingsError, load_settings
 
     try:
         settings = load_settings(args.config, **overrides(args))
         scenario = load_scenario(settings.scenario)
-    except (SettingsError, ScenarioError) as exc:
+        from ecu.core import design_model
+        from turbojet_shared.model import TS
+        from turbojet_shared.wire.check import check_contract
+
+        check_contract(design_model(settings.core, TS).fuel)
+        load_limits()
+    except (SettingsError, ScenarioError, ModelError, DbcError, PlausibilityError) as exc:
         print(f"ecu: {exc}", file=sys.stderr)
         return 2
 
     from turbojet_shared.realtime import StopFlag, config_realtime_process, configure_logging
 
     log = configure_logging(settings.log_level, "ecu")
+    try:
+        keys = load_keyring(settings.key_file, bus=True, log=log)
+    except KeyFileError as exc:
+        print(f"ecu: {exc}", file=sys.stderr)
+        return 2
     stop = StopFlag().install()
     config_realtime_process(settings.cpus, settings.realtime_priority, log)
 
-    from ecu.process import RECEIVE_IDS, EcuProcess
+    from ecu.process import EcuProcess, receive_ids
     from turbojet_shared.bus import run_on_bus
 
-    return run_on_bus("ecu", settings.bus, RECEIVE_IDS, log,
-                      lambda bus: EcuProcess(settings, bus, log, scenario).run(stop))
+    return run_on_bus("ecu", settings.bus, receive_ids(), log,
+                      lambda bus: EcuProcess(settings, bus, log, scenario, keys).run(stop))
 
 
 if __name__ == "__main__":

@@ -11,7 +11,9 @@ associates the frames without a ``Tick`` with the ``ECU_STATUS`` before them):
 ``ECU_PAM_RPM..T4``, ``ECU_TIMING``.
 
 A hold batch (realtime, stale input) is ``ECU_STATUS`` with Mode DEGRADED_STALE_INPUT and the
-last step's Tick, ``ECU_FUEL_CMD`` with the held command and CmdValid = 0, ``ECU_TIMING``.
+last step's Tick, ``ECU_FUEL_CMD`` with the held command and CmdValid = 0 (and FailSafe = 1
+once the input has been missing for the fail-safe time: the plant then runs its fail-safe
+fuel schedule at once), ``ECU_TIMING``.
 """
 
 from __future__ import annotations
@@ -130,7 +132,7 @@ def step_frames(tick: int, fuel_cmd: float, st: EcuStatus) -> list[Values]:
             "FtcEnabled": int(bool(st.ftc_enabled)),
             "SensorFdMethod": _SENSOR_FD.get(st.sensor_fd, 0),
         }),
-        ("ECU_FUEL_CMD", {"Tick": tk, "FuelCmd": fuel_cmd, "CmdValid": 1}),
+        ("ECU_FUEL_CMD", {"Tick": tk, "FuelCmd": fuel_cmd, "CmdValid": 1, "FailSafe": 0}),
         ("ECU_ACT_FD", {"BetaHat": st.beta_hat, "DBeta": st.d_beta}),
     ]
     for i, s in enumerate(SENSORS):
@@ -142,12 +144,15 @@ def step_frames(tick: int, fuel_cmd: float, st: EcuStatus) -> list[Values]:
     return out
 
 
-def hold_frames(tick: int, fuel_cmd: float, st: EcuStatus) -> list[Values]:
+def hold_frames(tick: int, fuel_cmd: float, st: EcuStatus, fail_safe: bool = False
+                ) -> list[Values]:
     """Stale input: status in DEGRADED_STALE_INPUT for the last Tick, the held command
-    flagged invalid (the plant holds its last valid command)."""
+    flagged invalid (the plant never applies it; it holds its last valid command) and, with
+    ``fail_safe``, the request for the plant's fail-safe fuel schedule."""
     status, fuel, *_ = step_frames(tick, fuel_cmd, st)
     status[1]["Mode"] = int(Mode.DEGRADED_STALE_INPUT)
     fuel[1]["CmdValid"] = 0
+    fuel[1]["FailSafe"] = int(bool(fail_safe))
     return [status, fuel]
 
 
@@ -160,9 +165,10 @@ def timing_frame(lateness_s: float, compute_s: float, overruns: int) -> Values:
     })
 
 
-def heartbeat_frame(state: int, uptime_s: float) -> Values:
-    """ECU_HEARTBEAT: State 0 INIT, 1 RUNNING, 2 STOPPING, 3 FAULT."""
-    return ("ECU_HEARTBEAT", {"State": int(state), "UptimeS": int(uptime_s) % 65536})
+def heartbeat_frame(state: int, uptime_s: float, session: int = 1) -> Values:
+    """ECU_HEARTBEAT: State 0 INIT, 1 RUNNING, 2 STOPPING, 3 FAULT; Session: this run's id."""
+    return ("ECU_HEARTBEAT", {"State": int(state), "UptimeS": int(uptime_s) % 65536,
+                              "Session": int(session)})
 
 
 def names(values: Iterable[Values]) -> list[str]:

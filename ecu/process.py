@@ -7,16 +7,24 @@ Modes:
 freshness check (time is the Tick). A Tick whose set never completes is skipped (the plant,
 waiting for the answer, times out). Older or repeated Ticks are ignored.
 
-In both modes a Tick 3 or more behind the last step, or more than 100 ahead, means the plant
-restarted (``plant_restart`` event): the ECU starts afresh with a new core and unwraps Ticks
-from there, so a restarted plant (systemd ``Restart=``) is served without restarting the ECU.
+Every frame is authenticated (SecOC MAC + freshness, :mod:`turbojet_shared.wire.secoc`) before
+anything else looks at it. A plant restart is recognised from the authenticated ``Session`` of
+``PLANT_HEARTBEAT`` (a new value: ``plant_restart`` event, a fresh core, Ticks unwrapped from
+the next set), never from a Tick jump. A sensor set whose Tick is not ahead of the last step,
+or further ahead than the time since then allows (``Tick window``: 10 + 2 x elapsed/10 ms), is
+rejected (``stale``): a spoofed or replayed Tick can neither reset the core nor move it.
+
+Each accepted set goes through the plausibility check (:mod:`ecu.plausibility`): an implausible
+sample is dropped (NaN, counted as ``range``).
 
 **realtime** (timer-driven): a :class:`~turbojet_shared.realtime.Ratekeeper` on absolute 10 ms
 deadlines; until each deadline the process receives frames, at the deadline it steps the core
 once for every new complete, fresh sensor set (oldest first, normally exactly one; at most
 ``max_catchup``, older ones are dropped and counted as ``skipped``). When no new set has arrived
 for more than ``stale_periods`` periods, it sends a hold batch every period (Mode
-DEGRADED_STALE_INPUT, the last command with CmdValid = 0) until sets arrive again.
+DEGRADED_STALE_INPUT, the last command with CmdValid = 0) until sets arrive again; once the
+input has been missing for ``failsafe_s`` (0.1 s) those frames carry FailSafe = 1 (a
+``fail_safe`` event), asking the plant for its fail-safe fuel schedule.
 
 Either way the core gets exactly the decoded sensor values at t = k * 0.01 s, with k the
 unwrapped Tick, so lockstep results equal the offline simulator's. Every step sends the batch of
@@ -28,14 +36,18 @@ compute time exceeded 10 ms).
 structlog JSON events: ``started``, ``fault_detected`` / ``fault_isolated`` / ``fault_cleared``
 (whatever the supervisor reports in ``status.events``), ``mode_changed``, ``overrun``,
 ``frame_rejected``, ``value_fixed`` (a non-finite or out-of-range value made sendable),
-``stopped`` (with counts).
+``sample_dropped`` (plausibility), ``tick_rejected``, ``plant_restart``, ``fail_safe``,
+``development_key`` / ``key_loaded``, ``stopped`` (with counts: ``frames`` =
+``{rx, accepted, rejected: {unknown_id, dlc, crc, mac, freshness, counter, range, stale}}``).
 """
 
 from __future__ import annotations
 
+import math
 import time
 
 import can
+import numpy as np
 import structlog
 
 from ecu.core import EcuCore, design_model
@@ -48,25 +60,30 @@ from ecu.frames import (
     step_frames,
     timing_frame,
 )
+from ecu.plausibility import PlausibilityChecker
 from ecu.settings import EcuSettings
 from ecu.status import Mode
 from turbojet_shared.bus import Sender
+from turbojet_shared.keys import new_session_id
 from turbojet_shared.model import TS
-from turbojet_shared.realtime import DT, Ratekeeper, StopFlag, TickUnwrapper
+from turbojet_shared.realtime import DT, TICK_MODULUS, Ratekeeper, StopFlag
 from turbojet_shared.scenario import Scenario, load_scenario
-from turbojet_shared.wire.codec import Parser, Rejection, load_database
+from turbojet_shared.wire.codec import Parser, Rejection, frame_counts, load_database
+from turbojet_shared.wire.secoc import KeyRing
 
-__all__ = ["HB_INIT", "HB_RUNNING", "HB_STOPPING", "RECEIVE_IDS", "EcuProcess"]
+__all__ = ["HB_INIT", "HB_RUNNING", "HB_STOPPING", "EcuProcess", "receive_ids"]
 
 HB_INIT, HB_RUNNING, HB_STOPPING, HB_FAULT = 0, 1, 2, 3
 _PLANT_HB = "PLANT_HEARTBEAT"
-#: A set this many Ticks (or more) behind the last step, or more than JUMP_TICKS ahead,
-#: means the plant restarted: the ECU starts afresh.
-RESTART_TICKS = 3
-JUMP_TICKS = 100
-#: What the ECU listens to (bus filters): the five sensor frames and the plant heartbeat.
-RECEIVE_IDS = [load_database().get_message_by_name(n).frame_id
-               for n in (*SENSOR_MESSAGES, _PLANT_HB)]
+#: Tick window: a set may be at most JUMP_TICKS + 2 x (elapsed / 10 ms) ahead of the last step.
+JUMP_TICKS = 10
+
+
+def receive_ids() -> list[int]:
+    """What the ECU listens to (bus filters): the five sensor frames and the plant heartbeat."""
+    db = load_database()
+    return [db.get_message_by_name(n).frame_id for n in (*SENSOR_MESSAGES, _PLANT_HB)]
+
 
 
 class _RateLimited:
@@ -91,6 +108,7 @@ class EcuProcess:
         bus: can.BusABC,
         log: structlog.BoundLogger | None = None,
         scenario: Scenario | None = None,
+        keys: KeyRing | None = None,
     ) -> None:
         self.settings = settings
         self.bus = bus
@@ -100,10 +118,23 @@ class EcuProcess:
         cfg = settings.core
         self.core = EcuCore(design_model(cfg, TS), scenario.reference, cfg)
         self.u_hold = float(self.core.model.u0)
-        self.parser = Parser(names=[*SENSOR_MESSAGES, _PLANT_HB], on_reject=self._on_reject)
-        self.sender = Sender(bus, on_fix=self._on_fix)
+        keys = keys if keys is not None else KeyRing(None)
+        self.authenticated = keys.has_bus_key
+        self.parser = Parser(names=[*SENSOR_MESSAGES, _PLANT_HB], keys=keys if
+                             keys.has_bus_key else None,
+                             window_us=round(settings.freshness_window_s * 1e6),
+                             unchecked_ranges=SENSOR_MESSAGES, on_reject=self._on_reject)
+        self.sender = Sender(bus, on_fix=self._on_fix, keys=keys if keys.has_bus_key else None)
+        self.session = new_session_id()
+        self.plant_session: int | None = None
         self.assembler = SensorAssembler()
-        self.unwrap = TickUnwrapper()
+        self.plausibility = PlausibilityChecker()
+        self._y_last = np.full(len(SENSOR_MESSAGES), np.nan)  # last accepted sample each
+        self._substituted = np.zeros(len(SENSOR_MESSAGES), dtype=np.int64)
+        self.stale_sets = 0
+        self.stale_frames = 0
+        self.unusable = 0
+        self.fail_safe = False
         self.last_k: int | None = None
         self.last_tick = 0
         self.last_set_t: float | None = None
@@ -136,15 +167,20 @@ class EcuProcess:
         if state is not None:
             self._hb_state = state
         if force or now >= self._next_hb:
-            self._send(*heartbeat_frame(self._hb_state, now - self._started))
+            self._send(*heartbeat_frame(self._hb_state, now - self._started, self.session))
             self._next_hb = now + self.settings.heartbeat_s
 
-    def receive(self, msg: can.Message, now: float) -> None:
+    def receive(self, msg: can.Message, now: float, now_us: int | None = None) -> None:
         """Check one received frame; completed sensor sets are queued for stepping."""
-        frame = self.parser.update(msg, now)
+        frame = self.parser.update(msg, now, time.time_ns() // 1000 if now_us is None
+                                   else now_us)
         if frame is None:
             return
         if frame.name == _PLANT_HB:
+            session = int(frame.signals["Session"])
+            if self.plant_session is not None and session != self.plant_session:
+                self._restart(session)
+            self.plant_session = session
             if int(frame.signals["State"]) == HB_INIT:  # a plant waiting for us: answer now
                 self.heartbeat(now, force=True)
             return
@@ -153,16 +189,58 @@ class EcuProcess:
             self._ready.append(sset)
 
     # -- stepping -----------------------------------------------------------------------
+    def _tick_window(self, tick: int, now: float) -> int | None:
+        """The sample index k of ``tick`` if it is inside the Tick window, else None."""
+        if self.last_k is None:
+            return int(tick) % TICK_MODULUS
+        d = (int(tick) - self.last_tick) % TICK_MODULUS
+        elapsed = 0.0 if self.last_set_t is None else max(0.0, now - self.last_set_t)
+        allowed = JUMP_TICKS + 2 * math.ceil(elapsed / DT)
+        if 0 < d <= min(allowed, TICK_MODULUS // 2):
+            return self.last_k + d
+        return None
+
+    def _measurement(self, y: np.ndarray, k: int) -> np.ndarray | None:
+        """The plausibility-checked measurement for the core, or None if it is unusable."""
+        checked = self.plausibility.check(y, k)
+        dropped = np.isnan(checked)
+        if dropped.any():
+            for i in np.flatnonzero(dropped):
+                if self._limited("drop:" + SENSOR_MESSAGES[i]):
+                    self.log.warning("sample_dropped", message=SENSOR_MESSAGES[i], k=k,
+                                     value=repr(float(y[i])))
+        # TODO(issue 11 <-> FD issue contract): the core is to treat NaN as a missing sample
+        # and, sustained, as a failed sensor (ecu/core.py, the lead's). Until it does, a NaN
+        # would poison its filters for good (checked: every later command is held), so the
+        # process substitutes the last accepted value of that sensor for at most
+        # max_substituted_ticks in a row and then treats the input as missing (degraded mode,
+        # then the fail-safe request). Pass ``checked`` unchanged once the core handles NaN.
+        self._substituted = np.where(dropped, self._substituted + 1, 0)
+        if (self._substituted > self.settings.max_substituted_ticks).any():
+            return None
+        out = np.where(dropped, self._y_last, checked)
+        if np.isnan(out).any():  # no accepted value yet for a dropped sensor
+            return None
+        self._y_last = out
+        return out
+
     def step(self, sset: SensorSet, lateness_s: float, now: float) -> bool:
-        """Step the core on one sensor set and send the batch; False if the set is old."""
-        k = self.unwrap(sset.tick)
-        if self.last_k is not None and not 0 < k - self.last_k <= JUMP_TICKS:
-            if self.last_k - RESTART_TICKS < k <= self.last_k:
-                return False  # a repeated or late set
-            self._restart(k)  # Tick went back (or far ahead): a restarted plant
-            k = self.unwrap(sset.tick)
+        """Step the core on one sensor set and send the batch; False if the set is outside
+        the Tick window (``stale``) or its measurement is unusable."""
+        k = self._tick_window(sset.tick, now)
+        if k is None:
+            self.stale_sets += 1
+            self.stale_frames += len(SENSOR_MESSAGES)
+            if self._limited("stale"):
+                self.log.warning("tick_rejected", tick=sset.tick, last_tick=self.last_tick,
+                                 last_k=self.last_k)
+            return False
+        y = self._measurement(sset.y, k)
+        if y is None:
+            self.unusable += 1
+            return False
         t0 = time.perf_counter()
-        u, st = self.core.step(sset.y, k * TS)
+        u, st = self.core.step(y, k * TS)
         compute = time.perf_counter() - t0
         if self.settings.mode == "lockstep" and compute > DT:
             self.overruns += 1
@@ -173,33 +251,50 @@ class EcuProcess:
                           previous=None if self.mode is None else self.mode.name, k=k)
             self.mode = st.mode
         self.u_hold = float(u)
-        self.last_k, self.last_tick, self.last_set_t = k, sset.tick, now
+        self.last_k, self.last_tick, self.last_set_t = k, int(sset.tick) % TICK_MODULUS, now
+        if self.fail_safe:
+            self.log.info("fail_safe_cleared", k=k)
+            self.fail_safe = False
         for name, values in step_frames(sset.tick, u, st):
             self._send(name, values)
         self._send(*timing_frame(lateness_s, compute, self.overruns))
         self.steps += 1
         return True
 
-    def _restart(self, k: int) -> None:
-        """The plant's Tick jumped: a restarted plant (at its trim point, Tick 0). The ECU
-        starts afresh too: new core (estimators, controller), Tick unwrapping from here."""
-        self.log.warning("plant_restart", last_k=self.last_k, tick=k)
+    def _restart(self, session: int) -> None:
+        """The plant's heartbeat names a new session: a restarted plant (at its trim point,
+        Tick 0). The ECU starts afresh too: new core (estimators, controller), plausibility
+        history, Tick window from the next set."""
+        self.log.warning("plant_restart", last_k=self.last_k, previous_session=self.plant_session,
+                         session=session)
         cfg = self.settings.core
         self.core = EcuCore(self.core.model, self.core.reference, cfg)
-        self.unwrap = TickUnwrapper()
+        self.plausibility.reset()
+        self._y_last[:] = np.nan
+        self._substituted[:] = 0
+        self.assembler = SensorAssembler()
+        self._ready.clear()
         self.last_k = None
         self.mode = None
         self.restarts += 1
 
-    def hold(self, lateness_s: float) -> None:
-        """Realtime, stale input: hold the last command, report DEGRADED_STALE_INPUT."""
+    def hold(self, lateness_s: float, now: float | None = None) -> None:
+        """Realtime, stale input: hold the last command (CmdValid = 0), report
+        DEGRADED_STALE_INPUT; after ``failsafe_s`` without input, request the fail-safe."""
+        now = time.monotonic() if now is None else now
+        age = None if self.last_set_t is None else now - self.last_set_t
         if self.mode is not Mode.DEGRADED_STALE_INPUT:
-            age = None if self.last_set_t is None else round(time.monotonic() - self.last_set_t, 3)
             self.log.warning("mode_changed", mode=Mode.DEGRADED_STALE_INPUT.name,
                              previous=None if self.mode is None else self.mode.name,
-                             k=self.last_k, input_age_s=age)
+                             k=self.last_k, input_age_s=None if age is None else round(age, 3))
             self.mode = Mode.DEGRADED_STALE_INPUT
-        for name, values in hold_frames(self.last_tick, self.u_hold, self.core.status):
+        if not self.fail_safe and (age is None or age >= self.settings.failsafe_s):
+            self.fail_safe = True
+            self.log.warning("fail_safe", k=self.last_k,
+                             input_age_s=None if age is None else round(age, 3),
+                             reason="no usable sensor input")
+        for name, values in hold_frames(self.last_tick, self.u_hold, self.core.status,
+                                        self.fail_safe):
             self._send(name, values)
         self._send(*timing_frame(lateness_s, 0.0, self.overruns))
         self.holds += 1
@@ -209,7 +304,8 @@ class EcuProcess:
         stop = stop or StopFlag()
         s = self.settings
         self.log.info("started", mode=s.mode, bus=s.bus, scenario=s.scenario,
-                      controller=s.core.controller, ftc=s.core.ftc, sensor_fd=s.core.sensor_fd)
+                      controller=s.core.controller, ftc=s.core.ftc, sensor_fd=s.core.sensor_fd,
+                      session=self.session, authenticated=self.authenticated)
         self.heartbeat(time.monotonic(), HB_INIT, force=True)
         try:
             if s.mode == "lockstep":
@@ -221,8 +317,16 @@ class EcuProcess:
             self.log.info("stopped", steps=self.steps, skipped=self.skipped, holds=self.holds,
                           overruns=self.overruns, plant_restarts=self.restarts,
                           incomplete_ticks=self.assembler.incomplete,
-                          signal=stop.signal, frames=self.parser.stats())
+                          stale_sets=self.stale_sets, unusable_sets=self.unusable,
+                          samples_dropped=self.plausibility.drops,
+                          signal=stop.signal, frames=self.frames(),
+                          parser=self.parser.stats())
         return 0
+
+    def frames(self) -> dict:
+        """Frame counts in the shape of metrics.json's ``frames``."""
+        return frame_counts(self.parser.stats(), stale=self.stale_frames,
+                            range_samples=self.plausibility.drops)
 
     def _max_steps(self) -> int | None:
         d = self.settings.duration_s
@@ -281,8 +385,10 @@ class EcuProcess:
             if stepped:
                 if self._hb_state != HB_RUNNING:
                     self.heartbeat(now, HB_RUNNING, force=True)
-            elif self.last_set_t is not None and now - self.last_set_t > stale_after:
-                self.hold(lateness)
+            elif (self.last_set_t is not None and now - self.last_set_t > stale_after) or (
+                    self.last_set_t is None and now - self._started > stale_after
+                    and self.unusable):
+                self.hold(lateness, now)
             self.heartbeat(now)
             if deadline_s is not None and now >= deadline_s:
                 break

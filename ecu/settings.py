@@ -13,11 +13,13 @@ Sources, highest priority first:
 4. the defaults below. See ``config/ecu.toml`` for an annotated example.
 
 ``bus`` defaults to ``$TURBOJET_BUS`` when set (scripts/vcan-vm sets it), else ``auto``.
-Invalid settings raise :class:`SettingsError` whose message names each bad field.
+Invalid settings raise :class:`SettingsError` whose message names each bad field; so does a
+``TURBOJET_ECU_*`` variable that names no setting (a misspelling is never silently ignored).
 """
 
 from __future__ import annotations
 
+import os
 import tomllib
 from pathlib import Path
 from typing import Any, ClassVar, Literal
@@ -56,7 +58,7 @@ class EcuSettings(BaseSettings):
     mode: Literal["realtime", "lockstep"] = "realtime"
     scenario: str = Field(default="nominal",
                           description="scenario whose RPM reference schedule the ECU tracks")
-    duration_s: float | None = Field(default=None, gt=0.0,
+    duration_s: float | None = Field(default=None, gt=0.0, le=1e7, allow_inf_nan=False,
                                      description="stop after this long (None: until signalled)")
     realtime_priority: int | None = Field(default=None, ge=1, le=99,
                                           description="SCHED_FIFO priority (None: leave)")
@@ -67,6 +69,16 @@ class EcuSettings(BaseSettings):
     max_catchup: int = Field(default=3, ge=1, le=20,
                              description="realtime: most sensor sets stepped in one period")
     heartbeat_s: float = Field(default=1.0, gt=0.0, le=60.0)
+    key_file: Path | None = Field(
+        default=None, description="SecOC bus key (32 hex digits); None: $TURBOJET_KEY_FILE, "
+        "then $CREDENTIALS_DIRECTORY/turbojet-secoc.key, then the per-user development key")
+    freshness_window_s: float = Field(default=2.0, gt=0.0, le=8.0,
+                                      description="SecOC: largest |freshness - own clock|")
+    failsafe_s: float = Field(default=0.1, gt=0.0, le=10.0, description=(
+        "realtime: no usable sensor input for this long -> fail-safe request to the plant"))
+    max_substituted_ticks: int = Field(default=10, ge=0, le=1000, description=(
+        "a dropped sample is replaced by the last accepted one for at most this many ticks in "
+        "a row; longer -> the input counts as missing (degraded, then fail-safe)"))
     core: EcuConfig = EcuConfig()
 
     _file: ClassVar[Path | None] = None
@@ -110,6 +122,11 @@ def load_settings(path: Path | None = None, **overrides: Any) -> EcuSettings:
                 tomllib.loads(path.read_text(encoding="utf-8"))
             except tomllib.TOMLDecodeError as exc:
                 raise SettingsError(f"ECU settings file {path} is not valid TOML: {exc}") from None
+    unknown = unknown_env()
+    if unknown:
+        raise SettingsError(f"invalid ECU settings (env {ENV_PREFIX}*): " + "; ".join(
+            f"{name}: unknown setting" for name in unknown)
+            + f" (settings: {', '.join(sorted(EcuSettings.model_fields))}; nested with __)")
     EcuSettings._file = path
     try:
         return EcuSettings(**overrides)
@@ -121,3 +138,25 @@ def load_settings(path: Path | None = None, **overrides: Any) -> EcuSettings:
         raise SettingsError(f"invalid ECU settings ({source}): {exc}") from None
     finally:
         EcuSettings._file = None
+
+
+def unknown_env(environ: dict[str, str] | None = None) -> list[str]:
+    """``TURBOJET_ECU_*`` variables that name no setting (nested fields with ``__``)."""
+    env = os.environ if environ is None else environ
+    bad = []
+    for name in sorted(env):
+        if not name.upper().startswith(ENV_PREFIX) or name == "TURBOJET_ECU_CONFIG":
+            continue  # TURBOJET_ECU_CONFIG: docker-compose's variable, not a setting
+        path = name[len(ENV_PREFIX):].lower().split("__")
+        model: Any = EcuSettings
+        for i, part in enumerate(path):
+            fields = getattr(model, "model_fields", None)
+            if fields is None or part not in fields:
+                bad.append(name)
+                break
+            ann = fields[part].annotation
+            model = ann if isinstance(ann, type) and hasattr(ann, "model_fields") else None
+            if model is None and i < len(path) - 1:
+                bad.append(name)
+                break
+    return bad

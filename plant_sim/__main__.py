@@ -4,8 +4,9 @@
     python -m plant_sim --bus remote:ws://127.0.0.1:54701 --mode lockstep --scenario nominal
 
 ``--duration`` defaults to the scenario's; ``--duration 0`` runs until signalled (realtime; the
-schedule's last levels stay in force). Exit codes: 0 done or signalled, 1 bus/runtime error,
-2 bad arguments or scenario, 3 lockstep stopped (no ECU, or no answer within the timeout).
+schedule's last levels stay in force). Exit codes: 0 done or signalled, 1 bus could not be
+opened or runtime error, 2 bad arguments, scenario, key file, DBC or ``TURBOJET_*`` variable,
+3 lockstep stopped (no ECU, or the ECU gone: after its fail-safe), 4 the bus died during the run.
 """
 
 from __future__ import annotations
@@ -14,7 +15,13 @@ import argparse
 import sys
 
 from turbojet_shared.bus import SPEC_HELP, environ_bus_default
-from turbojet_shared.cliargs import bus_arg, cpus_arg, positive_float_arg, seed_arg
+from turbojet_shared.cliargs import (
+    bus_arg,
+    cpus_arg,
+    nonnegative_float_arg,
+    positive_float_arg,
+    seed_arg,
+)
 
 __all__ = ["build_parser", "main"]
 
@@ -35,14 +42,27 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--b-scale", type=positive_float_arg, default=1.0, metavar="X",
                    help="fuel-path gain of the plant (default 1): linear, B and D times X; "
                    "clm, the fuel reaching the burner times X")
-    p.add_argument("--duration", type=float, default=None, metavar="S",
+    p.add_argument("--duration", type=nonnegative_float_arg, default=None, metavar="S",
                    help="seconds of samples (default: the scenario's; 0: until signalled)")
-    p.add_argument("--lockstep-timeout", type=float, default=5.0, metavar="S",
+    p.add_argument("--lockstep-timeout", type=positive_float_arg, default=5.0, metavar="S",
                    help="lockstep: stop when no fuel command answers a sample within S")
-    p.add_argument("--startup-timeout", type=float, default=60.0, metavar="S",
+    p.add_argument("--startup-timeout", type=positive_float_arg, default=60.0, metavar="S",
                    help="lockstep: how long to wait for the ECU to appear")
-    p.add_argument("--stale-periods", type=float, default=3.0,
+    p.add_argument("--stale-periods", type=positive_float_arg, default=3.0,
                    help="realtime: hold + FuelCmdStale after this many periods without command")
+    p.add_argument("--failsafe-s", type=positive_float_arg, default=0.1, metavar="S",
+                   help="no valid fuel command for S seconds -> fail-safe schedule to idle "
+                   "(default 0.1)")
+    p.add_argument("--failsafe-rate", type=positive_float_arg, default=50.0, metavar="G_S2",
+                   help="fail-safe ramp towards idle fuel, g/s per s (default 50)")
+    p.add_argument("--arm-window", type=positive_float_arg, default=60.0, metavar="S",
+                   help="an INJECT must follow its ARM within S seconds (default 60)")
+    p.add_argument("--key-file", default=None, metavar="FILE",
+                   help="SecOC bus key (default $TURBOJET_KEY_FILE, systemd credential "
+                   "turbojet-secoc.key, else the per-user development key)")
+    p.add_argument("--drill-key-file", default=None, metavar="FILE",
+                   help="SecOC drill key (default $TURBOJET_DRILL_KEY_FILE, systemd credential "
+                   "turbojet-drill.key, else the per-user development drill key)")
     p.add_argument("--realtime-priority", type=int, default=None, metavar="N")
     p.add_argument("--cpu", type=cpus_arg, default=None, metavar="N[,M]")
     p.add_argument("--log-level", choices=("debug", "info", "warning", "error"), default="info")
@@ -52,47 +72,69 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    if args.duration is not None and args.duration < 0:
-        parser.error("--duration must be >= 0")
+    from turbojet_shared.environ import environment_error
+
+    env_error = environment_error()
+    if env_error:
+        print(f"plant_sim: {env_error}", file=sys.stderr)
+        return 2
     if args.duration == 0 and args.mode == "lockstep":
         parser.error("--duration 0 (run until signalled) is for realtime mode")
 
+    from turbojet_shared.keys import KeyFileError, find_key, log_key
+    from turbojet_shared.model import ModelError
     from turbojet_shared.realtime import DT, StopFlag, config_realtime_process, configure_logging
     from turbojet_shared.scenario import ScenarioError, load_scenario
+    from turbojet_shared.wire.codec import DbcError
+    from turbojet_shared.wire.secoc import KeyRing
 
     try:
         scenario = load_scenario(args.scenario)
-    except ScenarioError as exc:
+        from plant_sim.build import PlantOptions
+        from plant_sim.frames import DrillState
+        from plant_sim.process import PlantLoop, PlantProcess, receive_ids
+        from turbojet_shared.wire.check import check_contract
+
+        duration = scenario.duration_s if args.duration is None else args.duration
+        ticks = None if duration == 0 else max(1, round(duration / DT))
+        loop = PlantLoop(scenario, args.seed,
+                         DrillState(enabled=args.drills, arm_window_s=args.arm_window),
+                         plant=PlantOptions(model=args.model, b_scale=args.b_scale))
+        check_contract(loop.core.fuel)
+        ids = receive_ids()
+    except (ScenarioError, ModelError, DbcError) as exc:
         print(f"plant_sim: {exc}", file=sys.stderr)
         return 2
     log = configure_logging(args.log_level, "plant")
+    try:
+        bus_key = find_key("bus", args.key_file)
+        log_key(log, bus_key, "bus")
+        try:
+            drill_key = find_key("drill", args.drill_key_file)
+            log_key(log, drill_key, "drill")
+        except KeyFileError:
+            if args.drills or args.drill_key_file:
+                raise
+            drill_key = None  # drills disabled and no drill key to be had: drills unverifiable
+            log.warning("no_drill_key", hint="drill frames will be refused as unauthentic")
+    except KeyFileError as exc:
+        print(f"plant_sim: {exc}", file=sys.stderr)
+        return 2
+    keys = KeyRing(bus_key.key, None if drill_key is None else drill_key.key)
     stop = StopFlag().install()
     config_realtime_process(args.cpu, args.realtime_priority, log)
 
-    from plant_sim.frames import DrillState
-    from plant_sim.process import RECEIVE_IDS, PlantLoop, PlantProcess
     from turbojet_shared.bus import run_on_bus
 
-    duration = scenario.duration_s if args.duration is None else args.duration
-    ticks = None if duration == 0 else max(1, round(duration / DT))
-    from turbojet_shared.model import ModelError
-
-    try:
-        from plant_sim.build import PlantOptions
-
-        loop = PlantLoop(scenario, args.seed, DrillState(enabled=args.drills),
-                         plant=PlantOptions(model=args.model, b_scale=args.b_scale))
-    except ModelError as exc:
-        print(f"plant_sim: {exc}", file=sys.stderr)
-        return 2
     def body(bus) -> int:
         proc = PlantProcess(loop, bus, mode=args.mode, ticks=ticks,
                             lockstep_timeout=args.lockstep_timeout,
                             startup_timeout=args.startup_timeout,
-                            stale_periods=args.stale_periods, log=log)
+                            stale_periods=args.stale_periods, log=log, keys=keys,
+                            failsafe_s=args.failsafe_s, failsafe_rate=args.failsafe_rate)
         return proc.run(stop)
 
-    return run_on_bus("plant_sim", args.bus, RECEIVE_IDS, log, body)
+    return run_on_bus("plant_sim", args.bus, ids, log, body)
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -73,11 +73,13 @@ def sample_frames(
     bias: NDArray[np.float64],
     fuel_cmd_stale: bool,
     drill_active: bool,
+    fail_safe: bool = False,
 ) -> list[Values]:
     """The nine frames of one sample, in contract order (``beta``, ``bias``: the levels in
     force at k, which the sample's own fields do not all carry)."""
     tk = int(tick) % TICK_MODULUS
-    flags = {"FuelCmdStale": int(bool(fuel_cmd_stale)), "DrillActive": int(bool(drill_active))}
+    flags = {"FuelCmdStale": int(bool(fuel_cmd_stale)), "DrillActive": int(bool(drill_active)),
+             "FailSafe": int(bool(fail_safe))}
     y_meas = sample.y_meas
     out: list[Values] = [
         (msg, {"Tick": tk, **flags, sig: float(y_meas[i])})
@@ -113,10 +115,13 @@ def ack_frame(result: Result, command: int, armed: bool) -> Values:
                                 "Armed": int(bool(armed))})
 
 
-def heartbeat_frame(state: int, uptime_s: float, drills_enabled: bool) -> Values:
-    """PLANT_HEARTBEAT: State 0 INIT, 1 RUNNING, 2 STOPPING, 3 FAULT."""
+def heartbeat_frame(state: int, uptime_s: float, drills_enabled: bool, session: int = 1
+                    ) -> Values:
+    """PLANT_HEARTBEAT: State 0 INIT, 1 RUNNING, 2 STOPPING, 3 FAULT; Session: this run's id
+    (a new value tells the ECU the plant restarted)."""
     return ("PLANT_HEARTBEAT", {"State": int(state), "UptimeS": int(uptime_s) % 65536,
-                                "DrillsEnabled": int(bool(drills_enabled))})
+                                "DrillsEnabled": int(bool(drills_enabled)),
+                                "Session": int(session)})
 
 
 @dataclass(frozen=True, slots=True)
@@ -131,26 +136,45 @@ class DrillResult:
 class DrillState:
     """Drill handling: enabled at start (``--drills``), armed/disarmed over the bus.
 
-    * ARM: arms (accepted whenever drills are enabled).
+    * ARM: arms (accepted whenever drills are enabled) for ``arm_window_s`` (60 s): an INJECT
+      later than that is REFUSED_NOT_ARMED ("arm expired"); a new ARM re-arms.
     * INJECT target/kind/magnitude: only when armed; sets an override of that target's fault
       level (actuator: kind LOSS, 0..1; sensors: kind BIAS, |m| <= 0.3 of nominal), else
       REFUSED_INVALID. Overrides win over the scenario's schedule until cleared.
     * CLEAR: removes all overrides (the schedule's levels apply again); accepted armed or not.
     * DISARM: clears and disarms.
     * Drills disabled: every command is answered REFUSED_DRILLS_DISABLED and changes nothing.
+
+    Every frame reaching :meth:`handle` was authenticated with the drill key (SecOC, fresh):
+    the ARM proves the drill key, a replayed drill never gets here. ``now`` is the caller's
+    clock (seconds).
     """
 
     enabled: bool = False
     armed: bool = False
     beta: float | None = None
     bias: dict[int, float] = field(default_factory=dict)
+    arm_window_s: float = 60.0
+    armed_at: float | None = None
+    accepted: int = 0
+    refused: int = 0
 
     @property
     def active(self) -> bool:
         return self.beta is not None or bool(self.bias)
 
-    def handle(self, command: int, target: int, kind: int, magnitude: float) -> DrillResult:
-        """Apply one decoded TESTER_DRILL; return what to acknowledge."""
+    def handle(self, command: int, target: int, kind: int, magnitude: float,
+               now: float = 0.0) -> DrillResult:
+        """Apply one decoded TESTER_DRILL; return what to acknowledge (counted)."""
+        res = self._handle(command, target, kind, magnitude, now)
+        if res.result is Result.ACCEPTED:
+            self.accepted += 1
+        else:
+            self.refused += 1
+        return res
+
+    def _handle(self, command: int, target: int, kind: int, magnitude: float,
+                now: float) -> DrillResult:
         if not self.enabled:
             return DrillResult(Result.REFUSED_DRILLS_DISABLED, command,
                                "drills are disabled (start the plant with --drills)")
@@ -160,7 +184,8 @@ class DrillState:
             return DrillResult(Result.REFUSED_INVALID, command, f"unknown command {command}")
         if cmd is Command.ARM:
             self.armed = True
-            return DrillResult(Result.ACCEPTED, cmd, "armed")
+            self.armed_at = now
+            return DrillResult(Result.ACCEPTED, cmd, f"armed for {self.arm_window_s:g} s")
         if cmd is Command.DISARM:
             had = self.active
             self.clear()
@@ -173,6 +198,10 @@ class DrillState:
         # INJECT
         if not self.armed:
             return DrillResult(Result.REFUSED_NOT_ARMED, cmd, "not armed (send ARM first)")
+        if self.armed_at is not None and now - self.armed_at > self.arm_window_s:
+            self.armed = False
+            return DrillResult(Result.REFUSED_NOT_ARMED, cmd,
+                               f"arm expired ({self.arm_window_s:g} s after ARM; send ARM again)")
         if not 0 <= int(target) < len(DRILL_TARGETS):
             return DrillResult(Result.REFUSED_INVALID, cmd, f"unknown target {target}")
         name = DRILL_TARGETS[int(target)]

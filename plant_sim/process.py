@@ -18,14 +18,29 @@ event, the plant stops (exit 3): a lockstep run is only meaningful complete.
 
 **realtime**: a :class:`~turbojet_shared.realtime.Ratekeeper` on absolute 10 ms deadlines; between
 deadlines it receives, at each deadline it applies the latest valid command (CmdValid = 1,
-CRC/counter good) and publishes the next sample. With no valid command for more than
-``stale_periods`` periods it holds the last one (initially the trim fuel u0) and sets
-FuelCmdStale in the sensor frames.
+authentic, fresh, in range) and publishes the next sample. ``CmdValid = 0`` is never applied.
+
+**Fail-safe** (the fallback when fuel commands stop):
+
+1. no valid command for more than ``stale_periods`` periods (30 ms): it *holds* the last one
+   (initially the trim fuel u0) and sets FuelCmdStale in the sensor frames;
+2. no valid command for ``failsafe_s`` (0.1 s), or an ``ECU_FUEL_CMD`` with FailSafe = 1 (the
+   ECU has no usable input): ``fail_safe`` event, FailSafe = 1 in every sensor frame, and the
+   fuel follows the *safe schedule*: from the held value towards the idle fuel (the model's
+   lower fuel limit, 30 g/s) at ``failsafe_rate`` (50 g/s per s), then stays at idle
+   (``fail_safe_idle`` event);
+3. valid commands again: ``fail_safe_cleared`` / ``fuel_cmd_live``, normal operation.
+
+In lockstep the plant waits for each command by design; when the ECU is gone (its STOPPING
+heartbeat, or no answer within ``lockstep_timeout``) it runs the same fail-safe on the wall
+clock until idle is reached (+0.5 s), then stops with exit code 3.
 
 Both: drills answered with PLANT_DRILL_ACK (see :class:`~plant_sim.frames.DrillState`);
-refusals also logged as warnings; PLANT_HEARTBEAT at 1 Hz; structlog JSON events on stderr.
-``TESTER_DRILL`` frames are checked for CRC only: every ``turbojet drill`` call is a new sender
-whose counter starts at 0, so the counter is not sequence-checked (any counter is accepted).
+refusals (and drill frames that fail the MAC or freshness check: forged or replayed) logged as
+``drill_refused`` and counted. ``TESTER_DRILL`` frames are authenticated with the *drill key*;
+their alive counter is not sequence-checked (every ``turbojet drill`` call is a new sender whose
+counter starts at 0): the SecOC freshness value is what refuses a replay. PLANT_HEARTBEAT at 1
+Hz with this run's ``Session``; structlog JSON events on stderr.
 """
 
 from __future__ import annotations
@@ -47,16 +62,22 @@ from plant_sim.frames import (
     sample_frames,
 )
 from turbojet_shared.bus import Sender
+from turbojet_shared.keys import new_session_id
 from turbojet_shared.realtime import DT, TICK_MODULUS, Ratekeeper, StopFlag
 from turbojet_shared.scenario import FaultSchedule, Scenario
-from turbojet_shared.wire.codec import Frame, Parser, Rejection, load_database
+from turbojet_shared.wire.codec import Frame, Parser, Rejection, frame_counts, load_database
+from turbojet_shared.wire.secoc import KeyRing
 
-__all__ = ["RECEIVE_IDS", "LockstepTimeout", "PlantLoop", "PlantProcess"]
+__all__ = ["LockstepTimeout", "PlantLoop", "PlantProcess", "receive_ids"]
 
 HB_INIT, HB_RUNNING, HB_STOPPING, HB_FAULT = 0, 1, 2, 3
 _RECEIVES = ("ECU_FUEL_CMD", "TESTER_DRILL", "ECU_HEARTBEAT")
-#: What the plant listens to (bus filters).
-RECEIVE_IDS = [load_database().get_message_by_name(n).frame_id for n in _RECEIVES]
+
+
+def receive_ids() -> list[int]:
+    """What the plant listens to (bus filters)."""
+    db = load_database()
+    return [db.get_message_by_name(n).frame_id for n in _RECEIVES]
 
 
 class LockstepTimeout(RuntimeError):
@@ -95,12 +116,12 @@ class PlantLoop:
         self.beta = self.drills.effective_beta(self.faults.beta)
         self.bias[:] = self.core.bias
 
-    def frames(self, fuel_cmd_stale: bool = False) -> list:
+    def frames(self, fuel_cmd_stale: bool = False, fail_safe: bool = False) -> list:
         """The frames of sample k (values of the current sample)."""
         s = self.sample
         assert s is not None, "start() first"
         return sample_frames(self.k, s, self.beta, self.bias, fuel_cmd_stale,
-                             self.drills.active)
+                             self.drills.active, fail_safe)
 
     def step(self, fuel_cmd: float) -> PlantSample:
         """Apply u[k] over [k, k+1); return sample k+1 (run_closed_loop's order)."""
@@ -139,6 +160,10 @@ class PlantProcess:
         startup_timeout: float = 60.0,
         stale_periods: float = 3.0,
         log: structlog.BoundLogger | None = None,
+        keys: KeyRing | None = None,
+        failsafe_s: float = 0.1,
+        failsafe_rate: float = 50.0,
+        freshness_window_s: float = 2.0,
     ) -> None:
         self.loop = loop
         self.bus = bus
@@ -148,8 +173,21 @@ class PlantProcess:
         self.startup_timeout = startup_timeout
         self.stale_periods = stale_periods
         self.log = log or structlog.get_logger()
-        self.parser = Parser(names=_RECEIVES, on_reject=self._on_reject)
-        self.sender = Sender(bus, on_fix=self._on_fix)
+        self.authenticated = keys is not None and keys.has_bus_key
+        self.parser = Parser(names=_RECEIVES, keys=keys if self.authenticated else None,
+                             window_us=round(freshness_window_s * 1e6), on_reject=self._on_reject)
+        self.sender = Sender(bus, on_fix=self._on_fix, keys=keys if self.authenticated else None)
+        self.session = new_session_id()
+        self.ecu_session: int | None = None
+        self.failsafe_s = failsafe_s
+        self.failsafe_rate = failsafe_rate
+        self.idle_fuel = float(loop.core.fuel.min) if hasattr(loop.core, "fuel") else 30.0
+        self.fail_safe = False
+        self.fail_safe_idle = False
+        self.fail_safe_requested = False
+        self.fail_safe_ticks = 0
+        self.ecu_stopping = False
+        self.drill_frames_refused = 0
         self._drill_check = self.parser.state("TESTER_DRILL").counter_check
         self._started = time.monotonic()
         self._next_hb = 0.0
@@ -166,6 +204,10 @@ class PlantProcess:
 
     # -- callbacks -------------------------------------------------------------------------
     def _on_reject(self, rej: Rejection) -> None:
+        if rej.name == "TESTER_DRILL":  # a forged, replayed or corrupted drill: refused
+            self.drill_frames_refused += 1
+            self.log.warning("drill_refused", reason=f"frame {rej.reason}", data=rej.data.hex(),
+                             refused_frames=self.drill_frames_refused)
         self._rejects += 1
         if self._rejects <= 20 or self._rejects % 1000 == 0:
             self.log.warning("frame_rejected", message=rej.name, reason=rej.reason,
@@ -182,35 +224,42 @@ class PlantProcess:
             self._hb_state = state
         if force or now >= self._next_hb:
             self.sender.send(*heartbeat_frame(self._hb_state, now - self._started,
-                                              self.loop.drills.enabled))
+                                              self.loop.drills.enabled, self.session))
             self._next_hb = now + (0.5 if self._hb_state == HB_INIT else 1.0)
 
     def publish(self) -> None:
-        for name, values in self.loop.frames(self.stale):
+        for name, values in self.loop.frames(self.stale, self.fail_safe):
             self.sender.send(name, values)
         self.published += 1
 
     def receive(self, msg: can.Message, now: float) -> Frame | None:
         """Check one frame; drills are handled here; returns accepted fuel-command frames."""
-        frame = self.parser.update(msg, now)
+        self._drill_check.reset()  # any counter accepted on drills (MAC + freshness checked)
+        frame = self.parser.update(msg, now, time.time_ns() // 1000)
         if frame is None:
             return None
         if frame.name == "ECU_FUEL_CMD":
             return frame
         if frame.name == "ECU_HEARTBEAT":
+            sg = frame.signals
+            session, state = int(sg["Session"]), int(sg["State"])
             if not self.ecu_seen:
-                self.log.info("ecu_seen", state=int(frame.signals["State"]))
+                self.log.info("ecu_seen", state=state, session=session)
+            elif session != self.ecu_session:
+                self.log.warning("ecu_restart", previous_session=self.ecu_session,
+                                 session=session)
             self.ecu_seen = True
+            self.ecu_session = session
+            self.ecu_stopping = state == HB_STOPPING
         elif frame.name == "TESTER_DRILL":
-            self._drill_check.reset()  # any counter accepted on drills (CRC still checked)
-            self._drill(frame)
+            self._drill(frame, now)
         return None
 
-    def _drill(self, frame: Frame) -> None:
+    def _drill(self, frame: Frame, now: float) -> None:
         sg = frame.signals
         d = self.loop.drills
         res = d.handle(int(sg["Command"]), int(sg["Target"]), int(sg["Kind"]),
-                       float(sg["Magnitude"]))
+                       float(sg["Magnitude"]), now)
         self.sender.send(*ack_frame(res.result, res.command, d.armed))
         fields = {"command": int(sg["Command"]), "target": int(sg["Target"]), "kind": int(sg["Kind"]),
                       "magnitude": float(sg["Magnitude"]), "result": res.result.name,
@@ -221,13 +270,42 @@ class PlantProcess:
             self.log.warning("drill_refused", **fields)
 
     def _accept_cmd(self, frame: Frame, now: float) -> bool:
+        """A command is applied only with CmdValid = 1 (CmdValid = 0 never is); FailSafe = 1
+        asks for the fail-safe schedule at once."""
         sg = frame.signals
         if not int(sg["CmdValid"]):
+            if int(sg.get("FailSafe", 0)) and not self.fail_safe_requested:
+                self.fail_safe_requested = True
             return False
+        self.fail_safe_requested = False
         self.u = float(sg["FuelCmd"])
         self.cmd_tick = int(sg["Tick"])
         self.last_cmd_t = now
+        if self.fail_safe:
+            self.fail_safe = self.fail_safe_idle = False
+            self.log.info("fail_safe_cleared", k=self.loop.k, fuel=self.u)
         return True
+
+    def _enter_fail_safe(self, reason: str, age_s: float | None) -> None:
+        self.fail_safe = True
+        self.fail_safe_idle = False
+        self.log.warning("fail_safe", k=self.loop.k, reason=reason,
+                         command_age_s=None if age_s is None else round(age_s, 3),
+                         held_fuel=round(self.u, 4), idle_fuel=self.idle_fuel,
+                         rate_g_s2=self.failsafe_rate)
+
+    def _fail_safe_fuel(self) -> float:
+        """One tick of the safe schedule: towards idle at ``failsafe_rate``."""
+        step = self.failsafe_rate * DT
+        if self.u > self.idle_fuel:
+            self.u = max(self.idle_fuel, self.u - step)
+        else:
+            self.u = min(self.idle_fuel, self.u + step)
+        if self.u == self.idle_fuel and not self.fail_safe_idle:
+            self.fail_safe_idle = True
+            self.log.info("fail_safe_idle", k=self.loop.k, fuel=self.u)
+        self.fail_safe_ticks += 1
+        return self.u
 
     def _step(self, u: float) -> None:
         """One plant step; the engine's surge, flameout, overspeed and solver failures are
@@ -243,7 +321,8 @@ class PlantProcess:
         stop = stop or StopFlag()
         sc = self.loop.scenario
         self.log.info("started", mode=self.mode, scenario=sc.name, ticks=self.ticks,
-                      drills_enabled=self.loop.drills.enabled)
+                      drills_enabled=self.loop.drills.enabled, session=self.session,
+                      authenticated=self.authenticated)
         rc = 0
         try:
             if self.mode == "lockstep":
@@ -252,9 +331,14 @@ class PlantProcess:
                 rc = self._run_realtime(stop)
         finally:
             self.heartbeat(time.monotonic(), HB_STOPPING, force=True)
+            d = self.loop.drills
             self.log.info("stopped", samples=self.published, k=self.loop.k,
-                          stale_ticks=self.stale_ticks, signal=stop.signal,
-                          frames=self.parser.stats())
+                          stale_ticks=self.stale_ticks, fail_safe_ticks=self.fail_safe_ticks,
+                          signal=stop.signal, session=self.session,
+                          drills={"accepted": d.accepted, "refused": d.refused,
+                                  "frames_refused": self.drill_frames_refused},
+                          frames=frame_counts(self.parser.stats()),
+                          parser=self.parser.stats())
         return rc
 
     def _wait_for_ecu(self, stop: StopFlag) -> bool:
@@ -292,8 +376,15 @@ class PlantProcess:
                         break
                 if stop.set:
                     return 0
-                if now > deadline:
-                    self.log.error("lockstep_timeout", k=loop.k, waited_s=self.lockstep_timeout)
+                if now > deadline or self.ecu_stopping or self.fail_safe_requested:
+                    if now > deadline:
+                        self.log.error("lockstep_timeout", k=loop.k,
+                                       waited_s=self.lockstep_timeout)
+                    reason = ("no fuel command within the lockstep timeout" if now > deadline
+                              else "the ECU is stopping" if self.ecu_stopping
+                              else "the ECU requested the fail-safe")
+                    self._fail_safe_tail(stop, reason, now - self.last_cmd_t
+                                         if self.last_cmd_t is not None else None)
                     return 3
                 self.heartbeat(now)
             self.heartbeat(now)
@@ -301,6 +392,24 @@ class PlantProcess:
                 break
             self._step(self.u)
         return 0
+
+    def _fail_safe_tail(self, stop: StopFlag, reason: str, age_s: float | None) -> None:
+        """Lockstep without an ECU: the fail-safe schedule on the wall clock until idle fuel
+        is reached (+0.5 s), sending samples with FailSafe = 1."""
+        self._enter_fail_safe(reason, age_s)
+        rk = Ratekeeper(DT)
+        after_idle = round(0.5 / DT)
+        while not stop.set and after_idle > 0:
+            while (left := rk.remaining) > 0:
+                msg = self.bus.recv(timeout=left)
+                if msg is not None:
+                    self.receive(msg, time.monotonic())
+            rk.keep_time()
+            self._step(self._fail_safe_fuel())
+            self.publish()
+            self.heartbeat(time.monotonic())
+            if self.fail_safe_idle:
+                after_idle -= 1
 
     def _run_realtime(self, stop: StopFlag) -> int:
         loop, bus = self.loop, self.bus
@@ -326,14 +435,19 @@ class PlantProcess:
                 reported = rk.overruns
                 self.log.warning("overrun", lateness_ms=round(lateness * 1e3, 3),
                                  overruns=rk.overruns, k=loop.k)
-            stale = now - self.last_cmd_t > stale_after
+            age = now - self.last_cmd_t
+            stale = age > stale_after
             if stale != self.stale:
                 (self.log.warning if stale else self.log.info)(
                     "fuel_cmd_stale" if stale else "fuel_cmd_live", k=loop.k,
                     last_cmd_tick=self.cmd_tick)
                 self.stale = stale
             self.stale_ticks += stale
-            self._step(self.u)
+            if not self.fail_safe and (age >= self.failsafe_s or self.fail_safe_requested):
+                self._enter_fail_safe("the ECU requested the fail-safe"
+                                      if self.fail_safe_requested and age < self.failsafe_s
+                                      else "no valid fuel command", age)
+            self._step(self._fail_safe_fuel() if self.fail_safe else self.u)
             self.publish()
             self.heartbeat(now)
         return 0

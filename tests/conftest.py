@@ -1,6 +1,14 @@
+import os
 import sys
+import tempfile
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
+
+# Per-user development SecOC keys (turbojet_shared/keys.py) live under $XDG_CONFIG_HOME: give
+# the test session its own, shared by every process the tests start, so tests never touch (or
+# depend on) the real user's keys.
+if "TURBOJET_TEST_KEEP_XDG" not in os.environ:
+    os.environ["XDG_CONFIG_HOME"] = tempfile.mkdtemp(prefix="turbojet-test-config-")

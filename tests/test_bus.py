@@ -131,14 +131,14 @@ def test_remote_filters_apply_in_the_broker():
 def test_candump_writer_lines_read_back(tmp_path):
     path = tmp_path / "x.log"
     w = CandumpLogWriter(path, channel="vcan0")
-    msgs = [Packer().pack("ECU_FUEL_CMD", {"Tick": i, "FuelCmd": 100.0 + i, "CmdValid": 1})
-            for i in range(3)]
+    msgs = [Packer().pack("ECU_FUEL_CMD", {"Tick": i, "FuelCmd": 100.0 + i, "CmdValid": 1,
+                                           "FailSafe": 0}) for i in range(3)]
     for i, m in enumerate(msgs):
         m.timestamp = 1700000000.0 + i * 0.01
         w.on_message_received(m)
     w.stop()
     lines = path.read_text().splitlines()
-    assert lines[0].startswith("(1700000000.000000) vcan0 200#")
+    assert lines[0].startswith("(1700000000.000000) vcan0 200##0")  # CAN FD, no BRS/ESI
     back = list(can.LogReader(str(path)))
     assert [bytes(m.data) for m in back] == [bytes(m.data) for m in msgs]
 
@@ -225,7 +225,8 @@ def test_percentiles():
 
 def _sensor_msgs(packer: Packer, tick: int, y=(27000.0, 4000.0, 150.0, 1500.0, 600.0)):
     sigs = ("Rpm", "P2", "T2", "P4", "T4")
-    return [packer.pack(m, {"Tick": tick, "FuelCmdStale": 0, "DrillActive": 0, s: v})
+    return [packer.pack(m, {"Tick": tick, "FuelCmdStale": 0, "DrillActive": 0, "FailSafe": 0,
+                            s: v})
             for m, s, v in zip(SENSOR_MESSAGES, sigs, y)]
 
 

@@ -49,9 +49,11 @@ def test_drill_state_machine():
 
 
 def test_drill_values_and_cansend_lines():
-    assert cansend_line(drill_values("arm", [])) == "cansend vcan0 500#FB10000000000000"
+    # unkeyed: the payload of the classic contract (bytes 0..7) and a zero SecOC trailer
+    assert cansend_line(drill_values("arm", [])) == (
+        "cansend vcan0 500##0FB10000000000000" + "00" * 8)
     line = cansend_line(drill_values("actuator-loss", ["0.5"]))
-    assert line.startswith("cansend vcan0 500#") and len(line.split("#")[1]) == 16
+    assert line.startswith("cansend vcan0 500##0") and len(line.split("##")[1]) == 33
     v = drill_values("sensor-bias", ["rpm", "0.02"])
     assert v == {"Command": 2, "Target": 1, "Kind": 1, "Magnitude": 0.02}
     for cmd, args in (("actuator-loss", ["1.5"]), ("sensor-bias", ["EGT", "0.1"]),
@@ -67,7 +69,7 @@ def test_cansend_lines_parse_back():
     for cmd, args in (("arm", []), ("actuator-loss", ["0.5"]), ("sensor-bias", ["RPM", "0.02"]),
                       ("clear", []), ("disarm", [])):
         line = cansend_line(drill_values(cmd, args))
-        data = bytes.fromhex(line.split("#")[1])
+        data = bytes.fromhex(line.split("##")[1][1:])
         frame = Parser(names=["TESTER_DRILL"]).update(
             can.Message(arbitration_id=0x500, data=data, is_extended_id=False), 0.0)
         assert frame is not None, line

@@ -37,7 +37,8 @@ from turbojet_shared.wire.codec import Parser
 
 PY = sys.executable
 REPO = Path(__file__).resolve().parents[1]
-CANDUMP_L = re.compile(r"^\(\d+\.\d{6}\) [A-Za-z0-9]+ [0-9A-F]{3}#([0-9A-F]{2}){0,8}$")
+CANDUMP_L = re.compile(
+    r"^\(\d+\.\d{6}\) [A-Za-z0-9]+ [0-9A-F]{3}(#([0-9A-F]{2}){0,8}|##[0-9A-F]([0-9A-F]{2}){0,64})$")
 
 SHORT = """\
 name = "rig-short"
@@ -309,23 +310,38 @@ if os.environ.get("TURBOJET_RIG_SLOW") == "1":  # measurement aid, not part of t
 
 
 def test_ecu_serves_a_restarted_plant():
-    """Tick going back (a restarted plant) -> fresh core, served at once; late sets ignored."""
+    """A new Session in the plant's heartbeat -> fresh core; a Tick jump alone never resets
+    the core: it is refused (stale), as are repeated Ticks."""
     from ecu.frames import SensorSet
     from ecu.process import EcuProcess
     from ecu.settings import load_settings
     from turbojet_shared.bus import open_bus
+    from turbojet_shared.wire.codec import Packer
 
     bus, cleanup = open_bus("virtual")
     try:
         proc = EcuProcess(load_settings(None, bus="virtual", mode="realtime"), bus)
         y0 = proc.core.model.y0.copy()
+        hb = Packer()
+
+        def heartbeat(session: int) -> None:
+            proc.receive(hb.pack("PLANT_HEARTBEAT", {"State": 1, "UptimeS": 0,
+                                                     "DrillsEnabled": 0, "Session": session}),
+                         0.0)
+
+        heartbeat(7)
         for tick in range(10):
             assert proc.step(SensorSet(tick, y0.copy(), 0.0, 0.0), 0.0, 0.0)
         assert not proc.step(SensorSet(9, y0.copy(), 0.0, 0.0), 0.0, 0.0)  # repeated
-        assert proc.step(SensorSet(0, y0.copy(), 0.0, 0.0), 0.0, 0.0)  # restart
-        assert proc.restarts == 1 and proc.last_k == 0 and proc.core.status.k == 0
+        assert not proc.step(SensorSet(0, y0.copy(), 0.0, 0.0), 0.0, 0.0)  # Tick back: refused
+        assert not proc.step(SensorSet(40000, y0.copy(), 0.0, 0.0), 0.0, 0.0)  # far jump
+        assert proc.restarts == 0 and proc.last_k == 9 and proc.stale_sets == 3
+        heartbeat(7)  # same session: nothing happens
+        assert proc.restarts == 0
+        heartbeat(8)  # the plant restarted
+        assert proc.restarts == 1 and proc.last_k is None
+        assert proc.step(SensorSet(0, y0.copy(), 0.0, 0.0), 0.0, 0.0)
+        assert proc.last_k == 0 and proc.core.status.k == 0
         assert proc.step(SensorSet(1, y0.copy(), 0.0, 0.0), 0.0, 0.0)
-        assert proc.step(SensorSet(40000, y0.copy(), 0.0, 0.0), 0.0, 0.0)  # far jump
-        assert proc.restarts == 2 and proc.last_k == 40000
     finally:
         cleanup()

@@ -41,7 +41,8 @@ EVENT_MESSAGES = {"TESTER_DRILL", "PLANT_DRILL_ACK"}
 HEARTBEATS = {"ECU_HEARTBEAT", "PLANT_HEARTBEAT"}
 UNBOUNDED_FLOAT_TEST = (-1.0e30, 1.0e30, 1.2345)
 
-ALL_SIGNALS = [(m.name, s.name) for m in DB.messages for s in m.signals]
+TRAILER = ("Freshness", "Mac")  # filled by the Packer (SecOC), never given
+ALL_SIGNALS = [(m.name, s.name) for m in DB.messages for s in m.signals if s.name not in TRAILER]
 
 
 def sig(message: str, signal: str):
@@ -55,7 +56,8 @@ def default_value(s) -> float:
 
 def defaults(message: str) -> dict[str, float]:
     m = DB.get_message_by_name(message)
-    return {s.name: default_value(s) for s in m.signals if s.name not in ("Crc", "Counter")}
+    return {s.name: default_value(s) for s in m.signals
+            if s.name not in ("Crc", "Counter", *TRAILER)}
 
 
 def values_for(s) -> list[float]:
@@ -80,7 +82,7 @@ def test_dbc_messages_ids_senders_and_cycle_times():
     assert {m.name: m.frame_id for m in DB.messages} == EXPECTED_IDS
     assert {DB.nodes[i].name for i in range(len(DB.nodes))} == {"PLANT", "ECU", "TESTER"}
     for m in DB.messages:
-        assert m.length == 8 and not m.is_extended_frame
+        assert m.length == 16 and m.is_fd and not m.is_extended_frame
         assert m.senders == [m.name.split("_")[0]], m.name
         assert m.comment, m.name
         if m.name in EVENT_MESSAGES:
@@ -95,7 +97,11 @@ def test_dbc_e2e_header_and_signal_metadata(message):
     crc, counter = m.get_signal_by_name("Crc"), m.get_signal_by_name("Counter")
     assert (crc.start, crc.length, counter.start, counter.length) == (0, 8, 8, 4)
     assert (counter.minimum, counter.maximum) == (0, e2e.COUNTER_MAX)
+    fresh, mac = m.get_signal_by_name("Freshness"), m.get_signal_by_name("Mac")
+    assert (fresh.start, fresh.length, mac.start, mac.length) == (64, 24, 88, 40)
     for s in m.signals:
+        if s.name not in TRAILER:
+            assert s.start + s.length <= 64, f"{message}.{s.name} must stay in bytes 0..7"
         assert s.byte_order == "little_endian"
         assert s.comment, f"{message}.{s.name}"
         assert s.receivers, f"{message}.{s.name}"
@@ -146,10 +152,11 @@ def test_cantools_dump_is_clean():
 
 def test_cantools_decode_reads_candump_log(tmp_path):
     m = Packer().pack(
-        "PLANT_SENS_RPM", {"FuelCmdStale": 0, "DrillActive": 1, "Tick": 7, "Rpm": 12345.67}
+        "PLANT_SENS_RPM", {"FuelCmdStale": 0, "DrillActive": 1, "FailSafe": 0, "Tick": 7,
+                           "Rpm": 12345.67}
     )
-    log = tmp_path / "candump.log"
-    log.write_text(f"(1700000000.000000) vcan0 {m.arbitration_id:03X}#{m.data.hex().upper()}\n")
+    log = tmp_path / "candump.log"  # a CAN FD line: ID##<flags><data>
+    log.write_text(f"(1700000000.000000) vcan0 {m.arbitration_id:03X}##0{m.data.hex().upper()}\n")
     with log.open() as stdin:
         r = subprocess.run(
             [sys.executable, "-m", "cantools", "decode", "--single-line", str(DBC)],
@@ -219,7 +226,7 @@ def test_round_trip_every_signal(message, signal):
         if signal != "Crc":  # Crc is always computed by the packer
             values[signal] = v
         msg = packer.pack(message, values)
-        assert msg.arbitration_id == EXPECTED_IDS[message] and msg.dlc == 8
+        assert msg.arbitration_id == EXPECTED_IDS[message] and msg.dlc == 16 and msg.is_fd
         assert not msg.is_extended_id
         frame = Parser(names=[message]).update(msg, 0.0)
         assert frame is not None and frame.name == message
@@ -235,8 +242,9 @@ def test_round_trip_every_signal(message, signal):
 
 
 def test_reserved_bits_are_zero():
-    data = Packer().pack("ECU_FUEL_CMD", {"Tick": 0xFFFF, "FuelCmd": 250, "CmdValid": 1}).data
-    assert data[1] & 0xF0 == 0 and data[7] & 0xFE == 0
+    data = Packer().pack("ECU_FUEL_CMD", {"Tick": 0xFFFF, "FuelCmd": 250, "CmdValid": 1,
+                                          "FailSafe": 1}).data
+    assert data[1] & 0xF0 == 0 and data[7] & 0xFC == 0
 
 
 @pytest.mark.parametrize(
@@ -259,7 +267,8 @@ def test_out_of_range_encode_names_message_and_signal(message, signal, value):
 
 
 def test_numpy_scalars_are_accepted():
-    values = {"Tick": np.uint16(9), "FuelCmd": np.float32(100.5), "CmdValid": np.bool_(True)}
+    values = {"Tick": np.uint16(9), "FuelCmd": np.float32(100.5), "CmdValid": np.bool_(True),
+              "FailSafe": np.bool_(False)}
     frame = Parser().update(Packer().pack("ECU_FUEL_CMD", values), 0.0)
     assert frame.signals == {**frame.signals, "Tick": 9, "FuelCmd": 100.5, "CmdValid": 1}
     with pytest.raises(ValueError, match=r"ECU_FUEL_CMD\.FuelCmd: value 300"):
@@ -291,7 +300,10 @@ def test_long_sequence_accepted_and_counter_wraps():
         "accepted": 40,
         "dlc_errors": 0,
         "crc_errors": 0,
+        "mac_errors": 0,
+        "freshness_errors": 0,
         "counter_errors": 0,
+        "range_errors": 0,
         "lost": 0,
     }
 
@@ -310,8 +322,8 @@ def test_repeated_skipped_corrupt_and_short_frames_are_dropped_and_counted():
     corrupt.data[5] ^= 0x04
     assert parser.update(corrupt, 0.08) is None
     short = sensor(packer, 8)
-    short.data = short.data[:7]
-    short.dlc = 7
+    short.data = short.data[:8]  # a classic 8-byte frame: not the contract's 16
+    short.dlc = 8
     assert parser.update(short, 0.09) is None
     last_good = parser.state("PLANT_SENS_RPM").counter_check.last  # dropped frames do not count
     lost_one = sensor(packer, 9, Counter=(last_good + 2) % 15)
@@ -322,7 +334,10 @@ def test_repeated_skipped_corrupt_and_short_frames_are_dropped_and_counted():
         "accepted": 7,
         "dlc_errors": 1,
         "crc_errors": 1,
+        "mac_errors": 0,
+        "freshness_errors": 0,
         "counter_errors": 2,
+        "range_errors": 0,
         "lost": 1,
     }
     assert (st["received"], st["crc_errors"], st["counter_errors"]) == (11, 1, 2)
@@ -373,7 +388,8 @@ def test_freshness_uses_cycle_time_and_caller_time():
     parser.update(corrupt, 100.01)  # a bad frame does not refresh
     assert not parser.fresh("PLANT_SENS_RPM", 100.03)
     assert parser.last("PLANT_SENS_RPM").t == 100.0
-    hb = packer.pack("PLANT_HEARTBEAT", {"State": "RUNNING", "UptimeS": 3, "DrillsEnabled": 1})
+    hb = packer.pack("PLANT_HEARTBEAT", {"State": "RUNNING", "UptimeS": 3, "DrillsEnabled": 1,
+                                         "Session": 5})
     parser.update(hb, 5.0)
     assert parser.fresh("PLANT_HEARTBEAT", 7.5) and not parser.fresh("PLANT_HEARTBEAT", 7.6)
     assert parser.last("PLANT_HEARTBEAT").signals["State"] == 1

@@ -1,8 +1,11 @@
 """A recorded bus log (candump ``-l`` format, ``can.LogReader``) -> per-tick run columns.
 
-Frames are checked and decoded with :func:`turbojet_shared.wire.codec.decode_log` (CRC, counter:
-rejected frames are counted, never used) and assembled into rows keyed by the unwrapped
-``Tick`` k, at t = k * 0.01 s:
+Frames are checked and decoded with :func:`turbojet_shared.wire.codec.decode_log` (length, CRC,
+SecOC MAC and freshness with the run's keys, counter, DBC ranges: rejected frames are counted,
+never used) and assembled into rows keyed by the unwrapped ``Tick`` k, at t = k * 0.01 s. A
+Tick further ahead than the time since the newest row allows (10 + 2 x elapsed / 10 ms), or
+beyond ``max_ticks`` rows, is refused (``stale``): the rows are bounded by the scenario and by
+the log's time span, whatever a sender puts in its Tick.
 
 * ``PLANT_SENS_<S>`` (Tick): ``<s>_meas``, flags ``fuel_cmd_stale``, ``drill_active``;
 * ``PLANT_TRUTH_ENGINE`` (Tick): ``surge_margin``, ``thrust_n`` (NaN when ComponentModel = 0),
@@ -37,7 +40,9 @@ import numpy as np
 from turbojet_shared.model import SENSORS, TS
 from turbojet_shared.realtime import TickUnwrapper, percentiles
 from turbojet_shared.scenario import MAX_BIAS, Fault, Reference, Scenario
-from turbojet_shared.wire.codec import Parser, decode_log
+from turbojet_shared.realtime import TICK_MODULUS
+from turbojet_shared.wire.codec import Parser, decode_log, frame_counts
+from turbojet_shared.wire.secoc import KeyRing
 from turbojet_shared.wire.view import COLUMN_SIGNALS
 
 __all__ = ["DecodedLog", "decode_bus_log", "log_to_columns", "scenario_from_columns"]
@@ -60,6 +65,40 @@ CONTROLLERS = ("pi", "smc")
 SENSOR_FD = ("glr", "pam")
 
 
+class _TickGate:
+    """Unwraps Ticks like :class:`TickUnwrapper`, refusing implausible ones (spoofed or a
+    wild sender): more than ``10 + 2 * elapsed / TS`` ahead of the newest accepted Tick, or a
+    row index at or beyond ``max_ticks``."""
+
+    def __init__(self, max_ticks: int | None) -> None:
+        self.unwrap = TickUnwrapper()
+        self.max_ticks = max_ticks
+        self.k0: int | None = None
+        self.newest: int | None = None
+        self.t_newest = 0.0
+        self.refused = 0
+
+    def __call__(self, tick: int, t: float) -> int | None:
+        u = self.unwrap
+        if u.last is not None:
+            d = (int(tick) - u.last) % TICK_MODULUS
+            if d >= TICK_MODULUS // 2:
+                d -= TICK_MODULUS
+            allowed = 10 + 2 * max(0.0, t - self.t_newest) / TS
+            if d > allowed:
+                self.refused += 1
+                return None
+        k = u(tick)
+        if self.k0 is None:
+            self.k0 = k
+        if self.max_ticks is not None and not 0 <= k - self.k0 < self.max_ticks:
+            self.refused += 1
+            return None
+        if self.newest is None or k > self.newest:
+            self.newest, self.t_newest = k, t
+        return k
+
+
 @dataclass
 class DecodedLog:
     """Columns of a bus log and what was learnt on the way."""
@@ -71,10 +110,14 @@ class DecodedLog:
     drills: list[dict[str, Any]] = field(default_factory=list)
 
 
-def decode_bus_log(path: str | Path) -> DecodedLog:
-    """Decode a bus log into run columns, timing statistics and frame counts."""
-    parser = Parser(max_rejections=100_000)
-    unwrap = TickUnwrapper()
+def decode_bus_log(path: str | Path, keys: KeyRing | None = None,
+                   max_ticks: int | None = None) -> DecodedLog:
+    """Decode a bus log into run columns, timing statistics and frame counts.
+
+    ``keys``: authenticate every frame (None: payload checks only -- not for a run's
+    metrics). ``max_ticks``: at most this many rows (the scenario's ticks)."""
+    parser = Parser(max_rejections=100_000, keys=keys)
+    gate = _TickGate(max_ticks)
     rows: dict[str, dict[int, float]] = {c: {} for c in (*ECU_COLS, *PLANT_COLS)}
     status_ticks: set[int] = set()
     truth_ticks: set[int] = set()
@@ -97,14 +140,18 @@ def decode_bus_log(path: str | Path) -> DecodedLog:
             t_last = f.t
             name, sg = f.name, f.signals
             if name in _SENS:
-                k = unwrap(sg["Tick"])
+                k = gate(sg["Tick"], f.t)
+                if k is None:
+                    continue
                 col, sig = _SENS[name]
                 rows[col][k] = sg[sig]
                 rows["fuel_cmd_stale"][k] = max(rows["fuel_cmd_stale"].get(k, 0), sg["FuelCmdStale"])
                 rows["drill_active"][k] = max(rows["drill_active"].get(k, 0), sg["DrillActive"])
                 sensor_ticks[k] = sensor_ticks.get(k, 0) + 1
             elif name == "PLANT_TRUTH_RPM":
-                plant_k = unwrap(sg["Tick"])
+                plant_k = gate(sg["Tick"], f.t)
+                if plant_k is None:
+                    continue
                 rows["rpm_true"][plant_k] = sg["RpmTrue"]
                 truth_ticks.add(plant_k)
             elif name == "PLANT_TRUTH_FAULT_A" and plant_k is not None:
@@ -116,14 +163,19 @@ def decode_bus_log(path: str | Path) -> DecodedLog:
                 rows["bias_true_P4"][plant_k] = sg["BiasP4"]
                 rows["bias_true_T4"][plant_k] = sg["BiasT4"]
             elif name == "PLANT_TRUTH_ENGINE":
-                k = unwrap(sg["Tick"])
+                k = gate(sg["Tick"], f.t)
+                if k is None:
+                    continue
                 modelled = bool(sg["ComponentModel"])
                 rows["surge_margin"][k] = sg["SurgeMargin"] if modelled else np.nan
                 rows["thrust_n"][k] = sg["ThrustN"] if modelled else np.nan
                 rows["engine_flags"][k] = (sg["Surge"] | sg["Flameout"] << 1
                                            | sg["Overspeed"] << 2 | sg["SolverFail"] << 3)
             elif name == "ECU_STATUS":
-                k = unwrap(sg["Tick"])
+                k = gate(sg["Tick"], f.t)
+                if k is None:
+                    ecu_k = None
+                    continue
                 if k in status_ticks:
                     ecu_k = None
                     hold_batches += 1
@@ -139,8 +191,8 @@ def decode_bus_log(path: str | Path) -> DecodedLog:
                        "ftc": bool(sg["FtcEnabled"]),
                        "sensor_fd": SENSOR_FD[int(sg["SensorFdMethod"])]}
             elif name == "ECU_FUEL_CMD":
-                k = unwrap(sg["Tick"])
-                if k not in rows["fuel_cmd"] and ecu_k == k:
+                k = gate(sg["Tick"], f.t)
+                if k is not None and k not in rows["fuel_cmd"] and ecu_k == k:
                     rows["fuel_cmd"][k] = sg["FuelCmd"]
                     rows["cmd_valid"][k] = sg["CmdValid"]
             elif name == "ECU_TIMING":
@@ -191,12 +243,17 @@ def decode_bus_log(path: str | Path) -> DecodedLog:
         cols[c] = a
     stats = parser.stats()
     span = None if t_first is None else round(float(t_last - t_first), 3)
+    counts = frame_counts(stats, stale=gate.refused)
     frames = {
+        **counts,
         "total": stats["received"],
-        "accepted": stats["accepted"],
         "crc_errors": stats["crc_errors"],
+        "mac_errors": stats["mac_errors"],
+        "freshness_errors": stats["freshness_errors"],
         "counter_errors": stats["counter_errors"],
+        "range_errors": stats["range_errors"],
         "dlc_errors": stats["dlc_errors"],
+        "authenticated": keys is not None,
         "lost": stats["lost"],
         "unknown": stats["unknown"],
         "ticks": n,
@@ -208,9 +265,8 @@ def decode_bus_log(path: str | Path) -> DecodedLog:
         "ecu_hold_batches": hold_batches,
         "per_message": {m: c["received"] for m, c in stats["messages"].items() if c["received"]},
         "rejected_per_message": {
-            m: c["crc_errors"] + c["counter_errors"] + c["dlc_errors"]
-            for m, c in stats["messages"].items()
-            if c["crc_errors"] + c["counter_errors"] + c["dlc_errors"]
+            m: r for m, c in stats["messages"].items()
+            if (r := c["received"] - c["accepted"])
         },
     }
     timing = {

@@ -17,6 +17,11 @@ Bus specs (``--bus``):
     ``socketcan:vcan0`` if ``/sys/class/net/vcan0`` exists and is up, else ``remote``.
 
 Anything else raises :class:`BusSpecError` naming the spec. ``udp_multicast`` is never used.
+Every bus is opened for CAN FD (the contract's frames are 16-byte FD frames).
+
+A bus that dies under a process (the broker killed, the interface gone) ends the process shell
+:func:`run_on_bus` with one line on stderr, a ``bus_lost`` event and exit code
+:data:`EXIT_BUS_LOST` (4), never a traceback.
 
 :class:`Sender` packs frames with the wire's :class:`~turbojet_shared.wire.codec.Packer` after making
 every value sendable: non-finite values replaced (NaN -> 0, +-inf -> the largest value the
@@ -42,8 +47,10 @@ from typing import IO, Any
 import can
 
 from turbojet_shared.wire.codec import Packer, load_database
+from turbojet_shared.wire.secoc import FreshnessCounter, KeyRing
 
 __all__ = [
+    "EXIT_BUS_LOST",
     "SPEC_HELP",
     "Broker",
     "BusSpec",
@@ -64,6 +71,12 @@ SPEC_HELP = "auto | remote | remote:ws://HOST:PORT | socketcan:CHANNEL | virtual
 VIRTUAL_CHANNEL = "turbojet"
 IFF_UP = 0x1
 FLT32_MAX = 3.4028234663852886e38
+#: Exit code of a process whose bus died under it (broker gone, interface down).
+EXIT_BUS_LOST = 4
+
+
+class BusLost(RuntimeError):
+    """The bus stopped working while a process ran on it."""
 
 
 class BusSpecError(ValueError):
@@ -90,9 +103,30 @@ def parse_bus_spec(spec: str) -> BusSpec:
     kind, sep, rest = s.partition(":")
     if sep and kind == "socketcan" and rest and "/" not in rest:
         return BusSpec("socketcan", rest)
-    if sep and kind == "remote" and rest.startswith(("ws://", "wss://")) and len(rest) > 5:
+    if sep and kind == "remote" and rest.startswith(("ws://", "wss://")):
+        _check_url(spec, rest)
         return BusSpec("remote", rest)
     raise BusSpecError(f"unsupported bus spec {spec!r}: use one of {SPEC_HELP}")
+
+
+def _check_url(spec: str, url: str) -> None:
+    """``ws://HOST:PORT`` with a host name or address and a port 1..65535, nothing else."""
+    import urllib.parse
+
+    hint = f"use remote:ws://HOST:PORT with PORT in 1..65535 (buses: {SPEC_HELP})"
+    if any(c.isspace() for c in url):
+        raise BusSpecError(f"bus spec {spec!r}: the broker URL contains white space; {hint}")
+    try:
+        u = urllib.parse.urlsplit(url)
+        port = u.port
+    except ValueError as exc:
+        raise BusSpecError(f"bus spec {spec!r}: bad broker URL ({exc}); {hint}") from None
+    if not u.hostname:
+        raise BusSpecError(f"bus spec {spec!r}: the broker URL names no host; {hint}")
+    if port is None or not 1 <= port <= 65535:
+        raise BusSpecError(f"bus spec {spec!r}: the broker URL needs a port; {hint}")
+    if u.path not in ("", "/") or u.query or u.fragment:
+        raise BusSpecError(f"bus spec {spec!r}: the broker URL has a path or query; {hint}")
 
 
 def vcan_up(channel: str = "vcan0") -> bool:
@@ -203,7 +237,7 @@ def _connect_remote(url: str, can_filters: list | None, timeout: float = 10.0) -
             # the filters travel to the broker, whose bus applies them: unwanted frames never
             # cross the websocket
             return can.Bus(interface="remote", channel=url, **kwargs)
-        except (OSError, can.CanError) as exc:
+        except (OSError, can.CanError, ValueError) as exc:
             if time.monotonic() > deadline:
                 raise BusSpecError(f"cannot connect to the can_remote broker at {url}: {exc}") from exc
             time.sleep(0.1)
@@ -235,7 +269,8 @@ def open_bus(
     try:
         if bs.kind == "socketcan":
             try:
-                bus = can.Bus(interface="socketcan", channel=bs.channel, can_filters=can_filters)
+                bus = can.Bus(interface="socketcan", channel=bs.channel, can_filters=can_filters,
+                              fd=True)
             except (OSError, can.CanError, ImportError) as exc:
                 raise BusSpecError(f"cannot open bus {spec!r} ({bs}): {exc}") from exc
         elif bs.kind == "virtual":
@@ -252,8 +287,10 @@ def open_bus(
         raise
 
     def cleanup() -> None:
-        with contextlib.suppress(Exception):
+        try:
             bus.shutdown()
+        except Exception:  # a dead broker: do not let BusABC.__del__ try (and print) again
+            bus._is_shutdown = True
         if broker is not None:
             broker.stop()
 
@@ -268,20 +305,47 @@ def run_on_bus(
     body: Callable[[can.BusABC], int],
 ) -> int:
     """The process shell of ``python -m ecu`` / ``python -m plant_sim``: open the bus, run
-    ``body(bus)``, log a crash, always clean up. Exit code 1 on a bus error or a crash."""
+    ``body(bus)``, log a crash, always clean up. Exit code 1 when the bus cannot be opened or
+    on a crash; :data:`EXIT_BUS_LOST` (4) when the bus dies during the run (one line on
+    stderr and a ``bus_lost`` event, no traceback)."""
     try:
         bus, cleanup = open_bus(spec, receive=receive)
     except BusSpecError as exc:
         log.error("bus_error", error=str(exc))
         print(f"{prog}: {exc}", file=sys.stderr)
         return 1
+    _quiet_can_remote()
     try:
         return body(bus)
-    except Exception:
-        log.exception("crashed")
-        return 1
+    except Exception as exc:
+        if not is_bus_error(exc):
+            log.exception("crashed")
+            return 1
+        text = " ".join(str(exc).split()) or type(exc).__name__
+        log.error("bus_lost", bus=spec, error=text)
+        print(f"{prog}: lost the bus {spec}: {text} (exit {EXIT_BUS_LOST})", file=sys.stderr)
+        return EXIT_BUS_LOST
     finally:
         cleanup()
+
+
+def is_bus_error(exc: BaseException) -> bool:
+    """True for the errors of a bus that stopped working: python-can's, the OS's, and
+    python-can-remote's ``WebsocketClosed`` (a plain Exception)."""
+    return isinstance(exc, (BusLost, can.CanError, OSError)) or type(exc).__name__ in (
+        "WebsocketClosed", "RemoteError")
+
+
+def _quiet_can_remote() -> None:
+    """python-can-remote logs a closed websocket with a traceback through ``logging``; the
+    shell reports the lost bus itself, in one line."""
+    import logging
+
+    for name in ("can_remote", "can.remote", "can"):
+        logging.getLogger(name).setLevel(logging.CRITICAL)
+
+
+
 
 
 @contextlib.contextmanager
@@ -322,9 +386,13 @@ class Sender:
         bus: can.BusABC | None,
         packer: Packer | None = None,
         on_fix: Callable[[str, str, float], None] | None = None,
+        keys: KeyRing | None = None,
     ) -> None:
         self.bus = bus
-        self.packer = packer or Packer()
+        self.freshness = FreshnessCounter()
+        if packer is None:
+            packer = Packer(keys=keys, freshness=self._next_fv)
+        self.packer = packer
         self.on_fix = on_fix
         self.sent = 0
         db = load_database()
@@ -332,7 +400,7 @@ class Sender:
         for m in db.messages:
             lim = {}
             for s in m.signals:
-                if s.name in ("Crc", "Counter"):
+                if s.name in ("Crc", "Counter", "Freshness", "Mac"):
                     continue
                 if s.is_float:
                     lo, hi = -FLT32_MAX, FLT32_MAX
@@ -348,6 +416,10 @@ class Sender:
                 is_int = not s.is_float and s.scale == 1 and s.offset == 0
                 lim[s.name] = _Limit(float(lo), float(hi), bool(s.is_float), is_int)
             self._limits[m.name] = lim
+
+    def _next_fv(self) -> int:
+        """Freshness value of the next frame: wall-clock microseconds, strictly increasing."""
+        return self.freshness.next(time.time_ns() // 1000)
 
     def safe(self, name: str, values: Mapping[str, float | int | bool]) -> dict[str, float | int]:
         """``values`` made finite and clipped to the DBC range (integers stay integers)."""
@@ -378,13 +450,17 @@ class Sender:
     def send(self, name: str, values: Mapping[str, float | int | bool]) -> can.Message:
         msg = self.pack(name, values)
         assert self.bus is not None, "Sender without a bus can only pack"
-        self.bus.send(msg)
+        try:
+            self.bus.send(msg)
+        except (can.CanError, OSError) as exc:
+            raise BusLost(f"sending {name} failed: {exc}") from exc
         self.sent += 1
         return msg
 
 
 class CandumpLogWriter(can.Listener):
-    """Records frames as candump ``-l`` lines: ``(1700000000.000000) vcan0 110#CD20070087D61200``.
+    """Records frames as candump ``-l`` lines: ``(1700000000.000000) vcan0 110#CD20070087D61200``
+    (classic) or ``(1700000000.000000) vcan0 110##0CD2007...`` (CAN FD, flags nibble first).
 
     python-can's own CanutilsLogWriter appends a direction flag (`` R``/`` T``); these lines
     are the plain format of ``candump -l`` that canplayer, ``cantools decode`` and
@@ -403,7 +479,13 @@ class CandumpLogWriter(can.Listener):
         if msg.is_error_frame:
             return
         aid = f"{msg.arbitration_id:08X}" if msg.is_extended_id else f"{msg.arbitration_id:03X}"
-        body = "R" if msg.is_remote_frame else bytes(msg.data).hex().upper()
+        if msg.is_remote_frame:
+            body = "R"
+        elif msg.is_fd:  # candump -l: ID##<flags nibble><data>, flags BRS=1 ESI=2
+            flags = (1 if msg.bitrate_switch else 0) | (2 if msg.error_state_indicator else 0)
+            body = f"#{flags:X}{bytes(msg.data).hex().upper()}"
+        else:
+            body = bytes(msg.data).hex().upper()
         self._file.write(f"({ts:.6f}) {self.channel} {aid}#{body}\n")
         self.count += 1
 

@@ -8,7 +8,8 @@ import math
 
 from pydantic import ValidationError
 
-__all__ = ["bus_arg", "cpus_arg", "format_validation_error", "positive_float_arg", "seed_arg"]
+__all__ = ["bus_arg", "cpus_arg", "format_validation_error", "nonnegative_float_arg",
+           "positive_float_arg", "seed_arg"]
 
 
 def seed_arg(text: str) -> int:
@@ -30,6 +31,17 @@ def positive_float_arg(text: str) -> float:
         raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
     if not (math.isfinite(value) and value > 0.0):
         raise argparse.ArgumentTypeError(f"expected a finite number > 0, got {text!r}")
+    return value
+
+
+def nonnegative_float_arg(text: str) -> float:
+    """A finite number >= 0 (durations where 0 means "until signalled")."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not (math.isfinite(value) and value >= 0.0):
+        raise argparse.ArgumentTypeError(f"expected a finite number >= 0, got {text!r}")
     return value
 
 

@@ -8,8 +8,15 @@
     turbojet drill --cansend actuator-loss 0.5      # print the equivalent cansend line only
 
 Waits up to ``--timeout`` (1 s) for PLANT_DRILL_ACK. Exit code 0 when ACCEPTED, 1 when
-refused (REFUSED_DRILLS_DISABLED, REFUSED_NOT_ARMED, REFUSED_INVALID), 3 when no answer came.
+refused (REFUSED_DRILLS_DISABLED, REFUSED_NOT_ARMED, REFUSED_INVALID), 3 when no answer came
+(also what a plant answers to a drill that is not authentic: nothing).
 ``--bus remote`` is refused: a drill needs the bus the plant is on (``remote:ws://...``).
+
+Drill frames and their ACKs are authenticated with the *drill key*: ``--drill-key-file``, else
+``--key-dir DIR/drill.key`` (what ``turbojet run`` writes), else ``$TURBOJET_DRILL_KEY_FILE``,
+else the per-user development drill key (the one a hand-started plant uses too). A
+``--cansend`` line carries a freshness value of *now*: it is accepted within 2 s only, and
+once (a replay is refused).
 """
 
 from __future__ import annotations
@@ -19,10 +26,16 @@ import sys
 import time
 
 from plant_sim.frames import DRILL_TARGETS, KIND_BIAS, KIND_LOSS, Command, Result
+import time as _time
+from pathlib import Path
+
 from turbojet_shared.bus import SPEC_HELP, BusSpecError, environ_bus_default, open_bus, resolve_spec
+from turbojet_shared.cliargs import positive_float_arg
+from turbojet_shared.keys import KeyFileError, find_key
 from turbojet_shared.model import SENSORS
 from turbojet_shared.scenario import ScenarioError
 from turbojet_shared.wire.codec import Packer, Parser, load_database
+from turbojet_shared.wire.secoc import FreshnessCounter, KeyRing
 
 __all__ = ["add_parser", "cansend_line", "drill_values", "run"]
 
@@ -32,7 +45,12 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                                      "disarm) to a running plant")
     p.add_argument("--bus", default=environ_bus_default(),
                    help=f"{SPEC_HELP} (the plant's bus; default $TURBOJET_BUS or auto)")
-    p.add_argument("--timeout", type=float, default=1.0, help="seconds to wait for the ACK")
+    p.add_argument("--timeout", type=positive_float_arg, default=1.0,
+                   help="seconds to wait for the ACK")
+    p.add_argument("--drill-key-file", type=Path, default=None, metavar="FILE",
+                   help="SecOC drill key (32 hex digits)")
+    p.add_argument("--key-dir", type=Path, default=None, metavar="DIR",
+                   help="a `turbojet run --drills` output folder: use its drill.key")
     p.add_argument("--cansend", action="store_true",
                    help="only print the equivalent `cansend` line (nothing is sent)")
     p.add_argument("--channel", default="vcan0", help="interface name for --cansend")
@@ -77,16 +95,39 @@ def drill_values(command: str, args: list[str]) -> dict[str, float | int]:
     raise ScenarioError(f"unknown drill command {command!r}")
 
 
-def cansend_line(values: dict[str, float | int], channel: str = "vcan0", counter: int = 0) -> str:
-    """``cansend CHANNEL 500#<bytes>`` for a TESTER_DRILL (CRC computed, Counter as given)."""
-    msg = Packer().pack("TESTER_DRILL", {**values, "Counter": counter})
-    return f"cansend {channel} {msg.arbitration_id:03X}#{bytes(msg.data).hex().upper()}"
+def drill_keys(args: argparse.Namespace) -> KeyRing:
+    """The drill key ring of a ``turbojet drill`` call (see the module docstring)."""
+    explicit = args.drill_key_file
+    if explicit is None and args.key_dir is not None:
+        explicit = args.key_dir / "drill.key"
+    try:
+        return KeyRing(None, find_key("drill", explicit).key)
+    except KeyFileError as exc:
+        raise ScenarioError(str(exc)) from None
+
+
+def drill_packer(keys: KeyRing | None) -> Packer:
+    fv = FreshnessCounter()
+    return Packer(keys=keys, freshness=lambda: fv.next(_time.time_ns() // 1000))
+
+
+def cansend_line(values: dict[str, float | int], channel: str = "vcan0", counter: int = 0,
+                 keys: KeyRing | None = None) -> str:
+    """``cansend CHANNEL 500##0<bytes>`` for a TESTER_DRILL (CAN FD; CRC computed, Counter as
+    given; with ``keys``, the SecOC trailer for a freshness value of now)."""
+    msg = drill_packer(keys).pack("TESTER_DRILL", {**values, "Counter": counter})
+    return f"cansend {channel} {msg.arbitration_id:03X}##0{bytes(msg.data).hex().upper()}"
 
 
 def run(args: argparse.Namespace) -> int:
+    from turbojet_shared.environ import environment_error
+
+    if (env_error := environment_error()) is not None:
+        raise ScenarioError(env_error)
     values = drill_values(args.command, args.args)
+    keys = drill_keys(args)
     if args.cansend:
-        print(cansend_line(values, args.channel))
+        print(cansend_line(values, args.channel, keys=keys))
         return 0
     try:
         spec = resolve_spec(args.bus)
@@ -101,14 +142,14 @@ def run(args: argparse.Namespace) -> int:
     except BusSpecError as exc:
         raise ScenarioError(str(exc)) from None
     try:
-        parser = Parser(names=["PLANT_DRILL_ACK"])
-        bus.send(Packer().pack("TESTER_DRILL", values))
+        parser = Parser(names=["PLANT_DRILL_ACK"], keys=keys)
+        bus.send(drill_packer(keys).pack("TESTER_DRILL", values))
         deadline = time.monotonic() + args.timeout
         while (left := deadline - time.monotonic()) > 0:
             msg = bus.recv(timeout=left)
             if msg is None:
                 continue
-            frame = parser.update(msg, time.monotonic())
+            frame = parser.update(msg, time.monotonic(), time.time_ns() // 1000)
             if frame is None or int(frame.signals["EchoCommand"]) != values["Command"]:
                 continue
             result = Result(int(frame.signals["Result"]))

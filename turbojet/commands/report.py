@@ -11,7 +11,13 @@ The log alone gives the columns (:mod:`turbojet.logdecode`). For the metrics:
 * the seed is ``--seed``, else the scenario's (a log does not carry it).
 
 ``metrics.json`` has the keys of ``turbojet simulate`` plus ``timing`` (ECU_TIMING statistics)
-and ``frames`` (counts per message, CRC/counter errors, lost frames, missing ticks).
+and ``frames`` (``rx``, ``accepted``, ``rejected`` by reason, counts per message, lost frames,
+missing ticks).
+
+Every frame is authenticated (SecOC) before it is used: with ``--key-file`` (and
+``--drill-key-file``), else the keys ``turbojet run`` left beside the log (``secoc.key``,
+``drill.key``), else ``$TURBOJET_KEY_FILE`` / the per-user development key. A log none of whose
+frames authenticates is refused with a line that says so.
 """
 
 from __future__ import annotations
@@ -27,7 +33,9 @@ from turbojet_shared.model import TS
 from turbojet.report import write_outputs
 from turbojet.runs import load_ecu_config
 from turbojet_shared.cliargs import seed_arg
+from turbojet_shared.keys import KeyFileError, find_key, read_key_file
 from turbojet_shared.scenario import Scenario, ScenarioError, load_scenario
+from turbojet_shared.wire.secoc import KeyRing
 
 __all__ = ["add_parser", "outputs_from_log", "run", "summary", "truncate_scenario"]
 
@@ -41,7 +49,28 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                         "reconstructed from the truth frames")
     p.add_argument("--seed", type=seed_arg, default=None, help="seed to report (default: scenario's)")
     p.add_argument("--ecu-config", type=Path, default=None, help="ECU core config TOML")
+    p.add_argument("--key-file", type=Path, default=None,
+                   help="SecOC bus key of the run (default: secoc.key beside the log, then "
+                   "$TURBOJET_KEY_FILE, then the development key)")
+    p.add_argument("--drill-key-file", type=Path, default=None,
+                   help="SecOC drill key (default: drill.key beside the log, if there)")
     p.set_defaults(func=run)
+
+
+def log_keys(log: Path, key_file: Path | None, drill_key_file: Path | None) -> KeyRing:
+    """The keys to authenticate ``log`` with (see the module docstring)."""
+    try:
+        if key_file is None and (log.parent / "secoc.key").is_file():
+            key_file = log.parent / "secoc.key"
+        bus = find_key("bus", key_file).key
+        drill = None
+        if drill_key_file is None and (log.parent / "drill.key").is_file():
+            drill_key_file = log.parent / "drill.key"
+        if drill_key_file is not None:
+            drill = read_key_file(drill_key_file, "drill key file")[0]
+    except KeyFileError as exc:
+        raise ScenarioError(str(exc)) from None
+    return KeyRing(bus, drill)
 
 
 def truncate_scenario(scenario: Scenario, duration_s: float) -> Scenario:
@@ -63,12 +92,18 @@ def outputs_from_log(
     seed: int | None,
     extra: dict[str, Any] | None = None,
     decoded: DecodedLog | None = None,
+    keys: KeyRing | None = None,
 ) -> tuple[dict[str, Any], DecodedLog]:
-    """Decode ``log`` (unless ``decoded`` is given) and write the outputs into ``out``;
-    returns (metrics, decoded)."""
-    dec = decoded if decoded is not None else decode_bus_log(log)
+    """Decode ``log`` (unless ``decoded`` is given; authenticated with ``keys``) and write
+    the outputs into ``out``; returns (metrics, decoded)."""
+    dec = decoded if decoded is not None else decode_bus_log(
+        log, keys=keys, max_ticks=None if scenario is None else scenario.ticks)
     n = len(dec.cols["t"])
     if n == 0:
+        fr = dec.frames
+        if fr.get("rx") and not fr.get("accepted"):
+            raise ScenarioError(f"{log}: none of its {fr['rx']} frames authenticates with the "
+                                "bus key used (a log of another run? give --key-file)")
         raise ScenarioError(f"{log}: no complete tick (ECU_STATUS and PLANT_TRUTH_RPM) in the log")
     if scenario is None:
         scenario = scenario_from_columns(dec.cols, name=log.stem, seed=seed or 0)
@@ -91,7 +126,7 @@ def summary(metrics: dict[str, Any], **more: Any) -> str:
         "false_alarms": metrics["false_alarms"],
         "timing": {k: t.get(k) for k in ("lateness_us", "compute_us", "overruns", "log_span_s",
                                          "ticks_per_s")},
-        "frames": {k: fr.get(k) for k in ("total", "crc_errors", "counter_errors", "lost",
+        "frames": {k: fr.get(k) for k in ("rx", "accepted", "rejected", "lost",
                                           "ticks_missing_ecu", "ecu_hold_batches")},
     }, indent=2)
 
@@ -100,16 +135,26 @@ def run(args: argparse.Namespace) -> int:
     log: Path = args.log
     if not log.is_file():
         raise ScenarioError(f"bus log {log} does not exist")
+    from turbojet_shared.environ import environment_error
+
+    if (env_error := environment_error()) is not None:
+        raise ScenarioError(env_error)
     out = args.out or log.parent
     scenario = load_scenario(args.scenario) if args.scenario else None
     config = load_ecu_config(args.ecu_config)
+    keys = log_keys(log, args.key_file, args.drill_key_file)
     try:
-        dec = decode_bus_log(log)
+        dec = decode_bus_log(log, keys=keys,
+                             max_ticks=None if scenario is None else scenario.ticks)
     except (ValueError, OSError, UnicodeDecodeError) as exc:
         raise ScenarioError(
             f"bus log {log} is not a readable candump -l / python-can log: {exc}"
         ) from None
     if not dec.cols or len(next(iter(dec.cols.values()), [])) == 0:
+        if dec.frames.get("rx") and not dec.frames.get("accepted"):
+            raise ScenarioError(f"bus log {log}: none of its {dec.frames['rx']} frames "
+                                "authenticates with the bus key used (a log of another run? "
+                                "give --key-file)")
         raise ScenarioError(f"bus log {log} holds no complete tick of the turbojet DBC")
     if dec.ecu:  # what ran, from ECU_STATUS
         config = config.model_copy(update=dec.ecu)

@@ -10,6 +10,16 @@ done, the ECU is stopped (SIGTERM), the recorder drains until both processes' ST
 heartbeats are in, then everything is closed. On Ctrl-C (or SIGTERM) the same happens at once;
 children run in their own sessions and get SIGTERM when the rig dies, so none is left behind.
 
+Keys: every run gets fresh SecOC keys, ``DIR/secoc.key`` (bus) and ``DIR/drill.key`` (drills),
+mode 0600, named to the processes by path (ECU settings ``key_file``, plant ``--key-file``):
+no key is ever on a command line. ``turbojet report`` and ``turbojet drill --key-dir DIR`` find
+them there.
+
+When the ECU dies during the run the rig keeps the plant running through its fail-safe (until
+the plant logs ``fail_safe_idle``, at most ``FAILSAFE_WAIT_S`` after the loss; lockstep: plus
+the lockstep timeout), then stops, names the ECU's exit code and exits 1. When the bus dies
+(the broker gone), the processes end with exit code 4 and the rig says so in one line, exit 1.
+
 Then ``DIR/metrics.json`` (the keys of ``turbojet simulate`` plus ``timing`` and ``frames``),
 ``DIR/trace.csv`` and the figures are computed from ``DIR/bus.log`` (see ``turbojet report``).
 """
@@ -42,13 +52,19 @@ from turbojet_shared.bus import (
 from turbojet.commands.report import outputs_from_log, summary, truncate_scenario
 from turbojet.commands.simulate import add_ecu_options, add_plant_options
 from turbojet.runs import build_config
-from turbojet_shared.cliargs import seed_arg
+from turbojet_shared.cliargs import positive_float_arg, seed_arg
+from turbojet_shared.keys import write_key_file
 from turbojet_shared.scenario import ScenarioError, load_scenario
+from turbojet_shared.wire.codec import Parser
+from turbojet_shared.wire.secoc import KeyRing
 
 __all__ = ["add_parser", "run"]
 
 ECU_HB, PLANT_HB, ECU_STATUS_ID = 0x700, 0x701, 0x300
 HB_STOPPING = 2
+#: After the ECU died: how long the rig lets the plant run its fail-safe at most.
+FAILSAFE_WAIT_S = 10.0
+KEY_FILES = {"bus": "secoc.key", "drill": "drill.key"}
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -64,9 +80,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="run only the first S seconds of the scenario")
     p.add_argument("--seed", type=seed_arg, default=None, help="override the scenario's seed")
     p.add_argument("--drills", action="store_true", help="plant accepts drills (turbojet drill)")
-    p.add_argument("--lockstep-timeout", type=float, default=10.0, metavar="S",
+    p.add_argument("--lockstep-timeout", type=positive_float_arg, default=10.0, metavar="S",
                    help="plant stops when the ECU does not answer a sample within S")
-    p.add_argument("--startup-timeout", type=float, default=300.0, metavar="S",
+    p.add_argument("--startup-timeout", type=positive_float_arg, default=300.0, metavar="S",
                    help="how long the ECU may take to come up (slow emulated VMs need minutes)")
     p.add_argument("--realtime-priority", type=int, default=None, metavar="N",
                    help="ECU SCHED_FIFO priority (needs CAP_SYS_NICE)")
@@ -77,13 +93,16 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 
 class _Watch(can.Listener):
-    """Recorder-side view of the processes: heartbeats and progress, from raw bytes."""
+    """Recorder-side view of the processes: authenticated heartbeats, progress, bus errors."""
 
-    def __init__(self) -> None:
+    def __init__(self, keys: KeyRing) -> None:
         self.last_rx = time.monotonic()
         self.state: dict[int, int | None] = {ECU_HB: None, PLANT_HB: None}
         self.status_frames = 0
         self.frames = 0
+        self.bus_error: str | None = None
+        self._parser = Parser(names=["ECU_HEARTBEAT", "PLANT_HEARTBEAT"], keys=keys,
+                              max_rejections=0)
 
     def on_message_received(self, msg: can.Message) -> None:
         self.last_rx = time.monotonic()
@@ -91,8 +110,32 @@ class _Watch(can.Listener):
         aid = msg.arbitration_id
         if aid == ECU_STATUS_ID:
             self.status_frames += 1
-        elif aid in self.state and len(msg.data) >= 2:
-            self.state[aid] = msg.data[1] >> 4
+        elif aid in self.state:
+            f = self._parser.update(msg, self.last_rx, time.time_ns() // 1000)
+            if f is not None:
+                self.state[aid] = int(f.signals["State"])
+
+    def on_error(self, exc: Exception) -> None:  # the recorder's bus died (broker gone)
+        if self.bus_error is None:
+            self.bus_error = " ".join(str(exc).split()) or type(exc).__name__
+        time.sleep(0.05)
+
+
+def _make_keys(out: Path) -> tuple[dict[str, Path], KeyRing]:
+    """Fresh per-run keys in ``out`` (0600), replacing those of an earlier run."""
+    paths = {kind: out / name for kind, name in KEY_FILES.items()}
+    keys = {}
+    for kind, path in paths.items():
+        path.unlink(missing_ok=True)
+        keys[kind] = write_key_file(path)
+    return paths, KeyRing(keys["bus"], keys["drill"])
+
+
+def _logged(path: Path, event: str) -> bool:
+    try:
+        return f'"event": "{event}"' in path.read_text(errors="replace")
+    except OSError:
+        return False
 
 
 def _spawn(cmd: list[str], log_path: Path) -> subprocess.Popen:
@@ -158,6 +201,8 @@ def run(args: argparse.Namespace) -> int:
     log_path = out / "bus.log"
     for name in ("bus.log", "ecu.log", "plant.log", "broker.log"):
         (out / name).unlink(missing_ok=True)
+    key_paths, keys = _make_keys(out)
+    ecu_death: str | None = None
     broker: Broker | None = None
     rec_bus = rec_cleanup = notifier = writer = None
     ecu = plant = None
@@ -181,13 +226,14 @@ def run(args: argparse.Namespace) -> int:
             rec_bus, rec_cleanup = open_bus(child_spec)
             channel = spec.channel if spec.kind == "socketcan" else "vcan0"
             writer = CandumpLogWriter(log_path, channel=channel)
-            watch = _Watch()
+            watch = _Watch(keys)
             notifier = can.Notifier(rec_bus, [writer, watch], timeout=0.1)
 
             settings = {
                 "bus": child_spec, "mode": args.mode, "scenario": str(args.scenario),
                 "core": config.model_dump(mode="json"), "log_level": "info",
                 "realtime_priority": args.realtime_priority, "cpus": cpus,
+                "key_file": str(key_paths["bus"]),
             }
             settings_path = out / "ecu-settings.json"
             settings_path.write_text(json.dumps(settings, indent=2) + "\n")
@@ -206,7 +252,9 @@ def run(args: argparse.Namespace) -> int:
                          "--mode", args.mode, "--scenario", str(args.scenario),
                          "--seed", str(seed), "--duration", repr(scenario.duration_s),
                          "--lockstep-timeout", repr(args.lockstep_timeout),
-                         "--startup-timeout", repr(args.startup_timeout)]
+                         "--startup-timeout", repr(args.startup_timeout),
+                         "--key-file", str(key_paths["bus"]),
+                         "--drill-key-file", str(key_paths["drill"])]
             if args.drills:
                 plant_cmd.append("--drills")
             if args.plant_model != "linear":
@@ -215,12 +263,29 @@ def run(args: argparse.Namespace) -> int:
                 plant_cmd += ["--b-scale", repr(args.plant_b_scale)]
             t_plant = time.monotonic()
             plant = _spawn(plant_cmd, out / "plant.log")
+            wait_until = None
             while plant.poll() is None:
-                if ecu.poll() is not None:
-                    raise RigError(f"the ECU exited ({ecu.returncode}) during the run:\n"
-                                   + _tail(out / "ecu.log"))
+                if broker is not None and broker.proc.poll() is not None:
+                    raise RigError(f"the bus is gone: the can_remote broker exited with code "
+                                   f"{broker.proc.returncode}")
+                if watch.bus_error is not None:
+                    raise RigError(f"the bus is gone: {watch.bus_error}")
+                if ecu_death is None and ecu.poll() is not None:
+                    ecu_death = (f"the ECU died (exit code {ecu.returncode}) during the run; "
+                                 "the plant ran its fail-safe")
+                    wait_until = time.monotonic() + FAILSAFE_WAIT_S + (
+                        args.lockstep_timeout if args.mode == "lockstep" else 0.0)
+                if wait_until is not None and (time.monotonic() > wait_until
+                                               or _logged(out / "plant.log", "fail_safe_idle")):
+                    time.sleep(0.3)  # a few idle samples on the record
+                    break
                 time.sleep(0.05)
-            if plant.returncode != 0:
+            if ecu_death is not None:
+                reached = _logged(out / "plant.log", "fail_safe_idle")
+                error = (ecu_death + (" down to idle fuel" if reached else
+                                      " (idle fuel not reached before the rig stopped it)")
+                         + ", then the rig stopped:\n" + _tail(out / "ecu.log", 4))
+            elif plant.returncode != 0:
                 error = f"the plant exited with code {plant.returncode}:\n" + _tail(out / "plant.log")
         except KeyboardInterrupt:
             interrupted = True
@@ -264,7 +329,7 @@ def run(args: argparse.Namespace) -> int:
     if not log_path.exists():
         return 130 if interrupted else 1
     try:
-        metrics, _ = outputs_from_log(log_path, out, scenario, config, seed)
+        metrics, _ = outputs_from_log(log_path, out, scenario, config, seed, keys=keys)
     except ScenarioError as exc:
         print(f"turbojet run: no outputs: {exc}", file=sys.stderr)
         return 130 if interrupted else 1

@@ -1,10 +1,16 @@
-"""Pack and parse the turbojet CAN frames (dbc/turbojet.dbc) with E2E protection.
+"""Pack and parse the turbojet CAN frames (dbc/turbojet.dbc) with E2E and SecOC protection.
 
-Modelled on opendbc's packer/parser: a :class:`Packer` fills the alive counter
-and the CRC of every frame it builds; a :class:`Parser` keeps one
-:class:`MessageState` per message, drops frames with a wrong length, a wrong
-CRC or a bad counter (whole frame, counted per message and reason) and answers
-"is this message fresh?" against its ``GenMsgCycleTime``.
+Modelled on opendbc's packer/parser: a :class:`Packer` fills the alive counter, the CRC
+and (with a :class:`~turbojet_shared.wire.secoc.KeyRing`) the SecOC trailer -- truncated
+freshness value and truncated AES-CMAC -- of every frame it builds; a :class:`Parser` keeps
+one :class:`MessageState` per message, drops frames with a wrong length, a wrong CRC, a bad
+MAC, a stale freshness value, a bad counter or a value outside its DBC range (whole frame,
+counted per message and reason) and answers "is this message fresh?" against its
+``GenMsgCycleTime``.
+
+Without a key ring (``keys=None``) frames carry a zero trailer and the parser does not
+authenticate: that mode exists for tests and for tools that only look at payloads; the
+processes always pass their keys.
 
 Time is always passed in by the caller; nothing here reads a clock, so a replay
 of the same frames with the same timestamps gives the same results.
@@ -25,6 +31,13 @@ import can
 import cantools
 from cantools.database import Database, Message
 
+from turbojet_shared.wire.secoc import (
+    FRAME_LEN,
+    PAYLOAD_LEN,
+    WINDOW_US,
+    KeyRing,
+    reconstruct,
+)
 from turbojet_shared.wire.e2e import (
     COUNTER_MODULUS,
     CRC8_INIT,
@@ -38,6 +51,8 @@ from turbojet_shared.wire.e2e import (
 
 __all__ = [
     "DLC",
+    "DbcError",
+    "SECOC_SIGNALS",
     "EncodeValueError",
     "Frame",
     "MessageState",
@@ -46,11 +61,19 @@ __all__ = [
     "Rejection",
     "dbc_path",
     "decode_log",
+    "frame_counts",
     "load_database",
 ]
 
-DLC = 8
-"""Every frame of the contract is a classic 8-byte frame."""
+DLC = FRAME_LEN
+"""Every frame of the contract is a 16-byte CAN FD frame: 8 payload bytes + the SecOC trailer."""
+SECOC_SIGNALS = ("Freshness", "Mac")
+"""The trailer's signals: filled by the Packer, never given by callers."""
+_HEADER = frozenset({"Crc", "Counter", *SECOC_SIGNALS})
+
+
+class DbcError(ValueError):
+    """The DBC is missing, unreadable or is not the turbojet contract (one line)."""
 
 
 def dbc_path() -> Path:
@@ -59,14 +82,20 @@ def dbc_path() -> Path:
     Returns
     -------
     Path
-        ``turbojet_shared/data/turbojet.dbc`` inside the installed package (where the
-        wheel puts it) if present, else the repository's ``dbc/turbojet.dbc``.
+        ``$TURBOJET_DBC`` if set; else ``turbojet_shared/data/turbojet.dbc`` inside the
+        installed package (where the wheel puts it) if present, else the repository's
+        ``dbc/turbojet.dbc``.
 
     Raises
     ------
-    FileNotFoundError
-        If neither exists.
+    DbcError
+        If none exists (a FileNotFoundError too).
     """
+    import os
+
+    env = os.environ.get("TURBOJET_DBC")
+    if env:
+        return Path(env)
     try:
         res = importlib.resources.files("turbojet_shared") / "data" / "turbojet.dbc"
         if isinstance(res, Path) and res.is_file():
@@ -76,7 +105,7 @@ def dbc_path() -> Path:
     repo = Path(__file__).resolve().parents[2] / "dbc" / "turbojet.dbc"
     if repo.is_file():
         return repo
-    raise FileNotFoundError(f"turbojet.dbc found neither in the package data nor at {repo}")
+    raise DbcError(f"turbojet.dbc found neither in the package data nor at {repo}")
 
 
 @functools.cache
@@ -92,8 +121,31 @@ def load_database(path: str | Path | None = None) -> Database:
     -------
     cantools.database.Database
         Shared, cached instance: treat it as read-only.
+
+    Raises
+    ------
+    DbcError
+        One line: the file is missing, not a DBC (truncated, garbled), or lacks the contract's
+        frame layout (16-byte FD frames with the E2E header and the SecOC trailer).
     """
-    return cantools.database.load_file(str(path or dbc_path()), strict=True)
+    p = Path(path or dbc_path())
+    try:
+        db = cantools.database.load_file(str(p), strict=True)
+    except FileNotFoundError:
+        raise DbcError(f"DBC {p} does not exist") from None
+    except OSError as exc:
+        raise DbcError(f"DBC {p} cannot be read: {exc.strerror or exc}") from None
+    except Exception as exc:  # cantools raises many kinds for a garbled file
+        text = " ".join(str(exc).split())[:200]
+        raise DbcError(f"DBC {p} is not a valid DBC file: {text}") from None
+    if not db.messages:
+        raise DbcError(f"DBC {p} holds no messages (truncated?)")
+    for m in db.messages:
+        try:
+            _Spec.of(m)
+        except ValueError as exc:
+            raise DbcError(f"DBC {p}: {exc}") from None
+    return db
 
 
 class EncodeValueError(ValueError):
@@ -120,12 +172,15 @@ class Frame:
         Receive time as given by the caller.
     counter : int
         E2E alive counter of the frame.
+    fv : int or None
+        The full SecOC freshness value (None when the parser does not authenticate).
     """
 
     name: str
     signals: dict[str, float | int]
     t: float
     counter: int
+    fv: int | None = None
 
 
 @dataclass(frozen=True, slots=True)
@@ -137,8 +192,8 @@ class Rejection:
     name : str
         Message name.
     reason : str
-        ``"dlc"``, ``"crc"``, ``"counter_repeated"``, ``"counter_wrong_sequence"``
-        or ``"counter_invalid"``.
+        ``"dlc"``, ``"crc"``, ``"mac"``, ``"freshness"``, ``"counter_repeated"``,
+        ``"counter_wrong_sequence"``, ``"counter_invalid"`` or ``"range"``.
     t : float
         Receive time as given by the caller.
     data : bytes
@@ -168,14 +223,29 @@ class _Spec:
     crc_seed: int  # CRC register after the two data-ID bytes
     period_s: float | None
     signal_names: frozenset[str]
+    ranges: tuple[tuple[str, float, float], ...]  # (signal, lo, hi) checked on receipt
 
     @classmethod
     def of(cls, message: Message) -> _Spec:
         if message.is_extended_frame or message.length != DLC:
-            raise ValueError(f"{message.name}: the contract has 8-byte standard frames only")
+            raise ValueError(f"{message.name}: the contract has {DLC}-byte standard CAN FD "
+                             f"frames only, this one is {message.length} bytes")
         names = frozenset(s.name for s in message.signals)
         if not {"Crc", "Counter"} <= names:
             raise ValueError(f"{message.name}: lacks the Crc/Counter E2E header")
+        if not set(SECOC_SIGNALS) <= names:
+            raise ValueError(f"{message.name}: lacks the Freshness/Mac SecOC trailer")
+        for s in message.signals:
+            if s.name not in SECOC_SIGNALS and s.start + s.length > 8 * PAYLOAD_LEN:
+                raise ValueError(f"{message.name}.{s.name}: payload signals end at bit 63")
+        ranges = []
+        for s in message.signals:
+            if s.name in _HEADER:
+                continue
+            tol = abs(s.scale) * 1e-6
+            lo = -math.inf if s.minimum is None else float(s.minimum) - tol
+            hi = math.inf if s.maximum is None else float(s.maximum) + tol
+            ranges.append((s.name, lo, hi))
         cycle = message.cycle_time
         return cls(
             message=message,
@@ -184,6 +254,7 @@ class _Spec:
             crc_seed=crc8_update(CRC8_INIT, data_id_bytes(message.frame_id)),
             period_s=cycle / 1000.0 if cycle else None,
             signal_names=names,
+            ranges=tuple(ranges),
         )
 
 
@@ -237,12 +308,18 @@ def _explain(spec: _Spec, data: Mapping[str, Any], exc: Exception) -> EncodeValu
 
 
 class Packer:
-    """Builds E2E-protected :class:`can.Message` objects from physical values.
+    """Builds E2E- and SecOC-protected :class:`can.Message` objects from physical values.
 
     Parameters
     ----------
     db : cantools.database.Database, optional
         Default :func:`load_database`.
+    keys : KeyRing, optional
+        The sender's keys. None: the trailer is zero (unauthenticated; tests and tools only).
+    freshness : callable, optional
+        Returns the next freshness value (``FreshnessCounter.next`` over a clock, see
+        :class:`turbojet_shared.bus.Sender`). Required with ``keys`` unless every
+        :meth:`pack` call passes ``freshness=``.
 
     Notes
     -----
@@ -253,16 +330,24 @@ class Packer:
     no signal are zero.
     """
 
-    def __init__(self, db: Database | None = None) -> None:
+    def __init__(
+        self,
+        db: Database | None = None,
+        keys: KeyRing | None = None,
+        freshness: Callable[[], int] | None = None,
+    ) -> None:
         self.db = db if db is not None else load_database()
         self._specs = {m.name: _Spec.of(m) for m in self.db.messages}
         self._counters = dict.fromkeys(self._specs, 0)
+        self.keys = keys
+        self.freshness = freshness
 
     def pack(
         self,
         name: str,
         values: Mapping[str, float | int | str],
         timestamp: float | None = None,
+        freshness: int | None = None,
     ) -> can.Message:
         """Encode one frame.
 
@@ -276,11 +361,13 @@ class Packer:
             scalars (numpy ones take a slower path).
         timestamp : float, optional
             Stored in the returned message (default 0.0).
+        freshness : int, optional
+            The full freshness value of this frame (default: the packer's source).
 
         Returns
         -------
         can.Message
-            Standard-ID, 8-byte frame with Counter and Crc filled in.
+            Standard-ID, 16-byte CAN FD frame with Counter, Crc, Freshness and Mac filled in.
 
         Raises
         ------
@@ -297,6 +384,8 @@ class Packer:
         data = dict(values)
         counter = data.setdefault("Counter", self._counters[name])
         data["Crc"] = 0
+        data["Freshness"] = 0
+        data["Mac"] = 0
         try:
             payload = spec.message.encode(data, scaling=True, padding=False, strict=True)
         except _ENCODE_ERRORS as exc:
@@ -307,15 +396,25 @@ class Packer:
                 payload = spec.message.encode(plain, scaling=True, padding=False, strict=True)
             except _ENCODE_ERRORS as exc2:
                 raise _explain(spec, plain, exc2) from None
-        self._counters[name] = (int(counter) + 1) % COUNTER_MODULUS
-        buf = bytearray(payload)
+        buf = bytearray(payload[:PAYLOAD_LEN])
         buf[0] = crc8_update(spec.crc_seed, memoryview(buf)[1:]) ^ CRC8_XOR_OUT
+        if self.keys is not None:
+            if freshness is None:
+                if self.freshness is None:
+                    raise ValueError("a keyed Packer needs a freshness source")
+                freshness = self.freshness()
+            data_out = self.keys.seal(spec.frame_id, bytes(buf), freshness)
+        else:
+            fv = 0 if freshness is None else freshness
+            data_out = bytes(buf) + (fv & 0xFFFFFF).to_bytes(3, "little") + bytes(5)
+        self._counters[name] = (int(counter) + 1) % COUNTER_MODULUS
         return can.Message(
             timestamp=0.0 if timestamp is None else timestamp,
             arbitration_id=spec.frame_id,
             is_extended_id=False,
+            is_fd=True,
             dlc=DLC,
-            data=buf,
+            data=data_out,
         )
 
     def next_counter(self, name: str) -> int:
@@ -341,8 +440,10 @@ class MessageState:
         Receive time of `last`.
     received, accepted : int
         Frames seen / accepted.
-    dlc_errors, crc_errors, counter_errors : int
+    dlc_errors, crc_errors, mac_errors, freshness_errors, counter_errors, range_errors : int
         Frames dropped per reason.
+    last_fv : int
+        Freshness value of the last authentic, fresh frame (0: none yet).
     lost : int
         Frames missed inside accepted OK_SOME_LOST steps (counter delta - 1).
     """
@@ -357,8 +458,12 @@ class MessageState:
     accepted: int = 0
     dlc_errors: int = 0
     crc_errors: int = 0
+    mac_errors: int = 0
+    freshness_errors: int = 0
     counter_errors: int = 0
+    range_errors: int = 0
     lost: int = 0
+    last_fv: int = 0
 
     def fresh(self, t: float) -> bool:
         """True if a good frame arrived within the timeout before `t`.
@@ -376,12 +481,16 @@ class MessageState:
             "accepted": self.accepted,
             "dlc_errors": self.dlc_errors,
             "crc_errors": self.crc_errors,
+            "mac_errors": self.mac_errors,
+            "freshness_errors": self.freshness_errors,
             "counter_errors": self.counter_errors,
+            "range_errors": self.range_errors,
             "lost": self.lost,
         }
 
 
-_COUNT_KEYS = ("received", "accepted", "dlc_errors", "crc_errors", "counter_errors", "lost")
+_COUNT_KEYS = ("received", "accepted", "dlc_errors", "crc_errors", "mac_errors",
+               "freshness_errors", "counter_errors", "range_errors", "lost")
 
 
 class Parser:
@@ -398,6 +507,13 @@ class Parser:
         A message is fresh if a good frame arrived within this many periods.
     max_counter_delta : int, default 2
         Largest accepted counter step (2 tolerates one lost frame).
+    keys : KeyRing, optional
+        Verify the SecOC trailer with these keys. None: no authentication (tests, tools).
+    window_us : int, default :data:`~turbojet_shared.wire.secoc.WINDOW_US` (2 s)
+        Largest distance between a frame's freshness value and the receiver's clock.
+    unchecked_ranges : iterable of str
+        Messages whose DBC ranges the caller checks itself (the ECU's plausibility checker
+        drops one sensor sample, not a frame): not range-checked here.
     on_reject : callable, optional
         Called with each :class:`Rejection` (e.g. to log it).
     max_rejections : int, default 1024
@@ -405,10 +521,13 @@ class Parser:
 
     Notes
     -----
-    Order of checks: ID (unknown: ignored, counted), DLC, CRC, counter. A frame
-    failing any check is dropped whole. The counter check runs only on frames
-    whose CRC is good, so corruption cannot desynchronise it; it re-synchronises
-    on every CRC-good frame (see :class:`~turbojet_shared.wire.e2e.CounterCheck`).
+    Order of checks: ID (unknown: ignored, counted), length (16), CRC, MAC, freshness,
+    counter, DBC ranges. A frame failing any check is dropped whole. Receive state -- the
+    last freshness value, the alive counter -- is only ever changed by a frame whose MAC and
+    freshness passed: a forged, corrupted or replayed frame cannot disturb the acceptance of
+    the next genuine one. The counter re-synchronises on every authentic frame (see
+    :class:`~turbojet_shared.wire.e2e.CounterCheck`). Without keys, the CRC is the only
+    gate in front of the counter.
     """
 
     def __init__(
@@ -418,17 +537,23 @@ class Parser:
         timeout_periods: float = 2.5,
         max_counter_delta: int = 2,
         *,
+        keys: KeyRing | None = None,
+        window_us: int = WINDOW_US,
+        unchecked_ranges: Iterable[str] = (),
         on_reject: Callable[[Rejection], None] | None = None,
         max_rejections: int = 1024,
     ) -> None:
         self.db = db if db is not None else load_database()
+        self.keys = keys
+        self.window_us = int(window_us)
+        self._unchecked = frozenset(unchecked_ranges)
         all_ids = {m.frame_id for m in self.db.messages}
         wanted = None if names is None else set(names)
         if wanted is not None:
             missing = wanted - {m.name for m in self.db.messages}
             if missing:
                 raise KeyError(f"no such message(s) in the DBC: {sorted(missing)}")
-        self._slots: dict[int, tuple[_Spec, MessageState]] = {}
+        self._slots: dict[int, tuple[_Spec, MessageState, bool]] = {}
         self._by_name: dict[str, MessageState] = {}
         for m in self.db.messages:
             if wanted is not None and m.name not in wanted:
@@ -436,7 +561,7 @@ class Parser:
             spec = _Spec.of(m)
             timeout = None if spec.period_s is None else timeout_periods * spec.period_s
             st = MessageState(m.name, spec.period_s, timeout, CounterCheck(max_counter_delta))
-            self._slots[m.frame_id] = (spec, st)
+            self._slots[m.frame_id] = (spec, st, m.name not in self._unchecked)
             self._by_name[m.name] = st
         self._other_ids = frozenset(all_ids - self._slots.keys())
         self.unknown = 0
@@ -450,7 +575,7 @@ class Parser:
         if self.on_reject is not None:
             self.on_reject(rej)
 
-    def update(self, msg: can.Message, t: float) -> Frame | None:
+    def update(self, msg: can.Message, t: float, now_us: int | None = None) -> Frame | None:
         """Check and decode one received frame.
 
         Parameters
@@ -459,6 +584,10 @@ class Parser:
             The received frame.
         t : float
             Receive time (the caller's clock; stored, never read here).
+        now_us : int, optional
+            The receiver's wall clock in microseconds since the epoch, the reference for
+            the freshness value; default: the frame's own receive timestamp
+            (``msg.timestamp``, set by the receiving bus, or the log's time).
 
         Returns
         -------
@@ -475,17 +604,31 @@ class Parser:
             else:
                 self.unknown += 1
             return None
-        spec, st = slot
+        spec, st, check_ranges = slot
         st.received += 1
         data = bytes(msg.data)
         if len(data) != DLC:
             st.dlc_errors += 1
             self._reject(spec.name, "dlc", t, data)
             return None
-        if crc8_update(spec.crc_seed, data[1:]) ^ CRC8_XOR_OUT != data[0]:
+        if crc8_update(spec.crc_seed, data[1:PAYLOAD_LEN]) ^ CRC8_XOR_OUT != data[0]:
             st.crc_errors += 1
             self._reject(spec.name, "crc", t, data)
             return None
+        fv = None
+        keys = self.keys
+        if keys is not None:
+            ref = int(now_us) if now_us is not None else round(float(msg.timestamp) * 1e6)
+            fv = reconstruct(keys.truncated_fv(data), ref)
+            if not keys.verify(spec.frame_id, data, fv):
+                st.mac_errors += 1
+                self._reject(spec.name, "mac", t, data)
+                return None
+            if fv <= st.last_fv or abs(fv - ref) > self.window_us:
+                st.freshness_errors += 1
+                self._reject(spec.name, "freshness", t, data)
+                return None
+            st.last_fv = fv
         counter = data[1] & 0x0F
         previous = st.counter_check.last
         status = st.counter_check.update(counter)
@@ -496,7 +639,14 @@ class Parser:
         if status is CounterStatus.OK_SOME_LOST and previous is not None:
             st.lost += counter_delta(previous, counter) - 1
         signals = spec.message.decode(data, decode_choices=False, scaling=True)
-        frame = Frame(spec.name, signals, t, counter)
+        if check_ranges:
+            for sig, lo, hi in spec.ranges:
+                v = signals[sig]
+                if not lo <= v <= hi:  # NaN fails too
+                    st.range_errors += 1
+                    self._reject(spec.name, "range", t, data)
+                    return None
+        frame = Frame(spec.name, signals, t, counter, fv)
         st.last = frame
         st.last_good_t = t
         st.accepted += 1
@@ -526,7 +676,8 @@ class Parser:
         -------
         dict
             ``{"unknown": int, "not_subscribed": int, "received": int, "accepted": int,
-            "dlc_errors": int, "crc_errors": int, "counter_errors": int, "lost": int,
+            "dlc_errors": int, "crc_errors": int, "mac_errors": int, "freshness_errors": int,
+            "counter_errors": int, "range_errors": int, "lost": int,
             "messages": {name: {...same per-message keys...}}}``
         """
         per = {name: st.counts() for name, st in self._by_name.items()}
@@ -544,6 +695,7 @@ def decode_log(
     names: Iterable[str] | None = None,
     max_counter_delta: int = 2,
     parser: Parser | None = None,
+    keys: KeyRing | None = None,
 ) -> Iterator[Frame]:
     """Decode recorded frames (e.g. ``can.LogReader(path)``) with the same checks.
 
@@ -559,7 +711,9 @@ def decode_log(
         As for :class:`Parser`.
     parser : Parser, optional
         Use this parser (e.g. to read its ``stats()`` and ``rejections``
-        afterwards); `db`, `names` and `max_counter_delta` are then ignored.
+        afterwards); `db`, `names`, `max_counter_delta` and `keys` are then ignored.
+    keys : KeyRing, optional
+        Authenticate with these keys; the freshness reference is each frame's timestamp.
 
     Yields
     ------
@@ -570,9 +724,28 @@ def decode_log(
     p = (
         parser
         if parser is not None
-        else Parser(db, names, max_counter_delta=max_counter_delta, max_rejections=0)
+        else Parser(db, names, max_counter_delta=max_counter_delta, keys=keys, max_rejections=0)
     )
     for msg in messages:
         frame = p.update(msg, msg.timestamp)
         if frame is not None:
             yield frame
+
+
+def frame_counts(stats: dict, *, stale: int = 0, range_samples: int = 0) -> dict:
+    """``{rx, accepted, rejected: {unknown_id, dlc, crc, mac, freshness, counter, range,
+    stale}}`` from a Parser's stats plus what the receiver dropped after the parser: ``stale``
+    (authentic frames outside the Tick window) and ``range_samples`` (samples the
+    plausibility check dropped). ``rx`` = ``accepted`` + the parser's rejections."""
+    rejected = {
+        "unknown_id": stats["unknown"] + stats["not_subscribed"],
+        "dlc": stats["dlc_errors"],
+        "crc": stats["crc_errors"],
+        "mac": stats["mac_errors"],
+        "freshness": stats["freshness_errors"],
+        "counter": stats["counter_errors"],
+        "range": stats["range_errors"] + range_samples,
+        "stale": stale,
+    }
+    rx = stats["received"] + stats["unknown"] + stats["not_subscribed"]
+    return {"rx": rx, "accepted": stats["accepted"] - stale, "rejected": rejected}

@@ -135,7 +135,9 @@ def compute_crc(arbitration_id: int, payload: bytes) -> int:
     arbitration_id : int
         Standard CAN identifier of the frame.
     payload : bytes
-        The 8-byte payload. Byte 0 (the CRC itself) is not covered.
+        The frame (8-byte application payload, optionally followed by the SecOC
+        trailer). Bytes 1..7 are covered; byte 0 (the CRC itself) and the trailer
+        (bytes 8.., protected by the MAC) are not.
 
     Returns
     -------
@@ -143,7 +145,7 @@ def compute_crc(arbitration_id: int, payload: bytes) -> int:
         The value byte 0 must hold.
     """
     reg = crc8_update(CRC8_INIT, data_id_bytes(arbitration_id))
-    return crc8_update(reg, payload[1:]) ^ CRC8_XOR_OUT
+    return crc8_update(reg, payload[1:8]) ^ CRC8_XOR_OUT
 
 
 def next_counter(counter: int) -> int:

@@ -1,0 +1,178 @@
+"""SecOC key files: reading, creating, and finding the keys of a process.
+
+A key file holds one AES-128 key as 32 hex digits (whitespace ignored), e.g. made with
+``python -c 'import secrets; print(secrets.token_hex(16))' > secoc.key`` or
+``openssl rand -hex 16``. Two keys exist (see :mod:`turbojet_shared.wire.secoc`): the *bus
+key* (every message) and the *drill key* (``TESTER_DRILL`` / ``PLANT_DRILL_ACK``).
+
+Where a process finds a key, first match wins (:func:`find_key`):
+
+1. the file named in its settings / on its command line (``--key-file``, ``--drill-key-file``;
+   ECU settings ``key_file``, ``drill_key_file`` is not used by the ECU);
+2. the file named by ``$TURBOJET_KEY_FILE`` / ``$TURBOJET_DRILL_KEY_FILE`` (``turbojet run``
+   hands its per-run keys to its processes this way: a path, never the key, on no command line);
+3. systemd credentials: ``$CREDENTIALS_DIRECTORY/turbojet-secoc.key`` /
+   ``turbojet-drill.key`` (``LoadCredential=`` in the units);
+4. the per-user *development key* ``${XDG_CONFIG_HOME:-~/.config}/turbojet/dev-secoc.key`` /
+   ``dev-drill.key``, created on first use with mode 0600. Two processes started by hand by the
+   same user thus meet; the caller logs a warning (``development_key``): a deployment names
+   its own key.
+"""
+
+from __future__ import annotations
+
+import os
+import secrets
+import stat
+from dataclasses import dataclass
+from pathlib import Path
+
+from turbojet_shared.wire.secoc import KEY_BYTES
+
+__all__ = [
+    "KEY_ENV",
+    "KeyFileError",
+    "KeySource",
+    "dev_key_path",
+    "find_key",
+    "read_key_file",
+    "write_key_file",
+]
+
+KEY_ENV = {"bus": "TURBOJET_KEY_FILE", "drill": "TURBOJET_DRILL_KEY_FILE"}
+CREDENTIAL = {"bus": "turbojet-secoc.key", "drill": "turbojet-drill.key"}
+DEV_NAME = {"bus": "dev-secoc.key", "drill": "dev-drill.key"}
+
+
+class KeyFileError(ValueError):
+    """A key file that is missing, unreadable or does not hold one AES-128 key in hex."""
+
+
+@dataclass(frozen=True)
+class KeySource:
+    """A key and where it came from."""
+
+    key: bytes
+    path: Path
+    origin: str  # "settings", "environment", "credentials", "development"
+    loose_permissions: bool = False  # group/other may read it
+
+    @property
+    def development(self) -> bool:
+        return self.origin == "development"
+
+
+def read_key_file(path: str | Path, what: str = "key file") -> tuple[bytes, bool]:
+    """The key in ``path`` and whether group/other can read the file.
+
+    Raises
+    ------
+    KeyFileError
+        One line naming the file and what is expected.
+    """
+    p = Path(path)
+    try:
+        raw = p.read_bytes()
+        mode = p.stat().st_mode
+    except FileNotFoundError:
+        raise KeyFileError(f"{what} {p} does not exist") from None
+    except OSError as exc:
+        raise KeyFileError(f"{what} {p} cannot be read: {exc.strerror or exc}") from None
+    text = b"".join(raw.split())
+    try:
+        key = bytes.fromhex(text.decode("ascii"))
+    except (UnicodeDecodeError, ValueError):
+        key = b""
+    if len(key) != KEY_BYTES:
+        raise KeyFileError(f"{what} {p} must hold {2 * KEY_BYTES} hex digits (one AES-128 "
+                           f"key), found {len(text)} characters that are not that")
+    return key, bool(mode & (stat.S_IRWXG | stat.S_IRWXO))
+
+
+def write_key_file(path: str | Path, key: bytes | None = None) -> bytes:
+    """Create ``path`` (mode 0600, must not exist) holding ``key`` (default: a fresh random
+    key); returns the key."""
+    key = secrets.token_bytes(KEY_BYTES) if key is None else key
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+    with os.fdopen(fd, "w", encoding="ascii") as f:
+        f.write(key.hex() + "\n")
+    return key
+
+
+def dev_key_path(kind: str = "bus") -> Path:
+    base = os.environ.get("XDG_CONFIG_HOME") or str(Path.home() / ".config")
+    return Path(base) / "turbojet" / DEV_NAME[kind]
+
+
+def _dev_key(kind: str) -> KeySource:
+    path = dev_key_path(kind)
+    if not path.exists():
+        path.parent.mkdir(parents=True, exist_ok=True, mode=0o700)
+        tmp = path.with_name(f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}")
+        write_key_file(tmp)
+        try:
+            os.link(tmp, path)  # atomic; a process that lost the race reads the winner's
+        except FileExistsError:
+            pass
+        finally:
+            tmp.unlink(missing_ok=True)
+    key, loose = read_key_file(path, f"development {kind} key")
+    return KeySource(key, path, "development", loose)
+
+
+def find_key(kind: str, explicit: str | Path | None = None) -> KeySource:
+    """The ``kind`` ("bus" or "drill") key of this process, in the order of the module
+    docstring. Raises :class:`KeyFileError` for a named file that is missing or malformed
+    (a named key never silently falls back to the development key)."""
+    if kind not in KEY_ENV:
+        raise ValueError(f"key kind must be 'bus' or 'drill', got {kind!r}")
+    what = f"{kind} key file"
+    if explicit is not None and str(explicit) != "":
+        key, loose = read_key_file(explicit, what)
+        return KeySource(key, Path(explicit), "settings", loose)
+    env = os.environ.get(KEY_ENV[kind])
+    if env:
+        key, loose = read_key_file(env, f"{what} (${KEY_ENV[kind]})")
+        return KeySource(key, Path(env), "environment", loose)
+    creds = os.environ.get("CREDENTIALS_DIRECTORY")
+    if creds and (Path(creds) / CREDENTIAL[kind]).exists():
+        path = Path(creds) / CREDENTIAL[kind]
+        key, loose = read_key_file(path, f"{what} (systemd credential)")
+        return KeySource(key, path, "credentials", loose)
+    return _dev_key(kind)
+
+
+def log_key(log, source: KeySource, kind: str) -> None:
+    """Log where a key came from (never the key); a warning for the development key."""
+    if source.development:
+        log.warning("development_key", kind=kind, path=str(source.path),
+                    hint=f"a deployment names its own key ({KEY_ENV[kind]}, --key-file or "
+                    f"systemd LoadCredential={CREDENTIAL[kind]}:...)")
+    else:
+        log.info("key_loaded", kind=kind, origin=source.origin, path=str(source.path))
+    if source.loose_permissions:
+        log.warning("key_file_permissions", kind=kind, path=str(source.path),
+                    hint="group or others can read it: chmod 600")
+
+
+def new_session_id() -> int:
+    """A random non-zero 24-bit identifier of one process run (heartbeat ``Session``)."""
+    return 1 + secrets.randbelow((1 << 24) - 1)
+
+
+def load_keyring(bus_file=None, drill_file=None, *, bus: bool = True, drill: bool = False,
+                 log=None):
+    """A :class:`~turbojet_shared.wire.secoc.KeyRing` with the keys this process needs
+    (found with :func:`find_key`, logged with :func:`log_key`). Raises KeyFileError."""
+    from turbojet_shared.wire.secoc import KeyRing
+
+    sources = {}
+    if bus:
+        sources["bus"] = find_key("bus", bus_file)
+    if drill:
+        sources["drill"] = find_key("drill", drill_file)
+    if log is not None:
+        for kind, src in sources.items():
+            log_key(log, src, kind)
+    return KeyRing(sources["bus"].key if bus else None,
+                   sources["drill"].key if drill else None)
