@@ -17,6 +17,8 @@ __all__ = [
     "GLRConfig",
     "PAMConfig",
     "SupervisorConfig",
+    "HealthConfig",
+    "PlausibilityConfig",
     "SMCConfig",
     "EcuConfig",
 ]
@@ -51,6 +53,8 @@ class GLRConfig(_Strict):
     alpha: float | None = Field(default=1e-9, gt=0.0, lt=1.0)
     threshold: float | None = Field(default=None, gt=0.0)
     scale_floor: float = Field(default=1.0, gt=0.0, description="lower bound of S_k (Eq. 44)")
+    refine: bool | None = Field(default=None, description="keep refining an accepted estimate "
+                                "(ecu/fd/glr.py; None: in envelope mode only)")
 
 
 class PAMConfig(_Strict):
@@ -77,6 +81,38 @@ class SupervisorConfig(_Strict):
     bias_floor: float = Field(
         default=0.002, gt=0.0, lt=0.3, description="accepted |bias| below which a sensor is healthy"
     )
+    hold_max_ticks: int = Field(default=30, ge=1, le=500,
+                                description="longest hold of the sensor decisions (0.3 s)")
+
+
+class PlausibilityConfig(_Strict):
+    """What each sensor can physically read (ecu/fd/failure.py), in SENSORS order
+    [RPM rpm, P2 hPa, T2 degC, P4 hPa, T4 degC]. Ranges: the sensors' spans (the DBC's wire
+    ranges, which are wider, are checked on receipt; absolute-pressure spans start at 0: the
+    paper's linear model takes P4 down to 230 hPa at a 50 % loss). Rates, per second: 3x the fastest any
+    shipped scenario moves on either plant (the paper's linear model moves P4 by up to 1 600 hPa
+    and RPM by 1 100 rpm in one tick at a fuel step; measured in docs/fd.md), so that only what
+    no engine model does is refused."""
+
+    lo: tuple[float, float, float, float, float] = (0.0, 0.0, -60.0, 0.0, -60.0)
+    hi: tuple[float, float, float, float, float] = (40000.0, 8000.0, 450.0, 5000.0, 1400.0)
+    rate: tuple[float, float, float, float, float] = (3.5e5, 5.0e4, 1.6e4, 5.0e5, 1.6e5)
+    noise_sigmas: float = Field(default=8.0, gt=0.0, description="rate check margin, sigmas")
+    fail_ticks: int = Field(default=10, ge=1, le=1000,
+                            description="implausible samples in a row that fail a sensor")
+    max_bias: float = Field(default=0.1, gt=0.0, le=0.3,
+                            description="largest |bias| that is a bias (fraction of nominal)")
+
+
+class HealthConfig(_Strict):
+    """The learned fuel-path baseline (ecu/fd/health.py; envelope mode)."""
+
+    learn_s: float = Field(default=3.0, ge=0.0, le=60.0, description="learning after start, s")
+    tau_learn_s: float = Field(default=0.3, gt=0.0, description="time constant while learning")
+    tau_s: float = Field(default=5.0, gt=0.0, description="tracking time constant, s")
+    limit: float = Field(default=0.3, gt=0.0, lt=1.0, description="largest |baseline| (health)")
+    beta_min: float = Field(default=-0.5, ge=-1.0, le=0.0,
+                            description="lower bound of beta_hat used (more fuel than designed)")
 
 
 class SMCConfig(_Strict):
@@ -103,6 +139,8 @@ class EcuConfig(_Strict):
     glr: GLRConfig = GLRConfig()
     pam: PAMConfig = PAMConfig()
     supervisor: SupervisorConfig = SupervisorConfig()
+    health: HealthConfig = HealthConfig()
+    plausibility: PlausibilityConfig = PlausibilityConfig()
     smc: SMCConfig = SMCConfig()
     model_path: str | None = Field(default=None, description="design model file (default shipped)")
     ecu_model: Literal["paper", "envelope"] = Field(

@@ -15,14 +15,16 @@ from ecu.config import EcuConfig
 from ecu.control.pi import PIController
 from ecu.control.smc import IntegralSMC
 from ecu.fd.actuator import ActuatorFD
+from ecu.fd.failure import SensorFailure
 from ecu.fd.glr import GLRBank, RobustKF
+from ecu.fd.health import HealthBaseline
 from ecu.fd.pam import PAMFilter
 from ecu.fd.supervisor import Supervisor
 from ecu.fd.thresholds import resolved_thresholds
 from ecu.schedule import DesignSchedule
 from ecu.status import EcuStatus, Isolated, Mode
 from turbojet_shared.envelope import load_envelope
-from turbojet_shared.model import DiscreteModel, load_model
+from turbojet_shared.model import SENSORS, DiscreteModel, load_model
 from turbojet_shared.scenario import Reference
 
 __all__ = ["EcuCore", "design_model"]
@@ -93,8 +95,16 @@ class EcuCore:
             holdoff=sv.holdoff_ticks,
             bias_floor=sv.bias_floor,
             clear_ratio=sv.clear_ratio,
+            hold_max=sv.hold_max_ticks,
         )
+        hc = config.health
+        self.health = (HealthBaseline(model.ts, learn_s=hc.learn_s, tau_learn_s=hc.tau_learn_s,
+                                      tau_s=hc.tau_s, limit=hc.limit)
+                       if sched.scheduled else None)
         self.mu_acc = np.zeros(model.p)  # accepted GLR biases, fraction of nominal
+        self.refine = sched.scheduled if g.refine is None else g.refine
+        self.mu_ref = np.zeros(model.p)  # accepted + refined (= mu_acc without refinement)
+        self._delta = np.zeros(model.p)
         self._y_dev = np.zeros(model.p)
         self._y_fd = np.zeros(model.p)
         self._y_glr = np.zeros(model.p)
@@ -103,6 +113,14 @@ class EcuCore:
         self._k = 0
         self._u_prev = sched.u0
         self._y_frame = sched.y0  # y0 of this tick's frame (view; the paper's: fixed)
+        pl = config.plausibility
+        self.failure = SensorFailure(
+            np.array(pl.lo), np.array(pl.hi), np.array(pl.rate),
+            config.measurement_std * np.abs(model.y0), model.ts,
+            fail_ticks=pl.fail_ticks, max_bias=pl.max_bias, noise_sigmas=pl.noise_sigmas)
+        self._y_use = np.zeros(model.p)  # the measurement the estimators get
+        self._y_pred = np.zeros(model.p)
+        self._unused = np.zeros(model.p, dtype=bool)
         self._x_smc = np.zeros(model.n)  # the SMC's state: deviation from its design point
 
     def _limit(self, u: float) -> float:
@@ -120,14 +138,24 @@ class EcuCore:
         if sched.scheduled:  # this tick's frame at the speed estimated last tick
             sched.update(sched.x0[0] + self.actuator_fd.x_hat[0])
         y0 = self._y0
-        np.subtract(y, self._y_frame, out=self._y_dev)
         dec = self.supervisor.out
+        # -- plausibility: a sample the engine cannot produce is replaced by the model's
+        # prediction (with the bias in use), a sensor that keeps producing them has failed
+        unused = self.failure.check(y)
+        self._unused[:] = unused
+        y = self._substitute(y, unused, u_prev)
+        np.subtract(y, self._y_frame, out=self._y_dev)
         # -- estimators (Fig. 2): each sees the faults the supervisor has already confirmed
         beta_acc = self._beta_confirmed(dec)
         du_eff = (1.0 - beta_acc) * u_prev - sched.u0
         np.multiply(self._bias_sel, y0, out=self._y_fd)
         np.subtract(self._y_dev, self._y_fd, out=self._y_fd)
+        health = self.health
+        if health is not None:
+            self.actuator_fd.beta_ref = health.beta_b
         self.actuator_fd.step(self._y_fd, u_prev)
+        if health is not None:  # frozen while a fault or a transient is on
+            health.update(self.actuator_fd.beta_hat, t, frozen=dec.act_detected or dec.act_transient)
         np.multiply(self.mu_acc, y0, out=self._y_glr)
         np.subtract(self._y_dev, self._y_glr, out=self._y_glr)
         self.rkf.step(self._y_glr, du_eff)
@@ -135,7 +163,8 @@ class EcuCore:
         self.pam.step(self._y_dev, du_eff)
         # -- supervisor
         dec = self.supervisor.step(
-            self.actuator_fd.d_beta, self.glr.ratio, self.mu_acc, self.pam.d_tau
+            self.actuator_fd.d_beta, self.glr.ratio, self.mu_acc, self.pam.d_tau,
+            suppress=health is not None and health.learning,
         )
         if dec.accept_glr >= 0:
             self._accept_glr(dec.accept_glr)
@@ -145,13 +174,23 @@ class EcuCore:
             self.pam.reset_tau(~dec.sensor_faulty)
             self.glr.restart()
         self._was_transient = dec.act_transient
+        if self.refine:
+            np.add(self.mu_acc, self.glr.residual(self._delta), out=self.mu_ref)
+        else:
+            self.mu_ref[:] = self.mu_acc
+        self.failure.check_bias(
+            self.mu_ref if self.config.sensor_fd == "glr" else self.pam.tau_hat * dec.sensor_faulty)
+        for i in self.failure.newly_failed():
+            self._fail(i, st)
         if self.config.sensor_fd == "glr":
-            self._bias_sel[:] = self.mu_acc
+            self._bias_sel[:] = self.mu_ref
         else:
             np.multiply(self.pam.tau_hat, dec.sensor_faulty, out=self._bias_sel)
         # -- reconstruction (Eq. 57 / 64) and control
         np.multiply(self._bias_sel, y0, out=st.y_corrected)
         np.subtract(y, st.y_corrected, out=st.y_corrected)
+        if self._unused.any():  # analytical redundancy: the model's estimate stands in
+            st.y_corrected[self._unused] = self._y_pred[self._unused]
         ftc = self.config.ftc
         rpm_fb = float(st.y_corrected[0]) if ftc else float(y[0])
         if self._smc is None:
@@ -175,11 +214,44 @@ class EcuCore:
         return u, st
 
     def _beta_confirmed(self, dec) -> float:
-        """beta_hat once the supervisor confirmed the actuator fault, else 0; bounded to
-        [0, smc.beta_max] for the estimators and the controller alike."""
+        """beta_hat once the supervisor confirmed the actuator fault, else 0 (envelope: the
+        learned baseline); bounded to [0, smc.beta_max] (envelope: [health.beta_min,
+        smc.beta_max]) for the estimators and the controller alike."""
+        if self.health is None:
+            if not dec.act_detected:
+                return 0.0
+            return min(max(self.actuator_fd.beta_hat, 0.0), self.config.smc.beta_max)
         if not dec.act_detected:
-            return 0.0
-        return min(max(self.actuator_fd.beta_hat, 0.0), self.config.smc.beta_max)
+            return self.health.beta_b
+        return min(max(self.actuator_fd.beta_hat, self.config.health.beta_min),
+                   self.config.smc.beta_max)
+
+    def _substitute(self, y: NDArray[np.float64], unused: NDArray[np.bool_],
+                    u_prev: float) -> NDArray[np.float64]:
+        """``y`` with the unused samples replaced by the predicted outputs plus the bias in
+        use (so that after compensation the estimators see the prediction: no innovation)."""
+        if not unused.any():
+            return y
+        self.actuator_fd.predict_outputs(u_prev, self._y_pred)
+        self._y_pred += self._y_frame
+        y_use = self._y_use
+        y_use[:] = y
+        y_use[unused] = self._y_pred[unused] + self._bias_sel[unused] * self._y0[unused]
+        return y_use
+
+    def _fail(self, i: int, st: EcuStatus) -> None:
+        """Sensor i has failed: its bias estimates go (its value is the model's from now on)."""
+        self.mu_acc[i] = 0.0
+        self.mu_ref[i] = 0.0
+        self.glr.stop_refinement(i)
+        mask = np.zeros(self.model.p, dtype=bool)
+        mask[i] = True
+        self.pam.reset_tau(mask)
+        self._bias_sel[i] = 0.0
+        self._unused[i] = True
+        self.actuator_fd.predict_outputs(self._u_prev, self._y_pred)
+        self._y_pred += self._y_frame
+        st.events.append(("sensor_failed", SENSORS[i]))
 
     def _accept_glr(self, i: int) -> None:
         """Compensation after a confirmed GLR detection on sensor i (docs/fd.md)."""
@@ -187,6 +259,11 @@ class EcuCore:
         self.mu_acc[i] += mu
         self.rkf.x -= mu * self.glr.state_signature(i + 1)
         self.glr.restart()
+        if self.refine:
+            if abs(self.mu_acc[i]) >= self.config.supervisor.bias_floor:
+                self.glr.start_refinement(i)
+            else:
+                self.glr.stop_refinement(i)
         if not self.supervisor.out.act_detected:
             self.actuator_fd.reset_beta()
 
@@ -201,8 +278,14 @@ class EcuCore:
         else:
             st.isolated = Isolated.NONE
         st.beta_hat = self.actuator_fd.beta_hat
+        if self.health is not None:  # the loss relative to the learned baseline
+            st.beta_hat = self.health.relative(st.beta_hat)
+            st.health_beta = self.health.beta_b
+            st.learning = self.health.learning
+        st.sensor_hold = dec.act_transient
+        st.sensor_failed[:] = self.failure.failed
         st.d_beta = self.actuator_fd.d_beta
-        st.bias_glr[:] = self.mu_acc
+        st.bias_glr[:] = self.mu_ref
         st.stat_glr[:] = self.glr.ratio[1:]
         st.bias_pam[:] = self.pam.tau_hat
         st.innov_stat = self.glr.e_stat
@@ -212,7 +295,8 @@ class EcuCore:
         act = dec.act_detected and ftc
         sens = bool(dec.sensor_faulty.any()) and ftc
         st.mode = (
-            Mode.ACTUATOR_AND_SENSOR if act and sens
+            Mode.SENSOR_FAILED if self.failure.failed.any()
+            else Mode.ACTUATOR_AND_SENSOR if act and sens
             else Mode.ACTUATOR_ACCOMMODATED if act
             else Mode.SENSOR_RECONSTRUCTED if sens
             else Mode.NOMINAL

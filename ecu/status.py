@@ -28,6 +28,7 @@ class Mode(IntEnum):
     SENSOR_RECONSTRUCTED = 2  # Isolated names the sensor
     ACTUATOR_AND_SENSOR = 3
     DEGRADED_STALE_INPUT = 4
+    SENSOR_FAILED = 5  # a sensor failed (ecu/fd/failure.py): the model's estimate stands in
 
 
 class Isolated(IntEnum):
@@ -70,8 +71,12 @@ class EcuStatus:
     act_detected: bool = False
     sens_detected: bool = False
     isolated: Isolated = Isolated.NONE  # the sensor (or actuator) named faulty now
-    beta_hat: float = 0.0
+    beta_hat: float = 0.0  # envelope: relative to the learned baseline
     d_beta: float = 0.0
+    health_beta: float = 0.0  # learned fuel-path baseline (envelope; ecu/fd/health.py)
+    learning: bool = False  # the baseline is being learned: no decisions yet
+    sensor_hold: bool = False  # sensor decisions held (actuator transient)
+    sensor_failed: NDArray[np.bool_] = field(default_factory=lambda: np.zeros(len(SENSORS), bool))
     bias_glr: NDArray[np.float64] = field(default_factory=_vec)  # fraction of nominal
     stat_glr: NDArray[np.float64] = field(default_factory=_vec)
     bias_pam: NDArray[np.float64] = field(default_factory=_vec)

@@ -83,6 +83,8 @@ class ActuatorFD:
         self.innovation = np.zeros(p)
         self._eye = np.eye(n + 1)
         self._d_off = np.zeros(n)
+        #: the learned health baseline the statistic tests against (ecu/fd/health.py; 0: none)
+        self.beta_ref = 0.0
 
     @property
     def beta_hat(self) -> float:
@@ -126,14 +128,32 @@ class ActuatorFD:
         self.P = ikc @ p_pred @ ikc.T + k_gain @ self._r @ k_gain.T
         self.innovation[:] = eps
         # Eq. 27
-        self._ring[self._i] = self.z[-1] ** 2 / self.P[-1, -1]
+        self._ring[self._i] = (self.z[-1] - self.beta_ref) ** 2 / self.P[-1, -1]
         self._i = (self._i + 1) % self.window
         self.d_beta = float(self._ring.sum())
         return self.d_beta
 
+    def predict_outputs(self, u_prev: float, out: Array) -> Array:
+        """The outputs this tick's prediction expects (deviation in this tick's frame), from
+        the last estimate and u[k-1]: what stands in for a sample that cannot be used."""
+        n = self.n
+        sc = self.schedule
+        x = self.z[:n] + sc.dx0 if sc is not None else self.z[:n].copy()
+        beta = float(self.z[n])
+        phi = sc.Phi if sc is not None else self._phi[:n, :n]
+        gamma, d, u0 = (sc.Gamma, sc.D, sc.u0) if sc is not None else (self._gamma, self._d,
+                                                                         self.u0)
+        x_pred = phi @ x + gamma * (u_prev - u0 - beta * u_prev)
+        if sc is not None:
+            x_pred += sc.offset(x, (1.0 - beta) * u_prev, x_pred, self._d_off)
+        np.matmul(self._cz[:, :n], x_pred, out=out)
+        out += d * (u_prev - u0 - beta * u_prev)
+        return out
+
     def reset_beta(self) -> None:
-        """Re-arm after a transient that was not an actuator fault: beta_hat back to 0."""
-        self.z[-1] = 0.0
+        """Re-arm after a transient that was not an actuator fault: beta_hat back to the
+        baseline (0 without one)."""
+        self.z[-1] = self.beta_ref
         self.P[-1, :-1] = 0.0
         self.P[:-1, -1] = 0.0
         self._ring[:] = 0.0

@@ -32,6 +32,13 @@ reported bias estimate is mu_acc (fractions of nominal), which also follows late
 
 The innovation statistic of Eq. 48, e = sum_{j=k-L..k} eps_j^T P_y,j^-1 eps_j, is kept too.
 
+Refinement (our addition, envelope mode): an accepted estimate is the best of a window of L + 1
+ticks only. After acceptance the bank keeps, per isolated sensor, one more onset that never
+expires -- the acceptance tick -- with the same recursions (signature J_r, sums a_r, b_r); the
+residual bias delta = b_r / a_r is the least-squares estimate over every tick since, so the
+estimate mu_acc + delta keeps converging (as 1/sqrt(ticks)) instead of staying at the window's
+first guess. A new acceptance on that sensor restarts it.
+
 With an envelope schedule (:mod:`ecu.schedule`) both take each tick's matrices from it; the
 robust KF moves its estimate into the tick's frame and predicts with the on-board model (hybrid
 KF); the signatures are deviations and need no moving.
@@ -144,6 +151,13 @@ class GLRBank:
         self._e_ring = np.zeros(slots)
         self._e_i = 0
         self.e_stat = 0.0  # Eq. 48
+        # refinement onsets, one per sensor (see the module docstring)
+        self.refining = np.zeros(self.p, dtype=bool)
+        self._jr = np.zeros((self.p, self.n))
+        self._ar = np.zeros(self.p)
+        self._br = np.zeros(self.p)
+        self._gr = np.zeros((self.p, self.p))
+        self._fr = self._f[1:].copy()  # (p, p): unit bias of sensor i on the outputs
         if self.schedule is not None:
             sc = self.schedule
             self._phi, self._gamma, self._d = sc.Phi, sc.Gamma, sc.D
@@ -192,6 +206,30 @@ class GLRBank:
         self._e_ring[self._e_i] = kf.nis
         self._e_i = (self._e_i + 1) % (self.L + 1)
         self.e_stat = float(self._e_ring.sum())
+        if self.refining.any():
+            # G_r = f_i - C Phi J_r;  a_r += G V^-1 G;  b_r += G V^-1 eps;  J_r = Phi J_r + K G
+            np.subtract(self._fr, self._jr @ self._cphi.T, out=self._gr)
+            self._gr[~self.refining] = 0.0
+            gv = self._gr @ kf.v_inv
+            self._ar += np.einsum("ip,ip->i", gv, self._gr)
+            self._br += gv @ kf.eps
+            self._jr = self._jr @ self._phi.T + self._gr @ kf.K.T
+
+    def start_refinement(self, i: int) -> None:
+        """Sensor i's estimate was just accepted: refine it from this tick on."""
+        self.refining[i] = True
+        self._jr[i] = 0.0
+        self._ar[i] = 0.0
+        self._br[i] = 0.0
+
+    def stop_refinement(self, i: int) -> None:
+        self.refining[i] = False
+
+    def residual(self, out: Array) -> Array:
+        """delta_i = b_r / a_r per refining sensor (0 elsewhere), fractions of nominal."""
+        np.divide(self._br, self._ar, out=out, where=self._ar > 0)
+        out[~(self.refining & (self._ar > 0))] = 0.0
+        return out
 
     def state_signature(self, h: int) -> Array:
         """J_k(k_hat) of hypothesis h: the filter state's response to a unit fault."""

@@ -8,7 +8,12 @@ Rules (docs/fd.md, 'Supervisor'):
   ``clear_ratio`` x l_beta (hysteresis) for ``clear_ticks`` consecutive ticks.
 - **Actuator transient.** While the GLR's actuator hypothesis is the bank's best and above its
   threshold (the first ticks of a loss, or of a change of the loss), and for ``holdoff`` ticks
-  after, sensor decisions are held: the innovations are the actuator's (Assumption 1).
+  after, sensor decisions are held: the innovations are the actuator's (Assumption 1). A hold
+  lasts at most ``hold_max`` ticks however often it is re-armed; a new one can start only once
+  the actuator hypothesis has stopped leading. Every hold is an event (``sensor_hold`` /
+  ``sensor_release``) and a flag of the decision.
+- **Learning.** With ``suppress`` (the health baseline is being learned, :mod:`ecu.fd.health`)
+  no decision is taken and no candidate counted.
 - **Sensor, GLR.** Candidate i = argmax of the sensor ratios when above l_GLR and at least the
   actuator's ratio; after ``confirm_ticks`` consecutive ticks with the same i the bank's
   estimate is accepted (compensation, see :mod:`ecu.fd.glr`). Sensor i is faulty while its
@@ -38,7 +43,7 @@ class Decision:
     """The supervisor's output for one tick."""
 
     act_detected: bool = False
-    act_transient: bool = False
+    act_transient: bool = False  # sensor decisions held this tick
     sensor_faulty: np.ndarray = field(default_factory=lambda: np.zeros(len(SENSORS), bool))
     isolated_sensor: int = -1  # index into SENSORS, -1 none
     accept_glr: int = -1  # sensor whose GLR estimate is accepted this tick, -1 none
@@ -77,6 +82,7 @@ class Supervisor:
         holdoff: int,
         bias_floor: float,
         clear_ratio: float = 0.2,
+        hold_max: int | None = None,
     ) -> None:
         self.thr = thresholds
         self.method = method
@@ -88,6 +94,9 @@ class Supervisor:
         self._act_count = 0
         self._act_below = 0
         self._hold = 0
+        self.hold_max = (holdoff + 1) if hold_max is None else hold_max
+        self._hold_run = 0  # ticks the current hold has lasted
+        self._hold_blocked = False  # a capped hold waits for the actuator lead to end
         self._glr = _Debounce()
         self._pam = _Debounce()
         self._pam_below = np.zeros(len(SENSORS), dtype=int)
@@ -99,26 +108,41 @@ class Supervisor:
         glr_ratio: np.ndarray,
         glr_acc: np.ndarray,
         d_tau: np.ndarray,
+        *,
+        suppress: bool = False,
     ) -> Decision:
         """Decide from this tick's statistics.
 
         ``glr_ratio`` (6,) is the bank's l per hypothesis (actuator first), ``glr_acc`` (5,)
         the accepted GLR biases, ``d_tau`` (5,) the PAM statistics.
+        With ``suppress`` (learning) nothing is decided or counted.
         """
         o = self.out
         o.events.clear()
         o.accept_glr = -1
+        if suppress:
+            return o
         thr_a, thr_g, thr_p = self.thr["actuator"], self.thr["glr"], self.thr["pam"]
         l_act = glr_ratio[0]
         l_sens = glr_ratio[1:]
         best_s = int(np.argmax(l_sens))
         sensor_explains = l_sens[best_s] > thr_g and l_sens[best_s] > l_act
         # actuator transient: GLR says "input" now
-        if l_act > thr_g and l_act >= l_sens[best_s]:
+        leads = l_act > thr_g and l_act >= l_sens[best_s]
+        if not leads:
+            self._hold_blocked = False
+        if leads and not self._hold_blocked:
             self._hold = self.holdoff
         elif self._hold > 0:
             self._hold -= 1
-        o.act_transient = self._hold > 0
+        held = self._hold > 0
+        self._hold_run = self._hold_run + 1 if held else 0
+        if self._hold_run > self.hold_max:  # never longer than hold_max ticks
+            held, self._hold, self._hold_run = False, 0, 0
+            self._hold_blocked = leads
+        if held != o.act_transient:
+            o.events.append(("sensor_hold" if held else "sensor_release", "sensors"))
+        o.act_transient = held
 
         # -- actuator
         if not o.act_detected:

@@ -93,11 +93,11 @@ def quasi_steady_table(clm, speeds: list[float], ratios: list[float]) -> dict:
         row_g = np.full((len(ratios), 6), np.nan)
         for j, q in enumerate(ratios):
             try:
-                st, out = clm.gas_path(rpm, q * u0, st0.p2, st0.p4)
+                _, out = clm.gas_path(st0, q * u0)
             except ClmError:
                 continue
             if out.converged:
-                row_n[j], row_g[j] = st.ndot, out.x[1:]
+                row_n[j], row_g[j] = out.rpm_rate, out.x[1:]
         ok = np.flatnonzero(np.isfinite(row_n))
         if ok.size < 2:
             raise ValueError(f"quasi-steady table: fewer than two solved fuel ratios at {rpm:g} rpm")

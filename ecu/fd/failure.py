@@ -1,0 +1,97 @@
+"""Sensor failure: what a sensor cannot physically read is not a bias (analytical redundancy).
+
+A bias (paper Eq. 39-40) is a sensor that reads a little off; a sensor that reads what the
+engine cannot do -- outside its physical range, changing faster than the engine can, missing,
+or "biased" by more than any bias the FD is built for -- has *failed*. Per sensor and tick:
+
+* a sample is **implausible** when it is missing (NaN: dropped by the wire's checks), outside
+  ``[lo, hi]``, or differs from the last plausible sample by more than ``rate`` x Ts plus
+  ``noise_sigmas`` of its noise; an implausible sample is never given to the estimators: the
+  model's prediction of that output stands in for it (the caller substitutes);
+* ``fail_ticks`` implausible samples in a row, or an estimated bias beyond ``max_bias``
+  (fraction of nominal), declare the sensor **failed**: latched -- it never returns silently
+  (only a restart of the ECU clears it) -- reported in the status (mode SENSOR_FAILED) and as a
+  ``sensor_failed`` event; from then on its value is the model's estimate for the estimators
+  and the controller alike.
+
+Pure: no I/O, no clock.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import NDArray
+
+from turbojet_shared.model import SENSORS
+
+__all__ = ["SensorFailure"]
+
+Array = NDArray[np.float64]
+
+
+class SensorFailure:
+    """Plausibility of each sample and the failed-sensor latch.
+
+    Parameters
+    ----------
+    lo, hi, rate:
+        Physical range and largest rate of change (per second) of each sensor, (p,).
+    noise:
+        One standard deviation of each sensor's noise, (p,) (absolute units).
+    ts:
+        Sampling period.
+    fail_ticks:
+        Consecutive implausible samples that declare a failure.
+    max_bias:
+        Largest |bias| (fraction of nominal) that is still a bias.
+    noise_sigmas:
+        Margin of the rate check, in noise standard deviations.
+    """
+
+    def __init__(self, lo: Array, hi: Array, rate: Array, noise: Array, ts: float, *,
+                 fail_ticks: int, max_bias: float, noise_sigmas: float = 8.0) -> None:
+        self.lo, self.hi = np.asarray(lo, float), np.asarray(hi, float)
+        self.step_max = np.asarray(rate, float) * ts + noise_sigmas * np.asarray(noise, float)
+        self.fail_ticks = fail_ticks
+        self.max_bias = max_bias
+        p = len(SENSORS)
+        self.failed = np.zeros(p, dtype=bool)
+        self.implausible = np.zeros(p, dtype=bool)  # this tick's sample was not used
+        self.reason = [""] * p  # why each failed sensor failed
+        self._run = np.zeros(p, dtype=int)
+        self._last = np.full(p, np.nan)  # last plausible sample
+        self._bad = np.zeros(p, dtype=bool)
+        self._jump = np.zeros(p)
+
+    def check(self, y: Array) -> Array:
+        """Judge this tick's samples; returns the mask of samples not to be used (failed or
+        implausible). Events of newly failed sensors: :meth:`newly_failed`."""
+        bad = self._bad
+        np.logical_not(np.isfinite(y), out=bad)
+        with np.errstate(invalid="ignore"):
+            bad |= (y < self.lo) | (y > self.hi)
+            np.subtract(y, self._last, out=self._jump)
+            np.abs(self._jump, out=self._jump)
+            bad |= self._jump > self.step_max  # NaN last (first tick): no rate check
+        self._run[bad] += 1
+        self._run[~bad] = 0
+        ok = ~bad
+        self._last[ok] = y[ok]
+        self.implausible[:] = bad
+        self._new = (self._run >= self.fail_ticks) & ~self.failed
+        for i in np.flatnonzero(self._new):
+            self.reason[i] = "implausible samples"
+        self.failed |= self._new
+        return self.failed | bad
+
+    def check_bias(self, bias: Array) -> None:
+        """An estimated bias beyond ``max_bias`` is a failure, not a bias."""
+        new = (np.abs(bias) > self.max_bias) & ~self.failed
+        for i in np.flatnonzero(new):
+            self.reason[i] = f"bias estimate {bias[i]:+.3f} beyond {self.max_bias:g}"
+        self._new = self._new | new
+        self.failed |= new
+
+    def newly_failed(self) -> list[int]:
+        """Sensors that failed at this tick (after :meth:`check` and :meth:`check_bias`)."""
+        return [int(i) for i in np.flatnonzero(self._new)]
