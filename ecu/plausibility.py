@@ -5,8 +5,8 @@ Each sample is checked against
 
 * its **range**: the sensor signal's DBC range (the physical envelope; the one source of the
   limits is ``dbc/turbojet.dbc``), and finite;
-* its **rate of change**: at most ``max_step * max(1, dt / 10 ms)`` from the last *accepted*
-  sample of that sensor, ``dt`` apart (``ecu/data/plausibility.toml`` gives ``max_step`` per
+* its **rate of change**: at most ``max_step + max_rate * (dt - 10 ms)`` from the last
+  *accepted* sample of that sensor, ``dt`` apart (``ecu/data/plausibility.toml`` gives both per
   sensor and says how each was chosen: a sensor bias fault of up to 0.3 of nominal passes, so
   the fault diagnosis still sees it).
 
@@ -49,6 +49,7 @@ class SensorLimit:
     lo: float
     hi: float
     max_step: float
+    max_rate: float
 
 
 def load_limits(path: str | Path | None = None) -> tuple[SensorLimit, ...]:
@@ -71,12 +72,16 @@ def load_limits(path: str | Path | None = None) -> tuple[SensorLimit, ...]:
     out = []
     for name, (msg, sig) in zip(SENSORS, SENSOR_SIGNALS):
         s = db.get_message_by_name(msg).get_signal_by_name(sig)
-        entry = raw.get(name)
-        step = None if not isinstance(entry, dict) else entry.get("max_step")
-        if not isinstance(step, (int, float)) or not math.isfinite(step) or step <= 0:
-            raise PlausibilityError(f"plausibility file {where}: {name}.max_step must be a "
-                                    f"finite number > 0, got {step!r}")
-        out.append(SensorLimit(name, float(s.minimum), float(s.maximum), float(step)))
+        entry = raw.get(name) if isinstance(raw.get(name), dict) else {}
+        vals = []
+        for key in ("max_step", "max_rate"):
+            v = entry.get(key)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) \
+                    or v <= 0:
+                raise PlausibilityError(f"plausibility file {where}: {name}.{key} must be a "
+                                        f"finite number > 0, got {v!r}")
+            vals.append(float(v))
+        out.append(SensorLimit(name, float(s.minimum), float(s.maximum), *vals))
     extra = sorted(set(raw) - set(SENSORS))
     if extra:
         raise PlausibilityError(f"plausibility file {where}: unknown sensor(s) {extra}; "
@@ -96,6 +101,7 @@ class PlausibilityChecker:
         self.lo = np.array([lim.lo for lim in self.limits])
         self.hi = np.array([lim.hi for lim in self.limits])
         self.step = np.array([lim.max_step for lim in self.limits])
+        self.rate = np.array([lim.max_rate for lim in self.limits])
         n = len(self.limits)
         self.last = np.full(n, np.nan)  # last accepted value per sensor
         self.last_k = np.zeros(n, dtype=np.int64)
@@ -114,10 +120,10 @@ class PlausibilityChecker:
         y = np.asarray(y, dtype=np.float64)
         with np.errstate(invalid="ignore"):
             in_range = (y >= self.lo) & (y <= self.hi)  # NaN -> False
-            ticks = np.maximum(1, k - self.last_k)
+            dt = np.maximum(1, k - self.last_k) * DT
             jump = np.abs(y - self.last)
             known = np.isfinite(self.last)
-            rate_ok = ~known | (jump <= self.step * ticks)
+            rate_ok = ~known | (jump <= self.step + self.rate * (dt - DT))
         ok = in_range & rate_ok
         self.range_drops += ~in_range
         self.rate_drops += in_range & ~rate_ok

@@ -155,6 +155,11 @@ def load_engine_data(path: str | Path | None = None) -> EngineData:
         return EngineData.model_validate(raw)
     except FileNotFoundError:
         raise ModelError(f"engine model file {p} does not exist") from None
+    except OSError as exc:  # a directory (model_path = ""), no permission...
+        raise ModelError(f"engine model file {p} cannot be read ({exc.strerror or exc}); "
+                         "core.model_path must name an engine TOML file") from None
+    except UnicodeDecodeError:
+        raise ModelError(f"engine model file {p} is not a text (TOML) file") from None
     except tomllib.TOMLDecodeError as exc:
         raise ModelError(f"engine model file {p} is not valid TOML: {exc}") from None
     except ValidationError as exc:

@@ -33,6 +33,7 @@ from turbojet_shared.bus import SPEC_HELP, BusSpecError, environ_bus_default, op
 from turbojet_shared.cliargs import positive_float_arg
 from turbojet_shared.keys import KeyFileError, find_key
 from turbojet_shared.model import SENSORS
+from turbojet.commands.guard import guarded
 from turbojet_shared.scenario import ScenarioError
 from turbojet_shared.wire.codec import Packer, Parser, load_database
 from turbojet_shared.wire.secoc import FreshnessCounter, KeyRing
@@ -161,3 +162,6 @@ def run(args: argparse.Namespace) -> int:
         return 3
     finally:
         cleanup()
+
+
+run = guarded(run)

@@ -34,6 +34,7 @@ from turbojet.report import write_outputs
 from turbojet.runs import load_ecu_config
 from turbojet_shared.cliargs import seed_arg
 from turbojet_shared.keys import KeyFileError, find_key, read_key_file
+from turbojet.commands.guard import guarded
 from turbojet_shared.scenario import Scenario, ScenarioError, load_scenario
 from turbojet_shared.wire.secoc import KeyRing
 
@@ -161,3 +162,6 @@ def run(args: argparse.Namespace) -> int:
     metrics, _ = outputs_from_log(log, out, scenario, config, args.seed, decoded=dec)
     print(summary(metrics, out=str(out), log=str(log)))
     return 0
+
+
+run = guarded(run)

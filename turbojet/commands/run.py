@@ -54,6 +54,7 @@ from turbojet.commands.simulate import add_ecu_options, add_plant_options
 from turbojet.runs import build_config
 from turbojet_shared.cliargs import positive_float_arg, seed_arg
 from turbojet_shared.keys import write_key_file
+from turbojet.commands.guard import guarded
 from turbojet_shared.scenario import ScenarioError, load_scenario
 from turbojet_shared.wire.codec import Parser
 from turbojet_shared.wire.secoc import KeyRing
@@ -182,6 +183,11 @@ def run(args: argparse.Namespace) -> int:
             raise ScenarioError("--duration must be > 0")
         scenario = truncate_scenario(scenario, args.duration)
     config = build_config(args)
+    from ecu.core import design_model
+    from turbojet_shared.model import TS
+    from turbojet_shared.wire.check import check_contract
+
+    check_contract(design_model(config, TS).fuel)  # the DBC's FuelCmd range = the fuel limits
     seed = scenario.seed if args.seed is None else args.seed
     out: Path = args.out or Path("out") / scenario.name
     out.mkdir(parents=True, exist_ok=True)
@@ -337,3 +343,6 @@ def run(args: argparse.Namespace) -> int:
     if interrupted:
         return 130
     return 1 if error else 0
+
+
+run = guarded(run)

@@ -1,0 +1,300 @@
+"""Authenticated frames (issue 11): the SecOC trailer, freshness, keys, the desync fix, and
+property tests of every decoder (hypothesis)."""
+
+from __future__ import annotations
+
+import os
+import stat
+
+import can
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from turbojet_shared.keys import KeyFileError, dev_key_path, find_key, read_key_file, write_key_file
+from turbojet_shared.wire.codec import Packer, Parser, load_database
+from turbojet_shared.wire.e2e import compute_crc
+from turbojet_shared.wire.secoc import (
+    FRAME_LEN,
+    WINDOW_US,
+    FreshnessCounter,
+    KeyRing,
+    reconstruct,
+)
+
+DB = load_database()
+KEY = bytes(range(16))
+DRILL_KEY = bytes(range(16, 32))
+OTHER = bytes(16)
+T0 = 1_800_000_000_000_000  # a wall clock in microseconds
+NAMES = [m.name for m in DB.messages]
+IDS = {m.frame_id: m for m in DB.messages}
+
+
+def keyed(fv0: int = T0, keys: KeyRing | None = None) -> tuple[Packer, FreshnessCounter]:
+    fv = FreshnessCounter()
+    clock = iter(range(fv0, fv0 + 10**9, 10_000))  # a frame every 10 ms
+    return Packer(keys=keys or KeyRing(KEY, DRILL_KEY),
+                  freshness=lambda: fv.next(next(clock))), fv
+
+
+def sensor(packer: Packer, tick: int, rpm: float = 27000.0) -> can.Message:
+    return packer.pack("PLANT_SENS_RPM", {"Tick": tick, "FuelCmdStale": 0, "DrillActive": 0,
+                                          "FailSafe": 0, "Rpm": rpm})
+
+
+def parser(**kw) -> Parser:
+    return Parser(keys=KeyRing(KEY, DRILL_KEY), **kw)
+
+
+def now_of(msg_index: int) -> int:
+    return T0 + 10_000 * msg_index
+
+
+# --------------------------------------------------------------------------- the trailer
+
+
+def test_frames_are_16_byte_fd_with_a_trailer():
+    p, _ = keyed()
+    m = sensor(p, 1)
+    assert m.is_fd and m.dlc == FRAME_LEN == len(m.data) == 16
+    assert m.data[0] == compute_crc(m.arbitration_id, m.data)
+    assert int.from_bytes(m.data[8:11], "little") == T0 & 0xFFFFFF
+    assert m.data[11:16] == KeyRing(KEY).mac(0x110, bytes(m.data[:8]), T0)
+
+
+def test_genuine_stream_accepted_and_every_bit_is_protected():
+    p, _ = keyed()
+    rx = parser()
+    msgs = [sensor(p, k, 27000.0 + k) for k in range(20)]
+    got = [rx.update(m, 0.0, now_of(i)) for i, m in enumerate(msgs)]
+    assert all(f is not None for f in got) and got[-1].signals["Tick"] == 19
+    assert got[3].fv == T0 + 30_000
+    # flipping any bit of a frame (payload, freshness or MAC) makes it fail
+    fresh = sensor(p, 20)
+    for byte in range(16):
+        for bit in (0, 3, 7):
+            bad = bytearray(fresh.data)
+            bad[byte] ^= 1 << bit
+            m = can.Message(arbitration_id=0x110, data=bad, is_fd=True, is_extended_id=False)
+            assert rx.update(m, 0.0, now_of(20)) is None, (byte, bit)
+    st_ = rx.stats()
+    assert st_["crc_errors"] + st_["mac_errors"] == 48 and st_["accepted"] == 20
+    assert rx.update(fresh, 0.0, now_of(20)) is not None  # the genuine one is still accepted
+
+
+def test_mac_binds_id_and_key():
+    p, _ = keyed()
+    m = sensor(p, 1)
+    m.arbitration_id = 0x111  # same bytes under PLANT_SENS_P2: the CRC already differs
+    m.data[0] = compute_crc(0x111, m.data)  # an attacker fixes the public CRC
+    rx = parser()
+    assert rx.update(m, 0.0, T0) is None
+    assert rx.stats()["messages"]["PLANT_SENS_P2"]["mac_errors"] == 1
+    other, _ = keyed(keys=KeyRing(OTHER))
+    assert parser().update(sensor(other, 1), 0.0, T0) is None  # another deployment's key
+
+
+def test_forged_counter_plus_one_never_desyncs_the_receiver():
+    """The issue's attack: a frame with counter + 1 and a valid CRC right after each genuine
+    frame made the next genuine one 'repeated'. Now it fails the MAC and touches nothing."""
+    p, _ = keyed()
+    rx = parser()
+    accepted = 0
+    for k in range(30):
+        genuine = sensor(p, k)
+        accepted += rx.update(genuine, 0.0, now_of(k)) is not None
+        forged = bytearray(genuine.data)
+        forged[1] = (forged[1] & 0xF0) | ((forged[1] + 1) % 15)
+        forged[4:8] = int(25_000_000).to_bytes(4, "little")  # 250 000 rpm... or anything
+        forged[0] = compute_crc(0x110, forged)
+        assert rx.update(can.Message(arbitration_id=0x110, data=forged, is_fd=True,
+                                     is_extended_id=False), 0.0, now_of(k)) is None
+    assert accepted == 30
+    s = rx.stats()["messages"]["PLANT_SENS_RPM"]
+    assert s["mac_errors"] == 30 and s["counter_errors"] == 0 and s["accepted"] == 30
+
+
+def test_replays_are_refused_fast_or_old():
+    p, _ = keyed()
+    rx = parser()
+    msgs = [sensor(p, k) for k in range(10)]
+    for i, m in enumerate(msgs):
+        assert rx.update(m, 0.0, now_of(i)) is not None
+    for i, m in enumerate(msgs):  # replayed at once: not newer than the last accepted
+        assert rx.update(m, 0.0, now_of(10)) is None
+    assert rx.stats()["freshness_errors"] == 10
+    # an old recording played to a receiver that just started: outside the window
+    fresh_rx = parser()
+    assert fresh_rx.update(msgs[0], 0.0, T0 + WINDOW_US + 1) is None
+    assert fresh_rx.stats()["freshness_errors"] == 1
+    # older than the 24-bit span (+-8.4 s): rebuilt to a different FV, the MAC fails
+    assert fresh_rx.update(msgs[1], 0.0, T0 + 60_000_000) is None
+    assert fresh_rx.stats()["mac_errors"] == 1
+
+
+def test_restarted_sender_and_receiver_resynchronise_without_state():
+    p, _ = keyed()
+    rx = parser()
+    for k in range(5):
+        assert rx.update(sensor(p, k), 0.0, now_of(k)) is not None
+    later, _ = keyed(fv0=T0 + 3_000_000)  # the sender restarted 3 s later: counters from 0
+    got = [rx.update(sensor(later, k), 0.0, T0 + 3_000_000 + 10_000 * k) for k in range(3)]
+    # authentic and fresh at once; the E2E counter jumped (4 -> 0): that one frame is dropped
+    # and the counter re-synchronises on it, as E2E Profile 1 / opendbc do
+    assert got[0] is None and got[1] is not None and got[2] is not None
+    assert rx.stats()["counter_errors"] == 1 and rx.stats()["freshness_errors"] == 0
+    rx2 = parser()  # the receiver restarted
+    assert rx2.update(sensor(later, 3), 0.0, T0 + 3_040_000) is not None
+
+
+def test_sender_clock_off_by_more_than_the_window_is_refused_not_accepted():
+    p, _ = keyed(fv0=T0 + 5_000_000)
+    rx = parser()
+    assert rx.update(sensor(p, 0), 0.0, T0) is None
+    assert rx.stats()["freshness_errors"] == 1
+
+
+def test_drill_frames_need_the_drill_key():
+    values = {"Command": 1, "Target": 0, "Kind": 0, "Magnitude": 0.0}
+    bus_only, _ = keyed(keys=KeyRing(KEY, None))
+    with pytest.raises(KeyError, match="drill key"):
+        bus_only.pack("TESTER_DRILL", values)
+    wrong, _ = keyed(keys=KeyRing(KEY, KEY))  # signed with the bus key: refused
+    rx = parser()
+    assert rx.update(wrong.pack("TESTER_DRILL", values), 0.0, T0) is None
+    right, _ = keyed()
+    assert rx.update(right.pack("TESTER_DRILL", values), 0.0, T0 + 10_000) is not None
+
+
+def test_receiver_checks_dbc_ranges():
+    """FuelCmd is a u24 x 1e-4: raw values up to 1677 g/s fit the field; the DBC says
+    [30, 250]. A frame outside is dropped (range), even when authentic."""
+    p, _ = keyed()
+    m = p.pack("ECU_FUEL_CMD", {"Tick": 1, "FuelCmd": 100.0, "CmdValid": 1, "FailSafe": 0})
+    payload = bytearray(m.data[:8])
+    payload[4:7] = (15_770_000).to_bytes(3, "little")  # 1577 g/s
+    payload[0] = compute_crc(0x200, payload)
+    sealed = KeyRing(KEY).seal(0x200, bytes(payload), T0 + 1)
+    rx = parser()
+    assert rx.update(can.Message(arbitration_id=0x200, data=sealed, is_fd=True,
+                                 is_extended_id=False), 0.0, T0) is None
+    assert rx.stats()["range_errors"] == 1
+    assert parser(unchecked_ranges=["ECU_FUEL_CMD"]).update(
+        can.Message(arbitration_id=0x200, data=sealed, is_fd=True, is_extended_id=False),
+        0.0, T0) is not None
+
+
+# --------------------------------------------------------------------------- freshness math
+
+
+@given(fv=st.integers(0, 2**63), skew=st.integers(-(2**23), 2**23 - 1))
+def test_reconstruct_recovers_the_value_within_the_span(fv, skew):
+    ref = fv - skew
+    assert reconstruct(fv & 0xFFFFFF, ref) == fv
+
+
+@given(st.lists(st.integers(0, 2**62), min_size=1, max_size=50))
+def test_freshness_counter_strictly_increases(clock):
+    fv = FreshnessCounter()
+    out = [fv.next(c) for c in clock]
+    assert all(b > a for a, b in zip(out, out[1:]))
+    assert all(o >= c for o, c in zip(out, clock))
+
+
+# --------------------------------------------------------------------------- keys
+
+
+def test_key_files(tmp_path, monkeypatch):
+    path = tmp_path / "k"
+    key = write_key_file(path)
+    assert stat.S_IMODE(path.stat().st_mode) == 0o600
+    assert read_key_file(path) == (key, False)
+    with pytest.raises(FileExistsError):
+        write_key_file(path)
+    (tmp_path / "bad").write_text("not hex\n")
+    with pytest.raises(KeyFileError, match="32 hex digits"):
+        read_key_file(tmp_path / "bad")
+    with pytest.raises(KeyFileError, match="does not exist"):
+        find_key("bus", tmp_path / "missing")
+    monkeypatch.setenv("TURBOJET_KEY_FILE", str(path))
+    assert find_key("bus").origin == "environment"
+    monkeypatch.delenv("TURBOJET_KEY_FILE")
+    creds = tmp_path / "creds"
+    creds.mkdir()
+    write_key_file(creds / "turbojet-secoc.key")
+    monkeypatch.setenv("CREDENTIALS_DIRECTORY", str(creds))
+    assert find_key("bus").origin == "credentials"
+
+
+def test_development_key_created_once_0600_and_shared(tmp_path, monkeypatch):
+    monkeypatch.setenv("XDG_CONFIG_HOME", str(tmp_path))
+    monkeypatch.delenv("TURBOJET_KEY_FILE", raising=False)
+    monkeypatch.delenv("CREDENTIALS_DIRECTORY", raising=False)
+    a = find_key("bus")
+    b = find_key("bus")
+    assert a.development and a.key == b.key and a.path == dev_key_path("bus")
+    assert stat.S_IMODE(a.path.stat().st_mode) == 0o600
+    assert find_key("drill").key != a.key
+    assert not [p for p in a.path.parent.iterdir() if p.name.startswith(".")]  # no temp left
+
+
+# --------------------------------------------------------------------------- properties
+
+
+frames = st.builds(
+    lambda aid, data, fd: can.Message(arbitration_id=aid, data=data, is_fd=fd,
+                                      is_extended_id=False),
+    st.one_of(st.sampled_from(sorted(IDS)), st.integers(0, 0x7FF)),
+    st.one_of(st.binary(min_size=0, max_size=8), st.binary(min_size=16, max_size=16),
+              st.binary(min_size=12, max_size=64)),
+    st.booleans(),
+)
+
+
+@settings(max_examples=400, suppress_health_check=[HealthCheck.too_slow])
+@given(msg=frames, now=st.integers(0, 2**62))
+def test_parser_never_raises_and_never_accepts_unauthentic_bytes(msg, now):
+    """Arbitrary IDs, lengths and bytes: nothing raises, and nothing random is accepted (a
+    40-bit MAC: a random accept would be a 2^-40 event)."""
+    rx = parser()
+    assert rx.update(msg, 0.0, now) is None
+    s = rx.stats()
+    rejected = sum(s[k] for k in ("dlc_errors", "crc_errors", "mac_errors",
+                                  "freshness_errors", "counter_errors", "range_errors"))
+    assert s["unknown"] + s["not_subscribed"] + rejected == 1
+
+
+@settings(max_examples=300)
+@given(name=st.sampled_from(NAMES), payload=st.binary(min_size=8, max_size=8))
+def test_every_decoder_on_arbitrary_authentic_payloads(name, payload):
+    """Any 8 payload bytes, correctly CRC'd and sealed (a compromised sender): the frame is
+    either dropped or decoded to values inside every DBC range."""
+    m = DB.get_message_by_name(name)
+    payload = bytearray(payload)
+    payload[0] = compute_crc(m.frame_id, payload)
+    payload[1] &= 0xF0 | 0x0E  # a counter in 0..14
+    ring = KeyRing(KEY, DRILL_KEY)
+    data = ring.seal(m.frame_id, bytes(payload), T0)
+    f = parser().update(can.Message(arbitration_id=m.frame_id, data=data, is_fd=True,
+                                    is_extended_id=False), 0.0, T0)
+    if f is None:
+        return
+    for s in m.signals:
+        v = f.signals[s.name]
+        assert np.isfinite(v), (name, s.name)
+        if s.minimum is not None and s.name not in ("Freshness", "Mac"):
+            assert s.minimum - abs(s.scale) <= v <= s.maximum + abs(s.scale), (name, s.name, v)
+
+
+def test_unkeyed_parser_still_works_for_payload_tools():
+    """Without keys (tests, tools that only read payloads) the trailer is not checked."""
+    m = sensor(Packer(), 3)
+    assert m.data[8:] == bytes(8)
+    assert Parser().update(m, 0.0) is not None
+
+
+def test_dev_key_env_is_isolated_in_tests():
+    assert "turbojet-test-config-" in os.environ.get("XDG_CONFIG_HOME", "") or \
+        "TURBOJET_TEST_KEEP_XDG" in os.environ
