@@ -9,6 +9,9 @@
 # and, on cgroup v1 hosts with RT group scheduling, an RT runtime budget
 # (`cpu_rt_runtime`); cgroup v2 hosts normally need nothing more.
 # Same choices as the systemd units in systemd/ (see systemd/README.md).
+# SecOC keys (docs/can.md, "Keys"): compose secrets from the host's /etc/turbojet (override with
+# TURBOJET_SECOC_KEY / TURBOJET_DRILL_KEY), mounted at /run/secrets/ and named to the processes
+# by TURBOJET_KEY_FILE / TURBOJET_DRILL_KEY_FILE; the ECU gets no drill key.
 
 x-turbojet: &turbojet
   build:
@@ -27,6 +30,11 @@ services:
               "--scenario", "nominal", "--drills", "--duration", "0"]
     # Off the ECU's core.
     cpuset: "0"
+    secrets: [turbojet-secoc.key, turbojet-drill.key]
+    environment:
+      PYTHONUNBUFFERED: "1"
+      TURBOJET_KEY_FILE: /run/secrets/turbojet-secoc.key
+      TURBOJET_DRILL_KEY_FILE: /run/secrets/turbojet-drill.key
 
   ecu:
     <<: *turbojet
@@ -35,6 +43,10 @@ services:
               "--config", "/etc/turbojet/ecu.toml"]
     cap_add: [SYS_NICE]
     cpuset: "1"
+    secrets: [turbojet-secoc.key]
+    environment:
+      PYTHONUNBUFFERED: "1"
+      TURBOJET_KEY_FILE: /run/secrets/turbojet-secoc.key
     ulimits:
       rtprio: 49        # SCHED_FIFO up to 49, just below PREEMPT_RT's IRQ threads (50)
       memlock: -1       # lets the ECU mlockall()
@@ -43,3 +55,9 @@ services:
         source: ${TURBOJET_ECU_CONFIG:-/etc/turbojet/ecu.toml}
         target: /etc/turbojet/ecu.toml
         read_only: true   # long syntax: a missing source is an error, not a new empty dir
+
+secrets:
+  turbojet-secoc.key:
+    file: ${TURBOJET_SECOC_KEY:-/etc/turbojet/secoc.key}
+  turbojet-drill.key:
+    file: ${TURBOJET_DRILL_KEY:-/etc/turbojet/drill.key}

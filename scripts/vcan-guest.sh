@@ -46,6 +46,8 @@ if ! ip link show vcan0 >/dev/null 2>&1; then
     ip link add dev vcan0 type vcan || finish 91 "ip link add vcan0 failed"
 fi
 # txqueuelen: the vcan default of 1000 is fine; 100 Hz x a few frames never fills it.
+# MTU 72 (CANFD_MTU): the contract's frames are 16-byte CAN FD frames.
+ip link set vcan0 mtu 72 || finish 92 "ip link set vcan0 mtu 72 (CAN FD) failed"
 ip link set up vcan0 || finish 92 "ip link set up vcan0 failed"
 
 # --- environment for the command ----------------------------------------------

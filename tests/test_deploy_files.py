@@ -278,6 +278,12 @@ def test_compose_services(compose):
     assert ecu.get("cpuset") or ecu.get("ulimits", {}).get("rtprio")
     assert int(ecu["ulimits"]["rtprio"]) >= 1
     assert "depends_on" not in ecu, "the ECU must not depend on the plant"
+    # SecOC keys as compose secrets, named by path; the ECU gets no drill key
+    assert services["plant"]["secrets"] == ["turbojet-secoc.key", "turbojet-drill.key"]
+    assert ecu["secrets"] == ["turbojet-secoc.key"]
+    assert ecu["environment"]["TURBOJET_KEY_FILE"] == "/run/secrets/turbojet-secoc.key"
+    assert "TURBOJET_DRILL_KEY_FILE" not in ecu["environment"]
+    assert set(compose["secrets"]) == {"turbojet-secoc.key", "turbojet-drill.key"}
 
 
 def test_compose_validates_with_docker_compose(tmp_path):
@@ -302,7 +308,8 @@ def test_compose_validates_with_docker_compose(tmp_path):
         text=True,
         timeout=60,
         cwd=REPO,
-        env={"PATH": "/usr/local/bin:/usr/bin:/bin", "TURBOJET_ECU_CONFIG": str(cfg)},
+        env={"PATH": "/usr/local/bin:/usr/bin:/bin", "TURBOJET_ECU_CONFIG": str(cfg),
+             "TURBOJET_SECOC_KEY": str(cfg), "TURBOJET_DRILL_KEY": str(cfg)},
         check=False,
     )
     assert proc.returncode == 0, proc.stderr
@@ -398,3 +405,26 @@ def test_deployed_command_lines_parse_with_the_real_parsers():
     assert plant_ns.drills and plant_ns.duration == 0 and plant_ns.mode == "realtime"
     ecu_ns = ecu_main.build_parser().parse_args(ECU_ARGS[2:])
     assert ecu_ns.bus == "socketcan:vcan0" and str(ecu_ns.config) == "/etc/turbojet/ecu.toml"
+
+
+def test_units_load_the_secoc_keys_as_credentials():
+    """Issue 11: each service gets its SecOC keys through LoadCredential= (a private copy in
+    $CREDENTIALS_DIRECTORY, where the processes look by name); the ECU never holds the drill
+    key, so it cannot inject faults."""
+    from turbojet_shared.keys import CREDENTIAL
+
+    ecu = words(unit("turbojet-ecu.service"), "Service", "LoadCredential")
+    plant = words(unit("turbojet-plant.service"), "Service", "LoadCredential")
+    assert [w.split(":")[0] for w in ecu] == [CREDENTIAL["bus"]]
+    assert sorted(w.split(":")[0] for w in plant) == sorted([CREDENTIAL["bus"],
+                                                             CREDENTIAL["drill"]])
+    for w in ecu + plant:
+        assert w.split(":", 1)[1].startswith("/etc/turbojet/"), w
+    for name in SERVICES:
+        text = (SYSTEMD / name).read_text()
+        assert "KEY_FILE=" not in text and "--key-file" not in text  # no key path games
+
+
+def test_vcan0_carries_can_fd():
+    text = (SYSTEMD / "vcan0.netdev").read_text()
+    assert "MTUBytes=72" in text

@@ -17,6 +17,8 @@ KNOWN: dict[str, str] = {
     "TURBOJET_DRILL_KEY_FILE": "SecOC drill key file",
     "TURBOJET_DBC": "the DBC to use instead of the packaged one",
     "TURBOJET_ECU_CONFIG": "docker-compose.yml: host path of the ECU settings file",
+    "TURBOJET_SECOC_KEY": "docker-compose.yml: host path of the bus key",
+    "TURBOJET_DRILL_KEY": "docker-compose.yml: host path of the drill key",
     "TURBOJET_IN_VM": "set inside the vcan test VM",
     "TURBOJET_REQUIRE_VCAN": "tests: fail instead of skip without vcan0",
     "TURBOJET_RIG_SLOW": "tests: run the 30 s lockstep measurement",
