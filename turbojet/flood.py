@@ -131,10 +131,18 @@ class Attacker:
                     self.bus.send(msg)
                 except (can.CanError, OSError, ValueError):
                     self.stats.send_errors += 1
+                    if self.stats.send_errors > 100:
+                        return self.stats
                     continue
                 self.stats.sent[kind] += 1
                 key = (msg.arbitration_id, bytes(msg.data))
                 (self.replayed if kind == "replay" else self.sent_bytes).add(key)
             next_t += batch * period
-            self._sniff(max(0.0, next_t - time.monotonic()))
+            try:
+                self._sniff(max(0.0, next_t - time.monotonic()))
+            except Exception as exc:  # the bus went away (the rig ended): stop flooding
+                if type(exc).__name__ in ("WebsocketClosed",) or isinstance(
+                        exc, (can.CanError, OSError)):
+                    break
+                raise
         return self.stats
