@@ -59,6 +59,7 @@ class SensorSet:
     t_last: float  # ... and of the last
     fuel_cmd_stale: bool = False
     drill_active: bool = False
+    fv: int | None = None  # newest SecOC freshness value of its frames: the plant's send time, us
 
 
 @dataclass
@@ -68,6 +69,7 @@ class _Pending:
     t_first: float = 0.0
     stale: bool = False
     drill: bool = False
+    fv: int | None = None
 
 
 class SensorAssembler:
@@ -103,6 +105,8 @@ class SensorAssembler:
         p.have |= 1 << i
         p.stale |= bool(sg["FuelCmdStale"])
         p.drill |= bool(sg["DrillActive"])
+        if frame.fv is not None:
+            p.fv = frame.fv if p.fv is None else max(p.fv, frame.fv)
         if p.have != self.FULL:
             return None
         del self._pending[tick]
@@ -110,7 +114,7 @@ class SensorAssembler:
         for old in [t for t in self._pending if (tick - t) % TICK_MODULUS < TICK_MODULUS // 2]:
             del self._pending[old]
             self.incomplete += 1
-        return SensorSet(tick, p.y, p.t_first, frame.t, p.stale, p.drill)
+        return SensorSet(tick, p.y, p.t_first, frame.t, p.stale, p.drill, p.fv)
 
 
 def _tick(tick: int) -> int:

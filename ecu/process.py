@@ -12,7 +12,9 @@ anything else looks at it. A plant restart is recognised from the authenticated 
 ``PLANT_HEARTBEAT`` (a new value: ``plant_restart`` event, a fresh core, Ticks unwrapped from
 the next set), never from a Tick jump. A sensor set whose Tick is not ahead of the last step,
 or further ahead than the time since then allows (``Tick window``: 10 + 2 x elapsed/10 ms), is
-rejected (``stale``): a spoofed or replayed Tick can neither reset the core nor move it.
+rejected (``stale``): a spoofed or replayed Tick can neither reset the core nor move it. The
+elapsed time is the plant's own, from the authenticated freshness values of the sets (so a
+backlog arriving at once after a delay on the bus is not refused), else the receive times.
 
 Each accepted set goes through the plausibility check (:mod:`ecu.plausibility`): an implausible
 sample is dropped (NaN, counted as ``range``).
@@ -135,6 +137,7 @@ class EcuProcess:
         self.stale_frames = 0
         self.unusable = 0
         self.fail_safe = False
+        self.last_fv: int | None = None
         self.last_k: int | None = None
         self.last_tick = 0
         self.last_set_t: float | None = None
@@ -189,12 +192,15 @@ class EcuProcess:
             self._ready.append(sset)
 
     # -- stepping -----------------------------------------------------------------------
-    def _tick_window(self, tick: int, now: float) -> int | None:
+    def _tick_window(self, tick: int, now: float, fv: int | None = None) -> int | None:
         """The sample index k of ``tick`` if it is inside the Tick window, else None."""
         if self.last_k is None:
             return int(tick) % TICK_MODULUS
         d = (int(tick) - self.last_tick) % TICK_MODULUS
-        elapsed = 0.0 if self.last_set_t is None else max(0.0, now - self.last_set_t)
+        if fv is not None and self.last_fv is not None:
+            elapsed = max(0.0, (fv - self.last_fv) * 1e-6)  # the plant's clock, authenticated
+        else:
+            elapsed = 0.0 if self.last_set_t is None else max(0.0, now - self.last_set_t)
         allowed = JUMP_TICKS + 2 * math.ceil(elapsed / DT)
         if 0 < d <= min(allowed, TICK_MODULUS // 2):
             return self.last_k + d
@@ -227,7 +233,7 @@ class EcuProcess:
     def step(self, sset: SensorSet, lateness_s: float, now: float) -> bool:
         """Step the core on one sensor set and send the batch; False if the set is outside
         the Tick window (``stale``) or its measurement is unusable."""
-        k = self._tick_window(sset.tick, now)
+        k = self._tick_window(sset.tick, now, sset.fv)
         if k is None:
             self.stale_sets += 1
             self.stale_frames += len(SENSOR_MESSAGES)
@@ -252,6 +258,7 @@ class EcuProcess:
             self.mode = st.mode
         self.u_hold = float(u)
         self.last_k, self.last_tick, self.last_set_t = k, int(sset.tick) % TICK_MODULUS, now
+        self.last_fv = sset.fv
         if self.fail_safe:
             self.log.info("fail_safe_cleared", k=k)
             self.fail_safe = False

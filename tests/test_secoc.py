@@ -107,7 +107,7 @@ def test_forged_counter_plus_one_never_desyncs_the_receiver():
         accepted += rx.update(genuine, 0.0, now_of(k)) is not None
         forged = bytearray(genuine.data)
         forged[1] = (forged[1] & 0xF0) | ((forged[1] + 1) % 15)
-        forged[4:8] = int(25_000_000).to_bytes(4, "little")  # 250 000 rpm... or anything
+        forged[4:8] = (25_000_000).to_bytes(4, "little")  # 250 000 rpm... or anything
         forged[0] = compute_crc(0x110, forged)
         assert rx.update(can.Message(arbitration_id=0x110, data=forged, is_fd=True,
                                      is_extended_id=False), 0.0, now_of(k)) is None

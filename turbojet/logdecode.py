@@ -38,9 +38,8 @@ import can
 import numpy as np
 
 from turbojet_shared.model import SENSORS, TS
-from turbojet_shared.realtime import TickUnwrapper, percentiles
+from turbojet_shared.realtime import TICK_MODULUS, TickUnwrapper, percentiles
 from turbojet_shared.scenario import MAX_BIAS, Fault, Reference, Scenario
-from turbojet_shared.realtime import TICK_MODULUS
 from turbojet_shared.wire.codec import Parser, decode_log, frame_counts
 from turbojet_shared.wire.secoc import KeyRing
 from turbojet_shared.wire.view import COLUMN_SIGNALS

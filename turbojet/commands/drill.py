@@ -24,16 +24,15 @@ from __future__ import annotations
 import argparse
 import sys
 import time
-
-from plant_sim.frames import DRILL_TARGETS, KIND_BIAS, KIND_LOSS, Command, Result
 import time as _time
 from pathlib import Path
 
+from plant_sim.frames import DRILL_TARGETS, KIND_BIAS, KIND_LOSS, Command, Result
+from turbojet.commands.guard import guarded
 from turbojet_shared.bus import SPEC_HELP, BusSpecError, environ_bus_default, open_bus, resolve_spec
 from turbojet_shared.cliargs import positive_float_arg
 from turbojet_shared.keys import KeyFileError, find_key
 from turbojet_shared.model import SENSORS
-from turbojet.commands.guard import guarded
 from turbojet_shared.scenario import ScenarioError
 from turbojet_shared.wire.codec import Packer, Parser, load_database
 from turbojet_shared.wire.secoc import FreshnessCounter, KeyRing

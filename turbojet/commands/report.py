@@ -28,13 +28,13 @@ from pathlib import Path
 from typing import Any
 
 from ecu.config import EcuConfig
+from turbojet.commands.guard import guarded
 from turbojet.logdecode import DecodedLog, decode_bus_log, scenario_from_columns
-from turbojet_shared.model import TS
 from turbojet.report import write_outputs
 from turbojet.runs import load_ecu_config
 from turbojet_shared.cliargs import seed_arg
 from turbojet_shared.keys import KeyFileError, find_key, read_key_file
-from turbojet.commands.guard import guarded
+from turbojet_shared.model import TS
 from turbojet_shared.scenario import Scenario, ScenarioError, load_scenario
 from turbojet_shared.wire.secoc import KeyRing
 

@@ -38,6 +38,10 @@ from pathlib import Path
 
 import can
 
+from turbojet.commands.guard import guarded
+from turbojet.commands.report import outputs_from_log, summary, truncate_scenario
+from turbojet.commands.simulate import add_ecu_options, add_plant_options
+from turbojet.runs import build_config
 from turbojet_shared.bus import (
     SPEC_HELP,
     Broker,
@@ -49,12 +53,8 @@ from turbojet_shared.bus import (
     resolve_spec,
     start_broker,
 )
-from turbojet.commands.report import outputs_from_log, summary, truncate_scenario
-from turbojet.commands.simulate import add_ecu_options, add_plant_options
-from turbojet.runs import build_config
 from turbojet_shared.cliargs import positive_float_arg, seed_arg
 from turbojet_shared.keys import write_key_file
-from turbojet.commands.guard import guarded
 from turbojet_shared.scenario import ScenarioError, load_scenario
 from turbojet_shared.wire.codec import Parser
 from turbojet_shared.wire.secoc import KeyRing

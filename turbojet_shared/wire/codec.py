@@ -31,13 +31,6 @@ import can
 import cantools
 from cantools.database import Database, Message
 
-from turbojet_shared.wire.secoc import (
-    FRAME_LEN,
-    PAYLOAD_LEN,
-    WINDOW_US,
-    KeyRing,
-    reconstruct,
-)
 from turbojet_shared.wire.e2e import (
     COUNTER_MODULUS,
     CRC8_INIT,
@@ -48,11 +41,18 @@ from turbojet_shared.wire.e2e import (
     crc8_update,
     data_id_bytes,
 )
+from turbojet_shared.wire.secoc import (
+    FRAME_LEN,
+    PAYLOAD_LEN,
+    WINDOW_US,
+    KeyRing,
+    reconstruct,
+)
 
 __all__ = [
     "DLC",
-    "DbcError",
     "SECOC_SIGNALS",
+    "DbcError",
     "EncodeValueError",
     "Frame",
     "MessageState",
