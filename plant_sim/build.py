@@ -15,7 +15,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from plant_sim.core import PlantBase, PlantCore
 from turbojet_shared.model import TS, ModelError, load_engine_data, load_model
@@ -34,8 +34,16 @@ class PlantOptions(BaseModel):
 
     model: str = Field("linear", description="'linear', 'clm', or a path to an engine TOML")
     b_scale: float = Field(1.0, gt=0.0, description="fuel-path gain of the plant (1: as designed)")
+    b_drift_per_min: float = Field(0.0, ge=-0.5, le=0.5, description="clm: the fuel-path gain "
+                                   "drifts by this much per minute (wear; 0: constant)")
 
-    @field_validator("b_scale")
+    @model_validator(mode="after")
+    def _drift_is_clm(self) -> "PlantOptions":
+        if self.b_drift_per_min != 0.0 and self.model != "clm":
+            raise ValueError("b_drift_per_min needs the component-level plant (model 'clm')")
+        return self
+
+    @field_validator("b_scale", "b_drift_per_min")
     @classmethod
     def _finite(cls, v: float) -> float:
         if not math.isfinite(v):
@@ -74,7 +82,9 @@ def build_plant(options: PlantOptions, scenario: Scenario, rng: np.random.Genera
     try:
         return ClmPlantCore(clm=load_clm(), rng=rng, fuel=data.fuel,
                             x_nominal=np.array(data.x0, dtype=float), rpm0=rpm0,
-                            b_scale=options.b_scale, process_std=noise.process_std,
+                            b_scale=options.b_scale,
+                            b_drift_per_s=options.b_drift_per_min / 60.0,
+                            process_std=noise.process_std,
                             measurement_std=noise.measurement_std)
     except (ClmError, ValueError) as exc:
         raise ModelError(f"component-level plant for scenario {scenario.name!r}: {exc}") from None

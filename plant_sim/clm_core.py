@@ -6,7 +6,8 @@ Per sample k, given the fuel command u[k] (absolute, g/s), the same order as the
 
 1. actuator: clip u to the fuel limits and slew-limit it against the last applied value;
 2. fault (paper Eq. 18) and fuel-path gain: the burner receives b (1 - beta) u, where b is the
-   plant's ``b_scale`` (a metering gain unlike the ECU's design model; 1 by default);
+   plant's ``b_scale`` (a metering gain unlike the ECU's design model; 1 by default), drifting
+   by ``b_drift_per_s`` per second if given (b = b_scale + drift t: wear, a slow health change);
 3. dynamics: one CLM step over Ts (gas path solved by Newton, rotor integrated; paper Sec.
    2.1-2.2), then process noise: the rotor speed receives w_N ~ N(0, (process_std RPM0)^2)
    in its state (so it is carried on, as the linear model's slow mode carries it) and the
@@ -71,6 +72,8 @@ class ClmPlantCore(PlantBase):
         Speed at which the plant starts trimmed.
     b_scale:
         Fuel-path gain of this plant (1: as designed).
+    b_drift_per_s:
+        Change of that gain per second (0: constant).
     """
 
     clm: ComponentLevelModel
@@ -79,6 +82,7 @@ class ClmPlantCore(PlantBase):
     x_nominal: Array
     rpm0: float = 27000.0
     b_scale: float = 1.0
+    b_drift_per_s: float = 0.0
     process_std: float = 0.0004
     measurement_std: float = 0.0004
     ts: float = TS
@@ -105,6 +109,10 @@ class ClmPlantCore(PlantBase):
         self._u_applied = self.u_trim
         self._u_eff = fuel0
 
+    def gain(self) -> float:
+        """The fuel-path gain over the interval starting at sample k (never below 0.05)."""
+        return max(self.b_scale + self.b_drift_per_s * self.k * self.ts, 0.05)
+
     def reset(self) -> PlantSample:
         """Start trimmed at ``rpm0``; return the sample at k = 0."""
         self.k = 0
@@ -117,7 +125,7 @@ class ClmPlantCore(PlantBase):
         """Apply ``fuel_cmd`` (g/s, absolute) over one period; return the sample at k + 1."""
         u = self.limit(float(fuel_cmd))
         self._u_applied = u
-        self._u_eff = self.b_scale * (1.0 - self.beta) * u
+        self._u_eff = self.gain() * (1.0 - self.beta) * u
         state, out = self.clm.step(self._state, self._u_eff, self.ts)
         self.rng.standard_normal(out=self._noise_w)
         self._noise_w *= self._w_std

@@ -11,6 +11,7 @@ import numpy as np
 from pydantic import ValidationError
 
 from ecu.config import EcuConfig
+from turbojet_shared.cliargs import format_validation_error
 from turbojet_shared.scenario import Scenario, ScenarioError
 from plant_sim.build import PlantOptions
 from turbojet.sim import run_closed_loop
@@ -46,10 +47,14 @@ def build_config(args: argparse.Namespace) -> EcuConfig:
 
 def plant_options(args: argparse.Namespace) -> PlantOptions:
     """The plant's truth-model options of a command (``--plant-model``, ``--plant-b-scale``)."""
-    return PlantOptions(
-        model=getattr(args, "plant_model", "linear"),
-        b_scale=getattr(args, "plant_b_scale", 1.0),
-    )
+    try:
+        return PlantOptions(
+            model=getattr(args, "plant_model", "linear"),
+            b_scale=getattr(args, "plant_b_scale", 1.0),
+            b_drift_per_min=getattr(args, "plant_b_drift", 0.0),
+        )
+    except ValidationError as exc:
+        raise ScenarioError(format_validation_error("invalid plant options:", exc)) from None
 
 
 def offline_run(

@@ -51,6 +51,8 @@ def add_plant_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--plant-b-scale", type=positive_float_arg, default=1.0, metavar="X",
                    help="fuel-path gain of the plant (default 1): linear, B and D times X; clm, "
                    "the fuel reaching the burner times X")
+    p.add_argument("--plant-b-drift", type=float, default=0.0, metavar="X",
+                   help="clm: the fuel-path gain drifts by X per minute (default 0)")
 
 
 def run(args: argparse.Namespace) -> int:
