@@ -19,6 +19,7 @@ __all__ = [
     "SupervisorConfig",
     "HealthConfig",
     "PlausibilityConfig",
+    "ProtectionConfig",
     "SMCConfig",
     "EcuConfig",
 ]
@@ -63,7 +64,8 @@ class PAMConfig(_Strict):
     a_f: float = Field(default=0.45, gt=0.0, lt=1.0, description="A_f = a_f I")
     lam: float = Field(default=0.9, gt=0.0, le=1.0)
     q_tau: float = Field(default=2.5e-3, gt=0.0, description="random-walk std of tau, x nominal")
-    window: int = Field(default=5, ge=1, le=100)
+    window: int | None = Field(default=None, ge=1, le=100,
+                               description="L of Eq. 63 (None: 5 as the paper; envelope: 10)")
     alpha: float | None = Field(default=1e-9, gt=0.0, lt=1.0)
     threshold: float | None = Field(default=None, gt=0.0)
 
@@ -89,14 +91,15 @@ class PlausibilityConfig(_Strict):
     """What each sensor can physically read (ecu/fd/failure.py), in SENSORS order
     [RPM rpm, P2 hPa, T2 degC, P4 hPa, T4 degC]. Ranges: the sensors' spans (the DBC's wire
     ranges, which are wider, are checked on receipt; absolute-pressure spans start at 0: the
-    paper's linear model takes P4 down to 230 hPa at a 50 % loss). Rates, per second: 3x the fastest any
-    shipped scenario moves on either plant (the paper's linear model moves P4 by up to 1 600 hPa
-    and RPM by 1 100 rpm in one tick at a fuel step; measured in docs/fd.md), so that only what
-    no engine model does is refused."""
+    paper's linear model takes P4 down to 230 hPa at a 50 % loss). Rates, per second, between
+    consecutive samples: about 3x the fastest step either plant makes (the paper's linear model
+    moves P4 by 1 600 hPa and RPM by 1 100 rpm in one tick at a fuel step; the CLM's quasi-steady
+    gas path moves P2 by 780 hPa at a 70 % loss and T4 by 1 100 degC when it clears at full
+    fuel), so that only what no engine model does is refused."""
 
     lo: tuple[float, float, float, float, float] = (0.0, 0.0, -60.0, 0.0, -60.0)
-    hi: tuple[float, float, float, float, float] = (40000.0, 8000.0, 450.0, 5000.0, 1400.0)
-    rate: tuple[float, float, float, float, float] = (3.5e5, 5.0e4, 1.6e4, 5.0e5, 1.6e5)
+    hi: tuple[float, float, float, float, float] = (40000.0, 8000.0, 450.0, 5000.0, 1500.0)
+    rate: tuple[float, float, float, float, float] = (3.5e5, 2.5e5, 3.0e4, 5.0e5, 3.5e5)
     noise_sigmas: float = Field(default=8.0, gt=0.0, description="rate check margin, sigmas")
     fail_ticks: int = Field(default=10, ge=1, le=1000,
                             description="implausible samples in a row that fail a sensor")
@@ -104,12 +107,22 @@ class PlausibilityConfig(_Strict):
                             description="largest |bias| that is a bias (fraction of nominal)")
 
 
+class ProtectionConfig(_Strict):
+    """FADEC protection (ecu/protection.py, limits in turbojet_shared/data/limits.toml)."""
+
+    enabled: bool | None = Field(default=None, description="None: in envelope mode only")
+    limits_path: str | None = Field(default=None, description="limits file (default shipped)")
+    saturated_margin_rpm: float = Field(default=100.0, ge=0.0,
+                                        description="reference beyond achievable by this")
+    saturated_ticks: int = Field(default=20, ge=1, description="for this long: SATURATED")
+
+
 class HealthConfig(_Strict):
     """The learned fuel-path baseline (ecu/fd/health.py; envelope mode)."""
 
     learn_s: float = Field(default=3.0, ge=0.0, le=60.0, description="learning after start, s")
     tau_learn_s: float = Field(default=0.3, gt=0.0, description="time constant while learning")
-    tau_s: float = Field(default=5.0, gt=0.0, description="tracking time constant, s")
+    tau_s: float = Field(default=2.0, gt=0.0, description="tracking time constant, s")
     limit: float = Field(default=0.3, gt=0.0, lt=1.0, description="largest |baseline| (health)")
     beta_min: float = Field(default=-0.5, ge=-1.0, le=0.0,
                             description="lower bound of beta_hat used (more fuel than designed)")
@@ -126,12 +139,16 @@ class SMCConfig(_Strict):
     q_other: float = Field(default=1e-6, gt=0.0)
     beta_max: float = Field(default=0.8, gt=0.0, lt=1.0, description="bound on beta_hat")
     kappa: float = Field(default=0.0, ge=0.0, description="state-dependent part of rho")
+    design_rpm: float = Field(default=27000.0, gt=0.0,
+                              description="envelope mode: the bank model the SMC is designed on")
 
 
 class EcuConfig(_Strict):
     """All of the ECU core's configuration."""
 
-    controller: Literal["pi", "smc"] = "smc"
+    controller: Literal["pi", "pi-rec", "smc"] = Field(
+        default="smc", description="smc: integral SMC with FTC; pi: the paper's baseline on "
+        "the raw RPM; pi-rec: PI on the reconstructed RPM")
     ftc: bool = True
     sensor_fd: Literal["glr", "pam"] = "glr"
     pi: PIConfig = PIConfig()
@@ -141,6 +158,7 @@ class EcuConfig(_Strict):
     supervisor: SupervisorConfig = SupervisorConfig()
     health: HealthConfig = HealthConfig()
     plausibility: PlausibilityConfig = PlausibilityConfig()
+    protection: ProtectionConfig = ProtectionConfig()
     smc: SMCConfig = SMCConfig()
     model_path: str | None = Field(default=None, description="design model file (default shipped)")
     ecu_model: Literal["paper", "envelope"] = Field(
@@ -151,3 +169,16 @@ class EcuConfig(_Strict):
                                      "(default: the shipped turbojet_shared/data/envelope)")
     process_std: float = Field(default=0.0004, ge=0.0, description="design noise, x nominal")
     measurement_std: float = Field(default=0.0004, gt=0.0, description="design noise, x nominal")
+
+    def resolved(self) -> "EcuConfig":
+        """The mode-dependent defaults made concrete (fields left None): the paper's values in
+        ``paper`` mode, so that every result of the paper mode stays as it was; in
+        ``envelope`` mode the refinements of docs/fd.md ("Over the envelope"): refined
+        estimates, and a PAM window of 10 (with the paper's 5, a 1 % bias at 19 000 rpm takes
+        0.27 s to cross the threshold: P_tau cannot fall below the random-walk tuning)."""
+        env = self.ecu_model == "envelope"
+        pam = self.pam if self.pam.window is not None else self.pam.model_copy(
+            update={"window": 10 if env else 5})
+        glr = self.glr if self.glr.refine is not None else self.glr.model_copy(
+            update={"refine": env})
+        return self.model_copy(update={"pam": pam, "glr": glr})

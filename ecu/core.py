@@ -21,6 +21,7 @@ from ecu.fd.health import HealthBaseline
 from ecu.fd.pam import PAMFilter
 from ecu.fd.supervisor import Supervisor
 from ecu.fd.thresholds import resolved_thresholds
+from ecu.protection import Protection, load_limits
 from ecu.schedule import DesignSchedule
 from ecu.status import EcuStatus, Isolated, Mode
 from turbojet_shared.envelope import load_envelope
@@ -49,6 +50,7 @@ class EcuCore:
     """
 
     def __init__(self, model: DiscreteModel, reference: Reference, config: EcuConfig) -> None:
+        config = config.resolved()
         rpm0 = reference.at(0.0)
         if config.ecu_model == "envelope":
             bank, table = load_envelope(config.envelope_dir, model.ts)
@@ -69,9 +71,14 @@ class EcuCore:
         self._pi = PIController(
             kp=config.pi.kp, ki=config.pi.ki, ts=model.ts, fuel=model.fuel, u0=sched.u0
         )
-        self._smc = IntegralSMC(model, config.smc) if config.controller == "smc" else None
+        # the SMC's design model: the paper's; over the envelope the CLM's at its design speed
+        # (one design, its closed loop checked against every model of the bank: docs/ftc.md)
+        self.smc_model = (sched.bank.at(config.smc.design_rpm) if sched.scheduled else model)
+        self._smc = (IntegralSMC(self.smc_model, config.smc) if config.controller == "smc"
+                     else None)
         if self._smc is not None:
-            self._smc.reset(sched.u0, rpm_ref=rpm0)
+            x_start = sched.x0 - self.smc_model.x0 if sched.scheduled else None
+            self._smc.reset(sched.u0, x_hat=x_start, rpm_ref=rpm0)
         a, g, pm, sv = config.actuator_fd, config.glr, config.pam, config.supervisor
         self.actuator_fd = ActuatorFD(
             model, q_x * a.q_state_scale, r, q_beta=a.q_beta, lam=a.lam, window=a.window,
@@ -98,11 +105,19 @@ class EcuCore:
             hold_max=sv.hold_max_ticks,
         )
         hc = config.health
+        pc = config.protection
+        protect = sched.scheduled if pc.enabled is None else pc.enabled
+        if protect and sched.table is None:
+            raise ValueError("protection needs the envelope's quasi-steady table (ecu_model "
+                             "'envelope')")
+        self.protection = (Protection(load_limits(pc.limits_path), sched.table, model.fuel)
+                           if protect else None)
+        self._short = 0
         self.health = (HealthBaseline(model.ts, learn_s=hc.learn_s, tau_learn_s=hc.tau_learn_s,
                                       tau_s=hc.tau_s, limit=hc.limit)
                        if sched.scheduled else None)
         self.mu_acc = np.zeros(model.p)  # accepted GLR biases, fraction of nominal
-        self.refine = sched.scheduled if g.refine is None else g.refine
+        self.refine = bool(g.refine)
         self.mu_ref = np.zeros(model.p)  # accepted + refined (= mu_acc without refinement)
         self._delta = np.zeros(model.p)
         self._y_dev = np.zeros(model.p)
@@ -182,6 +197,8 @@ class EcuCore:
             self.mu_ref if self.config.sensor_fd == "glr" else self.pam.tau_hat * dec.sensor_faulty)
         for i in self.failure.newly_failed():
             self._fail(i, st)
+        if self.refine:  # an isolated sensor's tau is a bias state from now on
+            self.pam.hold_bias(dec.sensor_faulty & ~self.failure.failed)
         if self.config.sensor_fd == "glr":
             self._bias_sel[:] = self.mu_ref
         else:
@@ -192,26 +209,54 @@ class EcuCore:
         if self._unused.any():  # analytical redundancy: the model's estimate stands in
             st.y_corrected[self._unused] = self._y_pred[self._unused]
         ftc = self.config.ftc
-        rpm_fb = float(st.y_corrected[0]) if ftc else float(y[0])
+        # the paper's PI baseline integrates the raw RPM; "pi-rec" is PI on the reconstruction
+        reconstructs = ftc and self.config.controller != "pi"
+        rpm_fb = float(st.y_corrected[0]) if reconstructs else float(y[0])
+        if self._unused[0]:  # a failed or dropped RPM: the model's estimate in any case
+            rpm_fb = float(st.y_corrected[0])
+        beta_now = self._beta_confirmed(dec)
+        bounds = None
+        if self.protection is not None:  # min-max selection: the limit loops' bounds
+            rpm_est = float(sched.x0[0] + self.actuator_fd.x_hat[0])
+            bounds = self.protection.bounds(rpm_est, float(st.y_corrected[4]), u_prev,
+                                            1.0 - beta_now)
         if self._smc is None:
-            u = self._pi.update(st.rpm_ref, rpm_fb)
+            u = self._pi.update(st.rpm_ref, rpm_fb, bounds)
+            demand = self._pi.demand
         else:
             # reconfiguration (Eq. 29, 34): beta_hat only once the supervisor confirmed it
-            beta_c = self._beta_confirmed(dec) if ftc else 0.0
+            beta_c = beta_now if ftc else 0.0
             x_smc = self.actuator_fd.x_hat
             if sched.scheduled:  # its deviation from the SMC's own design point
                 np.add(x_smc, sched.x0, out=self._x_smc)
-                self._x_smc -= self.model.x0
+                self._x_smc -= self.smc_model.x0
                 x_smc = self._x_smc
-            u = self._smc.update(x_smc, rpm_fb, st.rpm_ref, beta_c)
+            u = self._smc.update(x_smc, rpm_fb, st.rpm_ref, beta_c, bounds)
+            demand = self._smc.demand
             st.s, st.u_l, st.u_n = self._smc.s, self._smc.u_l, self._smc.u_n
+            st.e_r = self._smc.e_r
+            st.beta_used = self._smc.beta_hat
         u = self._limit(u)
         if not np.isfinite(u):  # never let a non-finite command leave the core
             u = u_prev
+        if self.protection is not None:
+            st.limiter = int(self.protection.judge(demand, u))
+            self._authority(st, 1.0 - beta_now)
         self._fill_status(st, dec, u)
         self._u_prev = u
         self._k += 1
         return u, st
+
+    def _authority(self, st: EcuStatus, effectiveness: float) -> None:
+        """SATURATED: the reference is beyond the speed the fuel can hold (the metering limit
+        at the effectiveness in use, the overspeed limit); ``achievable_rpm`` is that speed."""
+        t = self.schedule.table
+        fuel_max = max(effectiveness, 0.05) * self.model.fuel.max
+        n_fuel = float(np.interp(fuel_max, t.u_ss, t.rpm)) if fuel_max < t.u_ss[-1] else t.rpm[-1]
+        st.achievable_rpm = min(n_fuel, self.protection.limits.speed.rpm_max)
+        short = st.rpm_ref > st.achievable_rpm + self.config.protection.saturated_margin_rpm
+        self._short = self._short + 1 if short else 0
+        st.saturated = self._short >= self.config.protection.saturated_ticks
 
     def _beta_confirmed(self, dec) -> float:
         """beta_hat once the supervisor confirmed the actuator fault, else 0 (envelope: the
@@ -294,11 +339,23 @@ class EcuCore:
         ftc = self.config.ftc
         act = dec.act_detected and ftc
         sens = bool(dec.sensor_faulty.any()) and ftc
+        # honest modes: accommodation only where the controller does it (the SMC with FTC and a
+        # loss it divides by), reconstruction only where the controller is fed it
+        accommodating = act and self._smc is not None and st.beta_used > 0.0
+        if dec.act_detected and not accommodating:
+            act = False
+            detected_only = True
+        else:
+            detected_only = False
+        if self.config.controller == "pi":
+            sens = False
         st.mode = (
             Mode.SENSOR_FAILED if self.failure.failed.any()
+            else Mode.SATURATED if st.saturated
             else Mode.ACTUATOR_AND_SENSOR if act and sens
             else Mode.ACTUATOR_ACCOMMODATED if act
             else Mode.SENSOR_RECONSTRUCTED if sens
+            else Mode.ACTUATOR_DETECTED if detected_only
             else Mode.NOMINAL
         )
         st.events.extend(dec.events)

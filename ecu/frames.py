@@ -7,7 +7,7 @@ the decoded values).
 Send, per control step, in this order (the order is part of the contract: a log decoder
 associates the frames without a ``Tick`` with the ``ECU_STATUS`` before them):
 
-``ECU_STATUS`` (Tick), ``ECU_FUEL_CMD`` (Tick), ``ECU_ACT_FD``, ``ECU_GLR_RPM..T4``,
+``ECU_STATUS`` (Tick), ``ECU_FUEL_CMD`` (Tick), ``ECU_ACT_FD``, ``ECU_PROTECT``, ``ECU_GLR_RPM..T4``,
 ``ECU_PAM_RPM..T4``, ``ECU_TIMING``.
 
 A hold batch (realtime, stale input) is ``ECU_STATUS`` with Mode DEGRADED_STALE_INPUT and the
@@ -45,8 +45,9 @@ Values = tuple[str, dict[str, float | int]]
 
 SENSOR_MESSAGES: tuple[str, ...] = tuple(m for m, _ in SENSOR_SIGNALS)
 _SENSOR_INDEX = {m: (i, sig) for i, (m, sig) in enumerate(SENSOR_SIGNALS)}
-_CONTROLLER = {"pi": 0, "smc": 1}
+_CONTROLLER = {"pi": 0, "pi-rec": 0, "smc": 1}
 _SENSOR_FD = {"glr": 0, "pam": 1}
+_FAILED_BITS = 1 << np.arange(len(SENSORS))
 
 
 @dataclass(slots=True)
@@ -138,6 +139,16 @@ def step_frames(tick: int, fuel_cmd: float, st: EcuStatus) -> list[Values]:
         }),
         ("ECU_FUEL_CMD", {"Tick": tk, "FuelCmd": fuel_cmd, "CmdValid": 1, "FailSafe": 0}),
         ("ECU_ACT_FD", {"BetaHat": st.beta_hat, "DBeta": st.d_beta}),
+        ("ECU_PROTECT", {
+            "Limiter": int(st.limiter),
+            "Learning": int(bool(st.learning)),
+            "HealthBeta": float(st.health_beta),
+            "AchievableRpm": (float(st.achievable_rpm) if np.isfinite(st.achievable_rpm)
+                              else 0.0),
+            "SensorHold": int(bool(st.sensor_hold)),
+            "Saturated": int(bool(st.saturated)),
+            "SensorsFailed": int(np.dot(st.sensor_failed, _FAILED_BITS)),
+        }),
     ]
     for i, s in enumerate(SENSORS):
         out.append((f"ECU_GLR_{s}", {"BiasHat": float(st.bias_glr[i]),

@@ -29,6 +29,8 @@ class Mode(IntEnum):
     ACTUATOR_AND_SENSOR = 3
     DEGRADED_STALE_INPUT = 4
     SENSOR_FAILED = 5  # a sensor failed (ecu/fd/failure.py): the model's estimate stands in
+    SATURATED = 6  # the reference is beyond what the fuel can hold: best safe speed
+    ACTUATOR_DETECTED = 7  # a loss is confirmed but not accommodated (PI, no FTC, beta <= 0)
 
 
 class Isolated(IntEnum):
@@ -87,4 +89,9 @@ class EcuStatus:
     s: float = 0.0
     u_l: float = 0.0
     u_n: float = 0.0
+    e_r: float = float("nan")  # the SMC's integral state (NaN with the PI)
+    beta_used: float = 0.0  # the loss the controller divides by (after its clipping)
+    limiter: int = 0  # ecu.protection.Limiter: which loop has the fuel
+    saturated: bool = False
+    achievable_rpm: float = float("nan")  # the fastest speed the fuel can hold (protection)
     events: list[tuple[str, str]] = field(default_factory=list)  # (event, target) this tick

@@ -249,9 +249,9 @@ def test_step_frames_order_and_hold():
     st.rpm_ref, st.beta_hat = 28000.0, 0.25
     fr = step_frames(70000, 120.0, st)
     names = [n for n, _ in fr]
-    assert names[:3] == ["ECU_STATUS", "ECU_FUEL_CMD", "ECU_ACT_FD"]
-    assert names[3:8] == [f"ECU_GLR_{s}" for s in ("RPM", "P2", "T2", "P4", "T4")]
-    assert names[8:] == [f"ECU_PAM_{s}" for s in ("RPM", "P2", "T2", "P4", "T4")]
+    assert names[:4] == ["ECU_STATUS", "ECU_FUEL_CMD", "ECU_ACT_FD", "ECU_PROTECT"]
+    assert names[4:9] == [f"ECU_GLR_{s}" for s in ("RPM", "P2", "T2", "P4", "T4")]
+    assert names[9:] == [f"ECU_PAM_{s}" for s in ("RPM", "P2", "T2", "P4", "T4")]
     assert fr[0][1]["Tick"] == 70000 % 65536
     packer = Packer()
     for n, v in fr:

@@ -25,6 +25,7 @@ EXPECTED_IDS = {
     "ECU_FUEL_CMD": 0x200,
     "ECU_STATUS": 0x300,
     "ECU_ACT_FD": 0x301,
+    "ECU_PROTECT": 0x302,
     **{f"ECU_GLR_{s}": 0x310 + i for i, s in enumerate(SENSORS)},
     **{f"ECU_PAM_{s}": 0x318 + i for i, s in enumerate(SENSORS)},
     "ECU_TIMING": 0x3F0,

@@ -56,7 +56,8 @@ for _s in SENSORS:
 #: columns the ECU's batch fills (forward-filled as a group)
 ECU_COLS = ("rpm_ref", "mode", "act_detected", "sens_detected", "isolated", "fuel_cmd",
             "cmd_valid", "beta_hat", "d_beta", *(c for pair in _FD.values() for c in pair),
-            "lateness_us", "compute_us")
+            "lateness_us", "compute_us", "limiter", "learning", "health_beta", "achievable_rpm",
+            "sensor_hold", "sensors_failed")
 PLANT_COLS = ("rpm_true", "beta_true", *(f"bias_true_{s}" for s in SENSORS),
               "surge_margin", "thrust_n", "engine_flags",
               *(f"{s.lower()}_meas" for s in SENSORS), "fuel_cmd_stale", "drill_active")
@@ -205,6 +206,14 @@ def decode_bus_log(path: str | Path, keys: KeyRing | None = None,
                 if ecu_k is not None:
                     rows["beta_hat"][ecu_k] = sg["BetaHat"]
                     rows["d_beta"][ecu_k] = sg["DBeta"]
+            elif name == "ECU_PROTECT":
+                if ecu_k is not None:
+                    rows["limiter"][ecu_k] = sg["Limiter"]
+                    rows["learning"][ecu_k] = sg["Learning"]
+                    rows["health_beta"][ecu_k] = sg["HealthBeta"]
+                    rows["achievable_rpm"][ecu_k] = sg["AchievableRpm"] or np.nan
+                    rows["sensor_hold"][ecu_k] = sg["SensorHold"]
+                    rows["sensors_failed"][ecu_k] = sg["SensorsFailed"]
             elif name in _FD:
                 if ecu_k is not None:
                     bias_col, stat_col = _FD[name]

@@ -153,6 +153,7 @@ def compute_metrics(
     method: str = "glr",
     controller: str = "pi",
     ftc: bool = True,
+    limits: dict[str, float] | None = None,
 ) -> dict[str, Any]:
     """Assemble metrics.json from run columns (see module docstring for every definition)."""
     n = int(len(cols["t"]))
@@ -177,7 +178,7 @@ def compute_metrics(
             }
         )
     alarms = false_alarm_events(cols)
-    return {
+    out = {
         "scenario": scenario,
         "seed": seed,
         "ticks": n,
@@ -193,3 +194,36 @@ def compute_metrics(
         "false_alarms": len(alarms),
         "false_alarm_events": alarms,
     }
+    if limits is not None:
+        out["protection"] = protection_metrics(cols, limits)
+    return out
+
+
+def protection_metrics(cols: Columns, limits: dict[str, float]) -> dict[str, Any]:
+    """``protection``: the limits, what the run reached, and the ticks each loop had the fuel."""
+    from ecu.protection import Limiter
+
+    def mx(c: str) -> float | None:
+        v = cols.get(c)
+        return None if v is None or not np.isfinite(v).any() else _round(float(np.nanmax(v)), 4)
+
+    sm = cols.get("surge_margin")
+    lim = cols.get("limiter")
+    ticks = {}
+    if lim is not None and np.isfinite(lim).any():
+        ticks = {m.name.lower(): int(np.sum(lim == m.value)) for m in Limiter}
+    observed = {
+        "rpm_max": mx("rpm_true"),
+        "t4_max_degC": mx("t4_true"),
+        "surge_margin_min": (None if sm is None or not np.isfinite(sm).any()
+                             else _round(float(np.nanmin(sm)), 4)),
+    }
+    exceeded = {
+        "rpm": observed["rpm_max"] is not None and observed["rpm_max"] > limits["rpm_max"],
+        "t4": observed["t4_max_degC"] is not None
+        and observed["t4_max_degC"] > limits["t4_max_degC"],
+        "surge": observed["surge_margin_min"] is not None
+        and observed["surge_margin_min"] <= limits["surge_margin_min"],
+    }
+    return {"limits": limits, "observed": observed, "exceeded": exceeded,
+            "limiter_ticks": ticks}

@@ -33,6 +33,17 @@ def write_trace(cols: dict[str, np.ndarray], path: Path) -> None:
     tr.write_csv(path)
 
 
+def protection_limits(config: EcuConfig) -> dict[str, float] | None:
+    """The limits the run is judged against when the ECU protects the engine (else None)."""
+    c = config.resolved() if hasattr(config, "resolved") else config
+    on = c.protection.enabled if c.protection.enabled is not None else c.ecu_model == "envelope"
+    if not on:
+        return None
+    from ecu.protection import load_limits
+
+    return load_limits(c.protection.limits_path).summary()
+
+
 def write_outputs(
     cols: dict[str, np.ndarray],
     scenario: Scenario,
@@ -51,6 +62,7 @@ def write_outputs(
         method=config.sensor_fd,
         controller=config.controller,
         ftc=config.ftc,
+        limits=protection_limits(config),
     )
     if extra:
         metrics.update(extra)

@@ -28,7 +28,10 @@ __all__ = ["PlantOptions", "run_closed_loop", "record_status"]
 Quantize = Callable[[np.ndarray], np.ndarray]
 
 
-def record_status(tr: Trace, k: int, st: EcuStatus) -> None:
+_BITS = 1 << np.arange(len(SENSORS))
+
+
+def record_status(tr: Trace, k: int, st: EcuStatus, has_protection: bool = True) -> None:
     """Write the ECU columns of row k from a status."""
     tr["beta_hat"][k] = st.beta_hat
     tr["d_beta"][k] = st.d_beta
@@ -46,6 +49,13 @@ def record_status(tr: Trace, k: int, st: EcuStatus) -> None:
     tr["s"][k] = st.s
     tr["u_l"][k] = st.u_l
     tr["u_n"][k] = st.u_n
+    tr["e_r"][k] = st.e_r
+    tr["limiter"][k] = st.limiter if has_protection else np.nan
+    tr["achievable_rpm"][k] = st.achievable_rpm
+    tr["health_beta"][k] = st.health_beta
+    tr["learning"][k] = st.learning
+    tr["sensor_hold"][k] = st.sensor_hold
+    tr["sensors_failed"][k] = int(np.dot(st.sensor_failed, _BITS))
 
 
 def run_closed_loop(
@@ -96,7 +106,7 @@ def run_closed_loop(
         cols["thrust_n"][k] = sample.thrust_n
         cols["engine_flags"][k] = int(sample.flags)
         cols["fuel_cmd"][k] = u
-        record_status(tr, k, st)
+        record_status(tr, k, st, ecu.protection is not None)
         if on_tick is not None:
             on_tick(k, st)
         # the loss in force at k acts over [k, k+1); the biases in force at k+1 act on y[k+1]

@@ -14,6 +14,11 @@ for sensor biases, 0..1 for the actuator loss):
   ``stat_innovation`` (Eq. 48), ``act_detected, sens_detected, isolated, mode, s, u_l, u_n``,
   reconstructed sensors ``rpm_rec, p2_rec, t2_rec, p4_rec, t4_rec`` (Eq. 57 / 64; offline only:
   the wire carries the estimates, from which a log's reader can rebuild them)
+- controller and protection: ``e_r`` (the SMC's integral state, rpm s; NaN with the PI),
+  ``limiter`` (``ecu.protection.Limiter``: 0 speed controller, 1 accel, 2 decel, 3 overspeed,
+  4 T4, 5 metering max, 6 metering min; NaN without protection), ``achievable_rpm``
+- health and holds (envelope): ``health_beta`` (learned baseline), ``learning``,
+  ``sensor_hold``; ``sensors_failed`` (bit i: SENSORS[i] failed, ecu/fd/failure.py)
 """
 
 from __future__ import annotations
@@ -47,6 +52,13 @@ ECU_COLUMNS = (
     "u_l",
     "u_n",
     *(f"{s.lower()}_rec" for s in SENSORS),
+    "e_r",
+    "limiter",
+    "achievable_rpm",
+    "health_beta",
+    "learning",
+    "sensor_hold",
+    "sensors_failed",
 )
 COLUMNS: tuple[str, ...] = (
     "t",
@@ -83,7 +95,8 @@ class Trace:
 
     def write_csv(self, path: str | Path) -> None:
         """One row per tick; integers written without decimals, NaN as empty."""
-        ints = {"k", "act_detected", "sens_detected", "isolated", "mode", "engine_flags"}
+        ints = {"k", "act_detected", "sens_detected", "isolated", "mode", "engine_flags",
+                "limiter", "learning", "sensor_hold", "sensors_failed"}
         with Path(path).open("w", newline="") as fh:
             w = csv.writer(fh)
             w.writerow(self.columns)

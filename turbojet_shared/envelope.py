@@ -82,6 +82,15 @@ class ModelBank:
         i = min(int(np.searchsorted(g, r, side="right")) - 1, len(g) - 2)
         return i, (r - g[i]) / (g[i + 1] - g[i])
 
+    def at(self, rpm: float) -> DiscreteModel:
+        """The model at ``rpm`` as a DiscreteModel (interpolated; allocates: not for the tick)."""
+        n = self.Phi.shape[1]
+        phi, gamma, d, x0 = np.zeros((n, n)), np.zeros(n), np.zeros(self.D.shape[1]), np.zeros(n)
+        u0 = self.interpolate(rpm, phi, gamma, d, x0)
+        m = self.models[0]
+        return DiscreteModel(Phi=phi, Gamma=gamma[:, None].copy(), C=m.C, D=d[:, None].copy(),
+                             ts=self.ts, x0=x0, u0=u0, fuel=self.fuel, name=f"bank@{rpm:.0f}")
+
     def interpolate(self, rpm: float, phi: Array, gamma: Array, d: Array, x0: Array) -> float:
         """Write the model at ``rpm`` into the given buffers; return its u0 (g/s)."""
         i, w = self.weights(rpm)
@@ -105,14 +114,19 @@ class _TableFile(BaseModel):
     ratio: list[float]
     ndot: list[list[float]]
     gas: list[list[list[float]]]  # [rpm][ratio][P2, T2, P3, T3, P4, T4]
+    surge_margin: list[list[float]]  # K_p (paper Eq. 1)
+    fuel_air_ratio: list[list[float]]
 
     @model_validator(mode="after")
     def _shapes(self) -> "_TableFile":
         n, m = len(self.rpm), len(self.ratio)
         if n < 2 or m < 2:
             raise ValueError("rpm and ratio need at least two grid values each")
-        if len(self.u_ss) != n or np.shape(self.ndot) != (n, m) or np.shape(self.gas) != (n, m, N_GAS):
-            raise ValueError(f"u_ss ({n},), ndot ({n}, {m}), gas ({n}, {m}, {N_GAS}) expected")
+        if (len(self.u_ss) != n or np.shape(self.ndot) != (n, m)
+                or np.shape(self.gas) != (n, m, N_GAS) or np.shape(self.surge_margin) != (n, m)
+                or np.shape(self.fuel_air_ratio) != (n, m)):
+            raise ValueError(f"u_ss ({n},), ndot, surge_margin, fuel_air_ratio ({n}, {m}), "
+                             f"gas ({n}, {m}, {N_GAS}) expected")
         if np.any(np.diff(self.rpm) <= 0) or np.any(np.diff(self.ratio) <= 0):
             raise ValueError("rpm and ratio must increase")
         if not np.all(np.isfinite(self.ndot)) or not np.all(np.isfinite(self.gas)):
@@ -129,6 +143,8 @@ class QuasiSteadyTable:
     ratio: Array  # (m,) fuel / u_ss
     ndot: Array  # (n, m) rpm/s
     gas: Array  # (n, m, 6) P2, T2, P3, T3, P4, T4
+    surge_margin: Array  # (n, m) K_p
+    fuel_air_ratio: Array  # (n, m)
 
     @classmethod
     def load(cls, folder: str | Path | None = None) -> "QuasiSteadyTable":
@@ -142,7 +158,8 @@ class QuasiSteadyTable:
         except (tomllib.TOMLDecodeError, ValidationError) as exc:
             raise ModelError(f"invalid quasi-steady table {p}: {exc}") from None
         return cls(np.array(raw.rpm), np.array(raw.u_ss), np.array(raw.ratio),
-                   np.array(raw.ndot), np.array(raw.gas))
+                   np.array(raw.ndot), np.array(raw.gas), np.array(raw.surge_margin),
+                   np.array(raw.fuel_air_ratio))
 
     def _cell(self, rpm: float, u: float) -> tuple[int, float, int, float]:
         g = self.rpm

@@ -33,6 +33,7 @@ class PIController:
     integral: float = 0.0
     last_u: float = 0.0
     saturated: bool = False
+    demand: float = 0.0  # the command before the limits
 
     def __post_init__(self) -> None:
         self.reset()
@@ -43,13 +44,20 @@ class PIController:
         self.last_u = self.integral
         self.saturated = False
 
-    def update(self, rpm_ref: float, rpm_meas: float) -> float:
-        """One control step; returns the absolute fuel command in g/s (within the range)."""
+    def update(self, rpm_ref: float, rpm_meas: float,
+               bounds: tuple[float, float] | None = None) -> float:
+        """One control step; returns the absolute fuel command in g/s (within the range and
+        the protection's ``bounds`` (lo, hi), if given: the integrator is clamped against
+        whichever holds the command)."""
         e = rpm_ref - rpm_meas
         u = self.integral + self.kp * e
+        self.demand = u
         du_max = self.fuel.rate_max * self.ts
         lo = max(self.fuel.min, self.last_u - du_max)
         hi = min(self.fuel.max, self.last_u + du_max)
+        if bounds is not None:
+            lo = max(lo, min(bounds[0], hi))
+            hi = min(hi, max(bounds[1], lo))
         sat_hi, sat_lo = u > hi, u < lo
         self.saturated = sat_hi or sat_lo
         if not ((sat_hi and e > 0.0) or (sat_lo and e < 0.0)):

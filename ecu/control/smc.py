@@ -324,6 +324,7 @@ class IntegralSMC:
         self.beta_hat = 0.0
         self.saturated = False
         self.integrating = True
+        self.demand = self._u0  # the command before the limits
 
     # -- properties ------------------------------------------------------------------------
     @property
@@ -385,7 +386,8 @@ class IntegralSMC:
             v -= self.kappa / self._lam0 * (st - math.copysign(self.delta, st))
         return v
 
-    def update(self, x_hat: Array, rpm_meas: float, rpm_ref: float, beta_hat: float = 0.0) -> float:
+    def update(self, x_hat: Array, rpm_meas: float, rpm_ref: float, beta_hat: float = 0.0,
+               bounds: tuple[float, float] | None = None) -> float:
         """One control period; returns the absolute fuel command in g/s (within the limits).
 
         Parameters
@@ -398,6 +400,10 @@ class IntegralSMC:
             Absolute RPM reference.
         beta_hat:
             Estimated loss of effectiveness; clipped to [0, beta_max].
+        bounds:
+            (lo, hi) of the protection's min-max selection (ecu/protection.py), applied with
+            the metering range and the slew window; the integrator freezes against whichever
+            holds the command (anti-windup consistent with the selection).
         """
         b = self._clip_beta(beta_hat)
         self.beta_hat = b
@@ -413,11 +419,15 @@ class IntegralSMC:
         self.s, self.s_tilde = sigma, st
         self.u_l = (v_l + b * self._u0) / g
         self.u_n = v_n / g
+        self.demand = u
         if not math.isfinite(u):  # non-finite estimate in: hold the last command, no integration
             self.saturated, self.integrating = True, False
             return self.last_u
         lo = max(self._umin, self.last_u - self._du_max)
         hi = min(self._umax, self.last_u + self._du_max)
+        if bounds is not None:
+            lo = max(lo, min(bounds[0], hi))
+            hi = min(hi, max(bounds[1], lo))
         u_cmd = min(max(u, lo), hi)
         self.saturated = u_cmd != u
         # conditional integration: freeze e_r when the step would push u further into the limit

@@ -5,8 +5,8 @@ engine cannot do -- outside its physical range, changing faster than the engine 
 or "biased" by more than any bias the FD is built for -- has *failed*. Per sensor and tick:
 
 * a sample is **implausible** when it is missing (NaN: dropped by the wire's checks), outside
-  ``[lo, hi]``, or differs from the last plausible sample by more than ``rate`` x Ts plus
-  ``noise_sigmas`` of its noise; an implausible sample is never given to the estimators: the
+  ``[lo, hi]``, or differs from the previous sample by more than ``rate`` x Ts plus
+  ``noise_sigmas`` of its noise (a spike costs two samples, a genuine step one); an implausible sample is never given to the estimators: the
   model's prediction of that output stands in for it (the caller substitutes);
 * ``fail_ticks`` implausible samples in a row, or an estimated bias beyond ``max_bias``
   (fraction of nominal), declare the sensor **failed**: latched -- it never returns silently
@@ -59,7 +59,7 @@ class SensorFailure:
         self.implausible = np.zeros(p, dtype=bool)  # this tick's sample was not used
         self.reason = [""] * p  # why each failed sensor failed
         self._run = np.zeros(p, dtype=int)
-        self._last = np.full(p, np.nan)  # last plausible sample
+        self._last = np.full(p, np.nan)  # previous sample
         self._bad = np.zeros(p, dtype=bool)
         self._jump = np.zeros(p)
 
@@ -76,7 +76,7 @@ class SensorFailure:
         self._run[bad] += 1
         self._run[~bad] = 0
         ok = ~bad
-        self._last[ok] = y[ok]
+        self._last[:] = y
         self.implausible[:] = bad
         self._new = (self._run >= self.fail_ticks) & ~self.failed
         for i in np.flatnonzero(self._new):

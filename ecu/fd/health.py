@@ -7,12 +7,14 @@ signature as a loss -- but it is the engine's health, not a fault. As in NASA's 
 filter (Kobayashi & Simon: the health baseline is updated so that slow degradation is not
 reported), the slow part is separated from the abrupt part:
 
-* **learning** (the first ``learn_s`` seconds after start): beta_b follows beta_hat with the
-  short time constant ``tau_learn_s``; the supervisor takes no decision meanwhile (status
+* **learning** (the first ``learn_s`` seconds after start): beta_b follows beta_hat through the
+  same tracker with the short time constant ``tau_learn_s`` (its drift rate too); the supervisor takes no decision meanwhile (status
   ``learning``);
-* **tracking**: beta_b follows beta_hat with the long time constant ``tau_s`` -- a drift of
-  10 % per minute lags by 10 %/60 s x tau_s (0.8 % for tau_s = 5 s), below what the detector
-  calls a fault -- and is **frozen** while an actuator fault is detected or a transient is
+* **tracking**: beta_b follows beta_hat through a critically damped second-order tracker
+  (natural frequency 1/``tau_s``) -- type 2, so a steady drift is followed without lag (a
+  first-order filter lags a drift of 10 %/min by 10 %/60 s x tau_s: 0.8 % for 5 s, enough for
+  the T4 channel's GLR to see 5 sigma of "bias", since T4 moves with the burner fuel) -- and is
+  **frozen** while an actuator fault is detected or a transient is
   under way, so a fault is never learned away;
 * the decisions test beta_hat - beta_b (the window statistic of Eq. 27 on the difference), and
   the loss reported is relative to the baseline: beta_rel = 1 - (1 - beta_hat) / (1 - beta_b).
@@ -41,19 +43,21 @@ class HealthBaseline:
     def __init__(self, ts: float, *, learn_s: float, tau_learn_s: float, tau_s: float,
                  limit: float) -> None:
         self.ts, self.learn_s = ts, learn_s
-        self._a_learn = min(ts / tau_learn_s, 1.0)
-        self._a = min(ts / tau_s, 1.0)
+        self._w_learn = 1.0 / tau_learn_s
+        self._w = 1.0 / tau_s
         self.limit = limit
         self.beta_b = 0.0
+        self.rate = 0.0  # d beta_b / dt of the tracker (the drift it follows)
         self.learning = True
 
     def update(self, beta_hat: float, t: float, *, frozen: bool) -> float:
         """Advance the baseline with this tick's beta_hat at time ``t``; returns beta_b."""
         self.learning = t < self.learn_s
-        if self.learning:
-            self.beta_b += self._a_learn * (beta_hat - self.beta_b)
-        elif not frozen:
-            self.beta_b += self._a * (beta_hat - self.beta_b)
+        if self.learning or not frozen:
+            w = self._w_learn if self.learning else self._w
+            e = beta_hat - self.beta_b
+            self.rate += w * w * e * self.ts
+            self.beta_b += (self.rate + 2.0 * w * e) * self.ts
         self.beta_b = min(max(self.beta_b, -self.limit), self.limit)
         return self.beta_b
 

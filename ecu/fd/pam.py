@@ -16,6 +16,11 @@ pseudo-actuator idea, and it costs one tick of lag (the paper's Remark 7).
 The KF is modified as the actuator's (Eq. 22-26, lambda as divisor); d_tau,i of Eq. 63 is the
 window sum of tau_hat_i^2 / P_tau,ii. tau is kept in fractions of nominal (tau_abs = tau y0).
 
+Refinement (our addition, envelope mode): once sensor i is isolated its tau_i becomes a bias
+*state* -- no random walk, no forgetting (:meth:`PAMFilter.hold_bias`) -- so its estimate keeps
+converging on everything measured since, instead of tracking with the memory of lambda; it is
+released when the sensor is cleared.
+
 With an envelope schedule (:mod:`ecu.schedule`) the x-blocks take each tick's matrices, the
 estimate and the low-pass x_f are moved into the tick's frame, and the prediction of x is the
 on-board model's (hybrid KF); tau stays a fraction of the paper's nominal values.
@@ -74,6 +79,9 @@ class PAMFilter:
         Q[n : n + p, n : n + p] = ia @ r @ ia.T
         Q[n + p :, n + p :] = np.eye(p) * q_tau**2
         self._Q = Q
+        self._Q_free = Q.copy()  # Q with every tau a random walk
+        self._held = np.zeros(p, dtype=bool)  # tau_i held as a bias state (refinement)
+        self._fgt = np.full(m, 1.0 / np.sqrt(lam))  # per-state forgetting (held: 1)
         self._H = np.zeros((p, m))
         self._H[:, n : n + p] = np.eye(p)
         self._R = np.diag((1e-6 * y0) ** 2)  # x_f is computed exactly; a floor keeps S > 0
@@ -108,7 +116,13 @@ class PAMFilter:
         z_pred = self._A @ self.z + self._bu * du_prev + self._bd * self._du_prev
         if sc is not None:  # the on-board model's prediction of x (hybrid KF)
             z_pred[:n] += sc.offset(self.z[:n], du_prev + sc.u0, z_pred[:n], self._d_off)
-        p_pred = self._A @ self.P @ self._A.T / self.lam + self._Q
+        if self._held.any():  # forgetting on every state but the held biases
+            p_pred = self._A @ self.P @ self._A.T
+            p_pred *= self._fgt[:, None]
+            p_pred *= self._fgt[None, :]
+            p_pred += self._Q
+        else:
+            p_pred = self._A @ self.P @ self._A.T / self.lam + self._Q
         # the measured pseudo-state x_f[k] = A_f x_f[k-1] + (I - A_f) y[k-1]
         eps = self.xf - z_pred[n : n + p]
         s = p_pred[n : n + p, n : n + p] + self._R
@@ -125,11 +139,23 @@ class PAMFilter:
         self.d_tau = self._ring.sum(axis=0)
         return self.d_tau
 
+    def hold_bias(self, mask: Array) -> None:
+        """tau_i of the sensors in ``mask`` (bool, (p,)) become bias states (refinement); the
+        others random walks again."""
+        if np.array_equal(mask, self._held):
+            return
+        self._held[:] = mask
+        idx = self.n + self.p + np.arange(self.p)
+        self._Q[:] = self._Q_free
+        self._Q[idx[mask], idx[mask]] = 0.0
+        self._fgt[:] = 1.0 / np.sqrt(self.lam)
+        self._fgt[idx[mask]] = 1.0
+
     def reset_tau(self, mask: Array) -> None:
         """Re-arm the sensors in ``mask`` (bool, (p,)): tau_hat back to 0, window cleared."""
         idx = self.n + self.p + np.flatnonzero(mask)
         self.z[idx] = 0.0
         self.P[idx, :] = 0.0
         self.P[:, idx] = 0.0
-        self.P[idx, idx] = self._Q[idx, idx] * 10.0
+        self.P[idx, idx] = self._Q_free[idx, idx] * 10.0
         self._ring[:, mask] = 0.0

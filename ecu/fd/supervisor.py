@@ -3,7 +3,9 @@
 Rules (docs/fd.md, 'Supervisor'):
 
 - **Actuator.** Candidate when d_beta > l_beta and the GLR bank does not explain the tick
-  better by a sensor (l_sensor > l_actuator with l_sensor above its threshold). Detected after
+  better by a sensor (l_sensor > l_actuator with l_sensor above its threshold), nor has found
+  a sensor fault within the last ``holdoff`` ticks (a bias the sensor decisions have not yet
+  compensated -- PAM confirms later than the GLR -- moves beta_hat too). Detected after
   ``act_confirm_ticks`` consecutive candidate ticks; latched until d_beta has stayed below
   ``clear_ratio`` x l_beta (hysteresis) for ``clear_ticks`` consecutive ticks.
 - **Actuator transient.** While the GLR's actuator hypothesis is the bank's best and above its
@@ -97,6 +99,7 @@ class Supervisor:
         self.hold_max = (holdoff + 1) if hold_max is None else hold_max
         self._hold_run = 0  # ticks the current hold has lasted
         self._hold_blocked = False  # a capped hold waits for the actuator lead to end
+        self._since_sensor = holdoff + 1  # ticks since the GLR last found a sensor fault
         self._glr = _Debounce()
         self._pam = _Debounce()
         self._pam_below = np.zeros(len(SENSORS), dtype=int)
@@ -145,8 +148,10 @@ class Supervisor:
         o.act_transient = held
 
         # -- actuator
+        sensor_recent = self._since_sensor <= self.holdoff
+        self._since_sensor += 1
         if not o.act_detected:
-            if d_beta > thr_a and not sensor_explains:
+            if d_beta > thr_a and not sensor_explains and not sensor_recent:
                 self._act_count += 1
             else:
                 self._act_count = 0
@@ -168,6 +173,7 @@ class Supervisor:
         if self._glr.count >= self.confirm and cand >= 0:
             o.accept_glr = cand
             self._glr.reset()
+            self._since_sensor = 0
         # -- PAM candidate (debounced the same way)
         best_p = int(np.argmax(d_tau))
         cand_p = best_p if (d_tau[best_p] > thr_p and not o.act_transient) else -1

@@ -36,6 +36,7 @@ def chi2_threshold(alpha: float | None, dof: int, direct: float | None) -> float
 def resolved_thresholds(config: EcuConfig) -> dict[str, float]:
     """Thresholds in force: keys ``actuator`` (d_beta), ``glr`` (l_i), ``pam`` (d_tau),
     ``innovation`` (Eq. 48)."""
+    config = config.resolved()
     a, g, p = config.actuator_fd, config.glr, config.pam
     n_onsets = g.window + 1
     glr_alpha = None if g.alpha is None else g.alpha / (n_onsets * GLR_HYPOTHESES)

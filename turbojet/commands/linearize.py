@@ -60,7 +60,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     where.add_argument("--grid", type=parse_grid, metavar="R1:R2:STEP",
                        help="one file per speed: DIR/linear_<rpm>.toml")
     p.add_argument("--out", type=Path, required=True, help="output folder")
-    p.add_argument("--ratios", type=parse_ratios, default="0.4:2.6:0.05", metavar="Q1:Q2:STEP",
+    p.add_argument("--ratios", type=parse_ratios, default="0.15:3.0:0.05", metavar="Q1:Q2:STEP",
                    help="with --grid: fuel ratios u / u_ss of the quasi-steady table "
                    "DIR/quasi_steady.toml (the ECU's on-board model)")
     p.set_defaults(func=run)
@@ -85,12 +85,14 @@ def quasi_steady_table(clm, speeds: list[float], ratios: list[float]) -> dict:
     extended linearly in the ratio, and the point is counted in the description."""
     from plant_sim.clm import ClmError
 
-    u_ss, ndot, gas, missing = [], [], [], 0
+    u_ss, ndot, gas, km, far, missing = [], [], [], [], [], 0
     for rpm in speeds:
         st0, u0, out0 = clm.trim(rpm)
         u_ss.append(float(u0))
         row_n = np.full(len(ratios), np.nan)
         row_g = np.full((len(ratios), 6), np.nan)
+        row_k = np.full(len(ratios), np.nan)
+        row_f = np.full(len(ratios), np.nan)
         for j, q in enumerate(ratios):
             try:
                 _, out = clm.gas_path(st0, q * u0)
@@ -98,12 +100,13 @@ def quasi_steady_table(clm, speeds: list[float], ratios: list[float]) -> dict:
                 continue
             if out.converged:
                 row_n[j], row_g[j] = out.rpm_rate, out.x[1:]
+                row_k[j], row_f[j] = out.surge_margin, out.fuel_air_ratio
         ok = np.flatnonzero(np.isfinite(row_n))
         if ok.size < 2:
             raise ValueError(f"quasi-steady table: fewer than two solved fuel ratios at {rpm:g} rpm")
         missing += len(ratios) - ok.size
         q = np.asarray(ratios)
-        for col in [row_n, *row_g.T]:  # linear extension beyond the solved range
+        for col in [row_n, *row_g.T, row_k, row_f]:  # linear extension beyond the solved range
             bad = ~np.isfinite(col)
             if bad.any():
                 lo, hi = ok[:2], ok[-2:]
@@ -112,12 +115,14 @@ def quasi_steady_table(clm, speeds: list[float], ratios: list[float]) -> dict:
                     col[idx] = col[a] + (col[b] - col[a]) * (q[idx] - q[a]) / (q[b] - q[a])
         ndot.append(row_n.tolist())
         gas.append(row_g.tolist())
+        km.append(row_k.tolist())
+        far.append(row_f.tolist())
     return {
         "description": ("quasi-steady gas path [P2, T2, P3, T3, P4, T4] and rotor acceleration "
                         "(rpm/s) of the CLM at (rpm, ratio * u_ss); turbojet linearize --grid; "
                         f"{missing} unsolved points extended linearly in the ratio"),
         "rpm": [float(r) for r in speeds], "u_ss": u_ss, "ratio": [float(q) for q in ratios],
-        "ndot": ndot, "gas": gas,
+        "ndot": ndot, "gas": gas, "surge_margin": km, "fuel_air_ratio": far,
     }
 
 

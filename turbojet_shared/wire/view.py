@@ -37,6 +37,8 @@ COLUMN_SIGNALS: dict[str, tuple[str, str]] = {
     "surge_margin": ("PLANT_TRUTH_ENGINE", "SurgeMargin"),
     "thrust_n": ("PLANT_TRUTH_ENGINE", "ThrustN"),
     "beta_hat": ("ECU_ACT_FD", "BetaHat"),
+    "health_beta": ("ECU_PROTECT", "HealthBeta"),
+    "achievable_rpm": ("ECU_PROTECT", "AchievableRpm"),
     "d_beta": ("ECU_ACT_FD", "DBeta"),
     **{f"{s.lower()}_meas": sig for s, sig in zip(SENSORS, SENSOR_SIGNALS)},
     **{f"bias_hat_glr_{s}": (f"ECU_GLR_{s}", "BiasHat") for s in SENSORS},

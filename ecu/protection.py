@@ -1,0 +1,197 @@
+"""Engine protection: the FADEC's limit loops and min-max selection (issue 10).
+
+The standard layout (NASA C-MAPSS40k's controller, Csank et al.): the speed controller asks for
+a fuel flow; acceleration and deceleration schedules and limit regulators bound it, and a
+min-max selection picks what reaches the valve::
+
+    u = max(decel, min(demand, accel, overspeed, T4))      then the metering range and slew
+
+Here the bounds are handed *to* the speed controller (:meth:`Protection.bounds`), which clamps
+its command between them and freezes its integrator when the clamp holds it -- so the anti-windup
+is the selection's, whichever loop has the fuel. Per tick, all as fuel at the burner, divided by
+the effectiveness (1 - beta) the ECU believes in, so that protection never blocks an
+accommodation of a confirmed loss:
+
+* **accel**: the fuel at which the quasi-steady surge margin K_p (paper Eq. 1) falls to
+  ``surge_margin_min`` or T4 reaches ``t4_max`` at the estimated speed (from the CLM's table);
+* **decel**: the fuel at which the fuel-air ratio falls to ``lean_far_margin`` x the lean
+  flameout limit;
+* **overspeed**: u_ss(N) + ``overspeed_gain`` (rpm_setpoint - N) (proportional regulator: the
+  steady fuel of the present speed at its setpoint -- 1 % below the limit -- more below, less
+  above);
+* **T4**: a one-step regulator on the measured EGT. At a given speed T4 is close to linear in
+  the burner fuel, T4 = T4_0(N) + s(N) u_b (the table), so the valve command that brings T4 back
+  to the limit is u_prev (T4_max - T4_0) / (T4 - T4_0), whatever the effectiveness;
+* **metering**: engine.toml's [fuel] range (the controller applies the slew).
+
+The effectiveness the schedules divide by is the larger of the one the ECU believes and the one
+the measured T4 shows (u_b = (T4 - T4_0) / s against the valve command): when a loss clears the
+fuel at the burner jumps before the FD has seen it, and the schedules must hold at once.
+
+Which bound holds the command is the tick's ``limiter``: 0 speed (none), 1 accel, 2 decel,
+3 overspeed, 4 T4, 5 metering max, 6 metering min. Pure: no I/O, no clock.
+"""
+
+from __future__ import annotations
+
+import enum
+import tomllib
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from turbojet_shared.envelope import QuasiSteadyTable
+from turbojet_shared.model import FuelLimits, ModelError
+
+__all__ = ["Limiter", "Limits", "Protection", "default_limits_path", "load_limits"]
+
+
+class Limiter(enum.IntEnum):
+    """Which loop has the fuel (trace ``limiter``)."""
+
+    SPEED = 0
+    ACCEL = 1
+    DECEL = 2
+    OVERSPEED = 3
+    T4 = 4
+    METERING_MAX = 5
+    METERING_MIN = 6
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class SpeedLimits(_Strict):
+    rpm_max: float = Field(gt=0.0)
+    rpm_setpoint: float = Field(gt=0.0)
+    overspeed_gain: float = Field(gt=0.0)
+
+
+class TemperatureLimits(_Strict):
+    t4_max_degC: float = Field(gt=0.0)
+    t4_gain: float = Field(gt=0.0, le=1.0)
+
+
+class Schedules(_Strict):
+    surge_margin_min: float = Field(gt=1.0)
+    lean_far_margin: float = Field(ge=1.0)
+    lean_far: float = Field(gt=0.0)
+
+
+class Limits(_Strict):
+    """``turbojet_shared/data/limits.toml``."""
+
+    speed: SpeedLimits
+    temperature: TemperatureLimits
+    schedules: Schedules
+
+    def summary(self) -> dict[str, float]:
+        """The limits a run is judged against (metrics.json ``protection.limits``)."""
+        return {"rpm_max": self.speed.rpm_max, "t4_max_degC": self.temperature.t4_max_degC,
+                "surge_margin_min": 1.0, "surge_margin_schedule": self.schedules.surge_margin_min}
+
+
+def default_limits_path() -> Path:
+    return Path(str(resources.files("turbojet_shared") / "data" / "limits.toml"))
+
+
+def load_limits(path: str | Path | None = None) -> Limits:
+    p = Path(path) if path is not None else default_limits_path()
+    try:
+        return Limits.model_validate(tomllib.loads(p.read_text(encoding="utf-8")))
+    except FileNotFoundError:
+        raise ModelError(f"limits file {p} does not exist") from None
+    except (tomllib.TOMLDecodeError, ValidationError) as exc:
+        raise ModelError(f"invalid limits file {p}: {exc}") from None
+
+
+def _crossing(ratios: np.ndarray, values: np.ndarray, level: float) -> float:
+    """The fuel ratio at which ``values`` (rising with the ratio; made monotone) reaches
+    ``level``, linear in between; the table's end where it never does."""
+    v = np.maximum.accumulate(values)
+    return float(np.interp(level, v, ratios))
+
+
+class Protection:
+    """Fuel bounds per tick from the schedules and limit regulators (see module docstring)."""
+
+    def __init__(self, limits: Limits, table: QuasiSteadyTable, fuel: FuelLimits) -> None:
+        self.limits, self.table, self.fuel = limits, table, fuel
+        sc, t4max = limits.schedules, limits.temperature.t4_max_degC
+        acc, dec, t40, slope = [], [], [], []
+        q = table.ratio
+        for i in range(len(table.rpm)):
+            r_surge = _crossing(q, -table.surge_margin[i], -sc.surge_margin_min)
+            r_t4 = _crossing(q, table.gas[i, :, 5], t4max)
+            r_lean = _crossing(q, table.fuel_air_ratio[i], sc.lean_far * sc.lean_far_margin)
+            acc.append(min(r_surge, r_t4) * table.u_ss[i])
+            dec.append(r_lean * table.u_ss[i])
+            # T4 ~ T4_0 + s u_b at this speed: a least-squares line over the table's ratios
+            s_i, t0_i = np.polyfit(q * table.u_ss[i], table.gas[i, :, 5], 1)
+            slope.append(max(s_i, 0.5))  # degC per g/s (>= 0.5: never divide by ~0)
+            t40.append(t0_i)
+        self.accel = np.array(acc)  # burner fuel, g/s, at table.rpm
+        self.decel = np.array(dec)
+        self._t4_0 = np.array(t40)
+        self._t4_s = np.array(slope)
+        self.limiter = Limiter.SPEED
+        self.lo = fuel.min
+        self.hi = fuel.max
+        self._lo_which = Limiter.METERING_MIN
+        self._hi_which = Limiter.METERING_MAX
+
+    def schedule(self, rpm: float) -> tuple[float, float]:
+        """(decel, accel) burner-fuel schedules at ``rpm`` (g/s)."""
+        g = self.table.rpm
+        return float(np.interp(rpm, g, self.decel)), float(np.interp(rpm, g, self.accel))
+
+    def bounds(self, rpm: float, t4: float, u_prev: float, effectiveness: float
+               ) -> tuple[float, float]:
+        """The command bounds (lo, hi) for this tick, g/s at the valve.
+
+        ``rpm``: estimated speed; ``t4``: measured (or reconstructed) T4; ``u_prev``: last
+        tick's valve command; ``effectiveness``: 1 - beta the ECU believes in."""
+        lim = self.limits
+        g_rpm = self.table.rpm
+        t4_0 = float(np.interp(rpm, g_rpm, self._t4_0))
+        s = float(np.interp(rpm, g_rpm, self._t4_s))
+        g_believed = max(float(effectiveness), 0.05)
+        g_seen = g_believed
+        if np.isfinite(t4) and u_prev > 1e-6:
+            g_seen = min(max((t4 - t4_0) / s / u_prev, 0.05), 1.5)
+        g_hi, g_lo = max(g_believed, g_seen), min(g_believed, g_seen)
+        dec, acc = self.schedule(rpm)
+        os_ = (self.table.steady_fuel(rpm)
+               + lim.speed.overspeed_gain * (lim.speed.rpm_setpoint - rpm))
+        hi_b, which = acc, Limiter.ACCEL
+        if os_ < hi_b:
+            hi_b, which = os_, Limiter.OVERSPEED
+        hi = hi_b / g_hi
+        t4max = lim.temperature.t4_max_degC
+        if np.isfinite(t4) and t4 > t4max and t4 > t4_0 + 1.0:
+            t4b = u_prev * (1.0 - lim.temperature.t4_gain * (t4 - t4max) / (t4 - t4_0))
+            if t4b < hi:
+                hi, which = t4b, Limiter.T4
+        lo, lo_which = dec / g_lo, Limiter.DECEL
+        if hi > self.fuel.max:
+            hi, which = self.fuel.max, Limiter.METERING_MAX
+        if lo < self.fuel.min:
+            lo, lo_which = self.fuel.min, Limiter.METERING_MIN
+        if lo > hi:  # flameout protection wins (max over min, as the selection)
+            hi = lo
+        self.lo, self.hi = lo, hi
+        self._lo_which, self._hi_which = lo_which, which
+        return lo, hi
+
+    def judge(self, demand: float, command: float) -> Limiter:
+        """Which loop had the fuel: the demand if it passed, else the bound that held it."""
+        if command < demand - 1e-9 and command >= self.hi - 1e-9:
+            self.limiter = self._hi_which
+        elif command > demand + 1e-9 and command <= self.lo + 1e-9:
+            self.limiter = self._lo_which
+        else:
+            self.limiter = Limiter.SPEED
+        return self.limiter
