@@ -131,8 +131,6 @@ class EcuProcess:
         self.plant_session: int | None = None
         self.assembler = SensorAssembler()
         self.plausibility = PlausibilityChecker()
-        self._y_last = np.full(len(SENSOR_MESSAGES), np.nan)  # last accepted sample each
-        self._substituted = np.zeros(len(SENSOR_MESSAGES), dtype=np.int64)
         self.stale_sets = 0
         self.stale_frames = 0
         self.unusable = 0
@@ -215,20 +213,13 @@ class EcuProcess:
                 if self._limited("drop:" + SENSOR_MESSAGES[i]):
                     self.log.warning("sample_dropped", message=SENSOR_MESSAGES[i], k=k,
                                      value=repr(float(y[i])))
-        # TODO(issue 11 <-> FD issue contract): the core is to treat NaN as a missing sample
-        # and, sustained, as a failed sensor (ecu/core.py, the lead's). Until it does, a NaN
-        # would poison its filters for good (checked: every later command is held), so the
-        # process substitutes the last accepted value of that sensor for at most
-        # max_substituted_ticks in a row and then treats the input as missing (degraded mode,
-        # then the fail-safe request). Pass ``checked`` unchanged once the core handles NaN.
-        self._substituted = np.where(dropped, self._substituted + 1, 0)
-        if (self._substituted > self.settings.max_substituted_ticks).any():
+        # a dropped sample goes to the core as NaN: the model's prediction stands in for it,
+        # and a sensor that keeps being dropped is failed there (ecu/fd/failure.py). With more
+        # channels dropped at once than the model can stand in for, the input is unusable
+        # (degraded mode, then the fail-safe request).
+        if int(dropped.sum()) > self.settings.max_dropped_sensors:
             return None
-        out = np.where(dropped, self._y_last, checked)
-        if np.isnan(out).any():  # no accepted value yet for a dropped sensor
-            return None
-        self._y_last = out
-        return out
+        return checked
 
     def step(self, sset: SensorSet, lateness_s: float, now: float) -> bool:
         """Step the core on one sensor set and send the batch; False if the set is outside
@@ -277,8 +268,6 @@ class EcuProcess:
         cfg = self.settings.core
         self.core = EcuCore(self.core.model, self.core.reference, cfg)
         self.plausibility.reset()
-        self._y_last[:] = np.nan
-        self._substituted[:] = 0
         self.assembler = SensorAssembler()
         self._ready.clear()
         self.last_k = None

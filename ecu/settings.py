@@ -76,9 +76,9 @@ class EcuSettings(BaseSettings):
                                       description="SecOC: largest |freshness - own clock|")
     failsafe_s: float = Field(default=0.1, gt=0.0, le=10.0, description=(
         "realtime: no usable sensor input for this long -> fail-safe request to the plant"))
-    max_substituted_ticks: int = Field(default=10, ge=0, le=1000, description=(
-        "a dropped sample is replaced by the last accepted one for at most this many ticks in "
-        "a row; longer -> the input counts as missing (degraded, then fail-safe)"))
+    max_dropped_sensors: int = Field(default=2, ge=0, le=5, description=(
+        "a set with more samples dropped (plausibility) than this is unusable -> degraded, then "
+        "fail-safe; fewer go to the core as NaN: the model stands in, sustained = failed sensor"))
     core: EcuConfig = EcuConfig()
 
     _file: ClassVar[Path | None] = None

@@ -14,10 +14,13 @@ from __future__ import annotations
 import argparse
 import sys
 
+from pydantic import ValidationError
+
 from turbojet_shared.bus import SPEC_HELP, environ_bus_default
 from turbojet_shared.cliargs import (
     bus_arg,
     cpus_arg,
+    format_validation_error,
     nonnegative_float_arg,
     positive_float_arg,
     seed_arg,
@@ -39,6 +42,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="truth model: 'linear' (the ECU's design model, default), 'clm' (the "
                    "component-level model, trimmed at the scenario's first reference speed) or "
                    "an engine TOML (linear)")
+    p.add_argument("--b-drift", type=float, default=0.0, metavar="X",
+                   help="clm: the fuel-path gain drifts by X per minute (default 0)")
     p.add_argument("--b-scale", type=positive_float_arg, default=1.0, metavar="X",
                    help="fuel-path gain of the plant (default 1): linear, B and D times X; "
                    "clm, the fuel reaching the burner times X")
@@ -99,11 +104,16 @@ def main(argv: list[str] | None = None) -> int:
         ticks = None if duration == 0 else max(1, round(duration / DT))
         loop = PlantLoop(scenario, args.seed,
                          DrillState(enabled=args.drills, arm_window_s=args.arm_window),
-                         plant=PlantOptions(model=args.model, b_scale=args.b_scale))
+                         plant=PlantOptions(model=args.model, b_scale=args.b_scale,
+                                            b_drift_per_min=args.b_drift))
         check_contract(loop.core.fuel)
         ids = receive_ids()
     except (ScenarioError, ModelError, DbcError) as exc:
         print(f"plant_sim: {exc}", file=sys.stderr)
+        return 2
+    except ValidationError as exc:  # the plant options (e.g. --b-drift without --model clm)
+        print(f"plant_sim: {format_validation_error('invalid plant options:', exc)}",
+              file=sys.stderr)
         return 2
     log = configure_logging(args.log_level, "plant")
     try:

@@ -7,8 +7,8 @@ carry no Tick and belong to the ``PLANT_TRUTH_RPM`` before them):
 ``PLANT_SENS_RPM, _P2, _T2, _P4, _T4`` (Tick = k mod 65536, FuelCmdStale, DrillActive),
 ``PLANT_TRUTH_RPM`` (Tick, true RPM), ``PLANT_TRUTH_FAULT_A``, ``PLANT_TRUTH_FAULT_B`` (the
 actuator loss and sensor biases in force at k: the ``beta_true`` / ``bias_true_<S>`` columns of
-the offline trace), ``PLANT_TRUTH_ENGINE`` (Tick, surge margin, thrust, the engine flags of
-:class:`~plant_sim.core.EngineFlags`: the ``surge_margin``, ``thrust_n``, ``engine_flags``
+the offline trace), ``PLANT_TRUTH_ENGINE`` (Tick, surge margin, true T4, the engine flags of
+:class:`~plant_sim.core.EngineFlags`: the ``surge_margin``, ``t4_true``, ``engine_flags``
 columns).
 
 Drills (``TESTER_DRILL`` -> ``PLANT_DRILL_ACK``), see :class:`DrillState`.
@@ -105,7 +105,7 @@ def engine_signals(tick: int, sample: PlantSample) -> dict[str, float | int]:
         "Overspeed": int(EngineFlags.OVERSPEED in f),
         "SolverFail": int(EngineFlags.SOLVER_FAIL in f),
         "SurgeMargin": min(max(sample.surge_margin, 0.0), 6.5535) if modelled else 0.0,
-        "ThrustN": min(max(sample.thrust_n, 0.0), 16383.5) if modelled else 0.0,
+        "T4True": min(max(float(sample.x_true[6]), 0.0), 3276.7),
         "ComponentModel": int(modelled),
     }
 

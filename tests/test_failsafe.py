@@ -20,6 +20,7 @@ from hypothesis import strategies as st
 from ecu.config import EcuConfig
 from ecu.core import EcuCore, design_model
 from ecu.plausibility import PlausibilityChecker
+from ecu.status import Mode
 from plant_sim.frames import DrillState, Result
 from turbojet_shared.bus import open_bus, start_broker
 from turbojet_shared.model import TS
@@ -84,7 +85,7 @@ def test_core_fuel_command_always_finite_and_within_limits(rows, t0):
         assert math.isfinite(u) and fuel.min <= u <= fuel.max, (i, row, u)
 
 
-def test_process_substitutes_then_treats_sustained_drops_as_missing():
+def test_process_hands_dropped_samples_to_the_core_which_fails_the_sensor():
     from ecu.frames import SensorSet
     from ecu.process import EcuProcess
     from ecu.settings import load_settings
@@ -95,12 +96,15 @@ def test_process_substitutes_then_treats_sustained_drops_as_missing():
         for k in range(5):
             assert proc.step(SensorSet(k, Y0.copy(), 0.0, 0.0), 0.0, 0.0)
         wild = Y0.copy()
-        wild[0] = 59000.0  # in range, impossible in 10 ms: dropped, last value substituted
-        for k in range(5, 5 + proc.settings.max_substituted_ticks):
+        wild[0] = 59000.0  # in range, impossible in 10 ms: dropped, NaN to the core
+        for k in range(5, 16):
             assert proc.step(SensorSet(k, wild.copy(), 0.0, 0.0), 0.0, 0.0)
-        assert not proc.step(SensorSet(15, wild.copy(), 0.0, 0.0), 0.0, 0.0)  # sustained
-        assert proc.unusable == 1 and proc.plausibility.drops == 11
-        assert proc.frames()["rejected"]["range"] == 11
+        assert proc.core.failure.failed[0] and proc.core.status.mode == Mode.SENSOR_FAILED
+        assert proc.plausibility.drops == 11 and proc.frames()["rejected"]["range"] == 11
+        three = Y0.copy()
+        three[:3] = [59000.0, 9000.0, 600.0]  # more dropped than the model can stand in for
+        assert not proc.step(SensorSet(16, three, 0.0, 0.0), 0.0, 0.0)
+        assert proc.unusable == 1
     finally:
         cleanup()
 

@@ -159,6 +159,25 @@ def test_lockstep_rig_metrics_equal_simulate(lockstep_run, short_scenario, capsy
         assert (out / "run" / f).exists(), f
 
 
+def test_lockstep_rig_on_the_clm_equals_simulate(short_scenario, tmp_path, capsys):
+    """The component-level plant and the envelope ECU as processes: the same numbers as
+    offline, the protection block included (judged on the wire's true T4 and surge margin)."""
+    args = ["--scenario", str(short_scenario), "--plant-model", "clm", "--plant-b-scale", "0.95"]
+    proc = _turbojet("run", *args, "--mode", "lockstep", "--bus", "remote",
+                     "--out", str(tmp_path / "run"))
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert cli(["simulate", *args, "--out", str(tmp_path / "sim")]) == 0
+    capsys.readouterr()
+    sim = json.loads((tmp_path / "sim" / "metrics.json").read_text())
+    rig = json.loads((tmp_path / "run" / "metrics.json").read_text())
+    for key in ("faults", "false_alarms", "tracking", "protection"):
+        assert rig[key] == sim[key], key
+    assert rig["protection"]["observed"]["surge_margin_min"] > 1.0
+    assert any(f["detected"] for f in rig["faults"])
+    cols = decode_bus_log(tmp_path / "run" / "bus.log").cols
+    assert np.all(np.isfinite(cols["surge_margin"])) and np.all(np.isfinite(cols["limiter"]))
+
+
 def test_lockstep_trace_equals_offline_trace(lockstep_run, short_scenario):
     out, _ = lockstep_run
     cols = decode_bus_log(out / "run" / "bus.log").cols

@@ -8,8 +8,8 @@ beyond ``max_ticks`` rows, is refused (``stale``): the rows are bounded by the s
 the log's time span, whatever a sender puts in its Tick.
 
 * ``PLANT_SENS_<S>`` (Tick): ``<s>_meas``, flags ``fuel_cmd_stale``, ``drill_active``;
-* ``PLANT_TRUTH_ENGINE`` (Tick): ``surge_margin``, ``thrust_n`` (NaN when ComponentModel = 0),
-  ``engine_flags``;
+* ``PLANT_TRUTH_ENGINE`` (Tick): ``surge_margin`` (NaN when ComponentModel = 0), ``t4_true``,
+  ``engine_flags`` (thrust is offline only);
 * ``PLANT_TRUTH_RPM`` (Tick): ``rpm_true``; ``PLANT_TRUTH_FAULT_A``/``_B`` carry no Tick and
   belong to the ``PLANT_TRUTH_RPM`` sent before them: ``beta_true``, ``bias_true_<S>``;
 * ``ECU_STATUS`` (Tick): ``rpm_ref``, ``mode``, ``act_detected``, ``sens_detected``,
@@ -59,7 +59,7 @@ ECU_COLS = ("rpm_ref", "mode", "act_detected", "sens_detected", "isolated", "fue
             "lateness_us", "compute_us", "limiter", "learning", "health_beta", "achievable_rpm",
             "sensor_hold", "sensors_failed")
 PLANT_COLS = ("rpm_true", "beta_true", *(f"bias_true_{s}" for s in SENSORS),
-              "surge_margin", "thrust_n", "engine_flags",
+              "surge_margin", "t4_true", "engine_flags",
               *(f"{s.lower()}_meas" for s in SENSORS), "fuel_cmd_stale", "drill_active")
 CONTROLLERS = ("pi", "smc")
 SENSOR_FD = ("glr", "pam")
@@ -168,7 +168,7 @@ def decode_bus_log(path: str | Path, keys: KeyRing | None = None,
                     continue
                 modelled = bool(sg["ComponentModel"])
                 rows["surge_margin"][k] = sg["SurgeMargin"] if modelled else np.nan
-                rows["thrust_n"][k] = sg["ThrustN"] if modelled else np.nan
+                rows["t4_true"][k] = sg["T4True"]
                 rows["engine_flags"][k] = (sg["Surge"] | sg["Flameout"] << 1
                                            | sg["Overspeed"] << 2 | sg["SolverFail"] << 3)
             elif name == "ECU_STATUS":

@@ -7,7 +7,7 @@ for sensor biases, 0..1 for the actuator loss):
 - true states ``rpm_true, p2_true, t2_true, p3_true, t3_true, p4_true, t4_true``
 - measurements ``rpm_meas, p2_meas, t2_meas, p4_meas, t4_meas``
 - ``bias_true_<S>`` for S in RPM, P2, T2, P4, T4
-- the truth model's engine health: ``surge_margin`` (K_p, paper Eq. 1), ``thrust_n`` (N) -- NaN
+- the truth model's engine health: ``surge_margin`` (K_p, paper Eq. 1), ``thrust_n`` (N, offline only) -- NaN
   for the linear model, which has neither -- and ``engine_flags`` (bits of
   ``plant_sim.core.EngineFlags``: 1 surge, 2 flameout, 4 overspeed, 8 solver not converged)
 - ECU: ``beta_hat, d_beta, bias_hat_glr_<S>, stat_glr_<S>, bias_hat_pam_<S>, stat_pam_<S>``,

@@ -267,6 +267,8 @@ def run(args: argparse.Namespace) -> int:
                 plant_cmd += ["--model", str(args.plant_model)]
             if args.plant_b_scale != 1.0:
                 plant_cmd += ["--b-scale", repr(args.plant_b_scale)]
+            if args.plant_b_drift != 0.0:
+                plant_cmd += ["--b-drift", repr(args.plant_b_drift)]
             t_plant = time.monotonic()
             plant = _spawn(plant_cmd, out / "plant.log")
             wait_until = None

@@ -35,7 +35,7 @@ COLUMN_SIGNALS: dict[str, tuple[str, str]] = {
     "bias_true_P4": ("PLANT_TRUTH_FAULT_B", "BiasP4"),
     "bias_true_T4": ("PLANT_TRUTH_FAULT_B", "BiasT4"),
     "surge_margin": ("PLANT_TRUTH_ENGINE", "SurgeMargin"),
-    "thrust_n": ("PLANT_TRUTH_ENGINE", "ThrustN"),
+    "t4_true": ("PLANT_TRUTH_ENGINE", "T4True"),
     "beta_hat": ("ECU_ACT_FD", "BetaHat"),
     "health_beta": ("ECU_PROTECT", "HealthBeta"),
     "achievable_rpm": ("ECU_PROTECT", "AchievableRpm"),
