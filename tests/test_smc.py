@@ -525,3 +525,28 @@ def test_theorem2_bound_and_reaching_condition(model):
     # once inside, the reference step (a matched disturbance S_r dy_r < rho) never leaves it
     first_in = next(i for i, (a, _) in enumerate(sig) if a <= strong.delta)
     assert all(a <= strong.delta for a, _ in sig[first_in:])
+
+
+def test_one_smc_design_is_stable_against_every_model_of_the_envelope_bank():
+    """Issue 10 item 1: the SMC designed once on the CLM at 27 000 rpm, its closed loop with
+    every grid model and every half-way model of the bank (scripts/smc_envelope_stability.py)."""
+    import importlib.util
+    from pathlib import Path
+
+    from turbojet_shared.envelope import ModelBank
+    from ecu.control.smc import closed_loop_eigenvalues
+
+    path = Path(__file__).resolve().parents[1] / "scripts" / "smc_envelope_stability.py"
+    spec = importlib.util.spec_from_file_location("smc_env", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    radii = {rpm: rad for rpm, rad, _ in mod.rows()}
+    assert len(radii) >= 50 and max(radii.values()) < 1.0
+    # the check can fail: a plant whose fuel acts the other way round is unstable in this loop
+    bank = ModelBank.load()
+    from ecu.config import EcuConfig
+
+    smc = IntegralSMC(bank.at(27000.0), EcuConfig().smc)
+    good = bank.at(27000.0)
+    bad = dataclasses.replace(good, Gamma=-good.Gamma)
+    assert np.abs(closed_loop_eigenvalues(smc, bad)).max() > 1.0

@@ -492,3 +492,23 @@ class IntegralSMC:
             "Sr_yr_max": sr_yr,
             "u_n_max_g_s": self.rho / self._lam0,  # |u_N| <= rho / Lambda0 fault-free
         }
+
+
+def closed_loop_eigenvalues(smc: IntegralSMC, plant: DiscreteModel, beta: float = 0.0) -> Array:
+    """Eigenvalues of the linear closed loop of ``smc`` (designed on its own model) with another
+    model ``plant`` (a neighbour in the envelope's bank): x~ = [e_r; x] with the plant's A~, B~_u
+    and the law's linear part inside the boundary layer, u = -(K + rho/delta S) x~ / Lambda0,
+    reconfigured by beta on a plant that lost beta (docs/ftc.md, "Over the envelope"). Stable
+    when every |lambda| < 1."""
+    d = smc.design
+    n = plant.n
+    a = np.zeros((n + 1, n + 1))
+    a[0, 0] = 1.0
+    a[0, 1:] = -d.ts * plant.C[0]
+    a[1:, 1:] = plant.Phi
+    bu = np.zeros(n + 1)
+    bu[1:] = plant.Gamma[:, 0]
+    gain = (d.S @ d.A_aug - d.phi_s * d.S + (smc.rho / smc.delta) * d.S) / d.lambda0
+    # the law divides by (1 - beta) and the plant multiplies by (1 - beta): the loop gain is kept
+    a_cl = a - np.outer(bu, gain[0])
+    return np.linalg.eigvals(a_cl)

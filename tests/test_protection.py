@@ -1,0 +1,121 @@
+"""Engine protection (issue 10): schedules, the min-max selection, authority, honest modes."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from ecu.config import EcuConfig
+from ecu.protection import Limiter, Protection, load_limits
+from ecu.status import Mode
+from plant_sim.build import PlantOptions
+from turbojet.runs import offline_run
+from turbojet_shared.envelope import QuasiSteadyTable
+from turbojet_shared.model import load_engine_data
+from turbojet_shared.scenario import Fault, Reference, Scenario
+
+
+@pytest.fixture(scope="module")
+def prot():
+    return Protection(load_limits(), QuasiSteadyTable.load(), load_engine_data().fuel)
+
+
+def test_schedules_bracket_the_operating_line_with_the_documented_margins(prot):
+    t, lim = prot.table, prot.limits
+    ok = t.rpm <= lim.speed.rpm_max  # above the limit the T4 limit is under the steady fuel
+    assert np.all(prot.decel < t.u_ss) and np.all(t.u_ss[ok] < prot.accel[ok])
+    for i in np.flatnonzero(ok):
+        q = prot.accel[i] / t.u_ss[i]
+        km = np.interp(q, t.ratio, t.surge_margin[i])
+        t4 = np.interp(q, t.ratio, t.gas[i, :, 5])
+        # the accel schedule stops at the first of: K_p margin, T4 limit
+        assert km >= lim.schedules.surge_margin_min - 1e-3
+        assert t4 <= lim.temperature.t4_max_degC + 1.0
+        assert np.isclose(km, lim.schedules.surge_margin_min, atol=2e-3) or np.isclose(
+            t4, lim.temperature.t4_max_degC, atol=1.0)
+        far = np.interp(prot.decel[i] / t.u_ss[i], t.ratio, t.fuel_air_ratio[i])
+        assert far == pytest.approx(lim.schedules.lean_far * lim.schedules.lean_far_margin,
+                                    rel=2e-3)
+
+
+def test_bounds_divide_by_the_effectiveness_so_an_accommodation_is_not_blocked(prot):
+    t4_line = float(np.interp(27000, prot.table.rpm, prot.table.gas[:, 20, 5]))
+    lo1, hi1 = prot.bounds(27000.0, float("nan"), 100.0, 1.0)
+    lo2, hi2 = prot.bounds(27000.0, float("nan"), 200.0, 0.5)
+    assert hi2 == pytest.approx(min(2 * hi1, prot.fuel.max)) and lo2 == pytest.approx(2 * lo1)
+    assert prot.judge(300.0, hi2) in (Limiter.ACCEL, Limiter.METERING_MAX)
+    assert prot.judge(100.0, 100.0) is Limiter.SPEED
+    # a measured T4 that says the fuel at the burner is higher than believed wins
+    _, hi3 = prot.bounds(27000.0, 990.0, 200.0, 0.5)
+    assert hi3 < hi2
+    assert t4_line < 990.0
+
+
+def test_the_t4_regulator_and_the_overspeed_regulator_cut_the_fuel(prot):
+    # T4 100 degC over its limit: the fuel is cut below the last command, by the T4 regulator
+    # or by the accel schedule at the effectiveness the hot T4 shows (whichever is lower)
+    _, hi = prot.bounds(27000.0, 1100.0, 154.0, 1.0)
+    assert hi < 0.95 * 154.0 and prot._hi_which in (Limiter.T4, Limiter.ACCEL)
+    lim = prot.limits
+    hard = lim.model_copy(update={"temperature": lim.temperature.model_copy(
+        update={"t4_gain": 1.0})})  # a harder regulator takes over
+    p2 = Protection(hard, prot.table, prot.fuel)
+    _, hi2 = p2.bounds(27000.0, 1100.0, 154.0, 1.0)
+    assert p2._hi_which is Limiter.T4 and hi2 < hi
+    _, hi = prot.bounds(29900.0, float("nan"), 150.0, 1.0)
+    assert prot._hi_which is Limiter.OVERSPEED and hi < prot.table.steady_fuel(29900.0)
+
+
+def run(sc, **cfg):
+    return offline_run(sc, EcuConfig(ecu_model="envelope", **cfg), seed=1,
+                       plant=PlantOptions(model="clm"))
+
+
+def test_big_steps_stay_within_every_limit_and_the_limiters_act():
+    sc = Scenario(name="steps", duration_s=16.0, seed=1,
+                  reference=Reference(rpm=[(0.0, 19000.0), (2.0, 29000.0), (8.0, 19000.0)]))
+    lim = load_limits()
+    for controller in ("smc", "pi"):
+        c = run(sc, controller=controller)
+        assert np.nanmax(c["rpm_true"]) <= lim.speed.rpm_max
+        assert np.nanmax(c["t4_true"]) <= lim.temperature.t4_max_degC
+        assert np.nanmin(c["surge_margin"]) > 1.0
+        used = set(np.unique(c["limiter"]).astype(int))
+        assert {Limiter.SPEED, Limiter.ACCEL} <= used, used
+        assert abs(np.mean((c["rpm_true"] - c["rpm_ref"])[c["t"] > 14.0])) < 30.0  # back on ref
+        assert not np.any(c["act_detected"]) and not np.any(c["sens_detected"])
+
+
+def test_an_unreachable_reference_is_saturated_with_the_achievable_speed():
+    sc = Scenario(name="l70", duration_s=12.0, seed=1, reference=Reference(rpm=[(0.0, 28000.0)]),
+                  faults=[Fault(target="actuator", kind="loss", onset_s=5.0, magnitude=0.7)])
+    c = run(sc)
+    late = c["t"] > 9.0
+    assert np.all(c["mode"][late] == Mode.SATURATED)
+    fuel_max = 0.3 * load_engine_data().fuel.max  # what reaches the burner at full stroke
+    achievable = float(np.interp(fuel_max, QuasiSteadyTable.load().u_ss,
+                                 QuasiSteadyTable.load().rpm))
+    assert np.nanmean(c["achievable_rpm"][late]) == pytest.approx(achievable, rel=0.02)
+    assert abs(np.mean(c["rpm_true"][late]) - achievable) < 300.0  # holds the best safe speed
+    assert np.all(c["limiter"][late] == Limiter.METERING_MAX)
+
+
+def test_the_pi_never_claims_an_accommodation_and_integrates_the_raw_rpm():
+    loss = Scenario(name="l", duration_s=9.0, seed=1, reference=Reference(rpm=[(0.0, 27000.0)]),
+                    faults=[Fault(target="actuator", kind="loss", onset_s=5.0, magnitude=0.3)])
+    c = run(loss, controller="pi")
+    assert np.any(c["act_detected"])
+    assert Mode.ACTUATOR_ACCOMMODATED not in set(c["mode"].astype(int))
+    assert Mode.ACTUATOR_DETECTED in set(c["mode"].astype(int))
+    s = run(loss)  # the SMC does accommodate
+    assert Mode.ACTUATOR_ACCOMMODATED in set(s["mode"].astype(int))
+    bias = Scenario(name="b", duration_s=10.0, seed=1, reference=Reference(rpm=[(0.0, 27000.0)]),
+                    faults=[Fault(target="RPM", kind="bias", onset_s=5.0, magnitude=0.02)])
+    raw = run(bias, controller="pi")
+    rec = run(bias, controller="pi-rec")
+    late = raw["t"] > 8.0
+    # the baseline follows the biased sensor (true speed 2 % low); PI with reconstruction not
+    assert np.mean(raw["rpm_true"][late]) == pytest.approx(27000.0 / 1.02 * 1.0, rel=2e-3) or \
+        np.mean(raw["rpm_true"][late]) < 27000.0 - 400.0
+    assert abs(np.mean(rec["rpm_true"][late]) - 27000.0) < 30.0
+    assert Mode.SENSOR_RECONSTRUCTED not in set(raw["mode"].astype(int))
