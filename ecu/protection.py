@@ -180,8 +180,7 @@ class Protection:
             hi, which = self.fuel.max, Limiter.METERING_MAX
         if lo < self.fuel.min:
             lo, lo_which = self.fuel.min, Limiter.METERING_MIN
-        if lo > hi:  # flameout protection wins (max over min, as the selection)
-            hi = lo
+        hi = max(hi, lo)
         self.lo, self.hi = lo, hi
         self._lo_which, self._hi_which = lo_which, which
         return lo, hi

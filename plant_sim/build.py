@@ -38,7 +38,7 @@ class PlantOptions(BaseModel):
                                    "drifts by this much per minute (wear; 0: constant)")
 
     @model_validator(mode="after")
-    def _drift_is_clm(self) -> "PlantOptions":
+    def _drift_is_clm(self) -> PlantOptions:
         if self.b_drift_per_min != 0.0 and self.model != "clm":
             raise ValueError("b_drift_per_min needs the component-level plant (model 'clm')")
         return self

@@ -35,7 +35,7 @@ from plant_sim.clm import ClmOutputs, ComponentLevelModel
 from plant_sim.core import Array, EngineFlags, PlantBase, PlantSample
 from turbojet_shared.model import SENSORS, TS, FuelLimits
 
-__all__ = ["ClmPlantCore", "SENSOR_STATES"]
+__all__ = ["SENSOR_STATES", "ClmPlantCore"]
 
 #: state index of each sensor (y = [RPM, P2, T2, P4, T4] = states 1, 2, 3, 6, 7; paper Eq. 12)
 SENSOR_STATES = np.array([0, 1, 2, 5, 6])

@@ -18,7 +18,8 @@ from ecu.control.smc import IntegralSMC, closed_loop_eigenvalues
 from turbojet_shared.envelope import ModelBank
 
 
-def rows(cfg: EcuConfig = EcuConfig()):
+def rows(cfg: EcuConfig | None = None):
+    cfg = cfg or EcuConfig()
     bank = ModelBank.load()
     smc = IntegralSMC(bank.at(cfg.smc.design_rpm), cfg.smc)
     speeds = sorted(set(bank.rpm.tolist()) | set(((bank.rpm[:-1] + bank.rpm[1:]) / 2).tolist()))

@@ -94,12 +94,12 @@ def test_an_isolated_bias_keeps_converging_and_the_rpm_has_no_lasting_offset(fd)
 def test_absurd_samples_fail_the_sensor_for_good_and_the_model_stands_in():
     sc = steady(duration=9.0)
     modes, events = [], []
-    import ecu.core as core
+    from ecu import core
 
     orig = core.EcuCore.step
 
     def step(self, y, t):
-        k = int(round(t / 0.01))
+        k = round(t / 0.01)
         if 600 <= k < 610:  # ten ticks of an RPM sensor gone mad
             y = y.copy()
             y[0] = 39000.0 + 50.0 * (k - 600)

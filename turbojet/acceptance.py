@@ -105,7 +105,7 @@ def evaluate(case: Case, config: EcuConfig | None = None) -> dict:
                    else f"bias_hat_{case.sensor_fd}_{f.target}")
         est = None
         if delay is not None:
-            k0 = int(round((f.onset_s + delay + 1.0) / TS))
+            k0 = round((f.onset_s + delay + 1.0) / TS)
             w = cols[est_col][k0:k0 + 20]
             est = float(np.nanmean(w)) if w.size else None
         est_ok = est is not None and abs(est - f.magnitude) <= EST_TOL * abs(f.magnitude)

@@ -68,7 +68,7 @@ class ModelBank:
         self.ts = models[0].ts
 
     @classmethod
-    def load(cls, folder: str | Path | None = None, ts: float = TS) -> "ModelBank":
+    def load(cls, folder: str | Path | None = None, ts: float = TS) -> ModelBank:
         d = Path(folder) if folder is not None else default_envelope_dir()
         files = sorted(d.glob("linear_*.toml"))
         if not files:
@@ -118,7 +118,7 @@ class _TableFile(BaseModel):
     fuel_air_ratio: list[list[float]]
 
     @model_validator(mode="after")
-    def _shapes(self) -> "_TableFile":
+    def _shapes(self) -> _TableFile:
         n, m = len(self.rpm), len(self.ratio)
         if n < 2 or m < 2:
             raise ValueError("rpm and ratio need at least two grid values each")
@@ -147,7 +147,7 @@ class QuasiSteadyTable:
     fuel_air_ratio: Array  # (n, m)
 
     @classmethod
-    def load(cls, folder: str | Path | None = None) -> "QuasiSteadyTable":
+    def load(cls, folder: str | Path | None = None) -> QuasiSteadyTable:
         d = Path(folder) if folder is not None else default_envelope_dir()
         p = d / "quasi_steady.toml"
         try:

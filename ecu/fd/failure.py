@@ -75,7 +75,6 @@ class SensorFailure:
             bad |= self._jump > self.step_max  # NaN last (first tick): no rate check
         self._run[bad] += 1
         self._run[~bad] = 0
-        ok = ~bad
         self._last[:] = y
         self.implausible[:] = bad
         self._new = (self._run >= self.fail_ticks) & ~self.failed

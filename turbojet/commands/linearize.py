@@ -19,6 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
+from turbojet_shared.cliargs import positive_float_arg
+
 __all__ = ["add_parser", "comparison_table", "engine_file_dict", "parse_grid"]
 
 
@@ -36,16 +38,6 @@ def parse_grid(text: str) -> list[float]:
     return [r1 + i * step for i in range(n)]
 
 
-def _rpm(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"--rpm wants a speed in rpm, got {text!r}") from None
-    if not (np.isfinite(v) and v > 0):
-        raise argparse.ArgumentTypeError(f"--rpm wants a speed > 0, got {text!r}")
-    return v
-
-
 def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "linearize",
@@ -56,7 +48,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--plant-model", choices=("clm",), default="clm",
                    help="the nonlinear model to linearize")
     where = p.add_mutually_exclusive_group(required=True)
-    where.add_argument("--rpm", type=_rpm, help="one steady state: writes DIR/linear.toml")
+    where.add_argument("--rpm", type=positive_float_arg,
+                       help="one steady state: writes DIR/linear.toml")
     where.add_argument("--grid", type=parse_grid, metavar="R1:R2:STEP",
                        help="one file per speed: DIR/linear_<rpm>.toml")
     p.add_argument("--out", type=Path, required=True, help="output folder")
@@ -87,7 +80,7 @@ def quasi_steady_table(clm, speeds: list[float], ratios: list[float]) -> dict:
 
     u_ss, ndot, gas, km, far, missing = [], [], [], [], [], 0
     for rpm in speeds:
-        st0, u0, out0 = clm.trim(rpm)
+        st0, u0, _out0 = clm.trim(rpm)
         u_ss.append(float(u0))
         row_n = np.full(len(ratios), np.nan)
         row_g = np.full((len(ratios), 6), np.nan)
