@@ -93,8 +93,22 @@ def plot_compare(
     runs: dict[str, Columns], faults: list[Fault], path: Path, title: str
 ) -> Path:
     """Fuel, RPM, P4 and T4 of several runs of one scenario and seed overlaid, like the paper's
-    Fig. 3c-f / 4c-f (SMC-FTC against PI, and FTC on against off)."""
-    fig, axes = plt.subplots(4, 1, figsize=(9, 10), sharex=True)
+    Fig. 3c-f / 4c-f (SMC-FTC against PI, and FTC on against off); with engine protection on
+    (envelope ECU) a fifth panel shows which loop had the fuel (``limiter``)."""
+    from ecu.protection import Limiter
+
+    limited = any("limiter" in c and np.isfinite(c["limiter"]).any() for c in runs.values())
+    fig, axes = plt.subplots(5 if limited else 4, 1, figsize=(9, 12 if limited else 10),
+                             sharex=True)
+    if limited:
+        for label, c in runs.items():
+            axes[4].step(c["t"], c["limiter"], where="post", lw=0.9, label=label)
+        axes[4].set_yticks([m.value for m in Limiter], [m.name.lower() for m in Limiter],
+                           fontsize=7)
+        axes[4].set_ylabel("limiter (has the fuel)")
+        axes[4].grid(alpha=0.3)
+        _onsets(axes[4], faults)
+        axes[4].legend(loc="best", fontsize=8)
     first = next(iter(runs.values()))
     axes[1].plot(first["t"], first["rpm_ref"], "k--", lw=1, label="reference")
     for label, c in runs.items():
@@ -108,7 +122,7 @@ def plot_compare(
         a.grid(alpha=0.3)
     axes[0].legend(loc="best", fontsize=8)
     axes[1].legend(loc="best", fontsize=8)
-    axes[3].set_xlabel("time [s]")
+    axes[-1].set_xlabel("time [s]")
     fig.suptitle(title)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
