@@ -23,26 +23,26 @@ def seed_arg(text: str) -> int:
     return value
 
 
-def positive_float_arg(text: str) -> float:
-    """A finite number > 0 (scale factors)."""
+def _finite_float(text: str, *, strict: bool) -> float:
+    """A finite number above 0 (``strict``) or at least 0; the message says which."""
     try:
         value = float(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not (math.isfinite(value) and value > 0.0):
-        raise argparse.ArgumentTypeError(f"expected a finite number > 0, got {text!r}")
+    if not (math.isfinite(value) and (value > 0.0 if strict else value >= 0.0)):
+        bound = "> 0" if strict else ">= 0"
+        raise argparse.ArgumentTypeError(f"expected a finite number {bound}, got {text!r}")
     return value
+
+
+def positive_float_arg(text: str) -> float:
+    """A finite number > 0 (scale factors)."""
+    return _finite_float(text, strict=True)
 
 
 def nonnegative_float_arg(text: str) -> float:
     """A finite number >= 0 (durations where 0 means "until signalled")."""
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not (math.isfinite(value) and value >= 0.0):
-        raise argparse.ArgumentTypeError(f"expected a finite number >= 0, got {text!r}")
-    return value
+    return _finite_float(text, strict=False)
 
 
 def cpus_arg(text: str) -> list[int]:
