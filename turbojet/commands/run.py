@@ -222,6 +222,9 @@ def run(args: argparse.Namespace) -> int:
         raise KeyboardInterrupt
 
     signal.signal(signal.SIGTERM, _term)
+    # Ctrl-C stops the rig even where it was started with SIGINT ignored (a background job of
+    # a non-interactive shell inherits SIG_IGN, and Python then never raises KeyboardInterrupt)
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     try:
         try:
             if spec.kind == "remote" and spec.channel is None:
