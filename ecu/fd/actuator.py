@@ -26,6 +26,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
+from ecu.fd.linalg import solve as _solve
 from ecu.schedule import DesignSchedule
 from turbojet_shared.model import DiscreteModel
 
@@ -83,6 +84,18 @@ class ActuatorFD:
         self.innovation = np.zeros(p)
         self._eye = np.eye(n + 1)
         self._d_off = np.zeros(n)
+        # preallocated work arrays of step() (no allocation per tick but the gain's solve)
+        self._zp = np.zeros(n + 1)
+        self._tn = np.zeros(n)
+        self._tz = np.zeros(n + 1)
+        self._tp = np.zeros(p)
+        self._a = np.zeros((n + 1, n + 1))
+        self._pp = np.zeros((n + 1, n + 1))
+        self._pc = np.zeros((n + 1, p))
+        self._s = np.zeros((p, p))
+        self._ikc = np.zeros((n + 1, n + 1))
+        self._kr = np.zeros((n + 1, p))
+        self._krk = np.zeros((n + 1, n + 1))
         #: the learned health baseline the statistic tests against (ecu/fd/health.py; 0: none)
         self.beta_ref = 0.0
 
@@ -108,25 +121,47 @@ class ActuatorFD:
             self._phi[:n, :n] = sc.Phi
             self._gamma, self._d, self.u0 = sc.Gamma, sc.D, sc.u0
             self.z[:n] += sc.dx0
-        # Eq. 21: Phi_xb with Upsilon_f = -Gamma u[k-1]; Eq. 24 prediction
-        self._phi[:n, n] = -self._gamma * u_prev
-        z_pred = self._phi @ self.z
-        z_pred[:n] += self._gamma * (u_prev - self.u0)
+        # Eq. 21: Phi_xb with Upsilon_f = -Gamma u[k-1]; Eq. 24 prediction. (np.dot into
+        # preallocated arrays and LAPACK's dgesv directly: on these 8 x 8 matrices the cost is
+        # the call overhead, which np.matmul and np.linalg.solve have several times over.)
+        phi, cz, zp, dot = self._phi, self._cz, self._zp, np.dot
+        du = u_prev - self.u0
+        np.multiply(self._gamma, -u_prev, out=phi[:n, n])
+        dot(phi, self.z, out=zp)
+        np.multiply(self._gamma, du, out=self._tn)
+        np.add(zp[:n], self._tn, out=zp[:n])
         if sc is not None:  # the on-board model's prediction (hybrid KF)
             u_eff = (1.0 - self.z[n]) * u_prev
-            z_pred[:n] += sc.offset(self.z[:n], u_eff, z_pred[:n], self._d_off)
+            zp[:n] += sc.offset(self.z[:n], u_eff, zp[:n], self._d_off)
         # Eq. 22 with lambda as divisor (docs/fd.md)
-        p_pred = self._phi @ self.P @ self._phi.T / self.lam + self._q
+        pp = self._pp
+        dot(phi, self.P, out=self._a)
+        dot(self._a, phi.T, out=pp)
+        np.divide(pp, self.lam, out=pp)
+        np.add(pp, self._q, out=pp)
         # Eq. 21, 25: C_xb = [C, Theta_f], Theta_f = -D u[k-1]
-        self._cz[:, n] = -self._d * u_prev
-        eps = y_dev - self._cz @ z_pred - self._d * (u_prev - self.u0)
-        pc = p_pred @ self._cz.T
-        s = self._cz @ pc + self._r
-        k_gain = np.linalg.solve(s, pc.T).T  # Eq. 23
-        self.z = z_pred + k_gain @ eps
-        ikc = self._eye - k_gain @ self._cz  # Eq. 26 in Joseph form (keeps P symmetric > 0)
-        self.P = ikc @ p_pred @ ikc.T + k_gain @ self._r @ k_gain.T
-        self.innovation[:] = eps
+        np.multiply(self._d, -u_prev, out=cz[:, n])
+        eps = self.innovation
+        dot(cz, zp, out=eps)
+        np.subtract(y_dev, eps, out=eps)
+        np.multiply(self._d, du, out=self._tp)
+        np.subtract(eps, self._tp, out=eps)
+        pc = self._pc
+        dot(pp, cz.T, out=pc)
+        dot(cz, pc, out=self._s)
+        np.add(self._s, self._r, out=self._s)
+        k_gain = _solve(self._s, pc.T).T  # Eq. 23
+        dot(k_gain, eps, out=self._tz)
+        np.add(zp, self._tz, out=self.z)
+        # Eq. 26 in Joseph form (keeps P symmetric > 0)
+        ikc = self._ikc
+        dot(k_gain, cz, out=ikc)
+        np.subtract(self._eye, ikc, out=ikc)
+        dot(ikc, pp, out=self._a)
+        dot(self._a, ikc.T, out=self.P)
+        dot(k_gain, self._r, out=self._kr)
+        dot(self._kr, k_gain.T, out=self._krk)
+        np.add(self.P, self._krk, out=self.P)
         # Eq. 27
         self._ring[self._i] = (self.z[-1] - self.beta_ref) ** 2 / self.P[-1, -1]
         self._i = (self._i + 1) % self.window

@@ -73,19 +73,22 @@ class SensorFailure:
             np.subtract(y, self._last, out=self._jump)
             np.abs(self._jump, out=self._jump)
             bad |= self._jump > self.step_max  # NaN last (first tick): no rate check
-        self._run[bad] += 1
-        self._run[~bad] = 0
+        self._run += 1  # consecutive implausible samples: +1, or back to 0
+        self._run *= bad
         self._last[:] = y
         self.implausible[:] = bad
         self._new = (self._run >= self.fail_ticks) & ~self.failed
-        for i in np.flatnonzero(self._new):
-            self.reason[i] = "implausible samples"
-        self.failed |= self._new
+        if self._new.any():
+            for i in np.flatnonzero(self._new):
+                self.reason[i] = "implausible samples"
+            self.failed |= self._new
         return self.failed | bad
 
     def check_bias(self, bias: Array) -> None:
         """An estimated bias beyond ``max_bias`` is a failure, not a bias."""
         new = (np.abs(bias) > self.max_bias) & ~self.failed
+        if not new.any():
+            return
         for i in np.flatnonzero(new):
             self.reason[i] = f"bias estimate {bias[i]:+.3f} beyond {self.max_bias:g}"
         self._new = self._new | new
@@ -93,4 +96,4 @@ class SensorFailure:
 
     def newly_failed(self) -> list[int]:
         """Sensors that failed at this tick (after :meth:`check` and :meth:`check_bias`)."""
-        return [int(i) for i in np.flatnonzero(self._new)]
+        return [int(i) for i in np.flatnonzero(self._new)] if self._new.any() else []

@@ -49,10 +49,11 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
+from ecu.fd.linalg import inv
 from ecu.schedule import DesignSchedule
 from turbojet_shared.model import DiscreteModel
 
-__all__ = ["RobustKF", "GLRBank", "HYPOTHESES"]
+__all__ = ["HYPOTHESES", "GLRBank", "RobustKF"]
 
 Array = NDArray[np.float64]
 #: Hypothesis order of the bank: 0 = actuator, 1..5 = sensors RPM..T4.
@@ -88,36 +89,66 @@ class RobustKF:
         if self.schedule is not None:
             sc = self.schedule
             self._phi, self._gamma, self._d = sc.Phi, sc.Gamma, sc.D
+        n, p = self.n, self.p  # work arrays of step(): nothing allocated per tick but solves
+        self._a = np.zeros((n, n))
+        self._pp = np.zeros((n, n))
+        self._xp = np.zeros(n)
+        self._tn = np.zeros(n)
+        self._tp = np.zeros(p)
+        self._cp = np.zeros((p, n))
+        self._cpc = np.zeros((p, p))
+        self._pct = np.zeros((n, p))
+        self._ikc = np.zeros((n, n))
 
     def step(self, y_dev: Array, du_prev: float) -> None:
-        """y_dev = y[k] - y0 - accepted biases; du_prev = effective fuel deviation over [k-1,k)."""
+        """y_dev = y[k] - y0 - accepted biases; du_prev = effective fuel deviation over [k-1,k).
+
+        (np.dot into preallocated arrays and LAPACK directly, :mod:`ecu.fd.linalg`: on these
+        7 x 7 matrices the cost is the call overhead.)"""
         sc = self.schedule
+        dot, phi, c = np.dot, self._phi, self._c
         if sc is not None:
             self.x += sc.dx0
-        p_pred = self._phi @ self.P @ self._phi.T + self._q  # Eq. 41
-        x_pred = self._phi @ self.x + self._gamma * du_prev  # Eq. 42
+        pp = self._pp
+        dot(phi, self.P, out=self._a)  # Eq. 41
+        dot(self._a, phi.T, out=pp)
+        np.add(pp, self._q, out=pp)
+        xp = self._xp
+        dot(phi, self.x, out=xp)  # Eq. 42
+        np.multiply(self._gamma, du_prev, out=self._tn)
+        np.add(xp, self._tn, out=xp)
         if sc is not None:  # the on-board model's prediction (hybrid KF)
-            x_pred += sc.offset(self.x, du_prev + sc.u0, x_pred, self._d_off)
-        eps = y_dev - self._c @ x_pred - self._d * du_prev  # Eq. 43
-        cpc = self._c @ p_pred @ self._c.T
-        self.v_inv = np.linalg.inv(cpc + self._r)
+            xp += sc.offset(self.x, du_prev + sc.u0, xp, self._d_off)
+        eps = self.eps  # Eq. 43
+        dot(c, xp, out=eps)
+        np.subtract(y_dev, eps, out=eps)
+        np.multiply(self._d, du_prev, out=self._tp)
+        np.subtract(eps, self._tp, out=eps)
+        cpc = self._cpc
+        dot(c, pp, out=self._cp)
+        dot(self._cp, c.T, out=cpc)
+        self.v_inv = inv(cpc + self._r)
         self.nis = float(eps @ self.v_inv @ eps)
         # Eq. 44, whitened so that RPM (rpm^2) does not drown the other channels; gated so that
         # the gain drops below the nominal filter's only for an innovation H0 cannot explain
         self.scale = 1.0
         if self.nis > self.gate:
-            s = (eps @ self._r_inv @ eps - np.trace(cpc @ self._r_inv)) / self.p
-            self.scale = max(self.floor, float(s))
+            sk = (eps @ self._r_inv @ eps - np.trace(cpc @ self._r_inv)) / self.p
+            self.scale = max(self.floor, float(sk))
         # Eq. 45; with S_k = 1 (almost every tick) P_y is the nominal V, already inverted
         if self.scale == 1.0:
             self.py_inv = self.v_inv
         else:
-            self.py_inv = np.linalg.inv(cpc + self.scale * self._r)
-        self.K = p_pred @ self._c.T @ self.py_inv
-        self.x = x_pred + self.K @ eps  # Eq. 46
-        self.P = (self._eye - self.K @ self._c) @ p_pred  # Eq. 47
-        self.P = 0.5 * (self.P + self.P.T)
-        self.eps = eps
+            self.py_inv = inv(cpc + self.scale * self._r)
+        dot(pp, c.T, out=self._pct)
+        dot(self._pct, self.py_inv, out=self.K)
+        dot(self.K, eps, out=self._tn)  # Eq. 46
+        np.add(xp, self._tn, out=self.x)
+        dot(self.K, c, out=self._ikc)  # Eq. 47
+        np.subtract(self._eye, self._ikc, out=self._ikc)
+        dot(self._ikc, pp, out=self.P)
+        np.add(self.P, self.P.T, out=self._a)
+        np.multiply(self._a, 0.5, out=self.P)
 
 
 class GLRBank:
@@ -162,6 +193,21 @@ class GLRBank:
             sc = self.schedule
             self._phi, self._gamma, self._d = sc.Phi, sc.Gamma, sc.D
             self._cphi = sc.Phi[sc.sel].copy()
+        # work arrays of step() (2-D views of the (H, slots, .) stacks for single BLAS calls)
+        H, n, p = self.H, self.n, self.p
+        self._g = np.zeros((H, slots, p))
+        self._gp = np.zeros((H, slots, p))
+        self._jn = np.zeros((H, slots, n))
+        self._kg = np.zeros((H, slots, n))
+        self._nu_n = np.zeros((slots, n))
+        self._gs = np.zeros((slots, p))
+        self._da = np.zeros((H, slots))
+        self._db = np.zeros((H, slots))
+        self._bb = np.zeros((H, slots))
+        self._l = np.zeros((H, slots))
+        self._tn = np.zeros(n)
+        self._tp = np.zeros(p)
+        self._idx = np.arange(H)
 
     def restart(self) -> None:
         """Forget every hypothesised onset (after a compensation)."""
@@ -174,32 +220,61 @@ class GLRBank:
         self.mu[:] = 0.0
 
     def step(self, kf: RobustKF, u_prev: float) -> None:
-        """Update every hypothesis with the filter's innovation, gain and P_y of this tick."""
+        """Update every hypothesis with the filter's innovation, gain and P_y of this tick.
+
+        Every (hypothesis, onset) pair is updated at once through 2-D views of the stacks (one
+        BLAS call each); the masks of unused onset slots are applied only while the window is
+        still filling (after L ticks every slot is in use)."""
         if self.schedule is not None:
             np.take(self._phi, self.schedule.sel, axis=0, out=self._cphi)
+        dot, n, p = np.dot, self.n, self.p
         s = self._next
         self._next = (s + 1) % (self.L + 1)
-        self.J[:, s] = 0.0
+        J, g, gp = self.J, self._g, self._gp
+        J[:, s] = 0.0
         self.nu[s] = 0.0
         self.a[:, s] = 0.0
         self.b[:, s] = 0.0
         self.age[s] = 0
         used = self.age >= 0
+        filling = not used.all()
         # actuator: true-state signature of a unit beta step
-        self.nu[used] = self.nu[used] @ self._phi.T - self._gamma * u_prev
+        np.multiply(self._gamma, u_prev, out=self._tn)
+        if filling:
+            self.nu[used] = self.nu[used] @ self._phi.T - self._tn
+        else:
+            dot(self.nu, self._phi.T, out=self._nu_n)
+            np.subtract(self._nu_n, self._tn, out=self.nu)
         # G (H, slots, p) = f - C Phi J_prev  (+ actuator: C nu - D u_prev)
-        g = self._f[:, None, :] - self.J @ self._cphi.T
-        g[0] += self.nu @ self._c.T - self._d * u_prev
-        g[:, ~used] = 0.0
-        gp = g @ kf.v_inv
-        self.a += np.einsum("hsp,hsp->hs", gp, g)
-        self.b += gp @ kf.eps
-        self.J = self.J @ self._phi.T + g @ kf.K.T
-        self.age[used] += 1
-        with np.errstate(divide="ignore", invalid="ignore"):
-            l_all = np.where(self.a > 0, self.b**2 / self.a, 0.0)
+        g2 = g.reshape(-1, p)
+        j2 = J.reshape(-1, n)
+        dot(j2, self._cphi.T, out=g2)
+        np.subtract(self._f[:, None, :], g, out=g)
+        dot(self.nu, self._c.T, out=self._gs)
+        np.multiply(self._d, u_prev, out=self._tp)
+        np.subtract(self._gs, self._tp, out=self._gs)
+        np.add(g[0], self._gs, out=g[0])
+        if filling:
+            g[:, ~used] = 0.0
+        gp2 = gp.reshape(-1, p)
+        dot(g2, kf.v_inv, out=gp2)
+        np.einsum("hsp,hsp->hs", gp, g, out=self._da)
+        np.add(self.a, self._da, out=self.a)
+        dot(gp2, kf.eps, out=self._db.reshape(-1))
+        np.add(self.b, self._db, out=self.b)
+        dot(j2, self._phi.T, out=self._jn.reshape(-1, n))
+        dot(g2, kf.K.T, out=self._kg.reshape(-1, n))
+        np.add(self._jn, self._kg, out=J)
+        if filling:
+            self.age[used] += 1
+        else:
+            self.age += 1
+        l_all = self._l
+        np.multiply(self.b, self.b, out=self._bb)
+        l_all.fill(0.0)
+        np.divide(self._bb, self.a, out=l_all, where=self.a > 0)
         self.best_slot = np.argmax(l_all, axis=1)
-        idx = np.arange(self.H)
+        idx = self._idx
         self.ratio = l_all[idx, self.best_slot]
         a_best = self.a[idx, self.best_slot]
         self.mu = np.where(a_best > 0, self.b[idx, self.best_slot] / np.maximum(a_best, 1e-300), 0.0)

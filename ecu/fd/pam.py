@@ -31,6 +31,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
+from ecu.fd.linalg import solve
 from ecu.schedule import DesignSchedule
 from turbojet_shared.model import DiscreteModel
 
@@ -94,6 +95,15 @@ class PAMFilter:
         self._eye = np.eye(m)
         self._du_prev = 0.0
         self._d_off = np.zeros(n)
+        # work arrays of step() (nothing allocated per tick but the gain's solve)
+        self._zp = np.zeros(m)
+        self._tm = np.zeros(m)
+        self._am = np.zeros((m, m))
+        self._pp = np.zeros((m, m))
+        self._ikh = np.zeros((m, m))
+        self._kr = np.zeros((m, p))
+        self._krk = np.zeros((m, m))
+        self._tp = np.zeros(p)
 
     @property
     def tau_hat(self) -> Array:
@@ -112,26 +122,42 @@ class PAMFilter:
             self.z[:n] += sc.dx0
             self.z[n : n + p] += sc.dy0
             self.xf += sc.dy0
-        # predict z[k] from z[k-1] with du[k-1] and the feed-through du[k-2]
-        z_pred = self._A @ self.z + self._bu * du_prev + self._bd * self._du_prev
+        # predict z[k] from z[k-1] with du[k-1] and the feed-through du[k-2] (np.dot into
+        # preallocated arrays and LAPACK directly: the cost here is the call overhead)
+        dot, A, zp, pp = np.dot, self._A, self._zp, self._pp
+        dot(A, self.z, out=zp)
+        np.multiply(self._bu, du_prev, out=self._tm)
+        np.add(zp, self._tm, out=zp)
+        np.multiply(self._bd, self._du_prev, out=self._tm)
+        np.add(zp, self._tm, out=zp)
         if sc is not None:  # the on-board model's prediction of x (hybrid KF)
-            z_pred[:n] += sc.offset(self.z[:n], du_prev + sc.u0, z_pred[:n], self._d_off)
+            zp[:n] += sc.offset(self.z[:n], du_prev + sc.u0, zp[:n], self._d_off)
+        dot(A, self.P, out=self._am)
+        dot(self._am, A.T, out=pp)
         if self._held.any():  # forgetting on every state but the held biases
-            p_pred = self._A @ self.P @ self._A.T
-            p_pred *= self._fgt[:, None]
-            p_pred *= self._fgt[None, :]
-            p_pred += self._Q
+            pp *= self._fgt[:, None]
+            pp *= self._fgt[None, :]
         else:
-            p_pred = self._A @ self.P @ self._A.T / self.lam + self._Q
+            np.divide(pp, self.lam, out=pp)
+        np.add(pp, self._Q, out=pp)
         # the measured pseudo-state x_f[k] = A_f x_f[k-1] + (I - A_f) y[k-1]
-        eps = self.xf - z_pred[n : n + p]
-        s = p_pred[n : n + p, n : n + p] + self._R
-        k_gain = np.linalg.solve(s, p_pred[n : n + p, :]).T
-        self.z = z_pred + k_gain @ eps
-        ikh = self._eye - k_gain @ self._H
-        self.P = ikh @ p_pred @ ikh.T + k_gain @ self._R @ k_gain.T
+        eps = self.xf - zp[n : n + p]
+        s = pp[n : n + p, n : n + p] + self._R
+        k_gain = solve(s, pp[n : n + p, :]).T
+        dot(k_gain, eps, out=self._tm)
+        np.add(zp, self._tm, out=self.z)
+        ikh = self._ikh
+        dot(k_gain, self._H, out=ikh)
+        np.subtract(self._eye, ikh, out=ikh)
+        dot(ikh, pp, out=self._am)
+        dot(self._am, ikh.T, out=self.P)
+        dot(k_gain, self._R, out=self._kr)
+        dot(self._kr, k_gain.T, out=self._krk)
+        np.add(self.P, self._krk, out=self.P)
         # advance the ECU's low-pass with this tick's measurement (used next tick)
-        self.xf = self.a_f * self.xf + (1.0 - self.a_f) * y_dev
+        np.multiply(self.xf, self.a_f, out=self.xf)
+        np.multiply(y_dev, 1.0 - self.a_f, out=self._tp)
+        np.add(self.xf, self._tp, out=self.xf)
         self._du_prev = du_prev
         var_tau = np.diagonal(self.P)[n + p :]
         self._ring[self._i] = self.tau_hat**2 / var_tau

@@ -37,7 +37,7 @@ import numpy as np
 
 from turbojet_shared.model import SENSORS
 
-__all__ = ["Supervisor", "Decision"]
+__all__ = ["Decision", "Supervisor"]
 
 
 @dataclass(slots=True)
@@ -195,6 +195,8 @@ class Supervisor:
 
     def _update_sensors(self, faulty: np.ndarray) -> None:
         o = self.out
+        if np.array_equal(faulty, o.sensor_faulty):  # almost every tick: nothing changed
+            return
         for i in np.flatnonzero(faulty & ~o.sensor_faulty):
             o.events.append(("fault_detected", SENSORS[i]))
             o.isolated_sensor = int(i)
