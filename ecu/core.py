@@ -1,8 +1,10 @@
 """The ECU core: estimators -> supervisor -> controller (paper Fig. 2) as one pure step.
 
-``EcuCore.step(y, t)`` takes the five measured sensors (absolute units) at sample time ``t`` and
-returns the absolute fuel command and the tick's :class:`~ecu.status.EcuStatus`. No I/O, no
-clock: the offline simulator, the Monte Carlo and the 100 Hz CAN process all drive this object.
+``EcuCore.step(y, t, u_applied)`` takes the five measured sensors (absolute units) at sample
+time ``t`` and the fuel the plant applied over the interval that ended at ``t`` (as a FADEC reads
+its metering-valve position; ``None``: its own last command), and returns the absolute fuel
+command and the tick's :class:`~ecu.status.EcuStatus`. No I/O, no clock: the offline simulator,
+the Monte Carlo and the 100 Hz CAN process all drive this object.
 """
 
 from __future__ import annotations
@@ -142,12 +144,22 @@ class EcuCore:
         """The actuator's limits, applied by the ECU too so that command = applied fuel."""
         return self.model.fuel.clamp(u, self._u_prev, self.model.ts)
 
-    def step(self, y: NDArray[np.float64], t: float) -> tuple[float, EcuStatus]:
-        """One control period at sample time ``t`` with measurement ``y`` (shape (5,))."""
+    def step(self, y: NDArray[np.float64], t: float,
+             u_applied: float | None = None) -> tuple[float, EcuStatus]:
+        """One control period at sample time ``t`` with measurement ``y`` (shape (5,)).
+
+        ``u_applied``: the fuel the metering valve delivered over [t - Ts, t) as the plant reports
+        it (``PLANT_APPLIED.FuelApplied``). Every estimator predicts with it (Eq. 6, 36, 58's
+        u_{k-1}), and the actuator rate limit counts from it, so a command that reached the
+        plant late is a known delay, not a fault. ``None`` (or non-finite): the core's own last
+        command, which is what the plant applies when every command arrives in time.
+        """
         st = self.status
         st.events.clear()
         st.k, st.t = self._k, t
         st.rpm_ref = self.reference.at(t)
+        if u_applied is not None and np.isfinite(u_applied):
+            self._u_prev = float(u_applied)
         u_prev = self._u_prev
         sched = self.schedule
         if sched.scheduled:  # this tick's frame at the speed estimated last tick

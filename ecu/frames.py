@@ -1,14 +1,15 @@
 """What the ECU reads from and writes to the bus, as pure functions (no bus, no clock).
 
-Receive: :class:`SensorAssembler` collects the five ``PLANT_SENS_*`` frames of one ``Tick`` into
-a :class:`SensorSet` (the measurement vector in :data:`~turbojet_shared.model.SENSORS` order, exactly
-the decoded values).
+Receive: :class:`SensorAssembler` collects the five ``PLANT_SENS_*`` frames and the
+``PLANT_APPLIED`` frame of one ``Tick`` into a :class:`SensorSet` (the measurement vector in
+:data:`~turbojet_shared.model.SENSORS` order, exactly the decoded values, and the fuel the valve
+applied over the interval that ended at the sample).
 
 Send, per control step, in this order (the order is part of the contract: a log decoder
 associates the frames without a ``Tick`` with the ``ECU_STATUS`` before them):
 
 ``ECU_STATUS`` (Tick), ``ECU_FUEL_CMD`` (Tick), ``ECU_ACT_FD``, ``ECU_PROTECT``, ``ECU_GLR_RPM..T4``,
-``ECU_PAM_RPM..T4``, ``ECU_TIMING``.
+``ECU_PAM_RPM..T4``, ``ECU_TIMING`` (see :func:`timing_frame`).
 
 A hold batch (realtime, stale input) is ``ECU_STATUS`` with Mode DEGRADED_STALE_INPUT and the
 last step's Tick, ``ECU_FUEL_CMD`` with the held command and CmdValid = 0 (and FailSafe = 1
@@ -27,11 +28,14 @@ from numpy.typing import NDArray
 from ecu.status import EcuStatus, Mode
 from turbojet_shared.model import SENSORS
 from turbojet_shared.realtime import TICK_MODULUS
+from turbojet_shared.timing import us_field
 from turbojet_shared.wire.codec import Frame
 from turbojet_shared.wire.view import SENSOR_SIGNALS
 
 __all__ = [
+    "APPLIED_MESSAGE",
     "SENSOR_MESSAGES",
+    "SET_MESSAGES",
     "SensorAssembler",
     "SensorSet",
     "Values",
@@ -44,7 +48,12 @@ __all__ = [
 Values = tuple[str, dict[str, float | int]]
 
 SENSOR_MESSAGES: tuple[str, ...] = tuple(m for m, _ in SENSOR_SIGNALS)
+#: The fuel the valve applied over [k-1, k): part of every sample's set.
+APPLIED_MESSAGE = "PLANT_APPLIED"
+#: Everything one sample's set is made of (the ECU steps once all have arrived).
+SET_MESSAGES: tuple[str, ...] = (APPLIED_MESSAGE, *SENSOR_MESSAGES)
 _SENSOR_INDEX = {m: (i, sig) for i, (m, sig) in enumerate(SENSOR_SIGNALS)}
+_APPLIED_BIT = 1 << len(SENSORS)
 _CONTROLLER = {"pi": 0, "pi-rec": 0, "smc": 1}
 _SENSOR_FD = {"glr": 0, "pam": 1}
 _FAILED_BITS = 1 << np.arange(len(SENSORS))
@@ -52,7 +61,7 @@ _FAILED_BITS = 1 << np.arange(len(SENSORS))
 
 @dataclass(slots=True)
 class SensorSet:
-    """The five sensor values of one plant Tick, as decoded from the wire."""
+    """The five sensor values of one plant Tick and the fuel applied before it, as decoded."""
 
     tick: int
     y: NDArray[np.float64]
@@ -61,6 +70,9 @@ class SensorSet:
     fuel_cmd_stale: bool = False
     drill_active: bool = False
     fv: int | None = None  # newest SecOC freshness value of its frames: the plant's send time, us
+    u_applied: float = float("nan")  # PLANT_APPLIED.FuelApplied: the valve over [k-1, k), g/s
+    applied_source: int = 0  # PLANT_APPLIED.Source: 0 COMMAND, 1 LATE, 2 HOLD, 3 FAIL_SAFE
+    cmd_age: int = 0  # PLANT_APPLIED.CmdAge: samples the applied command is older than due
 
 
 @dataclass
@@ -71,16 +83,20 @@ class _Pending:
     stale: bool = False
     drill: bool = False
     fv: int | None = None
+    u_applied: float = float("nan")
+    source: int = 0
+    cmd_age: int = 0
 
 
 class SensorAssembler:
-    """Collects sensor frames per Tick; a set is complete when all five arrived.
+    """Collects a sample's frames per Tick; a set is complete when the five sensor frames and
+    ``PLANT_APPLIED`` have arrived.
 
     Frames must already have passed the Parser's CRC/counter checks. At most ``keep``
     incomplete ticks are held; older ones are dropped (counted in ``incomplete``).
     """
 
-    FULL = (1 << len(SENSORS)) - 1
+    FULL = (1 << (len(SENSORS) + 1)) - 1
 
     def __init__(self, keep: int = 8) -> None:
         self.keep = keep
@@ -90,9 +106,8 @@ class SensorAssembler:
     def add(self, frame: Frame) -> SensorSet | None:
         """Add one accepted sensor frame; return the set if this frame completed it."""
         slot = _SENSOR_INDEX.get(frame.name)
-        if slot is None:
+        if slot is None and frame.name != APPLIED_MESSAGE:
             return None
-        i, sig = slot
         sg = frame.signals
         tick = int(sg["Tick"])
         p = self._pending.get(tick)
@@ -102,10 +117,17 @@ class SensorAssembler:
                 del self._pending[oldest]
                 self.incomplete += 1
             p = self._pending[tick] = _Pending(t_first=frame.t)
-        p.y[i] = sg[sig]
-        p.have |= 1 << i
-        p.stale |= bool(sg["FuelCmdStale"])
-        p.drill |= bool(sg["DrillActive"])
+        if slot is None:  # PLANT_APPLIED
+            p.u_applied = float(sg["FuelApplied"])
+            p.source = int(sg["Source"])
+            p.cmd_age = int(sg["CmdAge"])
+            p.have |= _APPLIED_BIT
+        else:
+            i, sig = slot
+            p.y[i] = sg[sig]
+            p.have |= 1 << i
+            p.stale |= bool(sg["FuelCmdStale"])
+            p.drill |= bool(sg["DrillActive"])
         if frame.fv is not None:
             p.fv = frame.fv if p.fv is None else max(p.fv, frame.fv)
         if p.have != self.FULL:
@@ -115,7 +137,8 @@ class SensorAssembler:
         for old in [t for t in self._pending if (tick - t) % TICK_MODULUS < TICK_MODULUS // 2]:
             del self._pending[old]
             self.incomplete += 1
-        return SensorSet(tick, p.y, p.t_first, frame.t, p.stale, p.drill, p.fv)
+        return SensorSet(tick, p.y, p.t_first, frame.t, p.stale, p.drill, p.fv, p.u_applied,
+                         p.source, p.cmd_age)
 
 
 def _tick(tick: int) -> int:
@@ -171,12 +194,18 @@ def hold_frames(tick: int, fuel_cmd: float, st: EcuStatus, fail_safe: bool = Fal
     return [status, fuel]
 
 
-def timing_frame(lateness_s: float, compute_s: float, overruns: int) -> Values:
-    """ECU_TIMING in microseconds (the Sender clips to the u16 fields)."""
+def timing_frame(lateness_s: float, latency_s: float, compute_s: float,
+                 overrun: bool = False) -> Values:
+    """ECU_TIMING in microseconds: the watchdog's wake-up lateness, sample -> command latency
+    and the core's compute time, each with its saturation flag (65535 us and more)."""
+    late, late_sat = us_field(lateness_s)
+    lat, lat_sat = us_field(latency_s)
+    comp, comp_sat = us_field(compute_s)
     return ("ECU_TIMING", {
-        "LatenessUs": round(max(0.0, lateness_s) * 1e6),
-        "ComputeUs": round(max(0.0, compute_s) * 1e6),
-        "Overruns": int(overruns),
+        "LatenessUs": late, "LatenessSat": late_sat,
+        "LatencyUs": lat, "LatencySat": lat_sat,
+        "ComputeUs": comp, "ComputeSat": comp_sat,
+        "Overrun": int(bool(overrun)),
     })
 
 

@@ -2,8 +2,8 @@
 
 Modes:
 
-**lockstep** (frame-driven, deterministic): the core steps as soon as all five
-``PLANT_SENS_*`` frames of a Tick have arrived (CRC and counter good); there is no time
+**lockstep** (frame-driven, deterministic): the core steps as soon as the sample's set (the five
+``PLANT_SENS_*`` frames and ``PLANT_APPLIED`` of a Tick) has arrived (CRC and counter good); there is no time
 freshness check (time is the Tick). A Tick whose set never completes is skipped (the plant,
 waiting for the answer, times out). Older or repeated Ticks are ignored.
 
@@ -19,21 +19,32 @@ backlog arriving at once after a delay on the bus is not refused), else the rece
 Each accepted set goes through the plausibility check (:mod:`ecu.plausibility`): an implausible
 sample is dropped (NaN, counted as ``range``).
 
-**realtime** (timer-driven): a :class:`~turbojet_shared.realtime.Ratekeeper` on absolute 10 ms
-deadlines; until each deadline the process receives frames, at the deadline it steps the core
-once for every new complete, fresh sensor set (oldest first, normally exactly one; at most
-``max_catchup``, older ones are dropped and counted as ``skipped``). When no new set has arrived
-for more than ``stale_periods`` periods, it sends a hold batch every period (Mode
+**realtime** (sample -> compute -> actuate, as a FADEC's cycle): the core steps on sample k as
+soon as k's complete, fresh set has arrived, and the command goes out at once, so it reaches the
+plant well before sample k+1 whatever the two processes' start times (the phase of the plant's
+clock does not matter). A backlog (sets that arrived together after a stall) is stepped oldest
+first, at most ``max_catchup``; older ones are dropped and counted as ``skipped``.
+The ECU's own 10 ms clock (a :class:`~turbojet_shared.realtime.Ratekeeper` on absolute
+deadlines) is the **watchdog** for missing or late sets. It is phased half a period away from
+the sets' arrival (re-phased whenever a set lands within a quarter period of it: ``watchdog_phased``
+events), so its wake-up never waits behind a step and its lateness is the OS's alone. At each
+watchdog deadline: when no new set has arrived for more than ``stale_periods`` periods, it sends
+a hold batch (Mode
 DEGRADED_STALE_INPUT, the last command with CmdValid = 0) until sets arrive again; once the
 input has been missing for ``failsafe_s`` (0.1 s) those frames carry FailSafe = 1 (a
 ``fail_safe`` event), asking the plant for its fail-safe fuel schedule.
 
 Either way the core gets exactly the decoded sensor values at t = k * 0.01 s, with k the
-unwrapped Tick, so lockstep results equal the offline simulator's. Every step sends the batch of
-:mod:`ecu.frames` (ECU_STATUS first); ECU_TIMING carries the lateness (realtime: frame start
-after its deadline; lockstep: first sensor frame received -> step start), the compute time of
-``EcuCore.step`` and the overrun count (realtime: Ratekeeper overruns; lockstep: steps whose
-compute time exceeded 10 ms).
+unwrapped Tick, and the fuel the plant's valve applied over [k-1, k) (``PLANT_APPLIED``), so
+lockstep results equal the offline simulator's, and a command that reached the plant late is
+a known delay to the estimators, not a fault. Every step sends the batch of :mod:`ecu.frames`
+(ECU_STATUS first); ECU_TIMING carries the watchdog's wake-up lateness (realtime; 0 in
+lockstep), the sample -> command latency (first frame of the set received -> ECU_FUEL_CMD sent),
+the compute time of ``EcuCore.step`` and an overrun flag (realtime: a watchdog deadline missed by
+more than a period; lockstep: a step whose compute time exceeded 10 ms). The same three are
+kept in HdrHistograms and logged in ``stopped`` (``timing``) with ``ticks_per_s`` over the
+running span and the count of sets whose fuel was not the command for their interval
+(``applied_late``).
 
 structlog JSON events: ``started``, ``fault_detected`` / ``fault_isolated`` / ``fault_cleared``
 (whatever the supervisor reports in ``status.events``), ``mode_changed``, ``overrun``,
@@ -55,6 +66,7 @@ import structlog
 from ecu.core import EcuCore, design_model
 from ecu.frames import (
     SENSOR_MESSAGES,
+    SET_MESSAGES,
     SensorAssembler,
     SensorSet,
     heartbeat_frame,
@@ -70,6 +82,7 @@ from turbojet_shared.keys import new_session_id
 from turbojet_shared.model import TS
 from turbojet_shared.realtime import DT, TICK_MODULUS, Ratekeeper, StopFlag
 from turbojet_shared.scenario import Scenario, load_scenario
+from turbojet_shared.timing import UsHistogram
 from turbojet_shared.wire.codec import Parser, Rejection, frame_counts, load_database
 from turbojet_shared.wire.secoc import KeyRing
 
@@ -82,9 +95,9 @@ JUMP_TICKS = 10
 
 
 def receive_ids() -> list[int]:
-    """What the ECU listens to (bus filters): the five sensor frames and the plant heartbeat."""
+    """What the ECU listens to (bus filters): a sample's set and the plant heartbeat."""
     db = load_database()
-    return [db.get_message_by_name(n).frame_id for n in (*SENSOR_MESSAGES, _PLANT_HB)]
+    return [db.get_message_by_name(n).frame_id for n in (*SET_MESSAGES, _PLANT_HB)]
 
 
 
@@ -122,7 +135,7 @@ class EcuProcess:
         self.u_hold = float(self.core.model.u0)
         keys = keys if keys is not None else KeyRing(None)
         self.authenticated = keys.has_bus_key
-        self.parser = Parser(names=[*SENSOR_MESSAGES, _PLANT_HB], keys=keys if
+        self.parser = Parser(names=[*SET_MESSAGES, _PLANT_HB], keys=keys if
                              keys.has_bus_key else None,
                              window_us=round(settings.freshness_window_s * 1e6),
                              unchecked_ranges=SENSOR_MESSAGES, on_reject=self._on_reject)
@@ -149,6 +162,15 @@ class EcuProcess:
         self._next_hb = 0.0
         self._hb_state = HB_INIT
         self._ready: list[SensorSet] = []
+        self.h_lateness = UsHistogram()
+        self.h_latency = UsHistogram()
+        self.h_compute = UsHistogram()
+        self.applied_late = 0  # sets whose interval was not driven by its own command
+        self.watchdog_phased = 0
+        self._lateness = 0.0  # the watchdog's latest wake-up lateness (realtime)
+        self._overrun_flag = False  # an overrun not yet reported in an ECU_TIMING frame
+        self._t_first_step: float | None = None
+        self._t_last_step: float | None = None
 
     # -- logging callbacks --------------------------------------------------------------
     def _on_reject(self, rej: Rejection) -> None:
@@ -221,13 +243,13 @@ class EcuProcess:
             return None
         return checked
 
-    def step(self, sset: SensorSet, lateness_s: float, now: float) -> bool:
+    def step(self, sset: SensorSet, now: float) -> bool:
         """Step the core on one sensor set and send the batch; False if the set is outside
         the Tick window (``stale``) or its measurement is unusable."""
         k = self._tick_window(sset.tick, now, sset.fv)
         if k is None:
             self.stale_sets += 1
-            self.stale_frames += len(SENSOR_MESSAGES)
+            self.stale_frames += len(SET_MESSAGES)
             if self._limited("stale"):
                 self.log.warning("tick_rejected", tick=sset.tick, last_tick=self.last_tick,
                                  last_k=self.last_k)
@@ -237,10 +259,12 @@ class EcuProcess:
             self.unusable += 1
             return False
         t0 = time.perf_counter()
-        u, st = self.core.step(y, k * TS)
+        u, st = self.core.step(y, k * TS, sset.u_applied)
         compute = time.perf_counter() - t0
         if self.settings.mode == "lockstep" and compute > DT:
             self.overruns += 1
+            self._overrun_flag = True
+        self.applied_late += sset.applied_source != 0
         for event, target in st.events:
             self.log.info(event, target=target, k=k, t=round(k * TS, 2))
         if st.mode != self.mode:
@@ -253,9 +277,20 @@ class EcuProcess:
         if self.fail_safe:
             self.log.info("fail_safe_cleared", k=k)
             self.fail_safe = False
-        for name, values in step_frames(sset.tick, u, st):
+        frames = step_frames(sset.tick, u, st)
+        self._send(*frames[0])  # ECU_STATUS
+        self._send(*frames[1])  # ECU_FUEL_CMD: the command is out
+        t_sent = time.monotonic()
+        for name, values in frames[2:]:
             self._send(name, values)
-        self._send(*timing_frame(lateness_s, compute, self.overruns))
+        latency = t_sent - sset.t_first
+        self.h_compute.record_s(compute)
+        self.h_latency.record_s(latency)
+        self._send(*timing_frame(self._lateness, latency, compute, self._overrun_flag))
+        self._overrun_flag = False
+        if self._t_first_step is None:
+            self._t_first_step = t_sent
+        self._t_last_step = t_sent
         self.steps += 1
         return True
 
@@ -274,7 +309,7 @@ class EcuProcess:
         self.mode = None
         self.restarts += 1
 
-    def hold(self, lateness_s: float, now: float | None = None) -> None:
+    def hold(self, now: float | None = None) -> None:
         """Realtime, stale input: hold the last command (CmdValid = 0), report
         DEGRADED_STALE_INPUT; after ``failsafe_s`` without input, request the fail-safe."""
         now = time.monotonic() if now is None else now
@@ -292,7 +327,8 @@ class EcuProcess:
         for name, values in hold_frames(self.last_tick, self.u_hold, self.core.status,
                                         self.fail_safe):
             self._send(name, values)
-        self._send(*timing_frame(lateness_s, 0.0, self.overruns))
+        self._send(*timing_frame(self._lateness, 0.0, 0.0, self._overrun_flag))
+        self._overrun_flag = False
         self.holds += 1
 
     # -- loops --------------------------------------------------------------------------
@@ -316,8 +352,27 @@ class EcuProcess:
                           stale_sets=self.stale_sets, unusable_sets=self.unusable,
                           samples_dropped=self.plausibility.drops,
                           signal=stop.signal, frames=self.frames(),
-                          parser=self.parser.stats())
+                          parser=self.parser.stats(), timing=self.timing())
         return 0
+
+    def timing(self) -> dict:
+        """The timing summary of the run so far (the ``stopped`` event's ``timing``):
+        HdrHistogram percentiles in us; ``ticks_per_s`` from the first to the last step."""
+        span = (None if self._t_first_step is None
+                else self._t_last_step - self._t_first_step)
+        return {
+            "lateness_us": self.h_lateness.summary(), "latency_us": self.h_latency.summary(),
+            "compute_us": self.h_compute.summary(), "overruns": self.overruns,
+            "ticks_per_s": round((self.steps - 1) / span, 2) if span else None,
+            "applied_late": self.applied_late,
+            "applied_late_fraction": (round(self.applied_late / self.steps, 6)
+                                      if self.steps else None),
+            "watchdog_phased": self.watchdog_phased,
+            # HdrHistogram's standard compressed form, for plots and merging
+            "histograms": {"lateness_us": self.h_lateness.encode(),
+                           "latency_us": self.h_latency.encode(),
+                           "compute_us": self.h_compute.encode()},
+        }
 
     def frames(self) -> dict:
         """Frame counts in the shape of metrics.json's ``frames``."""
@@ -339,8 +394,7 @@ class EcuProcess:
                     sset = self._ready.pop(0)
                     if self._hb_state != HB_RUNNING:
                         self.heartbeat(now, HB_RUNNING, force=True)
-                    lateness = time.monotonic() - sset.t_first
-                    if not self.step(sset, lateness, now):
+                    if not self.step(sset, now):
                         self.skipped += 1
             if max_steps is not None and self.steps >= max_steps:
                 break
@@ -348,7 +402,7 @@ class EcuProcess:
 
     def _run_realtime(self, stop: StopFlag) -> None:
         s, bus = self.settings, self.bus
-        rk = Ratekeeper(DT)
+        rk = Ratekeeper(DT)  # the watchdog
         stale_after = s.stale_periods * DT
         fresh_s = self.parser.state(SENSOR_MESSAGES[0]).timeout_s or stale_after
         deadline_s = None if s.duration_s is None else time.monotonic() + s.duration_s
@@ -356,35 +410,56 @@ class EcuProcess:
         while not stop.set:
             while (left := rk.remaining) > 0:
                 msg = bus.recv(timeout=left)
-                if msg is not None:
-                    self.receive(msg, time.monotonic())
-            lateness = rk.keep_time()
+                if msg is None:
+                    continue
+                now = time.monotonic()
+                self.receive(msg, now)
+                if self._ready and self._step_ready(now, fresh_s):
+                    self._phase(rk, now)
+            self._lateness = lateness = rk.keep_time()
             now = time.monotonic()
+            self.h_lateness.record_s(lateness)
             if rk.overruns != reported_overruns:
                 self.log.warning("overrun", lateness_ms=round(lateness * 1e3, 3),
                                  overruns=rk.overruns, frame=rk.frame)
                 reported_overruns = rk.overruns
+                self._overrun_flag = True
             self.overruns = rk.overruns
-            ready, self._ready = self._ready, []
-            fresh = [x for x in ready if now - x.t_last <= fresh_s]
-            self.skipped += len(ready) - len(fresh)
-            ready = fresh
-            if len(ready) > s.max_catchup:
-                self.skipped += len(ready) - s.max_catchup
-                ready = ready[-s.max_catchup:]
-            stepped = False
-            for sset in ready:
-                if self.step(sset, lateness, now):
-                    stepped = True
-                else:
-                    self.skipped += 1
-            if stepped:
-                if self._hb_state != HB_RUNNING:
-                    self.heartbeat(now, HB_RUNNING, force=True)
-            elif (self.last_set_t is not None and now - self.last_set_t > stale_after) or (
+            if (self.last_set_t is not None and now - self.last_set_t > stale_after) or (
                     self.last_set_t is None and now - self._started > stale_after
                     and self.unusable):
-                self.hold(lateness, now)
+                self.hold(now)
             self.heartbeat(now)
             if deadline_s is not None and now >= deadline_s:
                 break
+
+    def _step_ready(self, now: float, fresh_s: float) -> bool:
+        """Step the sets that are ready (normally exactly one, at once); True if one stepped."""
+        ready, self._ready = self._ready, []
+        fresh = [x for x in ready if now - x.t_last <= fresh_s]
+        self.skipped += len(ready) - len(fresh)
+        if len(fresh) > self.settings.max_catchup:
+            self.skipped += len(fresh) - self.settings.max_catchup
+            fresh = fresh[-self.settings.max_catchup:]
+        stepped = False
+        for sset in fresh:
+            if self.step(sset, now):
+                stepped = True
+            else:
+                self.skipped += 1
+        if stepped and self._hb_state != HB_RUNNING:
+            self.heartbeat(now, HB_RUNNING, force=True)
+        return stepped
+
+    def _phase(self, rk: Ratekeeper, t_set: float) -> None:
+        """Keep the watchdog half a period away from the sets' arrival: when a set arrived
+        within a quarter period of the next watchdog deadline, move the deadlines to
+        ``t_set + DT / 2 + n * DT``."""
+        left = rk.deadline - t_set
+        if DT / 4 <= left <= 3 * DT / 4:
+            return
+        rk.rephase(t_set + DT / 2)
+        self.watchdog_phased += 1
+        if self._limited("watchdog_phased"):
+            self.log.info("watchdog_phased", k=self.last_k, offset_ms=round(left * 1e3, 3),
+                          count=self.watchdog_phased)

@@ -4,12 +4,14 @@ no clock).
 Per sample k the plant sends, in this order (a log decoder relies on it: the truth fault frames
 carry no Tick and belong to the ``PLANT_TRUTH_RPM`` before them):
 
-``PLANT_SENS_RPM, _P2, _T2, _P4, _T4`` (Tick = k mod 65536, FuelCmdStale, DrillActive),
+``PLANT_APPLIED`` (Tick, the fuel the valve applied over [k-1, k), which command it was:
+:class:`Applied`), ``PLANT_SENS_RPM, _P2, _T2, _P4, _T4`` (Tick = k mod 65536, FuelCmdStale,
+DrillActive),
 ``PLANT_TRUTH_RPM`` (Tick, true RPM), ``PLANT_TRUTH_FAULT_A``, ``PLANT_TRUTH_FAULT_B`` (the
 actuator loss and sensor biases in force at k: the ``beta_true`` / ``bias_true_<S>`` columns of
 the offline trace), ``PLANT_TRUTH_ENGINE`` (Tick, surge margin, true T4, the engine flags of
 :class:`~plant_sim.core.EngineFlags`: the ``surge_margin``, ``t4_true``, ``engine_flags``
-columns).
+columns); in realtime then ``PLANT_TIMING`` (:func:`plant_timing_frame`).
 
 Drills (``TESTER_DRILL`` -> ``PLANT_DRILL_ACK``), see :class:`DrillState`.
 """
@@ -27,9 +29,12 @@ from plant_sim.core import EngineFlags, PlantSample
 from turbojet_shared.model import SENSORS
 from turbojet_shared.realtime import TICK_MODULUS
 from turbojet_shared.scenario import MAX_BIAS
+from turbojet_shared.timing import us_field
 from turbojet_shared.wire.view import SENSOR_SIGNALS
 
 __all__ = [
+    "CMD_AGE_NONE",
+    "Applied",
     "Command",
     "DrillResult",
     "DrillState",
@@ -37,10 +42,24 @@ __all__ = [
     "Values",
     "ack_frame",
     "heartbeat_frame",
+    "plant_timing_frame",
     "sample_frames",
 ]
 
 Values = tuple[str, dict[str, float | int]]
+
+
+#: PLANT_APPLIED.CmdAge when no command of the ECU's was applied (or one 63 samples old or more).
+CMD_AGE_NONE = 63
+
+
+class Applied(IntEnum):
+    """PLANT_APPLIED.Source: what the metering valve applied over an interval."""
+
+    COMMAND = 0  # the ECU's command for the interval's own sample, in time
+    LATE = 1  # an older command: the interval's own had not arrived
+    HOLD = 2  # the held command, or the trim (none yet, or none for the stale time)
+    FAIL_SAFE = 3  # the fail-safe schedule
 
 
 class Command(IntEnum):
@@ -74,14 +93,20 @@ def sample_frames(
     fuel_cmd_stale: bool,
     drill_active: bool,
     fail_safe: bool = False,
+    source: Applied = Applied.HOLD,
+    cmd_age: int = CMD_AGE_NONE,
 ) -> list[Values]:
-    """The nine frames of one sample, in contract order (``beta``, ``bias``: the levels in
-    force at k, which the sample's own fields do not all carry)."""
+    """The ten frames of one sample, in contract order (``beta``, ``bias``: the levels in
+    force at k, which the sample's own fields do not all carry; ``source``, ``cmd_age``: what
+    the valve applied over [k-1, k), ``sample.fuel_applied``)."""
     tk = int(tick) % TICK_MODULUS
     flags = {"FuelCmdStale": int(bool(fuel_cmd_stale)), "DrillActive": int(bool(drill_active)),
              "FailSafe": int(bool(fail_safe))}
     y_meas = sample.y_meas
-    out: list[Values] = [
+    out: list[Values] = [("PLANT_APPLIED", {
+        "Tick": tk, "Source": int(source), "FuelApplied": float(sample.fuel_applied),
+        "CmdAge": min(max(int(cmd_age), 0), CMD_AGE_NONE)})]
+    out += [
         (msg, {"Tick": tk, **flags, sig: float(y_meas[i])})
         for i, (msg, sig) in enumerate(SENSOR_SIGNALS)
     ]
@@ -108,6 +133,18 @@ def engine_signals(tick: int, sample: PlantSample) -> dict[str, float | int]:
         "T4True": min(max(float(sample.x_true[6]), 0.0), 3276.7),
         "ComponentModel": int(modelled),
     }
+
+
+def plant_timing_frame(lateness_s: float, apply_s: float, step_s: float,
+                       overrun: bool = False) -> Values:
+    """PLANT_TIMING in microseconds, each field with its saturation flag (65535 us and more;
+    ``apply_s`` = inf: the interval's command had not arrived when it ended)."""
+    late, late_sat = us_field(lateness_s)
+    app, app_sat = us_field(apply_s)
+    step, step_sat = us_field(step_s)
+    return ("PLANT_TIMING", {"LatenessUs": late, "LatenessSat": late_sat, "ApplyUs": app,
+                             "ApplySat": app_sat, "StepUs": step, "StepSat": step_sat,
+                             "Overrun": int(bool(overrun))})
 
 
 def ack_frame(result: Result, command: int, armed: bool) -> Values:

@@ -18,7 +18,20 @@ event, the plant stops (exit 3): a lockstep run is only meaningful complete.
 
 **realtime**: a :class:`~turbojet_shared.realtime.Ratekeeper` on absolute 10 ms deadlines; between
 deadlines it receives, at each deadline it applies the latest valid command (CmdValid = 1,
-authentic, fresh, in range) and publishes the next sample. ``CmdValid = 0`` is never applied.
+authentic, fresh, in range) over the coming interval and publishes the next sample, then
+``PLANT_TIMING``. ``CmdValid = 0`` is never applied.
+
+What the valve applied over each interval is reported with the next sample (``PLANT_APPLIED``:
+the fuel, the command's Tick as an age, :class:`~plant_sim.frames.Applied`): COMMAND when the
+command answering the interval's own sample had arrived before the interval ended, LATE when an
+older one had to be used. The ECU predicts with that fuel, so a late command is a known delay.
+
+Timing (HdrHistograms, logged in ``stopped`` as ``timing``): the wake-up lateness, ``apply_us``
+(from an interval's start, the deadline at which its first sample went out, to the receipt of
+the command that answers it: below 10 ms it was applied in its own interval),
+``frame_to_cmd_us`` (from the sample's last sensor frame sent to that command's receipt: the
+ECU's round trip as the bus shows it), the model step's compute time, and
+``applied_late_fraction`` (intervals not driven by their own command / intervals).
 
 **Fail-safe** (the fallback when fuel commands stop):
 
@@ -54,17 +67,21 @@ import structlog
 from plant_sim.build import PlantOptions, build_plant
 from plant_sim.core import EngineFlags, PlantSample
 from plant_sim.frames import (
+    CMD_AGE_NONE,
     DRILL_TARGETS,
+    Applied,
     DrillState,
     Result,
     ack_frame,
     heartbeat_frame,
+    plant_timing_frame,
     sample_frames,
 )
 from turbojet_shared.bus import Sender
 from turbojet_shared.keys import new_session_id
 from turbojet_shared.realtime import DT, TICK_MODULUS, Ratekeeper, StopFlag
 from turbojet_shared.scenario import FaultSchedule, Scenario
+from turbojet_shared.timing import UsHistogram
 from turbojet_shared.wire.codec import Frame, Parser, Rejection, frame_counts, load_database
 from turbojet_shared.wire.secoc import KeyRing
 
@@ -116,12 +133,14 @@ class PlantLoop:
         self.beta = self.drills.effective_beta(self.faults.beta)
         self.bias[:] = self.core.bias
 
-    def frames(self, fuel_cmd_stale: bool = False, fail_safe: bool = False) -> list:
-        """The frames of sample k (values of the current sample)."""
+    def frames(self, fuel_cmd_stale: bool = False, fail_safe: bool = False,
+               source: Applied = Applied.HOLD, cmd_age: int = CMD_AGE_NONE) -> list:
+        """The frames of sample k (values of the current sample; ``source``/``cmd_age``: what
+        was applied over [k-1, k))."""
         s = self.sample
         assert s is not None, "start() first"
         return sample_frames(self.k, s, self.beta, self.bias, fuel_cmd_stale,
-                             self.drills.active, fail_safe)
+                             self.drills.active, fail_safe, source, cmd_age)
 
     def step(self, fuel_cmd: float) -> PlantSample:
         """Apply u[k] over [k, k+1); return sample k+1 (run_closed_loop's order)."""
@@ -201,6 +220,19 @@ class PlantProcess:
         self.stale = False
         self.stale_ticks = 0
         self.published = 0
+        # what the valve applied over the interval that ends at the current sample
+        self.source = Applied.HOLD
+        self.cmd_age = CMD_AGE_NONE
+        self.intervals = 0
+        self.late_intervals = 0
+        self.h_lateness = UsHistogram()
+        self.h_apply = UsHistogram()
+        self.h_frame_to_cmd = UsHistogram()
+        self.h_step = UsHistogram()
+        self._starts: dict[int, tuple[float, float]] = {}  # tick -> (interval start, last sent)
+        self._answered: int | None = None  # Tick of the latest command that answered in time
+        self._apply_s = float("inf")  # apply time of the latest interval's command
+        self._step_s = 0.0
 
     # -- callbacks -------------------------------------------------------------------------
     def _on_reject(self, rej: Rejection) -> None:
@@ -227,10 +259,55 @@ class PlantProcess:
                                               self.loop.drills.enabled, self.session))
             self._next_hb = now + (0.5 if self._hb_state == HB_INIT else 1.0)
 
-    def publish(self) -> None:
-        for name, values in self.loop.frames(self.stale, self.fail_safe):
+    def publish(self, t_start: float | None = None) -> None:
+        """Send the current sample's frames; ``t_start`` (monotonic): the start of the
+        interval that begins with it, for the apply time of the command answering it."""
+        for name, values in self.loop.frames(self.stale, self.fail_safe, self.source,
+                                             self.cmd_age):
             self.sender.send(name, values)
         self.published += 1
+        if t_start is not None:
+            starts = self._starts
+            starts[self.loop.k % TICK_MODULUS] = (t_start, time.monotonic())
+            if len(starts) > 16:
+                del starts[next(iter(starts))]
+
+    def _answer(self, tick: int, now: float) -> None:
+        """A valid command for ``tick`` arrived at ``now``: its apply and round-trip times."""
+        start = self._starts.pop(tick, None)
+        if start is None:
+            return
+        self.h_apply.record_s(now - start[0])
+        self.h_frame_to_cmd.record_s(now - start[1])
+        if tick == self.loop.k % TICK_MODULUS:  # answers the interval now running
+            self._answered = tick
+            self._apply_s = now - start[0]
+
+    def _interval(self, fail_safe: bool) -> None:
+        """What the valve applies over [k, k+1), decided at its start (the deadline)."""
+        k = self.loop.k % TICK_MODULUS
+        if fail_safe:
+            src, age = Applied.FAIL_SAFE, CMD_AGE_NONE
+        elif self.cmd_tick is None or self.stale:
+            src = Applied.HOLD
+            age = CMD_AGE_NONE if self.cmd_tick is None else (k - self.cmd_tick) % TICK_MODULUS
+        else:
+            age = (k - self.cmd_tick) % TICK_MODULUS
+            src = Applied.COMMAND if age == 0 else Applied.LATE
+        self.source, self.cmd_age = src, min(age, CMD_AGE_NONE)
+        self.intervals += 1
+        self.late_intervals += src is not Applied.COMMAND
+        if self._answered != k:
+            self._apply_s = float("inf")
+
+    def timing(self) -> dict:
+        """The timing summary of the run so far (the ``stopped`` event's ``timing``)."""
+        n = self.intervals
+        return {"lateness_us": self.h_lateness.summary(), "apply_us": self.h_apply.summary(),
+                "frame_to_cmd_us": self.h_frame_to_cmd.summary(),
+                "step_us": self.h_step.summary(), "intervals": n,
+                "late_intervals": self.late_intervals,
+                "applied_late_fraction": round(self.late_intervals / n, 6) if n else None}
 
     def receive(self, msg: can.Message, now: float) -> Frame | None:
         """Check one frame; drills are handled here; returns accepted fuel-command frames."""
@@ -281,6 +358,7 @@ class PlantProcess:
         self.u = float(sg["FuelCmd"])
         self.cmd_tick = int(sg["Tick"])
         self.last_cmd_t = now
+        self._answer(self.cmd_tick, now)
         if self.fail_safe:
             self.fail_safe = self.fail_safe_idle = False
             self.log.info("fail_safe_cleared", k=self.loop.k, fuel=self.u)
@@ -310,7 +388,10 @@ class PlantProcess:
     def _step(self, u: float) -> None:
         """One plant step; the engine's surge, flameout, overspeed and solver failures are
         logged as they start and end (never silent, never an exception out of the loop)."""
+        t0 = time.perf_counter()
         self.loop.step(u)
+        self._step_s = time.perf_counter() - t0
+        self.h_step.record_s(self._step_s)
         events = self.loop.engine_events
         while events:
             ev = events.pop(0)
@@ -338,7 +419,7 @@ class PlantProcess:
                           drills={"accepted": d.accepted, "refused": d.refused,
                                   "frames_refused": self.drill_frames_refused},
                           frames=frame_counts(self.parser.stats()),
-                          parser=self.parser.stats())
+                          parser=self.parser.stats(), timing=self.timing())
         return rc
 
     def _wait_for_ecu(self, stop: StopFlag) -> bool:
@@ -363,7 +444,7 @@ class PlantProcess:
         loop.start()
         n = self.ticks
         while not stop.set:
-            self.publish()
+            self.publish(time.monotonic())
             want = loop.k % TICK_MODULUS
             deadline = time.monotonic() + self.lockstep_timeout
             while True:
@@ -390,6 +471,7 @@ class PlantProcess:
             self.heartbeat(now)
             if n is not None and loop.k + 1 >= n:
                 break
+            self._interval(False)
             self._step(self.u)
         return 0
 
@@ -405,6 +487,7 @@ class PlantProcess:
                 if msg is not None:
                     self.receive(msg, time.monotonic())
             rk.keep_time()
+            self._interval(True)
             self._step(self._fail_safe_fuel())
             self.publish()
             self.heartbeat(time.monotonic())
@@ -418,7 +501,7 @@ class PlantProcess:
         stale_after = self.stale_periods * DT
         self.last_cmd_t = time.monotonic()
         loop.start()
-        self.publish()
+        self.publish(time.monotonic())
         n = self.ticks
         reported = 0
         while not stop.set and (n is None or loop.k + 1 < n):
@@ -431,7 +514,9 @@ class PlantProcess:
                         self._accept_cmd(frame, now)
             lateness = rk.keep_time()
             now = time.monotonic()
-            if rk.overruns != reported:
+            self.h_lateness.record_s(lateness)
+            overrun = rk.overruns != reported
+            if overrun:
                 reported = rk.overruns
                 self.log.warning("overrun", lateness_ms=round(lateness * 1e3, 3),
                                  overruns=rk.overruns, k=loop.k)
@@ -447,7 +532,10 @@ class PlantProcess:
                 self._enter_fail_safe("the ECU requested the fail-safe"
                                       if self.fail_safe_requested and age < self.failsafe_s
                                       else "no valid fuel command", age)
+            self._interval(self.fail_safe)
+            apply_s = self._apply_s
             self._step(self._fail_safe_fuel() if self.fail_safe else self.u)
-            self.publish()
+            self.publish(now)
+            self.sender.send(*plant_timing_frame(lateness, apply_s, self._step_s, overrun))
             self.heartbeat(now)
         return 0

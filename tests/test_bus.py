@@ -13,7 +13,7 @@ import can
 import numpy as np
 import pytest
 
-from ecu.frames import SENSOR_MESSAGES, SensorAssembler, hold_frames, step_frames
+from ecu.frames import SENSOR_MESSAGES, SensorAssembler, hold_frames, step_frames, timing_frame
 from ecu.settings import SettingsError, load_settings
 from ecu.status import EcuStatus, Mode
 from turbojet_shared.bus import (
@@ -27,7 +27,8 @@ from turbojet_shared.bus import (
     start_broker,
     vcan_up,
 )
-from turbojet_shared.realtime import Ratekeeper, TickUnwrapper, percentiles
+from turbojet_shared.realtime import Ratekeeper, TickUnwrapper
+from turbojet_shared.timing import UsHistogram, summarize_us, us_field
 from turbojet_shared.wire.codec import Packer, Parser
 
 PY = sys.executable
@@ -153,9 +154,9 @@ def test_sender_makes_values_sendable():
     assert v["BetaHat"] == 0.0 and math.isfinite(v["DBeta"])
     v = s.safe("ECU_GLR_P4", {"BiasHat": -0.8, "Stat": -float("inf")})
     assert v["BiasHat"] == -0.32 and math.isfinite(v["Stat"])
-    v = s.safe("ECU_TIMING", {"LatenessUs": 1e9, "ComputeUs": -5, "Overruns": 70000})
-    assert v == {"LatenessUs": 65535, "ComputeUs": 0, "Overruns": 65535}
-    assert ("ECU_ACT_FD", "BetaHat") in fixes and ("ECU_TIMING", "Overruns") in fixes
+    v = s.safe("PLANT_APPLIED", {"Tick": 3, "Source": 0, "FuelApplied": 300.0, "CmdAge": 99})
+    assert v["FuelApplied"] == 250.0 and v["CmdAge"] == 63
+    assert ("ECU_ACT_FD", "BetaHat") in fixes and ("PLANT_APPLIED", "CmdAge") in fixes
     # in-range values pass unchanged (what the offline quantisation assumes)
     assert s.safe("PLANT_SENS_RPM", {"Tick": 7, "FuelCmdStale": 0, "DrillActive": 1,
                                      "Rpm": 27000.123}) == {
@@ -214,34 +215,68 @@ def test_tick_unwrapper_wraps_and_tolerates_late_frames():
     assert u(2) == 65538
 
 
-def test_percentiles():
-    p = percentiles([1, 2, 3, 4, 100])
-    assert p["n"] == 5 and p["max"] == 100 and p["p50"] == 3
-    assert percentiles([])["mean"] is None
+def test_us_histogram_against_numpy():
+    rng = np.random.default_rng(5)
+    v = rng.lognormal(5.0, 1.0, 20000)  # us
+    h = UsHistogram()
+    for x in v:
+        h.record_us(x)
+    s = h.summary()
+    assert s["n"] == v.size
+    r = np.round(v)
+    for key, q in (("p50", 50), ("p99", 99), ("p999", 99.9)):
+        # within HdrHistogram's 3 digits of the samples' ranks around the quantile
+        lo, hi = np.percentile(r, [q - 0.05, min(q + 0.05, 100)])
+        assert lo * (1 - 1e-3) <= s[key] <= hi * (1 + 1e-3), (key, s[key], lo, hi)
+    assert s["max"] == pytest.approx(r.max(), rel=1e-3)
+    assert summarize_us([]) == {"n": 0, "p50": None, "p99": None, "p999": None, "max": None}
+    h.record_us(1e12)  # beyond the histogram's range: held at its top and counted
+    assert h.summary()["saturated"] == 1
+
+
+def test_timing_fields_never_saturate_silently():
+    assert us_field(0.0123) == (12300, 0)
+    assert us_field(0.070) == (65535, 1) and us_field(float("inf")) == (65535, 1)
+    assert us_field(float("nan")) == (0, 0) and us_field(-1.0) == (0, 0)
+    name, v = timing_frame(0.0005, 0.2, 0.0003, overrun=True)
+    assert name == "ECU_TIMING"
+    assert v["LatenessUs"] == 500 and v["LatenessSat"] == 0
+    assert v["LatencyUs"] == 65535 and v["LatencySat"] == 1
+    assert v["ComputeUs"] == 300 and v["Overrun"] == 1
+    back = Parser().update(Packer().pack(name, v), 0.0).signals
+    assert back["LatencySat"] == 1 and back["LatenessUs"] == 500
 
 
 # --- ECU frames ----------------------------------------------------------------------------
 
 
-def _sensor_msgs(packer: Packer, tick: int, y=(27000.0, 4000.0, 150.0, 1500.0, 600.0)):
+def _sensor_msgs(packer: Packer, tick: int, y=(27000.0, 4000.0, 150.0, 1500.0, 600.0),
+                 fuel: float = 100.0, source: int = 0, age: int = 0):
     sigs = ("Rpm", "P2", "T2", "P4", "T4")
-    return [packer.pack(m, {"Tick": tick, "FuelCmdStale": 0, "DrillActive": 0, "FailSafe": 0,
-                            s: v})
-            for m, s, v in zip(SENSOR_MESSAGES, sigs, y)]
+    applied = packer.pack("PLANT_APPLIED", {"Tick": tick, "Source": source,
+                                            "FuelApplied": fuel, "CmdAge": age})
+    return [applied] + [
+        packer.pack(m, {"Tick": tick, "FuelCmdStale": 0, "DrillActive": 0, "FailSafe": 0, s: v})
+        for m, s, v in zip(SENSOR_MESSAGES, sigs, y)]
 
 
 def test_sensor_assembler_completes_sets_and_drops_stale_ticks():
     packer, parser, asm = Packer(), Parser(), SensorAssembler()
     sets = []
     m1 = _sensor_msgs(packer, 1)
-    m2 = _sensor_msgs(packer, 2, (27001.0, 4001.0, 151.0, 1501.0, 601.0))
-    for m in m1[:3] + m2:  # tick 1 never completes
+    m2 = _sensor_msgs(packer, 2, (27001.0, 4001.0, 151.0, 1501.0, 601.0), 123.4567, 1, 2)
+    m3 = _sensor_msgs(packer, 3)
+    for m in m1[:3] + m2 + m3[1:]:  # tick 1 never completes; tick 3 lacks PLANT_APPLIED
         s = asm.add(parser.update(m, 0.0))
         if s is not None:
             sets.append(s)
     assert [s.tick for s in sets] == [2]
     assert sets[0].y.tolist() == [27001.0, 4001.0, 151.0, 1501.0, 601.0]
+    assert sets[0].u_applied == pytest.approx(123.4567, abs=1e-9)
+    assert (sets[0].applied_source, sets[0].cmd_age) == (1, 2)
     assert asm.incomplete == 1
+    s = asm.add(parser.update(m3[0], 0.0))  # the applied frame completes tick 3
+    assert s is not None and s.tick == 3 and s.u_applied == 100.0
 
 
 def test_step_frames_order_and_hold():

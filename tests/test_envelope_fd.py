@@ -98,12 +98,12 @@ def test_absurd_samples_fail_the_sensor_for_good_and_the_model_stands_in():
 
     orig = core.EcuCore.step
 
-    def step(self, y, t):
+    def step(self, y, t, u_applied=None):
         k = round(t / 0.01)
         if 600 <= k < 610:  # ten ticks of an RPM sensor gone mad
             y = y.copy()
             y[0] = 39000.0 + 50.0 * (k - 600)
-        u, st = orig(self, y, t)
+        u, st = orig(self, y, t, u_applied)
         modes.append(st.mode)
         events.extend(st.events)
         return u, st

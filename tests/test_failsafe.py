@@ -94,16 +94,16 @@ def test_process_hands_dropped_samples_to_the_core_which_fails_the_sensor():
     try:
         proc = EcuProcess(load_settings(None, bus="virtual", mode="lockstep"), bus)
         for k in range(5):
-            assert proc.step(SensorSet(k, Y0.copy(), 0.0, 0.0), 0.0, 0.0)
+            assert proc.step(SensorSet(k, Y0.copy(), 0.0, 0.0), 0.0)
         wild = Y0.copy()
         wild[0] = 59000.0  # in range, impossible in 10 ms: dropped, NaN to the core
         for k in range(5, 16):
-            assert proc.step(SensorSet(k, wild.copy(), 0.0, 0.0), 0.0, 0.0)
+            assert proc.step(SensorSet(k, wild.copy(), 0.0, 0.0), 0.0)
         assert proc.core.failure.failed[0] and proc.core.status.mode == Mode.SENSOR_FAILED
         assert proc.plausibility.drops == 11 and proc.frames()["rejected"]["range"] == 11
         three = Y0.copy()
         three[:3] = [59000.0, 9000.0, 600.0]  # more dropped than the model can stand in for
-        assert not proc.step(SensorSet(16, three, 0.0, 0.0), 0.0, 0.0)
+        assert not proc.step(SensorSet(16, three, 0.0, 0.0), 0.0)
         assert proc.unusable == 1
     finally:
         cleanup()
@@ -339,11 +339,11 @@ def test_tick_window_uses_the_plants_authenticated_clock():
     try:
         proc = EcuProcess(load_settings(None, bus="virtual", mode="realtime"), bus)
         fv0 = 1_800_000_000_000_000
-        assert proc.step(SensorSet(100, Y0.copy(), 0.0, 0.0, fv=fv0), 0.0, 5.0)
+        assert proc.step(SensorSet(100, Y0.copy(), 0.0, 0.0, fv=fv0), 5.0)
         # 15 ticks later by the plant's clock, received at the same instant: accepted
-        assert proc.step(SensorSet(115, Y0.copy(), 0.0, 0.0, fv=fv0 + 150_000), 0.0, 5.0)
+        assert proc.step(SensorSet(115, Y0.copy(), 0.0, 0.0, fv=fv0 + 150_000), 5.0)
         # 500 ticks ahead while the plant's clock moved 10 ms: refused
-        assert not proc.step(SensorSet(615, Y0.copy(), 0.0, 0.0, fv=fv0 + 160_000), 0.0, 5.0)
+        assert not proc.step(SensorSet(615, Y0.copy(), 0.0, 0.0, fv=fv0 + 160_000), 5.0)
         assert proc.last_k == 115 and proc.stale_sets == 1
     finally:
         cleanup()

@@ -108,7 +108,7 @@ def test_wire_path_equals_offline(short_scenario):
             sset = asm.add(f) or sset
         assert sset is not None and sset.tick == k
         got["rpm_meas"][k] = sset.y[0]
-        u, st = core.step(sset.y, k * TS)
+        u, st = core.step(sset.y, k * TS, sset.u_applied)  # the valve's fuel, from the wire
         frames = {name: plant_rx.update(ecu_tx.pack(name, v), k * TS)
                   for name, v in step_frames(k, u, st)}
         got["fuel_cmd"][k] = frames["ECU_FUEL_CMD"].signals["FuelCmd"]
@@ -235,14 +235,24 @@ def test_realtime_rig_runs_and_reports_timing(tmp_path):
     m = json.loads((out / "metrics.json").read_text())
     t = m["timing"]
     print("\nrealtime timing (3 s on the broker):", json.dumps(t))
-    for key in ("lateness_us", "compute_us"):
-        for stat in ("mean", "p50", "p99", "max", "n"):
-            assert stat in t[key]
-        assert t[key]["n"] > 100
-        assert 0 <= t[key]["p50"] <= t[key]["max"]
+    for key in ("lateness_us", "latency_us", "compute_us", "apply_us"):
+        assert set(t[key]) >= {"n", "p50", "p99", "p999", "max"}, key
+        assert t[key]["n"] > 100, key
+        assert 0 <= t[key]["p50"] <= t[key]["p99"] <= t[key]["p999"] <= t[key]["max"], key
+    # every set was answered: the plant saw a command (in time or late) for all its intervals
+    assert t["applied_intervals"] >= 250
+    assert 0.0 <= t["applied_late_fraction"] <= 1.0
     assert t["overruns"] >= 0
+    assert 50 < t["ticks_per_s"] < 200  # the running span only (no start-up in it)
     assert m["ticks"] > 250  # 300 samples; the ECU may miss a few at the edges
     assert m["frames"]["crc_errors"] == 0
+    # the processes log their HdrHistograms at shutdown
+    ecu_stop = [json.loads(x) for x in (out / "ecu.log").read_text().splitlines()
+                if '"stopped"' in x][-1]
+    plant_stop = [json.loads(x) for x in (out / "plant.log").read_text().splitlines()
+                  if '"stopped"' in x][-1]
+    assert ecu_stop["timing"]["compute_us"]["n"] == ecu_stop["steps"]
+    assert plant_stop["timing"]["intervals"] == plant_stop["samples"] - 1
 
 
 # --- Ctrl-C ----------------------------------------------------------------------------------
@@ -350,17 +360,17 @@ def test_ecu_serves_a_restarted_plant():
 
         heartbeat(7)
         for tick in range(10):
-            assert proc.step(SensorSet(tick, y0.copy(), 0.0, 0.0), 0.0, 0.0)
-        assert not proc.step(SensorSet(9, y0.copy(), 0.0, 0.0), 0.0, 0.0)  # repeated
-        assert not proc.step(SensorSet(0, y0.copy(), 0.0, 0.0), 0.0, 0.0)  # Tick back: refused
-        assert not proc.step(SensorSet(40000, y0.copy(), 0.0, 0.0), 0.0, 0.0)  # far jump
+            assert proc.step(SensorSet(tick, y0.copy(), 0.0, 0.0), 0.0)
+        assert not proc.step(SensorSet(9, y0.copy(), 0.0, 0.0), 0.0)  # repeated
+        assert not proc.step(SensorSet(0, y0.copy(), 0.0, 0.0), 0.0)  # Tick back: refused
+        assert not proc.step(SensorSet(40000, y0.copy(), 0.0, 0.0), 0.0)  # far jump
         assert proc.restarts == 0 and proc.last_k == 9 and proc.stale_sets == 3
         heartbeat(7)  # same session: nothing happens
         assert proc.restarts == 0
         heartbeat(8)  # the plant restarted
         assert proc.restarts == 1 and proc.last_k is None
-        assert proc.step(SensorSet(0, y0.copy(), 0.0, 0.0), 0.0, 0.0)
+        assert proc.step(SensorSet(0, y0.copy(), 0.0, 0.0), 0.0)
         assert proc.last_k == 0 and proc.core.status.k == 0
-        assert proc.step(SensorSet(1, y0.copy(), 0.0, 0.0), 0.0, 0.0)
+        assert proc.step(SensorSet(1, y0.copy(), 0.0, 0.0), 0.0)
     finally:
         cleanup()

@@ -22,6 +22,7 @@ SENSORS = ("RPM", "P2", "T2", "P4", "T4")
 
 EXPECTED_IDS = {
     **{f"PLANT_SENS_{s}": 0x110 + i for i, s in enumerate(SENSORS)},
+    "PLANT_APPLIED": 0x115,
     "ECU_FUEL_CMD": 0x200,
     "ECU_STATUS": 0x300,
     "ECU_ACT_FD": 0x301,
@@ -29,6 +30,7 @@ EXPECTED_IDS = {
     **{f"ECU_GLR_{s}": 0x310 + i for i, s in enumerate(SENSORS)},
     **{f"ECU_PAM_{s}": 0x318 + i for i, s in enumerate(SENSORS)},
     "ECU_TIMING": 0x3F0,
+    "PLANT_TIMING": 0x3F1,
     "PLANT_TRUTH_RPM": 0x400,
     "PLANT_TRUTH_FAULT_A": 0x401,
     "PLANT_TRUTH_FAULT_B": 0x402,
@@ -277,10 +279,11 @@ def test_numpy_scalars_are_accepted():
 
 
 def test_missing_unknown_signal_and_message():
-    with pytest.raises(ValueError, match=r"ECU_TIMING\.Overruns: missing"):
-        Packer().pack("ECU_TIMING", {"LatenessUs": 1, "ComputeUs": 2})
-    with pytest.raises(ValueError, match=r"ECU_TIMING\.Bogus: no such"):
-        Packer().pack("ECU_TIMING", {"LatenessUs": 1, "ComputeUs": 2, "Overruns": 0, "Bogus": 1})
+    with pytest.raises(ValueError, match=r"PLANT_APPLIED\.CmdAge: missing"):
+        Packer().pack("PLANT_APPLIED", {"Tick": 1, "Source": 0, "FuelApplied": 100.0})
+    with pytest.raises(ValueError, match=r"PLANT_APPLIED\.Bogus: no such"):
+        Packer().pack("PLANT_APPLIED", {"Tick": 1, "Source": 0, "FuelApplied": 100.0,
+                                        "CmdAge": 0, "Bogus": 1})
     with pytest.raises(KeyError, match="NOPE"):
         Packer().pack("NOPE", {})
 

@@ -8,6 +8,10 @@ beyond ``max_ticks`` rows, is refused (``stale``): the rows are bounded by the s
 the log's time span, whatever a sender puts in its Tick.
 
 * ``PLANT_SENS_<S>`` (Tick): ``<s>_meas``, flags ``fuel_cmd_stale``, ``drill_active``;
+* ``PLANT_APPLIED`` (Tick k, the interval [k-1, k)): ``fuel_applied`` and ``applied_source`` of
+  row k-1 (the offline trace's ``fuel_applied[k]`` is the fuel over [k, k+1));
+  ``PLANT_TIMING`` (realtime; no Tick, belongs to the ``PLANT_APPLIED`` before it): ``apply_us``
+  of the same interval's row;
 * ``PLANT_TRUTH_ENGINE`` (Tick): ``surge_margin`` (NaN when ComponentModel = 0), ``t4_true``,
   ``engine_flags`` (thrust is offline only);
 * ``PLANT_TRUTH_RPM`` (Tick): ``rpm_true``; ``PLANT_TRUTH_FAULT_A``/``_B`` carry no Tick and
@@ -17,7 +21,14 @@ the log's time span, whatever a sender puts in its Tick.
 * ``ECU_ACT_FD``, ``ECU_GLR_<S>``, ``ECU_PAM_<S>``, ``ECU_TIMING`` carry no Tick and belong to
   the ``ECU_STATUS`` the ECU sent before them (the ECU sends ECU_STATUS first in each batch):
   ``beta_hat``, ``d_beta``, ``bias_hat_glr_<S>``, ``stat_glr_<S>``, ``bias_hat_pam_<S>``,
-  ``stat_pam_<S>``, ``lateness_us``, ``compute_us``.
+  ``stat_pam_<S>``, ``lateness_us``, ``latency_us``, ``compute_us``.
+
+``timing`` (metrics.json): HdrHistogram percentiles ``{n, p50, p99, p999, max}`` in us of the
+ECU's ``lateness_us`` (watchdog wake-up; 0 in lockstep), ``latency_us`` (sample -> command),
+``compute_us`` (``EcuCore.step``) and the plant's ``apply_us`` (command -> apply; values that
+saturated the frame field count as 65535), ``overruns`` (ECU_TIMING frames flagged),
+``applied_late_fraction`` (intervals after the first whose ``PLANT_APPLIED.Source`` is not
+COMMAND), ``ticks_per_s`` over the running span (first to last ECU step, start-up excluded).
 
 Only the first ECU batch of a Tick fills its row (a realtime hold batch repeats the last Tick:
 counted as ``ecu_hold_batches``). The rows run from the first Tick to the last one that has
@@ -38,8 +49,9 @@ import can
 import numpy as np
 
 from turbojet_shared.model import SENSORS, TS
-from turbojet_shared.realtime import TICK_MODULUS, TickUnwrapper, percentiles
+from turbojet_shared.realtime import TICK_MODULUS, TickUnwrapper
 from turbojet_shared.scenario import MAX_BIAS, Fault, Reference, Scenario
+from turbojet_shared.timing import summarize_us
 from turbojet_shared.wire.codec import Parser, decode_log, frame_counts
 from turbojet_shared.wire.secoc import KeyRing
 from turbojet_shared.wire.view import COLUMN_SIGNALS
@@ -56,11 +68,14 @@ for _s in SENSORS:
 #: columns the ECU's batch fills (forward-filled as a group)
 ECU_COLS = ("rpm_ref", "mode", "act_detected", "sens_detected", "isolated", "fuel_cmd",
             "cmd_valid", "beta_hat", "d_beta", *(c for pair in _FD.values() for c in pair),
-            "lateness_us", "compute_us", "limiter", "learning", "health_beta", "achievable_rpm",
+            "lateness_us", "latency_us", "compute_us", "limiter", "learning", "health_beta", "achievable_rpm",
             "sensor_hold", "sensors_failed")
 PLANT_COLS = ("rpm_true", "beta_true", *(f"bias_true_{s}" for s in SENSORS),
               "surge_margin", "t4_true", "engine_flags",
-              *(f"{s.lower()}_meas" for s in SENSORS), "fuel_cmd_stale", "drill_active")
+              *(f"{s.lower()}_meas" for s in SENSORS), "fuel_cmd_stale", "drill_active",
+              "fuel_applied", "applied_source", "apply_us")
+#: per-tick measurements: never forward-filled
+_NO_FILL = ("lateness_us", "latency_us", "compute_us", "apply_us")
 CONTROLLERS = ("pi", "smc")
 SENSOR_FD = ("glr", "pam")
 
@@ -126,7 +141,13 @@ def decode_bus_log(path: str | Path, keys: KeyRing | None = None,
     ecu_k: int | None = None
     hold_batches = 0
     lateness: list[float] = []
+    latency: list[float] = []
     compute: list[float] = []
+    apply: list[float] = []
+    applied_k: int | None = None
+    applied_first: int | None = None
+    applied_late = applied_n = 0
+    step_t: dict[int, float] = {}
     overruns = 0
     ecu: dict[str, Any] = {}
     drills: list[dict[str, Any]] = []
@@ -148,6 +169,22 @@ def decode_bus_log(path: str | Path, keys: KeyRing | None = None,
                 rows["fuel_cmd_stale"][k] = max(rows["fuel_cmd_stale"].get(k, 0), sg["FuelCmdStale"])
                 rows["drill_active"][k] = max(rows["drill_active"].get(k, 0), sg["DrillActive"])
                 sensor_ticks[k] = sensor_ticks.get(k, 0) + 1
+            elif name == "PLANT_APPLIED":
+                k = gate(sg["Tick"], f.t)
+                applied_k = None if k is None else k - 1  # the row of [k-1, k)
+                if k is None:
+                    continue
+                if applied_first is None:
+                    applied_first = k
+                elif k > applied_first:
+                    applied_n += 1
+                    applied_late += int(sg["Source"]) != 0
+                rows["fuel_applied"][k - 1] = sg["FuelApplied"]
+                rows["applied_source"][k - 1] = sg["Source"]
+            elif name == "PLANT_TIMING":
+                apply.append(sg["ApplyUs"])
+                if applied_k is not None:
+                    rows["apply_us"][applied_k] = sg["ApplyUs"]
             elif name == "PLANT_TRUTH_RPM":
                 plant_k = gate(sg["Tick"], f.t)
                 if plant_k is None:
@@ -181,6 +218,7 @@ def decode_bus_log(path: str | Path, keys: KeyRing | None = None,
                     hold_batches += 1
                     continue
                 status_ticks.add(k)
+                step_t[k] = f.t
                 ecu_k = k
                 rows["rpm_ref"][k] = sg["RpmRef"]
                 rows["mode"][k] = sg["Mode"]
@@ -197,10 +235,12 @@ def decode_bus_log(path: str | Path, keys: KeyRing | None = None,
                     rows["cmd_valid"][k] = sg["CmdValid"]
             elif name == "ECU_TIMING":
                 lateness.append(sg["LatenessUs"])
-                compute.append(sg["ComputeUs"])
-                overruns = max(overruns, int(sg["Overruns"]))
-                if ecu_k is not None:
+                overruns += int(sg["Overrun"])
+                if ecu_k is not None:  # a step's (a hold batch has no latency or compute)
+                    latency.append(sg["LatencyUs"])
+                    compute.append(sg["ComputeUs"])
                     rows["lateness_us"][ecu_k] = sg["LatenessUs"]
+                    rows["latency_us"][ecu_k] = sg["LatencyUs"]
                     rows["compute_us"][ecu_k] = sg["ComputeUs"]
             elif name == "ECU_ACT_FD":
                 if ecu_k is not None:
@@ -241,7 +281,7 @@ def decode_bus_log(path: str | Path, keys: KeyRing | None = None,
             if k0 <= k <= k1:
                 a[k - k0] = v
         miss = np.isnan(a)
-        if miss.any() and (~miss).any() and c not in ("lateness_us", "compute_us"):
+        if miss.any() and (~miss).any() and c not in _NO_FILL:
             filled[c] = int(miss.sum())
             idx = np.where(~miss, np.arange(n), 0)
             np.maximum.accumulate(idx, out=idx)
@@ -277,13 +317,22 @@ def decode_bus_log(path: str | Path, keys: KeyRing | None = None,
             if (r := c["received"] - c["accepted"])
         },
     }
+    run_span = None
+    if len(step_t) > 1:
+        ka, kb = min(step_t), max(step_t)
+        run_span = (kb - ka, step_t[kb] - step_t[ka])
     timing = {
-        "lateness_us": percentiles(lateness),
-        "compute_us": percentiles(compute),
+        "lateness_us": summarize_us(lateness),
+        "latency_us": summarize_us(latency),
+        "compute_us": summarize_us(compute),
+        "apply_us": summarize_us(apply),
         "overruns": overruns,
+        "applied_late_fraction": round(applied_late / applied_n, 6) if applied_n else None,
+        "applied_intervals": applied_n,
         "timing_frames": len(lateness),
         "log_span_s": span,
-        "ticks_per_s": round(n / span, 2) if span else None,
+        "ticks_per_s": (round(run_span[0] / run_span[1], 2)
+                        if run_span and run_span[1] > 0 else None),
     }
     return DecodedLog(cols, timing, frames, ecu, drills)
 

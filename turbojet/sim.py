@@ -90,7 +90,10 @@ def run_closed_loop(
     for k in range(n):
         t = k * TS
         y = sample.y_meas if quantize_meas is None else quantize_meas(sample.y_meas)
-        u, st = ecu.step(y, t)
+        # the fuel the valve delivered over [k-1, k), as PLANT_APPLIED carries it
+        u_app = (sample.fuel_applied if quantize_cmd is None
+                 else quantize_cmd(sample.fuel_applied))
+        u, st = ecu.step(y, t, u_app)
         if quantize_cmd is not None:
             u = quantize_cmd(u)
         cols["t"][k], cols["k"][k] = t, k

@@ -31,7 +31,6 @@ __all__ = [
     "TickUnwrapper",
     "config_realtime_process",
     "configure_logging",
-    "percentiles",
 ]
 
 #: Control period of the ECU and the plant (s): 100 Hz.
@@ -159,6 +158,15 @@ class Ratekeeper:
         """Seconds until the current deadline (negative when past it)."""
         return self._next - self._clock()
 
+    def rephase(self, t_next: float) -> None:
+        """Move the deadline grid so that the next deadline is at ``t_next`` (or the first of
+        ``t_next + n * period`` still ahead of the clock); the period is kept."""
+        now = self._clock()
+        if t_next <= now:
+            t_next += ((now - t_next) // self.period + 1) * self.period
+        self._next = t_next
+        self.t0 = t_next - (self.frame + 1) * self.period
+
     def keep_time(self) -> float:
         """Sleep to the deadline; return the frame start's lateness (s)."""
         left = self._next - self._clock()
@@ -190,23 +198,6 @@ class StopFlag:
         signal.signal(signal.SIGTERM, self)
         signal.signal(signal.SIGINT, self)
         return self
-
-
-def percentiles(values: list[float] | object) -> dict[str, float | int | None]:
-    """mean, p50, p99, max and n of a sequence (None entries when empty)."""
-    import numpy as np
-
-    v = np.asarray(values, dtype=float)
-    v = v[np.isfinite(v)]
-    if v.size == 0:
-        return {"n": 0, "mean": None, "p50": None, "p99": None, "max": None}
-    return {
-        "n": int(v.size),
-        "mean": round(float(v.mean()), 3),
-        "p50": round(float(np.percentile(v, 50)), 3),
-        "p99": round(float(np.percentile(v, 99)), 3),
-        "max": round(float(v.max()), 3),
-    }
 
 
 TICK_MODULUS = 65536

@@ -125,8 +125,8 @@ def summary(metrics: dict[str, Any], **more: Any) -> str:
         "tracking": metrics["tracking"],
         "faults": metrics["faults"],
         "false_alarms": metrics["false_alarms"],
-        "timing": {k: t.get(k) for k in ("lateness_us", "compute_us", "overruns", "log_span_s",
-                                         "ticks_per_s")},
+        "timing": {k: t.get(k) for k in ("lateness_us", "latency_us", "compute_us", "apply_us",
+                                         "overruns", "applied_late_fraction", "ticks_per_s")},
         "frames": {k: fr.get(k) for k in ("rx", "accepted", "rejected", "lost",
                                           "ticks_missing_ecu", "ecu_hold_batches")},
     }, indent=2)

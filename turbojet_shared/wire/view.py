@@ -27,6 +27,7 @@ SENSOR_SIGNALS: tuple[tuple[str, str], ...] = (
 COLUMN_SIGNALS: dict[str, tuple[str, str]] = {
     "rpm_ref": ("ECU_STATUS", "RpmRef"),
     "fuel_cmd": ("ECU_FUEL_CMD", "FuelCmd"),
+    "fuel_applied": ("PLANT_APPLIED", "FuelApplied"),
     "rpm_true": ("PLANT_TRUTH_RPM", "RpmTrue"),
     "beta_true": ("PLANT_TRUTH_FAULT_A", "BetaTrue"),
     "bias_true_RPM": ("PLANT_TRUTH_FAULT_A", "BiasRPM"),
