@@ -5,13 +5,22 @@ from __future__ import annotations
 import argparse
 import sys
 
-from turbojet.commands import drill, envelope, linearize, montecarlo, report, run, simulate
+from turbojet.commands import (
+    bench,
+    drill,
+    envelope,
+    linearize,
+    montecarlo,
+    report,
+    run,
+    simulate,
+)
 from turbojet_shared.model import ModelError
 from turbojet_shared.scenario import ScenarioError
 
-__all__ = ["main", "build_parser"]
+__all__ = ["build_parser", "main"]
 
-COMMANDS = [simulate, montecarlo, run, report, drill, linearize, envelope]
+COMMANDS = [simulate, montecarlo, run, report, drill, linearize, envelope, bench]
 
 
 def build_parser() -> argparse.ArgumentParser:

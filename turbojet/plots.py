@@ -7,13 +7,13 @@ from pathlib import Path
 import matplotlib
 
 matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+import matplotlib.pyplot as plt
+import numpy as np
 
-from turbojet_shared.model import SENSORS  # noqa: E402
-from turbojet_shared.scenario import Fault  # noqa: E402
+from turbojet_shared.model import SENSORS
+from turbojet_shared.scenario import Fault
 
-__all__ = ["plot_compare", "plot_fd", "plot_response"]
+__all__ = ["bench_figures", "plot_compare", "plot_fd", "plot_response"]
 
 Columns = dict[str, np.ndarray]
 
@@ -128,3 +128,81 @@ def plot_compare(
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+def bench_figures(out: Path, ecu_timing: dict, cyclictest_hist: dict[int, int],
+                  trace_csv: Path, cyclictest: dict) -> list[Path]:
+    """``turbojet bench``'s figures: ``lateness_hist.png`` (the ECU's watchdog wake-up
+    lateness against cyclictest's at the same interval and priority) and ``per_tick.png``
+    (sample -> command latency, core compute time and watchdog lateness per tick of the rig
+    run)."""
+    from hdrh.histogram import HdrHistogram
+
+    paths = []
+    fig, ax = plt.subplots(figsize=(9, 4.5))
+    enc = (ecu_timing.get("histograms") or {}).get("lateness_us")
+    if enc:
+        h = HdrHistogram.decode(enc)
+        vals, counts = [], []
+        for item in h.get_recorded_iterator():
+            vals.append(item.value_iterated_to)
+            counts.append(item.count_at_value_iterated_to)
+        _step_hist(ax, np.array(vals), np.array(counts), "ECU watchdog (rig run)")
+        ax.axvline(ecu_timing["lateness_us"]["p99"], color="C0", ls="--", lw=0.8,
+                   label=f"ECU p99 {ecu_timing['lateness_us']['p99']} us")
+    if cyclictest_hist:
+        us = np.array(sorted(cyclictest_hist))
+        _step_hist(ax, us, np.array([cyclictest_hist[u] for u in us]), "cyclictest")
+        if cyclictest.get("p99") is not None:
+            ax.axvline(cyclictest["p99"], color="C1", ls="--", lw=0.8,
+                       label=f"cyclictest p99 {cyclictest['p99']} us")
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlabel("wake-up lateness against the absolute 10 ms deadline [us]")
+    ax.set_ylabel("periods")
+    ax.set_title("Wake-up lateness: ECU loop against the OS floor (cyclictest)")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    paths.append(out / "lateness_hist.png")
+    fig.savefig(paths[-1], dpi=110)
+    plt.close(fig)
+    if trace_csv.is_file():
+        import csv
+
+        with trace_csv.open() as fh:
+            rows = list(csv.DictReader(fh))
+
+        def col(name: str) -> np.ndarray:
+            return np.array([float(r.get(name) or "nan") for r in rows])
+
+        t = col("t")
+        fig, axes = plt.subplots(3, 1, figsize=(9, 7), sharex=True)
+        for ax, name, label in ((axes[0], "latency_us", "sample -> command [us]"),
+                                (axes[1], "compute_us", "EcuCore.step [us]"),
+                                (axes[2], "lateness_us", "watchdog lateness [us]")):
+            v = col(name)
+            ax.plot(t, v, ".", ms=1.5, label=name)
+            ok = np.isfinite(v)
+            if ok.any():
+                ax.axhline(np.percentile(v[ok], 99), color="C3", ls="--", lw=0.8,
+                           label=f"p99 {np.percentile(v[ok], 99):.0f} us")
+            ax.set_ylabel(label)
+            ax.legend(loc="upper right", fontsize=8)
+        axes[-1].set_xlabel("t [s]")
+        axes[0].set_title("Per tick over the rig run")
+        fig.tight_layout()
+        paths.append(out / "per_tick.png")
+        fig.savefig(paths[-1], dpi=110)
+        plt.close(fig)
+    return paths
+
+
+def _step_hist(ax, values: np.ndarray, counts: np.ndarray, label: str) -> None:
+    """Counts on log-spaced bins (a histogram readable over four decades)."""
+    if values.size == 0:
+        return
+    lo = max(1.0, float(values.min()))
+    hi = max(lo * 1.01, float(values.max()) * 1.01)
+    bins = np.geomspace(lo, hi, 60)
+    ax.hist(np.clip(values, lo, None), bins=bins, weights=counts, histtype="step", lw=1.2,
+            label=label)
