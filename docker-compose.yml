@@ -33,6 +33,7 @@ services:
     secrets: [turbojet-secoc.key, turbojet-drill.key]
     environment:
       PYTHONUNBUFFERED: "1"
+      OPENBLAS_NUM_THREADS: "1"  # small matrices: a BLAS thread pool only adds wake-ups
       TURBOJET_KEY_FILE: /run/secrets/turbojet-secoc.key
       TURBOJET_DRILL_KEY_FILE: /run/secrets/turbojet-drill.key
 
@@ -46,6 +47,7 @@ services:
     secrets: [turbojet-secoc.key]
     environment:
       PYTHONUNBUFFERED: "1"
+      OPENBLAS_NUM_THREADS: "1"  # small matrices: a BLAS thread pool only adds wake-ups
       TURBOJET_KEY_FILE: /run/secrets/turbojet-secoc.key
     ulimits:
       rtprio: 49        # SCHED_FIFO up to 49, just below PREEMPT_RT's IRQ threads (50)

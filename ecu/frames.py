@@ -5,11 +5,11 @@ Receive: :class:`SensorAssembler` collects the five ``PLANT_SENS_*`` frames and 
 :data:`~turbojet_shared.model.SENSORS` order, exactly the decoded values, and the fuel the valve
 applied over the interval that ended at the sample).
 
-Send, per control step, in this order (the order is part of the contract: a log decoder
-associates the frames without a ``Tick`` with the ``ECU_STATUS`` before them):
-
-``ECU_STATUS`` (Tick), ``ECU_FUEL_CMD`` (Tick), ``ECU_ACT_FD``, ``ECU_PROTECT``, ``ECU_GLR_RPM..T4``,
-``ECU_PAM_RPM..T4``, ``ECU_TIMING`` (see :func:`timing_frame`).
+Per control step: :func:`step_frames` builds ``ECU_STATUS`` (Tick), ``ECU_FUEL_CMD`` (Tick),
+``ECU_ACT_FD``, ``ECU_PROTECT``, ``ECU_GLR_RPM..T4``, ``ECU_PAM_RPM..T4``; the process sends
+``ECU_FUEL_CMD`` first (the command is out at once), then the others in this order and
+``ECU_TIMING`` (see :func:`timing_frame`) last. The order is part of the contract: a log
+decoder associates the frames without a ``Tick`` with the ``ECU_STATUS`` before them.
 
 A hold batch (realtime, stale input) is ``ECU_STATUS`` with Mode DEGRADED_STALE_INPUT and the
 last step's Tick, ``ECU_FUEL_CMD`` with the held command and CmdValid = 0 (and FailSafe = 1

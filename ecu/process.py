@@ -37,8 +37,10 @@ input has been missing for ``failsafe_s`` (0.1 s) those frames carry FailSafe = 
 Either way the core gets exactly the decoded sensor values at t = k * 0.01 s, with k the
 unwrapped Tick, and the fuel the plant's valve applied over [k-1, k) (``PLANT_APPLIED``), so
 lockstep results equal the offline simulator's, and a command that reached the plant late is
-a known delay to the estimators, not a fault. Every step sends the batch of :mod:`ecu.frames`
-(ECU_STATUS first); ECU_TIMING carries the watchdog's wake-up lateness (realtime; 0 in
+a known delay to the estimators, not a fault. Every step sends ``ECU_FUEL_CMD`` at once, then
+the rest of the batch of :mod:`ecu.frames` (``ECU_STATUS`` first, ``ECU_TIMING`` last): in
+lockstep right after it, in realtime at the next watchdog wake-up (half a period later, so that
+nothing but the command is on the bus between a sample and its answer). ECU_TIMING carries the watchdog's wake-up lateness (realtime; 0 in
 lockstep), the sample -> command latency (first frame of the set received -> ECU_FUEL_CMD sent),
 the compute time of ``EcuCore.step`` and an overrun flag (realtime: a watchdog deadline missed by
 more than a period; lockstep: a step whose compute time exceeded 10 ms). The same three are
@@ -56,6 +58,7 @@ structlog JSON events: ``started``, ``fault_detected`` / ``fault_isolated`` / ``
 
 from __future__ import annotations
 
+import contextlib
 import math
 import time
 
@@ -162,9 +165,12 @@ class EcuProcess:
         self._next_hb = 0.0
         self._hb_state = HB_INIT
         self._ready: list[SensorSet] = []
+        #: steps whose command went out but whose status frames wait for the watchdog
+        self._deferred: list[tuple[list, float, float]] = []
         self.h_lateness = UsHistogram()
         self.h_latency = UsHistogram()
         self.h_compute = UsHistogram()
+        self.h_set = UsHistogram()  # a set's first frame -> its last: the bus's share
         self.applied_late = 0  # sets whose interval was not driven by its own command
         self.watchdog_phased = 0
         self._lateness = 0.0  # the watchdog's latest wake-up lateness (realtime)
@@ -278,21 +284,32 @@ class EcuProcess:
             self.log.info("fail_safe_cleared", k=k)
             self.fail_safe = False
         frames = step_frames(sset.tick, u, st)
-        self._send(*frames[0])  # ECU_STATUS
-        self._send(*frames[1])  # ECU_FUEL_CMD: the command is out
+        self._send(*frames[1])  # ECU_FUEL_CMD first: the command is out
         t_sent = time.monotonic()
-        for name, values in frames[2:]:
-            self._send(name, values)
         latency = t_sent - sset.t_first
         self.h_compute.record_s(compute)
         self.h_latency.record_s(latency)
-        self._send(*timing_frame(self._lateness, latency, compute, self._overrun_flag))
-        self._overrun_flag = False
+        self.h_set.record_s(sset.t_last - sset.t_first)
+        # the rest of the batch (ECU_STATUS ... ECU_TIMING) is for the tester: in realtime it
+        # goes out at the next watchdog wake-up, half a period later, off the command's path
+        self._deferred.append((frames[:1] + frames[2:], latency, compute))
+        if self.settings.mode != "realtime":
+            self.flush()
         if self._t_first_step is None:
             self._t_first_step = t_sent
         self._t_last_step = t_sent
         self.steps += 1
         return True
+
+    def flush(self) -> None:
+        """Send the deferred rest of each step's batch, oldest first: ECU_STATUS, ECU_ACT_FD,
+        ECU_PROTECT, ECU_GLR_*, ECU_PAM_*, then ECU_TIMING (with the watchdog's lateness now)."""
+        while self._deferred:
+            frames, latency, compute = self._deferred.pop(0)
+            for name, values in frames:
+                self._send(name, values)
+            self._send(*timing_frame(self._lateness, latency, compute, self._overrun_flag))
+            self._overrun_flag = False
 
     def _restart(self, session: int) -> None:
         """The plant's heartbeat names a new session: a restarted plant (at its trim point,
@@ -300,6 +317,7 @@ class EcuProcess:
         history, Tick window from the next set."""
         self.log.warning("plant_restart", last_k=self.last_k, previous_session=self.plant_session,
                          session=session)
+        self.flush()
         cfg = self.settings.core
         self.core = EcuCore(self.core.model, self.core.reference, cfg)
         self.plausibility.reset()
@@ -324,6 +342,7 @@ class EcuProcess:
             self.log.warning("fail_safe", k=self.last_k,
                              input_age_s=None if age is None else round(age, 3),
                              reason="no usable sensor input")
+        self.flush()
         for name, values in hold_frames(self.last_tick, self.u_hold, self.core.status,
                                         self.fail_safe):
             self._send(name, values)
@@ -338,6 +357,8 @@ class EcuProcess:
         self.log.info("started", mode=s.mode, bus=s.bus, scenario=s.scenario,
                       controller=s.core.controller, ftc=s.core.ftc, sensor_fd=s.core.sensor_fd,
                       session=self.session, authenticated=self.authenticated)
+        if s.mode == "realtime":
+            self.log.info("warmed_up", seconds=round(self.warm_up(), 3))
         self.heartbeat(time.monotonic(), HB_INIT, force=True)
         try:
             if s.mode == "lockstep":
@@ -345,6 +366,8 @@ class EcuProcess:
             else:
                 self._run_realtime(stop)
         finally:
+            with contextlib.suppress(Exception):  # a dead bus must not hide the stop event
+                self.flush()
             self.heartbeat(time.monotonic(), HB_STOPPING, force=True)
             self.log.info("stopped", steps=self.steps, skipped=self.skipped, holds=self.holds,
                           overruns=self.overruns, plant_restarts=self.restarts,
@@ -362,7 +385,8 @@ class EcuProcess:
                 else self._t_last_step - self._t_first_step)
         return {
             "lateness_us": self.h_lateness.summary(), "latency_us": self.h_latency.summary(),
-            "compute_us": self.h_compute.summary(), "overruns": self.overruns,
+            "compute_us": self.h_compute.summary(), "set_us": self.h_set.summary(),
+            "overruns": self.overruns,
             "ticks_per_s": round((self.steps - 1) / span, 2) if span else None,
             "applied_late": self.applied_late,
             "applied_late_fraction": (round(self.applied_late / self.steps, 6)
@@ -373,6 +397,19 @@ class EcuProcess:
                            "latency_us": self.h_latency.encode(),
                            "compute_us": self.h_compute.encode()},
         }
+
+    def warm_up(self, ticks: int = 100) -> float:
+        """Step a scratch copy of the core ``ticks`` times at the design point before the loop
+        starts (first calls into numpy, LAPACK and every nominal code path are slow: one took
+        13 ms at the 9th live step); the live core is untouched. Returns the seconds spent."""
+        t0 = time.perf_counter()
+        cfg = self.settings.core
+        core = EcuCore(self.core.model, self.core.reference, cfg)
+        y = np.array(self.core.model.y0, dtype=float)
+        u = float(self.core.model.u0)
+        for k in range(ticks):
+            u, _ = core.step(y, k * TS, u)
+        return time.perf_counter() - t0
 
     def frames(self) -> dict:
         """Frame counts in the shape of metrics.json's ``frames``."""
@@ -425,6 +462,7 @@ class EcuProcess:
                 reported_overruns = rk.overruns
                 self._overrun_flag = True
             self.overruns = rk.overruns
+            self.flush()
             if (self.last_set_t is not None and now - self.last_set_t > stale_after) or (
                     self.last_set_t is None and now - self._started > stale_after
                     and self.unusable):

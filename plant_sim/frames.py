@@ -34,6 +34,7 @@ from turbojet_shared.wire.view import SENSOR_SIGNALS
 
 __all__ = [
     "CMD_AGE_NONE",
+    "SET_FRAME_COUNT",
     "Applied",
     "Command",
     "DrillResult",
@@ -48,6 +49,10 @@ __all__ = [
 
 Values = tuple[str, dict[str, float | int]]
 
+
+#: The first frames of :func:`sample_frames`: what the ECU needs for its step (PLANT_APPLIED and
+#: the five sensors). The truth frames after them are for the tester only.
+SET_FRAME_COUNT = 1 + len(SENSOR_SIGNALS)
 
 #: PLANT_APPLIED.CmdAge when no command of the ECU's was applied (or one 63 samples old or more).
 CMD_AGE_NONE = 63

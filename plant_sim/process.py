@@ -19,7 +19,9 @@ event, the plant stops (exit 3): a lockstep run is only meaningful complete.
 **realtime**: a :class:`~turbojet_shared.realtime.Ratekeeper` on absolute 10 ms deadlines; between
 deadlines it receives, at each deadline it applies the latest valid command (CmdValid = 1,
 authentic, fresh, in range) over the coming interval and publishes the next sample, then
-``PLANT_TIMING``. ``CmdValid = 0`` is never applied.
+``PLANT_TIMING``. ``CmdValid = 0`` is never applied. Only the ECU's set (``PLANT_APPLIED``
+and the five sensors) goes out at the deadline; the truth frames and ``PLANT_TIMING`` follow
+once the command answering the sample is in (or at the next deadline, before the next sample).
 
 What the valve applied over each interval is reported with the next sample (``PLANT_APPLIED``:
 the fuel, the command's Tick as an age, :class:`~plant_sim.frames.Applied`): COMMAND when the
@@ -69,6 +71,7 @@ from plant_sim.core import EngineFlags, PlantSample
 from plant_sim.frames import (
     CMD_AGE_NONE,
     DRILL_TARGETS,
+    SET_FRAME_COUNT,
     Applied,
     DrillState,
     Result,
@@ -233,6 +236,7 @@ class PlantProcess:
         self._answered: int | None = None  # Tick of the latest command that answered in time
         self._apply_s = float("inf")  # apply time of the latest interval's command
         self._step_s = 0.0
+        self._deferred: list = []  # truth/timing frames of the current sample not yet sent
 
     # -- callbacks -------------------------------------------------------------------------
     def _on_reject(self, rej: Rejection) -> None:
@@ -259,11 +263,14 @@ class PlantProcess:
                                               self.loop.drills.enabled, self.session))
             self._next_hb = now + (0.5 if self._hb_state == HB_INIT else 1.0)
 
-    def publish(self, t_start: float | None = None) -> None:
+    def publish(self, t_start: float | None = None, defer: bool = False) -> None:
         """Send the current sample's frames; ``t_start`` (monotonic): the start of the
-        interval that begins with it, for the apply time of the command answering it."""
-        for name, values in self.loop.frames(self.stale, self.fail_safe, self.source,
-                                             self.cmd_age):
+        interval that begins with it, for the apply time of the command answering it. With
+        ``defer`` only the ECU's set (PLANT_APPLIED, the five sensors) goes out now, the truth
+        frames at :meth:`flush` (once the command is in: nothing but the set and its answer
+        is on the bus in between)."""
+        frames = self.loop.frames(self.stale, self.fail_safe, self.source, self.cmd_age)
+        for name, values in frames[:SET_FRAME_COUNT]:
             self.sender.send(name, values)
         self.published += 1
         if t_start is not None:
@@ -271,6 +278,14 @@ class PlantProcess:
             starts[self.loop.k % TICK_MODULUS] = (t_start, time.monotonic())
             if len(starts) > 16:
                 del starts[next(iter(starts))]
+        self._deferred.extend(frames[SET_FRAME_COUNT:])
+        if not defer:
+            self.flush()
+
+    def flush(self) -> None:
+        """Send the deferred truth (and timing) frames of the current sample."""
+        while self._deferred:
+            self.sender.send(*self._deferred.pop(0))
 
     def _answer(self, tick: int, now: float) -> None:
         """A valid command for ``tick`` arrived at ``now``: its apply and round-trip times."""
@@ -501,7 +516,7 @@ class PlantProcess:
         stale_after = self.stale_periods * DT
         self.last_cmd_t = time.monotonic()
         loop.start()
-        self.publish(time.monotonic())
+        self.publish(time.monotonic(), defer=True)
         n = self.ticks
         reported = 0
         while not stop.set and (n is None or loop.k + 1 < n):
@@ -510,8 +525,10 @@ class PlantProcess:
                 if msg is not None:
                     now = time.monotonic()
                     frame = self.receive(msg, now)
-                    if frame is not None:
-                        self._accept_cmd(frame, now)
+                    if frame is not None and self._accept_cmd(frame, now) \
+                            and self._answered == loop.k % TICK_MODULUS:
+                        self.flush()  # the sample is answered: its truth frames now
+            self.flush()
             lateness = rk.keep_time()
             now = time.monotonic()
             self.h_lateness.record_s(lateness)
@@ -535,7 +552,8 @@ class PlantProcess:
             self._interval(self.fail_safe)
             apply_s = self._apply_s
             self._step(self._fail_safe_fuel() if self.fail_safe else self.u)
-            self.publish(now)
-            self.sender.send(*plant_timing_frame(lateness, apply_s, self._step_s, overrun))
+            self.publish(now, defer=True)
+            self._deferred.append(plant_timing_frame(lateness, apply_s, self._step_s, overrun))
             self.heartbeat(now)
+        self.flush()
         return 0

@@ -161,9 +161,14 @@ def test_ecu_steps_a_set_on_arrival_with_the_valves_fuel():
         assert proc._step_ready(0.001, fresh_s=0.1)
         assert seen == [pytest.approx(loop.sample.fuel_applied, abs=1e-4)]
         assert proc.steps == 1 and proc.applied_late == 1
+        # only the command is out; the status frames wait for the watchdog's wake-up
         names = [n for n, _ in sent if n != "ECU_HEARTBEAT"]
-        assert names[:2] == ["ECU_STATUS", "ECU_FUEL_CMD"] and names[-1] == "ECU_TIMING"
+        assert names == ["ECU_FUEL_CMD"]
         assert sent[[n for n, _ in sent].index("ECU_FUEL_CMD")][1]["Tick"] == 0
+        proc.flush()
+        names = [n for n, _ in sent if n != "ECU_HEARTBEAT"]
+        assert names[:3] == ["ECU_FUEL_CMD", "ECU_STATUS", "ECU_ACT_FD"]
+        assert names[-1] == "ECU_TIMING" and len(names) == 15
         t = proc.timing()
         assert t["latency_us"]["n"] == 1 and t["compute_us"]["n"] == 1
     finally:

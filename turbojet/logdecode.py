@@ -17,7 +17,8 @@ the log's time span, whatever a sender puts in its Tick.
 * ``PLANT_TRUTH_RPM`` (Tick): ``rpm_true``; ``PLANT_TRUTH_FAULT_A``/``_B`` carry no Tick and
   belong to the ``PLANT_TRUTH_RPM`` sent before them: ``beta_true``, ``bias_true_<S>``;
 * ``ECU_STATUS`` (Tick): ``rpm_ref``, ``mode``, ``act_detected``, ``sens_detected``,
-  ``isolated``; ``ECU_FUEL_CMD`` (Tick): ``fuel_cmd``, ``cmd_valid``;
+  ``isolated``; ``ECU_FUEL_CMD`` (Tick; sent first of each step, before its ECU_STATUS):
+  ``fuel_cmd``, ``cmd_valid``;
 * ``ECU_ACT_FD``, ``ECU_GLR_<S>``, ``ECU_PAM_<S>``, ``ECU_TIMING`` carry no Tick and belong to
   the ``ECU_STATUS`` the ECU sent before them (the ECU sends ECU_STATUS first in each batch):
   ``beta_hat``, ``d_beta``, ``bias_hat_glr_<S>``, ``stat_glr_<S>``, ``bias_hat_pam_<S>``,
@@ -229,8 +230,12 @@ def decode_bus_log(path: str | Path, keys: KeyRing | None = None,
                        "ftc": bool(sg["FtcEnabled"]),
                        "sensor_fd": SENSOR_FD[int(sg["SensorFdMethod"])]}
             elif name == "ECU_FUEL_CMD":
+                # sent first of its step (before the ECU_STATUS of its Tick): the first valid
+                # command of a Tick fills the row; a hold's (CmdValid 0, the last Tick again)
+                # only where no valid one came
                 k = gate(sg["Tick"], f.t)
-                if k is not None and k not in rows["fuel_cmd"] and ecu_k == k:
+                if k is not None and (k not in rows["fuel_cmd"]
+                                      or (sg["CmdValid"] and not rows["cmd_valid"][k])):
                     rows["fuel_cmd"][k] = sg["FuelCmd"]
                     rows["cmd_valid"][k] = sg["CmdValid"]
             elif name == "ECU_TIMING":

@@ -33,6 +33,7 @@ unchanged, so what the receiver decodes equals the offline quantisation
 from __future__ import annotations
 
 import contextlib
+import functools
 import math
 import os
 import socket
@@ -199,16 +200,21 @@ def start_broker(
     *,
     log_path: Path | None = None,
     timeout: float = 15.0,
+    priority: int | None = None,
 ) -> Broker:
     """Start ``python -m can_remote --interface virtual`` bound to ``host`` and wait until it
-    accepts TCP connections. Its own log goes to ``log_path`` (default: discarded)."""
+    accepts TCP connections. Its own log goes to ``log_path`` (default: discarded).
+    ``priority``: run it (all its threads) at SCHED_FIFO ``priority``, as the bus it stands in
+    for would be served by a realtime IRQ thread; where the OS refuses, it runs normally
+    (:func:`fifo_priority` of its pid says which)."""
     port = port or free_port(host)
     log = open(log_path, "ab") if log_path is not None else subprocess.DEVNULL
     cmd = [sys.executable, "-m", "can_remote", "--interface", "virtual",
            "--channel", f"{VIRTUAL_CHANNEL}-{port}", "--host", host, "--port", str(port)]
     kwargs: dict = {}
     if sys.platform.startswith("linux"):
-        kwargs["preexec_fn"] = die_with_parent
+        kwargs["preexec_fn"] = (die_with_parent if priority is None
+                                else functools.partial(_child_setup, int(priority)))
     proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
                             start_new_session=True, **kwargs)
     broker = Broker(proc, host, port, log if log_path is not None else None)
@@ -218,6 +224,22 @@ def start_broker(
         broker.stop()
         raise
     return broker
+
+
+def _child_setup(priority: int) -> None:  # pragma: no cover - runs in the child before exec
+    die_with_parent()
+    with contextlib.suppress(OSError, AttributeError, ValueError):
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+
+
+def fifo_priority(pid: int) -> int | None:
+    """The SCHED_FIFO priority process ``pid`` runs at, None if it is not FIFO."""
+    try:
+        if os.sched_getscheduler(pid) != os.SCHED_FIFO:
+            return None
+        return os.sched_getparam(pid).sched_priority
+    except (OSError, AttributeError):
+        return None
 
 
 def die_with_parent() -> None:  # pragma: no cover - runs in the child between fork and exec

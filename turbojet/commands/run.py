@@ -48,6 +48,7 @@ from turbojet_shared.bus import (
     BusSpecError,
     CandumpLogWriter,
     die_with_parent,
+    fifo_priority,
     environ_bus_default,
     open_bus,
     resolve_spec,
@@ -86,7 +87,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--startup-timeout", type=positive_float_arg, default=300.0, metavar="S",
                    help="how long the ECU may take to come up (slow emulated VMs need minutes)")
     p.add_argument("--realtime-priority", type=int, default=None, metavar="N",
-                   help="ECU SCHED_FIFO priority (needs CAP_SYS_NICE)")
+                   help="SCHED_FIFO priority of the rig's realtime processes: the ECU, the "
+                        "plant and the broker (the bus's stand-in); needs CAP_SYS_NICE")
     p.add_argument("--cpu", default=None, metavar="N[,M]", help="pin the ECU to CPU(s)")
     add_ecu_options(p)
     add_plant_options(p)
@@ -141,7 +143,9 @@ def _logged(path: Path, event: str) -> bool:
 
 def _spawn(cmd: list[str], log_path: Path) -> subprocess.Popen:
     log = open(log_path, "ab")
-    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    # one BLAS thread: the loops' matrices are small, and a BLAS thread pool only adds wake-ups
+    env = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", **os.environ,
+           "PYTHONUNBUFFERED": "1"}
     kwargs: dict = {"preexec_fn": die_with_parent} if sys.platform.startswith("linux") else {}
     try:
         return subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
@@ -228,8 +232,12 @@ def run(args: argparse.Namespace) -> int:
     try:
         try:
             if spec.kind == "remote" and spec.channel is None:
-                broker = start_broker(log_path=out / "broker.log")
+                broker = start_broker(log_path=out / "broker.log",
+                                      priority=args.realtime_priority)
                 child_spec = broker.spec
+                if args.realtime_priority and fifo_priority(broker.proc.pid) is None:
+                    print("turbojet run: the broker runs without SCHED_FIFO (not permitted "
+                          "here)", file=sys.stderr)
             else:
                 child_spec = str(spec)
             rec_bus, rec_cleanup = open_bus(child_spec)
@@ -266,6 +274,8 @@ def run(args: argparse.Namespace) -> int:
                          "--drill-key-file", str(key_paths["drill"])]
             if args.drills:
                 plant_cmd.append("--drills")
+            if args.realtime_priority:
+                plant_cmd += ["--realtime-priority", str(args.realtime_priority)]
             if args.plant_model != "linear":
                 plant_cmd += ["--model", str(args.plant_model)]
             if args.plant_b_scale != 1.0:
