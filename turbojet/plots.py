@@ -141,18 +141,28 @@ def bench_figures(out: Path, ecu_timing: dict, cyclictest_hist: dict[int, int],
     paths = []
     fig, ax = plt.subplots(figsize=(9, 4.5))
     enc = (ecu_timing.get("histograms") or {}).get("lateness_us")
+    ecu_v = ecu_c = np.zeros(0)
     if enc:
         h = HdrHistogram.decode(enc)
-        vals, counts = [], []
-        for item in h.get_recorded_iterator():
-            vals.append(item.value_iterated_to)
-            counts.append(item.count_at_value_iterated_to)
-        _step_hist(ax, np.array(vals), np.array(counts), "ECU watchdog (rig run)")
+        pairs = [(i.value_iterated_to, i.count_at_value_iterated_to)
+                 for i in h.get_recorded_iterator()]
+        ecu_v, ecu_c = (np.array(x, dtype=float) for x in zip(*pairs)) if pairs else (ecu_v,
+                                                                                     ecu_c)
+    ct_v = np.array(sorted(cyclictest_hist), dtype=float)
+    ct_c = np.array([cyclictest_hist[int(u)] for u in ct_v], dtype=float)
+    both = np.concatenate([ecu_v, ct_v])
+    bins = None
+    if both.size:  # the same log-spaced bins for both: heights comparable
+        lo = max(1.0, float(both.min()))
+        bins = np.geomspace(lo, max(lo * 1.01, float(both.max()) * 1.01), 60)
+    if ecu_v.size:
+        ax.hist(np.clip(ecu_v, 1.0, None), bins=bins, weights=ecu_c, histtype="step", lw=1.2,
+                label="ECU watchdog (rig run)")
         ax.axvline(ecu_timing["lateness_us"]["p99"], color="C0", ls="--", lw=0.8,
                    label=f"ECU p99 {ecu_timing['lateness_us']['p99']} us")
-    if cyclictest_hist:
-        us = np.array(sorted(cyclictest_hist))
-        _step_hist(ax, us, np.array([cyclictest_hist[u] for u in us]), "cyclictest")
+    if ct_v.size:
+        ax.hist(np.clip(ct_v, 1.0, None), bins=bins, weights=ct_c, histtype="step", lw=1.2,
+                label="cyclictest")
         if cyclictest.get("p99") is not None:
             ax.axvline(cyclictest["p99"], color="C1", ls="--", lw=0.8,
                        label=f"cyclictest p99 {cyclictest['p99']} us")
@@ -188,6 +198,7 @@ def bench_figures(out: Path, ecu_timing: dict, cyclictest_hist: dict[int, int],
                            label=f"p99 {np.percentile(v[ok], 99):.0f} us")
             ax.set_ylabel(label)
             ax.legend(loc="upper right", fontsize=8)
+        axes[2].set_yscale("log")  # the floor and the rare spike both readable
         axes[-1].set_xlabel("t [s]")
         axes[0].set_title("Per tick over the rig run")
         fig.tight_layout()
@@ -195,14 +206,3 @@ def bench_figures(out: Path, ecu_timing: dict, cyclictest_hist: dict[int, int],
         fig.savefig(paths[-1], dpi=110)
         plt.close(fig)
     return paths
-
-
-def _step_hist(ax, values: np.ndarray, counts: np.ndarray, label: str) -> None:
-    """Counts on log-spaced bins (a histogram readable over four decades)."""
-    if values.size == 0:
-        return
-    lo = max(1.0, float(values.min()))
-    hi = max(lo * 1.01, float(values.max()) * 1.01)
-    bins = np.geomspace(lo, hi, 60)
-    ax.hist(np.clip(values, lo, None), bins=bins, weights=counts, histtype="step", lw=1.2,
-            label=label)
