@@ -16,28 +16,50 @@ import sys
 from pathlib import Path
 
 from turbojet_shared.bus import SPEC_HELP
-from turbojet_shared.cliargs import cpus_arg
+from turbojet_shared.cliargs import HelpFormatter, add_version, cpus_arg
 
 __all__ = ["build_parser", "main"]
 
 
+def _environment_help() -> str:
+    """The epilog: every setting as a ``TURBOJET_ECU_*`` variable, and the shared ones."""
+    from ecu.settings import ENV_PREFIX, EcuSettings
+
+    names = ", ".join(ENV_PREFIX + n.upper() for n in EcuSettings.model_fields)
+    return (
+        "Settings, lowest to highest priority: defaults, --config FILE, the environment, "
+        "these options.\n"
+        f"Environment: {names}; nested with '__', e.g. {ENV_PREFIX}CORE__FTC=false, "
+        f"{ENV_PREFIX}CORE__PI__KP=0.01.\n"
+        "Also TURBOJET_BUS (default --bus), TURBOJET_KEY_FILE (the bus key). An unknown "
+        "TURBOJET_* variable is an error (exit 2).\n"
+        "Exit codes: 0 stopped, 1 bus or runtime error, 2 bad settings, 4 the bus died.")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m ecu", description="Turbojet ECU process (100 Hz).")
+    p = argparse.ArgumentParser(prog="python -m ecu", description="Turbojet ECU process (100 Hz).",
+                                epilog=_environment_help(), formatter_class=HelpFormatter)
+    add_version(p)
     p.add_argument("--config", type=Path, default=None,
                    help="settings file (TOML, or JSON by suffix); core config under [core]")
     p.add_argument("--bus", default=None, help=SPEC_HELP)
-    p.add_argument("--mode", choices=("realtime", "lockstep"), default=None)
+    p.add_argument("--mode", choices=("realtime", "lockstep"), default=None,
+                   help="realtime: step each set on arrival, 10 ms watchdog; lockstep: "
+                   "frame-driven (settings default: realtime)")
     p.add_argument("--scenario", default=None, help="scenario whose RPM reference to track")
-    p.add_argument("--controller", choices=("pi", "smc"), default=None)
+    p.add_argument("--controller", choices=("pi", "pi-rec", "smc"), default=None,
+                   help="speed controller (settings default: smc)")
     p.add_argument("--no-ftc", action="store_true", default=None,
                    help="no reconfiguration/reconstruction")
-    p.add_argument("--sensor-fd", choices=("glr", "pam"), default=None)
+    p.add_argument("--sensor-fd", choices=("glr", "pam"), default=None,
+                   help="sensor FD method driving the decisions (settings default: glr)")
     p.add_argument("--duration", type=float, default=None, metavar="S",
                    help="stop after S seconds (lockstep: after S/0.01 steps)")
     p.add_argument("--realtime-priority", type=int, default=None, metavar="N",
                    help="SCHED_FIFO priority 1..99 (needs CAP_SYS_NICE)")
     p.add_argument("--cpu", type=cpus_arg, default=None, metavar="N[,M]", help="pin to CPU(s)")
-    p.add_argument("--log-level", choices=("debug", "info", "warning", "error"), default=None)
+    p.add_argument("--log-level", choices=("debug", "info", "warning", "error"), default=None,
+                   help="structlog level (settings default: info)")
     p.add_argument("--key-file", default=None, metavar="FILE",
                    help="SecOC bus key (32 hex digits); default $TURBOJET_KEY_FILE, systemd "
                    "credential turbojet-secoc.key, else the per-user development key")

@@ -18,6 +18,8 @@ from pydantic import ValidationError
 
 from turbojet_shared.bus import SPEC_HELP, environ_bus_default
 from turbojet_shared.cliargs import (
+    HelpFormatter,
+    add_version,
     bus_arg,
     cpus_arg,
     format_validation_error,
@@ -31,10 +33,18 @@ __all__ = ["build_parser", "main"]
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m plant_sim",
-                                description="Turbojet plant simulator process (100 Hz).")
+                                description="Turbojet plant simulator process (100 Hz).",
+                                epilog="Environment: TURBOJET_BUS (default --bus), "
+                                "TURBOJET_KEY_FILE, TURBOJET_DRILL_KEY_FILE (the keys). Exit "
+                                "codes: 0 done, 1 bus or runtime error, 2 bad input, 3 lockstep "
+                                "without an ECU, 4 the bus died.",
+                                formatter_class=HelpFormatter)
+    add_version(p)
     p.add_argument("--bus", type=bus_arg, default=environ_bus_default(),
                    help=f"{SPEC_HELP} (default $TURBOJET_BUS or auto)")
-    p.add_argument("--mode", choices=("realtime", "lockstep"), default="realtime")
+    p.add_argument("--mode", choices=("realtime", "lockstep"), default="realtime",
+                   help="realtime: 10 ms sample clock; lockstep: each sample waits for its "
+                   "command")
     p.add_argument("--scenario", default="nominal", help="built-in name or scenario TOML")
     p.add_argument("--seed", type=seed_arg, default=None, help="override the scenario's seed")
     p.add_argument("--drills", action="store_true", help="accept TESTER_DRILL frames (once armed)")
@@ -68,9 +78,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--drill-key-file", default=None, metavar="FILE",
                    help="SecOC drill key (default $TURBOJET_DRILL_KEY_FILE, systemd credential "
                    "turbojet-drill.key, else the per-user development drill key)")
-    p.add_argument("--realtime-priority", type=int, default=None, metavar="N")
-    p.add_argument("--cpu", type=cpus_arg, default=None, metavar="N[,M]")
-    p.add_argument("--log-level", choices=("debug", "info", "warning", "error"), default="info")
+    p.add_argument("--realtime-priority", type=int, default=None, metavar="N",
+                   help="SCHED_FIFO priority 1..99 (needs CAP_SYS_NICE)")
+    p.add_argument("--cpu", type=cpus_arg, default=None, metavar="N[,M]", help="pin to CPU(s)")
+    p.add_argument("--log-level", choices=("debug", "info", "warning", "error"), default="info",
+                   help="structlog level")
     return p
 
 

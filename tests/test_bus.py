@@ -4,6 +4,7 @@ plus the pure pieces of the processes: sensor assembly, frames, settings."""
 from __future__ import annotations
 
 import math
+import signal
 import socket
 import subprocess
 import sys
@@ -88,9 +89,9 @@ def test_virtual_bus_exchanges_a_frame():
 
 
 def test_remote_broker_two_clients_exchange_a_frame():
-    a, cleanup = open_bus("remote")  # starts a broker on 127.0.0.1, free port
+    a, cleanup = open_bus("remote")  # the shared broker: started here (none was running)
     url = a.channel
-    assert url.startswith("ws://127.0.0.1:")
+    assert url == "ws://127.0.0.1:54701" and a.turbojet_owns_broker
     b, cb = open_bus(f"remote:{url}")
     try:
         a.send(_frame(0x110, bytes(range(8))))
@@ -345,3 +346,50 @@ def test_ecu_main_exits_2_on_bad_settings(tmp_path):
 def test_numpy_values_pack():
     s = Sender(None)
     s.pack("ECU_GLR_RPM", {"BiasHat": np.float64(0.01), "Stat": np.float64(3.5)})
+
+
+def test_hand_started_ecu_and_plant_meet_on_remote(tmp_path):
+    """`python -m ecu --bus remote` and `python -m plant_sim --bus remote`, started by hand one
+    after the other, join one broker (the first starts it and names it in its log) and run
+    a lockstep scenario together; `turbojet broker` serves the same port in the foreground."""
+    from turbojet_shared.bus import broker_accepting
+
+    if broker_accepting():
+        pytest.skip("a shared broker is already running on this host")
+    ecu_log, plant_log = tmp_path / "ecu.log", tmp_path / "plant.log"
+    with ecu_log.open("w") as fe:
+        ecu = subprocess.Popen([PY, "-m", "ecu", "--bus", "remote", "--mode", "lockstep",
+                                "--scenario", "nominal"], stdout=fe, stderr=subprocess.STDOUT)
+    try:
+        deadline = time.monotonic() + 120
+        while '"bus_opened"' not in ecu_log.read_text():
+            assert ecu.poll() is None and time.monotonic() < deadline, ecu_log.read_text()
+            time.sleep(0.1)
+        text = ecu_log.read_text()
+        assert '"broker_started"' in text and "ws://127.0.0.1:54701" in text
+        plant = subprocess.run([PY, "-m", "plant_sim", "--bus", "remote", "--mode", "lockstep",
+                                "--scenario", "nominal", "--duration", "0.5"],
+                               capture_output=True, text=True, timeout=180, check=False)
+        assert plant.returncode == 0, plant.stderr[-2000:]
+        assert '"broker_started"' not in plant.stderr  # it joined
+        assert '"samples": 50' in plant.stderr or '"samples":50' in plant.stderr.replace(" ", "")
+    finally:
+        ecu.send_signal(signal.SIGTERM)
+        ecu.wait(timeout=30)
+    assert '"steps": 50' in ecu_log.read_text().replace('"steps":50', '"steps": 50')
+    assert not broker_accepting()  # it ended with the ECU that started it
+    # the foreground broker on the default port
+    broker = subprocess.Popen([PY, "-m", "turbojet", "broker"], stdout=subprocess.PIPE,
+                              stderr=subprocess.PIPE, text=True)
+    try:
+        line = broker.stdout.readline()
+        assert "remote:ws://127.0.0.1:54701" in line, line + broker.stderr.read()
+        a, ca = open_bus("remote")
+        try:
+            assert not a.turbojet_owns_broker  # joined the foreground one
+        finally:
+            ca()
+    finally:
+        broker.send_signal(signal.SIGINT)
+        assert broker.wait(timeout=30) == 0
+    assert not broker_accepting()

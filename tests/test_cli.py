@@ -111,3 +111,76 @@ def test_plant_can_differ_from_the_ecu_model(tmp_path, capsys):
     assert main(["simulate", "--scenario", "nominal", "--out", str(tmp_path / "b"),
                  "--plant-model", str(bad)]) == 2
     assert "invalid engine model" in capsys.readouterr().err
+
+
+# --- the operator's command lines: versions, defaults in help, built-in scenarios ------------
+
+
+def _walk(parser, name):
+    import argparse
+
+    yield name, parser
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for sub_name, sub in action.choices.items():
+                yield from _walk(sub, f"{name} {sub_name}")
+
+
+def _entry_parsers():
+    import ecu.__main__ as ecu_main
+    import plant_sim.__main__ as plant_main
+    from turbojet.cli import build_parser
+
+    return [*_walk(build_parser(), "turbojet"), ("python -m ecu", ecu_main.build_parser()),
+            ("python -m plant_sim", plant_main.build_parser())]
+
+
+def test_every_option_has_help_and_shows_its_default():
+    for name, parser in _entry_parsers():
+        text = parser.format_help()
+        for action in parser._actions:
+            if not action.option_strings or action.help == "==SUPPRESS==":
+                continue
+            assert action.help, f"{name}: {action.option_strings} has no help"
+            if action.default not in (None, False, "==SUPPRESS==") \
+                    and action.option_strings[0] not in ("--help", "--version"):
+                assert "default" in parser._get_formatter()._format_action(action), \
+                    f"{name}: {action.option_strings} hides its default"
+        assert "usage:" in text
+
+
+@pytest.mark.parametrize("argv", [["-m", "turbojet", "--version"], ["-m", "ecu", "--version"],
+                                  ["-m", "plant_sim", "--version"]])
+def test_version_on_every_entry_point(argv):
+    import subprocess
+    import sys
+
+    from turbojet_shared.cliargs import project_version
+
+    proc = subprocess.run([sys.executable, *argv], capture_output=True, text=True, timeout=120,
+                          check=False)
+    assert proc.returncode == 0, proc.stderr
+    assert project_version() in proc.stdout and "turbojet-ftc" in proc.stdout
+
+
+def test_ecu_help_names_its_environment():
+    import ecu.__main__ as ecu_main
+
+    text = ecu_main.build_parser().format_help()
+    assert "TURBOJET_ECU_MODE" in text and "TURBOJET_ECU_CORE__FTC" in text
+    assert "TURBOJET_BUS" in text
+
+
+def test_scenarios_lists_the_built_ins_and_names_are_case_insensitive(capsys):
+    from turbojet_shared.scenario import builtin_scenarios, load_scenario
+
+    assert main(["scenarios"]) == 0
+    out = capsys.readouterr().out
+    for name in builtin_scenarios():
+        assert name in out
+    assert "actuator loss 0.5 at 7 s" in out
+    assert load_scenario("paper-sensor-rpm").name == "paper-sensor-RPM"
+    assert load_scenario("PAPER-ACTUATOR").name == "paper-actuator"
+    assert main(["scenarios", "--json"]) == 0
+    rows = [json.loads(x) for x in capsys.readouterr().out.splitlines()]
+    assert {r["name"] for r in rows} == set(builtin_scenarios())

@@ -173,9 +173,15 @@ def test_drill_without_plant_times_out(capsys):
         broker.stop()
 
 
-def test_drill_refuses_fresh_remote(capsys):
+def test_drill_never_starts_an_empty_broker(capsys):
+    from turbojet_shared.bus import broker_accepting
+
+    if broker_accepting():
+        pytest.skip("a shared broker is running on this host")
     assert cli(["drill", "--bus", "remote", "arm"]) == 2
-    assert "remote:ws://" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "no broker at ws://127.0.0.1:54701" in err and "remote:ws://" in err
+    assert not broker_accepting()
 
 
 def test_plant_flags_stale_fuel_commands_when_no_ecu_answers():

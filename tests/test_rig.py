@@ -316,6 +316,44 @@ def test_ctrl_c_stops_everything(tmp_path):
     assert '"stopped"' in plant_log and '"stopped"' in (out / "ecu.log").read_text()
 
 
+def test_run_until_stopped_prints_its_bus_and_ends_cleanly_on_sigterm(tmp_path):
+    """--duration 0 runs past the scenario until stopped; the bus address is printed at start
+    (so `turbojet drill` can join); a stop is the normal end: exit 0 and outputs."""
+    out = tmp_path / "forever"
+    rig = subprocess.Popen([PY, "-m", "turbojet", "run", "--scenario", "nominal", "--mode",
+                            "realtime", "--bus", "remote", "--duration", "0", "--drills",
+                            "--out", str(out)], cwd=REPO, stdout=subprocess.PIPE,
+                           stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 90
+        while time.monotonic() < deadline:
+            plant_log = out / "plant.log"
+            if plant_log.exists() and '"started"' in plant_log.read_text():
+                break
+            assert rig.poll() is None, rig.communicate()
+            time.sleep(0.2)
+        time.sleep(2.0)
+        rig.send_signal(signal.SIGTERM)
+        stdout, stderr = rig.communicate(timeout=60)
+    finally:
+        if rig.poll() is None:
+            rig.kill()
+    assert rig.returncode == 0, stderr
+    first = stderr.splitlines()[0]
+    assert re.search(r"turbojet run: bus remote:ws://127\.0\.0\.1:\d+", first), first
+    assert "turbojet drill --bus remote:ws://" in first and "--key-dir" in first
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["ticks"] > 100 and m["timing"]["ticks_per_s"] > 50
+    assert json.loads(stdout)["ticks"] == m["ticks"]
+
+
+def test_run_refuses_a_duration_beyond_the_scenario(tmp_path, capsys):
+    assert cli(["run", "--scenario", "nominal", "--duration", "40", "--bus", "remote",
+                "--out", str(tmp_path / "x")]) == 2
+    err = capsys.readouterr().err
+    assert "beyond scenario 'nominal' (30 s)" in err and "--extend" in err
+
+
 def test_rig_refuses_virtual_bus(tmp_path, capsys):
     assert cli(["run", "--scenario", "nominal", "--bus", "virtual", "--out",
                 str(tmp_path / "v")]) == 2
@@ -374,3 +412,20 @@ def test_ecu_serves_a_restarted_plant():
         assert proc.step(SensorSet(1, y0.copy(), 0.0, 0.0), 0.0)
     finally:
         cleanup()
+
+
+def test_report_never_overwrites_a_runs_outputs(lockstep_run, capsys):
+    """Default out is report/ beside the log; a folder holding outputs needs --force."""
+    out, _ = lockstep_run
+    run_dir = out / "run"
+    before = (run_dir / "metrics.json").read_bytes()
+    assert cli(["report", str(run_dir / "bus.log")]) == 0
+    capsys.readouterr()
+    assert (run_dir / "report" / "metrics.json").is_file()
+    assert (run_dir / "metrics.json").read_bytes() == before  # the rig's own, untouched
+    assert cli(["report", str(run_dir / "bus.log"), "--out", str(run_dir)]) == 2
+    err = capsys.readouterr().err
+    assert "already holds" in err and "metrics.json" in err and "--force" in err
+    assert (run_dir / "metrics.json").read_bytes() == before
+    assert cli(["report", str(run_dir / "bus.log"), "--out", str(run_dir / "report"),
+                "--force"]) == 0

@@ -7,20 +7,24 @@ import sys
 
 from turbojet.commands import (
     bench,
+    broker,
     drill,
     envelope,
     linearize,
     montecarlo,
     report,
     run,
+    scenarios,
     simulate,
 )
+from turbojet_shared.cliargs import HelpFormatter, add_version
 from turbojet_shared.model import ModelError
 from turbojet_shared.scenario import ScenarioError
 
 __all__ = ["build_parser", "main"]
 
-COMMANDS = [simulate, montecarlo, run, report, drill, linearize, envelope, bench]
+COMMANDS = [simulate, montecarlo, run, report, drill, broker, scenarios, linearize,
+            envelope, bench]
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -29,10 +33,21 @@ def build_parser() -> argparse.ArgumentParser:
         description="Turbojet fault diagnosis and fault-tolerant control (Han 2023): "
         "offline simulation, Monte Carlo, the CAN rig and drills.",
     )
+    add_version(parser)
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for mod in COMMANDS:
         mod.add_parser(sub)
+    _polish(parser)
     return parser
+
+
+def _polish(parser: argparse.ArgumentParser) -> None:
+    """Every (sub)command's help shows the defaults."""
+    parser.formatter_class = HelpFormatter
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for p in action.choices.values():
+                _polish(p)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -5,9 +5,14 @@ Bus specs (``--bus``):
 ``socketcan:CHANNEL``
     Linux SocketCAN, e.g. ``socketcan:vcan0`` (the primary target) or ``socketcan:can0``.
 ``remote``
-    Start a python-can-remote broker (``python -m can_remote --interface virtual``) on
-    127.0.0.1 on a free port and connect to it; the broker is stopped by the cleanup.
-    For hosts without SocketCAN (this machine, macOS).
+    The shared loopback broker at ``ws://127.0.0.1:54701`` (:data:`DEFAULT_BROKER_PORT`), a
+    python-can-remote broker (``python -m can_remote --interface virtual``): every process
+    started with ``--bus remote`` joins it, so an ECU and a plant started by hand meet. The
+    first process that finds none there starts it (its log says ``broker_started`` with the
+    address) and it ends with that process; ``turbojet broker`` runs one in the foreground
+    instead, outliving the processes that come and go. For hosts without SocketCAN (this
+    machine, macOS). ``turbojet run`` starts a private broker on a free port instead and
+    prints its address.
 ``remote:ws://HOST:PORT``
     Connect to a broker that is already running (the rig starts one and hands this spec to
     both child processes).
@@ -69,6 +74,9 @@ __all__ = [
 ]
 
 SPEC_HELP = "auto | remote | remote:ws://HOST:PORT | socketcan:CHANNEL | virtual"
+#: The shared broker of ``--bus remote``.
+DEFAULT_BROKER_PORT = 54701
+DEFAULT_BROKER_URL = f"ws://127.0.0.1:{DEFAULT_BROKER_PORT}"
 VIRTUAL_CHANNEL = "turbojet"
 IFF_UP = 0x1
 FLT32_MAX = 3.4028234663852886e38
@@ -278,9 +286,13 @@ def open_bus(
     *,
     receive: list[int] | None = None,
     broker_log: Path | None = None,
+    start_broker_if_missing: bool = True,
 ) -> tuple[can.BusABC, Callable[[], None]]:
     """Open the bus named by ``spec``; returns ``(bus, cleanup)``. ``cleanup()`` shuts the bus
-    down and stops a broker this call started (``remote``). Raises :class:`BusSpecError`.
+    down and stops a broker this call started (``remote``: the shared broker, when none was
+    running; ``start_broker_if_missing=False``: never, a missing one is an error). Raises
+    :class:`BusSpecError`. The bus carries ``turbojet_url`` (the broker's address, remote only)
+    and ``turbojet_owns_broker``.
 
     ``receive``: the standard IDs this process wants (None: all). They become the bus's
     ``can_filters`` (in the kernel for SocketCAN, in the broker for ``remote``)."""
@@ -300,9 +312,10 @@ def open_bus(
         else:  # remote
             url = bs.channel
             if url is None:
-                broker = start_broker(log_path=broker_log)
-                url = broker.url
+                url, broker = _shared_broker(broker_log, start_broker_if_missing)
             bus = _connect_remote(url, can_filters)
+            bus.turbojet_url = url
+        bus.turbojet_owns_broker = broker is not None
     except BaseException:
         if broker is not None:
             broker.stop()
@@ -317,6 +330,34 @@ def open_bus(
             broker.stop()
 
     return bus, cleanup
+
+
+def broker_accepting(host: str = "127.0.0.1", port: int = DEFAULT_BROKER_PORT) -> bool:
+    """Is something accepting connections at ``host:port`` (the shared broker)?"""
+    try:
+        with socket.create_connection((host, port), timeout=0.3):
+            return True
+    except OSError:
+        return False
+
+
+def _shared_broker(log_path: Path | None, start: bool) -> tuple[str, Broker | None]:
+    """The shared broker's URL, and the broker if this call started it."""
+    if broker_accepting():
+        return DEFAULT_BROKER_URL, None
+    if not start:
+        raise BusSpecError(f"no broker at {DEFAULT_BROKER_URL} (--bus remote): start the "
+                           "processes first, or `turbojet broker`, or give the bus they are on "
+                           "(remote:ws://HOST:PORT)")
+    try:
+        broker = start_broker(port=DEFAULT_BROKER_PORT, log_path=log_path)
+    except BusSpecError:
+        if broker_accepting():  # another process won the race to start it
+            return DEFAULT_BROKER_URL, None
+        raise
+    if broker.proc.poll() is not None:  # its bind failed: another one is serving the port
+        return DEFAULT_BROKER_URL, None
+    return DEFAULT_BROKER_URL, broker
 
 
 def run_on_bus(
@@ -336,6 +377,12 @@ def run_on_bus(
         log.error("bus_error", error=str(exc))
         print(f"{prog}: {exc}", file=sys.stderr)
         return 1
+    url = getattr(bus, "turbojet_url", None)
+    if url is not None:  # where others join (the address was nowhere before)
+        if getattr(bus, "turbojet_owns_broker", False):
+            log.warning("broker_started", url=url, spec=f"remote:{url}",
+                        note="the broker ends with this process")
+        log.info("bus_opened", spec=spec, url=url)
     _quiet_can_remote()
     try:
         return body(bus)

@@ -8,8 +8,46 @@ import math
 
 from pydantic import ValidationError
 
-__all__ = ["bus_arg", "cpus_arg", "format_validation_error", "nonnegative_float_arg",
-           "positive_float_arg", "seed_arg"]
+__all__ = ["HelpFormatter", "add_version", "bus_arg", "cpus_arg", "format_validation_error",
+           "nonnegative_float_arg", "positive_float_arg", "project_version", "seed_arg"]
+
+DISTRIBUTION = "turbojet-ftc"
+
+
+def project_version() -> str:
+    """The installed distribution's version (``pyproject.toml``), else ``0+unknown``."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version(DISTRIBUTION)
+    except PackageNotFoundError:
+        return "0+unknown"
+
+
+def add_version(parser: argparse.ArgumentParser) -> None:
+    """``--version``: prints ``PROG VERSION`` and exits 0."""
+    parser.add_argument("--version", action="version",
+                        version=f"%(prog)s {project_version()} ({DISTRIBUTION})")
+
+
+class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """Every option's help ends with its default (``(default: ...)``), except where there is
+    none to show (None, a flag's False) or the help already names it; descriptions keep their
+    line breaks."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        if "default" in text or action.default in (None, False, argparse.SUPPRESS) \
+                or not action.option_strings:
+            return text
+        return text + " (default: %(default)s)"
+
+    def _fill_text(self, text: str, width: int, indent: str) -> str:
+        import textwrap
+
+        return "\n".join(textwrap.fill(line, width, initial_indent=indent,
+                                        subsequent_indent=indent) if line.strip() else ""
+                         for line in text.splitlines())
 
 
 def seed_arg(text: str) -> int:

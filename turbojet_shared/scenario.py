@@ -179,6 +179,10 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
     path = Path(s)
     if not (s.endswith(".toml") or path.exists()):
         candidate = builtin_dir() / f"{s}.toml"
+        if not candidate.exists():  # names are case-insensitive: paper-sensor-rpm works
+            folded = {n.casefold(): n for n in builtin_scenarios()}
+            if s.casefold() in folded:
+                candidate = builtin_dir() / f"{folded[s.casefold()]}.toml"
         if not candidate.exists():
             raise ScenarioError(
                 f"unknown scenario {s!r}: not a file, and not one of {', '.join(builtin_scenarios())}"

@@ -10,7 +10,9 @@
 Waits up to ``--timeout`` (1 s) for PLANT_DRILL_ACK. Exit code 0 when ACCEPTED, 1 when
 refused (REFUSED_DRILLS_DISABLED, REFUSED_NOT_ARMED, REFUSED_INVALID), 3 when no answer came
 (also what a plant answers to a drill that is not authentic: nothing).
-``--bus remote`` is refused: a drill needs the bus the plant is on (``remote:ws://...``).
+``--bus remote`` joins the shared broker (``ws://127.0.0.1:54701``) where processes started
+by hand with ``--bus remote`` are; with no broker there it is refused (a drill needs the bus
+the plant is on: ``remote:ws://...``, as ``turbojet run`` prints).
 
 Drill frames and their ACKs are authenticated with the *drill key*: ``--drill-key-file``, else
 ``--key-dir DIR/drill.key`` (what ``turbojet run`` writes), else ``$TURBOJET_DRILL_KEY_FILE``,
@@ -133,12 +135,9 @@ def run(args: argparse.Namespace) -> int:
         spec = resolve_spec(args.bus)
     except BusSpecError as exc:
         raise ScenarioError(str(exc)) from None
-    if spec.kind == "remote" and spec.channel is None:
-        raise ScenarioError("drill --bus remote would start a new, empty broker: give the "
-                            "plant's bus, e.g. --bus remote:ws://127.0.0.1:PORT")
     ack_id = load_database().get_message_by_name("PLANT_DRILL_ACK").frame_id
-    try:
-        bus, cleanup = open_bus(str(spec), receive=[ack_id])
+    try:  # --bus remote joins the shared broker, never starts an empty one
+        bus, cleanup = open_bus(str(spec), receive=[ack_id], start_broker_if_missing=False)
     except BusSpecError as exc:
         raise ScenarioError(str(exc)) from None
     try:

@@ -27,7 +27,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("envelope", help="steady states of the component-level model, idle to max",
                        description=__doc__.split("\n\n")[2],
                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    p.add_argument("--plant-model", choices=("clm",), default="clm")
+    p.add_argument("--plant-model", choices=("clm",), default="clm",
+                   help="the model whose steady states are listed")
     p.add_argument("--rpm", type=parse_grid, default="19000:29000:500", metavar="R1:R2:STEP",
                    help="speeds of the steady states")
     p.add_argument("--out", type=Path, required=True, help="output folder")

@@ -17,9 +17,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
     p = sub.add_parser("montecarlo", help="Table 1: J_est of GLR and PAM over many seeded runs")
     p.add_argument("--runs", type=int, default=50, help="runs per channel and method")
-    p.add_argument("--out", type=Path, default=Path("out/montecarlo"))
+    p.add_argument("--out", type=Path, default=Path("out/montecarlo"),
+                   help="output folder (montecarlo.json)")
     p.add_argument("--seed", type=seed_arg, default=1, help="seed of the first run")
-    p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--workers", type=int, default=2, help="worker processes")
     p.add_argument("--scenario", default=None,
                    help="evaluate the sensors this scenario biases on it (default: each "
                    "channel on its paper-sensor-<S> scenario, as Table 1)")

@@ -1,5 +1,8 @@
 """``turbojet report LOG --out DIR``: metrics.json, trace.csv and figures from a recorded bus log.
 
+The outputs go to ``--out`` (default ``report/`` beside the log, so a rig's own outputs are
+never replaced); a folder that already holds report outputs is refused unless ``--force``.
+
 The log alone gives the columns (:mod:`turbojet.logdecode`). For the metrics:
 
 * the scenario (name and fault entries the per-fault metrics are computed for) comes from
@@ -44,7 +47,11 @@ __all__ = ["add_parser", "outputs_from_log", "run", "summary", "truncate_scenari
 def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("report", help="metrics, trace and figures from a recorded bus log")
     p.add_argument("log", type=Path, help="bus log (candump -l format, e.g. DIR/bus.log)")
-    p.add_argument("--out", type=Path, default=None, help="output folder (default: the log's)")
+    p.add_argument("--out", type=Path, default=None,
+                   help="output folder (default: report/ beside the log); a folder that already "
+                        "holds outputs is refused without --force")
+    p.add_argument("--force", action="store_true",
+                   help="overwrite the outputs (metrics.json, trace.csv, figures) in --out")
     p.add_argument("--scenario", default=None,
                    help="scenario the log ran (name/faults for the metrics); default: "
                         "reconstructed from the truth frames")
@@ -116,6 +123,18 @@ def outputs_from_log(
     return metrics, dec
 
 
+#: what a report writes (and so never overwrites unless told to)
+OUTPUTS = ("metrics.json", "trace.csv", "response.png", "limiter.png")
+
+
+def existing_outputs(out: Path) -> list[str]:
+    """The report outputs already in ``out`` (figures ``fd_*.png`` included)."""
+    if not out.is_dir():
+        return []
+    return sorted({p.name for p in out.iterdir()
+                   if p.name in OUTPUTS or (p.name.startswith("fd_") and p.suffix == ".png")})
+
+
 def summary(metrics: dict[str, Any], **more: Any) -> str:
     t = metrics.get("timing", {})
     fr = metrics.get("frames", {})
@@ -140,7 +159,11 @@ def run(args: argparse.Namespace) -> int:
 
     if (env_error := environment_error()) is not None:
         raise ScenarioError(env_error)
-    out = args.out or log.parent
+    out = args.out or log.parent / "report"
+    taken = existing_outputs(out)
+    if taken and not args.force:
+        raise ScenarioError(f"{out} already holds {', '.join(taken)} (a run's outputs?); give "
+                            "another --out, or --force to overwrite them")
     scenario = load_scenario(args.scenario) if args.scenario else None
     config = load_ecu_config(args.ecu_config)
     keys = log_keys(log, args.key_file, args.drill_key_file)

@@ -54,7 +54,7 @@ from turbojet_shared.bus import (
     resolve_spec,
     start_broker,
 )
-from turbojet_shared.cliargs import positive_float_arg, seed_arg
+from turbojet_shared.cliargs import nonnegative_float_arg, positive_float_arg, seed_arg
 from turbojet_shared.keys import write_key_file
 from turbojet_shared.scenario import ScenarioError, load_scenario
 from turbojet_shared.wire.codec import Parser
@@ -66,6 +66,8 @@ ECU_HB, PLANT_HB, ECU_STATUS_ID = 0x700, 0x701, 0x300
 HB_STOPPING = 2
 #: After the ECU died: how long the rig lets the plant run its fail-safe at most.
 FAILSAFE_WAIT_S = 10.0
+#: --duration 0: the scenario's length as far as the plant is concerned (it runs until stopped)
+UNTIL_STOPPED_S = 1e6
 KEY_FILES = {"bus": "secoc.key", "drill": "drill.key"}
 
 
@@ -78,8 +80,13 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help=f"{SPEC_HELP} (default $TURBOJET_BUS or auto)")
     p.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep",
                    help="lockstep: deterministic, equals `turbojet simulate`; realtime: 100 Hz")
-    p.add_argument("--duration", type=float, default=None, metavar="S",
-                   help="run only the first S seconds of the scenario")
+    p.add_argument("--duration", type=nonnegative_float_arg, default=None, metavar="S",
+                   help="run the first S seconds of the scenario (default: all of it); 0: until "
+                        "stopped (Ctrl-C / SIGTERM, then the outputs of what ran); beyond the "
+                        "scenario's end only with --extend")
+    p.add_argument("--extend", action="store_true",
+                   help="a --duration beyond the scenario holds its last reference (and the "
+                        "faults in force) for the rest")
     p.add_argument("--seed", type=seed_arg, default=None, help="override the scenario's seed")
     p.add_argument("--drills", action="store_true", help="plant accepts drills (turbojet drill)")
     p.add_argument("--lockstep-timeout", type=positive_float_arg, default=10.0, metavar="S",
@@ -182,10 +189,19 @@ class RigError(RuntimeError):
 
 def run(args: argparse.Namespace) -> int:
     scenario = load_scenario(args.scenario)
-    if args.duration is not None:
-        if not args.duration > 0:
-            raise ScenarioError("--duration must be > 0")
-        scenario = truncate_scenario(scenario, args.duration)
+    until_stopped = args.duration == 0
+    if until_stopped:  # the metrics cover what ran (the outputs cut the scenario to the log)
+        scenario = scenario.model_copy(update={"duration_s": UNTIL_STOPPED_S})
+    elif args.duration is not None:
+        if args.duration > scenario.duration_s + 1e-9:
+            if not args.extend:
+                raise ScenarioError(
+                    f"--duration {args.duration:g} s is beyond scenario {scenario.name!r} "
+                    f"({scenario.duration_s:g} s): give --extend to run on at its last "
+                    "reference, --duration 0 to run until stopped, or a shorter --duration")
+            scenario = scenario.model_copy(update={"duration_s": args.duration})
+        else:
+            scenario = truncate_scenario(scenario, args.duration)
     config = build_config(args)
     from ecu.core import design_model
     from turbojet_shared.model import TS
@@ -240,6 +256,11 @@ def run(args: argparse.Namespace) -> int:
                           "here)", file=sys.stderr)
             else:
                 child_spec = str(spec)
+            print(f"turbojet run: bus {child_spec}, outputs in {out}"
+                  + (f"; drill with: turbojet drill --bus {child_spec} --key-dir {out} arm"
+                     if args.drills else "")
+                  + ("; Ctrl-C stops the run" if until_stopped else ""),
+                  file=sys.stderr, flush=True)
             rec_bus, rec_cleanup = open_bus(child_spec)
             channel = spec.channel if spec.kind == "socketcan" else "vcan0"
             writer = CandumpLogWriter(log_path, channel=channel)
@@ -267,7 +288,8 @@ def run(args: argparse.Namespace) -> int:
 
             plant_cmd = [sys.executable, "-m", "plant_sim", "--bus", child_spec,
                          "--mode", args.mode, "--scenario", str(args.scenario),
-                         "--seed", str(seed), "--duration", repr(scenario.duration_s),
+                         "--seed", str(seed),
+                         "--duration", "0" if until_stopped else repr(scenario.duration_s),
                          "--lockstep-timeout", repr(args.lockstep_timeout),
                          "--startup-timeout", repr(args.startup_timeout),
                          "--key-file", str(key_paths["bus"]),
@@ -343,7 +365,10 @@ def run(args: argparse.Namespace) -> int:
     wall = round(t_end - (t_plant or t_start), 3)
     info = {"out": str(out), "mode": args.mode, "bus": str(spec), "wall_s": wall,
             "plant_rc": plant_rc, "ecu_rc": ecu_rc}
-    if interrupted:
+    if interrupted and until_stopped:  # the way a run until stopped ends
+        interrupted = False
+        print("turbojet run: stopped; plant, ECU and recorder ended", file=sys.stderr)
+    elif interrupted:
         print("turbojet run: interrupted; stopped plant, ECU and recorder", file=sys.stderr)
     if error:
         print(f"turbojet run: {error}", file=sys.stderr)
