@@ -28,11 +28,11 @@ def _environment_help() -> str:
     names = ", ".join(ENV_PREFIX + n.upper() for n in EcuSettings.model_fields)
     return (
         "Settings, lowest to highest priority: defaults, --config FILE, the environment, "
-        "these options.\n"
+        "these options.\n\n"
         f"Environment: {names}; nested with '__', e.g. {ENV_PREFIX}CORE__FTC=false, "
-        f"{ENV_PREFIX}CORE__PI__KP=0.01.\n"
+        f"{ENV_PREFIX}CORE__PI__KP=0.01.\n\n"
         "Also TURBOJET_BUS (default --bus), TURBOJET_KEY_FILE (the bus key). An unknown "
-        "TURBOJET_* variable is an error (exit 2).\n"
+        "TURBOJET_* variable is an error (exit 2).\n\n"
         "Exit codes: 0 stopped, 1 bus or runtime error, 2 bad settings, 4 the bus died.")
 
 

@@ -186,17 +186,22 @@ def test_ecu_killed_plant_runs_its_fail_safe_and_the_rig_reports_it(tmp_path):
     assert "fail_safe" in events and "fail_safe_idle" in events
     # on the bus: the last fuel command, then sensor frames flagged FailSafe = 1 within 0.2 s
     # of plant time (counted in samples: 20 ticks; the plant's own setting is 10)
+    # (the first FailSafe after the ECU's last command: a loaded host can also make the plant
+    # wait > 0.1 s for a command at start-up, and then it rightly goes fail-safe for a tick)
     parser = Parser(keys=_keyring(out))
-    last_cmd_tick = first_fs_tick = None
+    last_cmd_tick = None
+    fs_ticks = []
     for msg in can.LogReader(str(out / "bus.log")):
         f = parser.update(msg, msg.timestamp)
         if f is None:
             continue
         if f.name == "ECU_FUEL_CMD":
             last_cmd_tick = int(f.signals["Tick"])
-        elif f.name == "PLANT_SENS_RPM" and f.signals["FailSafe"] and first_fs_tick is None:
-            first_fs_tick = int(f.signals["Tick"])
-    assert last_cmd_tick is not None and first_fs_tick is not None
+        elif f.name == "PLANT_SENS_RPM" and f.signals["FailSafe"]:
+            fs_ticks.append(int(f.signals["Tick"]))
+    assert last_cmd_tick is not None
+    first_fs_tick = next((t for t in fs_ticks if t > last_cmd_tick), None)
+    assert first_fs_tick is not None, (last_cmd_tick, fs_ticks[:5])
     print(f"\nECU killed: last command answered Tick {last_cmd_tick}, FailSafe from Tick "
           f"{first_fs_tick}")
     assert 0 < first_fs_tick - last_cmd_tick <= 20

@@ -27,11 +27,11 @@ from ecu.config import EcuConfig
 from ecu.core import EcuCore, design_model
 from ecu.frames import SensorAssembler, step_frames
 from plant_sim.process import PlantLoop
-from turbojet_shared.bus import Sender
 from turbojet.cli import main as cli
 from turbojet.logdecode import decode_bus_log, scenario_from_columns
-from turbojet_shared.model import TS
 from turbojet.runs import offline_run
+from turbojet_shared.bus import Sender
+from turbojet_shared.model import TS
 from turbojet_shared.scenario import load_scenario
 from turbojet_shared.wire.codec import Parser
 
@@ -316,9 +316,10 @@ def test_ctrl_c_stops_everything(tmp_path):
     assert '"stopped"' in plant_log and '"stopped"' in (out / "ecu.log").read_text()
 
 
-def test_run_until_stopped_prints_its_bus_and_ends_cleanly_on_sigterm(tmp_path):
+def test_run_until_stopped_prints_its_bus_and_ends_cleanly_on_sigterm(tmp_path, capsys):
     """--duration 0 runs past the scenario until stopped; the bus address is printed at start
-    (so `turbojet drill` can join); a stop is the normal end: exit 0 and outputs."""
+    (so `turbojet drill` can join); a drill is a fault in metrics.json, with its detection; a
+    stop is the normal end: exit 0 and outputs."""
     out = tmp_path / "forever"
     rig = subprocess.Popen([PY, "-m", "turbojet", "run", "--scenario", "nominal", "--mode",
                             "realtime", "--bus", "remote", "--duration", "0", "--drills",
@@ -332,7 +333,11 @@ def test_run_until_stopped_prints_its_bus_and_ends_cleanly_on_sigterm(tmp_path):
                 break
             assert rig.poll() is None, rig.communicate()
             time.sleep(0.2)
-        time.sleep(2.0)
+        time.sleep(1.0)
+        spec = json.loads((out / "ecu-settings.json").read_text())["bus"]
+        assert cli(["drill", "--bus", spec, "--key-dir", str(out), "arm"]) == 0
+        assert cli(["drill", "--bus", spec, "--key-dir", str(out), "actuator-loss", "0.5"]) == 0
+        time.sleep(2.5)
         rig.send_signal(signal.SIGTERM)
         stdout, stderr = rig.communicate(timeout=60)
     finally:
@@ -345,6 +350,10 @@ def test_run_until_stopped_prints_its_bus_and_ends_cleanly_on_sigterm(tmp_path):
     m = json.loads((out / "metrics.json").read_text())
     assert m["ticks"] > 100 and m["timing"]["ticks_per_s"] > 50
     assert json.loads(stdout)["ticks"] == m["ticks"]
+    # the drill is a fault of the run, with its detection (not a false alarm)
+    drilled = [f for f in m["faults"] if f["target"] == "actuator"]
+    assert len(drilled) == 1 and drilled[0]["magnitude"] == pytest.approx(0.5, abs=1e-4)
+    assert drilled[0]["detected"] is True and m["false_alarms"] == 0
 
 
 def test_run_refuses_a_duration_beyond_the_scenario(tmp_path, capsys):
@@ -429,3 +438,24 @@ def test_report_never_overwrites_a_runs_outputs(lockstep_run, capsys):
     assert (run_dir / "metrics.json").read_bytes() == before
     assert cli(["report", str(run_dir / "bus.log"), "--out", str(run_dir / "report"),
                 "--force"]) == 0
+
+
+def test_replay_paces_a_lockstep_log_at_100_hz(lockstep_run):
+    """A lockstep bus.log (wall-stamped at several hundred ticks/s) is scheduled by its Ticks:
+    tick k at k x 10 ms, every frame in its recorded order."""
+    from turbojet.commands.replay import schedule
+
+    out, _ = lockstep_run
+    msgs = list(can.LogReader(str(out / "run" / "bus.log")))
+    plan = schedule(msgs)
+    assert [m for _, m in plan] == msgs  # order kept
+    offsets = np.array([o for o, _ in plan])
+    assert np.all(np.diff(offsets) >= 0)
+    wall = msgs[-1].timestamp - msgs[0].timestamp
+    # the recorded span is shorter than the scenario's 8 s (lockstep outruns the clock) ...
+    assert wall < 7.0
+    # ... the replay takes the scenario's time: 800 ticks at 10 ms
+    assert offsets[-1] == pytest.approx(7.99, abs=0.02)
+    rpm = [o for o, m in plan if m.arbitration_id == 0x110]
+    assert np.allclose(np.diff(rpm), 0.01)
+    assert schedule(msgs, speed=2.0)[-1][0] == pytest.approx(offsets[-1] / 2)

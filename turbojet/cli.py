@@ -12,6 +12,7 @@ from turbojet.commands import (
     envelope,
     linearize,
     montecarlo,
+    replay,
     report,
     run,
     scenarios,
@@ -23,8 +24,8 @@ from turbojet_shared.scenario import ScenarioError
 
 __all__ = ["build_parser", "main"]
 
-COMMANDS = [simulate, montecarlo, run, report, drill, broker, scenarios, linearize,
-            envelope, bench]
+COMMANDS = [simulate, montecarlo, run, report, replay, drill, broker, scenarios,
+            linearize, envelope, bench]
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -43,11 +43,19 @@ class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
         return text + " (default: %(default)s)"
 
     def _fill_text(self, text: str, width: int, indent: str) -> str:
+        """Paragraphs (blank-line or line-break separated) wrapped to the width; lines that
+        start indented (examples) kept as they are."""
         import textwrap
 
-        return "\n".join(textwrap.fill(line, width, initial_indent=indent,
-                                        subsequent_indent=indent) if line.strip() else ""
-                         for line in text.splitlines())
+        out = []
+        for block in text.split("\n\n"):
+            lines = block.splitlines()
+            if lines and all(ln.startswith(" ") for ln in lines):
+                out.append("\n".join(indent + ln for ln in lines))
+            else:
+                out.append(textwrap.fill(" ".join(block.split()), width, initial_indent=indent,
+                                         subsequent_indent=indent))
+        return "\n\n".join(out)
 
 
 def seed_arg(text: str) -> int:

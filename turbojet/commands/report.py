@@ -92,6 +92,19 @@ def truncate_scenario(scenario: Scenario, duration_s: float) -> Scenario:
     })
 
 
+def with_log_faults(scenario: Scenario, cols: dict) -> Scenario:
+    """``scenario`` plus every fault level change its truth columns show that none of its own
+    entries explains (same target, onset within 1.5 ticks): the drills of a run."""
+    seen = scenario_from_columns(cols).faults
+    own = scenario.faults
+    extra = [f for f in seen if not any(g.target == f.target and abs(g.onset_s - f.onset_s)
+                                        <= 1.5 * TS for g in own)]
+    if not extra:
+        return scenario
+    return scenario.model_copy(update={"faults": sorted([*own, *extra],
+                                                        key=lambda f: f.onset_s)})
+
+
 def outputs_from_log(
     log: Path,
     out: Path,
@@ -101,9 +114,12 @@ def outputs_from_log(
     extra: dict[str, Any] | None = None,
     decoded: DecodedLog | None = None,
     keys: KeyRing | None = None,
+    log_faults: bool = False,
 ) -> tuple[dict[str, Any], DecodedLog]:
     """Decode ``log`` (unless ``decoded`` is given; authenticated with ``keys``) and write
-    the outputs into ``out``; returns (metrics, decoded)."""
+    the outputs into ``out``; returns (metrics, decoded). ``log_faults``: faults the log's
+    truth frames show beyond the scenario's (drills) become fault entries too, so their
+    detection is a detection, not a false alarm."""
     dec = decoded if decoded is not None else decode_bus_log(
         log, keys=keys, max_ticks=None if scenario is None else scenario.ticks)
     n = len(dec.cols["t"])
@@ -117,6 +133,8 @@ def outputs_from_log(
         scenario = scenario_from_columns(dec.cols, name=log.stem, seed=seed or 0)
     else:
         scenario = truncate_scenario(scenario, n * TS)
+        if log_faults:
+            scenario = with_log_faults(scenario, dec.cols)
     seed = scenario.seed if seed is None else seed
     metrics = write_outputs(dec.cols, scenario, config, seed, out,
                             {"timing": dec.timing, "frames": dec.frames, **(extra or {})})

@@ -149,7 +149,7 @@ def _logged(path: Path, event: str) -> bool:
 
 
 def _spawn(cmd: list[str], log_path: Path) -> subprocess.Popen:
-    log = open(log_path, "ab")
+    log = open(log_path, "ab")  # noqa: SIM115 -- handed to the child, closed below
     # one BLAS thread: the loops' matrices are small, and a BLAS thread pool only adds wake-ups
     env = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", **os.environ,
            "PYTHONUNBUFFERED": "1"}
@@ -375,7 +375,8 @@ def run(args: argparse.Namespace) -> int:
     if not log_path.exists():
         return 130 if interrupted else 1
     try:
-        metrics, _ = outputs_from_log(log_path, out, scenario, config, seed, keys=keys)
+        metrics, _ = outputs_from_log(log_path, out, scenario, config, seed, keys=keys,
+                                      log_faults=args.drills)
     except ScenarioError as exc:
         print(f"turbojet run: no outputs: {exc}", file=sys.stderr)
         return 130 if interrupted else 1
