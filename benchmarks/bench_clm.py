@@ -25,7 +25,7 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from plant_sim.clm import OUTPUT_STATES, STATE_NAMES, load_clm  # noqa: E402
+from plant_sim.clm import OUTPUT_STATES, STATE_NAMES, load_clm
 
 K0 = 273.15
 TEMPS = (2, 4, 6)
@@ -137,8 +137,8 @@ def comparison(clm, engine: Path | None, md: bool) -> None:
         e = tomllib.loads(engine.read_text())
         a, b = np.array(e["A"], float), np.array(e["B"], float)
         c, d = np.array(e["C"], float), np.array(e["D"], float)
-        ref = dict(x0=np.array(e["x0"], float), u0=float(e["u0"]), g=-np.linalg.solve(a, b),
-                   ev=np.linalg.eigvals(a), c=c, d=d)
+        ref = {"x0": np.array(e["x0"], float), "u0": float(e["u0"]),
+               "g": -np.linalg.solve(a, b), "ev": np.linalg.eigvals(a), "c": c, "d": d}
     print(f"## Linearisation at 27000 rpm: CLM vs {engine.relative_to(ROOT) if ref else '-'}\n")
     rows = []
     for i, name in enumerate(STATE_NAMES):

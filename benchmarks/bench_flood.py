@@ -19,7 +19,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from turbojet.floodrun import flood_rig  # noqa: E402
+from turbojet.floodrun import flood_rig
 
 
 def main() -> int:

@@ -12,16 +12,16 @@ from typing import Literal
 from pydantic import BaseModel, ConfigDict, Field
 
 __all__ = [
-    "PIConfig",
     "ActuatorFDConfig",
+    "EcuConfig",
     "GLRConfig",
-    "PAMConfig",
-    "SupervisorConfig",
     "HealthConfig",
+    "PAMConfig",
+    "PIConfig",
     "PlausibilityConfig",
     "ProtectionConfig",
     "SMCConfig",
-    "EcuConfig",
+    "SupervisorConfig",
 ]
 
 
@@ -170,7 +170,7 @@ class EcuConfig(_Strict):
     process_std: float = Field(default=0.0004, ge=0.0, description="design noise, x nominal")
     measurement_std: float = Field(default=0.0004, gt=0.0, description="design noise, x nominal")
 
-    def resolved(self) -> "EcuConfig":
+    def resolved(self) -> EcuConfig:
         """The mode-dependent defaults made concrete (fields left None): the paper's values in
         ``paper`` mode, so that every result of the paper mode stays as it was; in
         ``envelope`` mode the refinements of docs/fd.md ("Over the envelope"): refined

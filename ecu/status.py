@@ -14,7 +14,7 @@ from numpy.typing import NDArray
 
 from turbojet_shared.model import SENSORS
 
-__all__ = ["Mode", "Isolated", "EcuStatus", "TARGETS"]
+__all__ = ["TARGETS", "EcuStatus", "Isolated", "Mode"]
 
 #: Fault targets in the order of the wire's ``Isolated`` enum (after NONE).
 TARGETS: tuple[str, ...] = ("actuator", *SENSORS)
@@ -45,7 +45,7 @@ class Isolated(IntEnum):
     T4 = 6
 
     @classmethod
-    def of(cls, target: str) -> "Isolated":
+    def of(cls, target: str) -> Isolated:
         return cls(TARGETS.index(target) + 1)
 
     @property

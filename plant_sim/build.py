@@ -21,7 +21,7 @@ from plant_sim.core import PlantBase, PlantCore
 from turbojet_shared.model import TS, ModelError, load_engine_data, load_model
 from turbojet_shared.scenario import Scenario
 
-__all__ = ["PLANT_MODELS", "PlantOptions", "build_plant"]
+__all__ = ["DEFAULT_PLANT", "PLANT_MODELS", "PlantOptions", "build_plant"]
 
 #: named truth models; anything else is a path to an engine TOML (linear)
 PLANT_MODELS = ("linear", "clm")
@@ -58,6 +58,10 @@ class PlantOptions(BaseModel):
     def model_path(self) -> str | None:
         """The engine TOML of a linear plant (None: the shipped one)."""
         return None if self.model in PLANT_MODELS else self.model
+
+
+#: The plant as designed (the linear model, b_scale 1): the default of every run.
+DEFAULT_PLANT = PlantOptions()
 
 
 def build_plant(options: PlantOptions, scenario: Scenario, rng: np.random.Generator) -> PlantBase:

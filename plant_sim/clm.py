@@ -35,10 +35,11 @@ from __future__ import annotations
 
 import math
 import tomllib
+from collections.abc import Callable
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
-from typing import Annotated, Callable
+from typing import Annotated
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
@@ -345,8 +346,26 @@ class _Gas:
     entropy function int cp/T dT (its datum cancels). Outside [lo, hi] cp is held constant.
     """
 
-    __slots__ = ("c0", "c1", "c2", "c3", "c1h", "c2t", "c3q", "c2h", "c3t", "a", "b", "bh",
-                 "r", "lo", "hi", "href0", "hreff", "edge")
+    __slots__ = (
+        "a",
+        "b",
+        "bh",
+        "c0",
+        "c1",
+        "c1h",
+        "c2",
+        "c2h",
+        "c2t",
+        "c3",
+        "c3q",
+        "c3t",
+        "edge",
+        "hi",
+        "href0",
+        "hreff",
+        "lo",
+        "r",
+    )
 
     def __init__(self, g: GasCfg) -> None:
         self.c0, self.c1, self.c2, self.c3 = (float(v) for v in g.cp_air)
@@ -648,7 +667,7 @@ class ComponentLevelModel:
         dprs = self._dprs1 * n ** self._c_pe
         ws = self._ws1 * n ** self._c_se
         wch = self._wch1 * n ** self._c_ce
-        dw = wch - ws if wch - ws > 0.02 * wch else 0.02 * wch
+        dw = max(0.02 * wch, wch - ws)
         e, yl = self._eps, self._ylin
         sq = math.sqrt(1.0 - yl * yl)
         wlin = ws + dw * ((1.0 - e) * sq + e * (1.0 - yl))
@@ -669,8 +688,7 @@ class ComponentLevelModel:
         else:
             w = wlin + slin * (y - self._ylin)
         eta = etan * (1.0 - self._c_ycurv * (y - self._c_ypk) ** 2)
-        if eta < self._c_etamin:
-            eta = self._c_etamin
+        eta = max(eta, self._c_etamin)
         g = self.gas
         ds = g.r * math.log(pr) / eta  # polytropic compression: ds = R ln(PR) / eta_p
         t2 = g.t_of_s(self._s1 + ds, 0.0, tg if tg > 0.0 else self.t1 * math.exp(ds / 1005.0))
@@ -690,7 +708,7 @@ class ComponentLevelModel:
         loss = self._kb * cw * cw
         p3 = p2 * (1.0 - loss) if loss < 0.9 else 0.1 * p2
         eta_b = self._burner_eta(m, p2, t2)
-        mb = m if m > 1e-3 * self._m_ref else 1e-3 * self._m_ref
+        mb = max(0.001 * self._m_ref, m)
         far = mf / mb
         burned = mf if far <= self._far_st else self._far_st * mb
         k = far / (1.0 + far)
@@ -707,8 +725,7 @@ class ComponentLevelModel:
         if ler > 1e-6:  # efficiency vs blade-speed ratio nu = U / c_isentropic
             nu = rpm / math.sqrt(t3 * -math.expm1(-g.r / cp3 * ler)) * self._inv_nud
             eta = self._tetan * (1.0 - self._t_nucurv * (nu - self._t_nuopt) ** 2)
-            if eta < self._t_etamin:
-                eta = self._t_etamin
+            eta = max(eta, self._t_etamin)
         else:
             eta = self._t_etamin
         ds = eta * g.r * ler  # polytropic expansion
@@ -1123,7 +1140,7 @@ class ComponentLevelModel:
         dp = (p2 - p3) / p2
         mb = math.copysign(p2 / math.sqrt(t2) * math.sqrt(abs(dp) / self._kb), dp)
         eta_b = self._burner_eta(mb, p2, t2)
-        mbp = mb if mb > 1e-3 * self._m_ref else 1e-3 * self._m_ref
+        mbp = max(0.001 * self._m_ref, mb)
         far = mf / mbp
         burned = mf if far <= self._far_st else self._far_st * mbp
         k = far / (1.0 + far)
@@ -1152,7 +1169,7 @@ class ComponentLevelModel:
         dm4 = mt - mn
         dt4 = (e4_in - e4_out - (h4 - R * t4) * dm4) / (m4 * (cp4 - R))
         pw_c, pw_t = mc * (h2c - self._h1), mt * (h3 - h4t)
-        return dict(
+        return dict(  # noqa: C408 -- thirty named diagnostics read best as keywords
             dN=(self.eta_m * pw_t - pw_c) * self._inv_ki * sp[8],
             dP2=R / v.v2 * (t2 * dm2 + m2 * dt2) / _HPA, dT2=dt2,
             dP3=R / v.v3 * (t3 * dm3 + m3 * dt3) / _HPA, dT3=dt3,

@@ -66,7 +66,7 @@ import can
 import numpy as np
 import structlog
 
-from plant_sim.build import PlantOptions, build_plant
+from plant_sim.build import DEFAULT_PLANT, PlantOptions, build_plant
 from plant_sim.core import EngineFlags, PlantSample
 from plant_sim.frames import (
     CMD_AGE_NONE,
@@ -109,7 +109,7 @@ class PlantLoop:
 
     def __init__(self, scenario: Scenario, seed: int | None = None,
                  drills: DrillState | None = None, *,
-                 plant: PlantOptions = PlantOptions()) -> None:
+                 plant: PlantOptions = DEFAULT_PLANT) -> None:
         self.scenario = scenario
         rng = np.random.default_rng(scenario.seed if seed is None else seed)
         # the plant's truth model, configured apart from the ECU's design model

@@ -356,7 +356,7 @@ def test_hand_started_ecu_and_plant_meet_on_remote(tmp_path):
 
     if broker_accepting():
         pytest.skip("a shared broker is already running on this host")
-    ecu_log, plant_log = tmp_path / "ecu.log", tmp_path / "plant.log"
+    ecu_log = tmp_path / "ecu.log"
     with ecu_log.open("w") as fe:
         ecu = subprocess.Popen([PY, "-m", "ecu", "--bus", "remote", "--mode", "lockstep",
                                 "--scenario", "nominal"], stdout=fe, stderr=subprocess.STDOUT)

@@ -13,9 +13,9 @@ import numpy as np
 import pytest
 
 from plant_sim.frames import DrillState, Result
-from turbojet_shared.bus import open_bus, start_broker
 from turbojet.cli import main as cli
 from turbojet.commands.drill import cansend_line, drill_values
+from turbojet_shared.bus import open_bus, start_broker
 from turbojet_shared.scenario import ScenarioError
 from turbojet_shared.wire.codec import Parser
 

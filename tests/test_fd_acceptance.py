@@ -3,7 +3,6 @@ PAM) on the paper's scenarios and on others (times, magnitudes, signs, reference
 
 import numpy as np
 import pytest
-
 from fdutil import make_scenario, run
 
 PAPER = ["paper-actuator", *(f"paper-sensor-{s}" for s in ("RPM", "P2", "T2", "P4", "T4"))]
@@ -63,7 +62,7 @@ def test_other_times_magnitudes_signs_and_references(case, method):
 @pytest.mark.parametrize("method", ["glr", "pam"])
 def test_clearing_entry_is_reported_and_the_target_released(method):
     sc = make_scenario([("P4", 3.0, 0.02), ("P4", 8.0, 0.0)], duration=14.0, seed=5)
-    cols, m = run(sc, sensor_fd=method)
+    _cols, m = run(sc, sensor_fd=method)
     clear = m["faults"][1]
     assert clear["detected"] is None and clear["cleared_after_s"] is not None
     assert clear["cleared_after_s"] <= 1.0
@@ -93,6 +92,6 @@ def test_no_false_alarm_over_50_nominal_seeds(method):
 
 
 def test_statistics_far_above_threshold_at_paper_faults():
-    cols, m = run("paper-sensor-P2")
+    cols, _m = run("paper-sensor-P2")
     t = cols["t"]
     assert np.nanmax(cols["stat_glr_P2"][(t >= 7.0) & (t < 7.3)]) > 1000

@@ -3,7 +3,6 @@
 
 import numpy as np
 import pytest
-
 from fdutil import make_scenario, run
 
 ACTUATOR_CASES = [
@@ -121,7 +120,7 @@ def test_rpm_reconstruction_switches_in_and_out_bumplessly(method):
     # clear_ticks latch (PAM: its tau_hat follows the bias back to 0 meanwhile)
     latest_out = 5 if method == "glr" else 50 + 10
     for k_sw, onset, latest in zip(switches, (3.0, 8.0), (5, latest_out)):
-        k_on = int(round(onset / 0.01))
+        k_on = round(onset / 0.01)
         assert k_sw - k_on <= latest
         u_pre = u[k_on - 50 : k_on].mean()
         assert abs(u[k_sw + 10 : k_sw + 30].mean() - u_pre) < 0.3

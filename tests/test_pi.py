@@ -5,9 +5,9 @@ import pytest
 
 from ecu.config import EcuConfig
 from ecu.control.pi import PIController
+from turbojet.sim import run_closed_loop
 from turbojet_shared.model import load_model
 from turbojet_shared.scenario import load_scenario
-from turbojet.sim import run_closed_loop
 
 
 @pytest.fixture(scope="module")

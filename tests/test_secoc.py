@@ -3,6 +3,7 @@ property tests of every decoder (hypothesis)."""
 
 from __future__ import annotations
 
+import itertools
 import os
 import stat
 
@@ -199,7 +200,7 @@ def test_reconstruct_recovers_the_value_within_the_span(fv, skew):
 def test_freshness_counter_strictly_increases(clock):
     fv = FreshnessCounter()
     out = [fv.next(c) for c in clock]
-    assert all(b > a for a, b in zip(out, out[1:]))
+    assert all(b > a for a, b in itertools.pairwise(out))
     assert all(o >= c for o, c in zip(out, clock))
 
 

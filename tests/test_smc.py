@@ -17,6 +17,7 @@ without that term the filter explains a sudden fuel loss by the fast states and 
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import math
 
 import numpy as np
@@ -519,7 +520,8 @@ def test_theorem2_bound_and_reaching_condition(model):
         sig.append((abs(strong.s_tilde), strong.saturated))
         x = model.Phi @ x + model.Gamma[:, 0] * (u - model.u0)
         u_prev = u
-    outside = [(a, b) for (a, sat), (b, _) in zip(sig, sig[1:]) if a > strong.delta and not sat]
+    outside = [(a, b) for (a, sat), (b, _) in itertools.pairwise(sig)
+               if a > strong.delta and not sat]
     assert len(outside) >= 1, "the start must put sigma~ outside the layer"
     assert all(b < a for a, b in outside)
     # once inside, the reference step (a matched disturbance S_r dy_r < rho) never leaves it
@@ -533,8 +535,8 @@ def test_one_smc_design_is_stable_against_every_model_of_the_envelope_bank():
     import importlib.util
     from pathlib import Path
 
-    from turbojet_shared.envelope import ModelBank
     from ecu.control.smc import closed_loop_eigenvalues
+    from turbojet_shared.envelope import ModelBank
 
     path = Path(__file__).resolve().parents[1] / "scripts" / "smc_envelope_stability.py"
     spec = importlib.util.spec_from_file_location("smc_env", path)

@@ -61,7 +61,7 @@ def flood_rig(out: Path, *, duration_s: float, frames: int | None, rate: float,
             flood_s = time.monotonic() - t0
         finally:
             cleanup()
-        stdout, stderr = rig.communicate(timeout=timeout)
+        _stdout, stderr = rig.communicate(timeout=timeout)
     finally:
         if rig.poll() is None:
             rig.kill()

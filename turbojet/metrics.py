@@ -26,7 +26,7 @@ from ecu.status import Isolated
 from turbojet_shared.model import SENSORS, TS
 from turbojet_shared.scenario import Fault, onset_tick
 
-__all__ = ["compute_metrics", "flagged", "SETTLING_BAND_RPM", "PEAK_WINDOW_S"]
+__all__ = ["PEAK_WINDOW_S", "SETTLING_BAND_RPM", "compute_metrics", "flagged"]
 
 SETTLING_BAND_RPM = 100.0
 PEAK_WINDOW_S = 3.0
@@ -156,7 +156,7 @@ def compute_metrics(
     limits: dict[str, float] | None = None,
 ) -> dict[str, Any]:
     """Assemble metrics.json from run columns (see module docstring for every definition)."""
-    n = int(len(cols["t"]))
+    n = len(cols["t"])
     err = cols["rpm_true"] - cols["rpm_ref"]
     changes = _change_ticks(cols, n)
     per_fault = []
@@ -166,7 +166,7 @@ def compute_metrics(
         k0 = onset_tick(f.onset_s)
         if k0 >= n:
             continue
-        k_peak = min(n, k0 + int(round(PEAK_WINDOW_S / TS)))
+        k_peak = min(n, k0 + round(PEAK_WINDOW_S / TS))
         nxt = changes[changes > k0]
         k1 = int(nxt[0]) if nxt.size else n
         per_fault.append(

@@ -25,9 +25,9 @@ import numpy as np
 from tqdm import tqdm
 
 from ecu.config import EcuConfig
-from turbojet_shared.model import SENSORS, load_model
-from plant_sim.build import PlantOptions
+from plant_sim.build import DEFAULT_PLANT, PlantOptions
 from turbojet.runs import offline_run
+from turbojet_shared.model import SENSORS, load_model
 from turbojet_shared.scenario import Scenario, load_scenario
 
 __all__ = ["PAPER_TABLE1", "j_est_one", "monte_carlo"]
@@ -49,7 +49,7 @@ class Job:
     seed: int
     config: EcuConfig
     scenario: Scenario | None = None  # None: the channel's paper scenario
-    plant: PlantOptions = PlantOptions()
+    plant: PlantOptions = DEFAULT_PLANT
 
 
 def _paper_scenario(channel: str) -> Scenario:
@@ -93,7 +93,7 @@ def monte_carlo(
     workers: int = 2,
     progress: bool = True,
     scenario: Scenario | None = None,
-    plant: PlantOptions = PlantOptions(),
+    plant: PlantOptions = DEFAULT_PLANT,
 ) -> dict:
     """``{"J_est": {method: {channel: {"mean", "std"}}}, "runs": runs}``; the paper's channels
     on their paper scenarios, or ``scenario``'s biased sensors on ``scenario``."""

@@ -11,10 +11,10 @@ import numpy as np
 from ecu.config import EcuConfig
 from turbojet.metrics import compute_metrics
 from turbojet.plots import plot_fd, plot_response
-from turbojet_shared.scenario import Scenario
 from turbojet.trace import COLUMNS, Trace
+from turbojet_shared.scenario import Scenario
 
-__all__ = ["write_outputs", "thresholds_of"]
+__all__ = ["thresholds_of", "write_outputs"]
 
 
 def thresholds_of(config: EcuConfig) -> dict[str, float]:

@@ -11,10 +11,10 @@ import numpy as np
 from pydantic import ValidationError
 
 from ecu.config import EcuConfig
+from plant_sim.build import DEFAULT_PLANT, PlantOptions
+from turbojet.sim import run_closed_loop
 from turbojet_shared.cliargs import format_validation_error
 from turbojet_shared.scenario import Scenario, ScenarioError
-from plant_sim.build import PlantOptions
-from turbojet.sim import run_closed_loop
 from turbojet_shared.wire.view import WireView
 
 __all__ = ["build_config", "load_ecu_config", "offline_run", "plant_options"]
@@ -58,7 +58,7 @@ def plant_options(args: argparse.Namespace) -> PlantOptions:
 
 
 def offline_run(
-    scenario: Scenario, config: EcuConfig, *, seed: int, plant: PlantOptions = PlantOptions()
+    scenario: Scenario, config: EcuConfig, *, seed: int, plant: PlantOptions = DEFAULT_PLANT
 ) -> dict[str, np.ndarray]:
     """Closed loop through the wire's quantisation; returns the columns as the wire shows them
     (ECU columns quantised like the status frames), plus the offline-only true states."""

@@ -18,12 +18,12 @@ import numpy as np
 from ecu.config import EcuConfig
 from ecu.core import EcuCore, design_model
 from ecu.status import EcuStatus
-from plant_sim.build import PlantOptions, build_plant
+from plant_sim.build import DEFAULT_PLANT, PlantOptions, build_plant
+from turbojet.trace import BIAS_TRUE, MEAS_COLUMNS, TRUE_COLUMNS, Trace
 from turbojet_shared.model import SENSORS, TS
 from turbojet_shared.scenario import FaultSchedule, Scenario
-from turbojet.trace import BIAS_TRUE, MEAS_COLUMNS, TRUE_COLUMNS, Trace
 
-__all__ = ["PlantOptions", "run_closed_loop", "record_status"]
+__all__ = ["PlantOptions", "record_status", "run_closed_loop"]
 
 Quantize = Callable[[np.ndarray], np.ndarray]
 
@@ -63,7 +63,7 @@ def run_closed_loop(
     config: EcuConfig,
     *,
     seed: int | None = None,
-    plant: PlantOptions = PlantOptions(),
+    plant: PlantOptions = DEFAULT_PLANT,
     quantize_meas: Quantize | None = None,
     quantize_cmd: Callable[[float], float] | None = None,
     on_tick: Callable[[int, EcuStatus], None] | None = None,

@@ -216,7 +216,8 @@ def start_broker(
     for would be served by a realtime IRQ thread; where the OS refuses, it runs normally
     (:func:`fifo_priority` of its pid says which)."""
     port = port or free_port(host)
-    log = open(log_path, "ab") if log_path is not None else subprocess.DEVNULL
+    log = (open(log_path, "ab")  # noqa: SIM115 -- the broker's log, closed by Broker.stop
+           if log_path is not None else subprocess.DEVNULL)
     cmd = [sys.executable, "-m", "can_remote", "--interface", "virtual",
            "--channel", f"{VIRTUAL_CHANNEL}-{port}", "--host", host, "--port", str(port)]
     kwargs: dict = {}
@@ -324,7 +325,7 @@ def open_bus(
     def cleanup() -> None:
         try:
             bus.shutdown()
-        except Exception:  # a dead broker: do not let BusABC.__del__ try (and print) again
+        except Exception:  # noqa: BLE001 -- a dead broker: BusABC.__del__ must not retry
             bus._is_shutdown = True
         if broker is not None:
             broker.stop()
@@ -538,7 +539,7 @@ class CandumpLogWriter(can.Listener):
 
     def __init__(self, path: str | Path, channel: str = "vcan0") -> None:
         self.channel = channel
-        self._file = open(path, "w", encoding="ascii", buffering=1 << 16)
+        self._file = open(path, "w", encoding="ascii", buffering=1 << 16)  # noqa: SIM115
         self._last = 0.0
         self.count = 0
 

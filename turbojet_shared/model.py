@@ -31,17 +31,17 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 from scipy.signal import cont2discrete
 
 __all__ = [
-    "TS",
     "SENSORS",
     "STATES",
-    "FuelLimits",
-    "EngineData",
+    "TS",
     "ContinuousModel",
     "DiscreteModel",
+    "EngineData",
+    "FuelLimits",
     "ModelError",
+    "default_model_path",
     "load_engine_data",
     "load_model",
-    "default_model_path",
 ]
 
 #: Sampling period of the ECU loop and the plant (paper Sec. 4: 0.01 s).
@@ -71,7 +71,7 @@ class FuelLimits(BaseModel):
         return min(max(u, u_prev - du), u_prev + du)
 
     @model_validator(mode="after")
-    def _ordered(self) -> "FuelLimits":
+    def _ordered(self) -> FuelLimits:
         if not self.min < self.max:
             raise ValueError(f"fuel.min ({self.min}) must be below fuel.max ({self.max})")
         return self
@@ -113,7 +113,7 @@ class EngineData(BaseModel):
         return v
 
     @model_validator(mode="after")
-    def _shapes(self) -> "EngineData":
+    def _shapes(self) -> EngineData:
         n, p = len(STATES), len(SENSORS)
         checks = {
             "A": (np.shape(self.A), (n, n)),
@@ -194,7 +194,7 @@ class ContinuousModel:
         """Steady-state state gain dx/du = (-A)^-1 B, per g/s (shape (n,))."""
         return np.linalg.solve(-self.A, self.B).ravel()
 
-    def discretize(self, ts: float = TS) -> "DiscreteModel":
+    def discretize(self, ts: float = TS) -> DiscreteModel:
         """Zero-order-hold discretisation (paper Eq. 15-16) via scipy."""
         phi, gamma, c, d, _ = cont2discrete((self.A, self.B, self.C, self.D), ts, method="zoh")
         return DiscreteModel(

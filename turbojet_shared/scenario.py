@@ -23,6 +23,7 @@ file, the field and what is allowed.
 
 from __future__ import annotations
 
+import itertools
 import math
 import tomllib
 from importlib import resources
@@ -37,13 +38,13 @@ from turbojet_shared.model import SENSORS, TS
 
 __all__ = [
     "Fault",
+    "FaultSchedule",
     "Noise",
     "Reference",
     "Scenario",
     "ScenarioError",
-    "load_scenario",
     "builtin_scenarios",
-    "FaultSchedule",
+    "load_scenario",
     "onset_tick",
 ]
 
@@ -69,7 +70,7 @@ class Fault(BaseModel):
     magnitude: float
 
     @model_validator(mode="after")
-    def _kind_fits_target(self) -> "Fault":
+    def _kind_fits_target(self) -> Fault:
         if self.target == "actuator":
             if self.kind != "loss":
                 raise ValueError("target 'actuator' takes kind 'loss' (sensors take 'bias')")
@@ -99,7 +100,7 @@ class Reference(BaseModel):
         if v[0][0] != 0.0:
             raise ValueError("the first step must start at time 0.0")
         times = [t for t, _ in v]
-        if any(b <= a for a, b in zip(times, times[1:])):
+        if any(b <= a for a, b in itertools.pairwise(times)):
             raise ValueError("step times must be strictly increasing")
         for t, r in v:
             if not (RPM_RANGE[0] < r < RPM_RANGE[1]) or not math.isfinite(t):
@@ -140,7 +141,7 @@ class Scenario(BaseModel):
     noise: Noise = Noise()
 
     @model_validator(mode="after")
-    def _faults_inside(self) -> "Scenario":
+    def _faults_inside(self) -> Scenario:
         for i, f in enumerate(self.faults):
             if f.onset_s >= self.duration_s:
                 raise ValueError(
@@ -151,7 +152,7 @@ class Scenario(BaseModel):
     @property
     def ticks(self) -> int:
         """Number of samples k = 0..ticks-1 in the run."""
-        return int(round(self.duration_s / TS))
+        return round(self.duration_s / TS)
 
 
 def builtin_dir() -> Path:
@@ -205,7 +206,7 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
 
 def onset_tick(onset_s: float, ts: float = TS) -> int:
     """First sample index k with k*ts >= onset_s (tolerant to float round-off)."""
-    return int(math.ceil(onset_s / ts - 1e-6))
+    return math.ceil(onset_s / ts - 1e-6)
 
 
 class FaultSchedule:

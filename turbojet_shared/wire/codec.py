@@ -135,7 +135,7 @@ def load_database(path: str | Path | None = None) -> Database:
         raise DbcError(f"DBC {p} does not exist") from None
     except OSError as exc:
         raise DbcError(f"DBC {p} cannot be read: {exc.strerror or exc}") from None
-    except Exception as exc:  # cantools raises many kinds for a garbled file
+    except Exception as exc:  # noqa: BLE001 -- cantools raises many kinds for a garbled file
         text = " ".join(str(exc).split())[:200]
         raise DbcError(f"DBC {p} is not a valid DBC file: {text}") from None
     if not db.messages:
