@@ -184,3 +184,31 @@ def test_scenarios_lists_the_built_ins_and_names_are_case_insensitive(capsys):
     assert main(["scenarios", "--json"]) == 0
     rows = [json.loads(x) for x in capsys.readouterr().out.splitlines()]
     assert {r["name"] for r in rows} == set(builtin_scenarios())
+
+
+def test_the_command_line_starts_without_scipy_or_matplotlib(tmp_path):
+    """`turbojet --help` and `turbojet drill --cansend` need neither (they cost 1.4 s idle and
+    23 s on a loaded host); a command that computes imports them itself."""
+    import os
+    import subprocess
+    import sys
+
+    code = ("import sys\n"
+            "from turbojet.cli import build_parser, main\n"
+            "build_parser().format_help()\n"
+            "assert main(['drill', '--cansend', 'actuator-loss', '0.5']) == 0\n"
+            "print(sorted(m for m in ('scipy', 'matplotlib') if m in sys.modules))\n")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          timeout=120, check=False,
+                          env={**os.environ, "XDG_CONFIG_HOME": str(tmp_path)})
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.strip().splitlines()[-1] == "[]", proc.stdout
+
+
+def test_pi_rec_is_a_controller_choice_everywhere():
+    from turbojet.cli import build_parser
+
+    p = build_parser()
+    for cmd in (["simulate", "--scenario", "nominal"], ["run", "--scenario", "nominal"],
+                ["montecarlo"]):
+        assert p.parse_args([*cmd, "--controller", "pi-rec"]).controller == "pi-rec"

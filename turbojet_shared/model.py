@@ -28,7 +28,6 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
-from scipy.signal import cont2discrete
 
 __all__ = [
     "SENSORS",
@@ -196,6 +195,8 @@ class ContinuousModel:
 
     def discretize(self, ts: float = TS) -> DiscreteModel:
         """Zero-order-hold discretisation (paper Eq. 15-16) via scipy."""
+        from scipy.signal import cont2discrete  # here: the command line starts without scipy
+
         phi, gamma, c, d, _ = cont2discrete((self.A, self.B, self.C, self.D), ts, method="zoh")
         return DiscreteModel(
             Phi=np.ascontiguousarray(phi),

@@ -6,10 +6,7 @@ import argparse
 import json
 from pathlib import Path
 
-from turbojet.montecarlo import format_table, monte_carlo
-from turbojet.runs import build_config, plant_options
 from turbojet_shared.cliargs import seed_arg
-from turbojet_shared.scenario import ScenarioError, load_scenario
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -30,6 +27,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from turbojet.montecarlo import format_table, monte_carlo
+    from turbojet.runs import build_config, plant_options
+    from turbojet_shared.scenario import ScenarioError, load_scenario
+
     if args.runs < 2:
         raise SystemExit("turbojet montecarlo: --runs must be at least 2 (a std needs two)")
     scenario = None if args.scenario is None else load_scenario(args.scenario)

@@ -28,18 +28,19 @@ from __future__ import annotations
 import argparse
 import json
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from ecu.config import EcuConfig
 from turbojet.commands.guard import guarded
-from turbojet.logdecode import DecodedLog, decode_bus_log, scenario_from_columns
-from turbojet.report import write_outputs
-from turbojet.runs import load_ecu_config
 from turbojet_shared.cliargs import seed_arg
 from turbojet_shared.keys import KeyFileError, find_key, read_key_file
-from turbojet_shared.model import TS
 from turbojet_shared.scenario import Scenario, ScenarioError, load_scenario
 from turbojet_shared.wire.secoc import KeyRing
+
+if TYPE_CHECKING:  # the decoding and the figures load when a report is made, not at start
+    from ecu.config import EcuConfig
+    from turbojet.logdecode import DecodedLog
+
+TS = 0.01  # the sample period (turbojet_shared.model.TS, without importing the model)
 
 __all__ = ["add_parser", "outputs_from_log", "run", "summary", "truncate_scenario"]
 
@@ -95,6 +96,8 @@ def truncate_scenario(scenario: Scenario, duration_s: float) -> Scenario:
 def with_log_faults(scenario: Scenario, cols: dict) -> Scenario:
     """``scenario`` plus every fault level change its truth columns show that none of its own
     entries explains (same target, onset within 1.5 ticks): the drills of a run."""
+    from turbojet.logdecode import scenario_from_columns
+
     seen = scenario_from_columns(cols).faults
     own = scenario.faults
     extra = [f for f in seen if not any(g.target == f.target and abs(g.onset_s - f.onset_s)
@@ -120,6 +123,9 @@ def outputs_from_log(
     the outputs into ``out``; returns (metrics, decoded). ``log_faults``: faults the log's
     truth frames show beyond the scenario's (drills) become fault entries too, so their
     detection is a detection, not a false alarm."""
+    from turbojet.logdecode import decode_bus_log, scenario_from_columns
+    from turbojet.report import write_outputs
+
     dec = decoded if decoded is not None else decode_bus_log(
         log, keys=keys, max_ticks=None if scenario is None else scenario.ticks)
     n = len(dec.cols["t"])
@@ -173,6 +179,8 @@ def run(args: argparse.Namespace) -> int:
     log: Path = args.log
     if not log.is_file():
         raise ScenarioError(f"bus log {log} does not exist")
+    from turbojet.logdecode import decode_bus_log
+    from turbojet.runs import load_ecu_config
     from turbojet_shared.environ import environment_error
 
     if (env_error := environment_error()) is not None:

@@ -41,7 +41,6 @@ import can
 from turbojet.commands.guard import guarded
 from turbojet.commands.report import outputs_from_log, summary, truncate_scenario
 from turbojet.commands.simulate import add_ecu_options, add_plant_options
-from turbojet.runs import build_config
 from turbojet_shared.bus import (
     SPEC_HELP,
     Broker,
@@ -188,6 +187,8 @@ class RigError(RuntimeError):
 
 
 def run(args: argparse.Namespace) -> int:
+    from turbojet.runs import build_config
+
     scenario = load_scenario(args.scenario)
     until_stopped = args.duration == 0
     if until_stopped:  # the metrics cover what ran (the outputs cut the scenario to the log)

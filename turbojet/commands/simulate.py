@@ -6,11 +6,7 @@ import argparse
 import json
 from pathlib import Path
 
-from turbojet.plots import plot_compare
-from turbojet.report import write_outputs
-from turbojet.runs import build_config, offline_run, plant_options
 from turbojet_shared.cliargs import positive_float_arg, seed_arg
-from turbojet_shared.scenario import load_scenario
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -31,8 +27,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 def add_ecu_options(p: argparse.ArgumentParser) -> None:
     """Options shared by simulate, montecarlo and run."""
-    p.add_argument("--controller", choices=("smc", "pi"), default="smc",
-                   help="integral SMC (default) or the PI baseline")
+    p.add_argument("--controller", choices=("smc", "pi", "pi-rec"), default="smc",
+                   help="integral SMC, the paper's PI baseline on the raw RPM, or the PI on "
+                   "the reconstructed RPM")
     p.add_argument("--no-ftc", action="store_true", help="SMC without reconfiguration/reconstruction")
     p.add_argument("--sensor-fd", choices=("glr", "pam"), default="glr",
                    help="estimator that feeds the supervisor's sensor decisions")
@@ -56,6 +53,11 @@ def add_plant_options(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from turbojet.plots import plot_compare
+    from turbojet.report import write_outputs
+    from turbojet.runs import build_config, offline_run, plant_options
+    from turbojet_shared.scenario import load_scenario
+
     scenario = load_scenario(args.scenario)
     config = build_config(args)
     out = args.out or Path("out") / scenario.name
@@ -83,4 +85,6 @@ def run(args: argparse.Namespace) -> int:
 def _label(controller: str, ftc: bool) -> str:
     if controller == "pi":
         return "PI"
+    if controller == "pi-rec":
+        return "PI, reconstructed RPM" if ftc else "PI"
     return "SMC-FTC" if ftc else "SMC, no FTC"
