@@ -337,7 +337,13 @@ def test_run_until_stopped_prints_its_bus_and_ends_cleanly_on_sigterm(tmp_path, 
         spec = json.loads((out / "ecu-settings.json").read_text())["bus"]
         assert cli(["drill", "--bus", spec, "--key-dir", str(out), "arm"]) == 0
         assert cli(["drill", "--bus", spec, "--key-dir", str(out), "actuator-loss", "0.5"]) == 0
-        time.sleep(2.5)
+        capsys.readouterr()
+        # the live dashboard of the running rig, one frame of it as text
+        assert cli(["monitor", "--bus", spec, "--key-dir", str(out), "--snapshot",
+                    "--seconds", "1.5"]) == 0
+        live = capsys.readouterr().out
+        assert "bus remote:ws://" in live and "drill active" in live and "actuator loss" in live
+        time.sleep(1.0)
         rig.send_signal(signal.SIGTERM)
         stdout, stderr = rig.communicate(timeout=60)
     finally:
@@ -459,3 +465,42 @@ def test_replay_paces_a_lockstep_log_at_100_hz(lockstep_run):
     rpm = [o for o, m in plan if m.arbitration_id == 0x110]
     assert np.allclose(np.diff(rpm), 0.01)
     assert schedule(msgs, speed=2.0)[-1][0] == pytest.approx(offsets[-1] / 2)
+
+
+def test_monitor_snapshot_of_a_recorded_run(lockstep_run, capsys):
+    """turbojet monitor --replay LOG --snapshot: one plain-text frame of the dashboard with the
+    run's state at its end (authenticated with the keys beside the log)."""
+    out, _ = lockstep_run
+    assert cli(["monitor", "--replay", str(out / "run" / "bus.log"), "--snapshot"]) == 0
+    text = capsys.readouterr().out
+    m = json.loads((out / "run" / "metrics.json").read_text())
+    for words in ("engine", "ECU", "faults named / injected", "timing", "frames", "events",
+                  "mode", "limiter", "sample->command", "actuator loss"):
+        assert words in text, words
+    assert f"Tick {m['ticks'] - 1}" in text
+    assert "rejected by cause" in text and "none" in text  # a clean log: nothing refused
+    assert "isolated ACTUATOR" in text  # the run's events, by sample time
+
+
+def test_monitor_state_names_faults_and_times_frames():
+    from turbojet.monitor import MonitorState, render_text
+
+    st = MonitorState()
+    st.add("PLANT_SENS_RPM", {"Tick": 700, "FailSafe": 0, "DrillActive": 1, "Rpm": 27900.0}, 7.0)
+    st.add("ECU_STATUS", {"Mode": 0, "RpmRef": 28000.0, "Isolated": 0, "ActFaultDetected": 0,
+                          "SensFaultDetected": 0, "SensorFdMethod": 0}, 7.0)
+    st.add("ECU_STATUS", {"Mode": 2, "RpmRef": 28000.0, "Isolated": 3, "ActFaultDetected": 0,
+                          "SensFaultDetected": 1, "SensorFdMethod": 0}, 7.01)
+    st.add("ECU_GLR_P2", {"BiasHat": 0.0198, "Stat": 50.0}, 7.01)
+    st.add("PLANT_TRUTH_FAULT_A", {"BetaTrue": 0.0, "BiasRPM": 0.0, "BiasP2": 0.02}, 7.01)
+    st.add("ECU_TIMING", {"LatenessUs": 80, "LatenessSat": 0, "LatencyUs": 1500,
+                          "LatencySat": 0, "ComputeUs": 400, "ComputeSat": 0, "Overrun": 0}, 7.01)
+    st.add("ECU_TIMING", {"LatenessUs": 65535, "LatenessSat": 1, "LatencyUs": 0,
+                          "LatencySat": 0, "ComputeUs": 0, "ComputeSat": 0, "Overrun": 1}, 7.02)
+    assert st.mode == "SENSOR_RECONSTRUCTED" and st.isolated == "P2"
+    assert st.faults() == [("P2 bias (isolated)", "glr +0.0198", "+0.0200")]
+    assert st.timing["ecu lateness"].count == 2 and st.timing["ECU compute"].count == 1
+    assert st.saturated_fields == 1
+    assert st.events[-1].endswith("isolated P2") and "7.00" in st.events[-1]
+    text = render_text(st, {"rx": 9, "accepted": 7, "rejected": {"mac": 2}}, "test")
+    assert "P2 bias (isolated)" in text and "mac 2" in text and "drill active" in text

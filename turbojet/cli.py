@@ -11,6 +11,7 @@ from turbojet.commands import (
     drill,
     envelope,
     linearize,
+    monitor,
     montecarlo,
     replay,
     report,
@@ -24,7 +25,7 @@ from turbojet_shared.scenario import ScenarioError
 
 __all__ = ["build_parser", "main"]
 
-COMMANDS = [simulate, montecarlo, run, report, replay, drill, broker, scenarios,
+COMMANDS = [simulate, montecarlo, run, report, monitor, replay, drill, broker, scenarios,
             linearize, envelope, bench]
 
 
