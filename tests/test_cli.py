@@ -212,3 +212,45 @@ def test_pi_rec_is_a_controller_choice_everywhere():
     for cmd in (["simulate", "--scenario", "nominal"], ["run", "--scenario", "nominal"],
                 ["montecarlo"]):
         assert p.parse_args([*cmd, "--controller", "pi-rec"]).controller == "pi-rec"
+
+
+def test_trace_columns_are_documented_and_the_same_from_simulate_and_run(sim_out):
+    """docs/trace.md is the table of turbojet/trace.py (column, unit, source); simulate writes
+    exactly those columns (run and report write them too: tests/test_rig.py)."""
+    from pathlib import Path
+
+    from turbojet.trace import CSV_COLUMNS, doc_table
+
+    doc = (Path(__file__).resolve().parents[1] / "docs" / "trace.md").read_text()
+    assert doc_table() in doc
+    header = (sim_out / "trace.csv").read_text().splitlines()[0].split(",")
+    assert tuple(header) == CSV_COLUMNS
+
+
+def test_figure_helpers_label_onsets_mark_detections_and_shade_stale_input():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    from turbojet.plots import _degraded, _detections, _onsets
+    from turbojet_shared.scenario import Fault
+
+    t = np.arange(0, 10, 0.01)
+    mode = np.zeros(t.size)
+    mode[300:350] = 4  # degraded: stale input
+    mode[600:610] = 4
+    fig, ax = plt.subplots()
+    faults = [Fault(target="P2", kind="bias", onset_s=2.0, magnitude=0.02)]
+    _onsets(ax, faults, label=True)
+    _detections(ax, {"faults": [{"target": "P2", "onset_s": 2.0, "detected": True,
+                                 "detection_delay_s": 0.05}]}, label=True)
+    _degraded(ax, {"t": t, "mode": mode}, label=True)
+    texts = [x.get_text() for x in ax.texts]
+    assert "P2 +2.0% @ 2 s" in texts and "detected +0.05 s" in texts
+    assert [ln.get_marker() for ln in ax.lines].count("v") == 1
+    assert len(ax.patches) == 2  # two shaded spans
+    labels = ax.get_legend_handles_labels()[1]
+    assert "detected" in labels and "stale input / held command" in labels
+    plt.close(fig)

@@ -504,3 +504,11 @@ def test_monitor_state_names_faults_and_times_frames():
     assert st.events[-1].endswith("isolated P2") and "7.00" in st.events[-1]
     text = render_text(st, {"rx": 9, "accepted": 7, "rejected": {"mac": 2}}, "test")
     assert "P2 bias (isolated)" in text and "mac 2" in text and "drill active" in text
+
+
+def test_run_writes_the_same_trace_columns_as_simulate(lockstep_run):
+    from turbojet.trace import CSV_COLUMNS
+
+    out, _ = lockstep_run
+    header = (out / "run" / "trace.csv").read_text().splitlines()[0].split(",")
+    assert tuple(header) == CSV_COLUMNS

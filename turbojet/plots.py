@@ -18,31 +18,89 @@ __all__ = ["bench_figures", "plot_compare", "plot_fd", "plot_response"]
 Columns = dict[str, np.ndarray]
 
 
-def _onsets(ax, faults: list[Fault]) -> None:
+def _fault_label(f: Fault) -> str:
+    if f.target == "actuator":
+        return f"loss {f.magnitude:.0%}" if f.magnitude else "loss cleared"
+    return f"{f.target} {f.magnitude:+.1%}" if f.magnitude else f"{f.target} cleared"
+
+
+def _onsets(ax, faults: list[Fault], label: bool = False) -> None:
+    """Fault onsets as dotted lines; ``label``: each named at the top of the panel."""
     for f in faults:
-        ax.axvline(f.onset_s, color="0.5", ls=":", lw=0.8)
+        ax.axvline(f.onset_s, color="0.4", ls=":", lw=0.9)
+        if label:
+            ax.annotate(f"{_fault_label(f)} @ {f.onset_s:g} s", (f.onset_s, 1.0),
+                        xycoords=("data", "axes fraction"), xytext=(2, -2),
+                        textcoords="offset points", fontsize=7, color="0.25", va="top")
 
 
-def plot_response(cols: Columns, faults: list[Fault], path: Path, title: str) -> Path:
-    """RPM against reference, fuel, P4 and T4 over time, with fault onsets marked."""
+def _detections(ax, metrics: dict | None, label: bool = False) -> None:
+    """Each detection (onset + delay, metrics.json ``faults``) as a red triangle on the
+    panel's top edge; ``label``: with its delay."""
+    for f in (metrics or {}).get("faults", []):
+        if f.get("detected") and f.get("detection_delay_s") is not None:
+            t_det = f["onset_s"] + f["detection_delay_s"]
+            ax.plot([t_det], [1.0], marker="v", color="C3", ms=6, clip_on=False,
+                    transform=ax.get_xaxis_transform(),
+                    label="detected" if label and not getattr(ax, "_det_labelled", False)
+                    else None)
+            ax._det_labelled = True
+            if label:
+                ax.annotate(f"detected +{f['detection_delay_s']:.2f} s", (t_det, 0.86),
+                            xycoords=("data", "axes fraction"), xytext=(3, 0),
+                            textcoords="offset points", fontsize=7, color="C3", va="top")
+
+
+def _degraded(ax, cols: Columns, label: bool = False) -> None:
+    """Shade the samples the ECU ran degraded (mode DEGRADED_STALE_INPUT: no fresh input)
+    or the plant held its command (fuel_cmd_stale)."""
+    t = cols["t"]
+    bad = np.zeros(t.size, dtype=bool)
+    if "mode" in cols:
+        bad |= np.nan_to_num(cols["mode"], nan=-1) == 4
+    if "fuel_cmd_stale" in cols:
+        bad |= np.nan_to_num(cols["fuel_cmd_stale"]) > 0
+    if not bad.any():
+        return
+    edges = np.flatnonzero(np.diff(np.r_[0, bad.astype(int), 0]))
+    for i, (a, b) in enumerate(zip(edges[::2], edges[1::2])):
+        ax.axvspan(t[a], t[min(b, t.size - 1)], color="C1", alpha=0.15, lw=0,
+                   label="stale input / held command" if label and i == 0 else None)
+
+
+def _legend(ax) -> None:
+    if ax.get_legend_handles_labels()[1]:
+        ax.legend(loc="best", fontsize=7)
+
+
+def plot_response(cols: Columns, faults: list[Fault], path: Path, title: str,
+                  metrics: dict | None = None) -> Path:
+    """RPM against reference, fuel, P4 and T4 over time: fault onsets labelled, detections
+    marked, degraded (stale-input) periods shaded, a legend in every panel."""
     t = cols["t"]
     fig, axes = plt.subplots(4, 1, figsize=(9, 9), sharex=True)
     ax = axes[0]
+    ax.plot(t, cols["rpm_meas"], color="C1", lw=0.7, alpha=0.85, label="measured RPM")
+    ax.plot(t, cols["rpm_true"], color="C0", lw=1.2, label="true RPM")
     ax.plot(t, cols["rpm_ref"], "k--", lw=1, label="reference")
-    ax.plot(t, cols["rpm_true"], lw=1, label="true RPM")
-    ax.plot(t, cols["rpm_meas"], lw=0.5, alpha=0.5, label="measured RPM")
     ax.set_ylabel("RPM [rpm]")
-    ax.legend(loc="best", fontsize=8)
-    axes[1].plot(t, cols["fuel_cmd"], lw=1)
-    axes[1].set_ylabel("fuel command [g/s]")
-    axes[2].plot(t, cols["p4_meas"], lw=0.8)
+    axes[1].plot(t, cols["fuel_cmd"], lw=1, label="fuel command")
+    if "fuel_applied" in cols and np.isfinite(cols["fuel_applied"]).any():
+        axes[1].plot(t, cols["fuel_applied"], lw=0.8, ls="--", label="fuel applied (valve)")
+    axes[1].set_ylabel("fuel [g/s]")
+    axes[2].plot(t, cols["p4_meas"], lw=0.8, label="measured P4")
     axes[2].set_ylabel("P4 [hPa]")
-    axes[3].plot(t, cols["t4_meas"], lw=0.8)
+    axes[3].plot(t, cols["t4_meas"], lw=0.8, label="measured T4")
+    if "t4_true" in cols and np.isfinite(cols["t4_true"]).any():
+        axes[3].plot(t, cols["t4_true"], lw=0.8, alpha=0.8, label="true T4")
     axes[3].set_ylabel("T4 [degC]")
     axes[3].set_xlabel("time [s]")
-    for a in axes:
-        _onsets(a, faults)
+    for i, a in enumerate(axes):
+        _onsets(a, faults, label=i == 0)
+        _detections(a, metrics, label=i == 0)
+        _degraded(a, cols, label=i == 0)
         a.grid(alpha=0.3)
+        _legend(a)
     fig.suptitle(title)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
@@ -51,7 +109,8 @@ def plot_response(cols: Columns, faults: list[Fault], path: Path, title: str) ->
 
 
 def plot_fd(
-    cols: Columns, faults: list[Fault], out: Path, title: str, thresholds: dict[str, float]
+    cols: Columns, faults: list[Fault], out: Path, title: str, thresholds: dict[str, float],
+    metrics: dict | None = None,
 ) -> list[Path]:
     """Estimate against true level and statistic against threshold (log scale) per faulty
     target, like Fig. 3a-b, 4a-b and 5: ``fd_<target>.png``."""
@@ -60,15 +119,19 @@ def plot_fd(
     for target in sorted({f.target for f in faults}, key=lambda s: ("actuator", *SENSORS).index(s)):
         fig, (a1, a2) = plt.subplots(2, 1, figsize=(9, 6), sharex=True)
         if target == "actuator":
-            a1.plot(t, cols["beta_true"], "k--", lw=1, label="true beta")
-            a1.plot(t, cols["beta_hat"], lw=1, label="estimated beta (modified KF)")
+            a1.plot(t, cols["beta_hat"], lw=1.2, label="estimated beta (modified KF)")
+            a1.plot(t, cols["beta_true"], "k--", lw=1, label="true beta", zorder=5)
             a1.set_ylabel("loss of effectiveness")
             a2.semilogy(t, np.maximum(cols["d_beta"], 1e-3), lw=0.8, label="d_beta (Eq. 27)")
             a2.axhline(thresholds["actuator"], color="r", lw=1, label="threshold")
         else:
-            a1.plot(t, cols[f"bias_true_{target}"], "k--", lw=1, label="true bias")
-            a1.plot(t, cols[f"bias_hat_glr_{target}"], lw=1, label="GLR estimate")
-            a1.plot(t, cols[f"bias_hat_pam_{target}"], lw=1, label="PAM estimate")
+            # both estimates and the truth stay visible where they coincide: different
+            # styles, the truth on top
+            a1.plot(t, cols[f"bias_hat_pam_{target}"], color="C2", lw=2.2, alpha=0.5,
+                    label="PAM estimate", zorder=2)
+            a1.plot(t, cols[f"bias_hat_glr_{target}"], color="C0", lw=2.0, label="GLR estimate",
+                    zorder=4)
+            a1.plot(t, cols[f"bias_true_{target}"], "k--", lw=1, label="true bias", zorder=5)
             a1.set_ylabel(f"{target} bias [fraction of nominal]")
             a2.semilogy(t, np.maximum(cols[f"stat_glr_{target}"], 1e-3), lw=0.8, label="GLR l_i")
             a2.semilogy(t, np.maximum(cols[f"stat_pam_{target}"], 1e-3), lw=0.8, label="PAM d_tau")
@@ -76,8 +139,13 @@ def plot_fd(
             a2.axhline(thresholds["pam"], color="m", lw=1, ls="--", label="PAM threshold")
         a2.set_ylabel("test statistic")
         a2.set_xlabel("time [s]")
-        for a in (a1, a2):
-            _onsets(a, faults)
+        mine = [f for f in faults if f.target == target]
+        own = {"faults": [f for f in (metrics or {}).get("faults", [])
+                          if f.get("target") == target]}
+        for i, a in enumerate((a1, a2)):
+            _onsets(a, mine, label=i == 0)
+            _detections(a, own, label=i == 0)
+            _degraded(a, cols)
             a.grid(alpha=0.3)
             a.legend(loc="best", fontsize=8)
         fig.suptitle(f"{title}: fault diagnosis of {target}")
@@ -111,18 +179,32 @@ def plot_compare(
         axes[4].legend(loc="best", fontsize=8)
     first = next(iter(runs.values()))
     axes[1].plot(first["t"], first["rpm_ref"], "k--", lw=1, label="reference")
+    # runs that coincide with one drawn before them are dashed over it (both stay visible)
+    same: list[tuple[str, str]] = []
+    drawn: list[tuple[str, np.ndarray]] = []
     for label, c in runs.items():
-        axes[0].plot(c["t"], c["fuel_cmd"], lw=0.9, label=label)
-        axes[1].plot(c["t"], c["rpm_true"], lw=0.9, label=label)
-        axes[2].plot(c["t"], c["p4_meas"], lw=0.7, label=label)
-        axes[3].plot(c["t"], c["t4_meas"], lw=0.7, label=label)
-    for a, lab in zip(axes, ("fuel command [g/s]", "true RPM [rpm]", "P4 [hPa]", "T4 [degC]")):
+        twin = next((lb for lb, r in drawn if np.allclose(c["rpm_true"], r, rtol=0,
+                                                             atol=1e-6)), None)
+        if twin is not None:
+            same.append((twin, label))
+        style = {"ls": (0, (4, 3)), "lw": 1.3} if twin is not None else {"lw": 0.9}
+        drawn.append((label, c["rpm_true"]))
+        axes[0].plot(c["t"], c["fuel_cmd"], label=label, **style)
+        axes[1].plot(c["t"], c["rpm_true"], label=label, **style)
+        axes[2].plot(c["t"], c["p4_meas"], label=label, **style)
+        axes[3].plot(c["t"], c["t4_meas"], label=label, **style)
+    for i, (a, lab) in enumerate(zip(axes, ("fuel command [g/s]", "true RPM [rpm]", "P4 [hPa]",
+                                            "T4 [degC]"))):
         a.set_ylabel(lab)
-        _onsets(a, faults)
+        _onsets(a, faults, label=i == 0)
         a.grid(alpha=0.3)
-    axes[0].legend(loc="best", fontsize=8)
-    axes[1].legend(loc="best", fontsize=8)
+        _legend(a)
     axes[-1].set_xlabel("time [s]")
+    if same:  # say why the curves lie on each other
+        sensors = sorted({f.target for f in faults if f.target != "actuator"})
+        why = (f": the {', '.join(sensors)} bias does not enter their speed loop" if sensors
+               and all(f.target != "actuator" for f in faults) else "")
+        title += "\n(" + "; ".join(f"{b} = {a}" for a, b in same) + why + ")"
     fig.suptitle(title)
     fig.tight_layout()
     fig.savefig(path, dpi=110)

@@ -11,7 +11,7 @@ import numpy as np
 from ecu.config import EcuConfig
 from turbojet.metrics import compute_metrics
 from turbojet.plots import plot_fd, plot_response
-from turbojet.trace import COLUMNS, Trace
+from turbojet.trace import CSV_COLUMNS, Trace
 from turbojet_shared.scenario import Scenario
 
 __all__ = ["thresholds_of", "write_outputs"]
@@ -25,11 +25,14 @@ def thresholds_of(config: EcuConfig) -> dict[str, float]:
 
 
 def write_trace(cols: dict[str, np.ndarray], path: Path) -> None:
+    """trace.csv with the same columns whatever made ``cols`` (:data:`CSV_COLUMNS`, empty
+    where the source has no value), then any others ``cols`` has."""
     n = len(cols["t"])
-    names = tuple(c for c in COLUMNS if c in cols) + tuple(c for c in cols if c not in COLUMNS)
+    names = CSV_COLUMNS + tuple(c for c in cols if c not in CSV_COLUMNS)
     tr = Trace(n, names)
     for c in names:
-        tr[c][:] = cols[c]
+        if c in cols:
+            tr[c][:] = cols[c]
     tr.write_csv(path)
 
 
@@ -70,7 +73,7 @@ def write_outputs(
     write_trace(cols, out / "trace.csv")
     title = f"{scenario.name} (seed {seed}, {config.controller.upper()}"
     title += ", FTC)" if config.ftc else ", no FTC)"
-    plot_response(cols, list(scenario.faults), out / "response.png", title)
+    plot_response(cols, list(scenario.faults), out / "response.png", title, metrics)
     if scenario.faults and "beta_hat" in cols and np.isfinite(cols["beta_hat"]).any():
-        plot_fd(cols, list(scenario.faults), out, title, thresholds_of(config))
+        plot_fd(cols, list(scenario.faults), out, title, thresholds_of(config), metrics)
     return metrics

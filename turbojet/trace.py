@@ -30,7 +30,18 @@ import numpy as np
 
 from turbojet_shared.model import SENSORS, STATES
 
-__all__ = ["BIAS_TRUE", "COLUMNS", "ENGINE_COLUMNS", "MEAS_COLUMNS", "TRUE_COLUMNS", "Trace"]
+__all__ = [
+    "BIAS_TRUE",
+    "BUS_COLUMNS",
+    "COLUMNS",
+    "COLUMN_DOCS",
+    "CSV_COLUMNS",
+    "ENGINE_COLUMNS",
+    "MEAS_COLUMNS",
+    "TRUE_COLUMNS",
+    "Trace",
+    "doc_table",
+]
 
 TRUE_COLUMNS = tuple(f"{s.lower()}_true" for s in STATES)
 MEAS_COLUMNS = tuple(f"{s.lower()}_meas" for s in SENSORS)
@@ -75,6 +86,89 @@ COLUMNS: tuple[str, ...] = (
 )
 
 
+#: Columns only a bus log has (the CAN rig's timing and flags); offline they are empty.
+BUS_COLUMNS = ("cmd_valid", "fuel_cmd_stale", "drill_active", "applied_source", "lateness_us",
+               "latency_us", "compute_us", "apply_us")
+#: trace.csv's columns, the same from ``turbojet simulate``, ``run`` and ``report``; a value a
+#: source does not have is an empty cell (docs/trace.md says which source has which).
+CSV_COLUMNS: tuple[str, ...] = (*COLUMNS, *BUS_COLUMNS)
+
+_S = {"RPM": "rpm", "P2": "hPa", "T2": "degC", "P3": "hPa", "T3": "degC", "P4": "hPa",
+      "T4": "degC"}
+#: column -> (unit, source, meaning); source: both | offline | bus.
+COLUMN_DOCS: dict[str, tuple[str, str, str]] = {
+    "t": ("s", "both", "sample time k x 0.01 s"),
+    "k": ("-", "both", "sample index (the unwrapped Tick)"),
+    "rpm_ref": ("rpm", "both", "speed reference the ECU tracks"),
+    **{f"{s.lower()}_true": (u, "both" if s in ("RPM", "T4") else "offline",
+                             f"true {s} of the plant (no noise, no sensor fault)")
+       for s, u in _S.items()},
+    **{f"{s.lower()}_meas": (_S[s], "both", f"{s} as measured: noise and any injected bias")
+       for s in SENSORS},
+    "fuel_cmd": ("g/s", "both", "the ECU's fuel command for the sample"),
+    "fuel_applied": ("g/s", "both", ("fuel the metering valve applied over [k, k+1) "
+                     "(before any loss of effectiveness)")),
+    "beta_true": ("0..1", "both", "injected loss of fuel effectiveness in force at k"),
+    **{f"bias_true_{s}": ("frac", "both", (f"injected {s} bias in force at k, fraction of "
+                          "nominal")) for s in SENSORS},
+    "surge_margin": ("-", "both", ("compressor surge margin K_p (paper Eq. 1; > 1 safe); empty "
+                     "for the linear plant")),
+    "thrust_n": ("N", "offline", "net thrust of the component-level plant"),
+    "engine_flags": ("bits", "both", ("1 surge, 2 flameout, 4 overspeed, 8 solver not "
+                     "converged (plant_sim.core.EngineFlags)")),
+    "beta_hat": ("0..1", "both", "estimated loss of effectiveness (modified KF, Eq. 21-26)"),
+    "d_beta": ("-", "both", "actuator chi-square window statistic (Eq. 27)"),
+    **{f"bias_hat_glr_{s}": ("frac", "both", f"GLR estimate of the {s} bias (Eq. 49-52)")
+       for s in SENSORS},
+    **{f"stat_glr_{s}": ("-", "both", f"GLR likelihood ratio l_i of {s}") for s in SENSORS},
+    **{f"bias_hat_pam_{s}": ("frac", "both", f"PAM estimate tau of the {s} bias (Eq. 58-63)")
+       for s in SENSORS},
+    **{f"stat_pam_{s}": ("-", "both", f"PAM chi-square statistic d_tau of {s}")
+       for s in SENSORS},
+    "stat_innovation": ("-", "offline", "windowed innovation statistic e_k (Eq. 48)"),
+    "act_detected": ("0/1", "both", "actuator fault detected"),
+    "sens_detected": ("0/1", "both", "sensor fault detected"),
+    "isolated": ("code", "both", ("isolated to: 0 none, 1 actuator, 2 RPM, 3 P2, 4 T2, 5 P4, "
+                 "6 T4")),
+    "mode": ("code", "both", ("FTC mode (ecu.status.Mode: 0 nominal ... 7 actuator detected; "
+             "4 = degraded, stale input)")),
+    "s": ("-", "offline", "SMC sliding variable (Eq. 28)"),
+    "u_l": ("g/s", "offline", "SMC equivalent (linear) part of the command"),
+    "u_n": ("g/s", "offline", "SMC switching part of the command"),
+    **{f"{s.lower()}_rec": (_S[s], "offline", f"reconstructed {s} (Eq. 57 / 64)")
+       for s in SENSORS},
+    "e_r": ("rpm s", "offline", "the SMC's integral state (empty with the PI)"),
+    "limiter": ("code", "both", ("which loop has the fuel (ecu.protection.Limiter: 0 speed, "
+                "1 accel, 2 decel, 3 overspeed, 4 T4, 5/6 metering max/min)")),
+    "achievable_rpm": ("rpm", "both", ("fastest speed the fuel can hold at the effectiveness "
+                       "in use (protection)")),
+    "health_beta": ("frac", "both", "learned fuel-path health baseline (envelope)"),
+    "learning": ("0/1", "both", "the health baseline is being learned"),
+    "sensor_hold": ("0/1", "both", "sensor decisions held (actuator transient)"),
+    "sensors_failed": ("bits", "both", "bit i: sensor i (RPM, P2, T2, P4, T4) failed"),
+    "cmd_valid": ("0/1", "bus", "ECU_FUEL_CMD.CmdValid (0: a hold batch, stale input)"),
+    "fuel_cmd_stale": ("0/1", "bus", "the plant holds the last command (no valid one for 30 ms)"),
+    "drill_active": ("0/1", "bus", "a drill fault is active in the plant"),
+    "applied_source": ("code", "bus", ("what the valve applied over [k, k+1): 0 command, 1 late "
+                       "(older command), 2 hold, 3 fail-safe")),
+    "lateness_us": ("us", "bus", "ECU watchdog wake-up lateness (realtime; 0 lockstep)"),
+    "latency_us": ("us", "bus", "sample -> command at the ECU"),
+    "compute_us": ("us", "bus", "EcuCore.step compute time"),
+    "apply_us": ("us", "bus", ("command -> apply as the plant sees it (realtime; 65535: not "
+                 "in its interval)")),
+}
+
+
+def doc_table() -> str:
+    """docs/trace.md's table of the columns (a test keeps the two equal)."""
+    rows = ["| column | unit | from | meaning |", "| --- | --- | --- | --- |"]
+    where = {"both": "simulate, run", "offline": "simulate", "bus": "run, report"}
+    for c in CSV_COLUMNS:
+        unit, src, text = COLUMN_DOCS[c]
+        rows.append(f"| `{c}` | {unit} | {where[src]} | {text} |")
+    return "\n".join(rows) + "\n"
+
+
 class Trace:
     """Columns of a run, preallocated for ``ticks`` rows (missing data stays NaN)."""
 
@@ -96,7 +190,9 @@ class Trace:
     def write_csv(self, path: str | Path) -> None:
         """One row per tick; integers written without decimals, NaN as empty."""
         ints = {"k", "act_detected", "sens_detected", "isolated", "mode", "engine_flags",
-                "limiter", "learning", "sensor_hold", "sensors_failed"}
+                "limiter", "learning", "sensor_hold", "sensors_failed", "cmd_valid",
+                "fuel_cmd_stale", "drill_active", "applied_source", "lateness_us",
+                "latency_us", "compute_us", "apply_us"}
         with Path(path).open("w", newline="") as fh:
             w = csv.writer(fh)
             w.writerow(self.columns)
