@@ -512,3 +512,15 @@ def test_run_writes_the_same_trace_columns_as_simulate(lockstep_run):
     out, _ = lockstep_run
     header = (out / "run" / "trace.csv").read_text().splitlines()[0].split(",")
     assert tuple(header) == CSV_COLUMNS
+
+
+def test_run_extends_a_scenario_only_when_told(short_scenario, tmp_path):
+    """--duration beyond the scenario with --extend: the run goes on at the last reference
+    (8 s scenario, 9 s run: 900 ticks, the same faults)."""
+    proc = _turbojet("run", "--scenario", str(short_scenario), "--mode", "lockstep", "--bus",
+                     "remote", "--duration", "9", "--extend", "--out", str(tmp_path / "x"))
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    m = json.loads((tmp_path / "x" / "metrics.json").read_text())
+    assert m["ticks"] == 900
+    assert [f["onset_s"] for f in m["faults"]] == [
+        f.onset_s for f in load_scenario(short_scenario).faults]
