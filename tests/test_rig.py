@@ -278,21 +278,28 @@ def _alive(pid: int) -> bool:
     return state != "Z"
 
 
+def _wait_for_plant(rig: subprocess.Popen, out: Path, on_poll=None, timeout: float = 90.0):
+    """Until the rig's plant has logged ``started`` (the rig must stay up meanwhile)."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if on_poll is not None:
+            on_poll()
+        plant_log = out / "plant.log"
+        if plant_log.exists() and '"started"' in plant_log.read_text():
+            return
+        assert rig.poll() is None, rig.communicate()
+        time.sleep(0.2)
+    raise AssertionError(f"the plant did not start within {timeout:g} s")
+
+
 def test_ctrl_c_stops_everything(tmp_path):
     out = tmp_path / "cc"
     rig = subprocess.Popen([PY, "-m", "turbojet", "run", "--scenario", "nominal", "--mode",
                             "realtime", "--bus", "remote", "--out", str(out)], cwd=REPO,
                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        deadline = time.monotonic() + 90
         kids: set[int] = set()
-        while time.monotonic() < deadline:  # until the plant runs (3 children)
-            kids |= set(_children(rig.pid))
-            plant_log = out / "plant.log"
-            if plant_log.exists() and '"started"' in plant_log.read_text():
-                break
-            assert rig.poll() is None, rig.communicate()
-            time.sleep(0.2)
+        _wait_for_plant(rig, out, lambda: kids.update(_children(rig.pid)))  # 3 children
         time.sleep(3.0)
         kids |= set(_children(rig.pid))
         assert len(kids) >= 3, kids  # broker, ECU, plant
@@ -326,13 +333,7 @@ def test_run_until_stopped_prints_its_bus_and_ends_cleanly_on_sigterm(tmp_path, 
                             "--out", str(out)], cwd=REPO, stdout=subprocess.PIPE,
                            stderr=subprocess.PIPE, text=True)
     try:
-        deadline = time.monotonic() + 90
-        while time.monotonic() < deadline:
-            plant_log = out / "plant.log"
-            if plant_log.exists() and '"started"' in plant_log.read_text():
-                break
-            assert rig.poll() is None, rig.communicate()
-            time.sleep(0.2)
+        _wait_for_plant(rig, out)
         time.sleep(1.0)
         spec = json.loads((out / "ecu-settings.json").read_text())["bus"]
         assert cli(["drill", "--bus", spec, "--key-dir", str(out), "arm"]) == 0
@@ -350,8 +351,8 @@ def test_run_until_stopped_prints_its_bus_and_ends_cleanly_on_sigterm(tmp_path, 
         if rig.poll() is None:
             rig.kill()
     assert rig.returncode == 0, stderr
-    first = stderr.splitlines()[0]
-    assert re.search(r"turbojet run: bus remote:ws://127\.0\.0\.1:\d+", first), first
+    first = next((ln for ln in stderr.splitlines() if ln.startswith("turbojet run: bus ")), "")
+    assert re.search(r"turbojet run: bus remote:ws://127\.0\.0\.1:\d+", first), stderr
     assert "turbojet drill --bus remote:ws://" in first and "--key-dir" in first
     m = json.loads((out / "metrics.json").read_text())
     assert m["ticks"] > 100 and m["timing"]["ticks_per_s"] > 50

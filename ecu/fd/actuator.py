@@ -26,6 +26,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
+from ecu.fd.linalg import JosephWork, joseph_update
 from ecu.fd.linalg import solve as _solve
 from ecu.schedule import DesignSchedule
 from turbojet_shared.model import DiscreteModel
@@ -82,7 +83,6 @@ class ActuatorFD:
         self._i = 0
         self.d_beta = 0.0
         self.innovation = np.zeros(p)
-        self._eye = np.eye(n + 1)
         self._d_off = np.zeros(n)
         # preallocated work arrays of step() (no allocation per tick but the gain's solve)
         self._zp = np.zeros(n + 1)
@@ -93,9 +93,7 @@ class ActuatorFD:
         self._pp = np.zeros((n + 1, n + 1))
         self._pc = np.zeros((n + 1, p))
         self._s = np.zeros((p, p))
-        self._ikc = np.zeros((n + 1, n + 1))
-        self._kr = np.zeros((n + 1, p))
-        self._krk = np.zeros((n + 1, n + 1))
+        self._jw = JosephWork(n + 1, p)
         #: the learned health baseline the statistic tests against (ecu/fd/health.py; 0: none)
         self.beta_ref = 0.0
 
@@ -153,15 +151,7 @@ class ActuatorFD:
         k_gain = _solve(self._s, pc.T).T  # Eq. 23
         dot(k_gain, eps, out=self._tz)
         np.add(zp, self._tz, out=self.z)
-        # Eq. 26 in Joseph form (keeps P symmetric > 0)
-        ikc = self._ikc
-        dot(k_gain, cz, out=ikc)
-        np.subtract(self._eye, ikc, out=ikc)
-        dot(ikc, pp, out=self._a)
-        dot(self._a, ikc.T, out=self.P)
-        dot(k_gain, self._r, out=self._kr)
-        dot(self._kr, k_gain.T, out=self._krk)
-        np.add(self.P, self._krk, out=self.P)
+        joseph_update(self.P, pp, k_gain, cz, self._r, self._jw)  # Eq. 26, Joseph form
         # Eq. 27
         self._ring[self._i] = (self.z[-1] - self.beta_ref) ** 2 / self.P[-1, -1]
         self._i = (self._i + 1) % self.window

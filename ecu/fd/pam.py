@@ -31,7 +31,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
-from ecu.fd.linalg import solve
+from ecu.fd.linalg import JosephWork, joseph_update, solve
 from ecu.schedule import DesignSchedule
 from turbojet_shared.model import DiscreteModel
 
@@ -92,7 +92,6 @@ class PAMFilter:
         self._ring = np.zeros((window, p))
         self._i = 0
         self.d_tau = np.zeros(p)
-        self._eye = np.eye(m)
         self._du_prev = 0.0
         self._d_off = np.zeros(n)
         # work arrays of step() (nothing allocated per tick but the gain's solve)
@@ -100,9 +99,7 @@ class PAMFilter:
         self._tm = np.zeros(m)
         self._am = np.zeros((m, m))
         self._pp = np.zeros((m, m))
-        self._ikh = np.zeros((m, m))
-        self._kr = np.zeros((m, p))
-        self._krk = np.zeros((m, m))
+        self._jw = JosephWork(m, p)
         self._tp = np.zeros(p)
 
     @property
@@ -146,14 +143,7 @@ class PAMFilter:
         k_gain = solve(s, pp[n : n + p, :]).T
         dot(k_gain, eps, out=self._tm)
         np.add(zp, self._tm, out=self.z)
-        ikh = self._ikh
-        dot(k_gain, self._H, out=ikh)
-        np.subtract(self._eye, ikh, out=ikh)
-        dot(ikh, pp, out=self._am)
-        dot(self._am, ikh.T, out=self.P)
-        dot(k_gain, self._R, out=self._kr)
-        dot(self._kr, k_gain.T, out=self._krk)
-        np.add(self.P, self._krk, out=self.P)
+        joseph_update(self.P, pp, k_gain, self._H, self._R, self._jw)
         # advance the ECU's low-pass with this tick's measurement (used next tick)
         np.multiply(self.xf, self.a_f, out=self.xf)
         np.multiply(y_dev, 1.0 - self.a_f, out=self._tp)
