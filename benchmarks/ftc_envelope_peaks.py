@@ -1,0 +1,72 @@
+"""Issue 10's first acceptance point over the envelope: after an actuator loss of 20-50 %, is
+the SMC-FTC's peak RPM error at most half the PI's? Prints one row per (speed, loss).
+
+    .venv/bin/python benchmarks/ftc_envelope_peaks.py [--speeds 19000,23000,27000,29000]
+        [--losses 0.2,0.35,0.5] [--seed 1]
+
+The CLM plant with the envelope ECU (protection on), the speed held at the reference, the
+loss at 5 s; the peak is max |true RPM - reference| over the 3 s after the onset. A row where
+the reference is beyond the fuel's reach after the loss (Mode SATURATED) is marked: there no
+controller can hold the speed and the ratio says nothing about FTC. Asserts nothing.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from ecu.config import EcuConfig  # noqa: E402
+from plant_sim.build import PlantOptions  # noqa: E402
+from turbojet.sim import run_closed_loop  # noqa: E402
+from turbojet_shared.scenario import Scenario  # noqa: E402
+
+ONSET_S, WINDOW_S, DURATION_S = 5.0, 3.0, 9.0
+SATURATED = 6
+
+
+def peak(rpm: float, loss: float, controller: str, seed: int) -> tuple[float, bool]:
+    sc = Scenario.model_validate({
+        "name": f"loss-{loss:g}-at-{rpm:g}", "duration_s": DURATION_S, "seed": seed,
+        "reference": {"rpm": [[0.0, rpm]]},
+        "faults": [{"target": "actuator", "kind": "loss", "onset_s": ONSET_S,
+                    "magnitude": loss}]})
+    cfg = EcuConfig(controller=controller, ecu_model="envelope")
+    tr = run_closed_loop(sc, cfg, plant=PlantOptions(model="clm")).as_dict()
+    t = tr["t"]
+    w = (t >= ONSET_S) & (t < ONSET_S + WINDOW_S)
+    err = np.abs(tr["rpm_true"][w] - tr["rpm_ref"][w])
+    return float(err.max()), bool((tr["mode"][w] == SATURATED).any())
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--speeds", default="19000,23000,27000,29000")
+    ap.add_argument("--losses", default="0.2,0.35,0.5")
+    ap.add_argument("--seed", type=int, default=1)
+    args = ap.parse_args()
+    speeds = [float(x) for x in args.speeds.split(",")]
+    losses = [float(x) for x in args.losses.split(",")]
+    print("| rpm | loss | SMC-FTC peak [rpm] | PI peak [rpm] | ratio | <= 0.5 | saturated |")
+    print("| --- | --- | --- | --- | --- | --- | --- |")
+    met = total = 0
+    for rpm in speeds:
+        for loss in losses:
+            smc, sat_s = peak(rpm, loss, "smc", args.seed)
+            pi, sat_p = peak(rpm, loss, "pi", args.seed)
+            ratio = smc / pi if pi > 0 else float("nan")
+            ok = ratio <= 0.5
+            met += ok
+            total += 1
+            print(f"| {rpm:.0f} | {loss:.0%} | {smc:.0f} | {pi:.0f} | {ratio:.2f} | "
+                  f"{'yes' if ok else 'no'} | {'yes' if sat_s or sat_p else ''} |", flush=True)
+    print(f"\n{met} of {total} points have the SMC-FTC peak at most half the PI's")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
