@@ -20,10 +20,10 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from ecu.config import EcuConfig  # noqa: E402
-from plant_sim.build import PlantOptions  # noqa: E402
-from turbojet.sim import run_closed_loop  # noqa: E402
-from turbojet_shared.scenario import Scenario  # noqa: E402
+from ecu.config import EcuConfig
+from plant_sim.build import PlantOptions
+from turbojet.sim import run_closed_loop
+from turbojet_shared.scenario import Scenario
 
 ONSET_S, WINDOW_S, DURATION_S = 5.0, 3.0, 9.0
 SATURATED = 6
