@@ -393,3 +393,14 @@ def test_hand_started_ecu_and_plant_meet_on_remote(tmp_path):
         broker.send_signal(signal.SIGINT)
         assert broker.wait(timeout=30) == 0
     assert not broker_accepting()
+
+
+def test_us_histogram_records_counts_like_single_values():
+    a, b = UsHistogram(), UsHistogram()
+    for v, n in ((10, 3), (200, 5), (70_000_000, 2)):
+        a.record_us(v, n)
+        for _ in range(n):
+            b.record_us(v)
+    assert a.summary() == b.summary() and a.summary()["saturated"] == 2
+    a.record_us(5, 0)  # nothing recorded
+    assert a.count == 10

@@ -33,24 +33,13 @@ from typing import Any
 
 import numpy as np
 
+from turbojet.proclog import last_event
+from turbojet_shared.timing import UsHistogram
+
 __all__ = ["cyclictest", "kf_step", "rig_timing", "run_bench", "tick_compute"]
 
 INTERVAL_US = 10_000
 HIST_MAX_US = 20_000  # cyclictest's histogram range; beyond it counts as overflow
-
-
-def _pct(hist: dict[int, int], overflow: int, q: float) -> int | None:
-    """Nearest-rank percentile of a binned histogram (1 us bins); overflow at the top."""
-    n = sum(hist.values()) + overflow
-    if n == 0:
-        return None
-    rank = max(1, int(np.ceil(q / 100.0 * n)))
-    seen = 0
-    for us in sorted(hist):
-        seen += hist[us]
-        if seen >= rank:
-            return us
-    return HIST_MAX_US  # in the overflow: at least this
 
 
 def cyclictest(seconds: float, priority: int | None, out: Path | None = None
@@ -81,24 +70,14 @@ def cyclictest(seconds: float, priority: int | None, out: Path | None = None
     if proc.returncode != 0 or not hist:
         return {"available": False, "reason": f"cyclictest exited {proc.returncode}: "
                                               f"{proc.stderr.strip()[-300:]}"}
-    return {"available": True, "p50": _pct(hist, overflow, 50), "p99": _pct(hist, overflow, 99),
-            "max": mx, "n": sum(hist.values()) + overflow, "overflows": overflow,
+    h = UsHistogram()  # the ECU's percentile definition for both sides of the comparison
+    for us, count in hist.items():
+        h.record_us(us, count)
+    h.record_us(HIST_MAX_US, overflow)  # beyond the histogram: at least its top
+    s = h.summary()
+    return {"available": True, "p50": s["p50"], "p99": s["p99"],
+            "max": mx, "n": s["n"], "overflows": overflow,
             "priority": priority, "interval_us": INTERVAL_US, "hist": hist}
-
-
-def _stopped(log: Path) -> dict[str, Any]:
-    """The last ``stopped`` event of a process log (structlog JSON lines)."""
-    last: dict[str, Any] = {}
-    if log.is_file():
-        for line in log.read_text().splitlines():
-            if '"stopped"' in line:
-                try:
-                    ev = json.loads(line)
-                except json.JSONDecodeError:
-                    continue
-                if ev.get("event") == "stopped":
-                    last = ev
-    return last
 
 
 def rig_timing(out: Path, seconds: float, priority: int | None, bus: str = "remote"
@@ -127,8 +106,8 @@ def rig_timing(out: Path, seconds: float, priority: int | None, bus: str = "remo
     if (rig / "metrics.json").is_file():
         metrics = json.loads((rig / "metrics.json").read_text())
     return {"rc": proc.returncode, "wall_s": round(wall, 1), "bus": bus,
-            "ecu": _stopped(rig / "ecu.log").get("timing", {}),
-            "plant": _stopped(rig / "plant.log").get("timing", {}),
+            "ecu": last_event(rig / "ecu.log", "stopped").get("timing", {}),
+            "plant": last_event(rig / "plant.log", "stopped").get("timing", {}),
             "metrics": metrics.get("timing", {}), "false_alarms": metrics.get("false_alarms"),
             "dir": str(rig), "stderr": proc.stderr.strip()[-500:] if proc.returncode else ""}
 

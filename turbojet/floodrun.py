@@ -13,23 +13,13 @@ from typing import Any
 import can
 
 from turbojet.flood import Attacker
+from turbojet.proclog import last_event
 from turbojet_shared.bus import open_bus
 from turbojet_shared.keys import read_key_file
 from turbojet_shared.wire.codec import Parser
 from turbojet_shared.wire.secoc import KeyRing
 
 __all__ = ["flood_rig"]
-
-
-def _events(path: Path) -> list[dict]:
-    out = []
-    for ln in path.read_text(errors="replace").splitlines():
-        if ln.startswith("{"):
-            try:
-                out.append(json.loads(ln))
-            except ValueError:
-                pass
-    return out
 
 
 def flood_rig(out: Path, *, duration_s: float, frames: int | None, rate: float,
@@ -80,9 +70,8 @@ def flood_rig(out: Path, *, duration_s: float, frames: int | None, rate: float,
     replays_accepted = sum(1 for k, n in accepted_twice.items() if n > 1)
     metrics = json.loads((out / "metrics.json").read_text()) if (out / "metrics.json").exists() \
         else {}
-    ecu_stop = next((e for e in reversed(_events(out / "ecu.log")) if e["event"] == "stopped"), {})
-    plant_stop = next((e for e in reversed(_events(out / "plant.log"))
-                       if e["event"] == "stopped"), {})
+    ecu_stop = last_event(out / "ecu.log", "stopped")
+    plant_stop = last_event(out / "plant.log", "stopped")
     fr = metrics.get("frames", {})
     return {
         "rig_rc": rig.returncode,

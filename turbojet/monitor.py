@@ -14,17 +14,14 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any
 
+from ecu.protection import Limiter
+from ecu.status import Isolated, Mode
+from plant_sim.frames import Applied
+from turbojet_shared.model import SENSORS
 from turbojet_shared.timing import UsHistogram
 
-__all__ = ["MODES", "MonitorState", "render", "render_text"]
+__all__ = ["MonitorState", "render", "render_text"]
 
-SENSORS = ("RPM", "P2", "T2", "P4", "T4")
-MODES = {0: "NOMINAL", 1: "ACTUATOR_ACCOMMODATED", 2: "SENSOR_RECONSTRUCTED",
-         3: "ACTUATOR_AND_SENSOR", 4: "DEGRADED_STALE_INPUT", 5: "SENSOR_FAILED",
-         6: "SATURATED", 7: "ACTUATOR_DETECTED"}
-LIMITERS = ("SPEED", "ACCEL", "DECEL", "OVERSPEED", "T4", "METERING_MAX", "METERING_MIN")
-ISOLATED = ("NONE", "ACTUATOR", "RPM", "P2", "T2", "P4", "T4")
-SOURCES = ("COMMAND", "LATE", "HOLD", "FAIL_SAFE")
 UNITS = {"RPM": "rpm", "P2": "hPa", "T2": "degC", "P4": "hPa", "T4": "degC"}
 _SENS_SIG = {f"PLANT_SENS_{s}": (s, sig) for s, sig in zip(SENSORS, ("Rpm", "P2", "T2", "P4",
                                                                     "T4"))}
@@ -82,7 +79,7 @@ class MonitorState:
             self.drill_active = bool(sg["DrillActive"])
         elif name == "PLANT_APPLIED":
             self.fuel_applied = float(sg["FuelApplied"])
-            self.applied_source = SOURCES[int(sg["Source"]) & 3]
+            self.applied_source = _name(Applied, sg["Source"])
         elif name == "ECU_FUEL_CMD":
             self.fuel_cmd = float(sg["FuelCmd"])
             self.cmd_valid = bool(sg["CmdValid"])
@@ -91,7 +88,7 @@ class MonitorState:
         elif name == "ECU_ACT_FD":
             self.beta_hat = float(sg["BetaHat"])
         elif name == "ECU_PROTECT":
-            self.limiter = _pick(LIMITERS, sg["Limiter"])
+            self.limiter = _name(Limiter, sg["Limiter"])
             self.saturated = bool(sg["Saturated"])
             self.achievable_rpm = float(sg["AchievableRpm"]) or None
             self.sensors_failed = int(sg["SensorsFailed"])
@@ -125,12 +122,12 @@ class MonitorState:
             self._event(f"drill ack {('ACCEPTED', 'REFUSED_DRILLS_DISABLED', 'REFUSED_NOT_ARMED', 'REFUSED_INVALID')[int(sg['Result']) & 3]}")
 
     def _status(self, sg: dict[str, Any]) -> None:
-        mode = MODES.get(int(sg["Mode"]), str(sg["Mode"]))
+        mode = _name(Mode, sg["Mode"])
         if mode != self.mode and self.mode != "-":
             self._event(f"mode {self.mode} -> {mode}")
         self.mode = mode
         self.rpm_ref = float(sg["RpmRef"])
-        isolated = _pick(ISOLATED, sg["Isolated"])
+        isolated = _name(Isolated, sg["Isolated"])
         if isolated != self.isolated and isolated != "NONE":
             self._event(f"isolated {isolated}")
         self.isolated = isolated
@@ -169,9 +166,12 @@ class MonitorState:
         return rows
 
 
-def _pick(names: tuple[str, ...], value: Any) -> str:
-    i = int(value)
-    return names[i] if 0 <= i < len(names) else str(i)
+def _name(enum: type, value: Any) -> str:
+    """The enum member's name of a decoded code (the number itself if it has none)."""
+    try:
+        return enum(int(value)).name
+    except ValueError:
+        return str(int(value))
 
 
 def _f(v: float | None, fmt: str = ".1f") -> str:

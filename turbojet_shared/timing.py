@@ -34,14 +34,16 @@ class UsHistogram:
         self._h = HdrHistogram(1, HIST_MAX_US, 3)
         self.saturated = 0
 
-    def record_us(self, us: float) -> None:
+    def record_us(self, us: float, count: int = 1) -> None:
+        if count <= 0:
+            return
         v = 0 if math.isnan(us) else round(us)  # NaN -> 0
         if v < 0:
             v = 0
         elif v > HIST_MAX_US:
             v = HIST_MAX_US
-            self.saturated += 1
-        self._h.record_value(v)
+            self.saturated += count
+        self._h.record_value(v, count)
 
     def record_s(self, seconds: float) -> None:
         self.record_us(seconds * 1e6)

@@ -24,9 +24,9 @@ from pathlib import Path
 
 import can
 
-__all__ = ["add_parser", "run", "schedule"]
+from turbojet_shared.model import TS
 
-TS = 0.01
+__all__ = ["add_parser", "run", "schedule"]
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:

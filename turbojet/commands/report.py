@@ -33,6 +33,7 @@ from typing import TYPE_CHECKING, Any
 from turbojet.commands.guard import guarded
 from turbojet_shared.cliargs import seed_arg
 from turbojet_shared.keys import KeyFileError, find_key, read_key_file
+from turbojet_shared.model import TS
 from turbojet_shared.scenario import Scenario, ScenarioError, load_scenario
 from turbojet_shared.wire.secoc import KeyRing
 
@@ -40,7 +41,6 @@ if TYPE_CHECKING:  # the decoding and the figures load when a report is made, no
     from ecu.config import EcuConfig
     from turbojet.logdecode import DecodedLog
 
-TS = 0.01  # the sample period (turbojet_shared.model.TS, without importing the model)
 
 __all__ = ["add_parser", "outputs_from_log", "run", "summary", "truncate_scenario"]
 

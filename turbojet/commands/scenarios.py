@@ -21,7 +21,6 @@ def _faults(sc) -> str:
     if not sc.faults:
         return "no fault"
     return "; ".join(f"{f.target} {f.kind} {f.magnitude:g} at {f.onset_s:g} s"
-                     + (f" until {f.end_s:g} s" if getattr(f, "end_s", None) else "")
                      for f in sc.faults)
 
 
