@@ -8,6 +8,7 @@ import sys
 from turbojet.commands import (
     bench,
     broker,
+    campaign,
     drill,
     envelope,
     linearize,
@@ -25,7 +26,7 @@ from turbojet_shared.scenario import ScenarioError
 
 __all__ = ["build_parser", "main"]
 
-COMMANDS = [simulate, montecarlo, run, report, monitor, replay, drill, broker, scenarios,
+COMMANDS = [simulate, montecarlo, campaign, run, report, monitor, replay, drill, broker, scenarios,
             linearize, envelope, bench]
 
 

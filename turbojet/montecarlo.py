@@ -30,7 +30,7 @@ from turbojet.runs import offline_run
 from turbojet_shared.model import SENSORS, load_model
 from turbojet_shared.scenario import Scenario, load_scenario
 
-__all__ = ["PAPER_TABLE1", "j_est_one", "monte_carlo"]
+__all__ = ["PAPER_TABLE1", "cfi", "j_est", "j_est_one", "monte_carlo"]
 
 #: Han (2023) Table 1: mean (std) over 50 runs.
 PAPER_TABLE1 = {
@@ -56,23 +56,33 @@ def _paper_scenario(channel: str) -> Scenario:
     return load_scenario("paper-sensor-RPM" if channel == "CFI" else f"paper-sensor-{channel}")
 
 
+def j_est(cols: dict[str, np.ndarray], sensor: str, method: str, t0: float,
+          y0: np.ndarray) -> float:
+    """J_est of one sensor in one run's columns (see module docstring), in its unit; ``y0``:
+    the design model's nominal outputs (the scale of "fraction of nominal")."""
+    w = cols["t"] >= t0
+    err = cols[f"bias_true_{sensor}"][w] - cols[f"bias_hat_{method}_{sensor}"][w]
+    return float(np.sqrt(np.mean(err**2)) * y0[SENSORS.index(sensor)])
+
+
+def cfi(faulty: dict[str, np.ndarray], clean: dict[str, np.ndarray], t0: float) -> float:
+    """CFI of a faulty run against its fault-free twin (module docstring), kg/s."""
+    w = faulty["t"] >= t0
+    d = (faulty["fuel_cmd"][w] - clean["fuel_cmd"][w]) / 1000.0
+    return float(np.sqrt(np.mean(d**2)))
+
+
 def j_est_one(job: Job) -> float:
     """J_est of one run (see module docstring)."""
     cfg = job.config.model_copy(update={"sensor_fd": job.method})
-    y0 = load_model(cfg.model_path).y0
     sc = job.scenario or _paper_scenario(job.channel)
     t0 = min(f.onset_s for f in sc.faults)
+    faulty = offline_run(sc, cfg, seed=job.seed, plant=job.plant)
     if job.channel == "CFI":
-        faulty = offline_run(sc, cfg, seed=job.seed, plant=job.plant)
         clean = offline_run(sc.model_copy(update={"faults": []}), cfg, seed=job.seed,
                             plant=job.plant)
-        w = faulty["t"] >= t0
-        d = (faulty["fuel_cmd"][w] - clean["fuel_cmd"][w]) / 1000.0
-        return float(np.sqrt(np.mean(d**2)))
-    cols = offline_run(sc, cfg, seed=job.seed, plant=job.plant)
-    w = cols["t"] >= t0
-    err = cols[f"bias_true_{job.channel}"][w] - cols[f"bias_hat_{job.method}_{job.channel}"][w]
-    return float(np.sqrt(np.mean(err**2)) * y0[SENSORS.index(job.channel)])
+        return cfi(faulty, clean, t0)
+    return j_est(faulty, job.channel, job.method, t0, load_model(cfg.model_path).y0)
 
 
 def channels_of(scenario: Scenario) -> tuple[str, ...]:

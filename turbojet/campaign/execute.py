@@ -1,0 +1,105 @@
+"""One batch of a campaign's runs, executed where it lands: runs in, rows out (no I/O).
+
+A row is one run: its grid point, scenario and seed, every field of the run's metrics.json
+flattened (``tracking.rpm_rmse``, ``faults.0.detected``, ``protection.observed.t4_max_degC``
+...; lists of events as JSON text), and what the campaign adds:
+
+- ``engine_time_s``: the run's duration;
+- ``faults.<j>.from_level``: the target's level before fault entry j (0: a fresh onset);
+- ``j_est.<S>``: Table 1's J_est of each sensor the scenario biases, for the run's method
+  (:func:`turbojet.montecarlo.j_est`, in the sensor's unit);
+- ``cfi_kg_s``: with the scenario in ``paired_clean``, the RMS difference of the fuel command
+  from that of the same run without its faults (:func:`turbojet.montecarlo.cfi`).
+
+The runs of a batch are stepped one after the other through the same offline closed loop as
+``turbojet simulate`` (:func:`turbojet.runs.offline_run`), so a row's metrics equal that
+command's metrics.json for the same scenario, grid point and seed.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from typing import Any
+
+from ecu.config import EcuConfig
+from plant_sim.build import PlantOptions
+from turbojet.campaign.spec import RunSpec
+from turbojet.metrics import compute_metrics
+from turbojet.montecarlo import cfi, j_est
+from turbojet.report import protection_limits
+from turbojet.runs import offline_run
+from turbojet_shared.model import load_model
+
+__all__ = ["flatten", "run_batch", "run_one"]
+
+Row = dict[str, Any]
+
+
+def config_of(run: RunSpec) -> EcuConfig:
+    p = run.point
+    return run.config.model_copy(update={"controller": p.controller, "ftc": p.ftc,
+                                         "sensor_fd": p.sensor_fd, "ecu_model": p.ecu_model})
+
+
+def plant_of(run: RunSpec) -> PlantOptions:
+    p = run.point
+    return PlantOptions(model=p.plant_model, b_scale=p.plant_b_scale,
+                        b_drift_per_min=p.plant_b_drift)
+
+
+def run_one(run: RunSpec) -> Row:
+    """The row of one run (see the module docstring)."""
+    t_start = time.perf_counter()
+    sc, cfg, plant = run.scenario, config_of(run), plant_of(run)
+    cols = offline_run(sc, cfg, seed=run.seed, plant=plant)
+    metrics = compute_metrics(cols, scenario=sc.name, seed=run.seed, faults=list(sc.faults),
+                              method=cfg.sensor_fd, controller=cfg.controller, ftc=cfg.ftc,
+                              limits=protection_limits(cfg))
+    level: dict[str, float] = {}  # entries are in the scenario's order, levels in time order
+    for j in sorted(range(len(sc.faults)), key=lambda j: sc.faults[j].onset_s):
+        f = sc.faults[j]
+        metrics["faults"][j]["from_level"] = level.get(f.target, 0.0)
+        level[f.target] = f.magnitude
+    row: Row = {"run_key": run.key, "scenario": sc.name, "seed": run.seed,
+                **{f"grid.{k}": v for k, v in run.point.model_dump().items()},
+                "engine_time_s": sc.duration_s}
+    row.update(flatten(metrics))
+    biased = [f for f in sc.faults if f.target != "actuator"]
+    if biased:
+        t0 = min(f.onset_s for f in biased)
+        y0 = load_model(cfg.model_path).y0
+        for s in dict.fromkeys(f.target for f in biased):
+            row[f"j_est.{s}"] = j_est(cols, s, cfg.sensor_fd, t0, y0)
+    if run.paired_clean and sc.faults:
+        clean = offline_run(sc.model_copy(update={"faults": []}), cfg, seed=run.seed,
+                            plant=plant)
+        row["cfi_kg_s"] = cfi(cols, clean, min(f.onset_s for f in sc.faults))
+    row["compute_s"] = time.perf_counter() - t_start
+    return row
+
+
+def run_batch(runs: list[RunSpec]) -> list[Row]:
+    """The rows of a batch, in its order (what a Dask worker executes)."""
+    return [run_one(r) for r in runs]
+
+
+def flatten(d: dict[str, Any], prefix: str = "") -> Row:
+    """Nested dicts to dotted keys; lists of dicts indexed (``faults.0.detected``, their
+    length as ``faults.n``) except event lists (keys ending in ``_events``) and lists of
+    scalars, which become JSON text."""
+    out: Row = {}
+    for k, v in d.items():
+        key = f"{prefix}{k}"
+        if isinstance(v, dict):
+            out.update(flatten(v, f"{key}."))
+        elif isinstance(v, list):
+            if k.endswith("_events") or not all(isinstance(x, dict) for x in v):
+                out[key] = json.dumps(v)
+            else:
+                out[f"{key}.n"] = len(v)
+                for i, x in enumerate(v):
+                    out.update(flatten(x, f"{key}.{i}."))
+        else:
+            out[key] = v
+    return out
