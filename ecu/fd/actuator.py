@@ -19,6 +19,11 @@ The test statistic (Eq. 27) is d_beta[k] = sum_{j=k-L+1..k} beta_hat[j]^2 / P_be
 With an envelope schedule (:mod:`ecu.schedule`) the matrices are the bank's at the estimated
 speed, the estimate is moved into each tick's frame and the prediction of x is the on-board
 model's from the estimate with the effective fuel (1 - beta_hat) u[k-1] (hybrid KF).
+
+One filter or a batch: with ``batch=N`` the state, covariance and statistic carry a leading
+axis of N independent runs (``z`` (N, n+1), ``P`` (N, n+1, n+1), ``d_beta`` (N,)), ``step``
+takes ``y_dev`` (N, p) and ``u_prev`` (N,), and every run sees exactly the arithmetic it would
+see alone (:mod:`ecu.fd.linalg`). The envelope schedule is one run's (batch None only).
 """
 
 from __future__ import annotations
@@ -26,8 +31,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
-from ecu.fd.linalg import JosephWork, joseph_update
-from ecu.fd.linalg import solve as _solve
+from ecu.fd.linalg import JosephWork, joseph_update, mm, mv, solve, tr
 from ecu.schedule import DesignSchedule
 from turbojet_shared.model import DiscreteModel
 
@@ -55,62 +59,70 @@ class ActuatorFD:
         L of Eq. 27.
     schedule:
         Envelope mode: the design model of each tick (None: ``model``, fixed).
+    batch:
+        N independent runs along a leading axis (None: one run, no leading axis).
     """
 
     def __init__(
         self, model: DiscreteModel, q_x: Array, r: Array, *, q_beta: float, lam: float,
-        window: int, schedule: DesignSchedule | None = None,
+        window: int, schedule: DesignSchedule | None = None, batch: int | None = None,
     ) -> None:
         self.schedule = schedule if schedule is not None and schedule.scheduled else None
+        if batch is not None and self.schedule is not None:
+            raise ValueError("the envelope schedule is one run's: ActuatorFD(batch=None)")
+        self.batch = batch
+        lead = () if batch is None else (batch,)
         n, p = model.n, model.p
         self.n, self.p, self.lam, self.window = n, p, lam, window
         self.u0 = model.u0
-        self._phi = np.zeros((n + 1, n + 1))
-        self._phi[:n, :n] = model.Phi
-        self._phi[n, n] = 1.0
+        self._phi = np.zeros((*lead, n + 1, n + 1))  # per run: its column n is -Gamma u
+        self._phi[..., :n, :n] = model.Phi
+        self._phi[..., n, n] = 1.0
         self._gamma = model.Gamma[:, 0].copy()
-        self._cz = np.zeros((p, n + 1))
-        self._cz[:, :n] = model.C
+        self._cz = np.zeros((*lead, p, n + 1))
+        self._cz[..., :, :n] = model.C
         self._d = model.D[:, 0].copy()
         self._q = np.zeros((n + 1, n + 1))
         self._q[:n, :n] = q_x
         self._q[n, n] = q_beta**2
         self._r = r
-        self.z = np.zeros(n + 1)
-        self.P = self._q.copy() * 10.0
-        self.P[n, n] = 1e-4
-        self._ring = np.zeros(window)
+        self.z = np.zeros((*lead, n + 1))
+        self.P = np.zeros((*lead, n + 1, n + 1))
+        self.P[...] = self._q * 10.0
+        self.P[..., n, n] = 1e-4
+        self._ring = np.zeros((window, *lead))
         self._i = 0
-        self.d_beta = 0.0
-        self.innovation = np.zeros(p)
+        self.d_beta = 0.0 if batch is None else np.zeros(lead)
+        self.innovation = np.zeros((*lead, p))
         self._d_off = np.zeros(n)
         # preallocated work arrays of step() (no allocation per tick but the gain's solve)
-        self._zp = np.zeros(n + 1)
-        self._tn = np.zeros(n)
-        self._tz = np.zeros(n + 1)
-        self._tp = np.zeros(p)
-        self._a = np.zeros((n + 1, n + 1))
-        self._pp = np.zeros((n + 1, n + 1))
-        self._pc = np.zeros((n + 1, p))
-        self._s = np.zeros((p, p))
-        self._jw = JosephWork(n + 1, p)
+        self._zp = np.zeros((*lead, n + 1))
+        self._tn = np.zeros((*lead, n))
+        self._tz = np.zeros((*lead, n + 1))
+        self._tp = np.zeros((*lead, p))
+        self._a = np.zeros((*lead, n + 1, n + 1))
+        self._pp = np.zeros((*lead, n + 1, n + 1))
+        self._pc = np.zeros((*lead, n + 1, p))
+        self._s = np.zeros((*lead, p, p))
+        self._jw = JosephWork(n + 1, p, lead)
         #: the learned health baseline the statistic tests against (ecu/fd/health.py; 0: none)
         self.beta_ref = 0.0
 
     @property
-    def beta_hat(self) -> float:
-        return float(self.z[-1])
+    def beta_hat(self) -> float | Array:
+        """beta_hat: a float (one run) or a view (N,)."""
+        return float(self.z[-1]) if self.batch is None else self.z[:, -1]
 
     @property
     def x_hat(self) -> Array:
         """State-deviation estimate (view)."""
-        return self.z[: self.n]
+        return self.z[..., : self.n]
 
     @property
-    def p_beta(self) -> float:
-        return float(self.P[-1, -1])
+    def p_beta(self) -> float | Array:
+        return float(self.P[-1, -1]) if self.batch is None else self.P[:, -1, -1]
 
-    def step(self, y_dev: Array, u_prev: float) -> float:
+    def step(self, y_dev: Array, u_prev: float | Array) -> float | Array:
         """One filter cycle with y_dev = y[k] - y0 (corrected for isolated sensor faults) and
         u_prev = u[k-1], the absolute fuel applied over [k-1, k). Returns d_beta[k]."""
         n = self.n
@@ -119,66 +131,76 @@ class ActuatorFD:
             self._phi[:n, :n] = sc.Phi
             self._gamma, self._d, self.u0 = sc.Gamma, sc.D, sc.u0
             self.z[:n] += sc.dx0
-        # Eq. 21: Phi_xb with Upsilon_f = -Gamma u[k-1]; Eq. 24 prediction. (np.dot into
-        # preallocated arrays and LAPACK's dgesv directly: on these 8 x 8 matrices the cost is
-        # the call overhead, which np.matmul and np.linalg.solve have several times over.)
-        phi, cz, zp, dot = self._phi, self._cz, self._zp, np.dot
-        du = u_prev - self.u0
-        np.multiply(self._gamma, -u_prev, out=phi[:n, n])
-        dot(phi, self.z, out=zp)
+        # Eq. 21: Phi_xb with Upsilon_f = -Gamma u[k-1]; Eq. 24 prediction. (Products into
+        # preallocated arrays and LAPACK directly, ecu/fd/linalg.py: on these 8 x 8 matrices
+        # the cost is the call overhead.)
+        phi, cz, zp = self._phi, self._cz, self._zp
+        u = np.asarray(u_prev, dtype=float)[..., None]  # (1,) one run, (N, 1) a batch
+        du = u - self.u0
+        np.multiply(self._gamma, -u, out=phi[..., :n, n])
+        mv(phi, self.z, out=zp)
         np.multiply(self._gamma, du, out=self._tn)
-        np.add(zp[:n], self._tn, out=zp[:n])
+        np.add(zp[..., :n], self._tn, out=zp[..., :n])
         if sc is not None:  # the on-board model's prediction (hybrid KF)
-            u_eff = (1.0 - self.z[n]) * u_prev
+            u_eff = (1.0 - self.z[n]) * float(u_prev)
             zp[:n] += sc.offset(self.z[:n], u_eff, zp[:n], self._d_off)
         # Eq. 22 with lambda as divisor (docs/fd.md)
         pp = self._pp
-        dot(phi, self.P, out=self._a)
-        dot(self._a, phi.T, out=pp)
+        mm(phi, self.P, out=self._a)
+        mm(self._a, tr(phi), out=pp)
         np.divide(pp, self.lam, out=pp)
         np.add(pp, self._q, out=pp)
         # Eq. 21, 25: C_xb = [C, Theta_f], Theta_f = -D u[k-1]
-        np.multiply(self._d, -u_prev, out=cz[:, n])
+        np.multiply(self._d, -u, out=cz[..., :, n])
         eps = self.innovation
-        dot(cz, zp, out=eps)
+        mv(cz, zp, out=eps)
         np.subtract(y_dev, eps, out=eps)
         np.multiply(self._d, du, out=self._tp)
         np.subtract(eps, self._tp, out=eps)
         pc = self._pc
-        dot(pp, cz.T, out=pc)
-        dot(cz, pc, out=self._s)
+        mm(pp, tr(cz), out=pc)
+        mm(cz, pc, out=self._s)
         np.add(self._s, self._r, out=self._s)
-        k_gain = _solve(self._s, pc.T).T  # Eq. 23
-        dot(k_gain, eps, out=self._tz)
+        k_gain = tr(solve(self._s, tr(pc)))  # Eq. 23
+        mv(k_gain, eps, out=self._tz)
         np.add(zp, self._tz, out=self.z)
         joseph_update(self.P, pp, k_gain, cz, self._r, self._jw)  # Eq. 26, Joseph form
         # Eq. 27
-        self._ring[self._i] = (self.z[-1] - self.beta_ref) ** 2 / self.P[-1, -1]
+        self._ring[self._i] = (self.z[..., -1] - self.beta_ref) ** 2 / self.P[..., -1, -1]
         self._i = (self._i + 1) % self.window
-        self.d_beta = float(self._ring.sum())
+        if self.batch is None:
+            self.d_beta = float(self._ring.sum())
+        else:
+            np.sum(self._ring, axis=0, out=self.d_beta)
         return self.d_beta
 
-    def predict_outputs(self, u_prev: float, out: Array) -> Array:
+    def predict_outputs(self, u_prev: float | Array, out: Array) -> Array:
         """The outputs this tick's prediction expects (deviation in this tick's frame), from
         the last estimate and u[k-1]: what stands in for a sample that cannot be used."""
         n = self.n
         sc = self.schedule
-        x = self.z[:n] + sc.dx0 if sc is not None else self.z[:n].copy()
-        beta = float(self.z[n])
-        phi = sc.Phi if sc is not None else self._phi[:n, :n]
+        x = self.z[..., :n] + sc.dx0 if sc is not None else self.z[..., :n].copy()
+        beta = self.z[..., n:]
+        phi = sc.Phi if sc is not None else self._phi[..., :n, :n]
         gamma, d, u0 = (sc.Gamma, sc.D, sc.u0) if sc is not None else (self._gamma, self._d,
                                                                          self.u0)
-        x_pred = phi @ x + gamma * (u_prev - u0 - beta * u_prev)
+        u = np.asarray(u_prev, dtype=float)[..., None]
+        du_eff = u - u0 - beta * u
+        x_pred = np.matvec(phi, x) + gamma * du_eff
         if sc is not None:
-            x_pred += sc.offset(x, (1.0 - beta) * u_prev, x_pred, self._d_off)
-        np.matmul(self._cz[:, :n], x_pred, out=out)
-        out += d * (u_prev - u0 - beta * u_prev)
+            x_pred += sc.offset(x, (1.0 - float(beta[0])) * float(u_prev), x_pred, self._d_off)
+        np.matvec(self._cz[..., :, :n], x_pred, out=out)
+        out += d * du_eff
         return out
 
-    def reset_beta(self) -> None:
+    def reset_beta(self, runs: Array | None = None) -> None:
         """Re-arm after a transient that was not an actuator fault: beta_hat back to the
-        baseline (0 without one)."""
-        self.z[-1] = self.beta_ref
-        self.P[-1, :-1] = 0.0
-        self.P[:-1, -1] = 0.0
-        self._ring[:] = 0.0
+        baseline (0 without one); ``runs``: of these runs of a batch only (bool (N,))."""
+        sel = ... if runs is None else runs
+        self.z[sel, -1] = self.beta_ref if np.ndim(self.beta_ref) == 0 else self.beta_ref[sel]
+        self.P[sel, -1, :-1] = 0.0
+        self.P[sel, :-1, -1] = 0.0
+        if runs is None:
+            self._ring[:] = 0.0
+        else:
+            self._ring[:, runs] = 0.0

@@ -14,7 +14,8 @@ or "biased" by more than any bias the FD is built for -- has *failed*. Per senso
   ``sensor_failed`` event; from then on its value is the model's estimate for the estimators
   and the controller alike.
 
-Pure: no I/O, no clock.
+Pure: no I/O, no clock. One run (arrays (p,)) or a batch of N runs (``batch=N``: (N, p)),
+the same elementwise rules.
 """
 
 from __future__ import annotations
@@ -49,19 +50,23 @@ class SensorFailure:
     """
 
     def __init__(self, lo: Array, hi: Array, rate: Array, noise: Array, ts: float, *,
-                 fail_ticks: int, max_bias: float, noise_sigmas: float = 8.0) -> None:
+                 fail_ticks: int, max_bias: float, noise_sigmas: float = 8.0,
+                 batch: int | None = None) -> None:
         self.lo, self.hi = np.asarray(lo, float), np.asarray(hi, float)
         self.step_max = np.asarray(rate, float) * ts + noise_sigmas * np.asarray(noise, float)
         self.fail_ticks = fail_ticks
         self.max_bias = max_bias
-        p = len(SENSORS)
-        self.failed = np.zeros(p, dtype=bool)
-        self.implausible = np.zeros(p, dtype=bool)  # this tick's sample was not used
-        self.reason = [""] * p  # why each failed sensor failed
-        self._run = np.zeros(p, dtype=int)
-        self._last = np.full(p, np.nan)  # previous sample
-        self._bad = np.zeros(p, dtype=bool)
-        self._jump = np.zeros(p)
+        self.batch = batch
+        shape = (len(SENSORS),) if batch is None else (batch, len(SENSORS))
+        self.failed = np.zeros(shape, dtype=bool)
+        self.implausible = np.zeros(shape, dtype=bool)  # this tick's sample was not used
+        #: why each failed sensor failed: by sensor index (one run) or (run, sensor)
+        self.reason: dict = {}
+        self._run = np.zeros(shape, dtype=int)
+        self._last = np.full(shape, np.nan)  # previous sample
+        self._bad = np.zeros(shape, dtype=bool)
+        self._jump = np.zeros(shape)
+        self._new = np.zeros(shape, dtype=bool)
 
     def check(self, y: Array) -> Array:
         """Judge this tick's samples; returns the mask of samples not to be used (failed or
@@ -79,21 +84,28 @@ class SensorFailure:
         self.implausible[:] = bad
         self._new = (self._run >= self.fail_ticks) & ~self.failed
         if self._new.any():
-            for i in np.flatnonzero(self._new):
+            for i in self._where(self._new):
                 self.reason[i] = "implausible samples"
             self.failed |= self._new
         return self.failed | bad
+
+    def _where(self, mask: Array) -> list:
+        """Sensor indices (one run) or (run, sensor) pairs of a mask."""
+        if self.batch is None:
+            return [int(i) for i in np.flatnonzero(mask)]
+        return [(int(r), int(i)) for r, i in zip(*np.nonzero(mask))]
 
     def check_bias(self, bias: Array) -> None:
         """An estimated bias beyond ``max_bias`` is a failure, not a bias."""
         new = (np.abs(bias) > self.max_bias) & ~self.failed
         if not new.any():
             return
-        for i in np.flatnonzero(new):
+        for i in self._where(new):
             self.reason[i] = f"bias estimate {bias[i]:+.3f} beyond {self.max_bias:g}"
         self._new = self._new | new
         self.failed |= new
 
-    def newly_failed(self) -> list[int]:
-        """Sensors that failed at this tick (after :meth:`check` and :meth:`check_bias`)."""
-        return [int(i) for i in np.flatnonzero(self._new)] if self._new.any() else []
+    def newly_failed(self) -> list:
+        """Sensors that failed at this tick (after :meth:`check` and :meth:`check_bias`):
+        indices (one run) or (run, sensor) pairs (a batch)."""
+        return self._where(self._new) if self._new.any() else []

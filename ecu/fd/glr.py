@@ -42,6 +42,11 @@ first guess. A new acceptance on that sensor restarts it.
 With an envelope schedule (:mod:`ecu.schedule`) both take each tick's matrices from it; the
 robust KF moves its estimate into the tick's frame and predicts with the on-board model (hybrid
 KF); the signatures are deviations and need no moving.
+
+One run or a batch: with ``batch=N`` every state, covariance, signature and statistic carries
+a leading axis of N independent runs, the data-dependent branches (the gate of S_k, a restart,
+a refinement) are masks over the runs, and each run sees the arithmetic it would see alone
+(:mod:`ecu.fd.linalg`). The envelope schedule is one run's (batch None only).
 """
 
 from __future__ import annotations
@@ -49,7 +54,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
-from ecu.fd.linalg import inv
+from ecu.fd.linalg import inv, mm, mv, tr
 from ecu.schedule import DesignSchedule
 from turbojet_shared.model import DiscreteModel
 
@@ -65,10 +70,14 @@ class RobustKF:
 
     def __init__(
         self, model: DiscreteModel, q_x: Array, r: Array, *, scale_floor: float, gate: float,
-        schedule: DesignSchedule | None = None,
+        schedule: DesignSchedule | None = None, batch: int | None = None,
     ) -> None:
         self.model = model
         self.schedule = schedule if schedule is not None and schedule.scheduled else None
+        if batch is not None and self.schedule is not None:
+            raise ValueError("the envelope schedule is one run's: RobustKF(batch=None)")
+        self.batch = batch
+        lead = () if batch is None else (batch,)
         self.n, self.p = model.n, model.p
         self._phi, self._gamma = model.Phi, model.Gamma[:, 0].copy()
         self._c, self._d = model.C, model.D[:, 0].copy()
@@ -76,78 +85,97 @@ class RobustKF:
         self._r_inv = np.linalg.inv(r)
         self.floor = scale_floor
         self.gate = gate
-        self.x = np.zeros(self.n)
-        self.P = q_x * 10.0
-        self.eps = np.zeros(self.p)
-        self.py_inv = np.linalg.inv(r)
-        self.v_inv = np.linalg.inv(r)  # nominal innovation covariance, inverted
-        self.K = np.zeros((self.n, self.p))
-        self.scale = 1.0
-        self.nis = 0.0  # eps^T P_y^-1 eps
+        self.x = np.zeros((*lead, self.n))
+        self.P = np.zeros((*lead, self.n, self.n))
+        self.P[...] = q_x * 10.0
+        self.eps = np.zeros((*lead, self.p))
+        self.py_inv = np.zeros((*lead, self.p, self.p))
+        self.py_inv[...] = np.linalg.inv(r)
+        self.v_inv = self.py_inv.copy()  # nominal innovation covariance, inverted
+        self.K = np.zeros((*lead, self.n, self.p))
+        self.scale = 1.0 if batch is None else np.ones(lead)
+        self.nis = 0.0 if batch is None else np.zeros(lead)  # eps^T V^-1 eps
         self._eye = np.eye(self.n)
         self._d_off = np.zeros(self.n)
         if self.schedule is not None:
             sc = self.schedule
             self._phi, self._gamma, self._d = sc.Phi, sc.Gamma, sc.D
         n, p = self.n, self.p  # work arrays of step(): nothing allocated per tick but solves
-        self._a = np.zeros((n, n))
-        self._pp = np.zeros((n, n))
-        self._xp = np.zeros(n)
-        self._tn = np.zeros(n)
-        self._tp = np.zeros(p)
-        self._cp = np.zeros((p, n))
-        self._cpc = np.zeros((p, p))
-        self._pct = np.zeros((n, p))
-        self._ikc = np.zeros((n, n))
+        self._a = np.zeros((*lead, n, n))
+        self._pp = np.zeros((*lead, n, n))
+        self._xp = np.zeros((*lead, n))
+        self._tn = np.zeros((*lead, n))
+        self._tp = np.zeros((*lead, p))
+        self._cp = np.zeros((*lead, p, n))
+        self._cpc = np.zeros((*lead, p, p))
+        self._pct = np.zeros((*lead, n, p))
+        self._ikc = np.zeros((*lead, n, n))
 
-    def step(self, y_dev: Array, du_prev: float) -> None:
+    def step(self, y_dev: Array, du_prev: float | Array) -> None:
         """y_dev = y[k] - y0 - accepted biases; du_prev = effective fuel deviation over [k-1,k).
 
-        (np.dot into preallocated arrays and LAPACK directly, :mod:`ecu.fd.linalg`: on these
+        (Products into preallocated arrays and LAPACK directly, :mod:`ecu.fd.linalg`: on these
         7 x 7 matrices the cost is the call overhead.)"""
         sc = self.schedule
-        dot, phi, c = np.dot, self._phi, self._c
+        phi, c = self._phi, self._c
         if sc is not None:
             self.x += sc.dx0
+        du = np.asarray(du_prev, dtype=float)[..., None]
         pp = self._pp
-        dot(phi, self.P, out=self._a)  # Eq. 41
-        dot(self._a, phi.T, out=pp)
+        mm(phi, self.P, out=self._a)  # Eq. 41
+        mm(self._a, phi.T, out=pp)
         np.add(pp, self._q, out=pp)
         xp = self._xp
-        dot(phi, self.x, out=xp)  # Eq. 42
-        np.multiply(self._gamma, du_prev, out=self._tn)
+        mv(phi, self.x, out=xp)  # Eq. 42
+        np.multiply(self._gamma, du, out=self._tn)
         np.add(xp, self._tn, out=xp)
         if sc is not None:  # the on-board model's prediction (hybrid KF)
-            xp += sc.offset(self.x, du_prev + sc.u0, xp, self._d_off)
+            xp += sc.offset(self.x, float(du_prev) + sc.u0, xp, self._d_off)
         eps = self.eps  # Eq. 43
-        dot(c, xp, out=eps)
+        mv(c, xp, out=eps)
         np.subtract(y_dev, eps, out=eps)
-        np.multiply(self._d, du_prev, out=self._tp)
+        np.multiply(self._d, du, out=self._tp)
         np.subtract(eps, self._tp, out=eps)
         cpc = self._cpc
-        dot(c, pp, out=self._cp)
-        dot(self._cp, c.T, out=cpc)
+        mm(c, pp, out=self._cp)
+        mm(self._cp, c.T, out=cpc)
         self.v_inv = inv(cpc + self._r)
-        self.nis = float(eps @ self.v_inv @ eps)
         # Eq. 44, whitened so that RPM (rpm^2) does not drown the other channels; gated so that
         # the gain drops below the nominal filter's only for an innovation H0 cannot explain
-        self.scale = 1.0
-        if self.nis > self.gate:
-            sk = (eps @ self._r_inv @ eps - np.trace(cpc @ self._r_inv)) / self.p
-            self.scale = max(self.floor, float(sk))
-        # Eq. 45; with S_k = 1 (almost every tick) P_y is the nominal V, already inverted
-        if self.scale == 1.0:
-            self.py_inv = self.v_inv
+        if self.batch is None:
+            self.nis = float(eps @ self.v_inv @ eps)
+            self.scale = 1.0
+            if self.nis > self.gate:
+                sk = (eps @ self._r_inv @ eps - np.trace(cpc @ self._r_inv)) / self.p
+                self.scale = max(self.floor, float(sk))
+            # Eq. 45; with S_k = 1 (almost every tick) P_y is the nominal V, already inverted
+            if self.scale == 1.0:
+                self.py_inv = self.v_inv
+            else:
+                self.py_inv = inv(cpc + self.scale * self._r)
         else:
-            self.py_inv = inv(cpc + self.scale * self._r)
-        dot(pp, c.T, out=self._pct)
-        dot(self._pct, self.py_inv, out=self.K)
-        dot(self.K, eps, out=self._tn)  # Eq. 46
+            self.nis = np.einsum("np,npq,nq->n", eps, self.v_inv, eps)
+            gated = self.nis > self.gate
+            self.scale = np.ones(self.batch)
+            self.py_inv = self.v_inv
+            if gated.any():  # the same arithmetic for the gated runs only
+                e, cg = eps[gated], cpc[gated]
+                sk = (np.einsum("np,pq,nq->n", e, self._r_inv, e)
+                      - np.einsum("npq,qp->n", cg, self._r_inv)) / self.p
+                self.scale[gated] = np.maximum(self.floor, sk)
+                scaled = self.scale != 1.0
+                if scaled.any():
+                    self.py_inv = self.v_inv.copy()
+                    self.py_inv[scaled] = inv(cpc[scaled]
+                                              + self.scale[scaled, None, None] * self._r)
+        mm(pp, c.T, out=self._pct)
+        mm(self._pct, self.py_inv, out=self.K)
+        mv(self.K, eps, out=self._tn)  # Eq. 46
         np.add(xp, self._tn, out=self.x)
-        dot(self.K, c, out=self._ikc)  # Eq. 47
+        mm(self.K, c, out=self._ikc)  # Eq. 47
         np.subtract(self._eye, self._ikc, out=self._ikc)
-        dot(self._ikc, pp, out=self.P)
-        np.add(self.P, self.P.T, out=self._a)
+        mm(self._ikc, pp, out=self.P)
+        np.add(self.P, tr(self.P), out=self._a)
         np.multiply(self._a, 0.5, out=self.P)
 
 
@@ -155,8 +183,13 @@ class GLRBank:
     """GLR over a moving window of hypothesised onsets for the actuator and each sensor."""
 
     def __init__(self, model: DiscreteModel, window: int,
-                 schedule: DesignSchedule | None = None) -> None:
+                 schedule: DesignSchedule | None = None, batch: int | None = None) -> None:
         self.schedule = schedule if schedule is not None and schedule.scheduled else None
+        if batch is not None and self.schedule is not None:
+            raise ValueError("the envelope schedule is one run's: GLRBank(batch=None)")
+        self.batch = batch
+        lead = () if batch is None else (batch,)
+        self._lead = lead
         self.L = window
         self.H = len(HYPOTHESES)
         self.n, self.p = model.n, model.p
@@ -170,24 +203,24 @@ class GLRBank:
         self._f = np.zeros((self.H, self.p))
         for i in range(self.p):
             self._f[i + 1, i] = model.y0[i]
-        self.J = np.zeros((self.H, slots, self.n))
-        self.nu = np.zeros((slots, self.n))  # actuator true-state signature
-        self.a = np.zeros((self.H, slots))
-        self.b = np.zeros((self.H, slots))
-        self.age = np.full(slots, -1)  # ticks since onset; -1 = slot unused
+        self.J = np.zeros((*lead, self.H, slots, self.n))
+        self.nu = np.zeros((*lead, slots, self.n))  # actuator true-state signature
+        self.a = np.zeros((*lead, self.H, slots))
+        self.b = np.zeros((*lead, self.H, slots))
+        self.age = np.full((*lead, slots), -1)  # ticks since onset; -1 = slot unused
         self._next = 0
-        self.ratio = np.zeros(self.H)  # l_h = max_t b^2/a
-        self.mu = np.zeros(self.H)  # mu_hat at the best onset
-        self.best_slot = np.zeros(self.H, dtype=int)
-        self._e_ring = np.zeros(slots)
+        self.ratio = np.zeros((*lead, self.H))  # l_h = max_t b^2/a
+        self.mu = np.zeros((*lead, self.H))  # mu_hat at the best onset
+        self.best_slot = np.zeros((*lead, self.H), dtype=int)
+        self._e_ring = np.zeros((slots, *lead))
         self._e_i = 0
-        self.e_stat = 0.0  # Eq. 48
+        self.e_stat = 0.0 if batch is None else np.zeros(lead)  # Eq. 48
         # refinement onsets, one per sensor (see the module docstring)
-        self.refining = np.zeros(self.p, dtype=bool)
-        self._jr = np.zeros((self.p, self.n))
-        self._ar = np.zeros(self.p)
-        self._br = np.zeros(self.p)
-        self._gr = np.zeros((self.p, self.p))
+        self.refining = np.zeros((*lead, self.p), dtype=bool)
+        self._jr = np.zeros((*lead, self.p, self.n))
+        self._ar = np.zeros((*lead, self.p))
+        self._br = np.zeros((*lead, self.p))
+        self._gr = np.zeros((*lead, self.p, self.p))
         self._fr = self._f[1:].copy()  # (p, p): unit bias of sensor i on the outputs
         if self.schedule is not None:
             sc = self.schedule
@@ -195,110 +228,120 @@ class GLRBank:
             self._cphi = sc.Phi[sc.sel].copy()
         # work arrays of step() (2-D views of the (H, slots, .) stacks for single BLAS calls)
         H, n, p = self.H, self.n, self.p
-        self._g = np.zeros((H, slots, p))
-        self._gp = np.zeros((H, slots, p))
-        self._jn = np.zeros((H, slots, n))
-        self._kg = np.zeros((H, slots, n))
-        self._nu_n = np.zeros((slots, n))
-        self._gs = np.zeros((slots, p))
-        self._da = np.zeros((H, slots))
-        self._db = np.zeros((H, slots))
-        self._bb = np.zeros((H, slots))
-        self._l = np.zeros((H, slots))
-        self._tn = np.zeros(n)
-        self._tp = np.zeros(p)
+        self._g = np.zeros((*lead, H, slots, p))
+        self._gp = np.zeros((*lead, H, slots, p))
+        self._jn = np.zeros((*lead, H, slots, n))
+        self._kg = np.zeros((*lead, H, slots, n))
+        self._nu_n = np.zeros((*lead, slots, n))
+        self._gs = np.zeros((*lead, slots, p))
+        self._da = np.zeros((*lead, H, slots))
+        self._db = np.zeros((*lead, H, slots))
+        self._bb = np.zeros((*lead, H, slots))
+        self._l = np.zeros((*lead, H, slots))
+        self._tn = np.zeros((*lead, n))
+        self._tp = np.zeros((*lead, p))
         self._idx = np.arange(H)
 
-    def restart(self) -> None:
-        """Forget every hypothesised onset (after a compensation)."""
-        self.J[:] = 0.0
-        self.nu[:] = 0.0
-        self.a[:] = 0.0
-        self.b[:] = 0.0
-        self.age[:] = -1
-        self.ratio[:] = 0.0
-        self.mu[:] = 0.0
+    def restart(self, runs: Array | None = None) -> None:
+        """Forget every hypothesised onset (after a compensation); ``runs``: of these runs of a
+        batch only (bool (N,))."""
+        sel = ... if runs is None else runs
+        self.J[sel] = 0.0
+        self.nu[sel] = 0.0
+        self.a[sel] = 0.0
+        self.b[sel] = 0.0
+        self.age[sel] = -1
+        self.ratio[sel] = 0.0
+        self.mu[sel] = 0.0
 
-    def step(self, kf: RobustKF, u_prev: float) -> None:
+    def step(self, kf: RobustKF, u_prev: float | Array) -> None:
         """Update every hypothesis with the filter's innovation, gain and P_y of this tick.
 
         Every (hypothesis, onset) pair is updated at once through 2-D views of the stacks (one
-        BLAS call each); the masks of unused onset slots are applied only while the window is
-        still filling (after L ticks every slot is in use)."""
+        BLAS call each, per run); the masks of unused onset slots are applied only while some
+        window is still filling (after L ticks every slot is in use)."""
         if self.schedule is not None:
             np.take(self._phi, self.schedule.sel, axis=0, out=self._cphi)
-        dot, n, p = np.dot, self.n, self.p
+        n, p, lead = self.n, self.p, self._lead
         s = self._next
         self._next = (s + 1) % (self.L + 1)
         J, g, gp = self.J, self._g, self._gp
-        J[:, s] = 0.0
-        self.nu[s] = 0.0
-        self.a[:, s] = 0.0
-        self.b[:, s] = 0.0
-        self.age[s] = 0
+        J[..., :, s, :] = 0.0
+        self.nu[..., s, :] = 0.0
+        self.a[..., :, s] = 0.0
+        self.b[..., :, s] = 0.0
+        self.age[..., s] = 0
         used = self.age >= 0
         filling = not used.all()
         # actuator: true-state signature of a unit beta step
-        np.multiply(self._gamma, u_prev, out=self._tn)
+        u = np.asarray(u_prev, dtype=float)[..., None]
+        np.multiply(self._gamma, u, out=self._tn)
+        mm(self.nu, self._phi.T, out=self._nu_n)
+        np.subtract(self._nu_n, self._tn[..., None, :], out=self._nu_n)
         if filling:
-            self.nu[used] = self.nu[used] @ self._phi.T - self._tn
+            np.copyto(self.nu, self._nu_n, where=used[..., None])
         else:
-            dot(self.nu, self._phi.T, out=self._nu_n)
-            np.subtract(self._nu_n, self._tn, out=self.nu)
+            self.nu, self._nu_n = self._nu_n, self.nu
         # G (H, slots, p) = f - C Phi J_prev  (+ actuator: C nu - D u_prev)
-        g2 = g.reshape(-1, p)
-        j2 = J.reshape(-1, n)
-        dot(j2, self._cphi.T, out=g2)
+        g2 = g.reshape(*lead, -1, p)
+        j2 = J.reshape(*lead, -1, n)
+        mm(j2, self._cphi.T, out=g2)
         np.subtract(self._f[:, None, :], g, out=g)
-        dot(self.nu, self._c.T, out=self._gs)
-        np.multiply(self._d, u_prev, out=self._tp)
-        np.subtract(self._gs, self._tp, out=self._gs)
-        np.add(g[0], self._gs, out=g[0])
+        mm(self.nu, self._c.T, out=self._gs)
+        np.multiply(self._d, u, out=self._tp)
+        np.subtract(self._gs, self._tp[..., None, :], out=self._gs)
+        g0 = g[..., 0, :, :]
+        np.add(g0, self._gs, out=g0)
         if filling:
-            g[:, ~used] = 0.0
-        gp2 = gp.reshape(-1, p)
-        dot(g2, kf.v_inv, out=gp2)
-        np.einsum("hsp,hsp->hs", gp, g, out=self._da)
+            g *= used[..., None, :, None]
+        gp2 = gp.reshape(*lead, -1, p)
+        mm(g2, kf.v_inv, out=gp2)
+        np.einsum("...hsp,...hsp->...hs", gp, g, out=self._da)
         np.add(self.a, self._da, out=self.a)
-        dot(gp2, kf.eps, out=self._db.reshape(-1))
+        mv(gp2, kf.eps, out=self._db.reshape(*lead, -1))
         np.add(self.b, self._db, out=self.b)
-        dot(j2, self._phi.T, out=self._jn.reshape(-1, n))
-        dot(g2, kf.K.T, out=self._kg.reshape(-1, n))
+        mm(j2, self._phi.T, out=self._jn.reshape(*lead, -1, n))
+        mm(g2, tr(kf.K), out=self._kg.reshape(*lead, -1, n))
         np.add(self._jn, self._kg, out=J)
         if filling:
-            self.age[used] += 1
+            self.age += used
         else:
             self.age += 1
         l_all = self._l
         np.multiply(self.b, self.b, out=self._bb)
         l_all.fill(0.0)
         np.divide(self._bb, self.a, out=l_all, where=self.a > 0)
-        self.best_slot = np.argmax(l_all, axis=1)
-        idx = self._idx
-        self.ratio = l_all[idx, self.best_slot]
-        a_best = self.a[idx, self.best_slot]
-        self.mu = np.where(a_best > 0, self.b[idx, self.best_slot] / np.maximum(a_best, 1e-300), 0.0)
+        self.best_slot = np.argmax(l_all, axis=-1)
+        best = self.best_slot[..., None]
+        self.ratio = np.take_along_axis(l_all, best, axis=-1)[..., 0]
+        a_best = np.take_along_axis(self.a, best, axis=-1)[..., 0]
+        b_best = np.take_along_axis(self.b, best, axis=-1)[..., 0]
+        self.mu = np.where(a_best > 0, b_best / np.maximum(a_best, 1e-300), 0.0)
         self._e_ring[self._e_i] = kf.nis
         self._e_i = (self._e_i + 1) % (self.L + 1)
-        self.e_stat = float(self._e_ring.sum())
+        if self.batch is None:
+            self.e_stat = float(self._e_ring.sum())
+        else:
+            np.sum(self._e_ring, axis=0, out=self.e_stat)
         if self.refining.any():
             # G_r = f_i - C Phi J_r;  a_r += G V^-1 G;  b_r += G V^-1 eps;  J_r = Phi J_r + K G
             np.subtract(self._fr, self._jr @ self._cphi.T, out=self._gr)
             self._gr[~self.refining] = 0.0
             gv = self._gr @ kf.v_inv
-            self._ar += np.einsum("ip,ip->i", gv, self._gr)
-            self._br += gv @ kf.eps
-            self._jr = self._jr @ self._phi.T + self._gr @ kf.K.T
+            self._ar += np.einsum("...ip,...ip->...i", gv, self._gr)
+            self._br += gv @ kf.eps if self.batch is None else np.matvec(gv, kf.eps)
+            self._jr = self._jr @ self._phi.T + self._gr @ tr(kf.K)
 
-    def start_refinement(self, i: int) -> None:
+    def start_refinement(self, i: int, runs: Array | None = None) -> None:
         """Sensor i's estimate was just accepted: refine it from this tick on."""
-        self.refining[i] = True
-        self._jr[i] = 0.0
-        self._ar[i] = 0.0
-        self._br[i] = 0.0
+        sel = ... if runs is None else runs
+        self.refining[sel, i] = True
+        self._jr[sel, i] = 0.0
+        self._ar[sel, i] = 0.0
+        self._br[sel, i] = 0.0
 
-    def stop_refinement(self, i: int) -> None:
-        self.refining[i] = False
+    def stop_refinement(self, i: int, runs: Array | None = None) -> None:
+        self.refining[... if runs is None else runs, i] = False
 
     def residual(self, out: Array) -> Array:
         """delta_i = b_r / a_r per refining sensor (0 elsewhere), fractions of nominal."""
@@ -306,6 +349,10 @@ class GLRBank:
         out[~(self.refining & (self._ar > 0))] = 0.0
         return out
 
-    def state_signature(self, h: int) -> Array:
-        """J_k(k_hat) of hypothesis h: the filter state's response to a unit fault."""
-        return self.J[h, self.best_slot[h]]
+    def state_signature(self, h: int | Array) -> Array:
+        """J_k(k_hat) of hypothesis h: the filter state's response to a unit fault (a batch:
+        ``h`` per run, (N,), and the signatures (N, n))."""
+        if self.batch is None:
+            return self.J[h, self.best_slot[h]]
+        r = np.arange(self.batch)
+        return self.J[r, h, self.best_slot[r, h]]

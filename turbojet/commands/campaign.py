@@ -79,7 +79,9 @@ def run(args: argparse.Namespace) -> int:
         cells = ", ".join(f"{t} {'-' if v is None else f'{v:g}'}" for t, v in by_t.items())
         print(f"minimum detectable ({method}, p >= 0.95): {cells}")
     for rest, by_method in summary["table1"].items():
-        if set(by_method) == {"glr", "pam"}:
+        # the paper's Table 1 where a grid point plays the paper's scenarios as they are
+        as_paper = "fault_scale=1.0," in rest and rest.endswith("noise_scale=1.0")
+        if set(by_method) == {"glr", "pam"} and as_paper:
             result = {"runs": c["seeds"][1] - c["seeds"][0] + 1, "scenario": "paper-sensor-<S>",
                       "J_est": by_method}
             if len(summary["table1"]) > 1:
