@@ -47,7 +47,7 @@ def close(a, b):
 def test_actuator_filter_batched_equals_each_run(dm):
     q, r = covs(dm)
     y, u = inputs(dm)
-    kw = dict(q_beta=2.5e-3, lam=0.9, window=5)
+    kw = {"q_beta": 2.5e-3, "lam": 0.9, "window": 5}
     batch = ActuatorFD(dm, q, r, batch=N, **kw)
     alone = [ActuatorFD(dm, q, r, **kw) for _ in range(N)]
     rearm = np.array([False, True, False, True])
@@ -113,7 +113,7 @@ def test_robust_kf_and_glr_batched_equal_each_run(dm):
 def test_pam_batched_equals_each_run(dm):
     q, r = covs(dm)
     y, u = inputs(dm, seed=7)
-    kw = dict(a_f=0.45, q_tau=2.5e-3, lam=0.9, window=5)
+    kw = {"a_f": 0.45, "q_tau": 2.5e-3, "lam": 0.9, "window": 5}
     batch = PAMFilter(dm, q, r, batch=N, **kw)
     alone = [PAMFilter(dm, q, r, **kw) for _ in range(N)]
     hold = np.zeros((N, dm.p), dtype=bool)
@@ -164,7 +164,7 @@ def test_sensor_failure_batched_equals_each_run(dm):
     lo, hi = dm.y0 * 0.5, dm.y0 * 1.5
     rate = dm.y0 * 0.2
     noise = 4e-4 * dm.y0
-    kw = dict(fail_ticks=3, max_bias=0.1)
+    kw = {"fail_ticks": 3, "max_bias": 0.1}
     batch = SensorFailure(lo, hi, rate, noise, TS, batch=N, **kw)
     alone = [SensorFailure(lo, hi, rate, noise, TS, **kw) for _ in range(N)]
     rng = np.random.default_rng(11)
