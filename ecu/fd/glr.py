@@ -240,7 +240,9 @@ class GLRBank:
         self._l = np.zeros((*lead, H, slots))
         self._tn = np.zeros((*lead, n))
         self._tp = np.zeros((*lead, p))
-        self._idx = np.arange(H)
+        # fancy indices of "each run's, each hypothesis's best slot"
+        self._ix = ((np.arange(H),) if batch is None
+                    else (np.arange(batch)[:, None], np.arange(H)[None, :]))
 
     def restart(self, runs: Array | None = None) -> None:
         """Forget every hypothesised onset (after a compensation); ``runs``: of these runs of a
@@ -311,12 +313,11 @@ class GLRBank:
         np.multiply(self.b, self.b, out=self._bb)
         l_all.fill(0.0)
         np.divide(self._bb, self.a, out=l_all, where=self.a > 0)
-        self.best_slot = np.argmax(l_all, axis=-1)
-        best = self.best_slot[..., None]
-        self.ratio = np.take_along_axis(l_all, best, axis=-1)[..., 0]
-        a_best = np.take_along_axis(self.a, best, axis=-1)[..., 0]
-        b_best = np.take_along_axis(self.b, best, axis=-1)[..., 0]
-        self.mu = np.where(a_best > 0, b_best / np.maximum(a_best, 1e-300), 0.0)
+        self.best_slot = l_all.argmax(axis=-1)
+        best = (*self._ix, self.best_slot)
+        self.ratio = l_all[best]
+        a_best = self.a[best]
+        self.mu = np.where(a_best > 0, self.b[best] / np.maximum(a_best, 1e-300), 0.0)
         self._e_ring[self._e_i] = kf.nis
         self._e_i = (self._e_i + 1) % (self.L + 1)
         if self.batch is None:

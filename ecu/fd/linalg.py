@@ -38,7 +38,7 @@ def mv(a: Array, x: Array, out: Array) -> Array:
 
 def tr(a: Array) -> Array:
     """The transpose of a matrix, or of each matrix of a batch (a view)."""
-    return np.swapaxes(a, -1, -2)
+    return a.T if a.ndim == 2 else a.swapaxes(-1, -2)
 
 
 def solve(a: Array, b: Array) -> Array:

@@ -184,7 +184,7 @@ def summarize(rows: list[Row], spec: CampaignSpec, *, wall_s: float,
 
 def write_figures(summary: dict, out: Path) -> list[Path]:
     """detection.png (probability against size, per target, a line per method) and
-    delays.png (delay histograms); nothing when the campaign had no fault onsets."""
+    delays.png (the empirical CDF of the delays); nothing when the campaign had no fault onsets."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -194,23 +194,33 @@ def write_figures(summary: dict, out: Path) -> list[Path]:
     written = []
     targets = sorted({t for m in det["probability"].values() for t in m})
     if targets:
-        fig, axes = plt.subplots(1, len(targets), figsize=(3.2 * len(targets), 3.0),
-                                 squeeze=False, sharey=True)
-        for ax, target in zip(axes[0], targets):
+        ncol = min(3, len(targets))
+        nrow = -(-len(targets) // ncol)
+        fig, axes = plt.subplots(nrow, ncol, figsize=(3.6 * ncol, 2.8 * nrow), squeeze=False,
+                                 sharey=True)
+        for ax in axes.flat[len(targets):]:
+            ax.set_visible(False)
+        for ax, target in zip(axes.flat, targets):
+            sizes = set()
             for method, by_t in sorted(det["probability"].items()):
                 pts = by_t.get(target)
                 if not pts:
                     continue
                 size = [p["size"] * 100 for p in pts]
+                sizes.update(size)
                 p = [p["p"] for p in pts]
                 err = [[p_ - q["ci95"][0] for p_, q in zip(p, pts)],
                        [q["ci95"][1] - p_ for p_, q in zip(p, pts)]]
                 ax.errorbar(size, p, yerr=err, marker="o", capsize=3, label=method.upper())
             ax.axhline(P_DETECT, color="grey", lw=0.8, ls="--")
             ax.set_title(target)
-            ax.set_xlabel("fault size, % (loss or bias of nominal)")
             ax.set_xscale("log")
-        axes[0][0].set_ylabel("P(detected and isolated)")
+            ax.set_xticks(sorted(sizes), [f"{v:g}" for v in sorted(sizes)], fontsize=7)
+            ax.minorticks_off()
+            ax.set_xlabel("fault size, % of nominal" if target != "actuator"
+                          else "loss, %", fontsize=8)
+        for row in axes:
+            row[0].set_ylabel("P(detected, isolated)")
         axes[0][0].legend(fontsize=8)
         fig.suptitle(f"{summary['campaign']['name']}: detection against fault size")
         fig.tight_layout()
@@ -218,14 +228,23 @@ def write_figures(summary: dict, out: Path) -> list[Path]:
         fig.savefig(written[-1], dpi=110)
         plt.close(fig)
     raw = det["delays_raw"]
-    if raw:
-        fig, ax = plt.subplots(figsize=(7, 3.5))
-        for name, d in raw.items():
-            ax.hist(np.asarray(d) * 1000.0, bins=30, histtype="step", label=name)
-        ax.set_xlabel("detection delay, ms")
-        ax.set_ylabel("fault onsets")
-        ax.legend(fontsize=7, ncol=2)
-        ax.set_title(f"{summary['campaign']['name']}: detection delays")
+    if raw:  # the delay distribution of each target: its empirical CDF, a panel per method
+        methods = sorted({k.split("/")[0] for k in raw})
+        fig, axes = plt.subplots(1, len(methods), figsize=(4.8 * len(methods), 3.4),
+                                 squeeze=False, sharey=True)
+        for ax, method in zip(axes[0], methods):
+            for name, d in raw.items():
+                if name.split("/")[0] != method:
+                    continue
+                x = np.sort(np.asarray(d)) * 1000.0
+                ax.step(x, np.arange(1, x.size + 1) / x.size, where="post",
+                        label=f"{name.split('/')[1]} (n={x.size})")
+            ax.set_title(method.upper())
+            ax.set_xlabel("detection delay, ms")
+            ax.grid(alpha=0.3)
+            ax.legend(fontsize=7)
+        axes[0][0].set_ylabel("fraction detected within")
+        fig.suptitle(f"{summary['campaign']['name']}: detection delays (fresh onsets)")
         fig.tight_layout()
         written.append(out / "delays.png")
         fig.savefig(written[-1], dpi=110)

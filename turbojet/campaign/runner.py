@@ -7,7 +7,7 @@
     batches/<key>.parquet   the rows of one completed batch (written atomically)
     runs.parquet       every run of the spec, one row each (assembled from the batches)
     summary.json       the evidence (:mod:`turbojet.campaign.evidence`)
-    detection.png, delays.png   detection probability against size; delay histograms
+    detection.png, delays.png   detection probability against size; delay CDFs
 
 A run's key hashes all of it (grid point, scaled scenario, seed, ECU config); the batch files
 record the keys of their rows, so a restarted campaign runs only the runs no batch file holds,
