@@ -30,12 +30,34 @@ from turbojet_shared.envelope import load_envelope
 from turbojet_shared.model import SENSORS, DiscreteModel, load_model
 from turbojet_shared.scenario import Reference
 
-__all__ = ["EcuCore", "design_model"]
+__all__ = ["EcuCore", "Estimators", "design_model", "make_estimators"]
 
 
 def design_model(config: EcuConfig, ts: float) -> DiscreteModel:
     """The ECU's design model (its own copy, configured apart from the plant's truth model)."""
     return load_model(config.model_path).discretize(ts)
+
+
+#: The four estimators of a core: actuator filter, robust KF, GLR bank, PAM filter (each one
+#: run's, or a run's row of a batch: :mod:`ecu.batch`).
+Estimators = tuple[ActuatorFD, RobustKF, GLRBank, PAMFilter]
+
+
+def make_estimators(model: DiscreteModel, config: EcuConfig, schedule: DesignSchedule | None,
+                    batch: int | None = None) -> Estimators:
+    """The estimators of ``config`` (resolved) for one run or a batch of ``batch`` runs."""
+    a, g, pm = config.actuator_fd, config.glr, config.pam
+    q_x = np.diag((config.process_std * model.x0) ** 2)
+    r = np.diag((config.measurement_std * model.y0) ** 2)
+    return (
+        ActuatorFD(model, q_x * a.q_state_scale, r, q_beta=a.q_beta, lam=a.lam,
+                   window=a.window, schedule=schedule, batch=batch),
+        RobustKF(model, q_x, r, scale_floor=g.scale_floor,
+                 gate=float(chi2.ppf(0.999, model.p)), schedule=schedule, batch=batch),
+        GLRBank(model, g.window, schedule=schedule, batch=batch),
+        PAMFilter(model, q_x, r, a_f=pm.a_f, q_tau=pm.q_tau, lam=pm.lam, window=pm.window,
+                  schedule=schedule, batch=batch),
+    )
 
 
 class EcuCore:
@@ -51,7 +73,8 @@ class EcuCore:
         Controller and FD configuration.
     """
 
-    def __init__(self, model: DiscreteModel, reference: Reference, config: EcuConfig) -> None:
+    def __init__(self, model: DiscreteModel, reference: Reference, config: EcuConfig,
+                 *, estimators: Estimators | None = None) -> None:
         config = config.resolved()
         rpm0 = reference.at(0.0)
         if config.ecu_model == "envelope":
@@ -67,8 +90,6 @@ class EcuCore:
             controller=config.controller, ftc_enabled=config.ftc, sensor_fd=config.sensor_fd
         )
         self.thresholds = resolved_thresholds(config)
-        q_x = np.diag((config.process_std * model.x0) ** 2)
-        r = np.diag((config.measurement_std * model.y0) ** 2)
         self._y0 = model.y0  # the scale of sensor faults ("fraction of nominal")
         self._pi = PIController(
             kp=config.pi.kp, ki=config.pi.ki, ts=model.ts, fuel=model.fuel, u0=sched.u0
@@ -81,20 +102,10 @@ class EcuCore:
         if self._smc is not None:
             x_start = sched.x0 - self.smc_model.x0 if sched.scheduled else None
             self._smc.reset(sched.u0, x_hat=x_start, rpm_ref=rpm0)
-        a, g, pm, sv = config.actuator_fd, config.glr, config.pam, config.supervisor
-        self.actuator_fd = ActuatorFD(
-            model, q_x * a.q_state_scale, r, q_beta=a.q_beta, lam=a.lam, window=a.window,
-            schedule=sched,
-        )
-        self.rkf = RobustKF(
-            model, q_x, r, scale_floor=g.scale_floor, gate=float(chi2.ppf(0.999, model.p)),
-            schedule=sched,
-        )
-        self.glr = GLRBank(model, g.window, schedule=sched)
-        self.pam = PAMFilter(
-            model, q_x, r, a_f=pm.a_f, q_tau=pm.q_tau, lam=pm.lam, window=pm.window,
-            schedule=sched,
-        )
+        sv = config.supervisor
+        if estimators is None:
+            estimators = make_estimators(model, config, sched)
+        self.actuator_fd, self.rkf, self.glr, self.pam = estimators
         self.supervisor = Supervisor(
             thresholds=self.thresholds,
             method=config.sensor_fd,
@@ -119,7 +130,7 @@ class EcuCore:
                                       tau_s=hc.tau_s, limit=hc.limit)
                        if sched.scheduled else None)
         self.mu_acc = np.zeros(model.p)  # accepted GLR biases, fraction of nominal
-        self.refine = bool(g.refine)
+        self.refine = bool(config.glr.refine)
         self.mu_ref = np.zeros(model.p)  # accepted + refined (= mu_acc without refinement)
         self._delta = np.zeros(model.p)
         self._y_dev = np.zeros(model.p)
@@ -127,6 +138,7 @@ class EcuCore:
         self._y_glr = np.zeros(model.p)
         self._bias_sel = np.zeros(model.p)
         self._was_transient = False
+        self._du_eff = 0.0  # effective fuel deviation over the last interval (an input)
         self._k = 0
         self._u_prev = sched.u0
         self._y_frame = sched.y0  # y0 of this tick's frame (view; the paper's: fixed)
@@ -153,7 +165,28 @@ class EcuCore:
         u_{k-1}), and the actuator rate limit counts from it, so a command that reached the
         plant late is a known delay, not a fault. ``None`` (or non-finite): the core's own last
         command, which is what the plant applies when every command arrives in time.
+
+        The tick has three phases -- :meth:`prepare` (the estimators' inputs), the estimators'
+        steps, :meth:`conclude` (supervisor, reconstruction, control, status) -- so that a batch
+        of runs (:class:`EcuBatch`) runs the same two per-run phases around one batched step
+        of the estimators.
         """
+        y_use = self.prepare(y, t, u_applied)
+        self.actuator_fd.step(self._y_fd, self._u_prev)
+        if self.health is not None:  # frozen while a fault or a transient is on
+            dec = self.supervisor.out
+            self.health.update(self.actuator_fd.beta_hat, t,
+                               frozen=dec.act_detected or dec.act_transient)
+        self.rkf.step(self._y_glr, self._du_eff)
+        self.glr.step(self.rkf, self._u_prev)
+        self.pam.step(self._y_dev, self._du_eff)
+        return self.conclude(y_use, t)
+
+    def prepare(self, y: NDArray[np.float64], t: float,
+                u_applied: float | None = None) -> NDArray[np.float64]:
+        """Phase 1 of :meth:`step`: plausibility, the frame, and the estimators' inputs
+        (``_y_fd``, ``_y_glr``, ``_y_dev``, ``_u_prev``, ``_du_eff``); returns the measurement
+        as used (implausible samples substituted)."""
         st = self.status
         st.events.clear()
         st.k, st.t = self._k, t
@@ -174,20 +207,23 @@ class EcuCore:
         np.subtract(y, self._y_frame, out=self._y_dev)
         # -- estimators (Fig. 2): each sees the faults the supervisor has already confirmed
         beta_acc = self._beta_confirmed(dec)
-        du_eff = (1.0 - beta_acc) * u_prev - sched.u0
+        self._du_eff = (1.0 - beta_acc) * u_prev - self.schedule.u0
         np.multiply(self._bias_sel, y0, out=self._y_fd)
         np.subtract(self._y_dev, self._y_fd, out=self._y_fd)
-        health = self.health
-        if health is not None:
-            self.actuator_fd.beta_ref = health.beta_b
-        self.actuator_fd.step(self._y_fd, u_prev)
-        if health is not None:  # frozen while a fault or a transient is on
-            health.update(self.actuator_fd.beta_hat, t, frozen=dec.act_detected or dec.act_transient)
+        if self.health is not None:
+            self.actuator_fd.beta_ref = self.health.beta_b
         np.multiply(self.mu_acc, y0, out=self._y_glr)
         np.subtract(self._y_dev, self._y_glr, out=self._y_glr)
-        self.rkf.step(self._y_glr, du_eff)
-        self.glr.step(self.rkf, u_prev)
-        self.pam.step(self._y_dev, du_eff)
+        return y
+
+    def conclude(self, y: NDArray[np.float64], t: float) -> tuple[float, EcuStatus]:
+        """Phase 3 of :meth:`step`, after the estimators' steps: decisions, compensation,
+        reconstruction, control and status."""
+        st = self.status
+        sched = self.schedule
+        y0 = self._y0
+        u_prev = self._u_prev
+        health = self.health
         # -- supervisor
         dec = self.supervisor.step(
             self.actuator_fd.d_beta, self.glr.ratio, self.mu_acc, self.pam.d_tau,

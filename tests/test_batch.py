@@ -51,8 +51,10 @@ def test_actuator_filter_batched_equals_each_run(dm):
     batch = ActuatorFD(dm, q, r, batch=N, **kw)
     alone = [ActuatorFD(dm, q, r, **kw) for _ in range(N)]
     rearm = np.array([False, True, False, True])
+    ub = np.zeros(N)  # one input buffer, overwritten every tick
     for k in range(TICKS):
-        batch.step(y[k], u[k])
+        ub[:] = u[k]
+        batch.step(y[k], ub)
         for i, f in enumerate(alone):
             f.step(y[k, i], float(u[k, i]))
         if k == 100:
@@ -80,9 +82,11 @@ def test_robust_kf_and_glr_batched_equal_each_run(dm):
     glrs = [GLRBank(dm, window=5) for _ in range(N)]
     restart = np.array([True, False, False, True])
     scaled = 0
+    ub, dub = np.zeros(N), np.zeros(N)  # input buffers, overwritten every tick
     for k in range(TICKS):
-        kf_b.step(y[k], u[k] - dm.u0)
-        glr_b.step(kf_b, u[k])
+        ub[:], dub[:] = u[k], u[k] - dm.u0
+        kf_b.step(y[k], dub)
+        glr_b.step(kf_b, ub)
         for i in range(N):
             kfs[i].step(y[k, i], float(u[k, i] - dm.u0))
             glrs[i].step(kfs[i], float(u[k, i]))
@@ -120,8 +124,9 @@ def test_pam_batched_equals_each_run(dm):
     hold[1, 3] = True
     rearm = np.zeros((N, dm.p), dtype=bool)
     rearm[2, [0, 4]] = True
+    du = np.zeros(N)  # one input buffer, overwritten every tick, as EcuBatch's
     for k in range(TICKS):
-        du = u[k] - dm.u0
+        du[:] = u[k] - dm.u0
         batch.step(y[k], du)
         for i, f in enumerate(alone):
             f.step(y[k, i], float(du[i]))
@@ -188,3 +193,68 @@ def test_sensor_failure_batched_equals_each_run(dm):
     np.testing.assert_array_equal(batch.failed, [f.failed for f in alone])
     assert batch.failed[1, 2] and batch.failed[3, 4] and not batch.failed[2].any()
     assert batch.reason[(3, 4)] == alone[3].reason[4]
+
+
+# -- the whole core and the closed loop ---------------------------------------------------------
+
+def test_a_batch_of_runs_gives_each_run_its_own_trace():
+    """Different scenarios (a sensor bias, an actuator loss, none) and seeds in one batch:
+    every column of every run equals that run alone, to 1e-12 -- decisions, estimates,
+    commands, ticks of detection."""
+    from ecu.config import EcuConfig
+    from turbojet.runs import offline_run, offline_runs
+    from turbojet_shared.scenario import load_scenario
+
+    def short(name):
+        sc = load_scenario(name)
+        return sc.model_copy(update={"duration_s": 12.0,
+                                     "faults": [f for f in sc.faults if f.onset_s < 12.0]})
+
+    scs = [short("paper-sensor-P2"), short("paper-actuator"), short("nominal"),
+           short("paper-sensor-RPM")]
+    seeds = [3, 1, 7, 2]
+    for cfg in (EcuConfig(), EcuConfig(sensor_fd="pam", controller="pi")):
+        batch = offline_runs(scs, cfg, seeds=seeds)
+        for sc, seed, cols in zip(scs, seeds, batch):
+            alone = offline_run(sc, cfg, seed=seed)
+            assert cols.keys() == alone.keys()
+            for c in alone:
+                np.testing.assert_allclose(cols[c], alone[c], rtol=1e-12, atol=1e-9,
+                                           equal_nan=True, err_msg=f"{sc.name} {c}")
+        detected = batch[1]["act_detected"]
+        assert np.nanmax(detected) == 1.0  # the loss was found in the batch, as alone
+
+
+def test_a_batch_refuses_the_envelope_model():
+    from ecu.batch import EcuBatch
+    from ecu.config import EcuConfig
+    from turbojet_shared.scenario import load_scenario
+
+    with pytest.raises(ValueError, match="paper's design model"):
+        EcuBatch(load_model().discretize(TS), load_scenario("nominal").reference,
+                 EcuConfig(ecu_model="envelope"), 2)
+
+
+def test_montecarlo_batched_equals_one_by_one():
+    from ecu.config import EcuConfig
+    from turbojet.montecarlo import monte_carlo
+    from turbojet_shared.scenario import load_scenario
+
+    sc = load_scenario("paper-sensor-T4")
+    sc = sc.model_copy(update={"duration_s": 10.0,
+                               "faults": [f for f in sc.faults if f.onset_s < 10.0]})
+    one = monte_carlo(3, EcuConfig(), scenario=sc, workers=1, progress=False)
+    many = monte_carlo(3, EcuConfig(), scenario=sc, workers=1, progress=False, batch=3)
+    for m in ("glr", "pam"):
+        for ch in ("T4", "CFI"):
+            for what in ("mean", "std"):
+                assert many["J_est"][m][ch][what] == pytest.approx(
+                    one["J_est"][m][ch][what], rel=1e-12, abs=0)
+    assert many["batch"] == 3
+
+
+def test_montecarlo_batch_needs_the_paper_model(capsys):
+    from turbojet.cli import main
+
+    assert main(["montecarlo", "--runs", "2", "--batch", "2", "--plant-model", "clm"]) == 2
+    assert "--batch > 1 runs the paper's design model only" in capsys.readouterr().err

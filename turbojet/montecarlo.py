@@ -30,7 +30,7 @@ from turbojet.runs import offline_run
 from turbojet_shared.model import SENSORS, load_model
 from turbojet_shared.scenario import Scenario, load_scenario
 
-__all__ = ["PAPER_TABLE1", "cfi", "j_est", "j_est_one", "monte_carlo"]
+__all__ = ["PAPER_TABLE1", "cfi", "j_est", "j_est_batch", "j_est_one", "monte_carlo"]
 
 #: Han (2023) Table 1: mean (std) over 50 runs.
 PAPER_TABLE1 = {
@@ -50,6 +50,7 @@ class Job:
     config: EcuConfig
     scenario: Scenario | None = None  # None: the channel's paper scenario
     plant: PlantOptions = DEFAULT_PLANT
+    seeds: tuple[int, ...] = ()  # a batch: these seeds at once (empty: ``seed`` alone)
 
 
 def _paper_scenario(channel: str) -> Scenario:
@@ -74,15 +75,31 @@ def cfi(faulty: dict[str, np.ndarray], clean: dict[str, np.ndarray], t0: float) 
 
 def j_est_one(job: Job) -> float:
     """J_est of one run (see module docstring)."""
+    return j_est_batch(Job(job.method, job.channel, job.seed, job.config, job.scenario,
+                           job.plant))[0]
+
+
+def j_est_batch(job: Job) -> list[float]:
+    """J_est of the job's runs: ``seed`` alone through the one-run core, or ``seeds`` at once
+    through the batched core (:func:`turbojet.runs.offline_runs`); equal to 1e-12."""
+    from turbojet.runs import offline_runs
+
     cfg = job.config.model_copy(update={"sensor_fd": job.method})
     sc = job.scenario or _paper_scenario(job.channel)
     t0 = min(f.onset_s for f in sc.faults)
-    faulty = offline_run(sc, cfg, seed=job.seed, plant=job.plant)
+    seeds = list(job.seeds) or [job.seed]
+
+    def runs(scenario: Scenario) -> list[dict[str, np.ndarray]]:
+        if not job.seeds:
+            return [offline_run(scenario, cfg, seed=job.seed, plant=job.plant)]
+        return offline_runs([scenario] * len(seeds), cfg, seeds=seeds, plant=job.plant)
+
+    faulty = runs(sc)
     if job.channel == "CFI":
-        clean = offline_run(sc.model_copy(update={"faults": []}), cfg, seed=job.seed,
-                            plant=job.plant)
-        return cfi(faulty, clean, t0)
-    return j_est(faulty, job.channel, job.method, t0, load_model(cfg.model_path).y0)
+        clean = runs(sc.model_copy(update={"faults": []}))
+        return [cfi(f, c, t0) for f, c in zip(faulty, clean)]
+    y0 = load_model(cfg.model_path).y0
+    return [j_est(f, job.channel, job.method, t0, y0) for f in faulty]
 
 
 def channels_of(scenario: Scenario) -> tuple[str, ...]:
@@ -104,22 +121,35 @@ def monte_carlo(
     progress: bool = True,
     scenario: Scenario | None = None,
     plant: PlantOptions = DEFAULT_PLANT,
+    batch: int = 1,
 ) -> dict:
     """``{"J_est": {method: {channel: {"mean", "std"}}}, "runs": runs}``; the paper's channels
-    on their paper scenarios, or ``scenario``'s biased sensors on ``scenario``."""
+    on their paper scenarios, or ``scenario``'s biased sensors on ``scenario``. ``batch`` > 1:
+    that many seeds of a channel at once through the batched core (the paper's design model
+    only), with the same results."""
+    if batch < 1:
+        raise ValueError(f"batch must be at least 1, got {batch}")
+    if batch > 1 and config.resolved().ecu_model != "paper":
+        raise ValueError("--batch > 1 runs the paper's design model only (--ecu-model paper); "
+                         "the envelope ECU runs one run at a time (--batch 1)")
     channels = CHANNELS if scenario is None else channels_of(scenario)
-    jobs = [Job(m, ch, base_seed + r, config, scenario, plant) for m in ("glr", "pam")
-            for ch in channels for r in range(runs)]
+    seeds = [base_seed + r for r in range(runs)]
+    if batch == 1:
+        jobs = [Job(m, ch, s, config, scenario, plant) for m in ("glr", "pam")
+                for ch in channels for s in seeds]
+    else:
+        jobs = [Job(m, ch, seeds[i], config, scenario, plant, tuple(seeds[i:i + batch]))
+                for m in ("glr", "pam") for ch in channels for i in range(0, runs, batch)]
     with ProcessPoolExecutor(max_workers=workers) as pool:
-        it = pool.map(j_est_one, jobs, chunksize=2)
+        it = pool.map(j_est_batch, jobs, chunksize=2 if batch == 1 else 1)
         values = list(tqdm(it, total=len(jobs), disable=not progress, desc="monte carlo"))
     out: dict = {"J_est": {"glr": {}, "pam": {}}, "runs": runs, "base_seed": base_seed,
                  "scenario": "paper-sensor-<S>" if scenario is None else scenario.name,
                  "controller": config.controller, "ftc": config.ftc,
-                 "plant": plant.model_dump(),
+                 "plant": plant.model_dump(), "batch": batch,
                  "definition": "RMSE over t >= first onset; sensors in their units, CFI in kg/s"}
-    for job, v in zip(jobs, values):
-        out["J_est"][job.method].setdefault(job.channel, []).append(v)
+    for job, vs in zip(jobs, values):
+        out["J_est"][job.method].setdefault(job.channel, []).extend(vs)
     for m in ("glr", "pam"):
         for ch, vs in out["J_est"][m].items():
             a = np.array(vs)

@@ -12,12 +12,12 @@ from pydantic import ValidationError
 
 from ecu.config import EcuConfig
 from plant_sim.build import DEFAULT_PLANT, PlantOptions
-from turbojet.sim import run_closed_loop
+from turbojet.sim import run_closed_loop, run_closed_loop_batch
 from turbojet_shared.cliargs import format_validation_error
 from turbojet_shared.scenario import Scenario, ScenarioError
 from turbojet_shared.wire.view import WireView
 
-__all__ = ["build_config", "load_ecu_config", "offline_run", "plant_options"]
+__all__ = ["build_config", "load_ecu_config", "offline_run", "offline_runs", "plant_options"]
 
 
 def load_ecu_config(path: Path | None) -> EcuConfig:
@@ -72,3 +72,15 @@ def offline_run(
         quantize_cmd=wire.fuel,
     )
     return wire.columns(tr.as_dict())
+
+
+def offline_runs(
+    scenarios: list[Scenario], config: EcuConfig, *, seeds: list[int],
+    plant: PlantOptions = DEFAULT_PLANT,
+) -> list[dict[str, np.ndarray]]:
+    """:func:`offline_run` for N runs at once (one batched ECU core, the paper's design model;
+    the same duration): each run's columns equal its :func:`offline_run` columns."""
+    wire = WireView()
+    traces = run_closed_loop_batch(scenarios, config, seeds=seeds, plant=plant,
+                                   quantize_meas=wire.sensors, quantize_cmd=wire.fuel)
+    return [wire.columns(tr.as_dict()) for tr in traces]

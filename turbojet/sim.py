@@ -23,7 +23,7 @@ from turbojet.trace import BIAS_TRUE, MEAS_COLUMNS, TRUE_COLUMNS, Trace
 from turbojet_shared.model import SENSORS, TS
 from turbojet_shared.scenario import FaultSchedule, Scenario
 
-__all__ = ["PlantOptions", "record_status", "run_closed_loop"]
+__all__ = ["PlantOptions", "record_status", "run_closed_loop", "run_closed_loop_batch"]
 
 Quantize = Callable[[np.ndarray], np.ndarray]
 
@@ -31,31 +31,44 @@ Quantize = Callable[[np.ndarray], np.ndarray]
 _BITS = 1 << np.arange(len(SENSORS))
 
 
+_SCALARS = ("beta_hat", "d_beta", "stat_innovation", "act_detected", "sens_detected",
+            "isolated", "mode", "s", "u_l", "u_n", "e_r", "limiter", "achievable_rpm",
+            "health_beta", "learning", "sensor_hold", "sensors_failed")
+_VECTORS = tuple((f"{block}_{s}" if block != "rec" else f"{s.lower()}_rec")
+                 for block in ("bias_hat_glr", "stat_glr", "bias_hat_pam", "stat_pam", "rec")
+                 for s in SENSORS)
+
+
+class StatusRecorder:
+    """Writes the ECU columns of a trace's row k from a status (one fancy assignment a tick:
+    this is per run and tick in every offline run)."""
+
+    def __init__(self, tr: Trace, has_protection: bool = True) -> None:
+        self._data = tr._data
+        self._rows = np.array([tr._index[c] for c in _SCALARS + _VECTORS])
+        self._v = np.empty(len(self._rows))
+        self._protect = has_protection
+        self._p = len(SENSORS)
+
+    def __call__(self, k: int, st: EcuStatus) -> None:
+        v = self._v
+        v[:17] = (st.beta_hat, st.d_beta, st.innov_stat, st.act_detected, st.sens_detected,
+                  int(st.isolated), int(st.mode), st.s, st.u_l, st.u_n, st.e_r,
+                  st.limiter if self._protect else np.nan, st.achievable_rpm,
+                  st.health_beta, st.learning, st.sensor_hold,
+                  int(np.dot(st.sensor_failed, _BITS)))
+        p = self._p
+        v[17:17 + p] = st.bias_glr
+        v[17 + p:17 + 2 * p] = st.stat_glr
+        v[17 + 2 * p:17 + 3 * p] = st.bias_pam
+        v[17 + 3 * p:17 + 4 * p] = st.stat_pam
+        v[17 + 4 * p:17 + 5 * p] = st.y_corrected
+        self._data[self._rows, k] = v
+
+
 def record_status(tr: Trace, k: int, st: EcuStatus, has_protection: bool = True) -> None:
     """Write the ECU columns of row k from a status."""
-    tr["beta_hat"][k] = st.beta_hat
-    tr["d_beta"][k] = st.d_beta
-    for i, s in enumerate(SENSORS):
-        tr[f"bias_hat_glr_{s}"][k] = st.bias_glr[i]
-        tr[f"stat_glr_{s}"][k] = st.stat_glr[i]
-        tr[f"bias_hat_pam_{s}"][k] = st.bias_pam[i]
-        tr[f"stat_pam_{s}"][k] = st.stat_pam[i]
-        tr[f"{s.lower()}_rec"][k] = st.y_corrected[i]
-    tr["stat_innovation"][k] = st.innov_stat
-    tr["act_detected"][k] = st.act_detected
-    tr["sens_detected"][k] = st.sens_detected
-    tr["isolated"][k] = int(st.isolated)
-    tr["mode"][k] = int(st.mode)
-    tr["s"][k] = st.s
-    tr["u_l"][k] = st.u_l
-    tr["u_n"][k] = st.u_n
-    tr["e_r"][k] = st.e_r
-    tr["limiter"][k] = st.limiter if has_protection else np.nan
-    tr["achievable_rpm"][k] = st.achievable_rpm
-    tr["health_beta"][k] = st.health_beta
-    tr["learning"][k] = st.learning
-    tr["sensor_hold"][k] = st.sensor_hold
-    tr["sensors_failed"][k] = int(np.dot(st.sensor_failed, _BITS))
+    StatusRecorder(tr, has_protection)(k, st)
 
 
 def run_closed_loop(
@@ -72,50 +85,108 @@ def run_closed_loop(
 
     ``seed`` overrides the scenario's seed. ``quantize_meas``/``quantize_cmd`` apply the wire's
     resolution (see :mod:`turbojet_shared.wire.quantize`) so offline numbers equal the CAN rig's.
+    One run, one :class:`~ecu.core.EcuCore` (the object the live ECU process steps).
     """
-    rng = np.random.default_rng(scenario.seed if seed is None else seed)
-    pc = build_plant(plant, scenario, rng)
     ecu = EcuCore(design_model(config, TS), scenario.reference, config)
-    faults = FaultSchedule(scenario.faults)
-    n = scenario.ticks
-    tr = Trace(n)
-    cols = {c: tr[c] for c in tr.columns}
-    true_cols = [cols[c] for c in TRUE_COLUMNS]
-    meas_cols = [cols[c] for c in MEAS_COLUMNS]
-    bias_cols = [cols[c] for c in BIAS_TRUE]
-
-    faults.advance(0)
-    pc.bias[:] = faults.bias
-    sample = pc.reset()
-    for k in range(n):
-        t = k * TS
-        y = sample.y_meas if quantize_meas is None else quantize_meas(sample.y_meas)
-        # the fuel the valve delivered over [k-1, k), as PLANT_APPLIED carries it
-        u_app = (sample.fuel_applied if quantize_cmd is None
-                 else quantize_cmd(sample.fuel_applied))
-        u, st = ecu.step(y, t, u_app)
-        if quantize_cmd is not None:
-            u = quantize_cmd(u)
-        cols["t"][k], cols["k"][k] = t, k
-        cols["rpm_ref"][k] = st.rpm_ref
-        for col, v in zip(true_cols, sample.x_true):
-            col[k] = v
-        for col, v in zip(meas_cols, y):
-            col[k] = v
-        for i, col in enumerate(bias_cols):
-            col[k] = faults.bias[i]
-        cols["beta_true"][k] = faults.beta
-        cols["surge_margin"][k] = sample.surge_margin
-        cols["thrust_n"][k] = sample.thrust_n
-        cols["engine_flags"][k] = int(sample.flags)
-        cols["fuel_cmd"][k] = u
-        record_status(tr, k, st, ecu.protection is not None)
-        if on_tick is not None:
-            on_tick(k, st)
-        # the loss in force at k acts over [k, k+1); the biases in force at k+1 act on y[k+1]
-        pc.set_actuator_loss(faults.beta)
-        faults.advance(k + 1)
-        pc.bias[:] = faults.bias
-        sample = pc.step(u)
-        cols["fuel_applied"][k] = sample.fuel_applied  # applied over [k, k+1)
+    (tr,) = _closed_loop([scenario], config, [seed], plant, quantize_meas, quantize_cmd,
+                         on_tick, _One(ecu))
     return tr
+
+
+def run_closed_loop_batch(
+    scenarios: list[Scenario],
+    config: EcuConfig,
+    *,
+    seeds: list[int | None] | None = None,
+    plant: PlantOptions = DEFAULT_PLANT,
+    quantize_meas: Quantize | None = None,
+    quantize_cmd: Callable[[float], float] | None = None,
+) -> list[Trace]:
+    """N runs at once (one scenario and seed each, the same ECU config and plant options):
+    the estimators of the N ECU cores step as one batch (:class:`~ecu.batch.EcuBatch`);
+    every run's trace equals its :func:`run_closed_loop` trace (tests/test_batch.py). The
+    scenarios must have the same duration. The paper's design model only."""
+    from ecu.batch import EcuBatch
+
+    n = len(scenarios)
+    seeds = [None] * n if seeds is None else list(seeds)
+    if len(seeds) != n:
+        raise ValueError(f"{len(seeds)} seeds for {n} scenarios")
+    if len({sc.ticks for sc in scenarios}) > 1:
+        raise ValueError("the runs of a batch must have the same duration")
+    ecu = EcuBatch(design_model(config, TS), [sc.reference for sc in scenarios], config, n)
+    return _closed_loop(scenarios, config, seeds, plant, quantize_meas, quantize_cmd, None, ecu)
+
+
+class _One:
+    """One EcuCore in the shape of an EcuBatch of one (a list of statuses)."""
+
+    def __init__(self, core: EcuCore) -> None:
+        self.cores = [core]
+        self.u = np.zeros(1)
+
+    def step(self, y: np.ndarray, t: float, u_applied: np.ndarray) -> tuple[np.ndarray, list]:
+        self.u[0], st = self.cores[0].step(y[0], t, u_applied[0])
+        return self.u, [st]
+
+
+def _closed_loop(scenarios, config, seeds, plant, quantize_meas, quantize_cmd, on_tick,
+                 ecu) -> list[Trace]:
+    """The loop of the module docstring for N runs: a plant, a fault schedule and a trace per
+    run, the ECU cores stepped together (``ecu``: an EcuBatch, or one core as ``_One``)."""
+    n = len(scenarios)
+    plants, faults, traces, cols = [], [], [], []
+    for sc, seed in zip(scenarios, seeds):
+        rng = np.random.default_rng(sc.seed if seed is None else seed)
+        plants.append(build_plant(plant, sc, rng))
+        faults.append(FaultSchedule(sc.faults))
+        traces.append(Trace(sc.ticks))
+        cols.append({c: traces[-1][c] for c in traces[-1].columns})
+    true_cols = [[c[x] for x in TRUE_COLUMNS] for c in cols]
+    meas_cols = [[c[x] for x in MEAS_COLUMNS] for c in cols]
+    bias_cols = [[c[x] for x in BIAS_TRUE] for c in cols]
+    recorders = [StatusRecorder(tr, core.protection is not None)
+                 for tr, core in zip(traces, ecu.cores)]
+    samples = []
+    for pc, fs in zip(plants, faults):
+        fs.advance(0)
+        pc.bias[:] = fs.bias
+        samples.append(pc.reset())
+    y = np.zeros((n, len(SENSORS)))
+    u_app = np.zeros(n)
+    for k in range(scenarios[0].ticks):
+        t = k * TS
+        for r, sample in enumerate(samples):
+            y[r] = sample.y_meas if quantize_meas is None else quantize_meas(sample.y_meas)
+            # the fuel the valve delivered over [k-1, k), as PLANT_APPLIED carries it
+            u_app[r] = (sample.fuel_applied if quantize_cmd is None
+                        else quantize_cmd(sample.fuel_applied))
+        u_all, status = ecu.step(y, t, u_app)
+        for r in range(n):
+            u, st, c, sample, fs = float(u_all[r]), status[r], cols[r], samples[r], faults[r]
+            if quantize_cmd is not None:
+                u = quantize_cmd(u)
+            c["t"][k], c["k"][k] = t, k
+            c["rpm_ref"][k] = st.rpm_ref
+            for col, v in zip(true_cols[r], sample.x_true):
+                col[k] = v
+            for col, v in zip(meas_cols[r], y[r]):
+                col[k] = v
+            for i, col in enumerate(bias_cols[r]):
+                col[k] = fs.bias[i]
+            c["beta_true"][k] = fs.beta
+            c["surge_margin"][k] = sample.surge_margin
+            c["thrust_n"][k] = sample.thrust_n
+            c["engine_flags"][k] = int(sample.flags)
+            c["fuel_cmd"][k] = u
+            recorders[r](k, st)
+            if on_tick is not None:
+                on_tick(k, st)
+            # the loss in force at k acts over [k, k+1); the biases in force at k+1 on y[k+1]
+            pc = plants[r]
+            pc.set_actuator_loss(fs.beta)
+            fs.advance(k + 1)
+            pc.bias[:] = fs.bias
+            samples[r] = pc.step(u)
+            c["fuel_applied"][k] = samples[r].fuel_applied  # applied over [k, k+1)
+    return traces

@@ -174,14 +174,18 @@ class ActuatorFD:
             np.sum(self._ring, axis=0, out=self.d_beta)
         return self.d_beta
 
-    def predict_outputs(self, u_prev: float | Array, out: Array) -> Array:
+    def predict_outputs(self, u_prev: float | Array, out: Array, run: int | None = None
+                        ) -> Array:
         """The outputs this tick's prediction expects (deviation in this tick's frame), from
-        the last estimate and u[k-1]: what stands in for a sample that cannot be used."""
+        the last estimate and u[k-1]: what stands in for a sample that cannot be used
+        (``run``: that run of a batch only, ``u_prev`` and ``out`` its own)."""
         n = self.n
         sc = self.schedule
-        x = self.z[..., :n] + sc.dx0 if sc is not None else self.z[..., :n].copy()
-        beta = self.z[..., n:]
-        phi = sc.Phi if sc is not None else self._phi[..., :n, :n]
+        z = self.z if run is None else self.z[run]
+        x = z[..., :n] + sc.dx0 if sc is not None else z[..., :n].copy()
+        beta = z[..., n:]
+        phi = (sc.Phi if sc is not None else
+               self._phi[..., :n, :n] if run is None else self._phi[run, :n, :n])
         gamma, d, u0 = (sc.Gamma, sc.D, sc.u0) if sc is not None else (self._gamma, self._d,
                                                                          self.u0)
         u = np.asarray(u_prev, dtype=float)[..., None]
@@ -189,7 +193,8 @@ class ActuatorFD:
         x_pred = np.matvec(phi, x) + gamma * du_eff
         if sc is not None:
             x_pred += sc.offset(x, (1.0 - float(beta[0])) * float(u_prev), x_pred, self._d_off)
-        np.matvec(self._cz[..., :, :n], x_pred, out=out)
+        cz = self._cz if run is None else self._cz[run]
+        np.matvec(cz[..., :, :n], x_pred, out=out)
         out += d * du_eff
         return out
 

@@ -160,7 +160,7 @@ class PAMFilter:
         np.multiply(self.xf, self.a_f, out=self.xf)
         np.multiply(y_dev, 1.0 - self.a_f, out=self._tp)
         np.add(self.xf, self._tp, out=self.xf)
-        self._du_prev = du if self.batch is not None else float(du_prev)
+        self._du_prev = du.copy() if self.batch is not None else float(du_prev)  # not a view
         var_tau = np.diagonal(self.P, axis1=-2, axis2=-1)[..., n + p :]
         self._ring[self._i] = self.tau_hat**2 / var_tau
         self._i = (self._i + 1) % self.window

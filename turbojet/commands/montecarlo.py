@@ -18,6 +18,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="output folder (montecarlo.json)")
     p.add_argument("--seed", type=seed_arg, default=1, help="seed of the first run")
     p.add_argument("--workers", type=int, default=2, help="worker processes")
+    p.add_argument("--batch", type=int, default=1, metavar="N",
+                   help="step N seeds of a channel at once through the batched ECU core "
+                   "(the same results to 1e-12; the paper's design model only)")
     p.add_argument("--scenario", default=None,
                    help="evaluate the sensors this scenario biases on it (default: each "
                    "channel on its paper-sensor-<S> scenario, as Table 1)")
@@ -37,7 +40,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         result = monte_carlo(args.runs, build_config(args), base_seed=args.seed,
                              workers=args.workers, scenario=scenario,
-                             plant=plant_options(args))
+                             plant=plant_options(args), batch=args.batch)
     except ValueError as exc:
         raise ScenarioError(str(exc)) from None
     args.out.mkdir(parents=True, exist_ok=True)
