@@ -150,6 +150,33 @@ def test_a_row_is_the_metrics_json_of_simulate_flattened(tmp_path):
     assert math.isfinite(row["j_est.T4"])
 
 
+def test_a_batch_steps_its_runs_together_with_the_rows_of_each_run_alone(tmp_path):
+    from turbojet.campaign.execute import run_batch
+
+    spec, scs, cfg = load_spec(write_spec(tmp_path, """
+name = "b"
+scenarios = ["paper-sensor-RPM"]
+seeds = [1, 3]
+duration_s = 9.0
+paired_clean = true
+[grid]
+sensor_fd = ["pam"]
+"""))
+    runs = expand(spec, scs, cfg)
+    together = run_batch(runs)
+    for run, row in zip(runs, together):
+        alone = run_one(run)
+        assert row.keys() == alone.keys()
+        for k, v in alone.items():
+            if k == "compute_s":
+                continue
+            if isinstance(v, float):
+                assert row[k] == pytest.approx(v, rel=1e-12, abs=1e-15), k
+            else:
+                assert row[k] == v, k
+    assert all("cfi_kg_s" in r and "j_est.RPM" in r for r in together)
+
+
 # -- Dask: local cluster, restart, failures, a real scheduler -----------------------------------
 
 def test_table1_as_a_campaign_equals_turbojet_montecarlo(tmp_path):

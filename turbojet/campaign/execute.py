@@ -11,9 +11,10 @@ flattened (``tracking.rpm_rmse``, ``faults.0.detected``, ``protection.observed.t
 - ``cfi_kg_s``: with the scenario in ``paired_clean``, the RMS difference of the fuel command
   from that of the same run without its faults (:func:`turbojet.montecarlo.cfi`).
 
-The runs of a batch are stepped one after the other through the same offline closed loop as
-``turbojet simulate`` (:func:`turbojet.runs.offline_run`), so a row's metrics equal that
-command's metrics.json for the same scenario, grid point and seed.
+The runs of a batch go through the same offline closed loop as ``turbojet simulate``
+(:func:`turbojet.runs.offline_run`), so a row's metrics equal that command's metrics.json for
+the same scenario, grid point and seed; on the paper's design model they step together through
+the batched ECU core (:func:`turbojet.runs.offline_runs`), with the same rows (to 1e-12).
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ from turbojet.campaign.spec import RunSpec
 from turbojet.metrics import compute_metrics
 from turbojet.montecarlo import cfi, j_est
 from turbojet.report import protection_limits
-from turbojet.runs import offline_run
+from turbojet.runs import offline_run, offline_runs
 from turbojet_shared.model import load_model
 
 __all__ = ["flatten", "run_batch", "run_one"]
@@ -51,8 +52,44 @@ def plant_of(run: RunSpec) -> PlantOptions:
 def run_one(run: RunSpec) -> Row:
     """The row of one run (see the module docstring)."""
     t_start = time.perf_counter()
-    sc, cfg, plant = run.scenario, config_of(run), plant_of(run)
-    cols = offline_run(sc, cfg, seed=run.seed, plant=plant)
+    cfg, plant = config_of(run), plant_of(run)
+    cols = offline_run(run.scenario, cfg, seed=run.seed, plant=plant)
+    clean = None
+    if run.paired_clean and run.scenario.faults:
+        clean = offline_run(_clean(run), cfg, seed=run.seed, plant=plant)
+    return _row(run, cols, clean, time.perf_counter() - t_start)
+
+
+def run_batch(runs: list[RunSpec]) -> list[Row]:
+    """The rows of a batch, in its order (what a Dask worker executes). A batch on the paper's
+    design model steps its runs together through the batched ECU core
+    (:func:`turbojet.runs.offline_runs`); its rows equal those of :func:`run_one`."""
+    cfg = config_of(runs[0])
+    batchable = (len(runs) > 1 and cfg.resolved().ecu_model == "paper"
+                 and all(r.point == runs[0].point and r.config == runs[0].config
+                         and r.scenario.ticks == runs[0].scenario.ticks for r in runs))
+    if not batchable:
+        return [run_one(r) for r in runs]
+    t_start = time.perf_counter()
+    plant = plant_of(runs[0])
+    seeds = [r.seed for r in runs]
+    all_cols = offline_runs([r.scenario for r in runs], cfg, seeds=seeds, plant=plant)
+    paired = [i for i, r in enumerate(runs) if r.paired_clean and r.scenario.faults]
+    clean: dict[int, dict] = {}
+    if paired:
+        twins = offline_runs([_clean(runs[i]) for i in paired], cfg,
+                             seeds=[seeds[i] for i in paired], plant=plant)
+        clean = dict(zip(paired, twins))
+    each = (time.perf_counter() - t_start) / len(runs)  # the batch's compute, shared out
+    return [_row(r, c, clean.get(i), each) for i, (r, c) in enumerate(zip(runs, all_cols))]
+
+
+def _clean(run: RunSpec):
+    return run.scenario.model_copy(update={"faults": []})
+
+
+def _row(run: RunSpec, cols: dict, clean: dict | None, compute_s: float) -> Row:
+    sc, cfg = run.scenario, config_of(run)
     metrics = compute_metrics(cols, scenario=sc.name, seed=run.seed, faults=list(sc.faults),
                               method=cfg.sensor_fd, controller=cfg.controller, ftc=cfg.ftc,
                               limits=protection_limits(cfg))
@@ -71,17 +108,10 @@ def run_one(run: RunSpec) -> Row:
         y0 = load_model(cfg.model_path).y0
         for s in dict.fromkeys(f.target for f in biased):
             row[f"j_est.{s}"] = j_est(cols, s, cfg.sensor_fd, t0, y0)
-    if run.paired_clean and sc.faults:
-        clean = offline_run(sc.model_copy(update={"faults": []}), cfg, seed=run.seed,
-                            plant=plant)
+    if clean is not None:
         row["cfi_kg_s"] = cfi(cols, clean, min(f.onset_s for f in sc.faults))
-    row["compute_s"] = time.perf_counter() - t_start
+    row["compute_s"] = compute_s
     return row
-
-
-def run_batch(runs: list[RunSpec]) -> list[Row]:
-    """The rows of a batch, in its order (what a Dask worker executes)."""
-    return [run_one(r) for r in runs]
 
 
 def flatten(d: dict[str, Any], prefix: str = "") -> Row:
