@@ -28,7 +28,7 @@ import math
 import tomllib
 from importlib import resources
 from pathlib import Path
-from typing import Literal
+from typing import Literal, TypeVar
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
@@ -53,6 +53,9 @@ Target = Literal["actuator", "RPM", "P2", "T2", "P4", "T4"]
 MAX_BIAS = 0.3
 #: The paper's RPM schedule, and the range the wire's RpmRef signal carries.
 RPM_RANGE = (0.0, 60000.0)
+
+
+_M = TypeVar("_M", bound=BaseModel)
 
 
 class ScenarioError(ValueError):
@@ -189,17 +192,23 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
                 f"unknown scenario {s!r}: not a file, and not one of {', '.join(builtin_scenarios())}"
             )
         path = candidate
+    return load_toml_model(Scenario, path, "scenario file", "scenario")
+
+
+def load_toml_model(model: type[_M], path: Path, file_noun: str, noun: str) -> _M:
+    """A TOML file validated into ``model``; a missing file, bad TOML or a schema violation is
+    a :class:`ScenarioError` naming the file (``file_noun``) and each field that is wrong."""
     if not path.is_file():
-        raise ScenarioError(f"scenario file {path} does not exist")
+        raise ScenarioError(f"{file_noun} {path} does not exist")
     try:
         raw = tomllib.loads(path.read_text(encoding="utf-8"))
     except tomllib.TOMLDecodeError as exc:
-        raise ScenarioError(f"scenario file {path} is not valid TOML: {exc}") from None
+        raise ScenarioError(f"{file_noun} {path} is not valid TOML: {exc}") from None
     try:
-        return Scenario.model_validate(raw)
+        return model.model_validate(raw)
     except ValidationError as exc:
         msg = format_validation_error(
-            f"invalid scenario {path}:", exc, unknown="unknown field (not part of the scenario schema)"
+            f"invalid {noun} {path}:", exc, unknown=f"unknown field (not part of the {noun} schema)"
         )
         raise ScenarioError(msg) from None
 

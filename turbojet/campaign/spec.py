@@ -32,7 +32,6 @@ import hashlib
 import itertools
 import json
 import math
-import tomllib
 from pathlib import Path
 from typing import Literal
 
@@ -40,7 +39,13 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 from ecu.config import EcuConfig
 from turbojet_shared.cliargs import format_validation_error
-from turbojet_shared.scenario import MAX_BIAS, Scenario, ScenarioError, load_scenario
+from turbojet_shared.scenario import (
+    MAX_BIAS,
+    Scenario,
+    ScenarioError,
+    load_scenario,
+    load_toml_model,
+)
 
 __all__ = ["CampaignSpec", "Grid", "GridPoint", "RunSpec", "batches", "expand", "load_spec"]
 
@@ -182,18 +187,7 @@ def load_spec(path: str | Path) -> tuple[CampaignSpec, list[Scenario], EcuConfig
     """The spec, its scenarios and the ECU config, every problem named (file, field, value)
     before any run."""
     path = Path(path)
-    if not path.is_file():
-        raise ScenarioError(f"campaign spec {path} does not exist")
-    try:
-        raw = tomllib.loads(path.read_text(encoding="utf-8"))
-    except tomllib.TOMLDecodeError as exc:
-        raise ScenarioError(f"campaign spec {path} is not valid TOML: {exc}") from None
-    try:
-        spec = CampaignSpec.model_validate(raw)
-    except ValidationError as exc:
-        raise ScenarioError(format_validation_error(
-            f"invalid campaign spec {path}:", exc,
-            unknown="unknown field (not part of the campaign schema)")) from None
+    spec = load_toml_model(CampaignSpec, path, "campaign spec", "campaign spec")
     scenarios = []
     for s in spec.scenarios:
         rel = path.parent / s
