@@ -167,9 +167,9 @@ class EcuCore:
         command, which is what the plant applies when every command arrives in time.
 
         The tick has three phases -- :meth:`prepare` (the estimators' inputs), the estimators'
-        steps, :meth:`conclude` (supervisor, reconstruction, control, status) -- so that a batch
-        of runs (:class:`EcuBatch`) runs the same two per-run phases around one batched step
-        of the estimators.
+        steps, :meth:`conclude` (supervisor, reconstruction, control, status) -- so that a
+        batch of runs (:class:`ecu.batch.EcuBatch`) runs the same two per-run phases around
+        one batched step of the estimators.
         """
         y_use = self.prepare(y, t, u_applied)
         self.actuator_fd.step(self._y_fd, self._u_prev)
