@@ -458,11 +458,14 @@ def test_replay_paces_a_lockstep_log_at_100_hz(lockstep_run):
     assert [m for _, m in plan] == msgs  # order kept
     offsets = np.array([o for o, _ in plan])
     assert np.all(np.diff(offsets) >= 0)
-    wall = msgs[-1].timestamp - msgs[0].timestamp
-    # the recorded span is shorter than the scenario's 8 s (lockstep outruns the clock) ...
-    assert wall < 7.0
-    # ... the replay takes the scenario's time: 800 ticks at 10 ms
+    # the replay takes the scenario's time, 800 ticks at 10 ms, whatever the recorded span
     assert offsets[-1] == pytest.approx(7.99, abs=0.02)
+    # ... because it follows the Ticks, not the wall stamps: the same log with its stamps
+    # squeezed to a tenth (a lockstep rig faster than real time) is scheduled the same
+    t0 = msgs[0].timestamp
+    for m in msgs:
+        m.timestamp = t0 + (m.timestamp - t0) / 10.0
+    assert [o for o, _ in schedule(msgs)] == pytest.approx(list(offsets), abs=1e-9)
     rpm = [o for o, m in plan if m.arbitration_id == 0x110]
     assert np.allclose(np.diff(rpm), 0.01)
     assert schedule(msgs, speed=2.0)[-1][0] == pytest.approx(offsets[-1] / 2)
