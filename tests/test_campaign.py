@@ -31,6 +31,7 @@ from turbojet.commands.campaign import builtin_specs_dir, resolve_spec
 from turbojet.metrics import compute_metrics
 from turbojet.montecarlo import Job, j_est_one
 from turbojet.runs import offline_run
+from turbojet_shared.bus import free_port
 from turbojet_shared.scenario import ScenarioError
 
 REPO = Path(__file__).resolve().parents[1]
@@ -264,14 +265,8 @@ def test_a_failing_batch_is_named_and_the_others_are_kept(tmp_path):
     assert len(pq.read_table(out / "runs.parquet").to_pylist()) == 12
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def test_a_campaign_on_a_real_scheduler_and_worker(tmp_path):
-    port = _free_port()
+    port = free_port()
     addr = f"tcp://127.0.0.1:{port}"
     dask = [sys.executable, "-m", "distributed.cli.dask_scheduler"]
     sched = subprocess.Popen([*dask, "--host", "127.0.0.1", "--port", str(port),
@@ -307,7 +302,7 @@ def test_a_campaign_on_a_real_scheduler_and_worker(tmp_path):
 def test_no_scheduler_there_is_a_clear_error(tmp_path):
     spec = write_spec(tmp_path, SMALL)
     with pytest.raises(CampaignError, match="no Dask scheduler at tcp://127.0.0.1:"):
-        run_campaign(spec, tmp_path / "out", scheduler=f"tcp://127.0.0.1:{_free_port()}",
+        run_campaign(spec, tmp_path / "out", scheduler=f"tcp://127.0.0.1:{free_port()}",
                      progress=False, log=lambda s: None)
 
 

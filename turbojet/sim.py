@@ -23,7 +23,7 @@ from turbojet.trace import BIAS_TRUE, MEAS_COLUMNS, TRUE_COLUMNS, Trace
 from turbojet_shared.model import SENSORS, TS
 from turbojet_shared.scenario import FaultSchedule, Scenario
 
-__all__ = ["PlantOptions", "record_status", "run_closed_loop", "run_closed_loop_batch"]
+__all__ = ["PlantOptions", "StatusRecorder", "run_closed_loop", "run_closed_loop_batch"]
 
 Quantize = Callable[[np.ndarray], np.ndarray]
 
@@ -64,11 +64,6 @@ class StatusRecorder:
         v[17 + 3 * p:17 + 4 * p] = st.stat_pam
         v[17 + 4 * p:17 + 5 * p] = st.y_corrected
         self._data[self._rows, k] = v
-
-
-def record_status(tr: Trace, k: int, st: EcuStatus, has_protection: bool = True) -> None:
-    """Write the ECU columns of row k from a status."""
-    StatusRecorder(tr, has_protection)(k, st)
 
 
 def run_closed_loop(
