@@ -17,11 +17,11 @@ import math
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
-from plant_sim.core import PlantBase, PlantCore
+from plant_sim.core import LinearPlantBatch, PlantBase, PlantBatch, PlantCore, PlantRows
 from turbojet_shared.model import TS, ModelError, load_engine_data, load_model
 from turbojet_shared.scenario import Scenario
 
-__all__ = ["DEFAULT_PLANT", "PLANT_MODELS", "PlantOptions", "build_plant"]
+__all__ = ["DEFAULT_PLANT", "PLANT_MODELS", "PlantOptions", "build_plant", "build_plants"]
 
 #: named truth models; anything else is a path to an engine TOML (linear)
 PLANT_MODELS = ("linear", "clm")
@@ -92,3 +92,19 @@ def build_plant(options: PlantOptions, scenario: Scenario, rng: np.random.Genera
                             measurement_std=noise.measurement_std)
     except (ClmError, ValueError) as exc:
         raise ModelError(f"component-level plant for scenario {scenario.name!r}: {exc}") from None
+
+
+def build_plants(options: PlantOptions, scenarios: list[Scenario],
+                 rngs: list[np.random.Generator]) -> PlantBatch:
+    """The plant of N runs (one scenario and generator each), as a batch: the linear model
+    steps all runs at once (:class:`~plant_sim.core.LinearPlantBatch`: each run equal to its
+    :func:`build_plant` core), the CLM one run after the other (its Newton solve is per run).
+    Raises as :func:`build_plant`."""
+    if len(rngs) != len(scenarios):
+        raise ValueError(f"{len(rngs)} generators for {len(scenarios)} scenarios")
+    if options.is_clm:
+        return PlantRows([build_plant(options, sc, rng) for sc, rng in zip(scenarios, rngs)])
+    truth = load_model(options.model_path, b_scale=options.b_scale).discretize(TS)
+    return LinearPlantBatch(truth, rngs,
+                            process_std=[sc.noise.process_std for sc in scenarios],
+                            measurement_std=[sc.noise.measurement_std for sc in scenarios])

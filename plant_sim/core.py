@@ -20,14 +20,16 @@ from __future__ import annotations
 
 import enum
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
 
-from turbojet_shared.model import SENSORS, DiscreteModel, FuelLimits
+from turbojet_shared.model import SENSORS, STATES, DiscreteModel, FuelLimits
 
-__all__ = ["EngineFlags", "PlantBase", "PlantCore", "PlantSample"]
+__all__ = ["EngineFlags", "LinearPlantBatch", "PlantBase", "PlantBatch", "PlantCore", "PlantRows",
+           "PlantSample"]
 
 Array = NDArray[np.float64]
 
@@ -95,9 +97,183 @@ class PlantBase:
     _u_applied: float = field(init=False, repr=False, default=0.0)
 
 
+class PlantBatch:
+    """N independent plant runs along a leading axis, as the offline loop steps them.
+
+    The fault levels in force are ``beta`` (N,) and ``bias`` (N, p), written by the caller
+    before each :meth:`step`; after :meth:`reset` or :meth:`step` the sample of every run is in
+    ``y_meas`` (N, p), ``x_true`` (N, n), ``fuel_applied``, ``fuel_effective``,
+    ``surge_margin``, ``thrust_n`` (N,) and ``flags`` (N,) (buffers: copy what is kept beyond
+    the next step). ``u_trim`` (N,): each run's fuel at the start.
+    """
+
+    n: int
+    k: int
+    beta: Array
+    bias: Array
+    y_meas: Array
+    x_true: Array
+    fuel_applied: Array
+    fuel_effective: Array
+    surge_margin: Array
+    thrust_n: Array
+    flags: NDArray[np.int64]
+    u_trim: Array
+
+    def _buffers(self, n: int, n_states: int) -> None:
+        p = len(SENSORS)
+        self.n, self.k = n, 0
+        self.beta = np.zeros(n)
+        self.bias = np.zeros((n, p))
+        self.y_meas = np.empty((n, p))
+        self.x_true = np.empty((n, n_states))
+        self.fuel_applied = np.empty(n)
+        self.fuel_effective = np.empty(n)
+        self.surge_margin = np.full(n, math.nan)
+        self.thrust_n = np.full(n, math.nan)
+        self.flags = np.zeros(n, dtype=np.int64)
+
+    def check_levels(self) -> None:
+        """The loss levels in force must be in [0, 1] (as :meth:`PlantBase.set_actuator_loss`)."""
+        if not np.all((self.beta >= 0.0) & (self.beta <= 1.0)):
+            bad = self.beta[~((self.beta >= 0.0) & (self.beta <= 1.0))][0]
+            raise ValueError(f"actuator loss must be in [0, 1], got {bad}")
+
+    def reset(self) -> None:  # pragma: no cover - interface
+        raise NotImplementedError
+
+    def step(self, fuel_cmd: Array) -> None:  # pragma: no cover - interface
+        raise NotImplementedError
+
+
+class LinearPlantBatch(PlantBatch):
+    """The linear engine with noise, actuator and sensor faults and fuel limits (the module
+    docstring's steps 1-4) for N independent runs at once; :class:`PlantCore` is one run of it
+    (the plant process's object), so there is one implementation of the physics.
+
+    Parameters
+    ----------
+    model:
+        Discrete truth model (may differ from the ECU's design model), the same for all runs.
+    rngs:
+        One seeded generator per run (each run draws exactly what it would draw alone).
+    process_std, measurement_std:
+        Noise standard deviations as fractions of each state's / sensor's nominal value (one
+        for all runs, or one per run).
+    """
+
+    def __init__(self, model: DiscreteModel, rngs: Sequence[np.random.Generator],
+                 process_std: float | Sequence[float] = 0.0004,
+                 measurement_std: float | Sequence[float] = 0.0004) -> None:
+        m = self.model = model
+        n = len(rngs)
+        self._buffers(n, m.n)
+        self.rngs = list(rngs)
+        self.fuel, self.ts = m.fuel, m.ts
+        self.u_trim = np.full(n, m.u0)
+        self._phi, self._gamma = m.Phi, m.Gamma[:, 0].copy()
+        self._c, self._d = m.C, m.D[:, 0].copy()
+        self._x0, self._y0 = m.x0, m.y0
+        self._w_std = np.broadcast_to(process_std, n)[:, None] * np.abs(m.x0)
+        self._v_std = np.broadcast_to(measurement_std, n)[:, None] * np.abs(m.y0)
+        self._x = np.zeros((n, m.n))
+        self._xn = np.zeros((n, m.n))
+        self._noise_w = np.empty((n, m.n))
+        self._noise_v = np.empty((n, m.p))
+        self._tmp_x = np.empty((n, m.n))
+        self._tmp_y = np.empty((n, m.p))
+        self._du = np.empty(n)
+        self._cmd = np.empty(n)
+        self._ok = np.empty(n, dtype=bool)
+
+    def reset(self) -> None:
+        """Every run at the operating point in steady state; the samples at k = 0."""
+        self.k = 0
+        self._x[:] = 0.0
+        self.fuel_applied[:] = self.model.u0
+        self.fuel_effective[:] = self.model.u0
+        self._measure()
+
+    def step(self, fuel_cmd: Array) -> None:
+        """Apply ``fuel_cmd`` (N,) (g/s, absolute) over one period; the samples at k + 1."""
+        # 1. actuator limits (a non-finite command holds the last applied fuel)
+        u = self.fuel_applied
+        cmd = fuel_cmd
+        np.isfinite(fuel_cmd, out=self._ok)
+        if not self._ok.all():
+            cmd = np.where(self._ok, fuel_cmd, u)
+        self.fuel.clamp_runs(cmd, u, self.ts, out=self._cmd)
+        u[:] = self._cmd
+        # 2. loss of effectiveness (Eq. 18)
+        np.subtract(1.0, self.beta, out=self.fuel_effective)
+        self.fuel_effective *= u
+        # 3. x[k+1] = Phi x[k] + Gamma du + w   (in place, no allocation)
+        np.subtract(self.fuel_effective, self.model.u0, out=self._du)
+        np.matvec(self._phi, self._x, out=self._xn)
+        np.multiply(self._gamma, self._du[:, None], out=self._tmp_x)
+        self._xn += self._tmp_x
+        for r, rng in enumerate(self.rngs):
+            rng.standard_normal(out=self._noise_w[r])
+        self._noise_w *= self._w_std
+        self._xn += self._noise_w
+        self._x, self._xn = self._xn, self._x
+        self.k += 1
+        self._measure()
+
+    def _measure(self) -> None:
+        """4. y = y0 + C x + D du_eff + bias y0 + v (Eq. 16, 40); x_true = x0 + x."""
+        np.subtract(self.fuel_effective, self.model.u0, out=self._du)
+        y, tmp = self.y_meas, self._tmp_y
+        np.matvec(self._c, self._x, out=y)
+        np.multiply(self._d, self._du[:, None], out=tmp)
+        y += tmp
+        np.add(1.0, self.bias, out=tmp)
+        tmp *= self._y0
+        y += tmp
+        for r, rng in enumerate(self.rngs):
+            rng.standard_normal(out=self._noise_v[r])
+        self._noise_v *= self._v_std
+        y += self._noise_v
+        np.add(self._x0, self._x, out=self.x_true)
+
+
+class PlantRows(PlantBatch):
+    """Single-run plant cores (any :class:`PlantBase`, e.g. the component-level model) in the
+    shape of a batch, stepped one after the other."""
+
+    def __init__(self, cores: Sequence[PlantBase]) -> None:
+        self.cores = list(cores)
+        self._buffers(len(self.cores), len(STATES))
+        self.u_trim = np.array([c.u_trim for c in self.cores])
+
+    def _take(self, r: int, s: PlantSample) -> None:
+        self.y_meas[r] = s.y_meas
+        self.x_true[r] = s.x_true
+        self.fuel_applied[r] = s.fuel_applied
+        self.fuel_effective[r] = s.fuel_effective
+        self.surge_margin[r] = s.surge_margin
+        self.thrust_n[r] = s.thrust_n
+        self.flags[r] = int(s.flags)
+
+    def reset(self) -> None:
+        self.k = 0
+        for r, c in enumerate(self.cores):
+            c.bias[:] = self.bias[r]
+            self._take(r, c.reset())
+
+    def step(self, fuel_cmd: Array) -> None:
+        for r, c in enumerate(self.cores):
+            c.set_actuator_loss(float(self.beta[r]))
+            c.bias[:] = self.bias[r]
+            self._take(r, c.step(float(fuel_cmd[r])))
+        self.k += 1
+
+
 @dataclass
 class PlantCore(PlantBase):
-    """Pure step model of the linear engine with noise, actuator and sensor faults, fuel limits.
+    """Pure step model of the linear engine with noise, actuator and sensor faults, fuel limits:
+    one run of :class:`LinearPlantBatch` (the physics is there), with the one-run interface the
+    plant process uses.
 
     Parameters
     ----------
@@ -117,60 +293,36 @@ class PlantCore(PlantBase):
     def __post_init__(self) -> None:
         m = self.model
         self.fuel, self.ts, self.u_trim = m.fuel, m.ts, m.u0
-        self._phi, self._gamma = m.Phi, m.Gamma[:, 0].copy()
-        self._c, self._d = m.C, m.D[:, 0].copy()
-        self._x0, self._y0 = m.x0, m.y0
-        self._w_std = self.process_std * np.abs(m.x0)
-        self._v_std = self.measurement_std * np.abs(m.y0)
-        self._x = np.zeros(m.n)
-        self._xn = np.zeros(m.n)
-        self._y = np.empty(m.p)
-        self._xabs = np.empty(m.n)
-        self._noise_w = np.empty(m.n)
-        self._noise_v = np.empty(m.p)
+        self._run = LinearPlantBatch(m, [self.rng], self.process_std, self.measurement_std)
+        self._run.bias[0] = self.bias
+        self.bias = self._run.bias[0]  # a view: writes to it are the run's levels
+        self._cmd = np.empty(1)
         self._u_applied = m.u0
-        self._u_eff = m.u0
 
     # -- stepping --------------------------------------------------------------------------
     def reset(self) -> PlantSample:
         """Start at the operating point in steady state; return the sample at k = 0."""
         self.k = 0
-        self._x[:] = 0.0
-        self._u_applied = self.model.u0
-        self._u_eff = self.model.u0
-        return self._measure()
+        self._run.reset()
+        return self._sample()
 
     def step(self, fuel_cmd: float) -> PlantSample:
         """Apply ``fuel_cmd`` (g/s, absolute) over one period; return the sample at k + 1."""
-        u = self.limit(float(fuel_cmd))
-        self._u_applied = u
-        self._u_eff = (1.0 - self.beta) * u
-        du = self._u_eff - self.model.u0
-        # x[k+1] = Phi x[k] + Gamma du + w   (in place, no allocation)
-        np.matmul(self._phi, self._x, out=self._xn)
-        self._xn += self._gamma * du
-        self.rng.standard_normal(out=self._noise_w)
-        self._noise_w *= self._w_std
-        self._xn += self._noise_w
-        self._x, self._xn = self._xn, self._x
+        self._run.beta[0] = self.beta
+        self._cmd[0] = fuel_cmd
+        self._run.step(self._cmd)
         self.k += 1
-        return self._measure()
+        return self._sample()
 
-    def _measure(self) -> PlantSample:
-        du = self._u_eff - self.model.u0
-        np.matmul(self._c, self._x, out=self._y)
-        self._y += self._d * du
-        self._y += self._y0 * (1.0 + self.bias)
-        self.rng.standard_normal(out=self._noise_v)
-        self._noise_v *= self._v_std
-        self._y += self._noise_v
-        np.add(self._x0, self._x, out=self._xabs)
+    def _sample(self) -> PlantSample:
+        run = self._run
+        self._u_applied = float(run.fuel_applied[0])
         return PlantSample(
             k=self.k,
-            y_meas=self._y,
-            x_true=self._xabs,
+            y_meas=run.y_meas[0],
+            x_true=run.x_true[0],
             beta=self.beta,
             bias=self.bias,
             fuel_applied=self._u_applied,
-            fuel_effective=self._u_eff,
+            fuel_effective=float(run.fuel_effective[0]),
         )

@@ -109,3 +109,77 @@ def test_fuel_limits_clip_and_slew(dm):
     assert s.fuel_applied == f.min
     s = p.step(float("nan"))  # a non-finite command holds the last fuel
     assert s.fuel_applied == f.min
+
+
+def test_a_batch_of_runs_equals_each_run_alone(dm):
+    """LinearPlantBatch is the physics of N runs at once: every run's samples equal its own
+    PlantCore's bit for bit (seeds, per-run noise, faults, limits and held non-finite
+    commands included)."""
+    from plant_sim.core import LinearPlantBatch
+
+    seeds, p_std, m_std = [5, 6, 7], [4e-4, 0.0, 1e-3], [4e-4, 2e-4, 0.0]
+    alone = [PlantCore(dm, np.random.default_rng(s), process_std=a, measurement_std=b)
+             for s, a, b in zip(seeds, p_std, m_std)]
+    batch = LinearPlantBatch(dm, [np.random.default_rng(s) for s in seeds], p_std, m_std)
+    rng = np.random.default_rng(0)
+    samples = [p.reset() for p in alone]
+    batch.reset()
+    for k in range(300):
+        for r, s in enumerate(samples):
+            np.testing.assert_array_equal(batch.y_meas[r], s.y_meas)
+            np.testing.assert_array_equal(batch.x_true[r], s.x_true)
+            assert batch.fuel_applied[r] == s.fuel_applied
+            assert batch.fuel_effective[r] == s.fuel_effective
+        u = dm.u0 + 80.0 * rng.standard_normal(3)  # beyond the slew and range limits too
+        if k % 50 == 7:
+            u[k % 3] = np.nan
+        beta = np.where(rng.random(3) < 0.3, rng.random(3), 0.0)
+        bias = np.where(rng.random((3, 5)) < 0.1, 0.02 * rng.standard_normal((3, 5)), 0.0)
+        batch.beta[:], batch.bias[:] = beta, bias
+        batch.step(u)
+        for r, p in enumerate(alone):
+            p.set_actuator_loss(beta[r])
+            p.bias[:] = bias[r]
+            samples[r] = p.step(u[r])
+    assert batch.k == alone[0].k == 300
+
+
+def test_batch_levels_are_checked(dm):
+    from plant_sim.core import LinearPlantBatch
+
+    batch = LinearPlantBatch(dm, [np.random.default_rng(1), np.random.default_rng(2)])
+    batch.beta[1] = 1.2
+    with pytest.raises(ValueError, match=r"\[0, 1\], got 1.2"):
+        batch.check_levels()
+
+
+def test_fuel_clamp_of_runs_equals_clamp(dm):
+    f = dm.fuel
+    rng = np.random.default_rng(3)
+    u = dm.u0 + 200.0 * rng.standard_normal(1000)
+    u_prev = np.clip(dm.u0 + 100.0 * rng.standard_normal(1000), f.min, f.max)
+    out = f.clamp_runs(u, u_prev, TS, out=np.empty(1000))
+    np.testing.assert_array_equal(out, [f.clamp(a, b, TS) for a, b in zip(u, u_prev)])
+
+
+def test_clm_rows_equal_the_clm_cores():
+    """PlantRows steps single cores (the CLM) in the shape of a batch: the same samples."""
+    from plant_sim.build import PlantOptions, build_plant, build_plants
+    from turbojet_shared.scenario import load_scenario
+
+    sc = load_scenario("paper-actuator")
+    opts = PlantOptions(model="clm", b_scale=1.05)
+    rows = build_plants(opts, [sc, sc], [np.random.default_rng(1), np.random.default_rng(2)])
+    alone = [build_plant(opts, sc, np.random.default_rng(s)) for s in (1, 2)]
+    samples = [p.reset() for p in alone]
+    rows.reset()
+    for k in range(40):
+        for r, s in enumerate(samples):
+            np.testing.assert_array_equal(rows.y_meas[r], s.y_meas)
+            assert rows.surge_margin[r] == s.surge_margin
+        u = rows.u_trim + 3.0 * k
+        rows.beta[:] = [0.0, 0.3 if k > 20 else 0.0]
+        rows.step(u)
+        for r, p in enumerate(alone):
+            p.set_actuator_loss(float(rows.beta[r]))
+            samples[r] = p.step(float(u[r]))

@@ -18,7 +18,7 @@ import numpy as np
 from ecu.config import EcuConfig
 from ecu.core import EcuCore, design_model
 from ecu.status import EcuStatus
-from plant_sim.build import DEFAULT_PLANT, PlantOptions, build_plant
+from plant_sim.build import DEFAULT_PLANT, PlantOptions, build_plants
 from turbojet.trace import BIAS_TRUE, MEAS_COLUMNS, TRUE_COLUMNS, Trace
 from turbojet_shared.model import SENSORS, TS
 from turbojet_shared.scenario import FaultSchedule, Scenario
@@ -127,61 +127,63 @@ class _One:
 
 def _closed_loop(scenarios, config, seeds, plant, quantize_meas, quantize_cmd, on_tick,
                  ecu) -> list[Trace]:
-    """The loop of the module docstring for N runs: a plant, a fault schedule and a trace per
-    run, the ECU cores stepped together (``ecu``: an EcuBatch, or one core as ``_One``)."""
+    """The loop of the module docstring for N runs: the plants as one batch
+    (:func:`~plant_sim.build.build_plants`), a fault schedule per run, the traces as one block
+    written a column of all runs at a time, the ECU cores stepped together (``ecu``: an
+    EcuBatch, or one core as ``_One``)."""
     n = len(scenarios)
-    plants, faults, traces, cols = [], [], [], []
-    for sc, seed in zip(scenarios, seeds):
-        rng = np.random.default_rng(sc.seed if seed is None else seed)
-        plants.append(build_plant(plant, sc, rng))
-        faults.append(FaultSchedule(sc.faults))
-        traces.append(Trace(sc.ticks))
-        cols.append({c: traces[-1][c] for c in traces[-1].columns})
-    true_cols = [[c[x] for x in TRUE_COLUMNS] for c in cols]
-    meas_cols = [[c[x] for x in MEAS_COLUMNS] for c in cols]
-    bias_cols = [[c[x] for x in BIAS_TRUE] for c in cols]
+    rngs = [np.random.default_rng(sc.seed if seed is None else seed)
+            for sc, seed in zip(scenarios, seeds)]
+    plants = build_plants(plant, scenarios, rngs)
+    faults = [FaultSchedule(sc.faults) for sc in scenarios]
+    ticks = scenarios[0].ticks
+    data, traces = Trace.block(n, ticks)
+    tr0 = traces[0]
+    i_t, i_k, i_ref, i_beta, i_sm, i_thrust, i_flags, i_cmd, i_app = (
+        tr0.rows(("t", "k", "rpm_ref", "beta_true", "surge_margin", "thrust_n", "engine_flags",
+                  "fuel_cmd", "fuel_applied")))
+    r_true, r_meas, r_bias = tr0.rows(TRUE_COLUMNS), tr0.rows(MEAS_COLUMNS), tr0.rows(BIAS_TRUE)
     recorders = [StatusRecorder(tr, core.protection is not None)
                  for tr, core in zip(traces, ecu.cores)]
-    samples = []
-    for pc, fs in zip(plants, faults):
+    for r, fs in enumerate(faults):
         fs.advance(0)
-        pc.bias[:] = fs.bias
-        samples.append(pc.reset())
+        plants.bias[r] = fs.bias
+    plants.reset()
     y = np.zeros((n, len(SENSORS)))
     u_app = np.zeros(n)
-    for k in range(scenarios[0].ticks):
+    u_cmd = np.zeros(n)
+    for k in range(ticks):
         t = k * TS
-        for r, sample in enumerate(samples):
-            y[r] = sample.y_meas if quantize_meas is None else quantize_meas(sample.y_meas)
-            # the fuel the valve delivered over [k-1, k), as PLANT_APPLIED carries it
-            u_app[r] = (sample.fuel_applied if quantize_cmd is None
-                        else quantize_cmd(sample.fuel_applied))
+        y[:] = plants.y_meas if quantize_meas is None else quantize_meas(plants.y_meas)
+        # the fuel the valve delivered over [k-1, k), as PLANT_APPLIED carries it
+        if quantize_cmd is None:
+            u_app[:] = plants.fuel_applied
+        else:
+            for r in range(n):
+                u_app[r] = quantize_cmd(float(plants.fuel_applied[r]))
+        data[:, i_t, k], data[:, i_k, k] = t, k
+        data[:, r_true, k] = plants.x_true
+        data[:, r_meas, k] = y
+        data[:, r_bias, k] = plants.bias  # the biases in force at k
+        data[:, i_sm, k] = plants.surge_margin
+        data[:, i_thrust, k] = plants.thrust_n
+        data[:, i_flags, k] = plants.flags
         u_all, status = ecu.step(y, t, u_app)
         for r in range(n):
-            u, st, c, sample, fs = float(u_all[r]), status[r], cols[r], samples[r], faults[r]
-            if quantize_cmd is not None:
-                u = quantize_cmd(u)
-            c["t"][k], c["k"][k] = t, k
-            c["rpm_ref"][k] = st.rpm_ref
-            for col, v in zip(true_cols[r], sample.x_true):
-                col[k] = v
-            for col, v in zip(meas_cols[r], y[r]):
-                col[k] = v
-            for i, col in enumerate(bias_cols[r]):
-                col[k] = fs.bias[i]
-            c["beta_true"][k] = fs.beta
-            c["surge_margin"][k] = sample.surge_margin
-            c["thrust_n"][k] = sample.thrust_n
-            c["engine_flags"][k] = int(sample.flags)
-            c["fuel_cmd"][k] = u
+            st, fs = status[r], faults[r]
+            u = float(u_all[r])
+            u_cmd[r] = u if quantize_cmd is None else quantize_cmd(u)
+            data[r, i_ref, k] = st.rpm_ref
             recorders[r](k, st)
             if on_tick is not None:
                 on_tick(k, st)
             # the loss in force at k acts over [k, k+1); the biases in force at k+1 on y[k+1]
-            pc = plants[r]
-            pc.set_actuator_loss(fs.beta)
+            plants.beta[r] = fs.beta
             fs.advance(k + 1)
-            pc.bias[:] = fs.bias
-            samples[r] = pc.step(u)
-            c["fuel_applied"][k] = samples[r].fuel_applied  # applied over [k, k+1)
+            plants.bias[r] = fs.bias
+        data[:, i_beta, k] = plants.beta
+        data[:, i_cmd, k] = u_cmd
+        plants.check_levels()
+        plants.step(u_cmd)
+        data[:, i_app, k] = plants.fuel_applied  # applied over [k, k+1)
     return traces

@@ -172,11 +172,28 @@ def doc_table() -> str:
 class Trace:
     """Columns of a run, preallocated for ``ticks`` rows (missing data stays NaN)."""
 
-    def __init__(self, ticks: int, columns: tuple[str, ...] = COLUMNS) -> None:
+    def __init__(self, ticks: int, columns: tuple[str, ...] = COLUMNS,
+                 data: np.ndarray | None = None) -> None:
         self.ticks = ticks
         self.columns = columns
-        self._data = np.full((len(columns), ticks), np.nan)
+        shape = (len(columns), ticks)
+        if data is None:
+            data = np.full(shape, np.nan)
+        elif data.shape != shape:
+            raise ValueError(f"trace data of shape {data.shape}, expected {shape}")
+        self._data = data
         self._index = {c: i for i, c in enumerate(columns)}
+
+    @classmethod
+    def block(cls, n: int, ticks: int) -> tuple[np.ndarray, list[Trace]]:
+        """N traces over one (N, columns, ticks) array (NaN), so that a batch of runs writes
+        a column of all N in one assignment; each trace is a view of its row."""
+        data = np.full((n, len(COLUMNS), ticks), np.nan)
+        return data, [cls(ticks, COLUMNS, data[r]) for r in range(n)]
+
+    def rows(self, names: tuple[str, ...]) -> np.ndarray:
+        """The row indices of ``names`` in the trace's data."""
+        return np.array([self._index[c] for c in names])
 
     def __getitem__(self, name: str) -> np.ndarray:
         return self._data[self._index[name]]

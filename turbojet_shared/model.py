@@ -69,6 +69,15 @@ class FuelLimits(BaseModel):
         du = self.rate_max * ts
         return min(max(u, u_prev - du), u_prev + du)
 
+    def clamp_runs(self, u: Array, u_prev: Array, ts: float, out: Array) -> Array:
+        """:meth:`clamp` for N runs at once (``u``, ``u_prev``, ``out``: shape (N,)), the same
+        arithmetic elementwise; into ``out``."""
+        np.maximum(u, self.min, out=out)
+        np.minimum(out, self.max, out=out)
+        du = self.rate_max * ts
+        np.maximum(out, u_prev - du, out=out)
+        return np.minimum(out, u_prev + du, out=out)
+
     @model_validator(mode="after")
     def _ordered(self) -> FuelLimits:
         if not self.min < self.max:
