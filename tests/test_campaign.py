@@ -258,11 +258,95 @@ def test_a_failing_batch_is_named_and_the_others_are_kept(tmp_path):
         run_campaign(spec, out, workers=2, progress=False, log=log, execute=failing_batch)
     assert sum("failed: RuntimeError: sensor model exploded" in s for s in lines) == 4
     assert len(list((out / "batches").glob("*.parquet"))) == 4
-    assert not (out / "runs.parquet").exists()
+    # what completed is summarised, and says it is not the whole campaign
+    assert len(pq.read_table(out / "runs.parquet").to_pylist()) == 6
+    part = json.loads((out / "summary.json").read_text())["campaign"]
+    assert (part["runs"], part["runs_in_spec"], part["complete"]) == (6, 12, False)
     lines.clear()
     run_campaign(spec, out, workers=2, progress=False, log=log)  # the retry runs the 4 only
     assert "6 done before, 6 to run in 4 batches" in lines[0]
     assert len(pq.read_table(out / "runs.parquet").to_pylist()) == 12
+
+
+def _set_version(path: Path, version: str) -> None:
+    import pyarrow as pa
+
+    t = pq.read_table(path)
+    i = t.schema.get_field_index("code_version")
+    pq.write_table(t.set_column(i, "code_version", pa.array([version] * t.num_rows)), path)
+
+
+ONE_SEED = SMALL.replace("seeds = [1, 3]", "seeds = [1, 1]")
+
+
+def test_rows_of_other_code_are_never_mixed_in_silently(tmp_path):
+    spec = write_spec(tmp_path, ONE_SEED)
+    out = tmp_path / "out"
+    lines, log = _log()
+    first = run_campaign(spec, out, workers=1, progress=False, log=log)
+    (here,) = first["campaign"]["code_versions"]
+    assert first["campaign"]["code_versions"] == {here: 4}
+    old = min((out / "batches").glob("*.parquet"))
+    n_old = pq.read_table(old).num_rows
+    _set_version(old, "0123456789ab")  # as if an earlier version of the code had computed it
+    with pytest.raises(CampaignError, match=rf"{n_old} completed runs .* other code \(version "
+                       rf"0123456789ab; this code is {here}\).*--stale rerun"):
+        run_campaign(spec, out, workers=1, progress=False, log=log)
+    kept = run_campaign(spec, out, workers=1, progress=False, log=log, stale="keep")
+    assert kept["campaign"]["code_versions"] == {here: 4 - n_old, "0123456789ab": n_old}
+    lines.clear()
+    again = run_campaign(spec, out, workers=1, progress=False, log=log, stale="rerun")
+    assert f"{4 - n_old} done before, {n_old} to run" in lines[0]
+    assert again["campaign"]["code_versions"] == {here: 4}
+    assert (out / "batches" / "stale-0123456789ab" / old.name).is_file()  # set aside, kept
+
+
+def other_code_batch(runs):
+    """A worker whose code differs from the client's (sent to the workers by value)."""
+    from turbojet.campaign.execute import run_batch
+
+    return [{**r, "code_version": "fedcba987654"} for r in run_batch(runs)]
+
+
+def test_a_worker_with_other_code_fails_its_batch(tmp_path):
+    spec = write_spec(tmp_path, ONE_SEED)
+    with pytest.raises(CampaignError, match="4 of 4 batches failed.*worker ran other code"):
+        run_campaign(spec, tmp_path / "out", workers=1, progress=False, log=lambda s: None,
+                     execute=other_code_batch)
+    assert not list((tmp_path / "out" / "batches").glob("*.parquet"))
+
+
+def test_an_interrupted_campaign_keeps_and_summarises_what_is_done(tmp_path, monkeypatch):
+    from turbojet.campaign import runner
+
+    spec = write_spec(tmp_path, ONE_SEED)
+    out = tmp_path / "out"
+    write = runner._write_batch
+    calls = []
+
+    def write_then_interrupt(path, rows):  # Ctrl-C after the second completed batch
+        write(path, rows)
+        calls.append(path)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(runner, "_write_batch", write_then_interrupt)
+    with pytest.raises(runner.CampaignInterrupted, match="interrupted: 2 of 4 runs done"):
+        run_campaign(spec, out, workers=1, progress=False, log=lambda s: None)
+    s = json.loads((out / "summary.json").read_text())["campaign"]
+    assert (s["runs"], s["complete"]) == (2, False)
+    inv = json.loads((out / "campaign.json").read_text())["invocations"]
+    assert inv[-1]["interrupted"] and inv[-1]["runs"] == 2
+    # --summary-only: no cluster (an unreachable scheduler is never asked), the same summary
+    monkeypatch.setattr(runner, "_write_batch", write)
+    only = run_campaign(spec, out, scheduler=f"tcp://127.0.0.1:{free_port()}", progress=False,
+                        log=lambda s: None, summary_only=True)
+    assert only["campaign"]["runs"] == 2 and not only["campaign"]["complete"]
+    done = run_campaign(spec, out, workers=1, progress=False, log=lambda s: None)
+    assert done["campaign"]["complete"] and done["campaign"]["runs"] == 4
+    with pytest.raises(CampaignError, match="holds no campaign"):
+        run_campaign(spec, tmp_path / "empty", progress=False, log=lambda s: None,
+                     summary_only=True)
 
 
 def test_a_campaign_on_a_real_scheduler_and_worker(tmp_path):

@@ -9,7 +9,8 @@ flattened (``tracking.rpm_rmse``, ``faults.0.detected``, ``protection.observed.t
 - ``j_est.<S>``: Table 1's J_est of each sensor the scenario biases, for the run's method
   (:func:`turbojet.montecarlo.j_est`, in the sensor's unit);
 - ``cfi_kg_s``: with the scenario in ``paired_clean``, the RMS difference of the fuel command
-  from that of the same run without its faults (:func:`turbojet.montecarlo.cfi`).
+  from that of the same run without its faults (:func:`turbojet.montecarlo.cfi`);
+- ``code_version``: :func:`code_version` of the code that computed the row (where it ran).
 
 The runs of a batch go through the same offline closed loop as ``turbojet simulate``
 (:func:`turbojet.runs.offline_run`), so a row's metrics equal that command's metrics.json for
@@ -19,8 +20,11 @@ the batched ECU core (:func:`turbojet.runs.offline_runs`), with the same rows (t
 
 from __future__ import annotations
 
+import hashlib
 import json
 import time
+from functools import cache
+from pathlib import Path
 from typing import Any
 
 from ecu.config import EcuConfig
@@ -32,9 +36,35 @@ from turbojet.report import protection_limits
 from turbojet.runs import offline_run, offline_runs
 from turbojet_shared.model import load_model
 
-__all__ = ["flatten", "run_batch", "run_one"]
+__all__ = ["code_version", "flatten", "run_batch", "run_one"]
 
 Row = dict[str, Any]
+
+
+#: the packages whose files can move a run's result (their code, model data and scenarios)
+_RESULT_PACKAGES = ("ecu", "plant_sim", "turbojet_shared", "turbojet")
+#: ... except what only parses arguments or prints
+_NOT_RESULTS = ("turbojet/commands/", "turbojet/cli.py", "turbojet/__main__.py")
+
+
+@cache
+def code_version() -> str:
+    """A short hash of every file of the packages that compute a run (``.py`` and data; the
+    command-line layer excepted), as installed where this runs. Two processes with the same
+    value compute the same rows; a campaign keeps rows of one code version
+    (:mod:`turbojet.campaign.runner`)."""
+    import importlib
+
+    h = hashlib.sha256()
+    for pkg in _RESULT_PACKAGES:
+        root = Path(importlib.import_module(pkg).__file__).parent
+        for f in sorted(root.rglob("*")):
+            rel = f"{pkg}/{f.relative_to(root).as_posix()}"
+            if (not f.is_file() or "__pycache__" in f.parts or f.suffix == ".pyc"
+                    or rel.startswith(_NOT_RESULTS)):
+                continue
+            h.update(rel.encode() + b"\0" + f.read_bytes() + b"\0")
+    return h.hexdigest()[:12]
 
 
 def config_of(run: RunSpec) -> EcuConfig:
@@ -111,6 +141,7 @@ def _row(run: RunSpec, cols: dict, clean: dict | None, compute_s: float) -> Row:
     if clean is not None:
         row["cfi_kg_s"] = cfi(cols, clean, min(f.onset_s for f in sc.faults))
     row["compute_s"] = compute_s
+    row["code_version"] = code_version()
     return row
 
 

@@ -5,6 +5,7 @@
     spec.toml          the spec as given (the campaign's record of what was asked)
     campaign.json      manifest: the spec's run count, each invocation's runs and wall time
     batches/<key>.parquet   the rows of one completed batch (written atomically)
+    batches/stale-<code>/   batches of another code version, set aside (``stale="rerun"``)
     runs.parquet       every run of the spec, one row each (assembled from the batches)
     summary.json       the evidence (:mod:`turbojet.campaign.evidence`)
     detection.png, delays.png   detection probability against size; delay CDFs
@@ -14,6 +15,17 @@ record the keys of their rows, so a restarted campaign runs only the runs no bat
 a grown spec runs only its new runs, and runs.parquet holds the current spec's runs only (in
 the spec's order). A batch that raises is reported by its
 key and the error, the others go on, and nothing completed is lost.
+
+Every row records the code version that computed it
+(:func:`~turbojet.campaign.execute.code_version`). A restart after a change of the code finds
+rows of another version: ``stale="error"`` (default) stops before running anything and says
+so; ``"rerun"`` sets their batch files aside (``batches/stale-<code>/``) and computes those
+runs again; ``"keep"`` uses them as they are (summary.json counts the rows per version). A
+worker whose code differs from the client's fails its batch instead of mixing results.
+
+An interrupted campaign (Ctrl-C) or one with failed batches still writes runs.parquet and
+summary.json of the runs done so far, marked ``complete: false``; ``summary_only`` writes them
+from the batch files without running anything.
 
 The cluster: ``local`` starts a Dask LocalCluster of ``workers`` single-threaded worker
 processes on 127.0.0.1 (no dashboard); ``tcp://HOST:PORT`` uses a running scheduler, whose
@@ -43,6 +55,13 @@ EXTRA_HINT = "turbojet campaign needs the campaign extra: pip install -e '.[camp
 class CampaignError(RuntimeError):
     """A campaign could not run (scheduler unreachable, batches that raised); the message
     says which and what was kept."""
+
+
+class CampaignInterrupted(CampaignError):
+    """The campaign was interrupted; what completed is kept (and summarised)."""
+
+
+STALE_CHOICES = ("error", "rerun", "keep")
 
 
 def _imports():
@@ -109,14 +128,44 @@ def _uniform(rows: list[dict]) -> list[dict]:
     return out
 
 
-def _done(out: Path) -> set[str]:
-    """The run keys of every completed batch in ``out``."""
+def _done(out: Path) -> dict[str, tuple[str | None, Path]]:
+    """Run key -> (code version, batch file) of every completed batch in ``out`` (version None:
+    a file written before rows recorded it)."""
     import pyarrow.parquet as pq
 
-    done: set[str] = set()
-    for f in (out / "batches").glob("*.parquet"):
-        done.update(pq.read_table(f, columns=["run_key"]).column("run_key").to_pylist())
+    done: dict[str, tuple[str | None, Path]] = {}
+    for f in sorted((out / "batches").glob("*.parquet")):
+        names = pq.read_schema(f).names
+        cols = ["run_key"] + (["code_version"] if "code_version" in names else [])
+        t = pq.read_table(f, columns=cols).to_pydict()
+        versions = t.get("code_version") or [None] * len(t["run_key"])
+        for k, v in zip(t["run_key"], versions):
+            done.setdefault(k, (v, f))
     return done
+
+
+def _stale(done: dict, keys: set[str], here: str, out: Path, policy: str) -> set[str]:
+    """The spec's runs done by other code: an error, set aside to run again, or kept (the
+    module docstring); returns the keys that count as done."""
+    stale = {k for k in keys & done.keys() if done[k][0] != here}
+    ok = {k for k in keys & done.keys()} - stale
+    if not stale:
+        return ok
+    versions = sorted({str(done[k][0]) for k in stale})
+    if policy == "keep":
+        return ok | stale
+    if policy == "error":
+        raise CampaignError(
+            f"{len(stale)} completed runs in {out} were computed by other code (version "
+            f"{', '.join(versions)}; this code is {here}). Use a new --out, or --stale rerun to "
+            "compute them again with this code (their batch files are set aside, not deleted), "
+            "or --stale keep to use them as they are")
+    files = {done[k][1]: done[k][0] for k in stale}  # a batch file's rows share one version
+    for f, version in sorted(files.items()):
+        dest = out / "batches" / f"stale-{version}"
+        dest.mkdir(exist_ok=True)
+        os.replace(f, dest / f.name)
+    return ok
 
 
 def _assemble(out: Path, keys: list[str]):
@@ -132,7 +181,7 @@ def _assemble(out: Path, keys: list[str]):
     first = {}  # one row per run (a run in two batch files: the first)
     for i, k in enumerate(table.column("run_key").to_pylist()):
         first.setdefault(k, i)
-    table = table.take(pa.array([first[k] for k in keys]))
+    table = table.take(pa.array([first[k] for k in keys if k in first], type=pa.int64()))
     tmp = out / "runs.parquet.tmp"
     pq.write_table(table, tmp)
     os.replace(tmp, out / "runs.parquet")
@@ -147,63 +196,106 @@ def _manifest(out: Path, spec: CampaignSpec, n_runs: int) -> dict:
 
 def run_campaign(spec_path: str | Path, out: Path, *, scheduler: str = "local", workers: int = 2,
                  progress: bool = True, log: Callable[[str], None] = print,
-                 execute: Callable[[list[RunSpec]], list[dict]] | None = None) -> dict:
+                 execute: Callable[[list[RunSpec]], list[dict]] | None = None,
+                 stale: str = "error", summary_only: bool = False) -> dict:
     """Run (or finish) the campaign of ``spec_path`` into ``out``; returns the summary.
 
     ``execute`` is the batch function sent to the workers (default
-    :func:`turbojet.campaign.execute.run_batch`)."""
+    :func:`turbojet.campaign.execute.run_batch`). ``stale``: what to do with rows of another
+    code version (module docstring). ``summary_only``: run nothing, summarise what is done.
+    Raises :class:`CampaignInterrupted` on Ctrl-C and :class:`CampaignError` when batches
+    failed, after writing the summary of what completed."""
     from tqdm import tqdm
 
-    from turbojet.campaign.evidence import summarize, write_figures
-    from turbojet.campaign.execute import run_batch
+    from turbojet.campaign.execute import code_version, run_batch
 
     check_scheduler(scheduler)
     if workers < 1:
         raise ScenarioError(f"--workers must be at least 1, got {workers}")
+    if stale not in STALE_CHOICES:
+        raise ScenarioError(f"--stale must be one of {', '.join(STALE_CHOICES)}, got {stale!r}")
     _, _, as_completed = _imports()
     spec_path = Path(spec_path)
     spec, scenarios, config = load_spec(spec_path)
     runs = expand(spec, scenarios, config)
+    keys = [r.key for r in runs]
+    if summary_only and not (out / "batches").is_dir():
+        raise CampaignError(f"{out} holds no campaign (no batches/ folder) to summarise")
     (out / "batches").mkdir(parents=True, exist_ok=True)
-    (out / "spec.toml").write_text(spec_path.read_text(encoding="utf-8"), encoding="utf-8")
+    if not summary_only:
+        (out / "spec.toml").write_text(spec_path.read_text(encoding="utf-8"), encoding="utf-8")
+    here = code_version()
+    done = _stale(_done(out), set(keys), here, out, "keep" if summary_only else stale)
     manifest = _manifest(out, spec, len(runs))
-    done = _done(out)
+    if summary_only:
+        log(f"campaign {spec.name}: {len(done)} of {len(runs)} runs done; summary only")
+        return _finish(out, spec, keys, 0.0, manifest["invocations"])
     todo = batches([r for r in runs if r.key not in done], spec.batch_size)
     n_todo = sum(len(b) for _, b in todo)
     log(f"campaign {spec.name}: {len(runs)} runs; {len(runs) - n_todo} done before, "
-        f"{n_todo} to run in {len(todo)} batches")
+        f"{n_todo} to run in {len(todo)} batches (code {here})")
     t0 = time.perf_counter()
     failed: dict[str, str] = {}
+    interrupted = False
     if todo:
         fn = execute or run_batch
         with dask_client(scheduler, workers) as client, \
                 tqdm(total=n_todo, unit="run", disable=not progress, desc=spec.name) as bar:
             futures = {client.submit(fn, b, key=f"campaign-{k}", pure=False): (k, b)
                        for k, b in todo}
-            for fut in as_completed(futures):
-                k, b = futures[fut]
-                try:
-                    rows = fut.result()
-                except Exception as exc:  # noqa: BLE001 -- whatever a batch raised, the others go on
-                    failed[k] = f"{type(exc).__name__}: {exc}"
-                    log(f"batch {k} ({b[0].scenario.name}, {b[0].point.label}, seeds "
-                        f"{b[0].seed}..{b[-1].seed}) failed: {failed[k]}")
-                else:
-                    _write_batch(out / "batches" / f"{k}.parquet", rows)
-                bar.update(len(b))
+            try:
+                for fut in as_completed(futures):
+                    k, b = futures[fut]
+                    try:
+                        rows = fut.result()
+                        theirs = {r.get("code_version") for r in rows}
+                        if theirs != {here}:
+                            raise CampaignError(f"the worker ran other code (version "
+                                                f"{', '.join(map(str, theirs))}; the client's "
+                                                f"is {here}): install the same on every worker")
+                    except Exception as exc:  # noqa: BLE001 -- whatever a batch raised, the others go on
+                        failed[k] = f"{type(exc).__name__}: {exc}"
+                        log(f"batch {k} ({b[0].scenario.name}, {b[0].point.label}, seeds "
+                            f"{b[0].seed}..{b[-1].seed}) failed: {failed[k]}")
+                    else:
+                        _write_batch(out / "batches" / f"{k}.parquet", rows)
+                    bar.update(len(b))
+            except KeyboardInterrupt:
+                interrupted = True
+                client.cancel(list(futures))
     wall = time.perf_counter() - t0
-    manifest["invocations"].append({"runs": n_todo, "wall_s": round(wall, 3),
+    n_run = len(set(keys) & _done(out).keys()) - len(done)  # the runs this invocation kept
+    manifest["invocations"].append({"runs": n_run, "wall_s": round(wall, 3),
                                     "scheduler": scheduler, "workers": workers,
+                                    "code_version": here, "interrupted": interrupted,
                                     "failed_batches": sorted(failed)})
     (out / "campaign.json").write_text(json.dumps(manifest, indent=2) + "\n")
+    summary = _finish(out, spec, keys, wall, manifest["invocations"])
+    c = summary["campaign"]
+    if interrupted:
+        raise CampaignInterrupted(
+            f"interrupted: {c['runs']} of {len(runs)} runs done, kept in {out / 'batches'}; "
+            "summary.json covers them (complete: false). Run the same command again to finish")
     if failed:
         raise CampaignError(
             f"{len(failed)} of {len(todo)} batches failed (first: {next(iter(failed.values()))});"
-            f" the {len(todo) - len(failed)} others are kept in {out / 'batches'}; run the same "
-            "command again to retry only the failed ones")
-    table = _assemble(out, [r.key for r in runs])
-    summary = summarize(table.to_pylist(), spec, wall_s=wall,
-                        invocations=manifest["invocations"])
+            f" the {len(todo) - len(failed)} others are kept in {out / 'batches'} and summarised "
+            "(complete: false); run the same command again to retry only the failed ones")
+    return summary
+
+
+def _finish(out: Path, spec: CampaignSpec, keys: list[str], wall: float,
+            invocations: list[dict]) -> dict:
+    """runs.parquet, summary.json and the figures of the spec's runs done so far."""
+    from turbojet.campaign.evidence import summarize, write_figures
+
+    rows = _assemble(out, keys).to_pylist() if list((out / "batches").glob("*.parquet")) else []
+    summary = summarize(rows, spec, wall_s=wall, invocations=invocations)
+    versions: dict[str, int] = {}
+    for r in rows:
+        versions[str(r.get("code_version"))] = versions.get(str(r.get("code_version")), 0) + 1
+    summary["campaign"].update(complete=len(rows) == len(keys), runs_in_spec=len(keys),
+                               code_versions=versions)
     write_figures(summary, out)
     summary["detection"].pop("delays_raw")  # every delay is in runs.parquet already
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")

@@ -4,7 +4,8 @@ The spec is a TOML file or the name of a shipped one (``table1``, ``detectabilit
 ``nominal-envelope``, ``smoke``; the folder campaigns/). Results go to --out: runs.parquet (a
 row per run), summary.json (false-alarm rate and its 95 % bound, detection probability against
 fault size, delays, J_est), figures. Run the same command again to finish an interrupted
-campaign: completed batches are kept and not run again (docs/campaigns.md).
+campaign: completed batches are kept and not run again; --summary-only summarises what is
+done; rows of other code are not mixed in (--stale; docs/campaigns.md).
 """
 
 from __future__ import annotations
@@ -29,6 +30,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--workers", type=int, default=2,
                    help="worker processes of the local cluster")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--stale", choices=("error", "rerun", "keep"), default="error",
+                   help="rows in --out computed by other code: stop (default), compute them "
+                   "again (their batch files are set aside), or keep them")
+    p.add_argument("--summary-only", action="store_true",
+                   help="run nothing: runs.parquet and summary.json of the runs done so far")
     p.set_defaults(func=run)
 
 
@@ -57,17 +63,22 @@ def resolve_spec(spec: str) -> Path:
 
 
 def run(args: argparse.Namespace) -> int:
-    from turbojet.campaign.runner import CampaignError, run_campaign
+    from turbojet.campaign.runner import CampaignError, CampaignInterrupted, run_campaign
     from turbojet.montecarlo import format_table
 
     try:
         summary = run_campaign(resolve_spec(args.spec), args.out, scheduler=args.scheduler,
-                               workers=args.workers, progress=not args.no_progress)
+                               workers=args.workers, progress=not args.no_progress,
+                               stale=args.stale, summary_only=args.summary_only)
+    except CampaignInterrupted as exc:
+        print(f"turbojet campaign: {exc}")
+        return 130
     except CampaignError as exc:
         print(f"turbojet campaign: {exc}")
         return 1
     c, fa = summary["campaign"], summary["false_alarms"]
-    print(f"{c['runs']} runs, {c['engine_hours']:.3f} engine-hours, wall "
+    part = "" if c["complete"] else f" of {c['runs_in_spec']} (not complete)"
+    print(f"{c['runs']} runs{part}, {c['engine_hours']:.3f} engine-hours, wall "
           f"{c['wall_s_this_invocation']:.1f} s this time ({c['wall_s_total']:.1f} s in all)")
     for what in ("all_runs", "nominal_runs"):
         r = fa[what]
