@@ -19,7 +19,7 @@ S biases, each evaluated on S, and CFI compares S with its fault-free copy.
 from __future__ import annotations
 
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from tqdm import tqdm
@@ -30,7 +30,8 @@ from turbojet.runs import offline_run
 from turbojet_shared.model import SENSORS, load_model
 from turbojet_shared.scenario import Scenario, load_scenario
 
-__all__ = ["PAPER_TABLE1", "cfi", "j_est", "j_est_batch", "j_est_one", "monte_carlo"]
+__all__ = ["PAPER_TABLE1", "cfi", "j_est", "j_est_batch", "j_est_channels", "j_est_one",
+           "monte_carlo"]
 
 #: Han (2023) Table 1: mean (std) over 50 runs.
 PAPER_TABLE1 = {
@@ -51,6 +52,9 @@ class Job:
     scenario: Scenario | None = None  # None: the channel's paper scenario
     plant: PlantOptions = DEFAULT_PLANT
     seeds: tuple[int, ...] = ()  # a batch: these seeds at once (empty: ``seed`` alone)
+    #: channels computed from the same runs (one scenario: ``paper-sensor-RPM`` gives RPM and
+    #: CFI; a given scenario all its channels); empty: ``channel`` alone
+    channels: tuple[str, ...] = ()
 
 
 def _paper_scenario(channel: str) -> Scenario:
@@ -82,10 +86,19 @@ def j_est_one(job: Job) -> float:
 def j_est_batch(job: Job) -> list[float]:
     """J_est of the job's runs: ``seed`` alone through the one-run core, or ``seeds`` at once
     through the batched core (:func:`turbojet.runs.offline_runs`); equal to 1e-12."""
+    return j_est_channels(replace(job, channels=(job.channel,)))[job.channel]
+
+
+def j_est_channels(job: Job) -> dict[str, list[float]]:
+    """J_est of each of ``job.channels`` for the job's runs, all from one set of runs of their
+    common scenario (and, for CFI, its fault-free twins)."""
     from turbojet.runs import offline_runs
 
     cfg = job.config.model_copy(update={"sensor_fd": job.method})
-    sc = job.scenario or _paper_scenario(job.channel)
+    scenarios = {_scenario_of(job, ch).name for ch in job.channels}
+    if len(scenarios) != 1:
+        raise ValueError(f"channels {job.channels} are not computed on one scenario")
+    sc = _scenario_of(job, job.channels[0])
     t0 = min(f.onset_s for f in sc.faults)
     seeds = list(job.seeds) or [job.seed]
 
@@ -95,11 +108,19 @@ def j_est_batch(job: Job) -> list[float]:
         return offline_runs([scenario] * len(seeds), cfg, seeds=seeds, plant=job.plant)
 
     faulty = runs(sc)
-    if job.channel == "CFI":
-        clean = runs(sc.model_copy(update={"faults": []}))
-        return [cfi(f, c, t0) for f, c in zip(faulty, clean)]
+    out: dict[str, list[float]] = {}
     y0 = load_model(cfg.model_path).y0
-    return [j_est(f, job.channel, job.method, t0, y0) for f in faulty]
+    for ch in job.channels:
+        if ch == "CFI":
+            clean = runs(sc.model_copy(update={"faults": []}))
+            out[ch] = [cfi(f, c, t0) for f, c in zip(faulty, clean)]
+        else:
+            out[ch] = [j_est(f, ch, job.method, t0, y0) for f in faulty]
+    return out
+
+
+def _scenario_of(job: Job, channel: str) -> Scenario:
+    return job.scenario or _paper_scenario(channel)
 
 
 def channels_of(scenario: Scenario) -> tuple[str, ...]:
@@ -133,25 +154,33 @@ def monte_carlo(
         raise ValueError("--batch > 1 runs the paper's design model only (--ecu-model paper); "
                          "the envelope ECU runs one run at a time (--batch 1)")
     channels = CHANNELS if scenario is None else channels_of(scenario)
+    # the channels of one scenario come from the same runs (RPM and CFI: paper-sensor-RPM)
+    groups: dict[str, list[str]] = {}
+    for ch in channels:
+        groups.setdefault(scenario.name if scenario else _paper_scenario(ch).name, []).append(ch)
     seeds = [base_seed + r for r in range(runs)]
     if batch == 1:
-        jobs = [Job(m, ch, s, config, scenario, plant) for m in ("glr", "pam")
-                for ch in channels for s in seeds]
+        jobs = [Job(m, chs[0], s, config, scenario, plant, channels=tuple(chs))
+                for m in ("glr", "pam") for chs in groups.values() for s in seeds]
     else:
-        jobs = [Job(m, ch, seeds[i], config, scenario, plant, tuple(seeds[i:i + batch]))
-                for m in ("glr", "pam") for ch in channels for i in range(0, runs, batch)]
+        jobs = [Job(m, chs[0], seeds[i], config, scenario, plant, tuple(seeds[i:i + batch]),
+                    tuple(chs))
+                for m in ("glr", "pam") for chs in groups.values() for i in range(0, runs, batch)]
     with ProcessPoolExecutor(max_workers=workers) as pool:
-        it = pool.map(j_est_batch, jobs, chunksize=2 if batch == 1 else 1)
+        it = pool.map(j_est_channels, jobs, chunksize=2 if batch == 1 else 1)
         values = list(tqdm(it, total=len(jobs), disable=not progress, desc="monte carlo"))
     out: dict = {"J_est": {"glr": {}, "pam": {}}, "runs": runs, "base_seed": base_seed,
                  "scenario": "paper-sensor-<S>" if scenario is None else scenario.name,
                  "controller": config.controller, "ftc": config.ftc,
                  "plant": plant.model_dump(), "batch": batch,
                  "definition": "RMSE over t >= first onset; sensors in their units, CFI in kg/s"}
-    for job, vs in zip(jobs, values):
-        out["J_est"][job.method].setdefault(job.channel, []).extend(vs)
+    collected: dict[str, dict[str, list[float]]] = {"glr": {}, "pam": {}}
+    for job, by_channel in zip(jobs, values):
+        for ch, vs in by_channel.items():
+            collected[job.method].setdefault(ch, []).extend(vs)
     for m in ("glr", "pam"):
-        for ch, vs in out["J_est"][m].items():
+        for ch in channels:  # the channels' order, whatever the jobs'
+            vs = collected[m][ch]
             a = np.array(vs)
             out["J_est"][m][ch] = {"mean": float(a.mean()), "std": float(a.std(ddof=1)) if len(a) > 1 else 0.0}
     return out
