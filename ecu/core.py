@@ -254,7 +254,7 @@ class EcuCore:
         # -- reconstruction (Eq. 57 / 64) and control
         np.multiply(self._bias_sel, y0, out=st.y_corrected)
         np.subtract(y, st.y_corrected, out=st.y_corrected)
-        if self._unused.any():  # analytical redundancy: the model's estimate stands in
+        if np.count_nonzero(self._unused):  # analytical redundancy: the model's estimate stands in
             st.y_corrected[self._unused] = self._y_pred[self._unused]
         ftc = self.config.ftc
         # the paper's PI baseline integrates the raw RPM; "pi-rec" is PI on the reconstruction
@@ -323,7 +323,7 @@ class EcuCore:
                     u_prev: float) -> NDArray[np.float64]:
         """``y`` with the unused samples replaced by the predicted outputs plus the bias in
         use (so that after compensation the estimators see the prediction: no innovation)."""
-        if not unused.any():
+        if not np.count_nonzero(unused):
             return y
         self.actuator_fd.predict_outputs(u_prev, self._y_pred)
         self._y_pred += self._y_frame
@@ -363,7 +363,7 @@ class EcuCore:
     def _fill_status(self, st: EcuStatus, dec, u: float) -> None:
         st.fuel_cmd = u
         st.act_detected = dec.act_detected
-        st.sens_detected = bool(dec.sensor_faulty.any())
+        st.sens_detected = bool(np.count_nonzero(dec.sensor_faulty))
         if dec.isolated_sensor >= 0:
             st.isolated = Isolated(dec.isolated_sensor + 2)
         elif dec.act_detected:
@@ -386,7 +386,7 @@ class EcuCore:
         st.stat_pam[:] = self.pam.d_tau
         ftc = self.config.ftc
         act = dec.act_detected and ftc
-        sens = bool(dec.sensor_faulty.any()) and ftc
+        sens = st.sens_detected and ftc
         # honest modes: accommodation only where the controller does it (the SMC with FTC and a
         # loss it divides by), reconstruction only where the controller is fed it
         accommodating = act and self._smc is not None and st.beta_used > 0.0
@@ -398,7 +398,7 @@ class EcuCore:
         if self.config.controller == "pi":
             sens = False
         st.mode = (
-            Mode.SENSOR_FAILED if self.failure.failed.any()
+            Mode.SENSOR_FAILED if np.count_nonzero(self.failure.failed)
             else Mode.SATURATED if st.saturated
             else Mode.ACTUATOR_AND_SENSOR if act and sens
             else Mode.ACTUATOR_ACCOMMODATED if act

@@ -83,7 +83,7 @@ class SensorFailure:
         self._last[:] = y
         self.implausible[:] = bad
         self._new = (self._run >= self.fail_ticks) & ~self.failed
-        if self._new.any():
+        if np.count_nonzero(self._new):
             for i in self._where(self._new):
                 self.reason[i] = "implausible samples"
             self.failed |= self._new
@@ -98,7 +98,7 @@ class SensorFailure:
     def check_bias(self, bias: Array) -> None:
         """An estimated bias beyond ``max_bias`` is a failure, not a bias."""
         new = (np.abs(bias) > self.max_bias) & ~self.failed
-        if not new.any():
+        if not np.count_nonzero(new):
             return
         for i in self._where(new):
             self.reason[i] = f"bias estimate {bias[i]:+.3f} beyond {self.max_bias:g}"
@@ -108,4 +108,4 @@ class SensorFailure:
     def newly_failed(self) -> list:
         """Sensors that failed at this tick (after :meth:`check` and :meth:`check_bias`):
         indices (one run) or (run, sensor) pairs (a batch)."""
-        return self._where(self._new) if self._new.any() else []
+        return self._where(self._new) if np.count_nonzero(self._new) else []

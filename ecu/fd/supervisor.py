@@ -128,7 +128,7 @@ class Supervisor:
         thr_a, thr_g, thr_p = self.thr["actuator"], self.thr["glr"], self.thr["pam"]
         l_act = glr_ratio[0]
         l_sens = glr_ratio[1:]
-        best_s = int(np.argmax(l_sens))
+        best_s = int(l_sens.argmax())
         sensor_explains = l_sens[best_s] > thr_g and l_sens[best_s] > l_act
         # actuator transient: GLR says "input" now
         leads = l_act > thr_g and l_act >= l_sens[best_s]
@@ -175,7 +175,7 @@ class Supervisor:
             self._glr.reset()
             self._since_sensor = 0
         # -- PAM candidate (debounced the same way)
-        best_p = int(np.argmax(d_tau))
+        best_p = int(d_tau.argmax())
         cand_p = best_p if (d_tau[best_p] > thr_p and not o.act_transient) else -1
         self._pam.update(cand_p)
         low_p = d_tau <= self.clear_ratio * thr_p
@@ -195,7 +195,7 @@ class Supervisor:
 
     def _update_sensors(self, faulty: np.ndarray) -> None:
         o = self.out
-        if np.array_equal(faulty, o.sensor_faulty):  # almost every tick: nothing changed
+        if not np.count_nonzero(faulty ^ o.sensor_faulty):  # almost every tick: no change
             return
         for i in np.flatnonzero(faulty & ~o.sensor_faulty):
             o.events.append(("fault_detected", SENSORS[i]))
