@@ -418,3 +418,24 @@ def test_unreadable_files_raise_clm_error(tmp_path):
     with pytest.raises(ClmError):
         read_clm_config(bad)
     assert issubclass(ClmError, ValueError)
+
+
+def test_the_obem_table_is_bilinear_in_speed_and_fuel_ratio_clamped_to_its_grid():
+    """QuasiSteadyTable.rotor_rate / gas_path (read as Python lists for speed) against scipy's
+    RegularGridInterpolator on the same grid, inside and beyond the table (clamped)."""
+    from scipy.interpolate import RegularGridInterpolator
+
+    from turbojet_shared.envelope import QuasiSteadyTable
+
+    t = QuasiSteadyTable.load()
+    ndot = RegularGridInterpolator((t.rpm, t.ratio), t.ndot)
+    gas = RegularGridInterpolator((t.rpm, t.ratio), t.gas)
+    rng = np.random.default_rng(4)
+    out = np.empty(6)
+    for _ in range(300):
+        rpm = float(rng.uniform(0.8 * t.rpm[0], 1.1 * t.rpm[-1]))
+        u = float(rng.uniform(0.2, 2.0) * np.interp(rpm, t.rpm, t.u_ss))
+        r = min(max(rpm, t.rpm[0]), t.rpm[-1])
+        q = min(max(u / np.interp(r, t.rpm, t.u_ss), t.ratio[0]), t.ratio[-1])
+        assert t.rotor_rate(rpm, u) == pytest.approx(float(ndot([[r, q]])[0]), rel=1e-12, abs=1e-9)
+        np.testing.assert_allclose(t.gas_path(rpm, u, out), gas([[r, q]])[0], rtol=1e-12)

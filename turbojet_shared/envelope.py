@@ -20,7 +20,8 @@ Everything here is pure (no I/O after loading, no clock).
 from __future__ import annotations
 
 import tomllib
-from dataclasses import dataclass
+from bisect import bisect_right
+from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
 
@@ -145,6 +146,14 @@ class QuasiSteadyTable:
     gas: Array  # (n, m, 6) P2, T2, P3, T3, P4, T4
     surge_margin: Array  # (n, m) K_p
     fuel_air_ratio: Array  # (n, m)
+    #: the grids and dN/dt as Python lists: the table is read a few times a tick with scalar
+    #: arguments, where a numpy call or scalar costs ~1 us and a list index ~30 ns (the same
+    #: IEEE arithmetic, so the same values to the bit)
+    _lists: tuple = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "_lists", (self.rpm.tolist(), self.u_ss.tolist(),
+                                            self.ratio.tolist(), self.ndot.tolist()))
 
     @classmethod
     def load(cls, folder: str | Path | None = None) -> QuasiSteadyTable:
@@ -162,26 +171,26 @@ class QuasiSteadyTable:
                    np.array(raw.fuel_air_ratio))
 
     def _cell(self, rpm: float, u: float) -> tuple[int, float, int, float]:
-        g = self.rpm
+        g, u_ss, ratio, _ = self._lists
         r = min(max(rpm, g[0]), g[-1])
-        i = min(int(np.searchsorted(g, r, side="right")) - 1, len(g) - 2)
+        i = min(bisect_right(g, r) - 1, len(g) - 2)
         w = (r - g[i]) / (g[i + 1] - g[i])
-        uss = (1.0 - w) * self.u_ss[i] + w * self.u_ss[i + 1]
-        q = min(max(u / uss, self.ratio[0]), self.ratio[-1])
-        j = min(int(np.searchsorted(self.ratio, q, side="right")) - 1, len(self.ratio) - 2)
-        v = (q - self.ratio[j]) / (self.ratio[j + 1] - self.ratio[j])
+        uss = (1.0 - w) * u_ss[i] + w * u_ss[i + 1]
+        q = min(max(u / uss, ratio[0]), ratio[-1])
+        j = min(bisect_right(ratio, q) - 1, len(ratio) - 2)
+        v = (q - ratio[j]) / (ratio[j + 1] - ratio[j])
         return i, w, j, v
 
     def rotor_rate(self, rpm: float, u: float) -> float:
         """dN/dt (rpm/s) at speed ``rpm`` and fuel ``u`` (bilinear; clamped to the table)."""
-        i, w, j, v = self._cell(rpm, u)
-        t = self.ndot
-        return float((1 - w) * ((1 - v) * t[i, j] + v * t[i, j + 1])
-                     + w * ((1 - v) * t[i + 1, j] + v * t[i + 1, j + 1]))
+        i, w, j, v = self._cell(float(rpm), float(u))
+        t0, t1 = self._lists[3][i], self._lists[3][i + 1]
+        return ((1 - w) * ((1 - v) * t0[j] + v * t0[j + 1])
+                + w * ((1 - v) * t1[j] + v * t1[j + 1]))
 
     def gas_path(self, rpm: float, u: float, out: Array) -> Array:
         """The six gas-path states at (rpm, u) into ``out`` (bilinear; clamped to the table)."""
-        i, w, j, v = self._cell(rpm, u)
+        i, w, j, v = self._cell(float(rpm), float(u))
         t = self.gas
         np.multiply(t[i, j], (1 - w) * (1 - v), out=out)
         out += ((1 - w) * v) * t[i, j + 1]
