@@ -11,11 +11,11 @@ re-arming methods of one run, read from and applied to its row of the batch. So 
 result is the same whatever the batch it is in (tests/test_batch.py: to 1e-12), and there is
 one implementation of everything.
 
-What is batched: the estimators (the matrix work, most of a tick). What is not yet: the
-supervisor, the controllers and the core's glue run per run (their one-run code is what the
-100 Hz process needs to be fast: as numpy over N runs they cost ~10x more for one run);
-docs/campaigns.md. A batch runs the paper's design model only (the envelope schedule is one
-run's).
+What is batched: the estimators (the matrix work, most of a tick) and the plausibility checks
+(:class:`FailureRow`). What is not yet: the supervisor, the controllers and the core's glue
+run per run (their one-run code is what the 100 Hz process needs to be fast: as numpy over N
+runs they cost ~10x more for one run); docs/campaigns.md. A batch runs the paper's design
+model only (the envelope schedule is one run's).
 """
 
 from __future__ import annotations
@@ -24,7 +24,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ecu.config import EcuConfig
-from ecu.core import EcuCore, make_estimators
+from ecu.core import EcuCore, make_estimators, make_failure
 from ecu.fd.actuator import ActuatorFD
 from ecu.fd.glr import GLRBank, RobustKF
 from ecu.fd.pam import PAMFilter
@@ -32,7 +32,7 @@ from ecu.status import EcuStatus
 from turbojet_shared.model import DiscreteModel
 from turbojet_shared.scenario import Reference
 
-__all__ = ["ActuatorRow", "EcuBatch", "GLRRow", "PAMRow", "RobustKFRow"]
+__all__ = ["ActuatorRow", "EcuBatch", "FailureRow", "GLRRow", "PAMRow", "RobustKFRow"]
 
 Array = NDArray[np.float64]
 
@@ -149,6 +149,33 @@ class PAMRow(_Row):
         self.b.hold_bias(full)
 
 
+class FailureRow(_Row):
+    """One run of a batched :class:`~ecu.fd.failure.SensorFailure`. The batch judges all runs'
+    samples at once (:meth:`EcuBatch.step` calls its ``check`` before the cores prepare), so a
+    row's :meth:`check` returns that tick's judgement of its run; the bias check and the events
+    are the run's own."""
+
+    __slots__ = ("_bias",)
+
+    def __init__(self, b, r: int) -> None:
+        super().__init__(b, r)
+        self._bias = np.zeros(b.failed.shape)
+
+    @property
+    def failed(self) -> Array:
+        return self.b.failed[self.r]
+
+    def check(self, y: Array) -> Array:
+        return self.b.unused[self.r]
+
+    def check_bias(self, bias: Array) -> None:
+        self._bias[self.r] = bias  # the other rows stay 0: never beyond max_bias
+        self.b.check_bias(self._bias)
+
+    def newly_failed(self) -> list[int]:
+        return [i for r, i in self.b.newly_failed() if r == self.r]
+
+
 class EcuBatch:
     """N independent ECU cores stepped together (see the module docstring).
 
@@ -176,9 +203,11 @@ class EcuBatch:
         self.n = n
         self.estimators = make_estimators(model, config.resolved(), None, batch=n)
         act, kf, glr, pam = self.estimators
+        self.failure = make_failure(model, config.resolved(), batch=n)
         self.cores = [
             EcuCore(model, ref, config, estimators=(ActuatorRow(act, r), RobustKFRow(kf, r),
-                                                    GLRRow(glr, r), PAMRow(pam, r)))
+                                                    GLRRow(glr, r), PAMRow(pam, r)),
+                    failure=FailureRow(self.failure, r))
             for r, ref in enumerate(references)
         ]
         p = model.p
@@ -211,6 +240,7 @@ class EcuBatch:
         ``u_applied`` (N,) the fuel each plant applied (None: each core's last command).
         Returns the commands (N,) and each run's status (the cores' own objects)."""
         cores = self.cores
+        self.failure.check(y)  # every run's plausibility at once; each core reads its row
         used = [c.prepare(y[r], t, None if u_applied is None else u_applied[r])
                 for r, c in enumerate(cores)]
         for r, c in enumerate(cores):

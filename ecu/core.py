@@ -30,7 +30,7 @@ from turbojet_shared.envelope import load_envelope
 from turbojet_shared.model import SENSORS, DiscreteModel, load_model
 from turbojet_shared.scenario import Reference
 
-__all__ = ["EcuCore", "Estimators", "design_model", "make_estimators"]
+__all__ = ["EcuCore", "Estimators", "design_model", "make_estimators", "make_failure"]
 
 
 def design_model(config: EcuConfig, ts: float) -> DiscreteModel:
@@ -60,6 +60,17 @@ def make_estimators(model: DiscreteModel, config: EcuConfig, schedule: DesignSch
     )
 
 
+def make_failure(model: DiscreteModel, config: EcuConfig,
+                 batch: int | None = None) -> SensorFailure:
+    """The plausibility checks of ``config`` (resolved) for one run or a batch of runs."""
+    pl = config.plausibility
+    return SensorFailure(
+        np.array(pl.lo), np.array(pl.hi), np.array(pl.rate),
+        config.measurement_std * np.abs(model.y0), model.ts,
+        fail_ticks=pl.fail_ticks, max_bias=pl.max_bias, noise_sigmas=pl.noise_sigmas,
+        batch=batch)
+
+
 class EcuCore:
     """Pure ECU step: measurement and time in, fuel command and status out.
 
@@ -74,7 +85,8 @@ class EcuCore:
     """
 
     def __init__(self, model: DiscreteModel, reference: Reference, config: EcuConfig,
-                 *, estimators: Estimators | None = None) -> None:
+                 *, estimators: Estimators | None = None,
+                 failure: SensorFailure | None = None) -> None:
         config = config.resolved()
         rpm0 = reference.at(0.0)
         if config.ecu_model == "envelope":
@@ -142,11 +154,7 @@ class EcuCore:
         self._k = 0
         self._u_prev = sched.u0
         self._y_frame = sched.y0  # y0 of this tick's frame (view; the paper's: fixed)
-        pl = config.plausibility
-        self.failure = SensorFailure(
-            np.array(pl.lo), np.array(pl.hi), np.array(pl.rate),
-            config.measurement_std * np.abs(model.y0), model.ts,
-            fail_ticks=pl.fail_ticks, max_bias=pl.max_bias, noise_sigmas=pl.noise_sigmas)
+        self.failure = make_failure(model, config) if failure is None else failure
         self._y_use = np.zeros(model.p)  # the measurement the estimators get
         self._y_pred = np.zeros(model.p)
         self._unused = np.zeros(model.p, dtype=bool)

@@ -203,16 +203,22 @@ def test_a_batch_of_runs_gives_each_run_its_own_trace():
     commands, ticks of detection."""
     from ecu.config import EcuConfig
     from turbojet.runs import offline_run, offline_runs
-    from turbojet_shared.scenario import load_scenario
+    from turbojet_shared.scenario import Fault, load_scenario
 
     def short(name):
         sc = load_scenario(name)
         return sc.model_copy(update={"duration_s": 12.0,
                                      "faults": [f for f in sc.faults if f.onset_s < 12.0]})
 
+    # a P4 "bias" of 25 %: beyond what a bias may be (plausibility max_bias), so the sensor
+    # fails in that run and the model stands in; an RPM step of 30 %: an implausible sample
+    # (a jump faster than the rotor can), then a failure too (the batched plausibility checks)
+    broken = short("nominal").model_copy(update={"name": "broken", "faults": [
+        Fault(target="P4", kind="bias", onset_s=4.0, magnitude=0.25),
+        Fault(target="RPM", kind="bias", onset_s=7.0, magnitude=0.3)]})
     scs = [short("paper-sensor-P2"), short("paper-actuator"), short("nominal"),
-           short("paper-sensor-RPM")]
-    seeds = [3, 1, 7, 2]
+           short("paper-sensor-RPM"), broken]
+    seeds = [3, 1, 7, 2, 5]
     for cfg in (EcuConfig(), EcuConfig(sensor_fd="pam", controller="pi")):
         batch = offline_runs(scs, cfg, seeds=seeds)
         for sc, seed, cols in zip(scs, seeds, batch):
@@ -223,6 +229,8 @@ def test_a_batch_of_runs_gives_each_run_its_own_trace():
                                            equal_nan=True, err_msg=f"{sc.name} {c}")
         detected = batch[1]["act_detected"]
         assert np.nanmax(detected) == 1.0  # the loss was found in the batch, as alone
+        assert np.nanmax(batch[4]["sensors_failed"]) == 1 | 1 << 3  # RPM, P4 failed in the batch
+        assert np.nanmax(batch[0]["sensors_failed"]) == 0
 
 
 def test_a_batch_refuses_the_envelope_model():

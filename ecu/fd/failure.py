@@ -67,6 +67,8 @@ class SensorFailure:
         self._bad = np.zeros(shape, dtype=bool)
         self._jump = np.zeros(shape)
         self._new = np.zeros(shape, dtype=bool)
+        #: the mask the last :meth:`check` returned (failed or implausible)
+        self.unused = np.zeros(shape, dtype=bool)
 
     def check(self, y: Array) -> Array:
         """Judge this tick's samples; returns the mask of samples not to be used (failed or
@@ -87,7 +89,8 @@ class SensorFailure:
             for i in self._where(self._new):
                 self.reason[i] = "implausible samples"
             self.failed |= self._new
-        return self.failed | bad
+        np.logical_or(self.failed, bad, out=self.unused)
+        return self.unused
 
     def _where(self, mask: Array) -> list:
         """Sensor indices (one run) or (run, sensor) pairs of a mask."""
