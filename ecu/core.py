@@ -82,6 +82,9 @@ class EcuCore:
         RPM reference schedule (the ECU evaluates it at each tick's time).
     config:
         Controller and FD configuration.
+    estimators, failure:
+        The estimators and the plausibility checks to use (default: the core's own, one
+        run's); a batch passes each core its row views of the batched ones (:mod:`ecu.batch`).
     """
 
     def __init__(self, model: DiscreteModel, reference: Reference, config: EcuConfig,

@@ -18,6 +18,7 @@ caller), so equal seeds give equal traces.
 
 from __future__ import annotations
 
+import abc
 import enum
 import math
 from collections.abc import Sequence
@@ -97,7 +98,7 @@ class PlantBase:
     _u_applied: float = field(init=False, repr=False, default=0.0)
 
 
-class PlantBatch:
+class PlantBatch(abc.ABC):
     """N independent plant runs along a leading axis, as the offline loop steps them.
 
     The fault levels in force are ``beta`` (N,) and ``bias`` (N, p), written by the caller
@@ -139,11 +140,13 @@ class PlantBatch:
             bad = self.beta[~((self.beta >= 0.0) & (self.beta <= 1.0))][0]
             raise ValueError(f"actuator loss must be in [0, 1], got {bad}")
 
-    def reset(self) -> None:  # pragma: no cover - interface
-        raise NotImplementedError
+    @abc.abstractmethod
+    def reset(self) -> None:
+        """Every run at its start; the samples at k = 0."""
 
-    def step(self, fuel_cmd: Array) -> None:  # pragma: no cover - interface
-        raise NotImplementedError
+    @abc.abstractmethod
+    def step(self, fuel_cmd: Array) -> None:
+        """Apply ``fuel_cmd`` (N,) over one period; the samples at k + 1."""
 
 
 class LinearPlantBatch(PlantBatch):
@@ -200,7 +203,7 @@ class LinearPlantBatch(PlantBatch):
         u = self.fuel_applied
         cmd = fuel_cmd
         np.isfinite(fuel_cmd, out=self._ok)
-        if not self._ok.all():
+        if np.count_nonzero(self._ok) < self.n:
             cmd = np.where(self._ok, fuel_cmd, u)
         self.fuel.clamp_runs(cmd, u, self.ts, out=self._cmd)
         u[:] = self._cmd
