@@ -290,6 +290,8 @@ def _finish(out: Path, spec: CampaignSpec, keys: list[str], wall: float,
     from turbojet.campaign.evidence import summarize, write_figures
 
     rows = _assemble(out, keys).to_pylist() if list((out / "batches").glob("*.parquet")) else []
+    if not rows:  # no run of this spec done: no table (an old one would be another spec's)
+        (out / "runs.parquet").unlink(missing_ok=True)
     summary = summarize(rows, spec, wall_s=wall, invocations=invocations)
     versions: dict[str, int] = {}
     for r in rows:

@@ -98,6 +98,7 @@ def run(args: argparse.Namespace) -> int:
             if len(summary["table1"]) > 1:
                 print(rest)
             print(format_table(result))
+    runs = args.out / "runs.parquet"
     print(json.dumps({"out": str(args.out), "summary": str(args.out / "summary.json"),
-                      "runs": str(args.out / "runs.parquet")}))
+                      "runs": str(runs) if c["runs"] else None}))
     return 0
