@@ -17,6 +17,7 @@ WORKDIR /opt/turbojet
 COPY pyproject.toml README.md ./
 COPY dbc/ dbc/
 COPY scenarios/ scenarios/
+COPY campaigns/ campaigns/
 COPY turbojet_shared/ turbojet_shared/
 COPY turbojet/ turbojet/
 COPY ecu/ ecu/

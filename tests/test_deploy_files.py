@@ -16,6 +16,7 @@
 from __future__ import annotations
 
 import itertools
+import os
 import re
 import shutil
 import subprocess
@@ -392,8 +393,24 @@ def test_dockerfile_copy_set_builds_the_wheel(tmp_path):
         "turbojet_shared/__init__.py",
         "turbojet_shared/data/engine.toml",
         "turbojet_shared/data/turbojet.dbc",
+        "turbojet_shared/data/campaigns/table1.toml",
     ):
         assert needed in names, needed
+    # the wheel computes what this checkout computes: the same code version (a campaign
+    # mixes no rows of other code, and a cluster's workers are checked by it)
+    from turbojet.campaign.execute import code_version
+
+    site = tmp_path / "site"
+    zipfile.ZipFile(wheels[0]).extractall(site)
+    proc = subprocess.run(
+        [sys.executable, "-c", ("import turbojet, turbojet.campaign.execute as e; "
+                                "print(turbojet.__file__); print(e.code_version())")],
+        capture_output=True, text=True, timeout=120, check=False, cwd=tmp_path,
+        env={**os.environ, "PYTHONPATH": str(site)})
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    where, version = proc.stdout.split()
+    assert where.startswith(str(site))  # the wheel's copy was the one imported
+    assert version == code_version()
 
 
 def test_deployed_command_lines_parse_with_the_real_parsers():

@@ -41,19 +41,25 @@ __all__ = ["code_version", "flatten", "run_batch", "run_one"]
 Row = dict[str, Any]
 
 
-#: the packages whose files can move a run's result (their code, model data and scenarios)
+#: the packages whose files can move a run's result (their code and model data)
 _RESULT_PACKAGES = ("ecu", "plant_sim", "turbojet_shared", "turbojet")
-#: ... except what only parses arguments or prints
-_NOT_RESULTS = ("turbojet/commands/", "turbojet/cli.py", "turbojet/__main__.py")
+#: ... except what only parses arguments or prints, and the files a wheel copies in from the
+#: repository's top level (hashed where they are found instead: an editable install and a
+#: wheel of the same commit have the same version; a run's scenario is in its key already)
+_NOT_RESULTS = ("turbojet/commands/", "turbojet/cli.py", "turbojet/__main__.py",
+                "turbojet_shared/data/scenarios/", "turbojet_shared/data/campaigns/",
+                "turbojet_shared/data/turbojet.dbc")
 
 
 @cache
 def code_version() -> str:
-    """A short hash of every file of the packages that compute a run (``.py`` and data; the
-    command-line layer excepted), as installed where this runs. Two processes with the same
-    value compute the same rows; a campaign keeps rows of one code version
-    (:mod:`turbojet.campaign.runner`)."""
+    """A short hash of every file of the packages that compute a run (``.py`` and model data;
+    the command-line layer excepted) and of the DBC (the wire's quantisation), as installed
+    where this runs. Two processes with the same value compute the same rows; a campaign keeps
+    rows of one code version (:mod:`turbojet.campaign.runner`)."""
     import importlib
+
+    from turbojet_shared.wire.codec import dbc_path
 
     h = hashlib.sha256()
     for pkg in _RESULT_PACKAGES:
@@ -64,6 +70,7 @@ def code_version() -> str:
                     or rel.startswith(_NOT_RESULTS)):
                 continue
             h.update(rel.encode() + b"\0" + f.read_bytes() + b"\0")
+    h.update(b"turbojet.dbc\0" + dbc_path().read_bytes())
     return h.hexdigest()[:12]
 
 
