@@ -109,6 +109,14 @@ class ClmPlantCore(PlantBase):
         self._u_applied = self.u_trim
         self._u_eff = fuel0
 
+    def limit(self, fuel_cmd: float) -> float:
+        """Actuator limits: range clip, then slew against the last applied fuel (a non-finite
+        command holds the last applied fuel): the same limits as the linear plant's
+        (:meth:`~turbojet_shared.model.FuelLimits.clamp`)."""
+        if not math.isfinite(fuel_cmd):
+            return self._u_applied
+        return self.fuel.clamp(fuel_cmd, self._u_applied, self.ts)
+
     def gain(self) -> float:
         """The fuel-path gain over the interval starting at sample k (never below 0.05)."""
         return max(self.b_scale + self.b_drift_per_s * self.k * self.ts, 0.05)

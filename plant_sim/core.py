@@ -88,14 +88,6 @@ class PlantBase:
         """Additive bias on ``sensor`` as a fraction of its nominal value (0 clears)."""
         self.bias[SENSORS.index(sensor)] = float(fraction)
 
-    def limit(self, fuel_cmd: float) -> float:
-        """Actuator limits: range clip, then slew against the last applied fuel (a non-finite
-        command holds the last applied fuel)."""
-        if not math.isfinite(fuel_cmd):
-            return self._u_applied
-        return self.fuel.clamp(fuel_cmd, self._u_applied, self.ts)
-
-    _u_applied: float = field(init=False, repr=False, default=0.0)
 
 
 class PlantBatch(abc.ABC):
@@ -136,9 +128,9 @@ class PlantBatch(abc.ABC):
 
     def check_levels(self) -> None:
         """The loss levels in force must be in [0, 1] (as :meth:`PlantBase.set_actuator_loss`)."""
-        if not np.all((self.beta >= 0.0) & (self.beta <= 1.0)):
-            bad = self.beta[~((self.beta >= 0.0) & (self.beta <= 1.0))][0]
-            raise ValueError(f"actuator loss must be in [0, 1], got {bad}")
+        ok = (self.beta >= 0.0) & (self.beta <= 1.0)
+        if np.count_nonzero(ok) < self.n:
+            raise ValueError(f"actuator loss must be in [0, 1], got {self.beta[~ok][0]}")
 
     @abc.abstractmethod
     def reset(self) -> None:
@@ -199,6 +191,7 @@ class LinearPlantBatch(PlantBatch):
 
     def step(self, fuel_cmd: Array) -> None:
         """Apply ``fuel_cmd`` (N,) (g/s, absolute) over one period; the samples at k + 1."""
+        self.check_levels()
         # 1. actuator limits (a non-finite command holds the last applied fuel)
         u = self.fuel_applied
         cmd = fuel_cmd
@@ -300,7 +293,6 @@ class PlantCore(PlantBase):
         self._run.bias[0] = self.bias
         self.bias = self._run.bias[0]  # a view: writes to it are the run's levels
         self._cmd = np.empty(1)
-        self._u_applied = m.u0
 
     # -- stepping --------------------------------------------------------------------------
     def reset(self) -> PlantSample:
@@ -319,13 +311,12 @@ class PlantCore(PlantBase):
 
     def _sample(self) -> PlantSample:
         run = self._run
-        self._u_applied = float(run.fuel_applied[0])
         return PlantSample(
             k=self.k,
             y_meas=run.y_meas[0],
             x_true=run.x_true[0],
             beta=self.beta,
             bias=self.bias,
-            fuel_applied=self._u_applied,
+            fuel_applied=float(run.fuel_applied[0]),
             fuel_effective=float(run.fuel_effective[0]),
         )

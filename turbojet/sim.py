@@ -183,7 +183,6 @@ def _closed_loop(scenarios, config, seeds, plant, quantize_meas, quantize_cmd, o
             plants.bias[r] = fs.bias
         data[:, i_beta, k] = plants.beta
         data[:, i_cmd, k] = u_cmd
-        plants.check_levels()
         plants.step(u_cmd)
         data[:, i_app, k] = plants.fuel_applied  # applied over [k, k+1)
     return traces

@@ -39,6 +39,7 @@ import logging
 import os
 import re
 import time
+from collections import Counter
 from collections.abc import Callable
 from contextlib import contextmanager
 from pathlib import Path
@@ -148,13 +149,11 @@ def _stale(done: dict, keys: set[str], here: str, out: Path, policy: str) -> set
     """The spec's runs done by other code: an error, set aside to run again, or kept (the
     module docstring); returns the keys that count as done."""
     stale = {k for k in keys & done.keys() if done[k][0] != here}
-    ok = {k for k in keys & done.keys()} - stale
-    if not stale:
-        return ok
-    versions = sorted({str(done[k][0]) for k in stale})
-    if policy == "keep":
+    ok = (keys & done.keys()) - stale
+    if not stale or policy == "keep":
         return ok | stale
     if policy == "error":
+        versions = sorted({str(done[k][0]) for k in stale})
         raise CampaignError(
             f"{len(stale)} completed runs in {out} were computed by other code (version "
             f"{', '.join(versions)}; this code is {here}). Use a new --out, or --stale rerun to "
@@ -293,11 +292,9 @@ def _finish(out: Path, spec: CampaignSpec, keys: list[str], wall: float,
     if not rows:  # no run of this spec done: no table (an old one would be another spec's)
         (out / "runs.parquet").unlink(missing_ok=True)
     summary = summarize(rows, spec, wall_s=wall, invocations=invocations)
-    versions: dict[str, int] = {}
-    for r in rows:
-        versions[str(r.get("code_version"))] = versions.get(str(r.get("code_version")), 0) + 1
+    versions = Counter(str(r.get("code_version")) for r in rows)
     summary["campaign"].update(complete=len(rows) == len(keys), runs_in_spec=len(keys),
-                               code_versions=versions)
+                               code_versions=dict(versions))
     write_figures(summary, out)
     summary["detection"].pop("delays_raw")  # every delay is in runs.parquet already
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
