@@ -510,6 +510,37 @@ def test_monitor_state_names_faults_and_times_frames():
     assert "P2 bias (isolated)" in text and "mac 2" in text and "drill active" in text
 
 
+def test_monitor_snapshot_never_crops(monkeypatch):
+    """A loaded host's timing figures (seven digits), long counts and a long log path make the
+    dashboard wider than --width: the plain-text snapshot is printed at its natural width, every
+    label whole (no wrapped "actuator loss", no "sample-..."), whatever COLUMNS/LINES say."""
+    from turbojet.monitor import MonitorState, render_text
+
+    monkeypatch.setenv("COLUMNS", "80")
+    monkeypatch.setenv("LINES", "3")
+    st = MonitorState()
+    st.add("PLANT_SENS_RPM", {"Tick": 799, "FailSafe": 1, "DrillActive": 1, "Rpm": 27900.0}, 8.0)
+    st.add("PLANT_TRUTH_FAULT_A", {"BetaTrue": 0.2, "BiasRPM": 0.0, "BiasP2": 0.02}, 8.0)
+    st.add("ECU_STATUS", {"Mode": 2, "RpmRef": 28000.0, "Isolated": 1, "ActFaultDetected": 1,
+                          "SensFaultDetected": 1, "SensorFdMethod": 0}, 8.0)
+    for h in st.timing.values():
+        h.record_us(1.0)
+        h.record_us(60_000_000.0)
+    counts = {"rx": 123_456_789, "accepted": 123_456_000,
+              "rejected": {"mac": 100_000, "freshness": 12_345, "counter": 999}}
+    source = "replay /tmp/pytest-of-root/pytest-1234/lockstep0/run/a-long-folder-name/bus.log"
+    for width in (40, 80, 110):
+        text = render_text(st, counts, source, width)
+        assert "\N{HORIZONTAL ELLIPSIS}" not in text
+        for words in ("actuator loss (detected)", "P2 bias", "sample->command",
+                      "command->apply", "ECU compute", "plant lateness", "rejected by cause",
+                      "mac 100000, freshness 12345, counter 999", source, "isolated ACTUATOR"):
+            assert words in text, (width, words)
+        assert len(text.splitlines()) > 30  # every table, not a header and a border
+    narrow = MonitorState()  # a frame that fits stays inside the width asked for
+    assert max(len(line) for line in render_text(narrow, {}, "x", 110).splitlines()) <= 110
+
+
 def test_run_writes_the_same_trace_columns_as_simulate(lockstep_run):
     from turbojet.trace import CSV_COLUMNS
 

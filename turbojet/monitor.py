@@ -239,13 +239,31 @@ def render(state: MonitorState, counts: dict[str, Any], source: str):
 
 def render_text(state: MonitorState, counts: dict[str, Any], source: str,
                 width: int = 110) -> str:
-    """One frame of the dashboard as plain text (``--snapshot``)."""
-    from rich.console import Console
+    """One frame of the dashboard as plain text (``--snapshot``), never cropped.
 
-    console = Console(width=width, record=True, color_system=None, force_terminal=False,
-                      file=_Null())
-    console.print(render(state, counts, source))
-    return console.export_text()
+    ``width`` is the width to fit in; a frame whose natural width is larger (long timing
+    figures from a loaded host, a long log path) is rendered at its natural width instead of
+    squeezing columns into wrapped or ellipsised cells. Nothing comes from the terminal: no
+    tty; with width and height both given rich reads neither ``COLUMNS`` nor ``LINES``.
+    """
+    from rich.console import Console
+    from rich.measure import Measurement
+
+    def console(w: int) -> Console:
+        return Console(width=w, height=_TALL, record=True, color_system=None,
+                       force_terminal=False, force_jupyter=False, file=_Null())
+
+    renderable = render(state, counts, source)
+    probe = console(_WIDE)
+    natural = Measurement.get(probe, probe.options, renderable).maximum
+    out = console(max(int(width), natural))
+    out.print(renderable, crop=False)
+    return out.export_text()
+
+
+#: The probe's width and every snapshot's height: far beyond any frame of the dashboard.
+_WIDE = 10_000
+_TALL = 10_000
 
 
 class _Null:

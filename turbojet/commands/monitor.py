@@ -39,7 +39,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--key-dir", type=Path, default=None,
                    help="the rig's output folder (its secoc.key and drill.key)")
     p.add_argument("--key-file", type=Path, default=None, help="SecOC bus key")
-    p.add_argument("--width", type=int, default=110, help="--snapshot: text width")
+    p.add_argument("--width", type=int, default=110,
+                   help="--snapshot: the width to fit in (a wider frame is printed whole, "
+                        "never cropped)")
     p.set_defaults(func=run)
 
 
