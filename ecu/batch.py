@@ -244,7 +244,7 @@ class EcuBatch:
         used = [c.prepare(y[r], t, None if u_applied is None else u_applied[r])
                 for r, c in enumerate(cores)]
         for r, c in enumerate(cores):
-            self._u_prev[r] = c._u_prev
+            self._u_prev[r] = c._u_in  # the estimators' fuel input (burner side)
             self._du_eff[r] = c._du_eff
         act, kf, glr, pam = self.estimators
         act.step(self._y_fd, self._u_prev)

@@ -13,6 +13,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 __all__ = [
     "ActuatorFDConfig",
+    "DynamicsConfig",
     "EcuConfig",
     "GLRConfig",
     "HealthConfig",
@@ -85,6 +86,18 @@ class SupervisorConfig(_Strict):
     )
     hold_max_ticks: int = Field(default=30, ge=1, le=500,
                                 description="longest hold of the sensor decisions (0.3 s)")
+    clear_beta: float | None = Field(
+        default=None, ge=0.0, lt=0.5, description="an actuator alarm also clears below l_beta "
+        "with |beta_hat - baseline| inside this (None: 0.01 envelope, off in paper mode)")
+    act_veto_max: float | None = Field(
+        default=None, gt=1.0, description="d_beta above this x l_beta is an actuator fault "
+        "whatever the GLR's sensors say (None: 20 envelope, never in paper mode)")
+    rpm_bias_fail: bool = Field(
+        default=True, description="may a bias estimate fail the RPM sensor, the controlled "
+        "variable's own? (implausible samples fail any sensor)")
+    max_failed: int | None = Field(
+        default=None, ge=1, le=5, description="most sensors a bias estimate may fail (None: 2 "
+        "envelope, 5 paper)")
 
 
 class PlausibilityConfig(_Strict):
@@ -128,6 +141,25 @@ class HealthConfig(_Strict):
                             description="lower bound of beta_hat used (more fuel than designed)")
 
 
+class DynamicsConfig(_Strict):
+    """The hardware dynamics the ECU's on-board model is given (ecu/core.py, docs/fd.md "Known
+    dynamics"): the fuel system between the metering valve and the burner (first-order lag
+    after a transport delay), and the sensors' time constants (P2/P4 transducers, the T4
+    thermocouple). Data-sheet values the ECU is told, never measured from the plant's truth;
+    ``None``: what the rig states for its plant (``turbojet``'s commands give the plant's
+    values, :func:`turbojet.sim.told_hardware`), else none (the paper's Sec. 2.2)."""
+
+    fuel_lag_s: float | None = Field(default=None, ge=0.0, le=0.5)
+    fuel_delay_s: float | None = Field(default=None, ge=0.0, le=0.1)
+    t4_lag_s: float | None = Field(default=None, ge=0.0, le=5.0)
+    p_lag_s: float | None = Field(default=None, ge=0.0, le=0.5)
+
+    def values(self) -> tuple[float, float, float, float]:
+        """(fuel lag, fuel delay, T4 lag, P lag), None taken as 0."""
+        return tuple(0.0 if v is None else v for v in  # type: ignore[return-value]
+                     (self.fuel_lag_s, self.fuel_delay_s, self.t4_lag_s, self.p_lag_s))
+
+
 class SMCConfig(_Strict):
     """Integral sliding-mode controller (Eq. 28-37, Appendix A); docs/ftc.md for each value."""
 
@@ -160,6 +192,7 @@ class EcuConfig(_Strict):
     plausibility: PlausibilityConfig = PlausibilityConfig()
     protection: ProtectionConfig = ProtectionConfig()
     smc: SMCConfig = SMCConfig()
+    dynamics: DynamicsConfig = DynamicsConfig()
     model_path: str | None = Field(default=None, description="design model file (default shipped)")
     ecu_model: Literal["paper", "envelope"] = Field(
         default="paper",
@@ -175,10 +208,16 @@ class EcuConfig(_Strict):
         ``paper`` mode, so that every result of the paper mode stays as it was; in
         ``envelope`` mode the refinements of docs/fd.md ("Over the envelope"): refined
         estimates, and a PAM window of 10 (with the paper's 5, a 1 % bias at 19 000 rpm takes
-        0.27 s to cross the threshold: P_tau cannot fall below the random-walk tuning)."""
+        0.27 s to cross the threshold: P_tau cannot fall below the random-walk tuning), and the
+        fault-state logic that clears (docs/fd.md "Faults that come and go")."""
         env = self.ecu_model == "envelope"
         pam = self.pam if self.pam.window is not None else self.pam.model_copy(
             update={"window": 10 if env else 5})
         glr = self.glr if self.glr.refine is not None else self.glr.model_copy(
             update={"refine": env})
-        return self.model_copy(update={"pam": pam, "glr": glr})
+        sv = self.supervisor
+        defaults = {"clear_beta": 0.01 if env else 0.0,
+                    "act_veto_max": 20.0 if env else float("inf"),
+                    "max_failed": 2 if env else 5}
+        sv = sv.model_copy(update={k: v for k, v in defaults.items() if getattr(sv, k) is None})
+        return self.model_copy(update={"pam": pam, "glr": glr, "supervisor": sv})

@@ -3,7 +3,10 @@
 ``EcuCore.step(y, t, u_applied)`` takes the five measured sensors (absolute units) at sample
 time ``t`` and the fuel the plant applied over the interval that ended at ``t`` (as a FADEC reads
 its metering-valve position; ``None``: its own last command), and returns the absolute fuel
-command and the tick's :class:`~ecu.status.EcuStatus`. No I/O, no clock: the offline simulator,
+command and the tick's :class:`~ecu.status.EcuStatus`. The known hardware dynamics
+(``EcuConfig.dynamics``) are part of its on-board model: the estimators get the burner-side
+fuel of the valve's (:class:`~turbojet_shared.dynamics.FuelSystem`) and the lagging sensors'
+readings completed by the model's prediction of what their lag still holds back. No I/O, no clock: the offline simulator,
 the Monte Carlo and the 100 Hz CAN process all drive this object.
 """
 
@@ -26,6 +29,7 @@ from ecu.fd.thresholds import resolved_thresholds
 from ecu.protection import Protection, load_limits
 from ecu.schedule import DesignSchedule
 from ecu.status import EcuStatus, Isolated, Mode
+from turbojet_shared.dynamics import FuelSystem, first_order_coefficient
 from turbojet_shared.envelope import load_envelope
 from turbojet_shared.model import SENSORS, DiscreteModel, load_model
 from turbojet_shared.scenario import Reference
@@ -131,6 +135,8 @@ class EcuCore:
             bias_floor=sv.bias_floor,
             clear_ratio=sv.clear_ratio,
             hold_max=sv.hold_max_ticks,
+            clear_beta=sv.clear_beta,
+            act_veto_max=sv.act_veto_max,
         )
         hc = config.health
         pc = config.protection
@@ -156,11 +162,28 @@ class EcuCore:
         self._du_eff = 0.0  # effective fuel deviation over the last interval (an input)
         self._k = 0
         self._u_prev = sched.u0
+        # -- the known hardware dynamics (docs/fd.md "Known dynamics")
+        lag, delay, t4_lag, p_lag = config.dynamics.values()
+        self.fuel_system = FuelSystem(1, model.ts, lag, delay)
+        self.fuel_system.reset(sched.u0)
+        self._fuel_buf = np.empty(1)
+        self._u_in = sched.u0  # the burner-side fuel the estimators get (u_{k-1} of Eq. 22-26)
+        taus = np.array([0.0, p_lag, 0.0, p_lag, t4_lag])
+        self._lagged = np.flatnonzero(taus > 0.0)
+        self._lag_a = np.array([first_order_coefficient(model.ts, tau) for tau in taus])
+        self._s_pred = np.zeros(model.p)  # the model's prediction of the lagging readings
+        self._y_hat = np.zeros(model.p)
+        self._y_lag = np.zeros(model.p)
+        self._s_started = False
         self._y_frame = sched.y0  # y0 of this tick's frame (view; the paper's: fixed)
         self.failure = make_failure(model, config) if failure is None else failure
         self._y_use = np.zeros(model.p)  # the measurement the estimators get
         self._y_pred = np.zeros(model.p)
         self._unused = np.zeros(model.p, dtype=bool)
+        self._fail_ok = np.ones(model.p, dtype=bool)
+        self._pam_free = np.zeros(model.p, dtype=int)  # ticks PAM's held tau may move again
+        self._pam_moving = np.zeros(model.p, dtype=bool)
+        self._bias_chk = np.zeros(model.p)
         self._x_smc = np.zeros(model.n)  # the SMC's state: deviation from its design point
 
     def _limit(self, u: float) -> float:
@@ -183,31 +206,38 @@ class EcuCore:
         one batched step of the estimators.
         """
         y_use = self.prepare(y, t, u_applied)
-        self.actuator_fd.step(self._y_fd, self._u_prev)
+        self.actuator_fd.step(self._y_fd, self._u_in)
         if self.health is not None:  # frozen while a fault or a transient is on
             dec = self.supervisor.out
             self.health.update(self.actuator_fd.beta_hat, t,
                                frozen=dec.act_detected or dec.act_transient)
         self.rkf.step(self._y_glr, self._du_eff)
-        self.glr.step(self.rkf, self._u_prev)
+        self.glr.step(self.rkf, self._u_in)
         self.pam.step(self._y_dev, self._du_eff)
         return self.conclude(y_use, t)
 
     def prepare(self, y: NDArray[np.float64], t: float,
                 u_applied: float | None = None) -> NDArray[np.float64]:
         """Phase 1 of :meth:`step`: plausibility, the frame, and the estimators' inputs
-        (``_y_fd``, ``_y_glr``, ``_y_dev``, ``_u_prev``, ``_du_eff``); returns the measurement
-        as used (implausible samples substituted)."""
+        (``_y_fd``, ``_y_glr``, ``_y_dev``, ``_u_prev``, ``_u_in``, ``_du_eff``); returns the
+        measurement as used (lag-completed, implausible samples substituted)."""
         st = self.status
         st.events.clear()
         st.k, st.t = self._k, t
         st.rpm_ref = self.reference.at(t)
         if u_applied is not None and np.isfinite(u_applied):
             self._u_prev = float(u_applied)
-        u_prev = self._u_prev
+        if self.fuel_system.active:  # the burner's fuel over the interval, as the model has it
+            self._fuel_buf[0] = self._u_prev
+            self._u_in = float(self.fuel_system.step(self._fuel_buf)[0])
+        else:
+            self._u_in = self._u_prev
+        u_prev = self._u_in
         sched = self.schedule
         if sched.scheduled:  # this tick's frame at the speed estimated last tick
             sched.update(sched.x0[0] + self.actuator_fd.x_hat[0])
+        if self._lagged.size:
+            y = self._complete_lags(y, u_prev)
         y0 = self._y0
         dec = self.supervisor.out
         # -- plausibility: a sample the engine cannot produce is replaced by the model's
@@ -233,12 +263,14 @@ class EcuCore:
         st = self.status
         sched = self.schedule
         y0 = self._y0
-        u_prev = self._u_prev
+        u_prev = self._u_prev  # the valve's position (the limit loops judge the valve)
         health = self.health
         # -- supervisor
+        beta_hat = self.actuator_fd.beta_hat
         dec = self.supervisor.step(
             self.actuator_fd.d_beta, self.glr.ratio, self.mu_acc, self.pam.d_tau,
             suppress=health is not None and health.learning,
+            beta_rel=beta_hat if health is None else health.relative(beta_hat),
         )
         if dec.accept_glr >= 0:
             self._accept_glr(dec.accept_glr)
@@ -252,12 +284,19 @@ class EcuCore:
             np.add(self.mu_acc, self.glr.residual(self._delta), out=self.mu_ref)
         else:
             self.mu_ref[:] = self.mu_acc
-        self.failure.check_bias(
-            self.mu_ref if self.config.sensor_fd == "glr" else self.pam.tau_hat * dec.sensor_faulty)
+        np.multiply(self.mu_ref if self.config.sensor_fd == "glr" else self.pam.tau_hat,
+                    self._bias_fail_allowed(dec), out=self._bias_chk)
+        if self.config.sensor_fd != "glr":
+            self._bias_chk *= dec.sensor_faulty
+        self.failure.check_bias(self._bias_chk)
         for i in self.failure.newly_failed():
             self._fail(i, st)
-        if self.refine:  # an isolated sensor's tau is a bias state from now on
-            self.pam.hold_bias(dec.sensor_faulty & ~self.failure.failed)
+        if self.refine:  # an isolated sensor's tau is a bias state from now on ...
+            if dec.accept_glr >= 0:  # ... until the GLR sees that sensor change again: its
+                self._pam_free[dec.accept_glr] = self.config.supervisor.holdoff_ticks  # tau
+            np.greater(self._pam_free, 0, out=self._pam_moving)  # random-walks for a while
+            self._pam_free -= self._pam_moving
+            self.pam.hold_bias(dec.sensor_faulty & ~self.failure.failed & ~self._pam_moving)
         if self.config.sensor_fd == "glr":
             self._bias_sel[:] = self.mu_ref
         else:
@@ -306,6 +345,21 @@ class EcuCore:
         self._k += 1
         return u, st
 
+    def _bias_fail_allowed(self, dec) -> NDArray[np.bool_]:
+        """The sensors a bias estimate beyond the plausible may fail this tick: none while an
+        actuator fault is detected or its transient holds the sensor decisions (the deviation
+        is the actuator's), none once ``max_failed`` sensors have failed (analytical redundancy
+        never replaces every sensor), and the RPM sensor -- the controlled variable's own --
+        only where ``rpm_bias_fail`` allows (implausible samples fail any sensor)."""
+        ok = self._fail_ok
+        sv = self.config.supervisor
+        ok[:] = not (dec.act_detected or dec.act_transient)
+        if np.count_nonzero(self.failure.failed) >= sv.max_failed:
+            ok[:] = False
+        if not sv.rpm_bias_fail:
+            ok[0] = False
+        return ok
+
     def _authority(self, st: EcuStatus, effectiveness: float) -> None:
         """SATURATED: the reference is beyond the speed the fuel can hold (the metering limit
         at the effectiveness in use, the overspeed limit); ``achievable_rpm`` is that speed."""
@@ -330,6 +384,25 @@ class EcuCore:
         return min(max(self.actuator_fd.beta_hat, self.config.health.beta_min),
                    self.config.smc.beta_max)
 
+    def _complete_lags(self, y: NDArray[np.float64], u_in: float) -> NDArray[np.float64]:
+        """A lagging sensor's reading plus what its lag still holds back, by the model: the
+        prediction y_hat of this tick (before the update) and its lagged image s_hat (the same
+        first-order lag, s_hat[k] = a s_hat[k-1] + (1 - a) y_hat[k]) give
+        y_c = y + (y_hat - s_hat) on the lagging channels. A bias (added after the lag) passes
+        unchanged; the engine's transients come through as fast as the model's prediction."""
+        yh = self.actuator_fd.predict_outputs(u_in, self._y_hat)
+        yh += self._y_frame
+        lag, a = self._lagged, self._lag_a[self._lagged]
+        if not self._s_started:
+            self._s_pred[lag] = yh[lag]
+            self._s_started = True
+        else:
+            self._s_pred[lag] = a * self._s_pred[lag] + (1.0 - a) * yh[lag]
+        out = self._y_lag
+        out[:] = y
+        out[lag] += yh[lag] - self._s_pred[lag]
+        return out
+
     def _substitute(self, y: NDArray[np.float64], unused: NDArray[np.bool_],
                     u_prev: float) -> NDArray[np.float64]:
         """``y`` with the unused samples replaced by the predicted outputs plus the bias in
@@ -353,7 +426,7 @@ class EcuCore:
         self.pam.reset_tau(mask)
         self._bias_sel[i] = 0.0
         self._unused[i] = True
-        self.actuator_fd.predict_outputs(self._u_prev, self._y_pred)
+        self.actuator_fd.predict_outputs(self._u_in, self._y_pred)
         self._y_pred += self._y_frame
         st.events.append(("sensor_failed", SENSORS[i]))
 

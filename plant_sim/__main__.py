@@ -19,6 +19,7 @@ from pydantic import ValidationError
 from turbojet_shared.bus import SPEC_HELP, environ_bus_default
 from turbojet_shared.cliargs import (
     HelpFormatter,
+    add_hardware_options,
     add_version,
     bus_arg,
     cpus_arg,
@@ -57,6 +58,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--b-scale", type=positive_float_arg, default=1.0, metavar="X",
                    help="fuel-path gain of the plant (default 1): linear, B and D times X; "
                    "clm, the fuel reaching the burner times X")
+    add_hardware_options(p, prefix="")
     p.add_argument("--duration", type=nonnegative_float_arg, default=None, metavar="S",
                    help="seconds of samples (default: the scenario's; 0: until signalled)")
     p.add_argument("--lockstep-timeout", type=positive_float_arg, default=5.0, metavar="S",
@@ -110,6 +112,7 @@ def main(argv: list[str] | None = None) -> int:
         from plant_sim.build import PlantOptions
         from plant_sim.frames import DrillState
         from plant_sim.process import PlantLoop, PlantProcess, receive_ids
+        from turbojet_shared.cliargs import hardware_conditions
         from turbojet_shared.wire.check import check_contract
 
         duration = scenario.duration_s if args.duration is None else args.duration
@@ -117,7 +120,8 @@ def main(argv: list[str] | None = None) -> int:
         loop = PlantLoop(scenario, args.seed,
                          DrillState(enabled=args.drills, arm_window_s=args.arm_window),
                          plant=PlantOptions(model=args.model, b_scale=args.b_scale,
-                                            b_drift_per_min=args.b_drift))
+                                            b_drift_per_min=args.b_drift,
+                                            conditions=hardware_conditions(args)))
         check_contract(loop.core.fuel)
         ids = receive_ids()
     except (ScenarioError, ModelError, DbcError) as exc:

@@ -66,6 +66,8 @@ _T_STD = 288.15  # K, reference of corrected flow and speed
 _P_STD = 101325.0  # Pa
 _OMEGA2 = (2.0 * math.pi / 60.0) ** 2  # (rad/s per rpm)^2, paper Eq. 8
 _NUMERIC = (ValueError, ZeroDivisionError, OverflowError)
+#: component health parameters (:meth:`ComponentLevelModel.set_health`)
+HEALTH_PARAMS = ("etac", "flowc", "etat", "flowt")
 _MAX_SUBSTEPS = 50_000  # step() integrates at most this many sub-steps (1000 s at 20 ms)
 
 
@@ -617,6 +619,28 @@ class ComponentLevelModel:
         self._area = 1.0
         self._area = m3 / self._nozzle_flow(p4, t4, cp4 / (cp4 - R))
         self.nozzle_area = self._area
+        # the healthy engine's map scalars (set_health scales them)
+        self._healthy = (self._ws1, self._wch1, self._etan1, self._tetan, self.s_flow_t)
+        self.health = dict.fromkeys(HEALTH_PARAMS, 0.0)
+
+    def set_health(self, etac: float = 0.0, flowc: float = 0.0, etat: float = 0.0,
+                   flowt: float = 0.0) -> None:
+        """Component health as fractional changes of the map scalars (GSP's and T-MATS's
+        health parameters): compressor efficiency ``etac`` (the polytropic-efficiency island
+        times 1 + etac), compressor flow capacity ``flowc`` (every speed line's corrected flow,
+        surge and choke lines included, times 1 + flowc), turbine efficiency ``etat`` and
+        flow capacity ``flowt``. 0 everywhere: the calibrated (healthy) engine; wear is
+        negative. The steady states and the operating line move; the design point data do not.
+        """
+        for name, v in (("etac", etac), ("flowc", flowc), ("etat", etat), ("flowt", flowt)):
+            if not (math.isfinite(v) and -0.5 < v < 0.5):
+                raise ClmError(f"health {name} must be a finite fraction in (-0.5, 0.5), got {v}")
+        ws1, wch1, etan1, tetan, sft = self._healthy
+        self._ws1, self._wch1 = ws1 * (1.0 + flowc), wch1 * (1.0 + flowc)
+        self._etan1 = etan1 * (1.0 + etac)
+        self._tetan = tetan * (1.0 + etat)
+        self.s_flow_t = sft * (1.0 + flowt)
+        self.health = {"etac": etac, "flowc": flowc, "etat": etat, "flowt": flowt}
 
     def _omega_raw(self, m: float, p2: float, t2: float) -> float:
         """Aerodynamic load without geometry (paper Eq. 3, combustor-inlet P in kPa and T)."""

@@ -4,17 +4,23 @@ nonlinear gas path instead of the ECU's linear design model. Pure step object (n
 Per sample k, given the fuel command u[k] (absolute, g/s), the same order as the linear
 :class:`~plant_sim.core.PlantCore`:
 
-1. actuator: clip u to the fuel limits and slew-limit it against the last applied value;
-2. fault (paper Eq. 18) and fuel-path gain: the burner receives b (1 - beta) u, where b is the
-   plant's ``b_scale`` (a metering gain unlike the ECU's design model; 1 by default), drifting
-   by ``b_drift_per_s`` per second if given (b = b_scale + drift t: wear, a slow health change);
+1. actuator: clip u to the fuel limits and slew-limit it against the last applied value, then
+   the valve faults (stuck, rate-limited; :mod:`plant_sim.hardware`);
+2. fuel system, fault (paper Eq. 18) and fuel-path gain: the burner receives b (1 - beta) u_b,
+   where u_b is the valve's fuel through the fuel system's transport delay and first-order lag
+   (the interval's mean), b the plant's ``b_scale`` (a metering gain unlike the ECU's design
+   model; 1 by default), drifting by ``b_drift_per_s`` per second if given (b = b_scale +
+   drift t: a slow change of the fuel path); the components' health (``health``, drifting by
+   ``health_drift_per_h``) scales the CLM's map scalars (:meth:`~plant_sim.clm.
+   ComponentLevelModel.set_health`);
 3. dynamics: one CLM step over Ts (gas path solved by Newton, rotor integrated; paper Sec.
    2.1-2.2), then process noise: the rotor speed receives w_N ~ N(0, (process_std RPM0)^2)
    in its state (so it is carried on, as the linear model's slow mode carries it) and the
    gas-path states white noise of the same relative size (the linear model's gas-path modes
    forget theirs within one step too);
-4. sensors: y[k+1] = x[k+1][RPM, P2, T2, P4, T4] + bias y0 + v,
-   v ~ N(0, diag(measurement_std y0)^2).
+4. sensors: y[k+1] = s(x[k+1][RPM, P2, T2, P4, T4]) + bias y0 + v,
+   v ~ N(0, diag(measurement_std y0)^2), s the sensors' own dynamics (``sensor_lags``); then
+   the gain, stuck and extra-noise faults.
 
 Noise and biases are fractions of the *paper's* nominal values (``engine.toml`` x0, y0), as for
 the linear plant, so a 2 % bias is the same number of hPa whatever the truth model. The plant
@@ -27,12 +33,14 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 
-from plant_sim.clm import ClmOutputs, ComponentLevelModel
+from plant_sim.clm import HEALTH_PARAMS, ClmOutputs, ComponentLevelModel
 from plant_sim.core import Array, EngineFlags, PlantBase, PlantSample
+from plant_sim.hardware import FuelSystem, SensorChain
 from turbojet_shared.model import SENSORS, TS, FuelLimits
 
 __all__ = ["SENSOR_STATES", "ClmPlantCore"]
@@ -74,6 +82,11 @@ class ClmPlantCore(PlantBase):
         Fuel-path gain of this plant (1: as designed).
     b_drift_per_s:
         Change of that gain per second (0: constant).
+    health, health_drift_per_h:
+        Component health (fractional map scalars: etac, flowc, etat, flowt; 0: as calibrated)
+        and its change per hour of run time.
+    fuel_lag_s, fuel_delay_s, sensor_lags:
+        The fuel system's lag and delay, the sensors' time constants (p,) (0: none).
     """
 
     clm: ComponentLevelModel
@@ -83,6 +96,11 @@ class ClmPlantCore(PlantBase):
     rpm0: float = 27000.0
     b_scale: float = 1.0
     b_drift_per_s: float = 0.0
+    health: dict[str, float] = dataclasses.field(default_factory=dict)
+    health_drift_per_h: dict[str, float] = dataclasses.field(default_factory=dict)
+    fuel_lag_s: float = 0.0
+    fuel_delay_s: float = 0.0
+    sensor_lags: Sequence[float] | None = None
     process_std: float = 0.0004
     measurement_std: float = 0.0004
     ts: float = TS
@@ -90,6 +108,13 @@ class ClmPlantCore(PlantBase):
     def __post_init__(self) -> None:
         if not (math.isfinite(self.b_scale) and self.b_scale > 0.0):
             raise ValueError(f"b_scale must be a finite number > 0, got {self.b_scale}")
+        for name in (*self.health, *self.health_drift_per_h):
+            if name not in HEALTH_PARAMS:
+                raise ValueError(f"unknown health parameter {name!r} (one of "
+                                 f"{', '.join(HEALTH_PARAMS)})")
+        self._wear = any(self.health.values()) or any(self.health_drift_per_h.values())
+        self._drifting = any(self.health_drift_per_h.values())
+        self._set_health(0.0)
         self._state0, fuel0, self._out0 = self.clm.trim(self.rpm0)
         #: the valve position that holds the trim: b u = fuel at the burner
         self.u_trim = fuel0 / self.b_scale
@@ -108,6 +133,19 @@ class ClmPlantCore(PlantBase):
         self._state = self._state0
         self._u_applied = self.u_trim
         self._u_eff = fuel0
+        self.fuel_system = FuelSystem(1, self.ts, self.fuel_lag_s, self.fuel_delay_s)
+        self.sensors = SensorChain(1, self.ts, [0.0] * len(SENSORS) if self.sensor_lags is None
+                                   else self.sensor_lags)
+        self._one = np.empty(1)
+        self._y2 = self._y.reshape(1, -1)
+
+    def _set_health(self, t: float) -> None:
+        """The components' health at run time ``t`` (s) into the CLM."""
+        if not self._wear and t > 0.0:
+            return
+        h = {name: self.health.get(name, 0.0) + self.health_drift_per_h.get(name, 0.0) * t / 3600.0
+             for name in HEALTH_PARAMS}
+        self.clm.set_health(**h)
 
     def limit(self, fuel_cmd: float) -> float:
         """Actuator limits: range clip, then slew against the last applied fuel (a non-finite
@@ -115,25 +153,39 @@ class ClmPlantCore(PlantBase):
         (:meth:`~turbojet_shared.model.FuelLimits.clamp`)."""
         if not math.isfinite(fuel_cmd):
             return self._u_applied
-        return self.fuel.clamp(fuel_cmd, self._u_applied, self.ts)
+        u = self.fuel.clamp(fuel_cmd, self._u_applied, self.ts)
+        if self.valve_stuck:
+            return self._u_applied
+        if self.valve_rate < math.inf:
+            step = self.valve_rate * self.ts
+            u = min(max(u, self._u_applied - step), self._u_applied + step)
+        return u
 
-    def gain(self) -> float:
+    def path_gain(self) -> float:
         """The fuel-path gain over the interval starting at sample k (never below 0.05)."""
         return max(self.b_scale + self.b_drift_per_s * self.k * self.ts, 0.05)
 
     def reset(self) -> PlantSample:
         """Start trimmed at ``rpm0``; return the sample at k = 0."""
         self.k = 0
+        self._set_health(0.0)
         self._state = self._state0
         self._u_applied = self.u_trim
         self._u_eff = self.u_trim * self.b_scale
+        self.fuel_system.reset(self.u_trim)
+        self.sensors.reset()
         return self._measure(self._out0, self._out0.x)
 
     def step(self, fuel_cmd: float) -> PlantSample:
         """Apply ``fuel_cmd`` (g/s, absolute) over one period; return the sample at k + 1."""
         u = self.limit(float(fuel_cmd))
         self._u_applied = u
-        self._u_eff = self.gain() * (1.0 - self.beta) * u
+        if self.fuel_system.active:
+            self._one[0] = u
+            u = float(self.fuel_system.step(self._one)[0])
+        self._u_eff = self.path_gain() * (1.0 - self.beta) * u
+        if self._drifting:
+            self._set_health(self.k * self.ts)
         state, out = self.clm.step(self._state, self._u_eff, self.ts)
         self.rng.standard_normal(out=self._noise_w)
         self._noise_w *= self._w_std
@@ -144,12 +196,22 @@ class ClmPlantCore(PlantBase):
         self.k += 1
         return self._measure(out, self._x)
 
+    def _faulty(self) -> bool:
+        return bool(np.count_nonzero(self.gain) or np.count_nonzero(self.noise)
+                    or np.count_nonzero(self.stuck) or self.sensors.stuck_before)
+
     def _measure(self, out: ClmOutputs, x: Array) -> PlantSample:
         np.take(x, SENSOR_STATES, out=self._y)
+        self.sensors.lag(self._y2)
+        y_abs = self._y2.copy() if self._faulty() else None
         self._y += self._y0 * self.bias
         self.rng.standard_normal(out=self._noise_v)
+        draws = self._noise_v.copy() if y_abs is not None else None
         self._noise_v *= self._v_std
         self._y += self._noise_v
+        if y_abs is not None:
+            self.sensors.faults(self._y2, self.gain[None], self.stuck[None], self.noise[None],
+                                y_abs, draws[None], self._v_std[None], self._y0[None])
         if x is not self._x:
             self._x[:] = x
         return PlantSample(

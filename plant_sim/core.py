@@ -3,12 +3,15 @@
 Per sample k the plant holds the deviation state x[k] and, given the fuel command u[k]
 (absolute, g/s), does:
 
-1. actuator: clip u to [fuel.min, fuel.max] and slew-limit it against the last applied value;
-2. fault (paper Eq. 18): the engine receives the effective fuel (1 - beta) * u;
+1. actuator: clip u to [fuel.min, fuel.max] and slew-limit it against the last applied value
+   (then the valve faults: stuck, rate-limited; :mod:`plant_sim.hardware`);
+2. fault (paper Eq. 18): the engine receives the effective fuel (1 - beta) * u (u through the
+   fuel system's delay and lag when the run has one: the interval's mean burner fuel);
 3. dynamics (paper Eq. 15): x[k+1] = Phi x[k] + Gamma du_eff[k] + w[k],
    du_eff = (1 - beta) u - u0,  w ~ N(0, diag(process_std * |x0|)^2);
 4. sensors (paper Eq. 16 with Eq. 40): y[k+1] = y0 + C x[k+1] + D du_eff[k]
-   + bias * y0 + v,  v ~ N(0, diag(measurement_std * |y0|)^2).
+   + bias * y0 + v,  v ~ N(0, diag(measurement_std * |y0|)^2) (the sensors' own lags act on
+   y0 + C x + D du_eff; gain, stuck and extra-noise faults on the reading).
 
 The feed-through uses the fuel applied over the interval that ends at the sample, matching the
 paper's filters, which subtract D u[k-1] from y[k] (Eq. 25, 43). All values leaving the plant
@@ -27,7 +30,9 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
+from plant_sim.hardware import FuelSystem, SensorChain, valve
 from turbojet_shared.model import SENSORS, STATES, DiscreteModel, FuelLimits
+from turbojet_shared.scenario import FaultSchedule
 
 __all__ = ["EngineFlags", "LinearPlantBatch", "PlantBase", "PlantBatch", "PlantCore", "PlantRows",
            "PlantSample"]
@@ -72,6 +77,12 @@ class PlantBase:
     beta: float = 0.0
     bias: Array = field(default_factory=lambda: np.zeros(len(SENSORS)))
     k: int = 0
+    #: the other fault levels (:class:`~turbojet_shared.scenario.FaultSchedule`)
+    gain: Array = field(default_factory=lambda: np.zeros(len(SENSORS)))
+    stuck: NDArray[np.bool_] = field(default_factory=lambda: np.zeros(len(SENSORS), bool))
+    noise: Array = field(default_factory=lambda: np.zeros(len(SENSORS)))
+    valve_stuck: bool = False
+    valve_rate: float = math.inf
 
     #: set by subclasses: actuator limits, sampling period, fuel at the start (trim)
     fuel: FuelLimits = field(init=False, repr=False)
@@ -88,13 +99,25 @@ class PlantBase:
         """Additive bias on ``sensor`` as a fraction of its nominal value (0 clears)."""
         self.bias[SENSORS.index(sensor)] = float(fraction)
 
+    def set_levels(self, fs: FaultSchedule) -> None:
+        """Every fault level of a schedule (after its ``advance``) beyond the loss: biases,
+        gains, stuck and noisy sensors, a stuck or rate-limited valve. The loss is set with
+        :meth:`set_actuator_loss` (it acts over the interval that starts at the sample)."""
+        self.bias[:] = fs.bias
+        self.gain[:] = fs.gain
+        self.stuck[:] = fs.stuck
+        self.noise[:] = fs.noise
+        self.valve_stuck, self.valve_rate = fs.valve_stuck, fs.valve_rate
+
 
 
 class PlantBatch(abc.ABC):
     """N independent plant runs along a leading axis, as the offline loop steps them.
 
-    The fault levels in force are ``beta`` (N,) and ``bias`` (N, p), written by the caller
-    before each :meth:`step`; after :meth:`reset` or :meth:`step` the sample of every run is in
+    The fault levels in force are ``beta`` (N,) and ``bias`` (N, p), and beyond the paper's
+    ``gain``, ``stuck``, ``noise`` (N, p), ``valve_stuck`` and ``valve_rate`` (N,) (a
+    :class:`~turbojet_shared.scenario.FaultSchedule`'s, :meth:`set_levels`), written by the
+    caller before each :meth:`step`; after :meth:`reset` or :meth:`step` the sample of every run is in
     ``y_meas`` (N, p), ``x_true`` (N, n), ``fuel_applied``, ``fuel_effective``,
     ``surge_margin``, ``thrust_n`` (N,) and ``flags`` (N,) (buffers: copy what is kept beyond
     the next step). ``u_trim`` (N,): each run's fuel at the start.
@@ -118,6 +141,11 @@ class PlantBatch(abc.ABC):
         self.n, self.k = n, 0
         self.beta = np.zeros(n)
         self.bias = np.zeros((n, p))
+        self.gain = np.zeros((n, p))
+        self.stuck = np.zeros((n, p), dtype=bool)
+        self.noise = np.zeros((n, p))
+        self.valve_stuck = np.zeros(n, dtype=bool)
+        self.valve_rate = np.full(n, math.inf)
         self.y_meas = np.empty((n, p))
         self.x_true = np.empty((n, n_states))
         self.fuel_applied = np.empty(n)
@@ -125,6 +153,14 @@ class PlantBatch(abc.ABC):
         self.surge_margin = np.full(n, math.nan)
         self.thrust_n = np.full(n, math.nan)
         self.flags = np.zeros(n, dtype=np.int64)
+
+    def set_levels(self, r: int, fs: FaultSchedule) -> None:
+        """Run ``r``'s levels beyond the loss from a schedule (as :meth:`PlantBase.set_levels`)."""
+        self.bias[r] = fs.bias
+        self.gain[r] = fs.gain
+        self.stuck[r] = fs.stuck
+        self.noise[r] = fs.noise
+        self.valve_stuck[r], self.valve_rate[r] = fs.valve_stuck, fs.valve_rate
 
     def check_levels(self) -> None:
         """The loss levels in force must be in [0, 1] (as :meth:`PlantBase.set_actuator_loss`)."""
@@ -155,14 +191,22 @@ class LinearPlantBatch(PlantBatch):
     process_std, measurement_std:
         Noise standard deviations as fractions of each state's / sensor's nominal value (one
         for all runs, or one per run).
+    fuel_lag_s, fuel_delay_s, sensor_lags:
+        The fuel system's lag and delay and the sensors' time constants (p,) (0: none, the
+        paper's plant; :mod:`plant_sim.hardware`), the same for all runs.
     """
 
     def __init__(self, model: DiscreteModel, rngs: Sequence[np.random.Generator],
                  process_std: float | Sequence[float] = 0.0004,
-                 measurement_std: float | Sequence[float] = 0.0004) -> None:
+                 measurement_std: float | Sequence[float] = 0.0004, *,
+                 fuel_lag_s: float = 0.0, fuel_delay_s: float = 0.0,
+                 sensor_lags: Sequence[float] | None = None) -> None:
         m = self.model = model
         n = len(rngs)
         self._buffers(n, m.n)
+        self.fuel_system = FuelSystem(n, m.ts, fuel_lag_s, fuel_delay_s)
+        self.sensors = SensorChain(n, m.ts, [0.0] * m.p if sensor_lags is None else sensor_lags)
+        self._y_abs = np.empty((n, m.p))
         self.rngs = list(rngs)
         self.fuel, self.ts = m.fuel, m.ts
         self.u_trim = np.full(n, m.u0)
@@ -187,6 +231,8 @@ class LinearPlantBatch(PlantBatch):
         self._x[:] = 0.0
         self.fuel_applied[:] = self.model.u0
         self.fuel_effective[:] = self.model.u0
+        self.fuel_system.reset(self.model.u0)
+        self.sensors.reset()
         self._measure()
 
     def step(self, fuel_cmd: Array) -> None:
@@ -199,10 +245,12 @@ class LinearPlantBatch(PlantBatch):
         if np.count_nonzero(self._ok) < self.n:
             cmd = np.where(self._ok, fuel_cmd, u)
         self.fuel.clamp_runs(cmd, u, self.ts, out=self._cmd)
+        if np.count_nonzero(self.valve_stuck) or np.isfinite(self.valve_rate).any():
+            valve(self._cmd, u, self.valve_stuck, self.valve_rate, self.ts, out=self._cmd)
         u[:] = self._cmd
-        # 2. loss of effectiveness (Eq. 18)
+        # 2. loss of effectiveness (Eq. 18) of the fuel the burner gets
         np.subtract(1.0, self.beta, out=self.fuel_effective)
-        self.fuel_effective *= u
+        self.fuel_effective *= self.fuel_system.step(u) if self.fuel_system.active else u
         # 3. x[k+1] = Phi x[k] + Gamma du + w   (in place, no allocation)
         np.subtract(self.fuel_effective, self.model.u0, out=self._du)
         np.matvec(self._phi, self._x, out=self._xn)
@@ -223,13 +271,21 @@ class LinearPlantBatch(PlantBatch):
         np.matvec(self._c, self._x, out=y)
         np.multiply(self._d, self._du[:, None], out=tmp)
         y += tmp
+        self.sensors.lag(y)
+        np.add(self._y0, y, out=self._y_abs)  # the (lagged) true reading, absolute
         np.add(1.0, self.bias, out=tmp)
         tmp *= self._y0
         y += tmp
         for r, rng in enumerate(self.rngs):
             rng.standard_normal(out=self._noise_v[r])
+        faulty = (np.count_nonzero(self.gain) or np.count_nonzero(self.noise)
+                  or np.count_nonzero(self.stuck) or self.sensors.stuck_before)
+        draws = self._noise_v.copy() if faulty else None
         self._noise_v *= self._v_std
         y += self._noise_v
+        if faulty:
+            self.sensors.faults(y, self.gain, self.stuck, self.noise, self._y_abs, draws,
+                                self._v_std, self._y0)
         np.add(self._x0, self._x, out=self.x_true)
 
 
@@ -251,16 +307,23 @@ class PlantRows(PlantBatch):
         self.thrust_n[r] = s.thrust_n
         self.flags[r] = int(s.flags)
 
+    def _give(self, r: int, c: PlantBase) -> None:
+        c.bias[:] = self.bias[r]
+        c.gain[:] = self.gain[r]
+        c.stuck[:] = self.stuck[r]
+        c.noise[:] = self.noise[r]
+        c.valve_stuck, c.valve_rate = bool(self.valve_stuck[r]), float(self.valve_rate[r])
+
     def reset(self) -> None:
         self.k = 0
         for r, c in enumerate(self.cores):
-            c.bias[:] = self.bias[r]
+            self._give(r, c)
             self._take(r, c.reset())
 
     def step(self, fuel_cmd: Array) -> None:
         for r, c in enumerate(self.cores):
             c.set_actuator_loss(float(self.beta[r]))
-            c.bias[:] = self.bias[r]
+            self._give(r, c)
             self._take(r, c.step(float(fuel_cmd[r])))
         self.k += 1
 
@@ -285,13 +348,22 @@ class PlantCore(PlantBase):
     rng: np.random.Generator
     process_std: float = 0.0004
     measurement_std: float = 0.0004
+    fuel_lag_s: float = 0.0
+    fuel_delay_s: float = 0.0
+    sensor_lags: Sequence[float] | None = None
 
     def __post_init__(self) -> None:
         m = self.model
         self.fuel, self.ts, self.u_trim = m.fuel, m.ts, m.u0
-        self._run = LinearPlantBatch(m, [self.rng], self.process_std, self.measurement_std)
-        self._run.bias[0] = self.bias
-        self.bias = self._run.bias[0]  # a view: writes to it are the run's levels
+        self._run = LinearPlantBatch(m, [self.rng], self.process_std, self.measurement_std,
+                                     fuel_lag_s=self.fuel_lag_s, fuel_delay_s=self.fuel_delay_s,
+                                     sensor_lags=self.sensor_lags)
+        run = self._run
+        run.bias[0], run.gain[0], run.stuck[0], run.noise[0] = (self.bias, self.gain,
+                                                                self.stuck, self.noise)
+        # views: writes to them are the run's levels
+        self.bias, self.gain, self.stuck, self.noise = (run.bias[0], run.gain[0], run.stuck[0],
+                                                        run.noise[0])
         self._cmd = np.empty(1)
 
     # -- stepping --------------------------------------------------------------------------
@@ -304,6 +376,7 @@ class PlantCore(PlantBase):
     def step(self, fuel_cmd: float) -> PlantSample:
         """Apply ``fuel_cmd`` (g/s, absolute) over one period; return the sample at k + 1."""
         self._run.beta[0] = self.beta
+        self._run.valve_stuck[0], self._run.valve_rate[0] = self.valve_stuck, self.valve_rate
         self._cmd[0] = fuel_cmd
         self._run.step(self._cmd)
         self.k += 1

@@ -124,9 +124,14 @@ class PlantLoop:
         #: flags that rose or fell, oldest first; the shell logs and empties it
         self.engine_events: list[dict] = []
 
+    def _apply(self) -> None:
+        """The schedule's levels (and the drills' biases over them) into the core."""
+        self.core.set_levels(self.faults)
+        self.drills.effective_bias(self.faults.bias, self.core.bias)
+
     def start(self) -> PlantSample:
         self.faults.advance(0)
-        self.drills.effective_bias(self.faults.bias, self.core.bias)
+        self._apply()
         self.sample = self.core.reset()
         self.k = 0
         self._levels()
@@ -149,7 +154,7 @@ class PlantLoop:
         """Apply u[k] over [k, k+1); return sample k+1 (run_closed_loop's order)."""
         self.core.set_actuator_loss(self.beta)
         self.faults.advance(self.k + 1)
-        self.drills.effective_bias(self.faults.bias, self.core.bias)
+        self._apply()
         self.sample = self.core.step(fuel_cmd)
         self.k += 1
         self._levels()

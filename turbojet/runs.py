@@ -47,11 +47,14 @@ def build_config(args: argparse.Namespace) -> EcuConfig:
 
 def plant_options(args: argparse.Namespace) -> PlantOptions:
     """The plant's truth-model options of a command (``--plant-model``, ``--plant-b-scale``)."""
+    from turbojet_shared.cliargs import hardware_conditions
+
     try:
         return PlantOptions(
             model=getattr(args, "plant_model", "linear"),
             b_scale=getattr(args, "plant_b_scale", 1.0),
             b_drift_per_min=getattr(args, "plant_b_drift", 0.0),
+            conditions=hardware_conditions(args),
         )
     except ValidationError as exc:
         raise ScenarioError(format_validation_error("invalid plant options:", exc)) from None

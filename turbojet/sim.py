@@ -23,7 +23,8 @@ from turbojet.trace import BIAS_TRUE, MEAS_COLUMNS, TRUE_COLUMNS, Trace
 from turbojet_shared.model import SENSORS, TS
 from turbojet_shared.scenario import FaultSchedule, Scenario
 
-__all__ = ["PlantOptions", "StatusRecorder", "run_closed_loop", "run_closed_loop_batch"]
+__all__ = ["PlantOptions", "StatusRecorder", "run_closed_loop", "run_closed_loop_batch",
+           "told_hardware"]
 
 Quantize = Callable[[np.ndarray], np.ndarray]
 
@@ -37,6 +38,24 @@ _SCALARS = ("beta_hat", "d_beta", "stat_innovation", "act_detected", "sens_detec
 _VECTORS = tuple((f"{block}_{s}" if block != "rec" else f"{s.lower()}_rec")
                  for block in ("bias_hat_glr", "stat_glr", "bias_hat_pam", "stat_pam", "rec")
                  for s in SENSORS)
+
+
+def told_hardware(config: EcuConfig, plant: PlantOptions, scenario: Scenario) -> EcuConfig:
+    """The ECU config with the rig's hardware data: where ``config.dynamics`` leaves a field
+    unset (None), the ECU is given the value the plant runs with (the fuel system's and the
+    sensors' data sheets of the installed hardware; docs/fd.md "Known dynamics"). Component
+    health is never given: the ECU estimates it. A field the ECU config sets is kept (a test
+    of a mismatched model)."""
+    from plant_sim.build import hardware
+
+    _, lag, delay, sensor_lags = hardware(plant, scenario)
+    given = {"fuel_lag_s": lag, "fuel_delay_s": delay, "t4_lag_s": sensor_lags[4],
+             "p_lag_s": sensor_lags[1]}
+    dyn = config.dynamics
+    update = {k: v for k, v in given.items() if getattr(dyn, k) is None}
+    if not update:
+        return config
+    return config.model_copy(update={"dynamics": dyn.model_copy(update=update)})
 
 
 class StatusRecorder:
@@ -82,6 +101,7 @@ def run_closed_loop(
     resolution (see :mod:`turbojet_shared.wire.quantize`) so offline numbers equal the CAN rig's.
     One run, one :class:`~ecu.core.EcuCore` (the object the live ECU process steps).
     """
+    config = told_hardware(config, plant, scenario)
     ecu = EcuCore(design_model(config, TS), scenario.reference, config)
     (tr,) = _closed_loop([scenario], config, [seed], plant, quantize_meas, quantize_cmd,
                          on_tick, _One(ecu))
@@ -109,6 +129,10 @@ def run_closed_loop_batch(
         raise ValueError(f"{len(seeds)} seeds for {n} scenarios")
     if len({sc.ticks for sc in scenarios}) > 1:
         raise ValueError("the runs of a batch must have the same duration")
+    told = {told_hardware(config, plant, sc) for sc in scenarios}
+    if len(told) > 1:
+        raise ValueError("the runs of a batch must have the same hardware dynamics")
+    config = told.pop()
     ecu = EcuBatch(design_model(config, TS), [sc.reference for sc in scenarios], config, n)
     return _closed_loop(scenarios, config, seeds, plant, quantize_meas, quantize_cmd, None, ecu)
 
@@ -147,7 +171,7 @@ def _closed_loop(scenarios, config, seeds, plant, quantize_meas, quantize_cmd, o
                  for tr, core in zip(traces, ecu.cores)]
     for r, fs in enumerate(faults):
         fs.advance(0)
-        plants.bias[r] = fs.bias
+        plants.set_levels(r, fs)
     plants.reset()
     y = np.zeros((n, len(SENSORS)))
     u_app = np.zeros(n)
@@ -180,7 +204,7 @@ def _closed_loop(scenarios, config, seeds, plant, quantize_meas, quantize_cmd, o
             # the loss in force at k acts over [k, k+1); the biases in force at k+1 on y[k+1]
             plants.beta[r] = fs.beta
             fs.advance(k + 1)
-            plants.bias[r] = fs.bias
+            plants.set_levels(r, fs)
         data[:, i_beta, k] = plants.beta
         data[:, i_cmd, k] = u_cmd
         plants.step(u_cmd)

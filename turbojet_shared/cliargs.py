@@ -124,3 +124,76 @@ def format_validation_error(
             msg = f"{msg}, got {e.get('input')!r}"
         lines.append(f"  {loc}: {msg}")
     return "\n".join(lines)
+
+
+#: The plant's hardware and health options: (flag without prefix, dest, help). ``turbojet``'s
+#: commands spell them ``--plant-<flag>``, the plant process (``python -m plant_sim``) as its
+#: other plant options, without the prefix; every default is None: the scenario's ``[plant]``
+#: value, else the plant model's own (plant_sim.build.HARDWARE_DEFAULTS).
+HARDWARE_OPTIONS = (
+    ("health", "plant_health", ("component health, fractional: etac=-0.02,flowc=-0.03,"
+     "etat=-0.02,flowt=-0.01 (CLM only; default: the scenario's [plant] health, else healthy)")),
+    ("health-drift-per-h", "plant_health_drift_per_h", ("component health change per hour, "
+     "the same form (CLM only)")),
+    ("fuel-lag-s", "plant_fuel_lag_s", ("fuel system first-order lag, s (default: the "
+     "scenario's, else 0)")),
+    ("fuel-delay-s", "plant_fuel_delay_s", ("fuel system transport delay, s (default: the "
+     "scenario's, else 0)")),
+    ("t4-lag-s", "plant_t4_lag_s", ("EGT thermocouple time constant, s (default: the "
+     "scenario's, else 0)")),
+    ("p-lag-s", "plant_p_lag_s", ("P2/P4 transducers' time constant, s (default: the "
+     "scenario's, else 0)")),
+)
+
+
+def health_arg(text: str) -> dict[str, float]:
+    """``--plant-health``: ``name=fraction`` pairs, comma-separated (etac, flowc, etat, flowt)."""
+    from turbojet_shared.scenario import HEALTH_PARAMS
+
+    out: dict[str, float] = {}
+    for part in (x.strip() for x in text.split(",")):
+        if not part:
+            continue
+        name, sep, value = part.partition("=")
+        name = name.strip()
+        if not sep or name not in HEALTH_PARAMS:
+            raise argparse.ArgumentTypeError(
+                f"expected name=fraction with a name of {', '.join(HEALTH_PARAMS)}, got {part!r}")
+        try:
+            v = float(value)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name}: expected a number, got {value!r}") from None
+        if not math.isfinite(v):
+            raise argparse.ArgumentTypeError(f"{name}: expected a finite number, got {value!r}")
+        out[name] = v
+    return out
+
+
+def add_hardware_options(p: argparse.ArgumentParser, prefix: str = "plant-") -> None:
+    """The plant's health and hardware dynamics options (:data:`HARDWARE_OPTIONS`)."""
+    for flag, dest, text in HARDWARE_OPTIONS:
+        kind = health_arg if flag.startswith("health") else nonnegative_float_arg
+        p.add_argument(f"--{prefix}{flag}", dest=dest, type=kind, default=None,
+                       metavar="N=X,..." if kind is health_arg else "S", help=text)
+
+
+def hardware_conditions(args: argparse.Namespace) -> dict:
+    """The hardware options a command was given (the fields of a PlantConditions to set)."""
+    out = {}
+    for flag, dest, _ in HARDWARE_OPTIONS:
+        v = getattr(args, dest, None)
+        if v is not None:
+            out[dest.removeprefix("plant_")] = v
+    return out
+
+
+def hardware_argv(args: argparse.Namespace) -> list[str]:
+    """The same options for the plant process's command line (``python -m plant_sim``)."""
+    out: list[str] = []
+    for flag, dest, _ in HARDWARE_OPTIONS:
+        v = getattr(args, dest, None)
+        if v is None:
+            continue
+        text = ",".join(f"{k}={x!r}" for k, x in v.items()) if isinstance(v, dict) else repr(v)
+        out += [f"--{flag}", text]
+    return out

@@ -9,16 +9,32 @@ A scenario is a TOML file (see ``scenarios/*.toml``)::
     rpm = [[0.0, 27000.0], [2.0, 28000.0], [15.0, 27500.0]]
     [[faults]]
     target = "actuator"   # "actuator" | "RPM" | "P2" | "T2" | "P4" | "T4"
-    kind = "loss"         # actuator: "loss" (beta in [0, 1]); sensors: "bias" (fraction of nominal)
+    kind = "loss"         # see FAULT_KINDS
     onset_s = 7.0
     magnitude = 0.5       # 0 clears the fault
+    ramp_s = 0.0          # loss and bias: reach the magnitude linearly over this time (a drift)
     [noise]
     process_std = 0.0004      # fraction of each state's nominal value, per sample
     measurement_std = 0.0004  # fraction of each sensor's nominal value
+    [plant]                   # optional: what a real engine and its hardware bring
+    health = { etac = -0.02, flowc = -0.03 }   # component health, fractional (CLM only)
+    health_drift_per_h = { etat = -0.01 }      # ... changing per hour of run time
+    fuel_lag_s = 0.04         # fuel system: first-order lag ...
+    fuel_delay_s = 0.008      # ... and transport delay (default: none)
+    t4_lag_s = 1.0            # EGT thermocouple time constant (0: ideal)
+    p_lag_s = 0.01            # P2 and P4 transducers' time constant (0: ideal)
 
-Each fault entry sets its target's level from ``onset_s`` on (until a later entry of the same
-target changes it). Loading errors are raised as :class:`ScenarioError` whose message names the
-file, the field and what is allowed.
+Fault kinds (``FAULT_KINDS``): the actuator's ``loss`` (beta in [0, 1], paper Eq. 18),
+``stuck`` (1: the valve freezes where it is; 0 releases it) and ``rate_limit`` (the valve
+slews at most ``magnitude`` g/s per s; 0 lifts it); a sensor's ``bias`` (fraction of nominal,
+paper Eq. 40), ``gain`` (the reading is (1 + magnitude) times the true value), ``stuck`` (1:
+the reading freezes at its value at the onset; 0 releases it) and ``noise`` (extra noise of
+standard deviation ``magnitude`` x nominal value, added in quadrature). A drift is a ``bias``
+(or a ``loss``) with ``ramp_s``: the level moves linearly from where it is to ``magnitude``.
+
+Each fault entry sets its target's level of its kind from ``onset_s`` on (until a later entry
+of the same target and kind changes it); kinds of one target coexist. Loading errors are raised
+as :class:`ScenarioError` whose message names the file, the field and what is allowed.
 """
 
 from __future__ import annotations
@@ -28,7 +44,7 @@ import math
 import tomllib
 from importlib import resources
 from pathlib import Path
-from typing import Literal, TypeVar
+from typing import Annotated, Literal, TypeVar
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
@@ -37,9 +53,14 @@ from turbojet_shared.cliargs import format_validation_error
 from turbojet_shared.model import SENSORS, TS
 
 __all__ = [
+    "ACTUATOR_KINDS",
+    "FAULT_KINDS",
+    "HEALTH_PARAMS",
+    "SENSOR_KINDS",
     "Fault",
     "FaultSchedule",
     "Noise",
+    "PlantConditions",
     "Reference",
     "Scenario",
     "ScenarioError",
@@ -49,10 +70,22 @@ __all__ = [
 ]
 
 Target = Literal["actuator", "RPM", "P2", "T2", "P4", "T4"]
+Kind = Literal["loss", "bias", "gain", "stuck", "noise", "rate_limit"]
+#: The fault kinds each target takes.
+ACTUATOR_KINDS = ("loss", "stuck", "rate_limit")
+SENSOR_KINDS = ("bias", "gain", "stuck", "noise")
+FAULT_KINDS = {"actuator": ACTUATOR_KINDS, **{s: SENSOR_KINDS for s in SENSORS}}
 #: Largest |bias| a scenario may ask for (the wire carries biases as int16 * 1e-5).
 MAX_BIAS = 0.3
+#: Largest |gain error| and extra noise (fractions) a sensor fault may have.
+MAX_GAIN = 0.3
+MAX_NOISE = 0.1
 #: The paper's RPM schedule, and the range the wire's RpmRef signal carries.
 RPM_RANGE = (0.0, 60000.0)
+#: Component health parameters of the CLM (fractional changes of the map scalars): compressor
+#: efficiency and flow capacity, turbine efficiency and flow capacity.
+HEALTH_PARAMS = ("etac", "flowc", "etat", "flowt")
+HealthParam = Literal["etac", "flowc", "etat", "flowt"]
 
 
 _M = TypeVar("_M", bound=BaseModel)
@@ -63,39 +96,84 @@ class ScenarioError(ValueError):
 
 
 class Fault(BaseModel):
-    """One fault entry: from ``onset_s`` on, ``target``'s fault level is ``magnitude``."""
+    """One fault entry: from ``onset_s`` on, ``target``'s level of ``kind`` is ``magnitude``
+    (reached over ``ramp_s`` for the ramped kinds, ``loss`` and ``bias``)."""
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
     target: Target
-    kind: Literal["loss", "bias"]
-    onset_s: float = Field(ge=0.0)
-    magnitude: float
+    kind: Kind
+    onset_s: float = Field(ge=0.0, allow_inf_nan=False)
+    magnitude: float = Field(allow_inf_nan=False)
+    ramp_s: float = Field(default=0.0, ge=0.0, le=3600.0, allow_inf_nan=False)
 
     @model_validator(mode="after")
     def _kind_fits_target(self) -> Fault:
-        if self.target == "actuator":
-            if self.kind != "loss":
-                raise ValueError("target 'actuator' takes kind 'loss' (sensors take 'bias')")
-            if not 0.0 <= self.magnitude <= 1.0:
-                raise ValueError(f"actuator loss magnitude must be in [0, 1], got {self.magnitude}")
-        else:
-            if self.kind != "bias":
-                raise ValueError(f"sensor target '{self.target}' takes kind 'bias', not 'loss'")
-            if not abs(self.magnitude) <= MAX_BIAS:
-                raise ValueError(
-                    f"sensor bias magnitude must be in [-{MAX_BIAS}, {MAX_BIAS}] "
-                    f"(fraction of nominal), got {self.magnitude}"
-                )
+        allowed = FAULT_KINDS[self.target]
+        if self.kind not in allowed:
+            what = "the actuator" if self.target == "actuator" else f"sensor target '{self.target}'"
+            raise ValueError(f"{what} takes kind {' | '.join(map(repr, allowed))}, not "
+                             f"{self.kind!r}")
+        if self.ramp_s > 0.0 and self.kind not in ("loss", "bias"):
+            raise ValueError(f"ramp_s is for kinds 'loss' and 'bias' (a drift), not {self.kind!r}")
+        m = self.magnitude
+        if self.kind == "loss" and not 0.0 <= m <= 1.0:
+            raise ValueError(f"actuator loss magnitude must be in [0, 1], got {m}")
+        if self.kind == "bias" and not abs(m) <= MAX_BIAS:
+            raise ValueError(f"sensor bias magnitude must be in [-{MAX_BIAS}, {MAX_BIAS}] "
+                             f"(fraction of nominal), got {m}")
+        if self.kind == "gain" and not abs(m) <= MAX_GAIN:
+            raise ValueError(f"sensor gain error must be in [-{MAX_GAIN}, {MAX_GAIN}] "
+                             f"(the reading is (1 + magnitude) x true), got {m}")
+        if self.kind == "noise" and not 0.0 <= m <= MAX_NOISE:
+            raise ValueError(f"extra sensor noise must be in [0, {MAX_NOISE}] (standard "
+                             f"deviation, fraction of nominal), got {m}")
+        if self.kind == "stuck" and m not in (0.0, 1.0):
+            raise ValueError(f"a stuck fault's magnitude is 1 (stuck) or 0 (released), got {m}")
+        if self.kind == "rate_limit" and not 0.0 <= m <= 1e4:
+            raise ValueError(f"a valve rate limit is in [0, 10000] g/s per s (0 lifts it), "
+                             f"got {m}")
         return self
 
 
+class PlantConditions(BaseModel):
+    """What a real engine and its hardware bring to the plant (scenario ``[plant]``; the
+    command-line options of the same names override it). ``None``: the plant model's own
+    default (docs/plant.md, "Hardware dynamics and wear")."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    health: dict[HealthParam, Annotated[float, Field(ge=-0.1, le=0.1, allow_inf_nan=False)]] = {}
+    health_drift_per_h: dict[HealthParam, Annotated[float, Field(ge=-0.2, le=0.2,
+                                                                 allow_inf_nan=False)]] = {}
+    fuel_lag_s: float | None = Field(default=None, ge=0.0, le=0.5, allow_inf_nan=False)
+    fuel_delay_s: float | None = Field(default=None, ge=0.0, le=0.1, allow_inf_nan=False)
+    t4_lag_s: float | None = Field(default=None, ge=0.0, le=5.0, allow_inf_nan=False)
+    p_lag_s: float | None = Field(default=None, ge=0.0, le=0.5, allow_inf_nan=False)
+
+    def over(self, base: PlantConditions | None) -> PlantConditions:
+        """These conditions with ``base``'s wherever these leave a field unset."""
+        if base is None:
+            return self
+        mine = self.model_dump(exclude_unset=True)
+        return base.model_copy(update={k: v for k, v in mine.items() if v is not None})
+
+    @property
+    def wear(self) -> bool:
+        """Any component health change, static or drifting."""
+        return any(self.health.values()) or any(self.health_drift_per_h.values())
+
+
 class Reference(BaseModel):
-    """RPM reference as steps: ``[[t0, rpm0], [t1, rpm1], ...]`` with t0 = 0, times increasing."""
+    """RPM reference: ``[[t0, rpm0], [t1, rpm1], ...]`` with t0 = 0, times increasing; steps
+    (each value from its time on), or with ``interpolate = true`` straight lines between the
+    points (a ramp is two points apart in time, a hold two points at one speed, and the last
+    value holds after the last point)."""
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
     rpm: list[tuple[float, float]] = Field(min_length=1)
+    interpolate: bool = False
 
     @field_validator("rpm")
     @classmethod
@@ -113,6 +191,11 @@ class Reference(BaseModel):
     def at(self, t: float) -> float:
         """Reference RPM in force at time ``t`` (steps take effect at their time)."""
         value = self.rpm[0][1]
+        if self.interpolate:
+            for (t0, r0), (t1, r1) in itertools.pairwise(self.rpm):
+                if t + 1e-9 < t1:
+                    return r0 + (r1 - r0) * max(t - t0, 0.0) / (t1 - t0)
+            return self.rpm[-1][1]
         for ts, r in self.rpm:
             if t + 1e-9 >= ts:
                 value = r
@@ -142,6 +225,7 @@ class Scenario(BaseModel):
     reference: Reference
     faults: list[Fault] = []
     noise: Noise = Noise()
+    plant: PlantConditions = PlantConditions()
 
     @model_validator(mode="after")
     def _faults_inside(self) -> Scenario:
@@ -221,32 +305,87 @@ def onset_tick(onset_s: float, ts: float = TS) -> int:
 class FaultSchedule:
     """Fault levels per tick, from a scenario's fault entries.
 
-    ``levels(k)`` returns ``(beta, bias)``: the actuator loss and the sensor biases (fractions of
-    nominal, order :data:`SENSORS`) in force at sample k.
+    After ``advance(k)`` the levels in force at sample k are: ``beta`` (actuator loss),
+    ``valve_stuck`` (bool), ``valve_rate`` (g/s per s; ``inf``: no limit), and per sensor
+    (order :data:`SENSORS`) ``bias`` (fraction of nominal), ``gain`` (reading = (1 + gain) x
+    true), ``stuck`` (bool) and ``noise`` (extra standard deviation, fraction of nominal). A
+    ramped entry (``ramp_s``) moves its level linearly from the level in force at its onset
+    to its magnitude over ``round(ramp_s / ts)`` ticks.
     """
 
     def __init__(self, faults: list[Fault], ts: float = TS) -> None:
+        self.ts = ts
         self._events = sorted(
             ((onset_tick(f.onset_s, ts), i, f) for i, f in enumerate(faults)),
             key=lambda e: (e[0], e[1]),
         )
-        self._next = 0
-        self.beta = 0.0
-        self.bias = np.zeros(len(SENSORS))
+        p = len(SENSORS)
+        self.bias = np.zeros(p)
+        self.gain = np.zeros(p)
+        self.stuck = np.zeros(p, dtype=bool)
+        self.noise = np.zeros(p)
+        #: running ramps: target -> (k_start, level at start, level at end, ticks)
+        self._ramps: dict[str, tuple[int, float, float, int]] = {}
+        self.reset()
 
     def reset(self) -> None:
         self._next, self.beta = 0, 0.0
-        self.bias[:] = 0.0
+        self.valve_stuck, self.valve_rate = False, math.inf
+        for a in (self.bias, self.gain, self.noise):
+            a[:] = 0.0
+        self.stuck[:] = False
+        self._ramps.clear()
+
+    @property
+    def ramping(self) -> bool:
+        """A ramp is under way (the levels change every tick)."""
+        return bool(self._ramps)
 
     def advance(self, k: int) -> bool:
-        """Apply every entry whose onset tick is <= k; True when a level changed."""
+        """Apply every entry whose onset tick is <= k and move the ramps to k; True when a
+        level changed."""
         changed = False
         while self._next < len(self._events) and self._events[self._next][0] <= k:
-            _, _, f = self._events[self._next]
-            if f.target == "actuator":
-                self.beta = f.magnitude
-            else:
-                self.bias[SENSORS.index(f.target)] = f.magnitude
+            k0, _, f = self._events[self._next]
+            self._set(f, k0)
             self._next += 1
             changed = True
+        for target, (k0, a, b, n) in list(self._ramps.items()):
+            x = min(max(k - k0, 0), n) / n
+            self._level(target, a + (b - a) * x)
+            if k - k0 >= n:
+                del self._ramps[target]
+            changed = True
         return changed
+
+    def _set(self, f: Fault, k0: int) -> None:
+        t, m = f.target, float(f.magnitude)
+        if f.kind in ("loss", "bias"):
+            self._ramps.pop(t, None)
+            ticks = round(f.ramp_s / self.ts)
+            if ticks > 0:
+                self._ramps[t] = (k0, self._current(t), m, ticks)
+            else:
+                self._level(t, m)
+        elif t == "actuator":
+            if f.kind == "stuck":
+                self.valve_stuck = m != 0.0
+            else:
+                self.valve_rate = m if m > 0.0 else math.inf
+        else:
+            i = SENSORS.index(t)
+            if f.kind == "gain":
+                self.gain[i] = m
+            elif f.kind == "stuck":
+                self.stuck[i] = m != 0.0
+            else:
+                self.noise[i] = m
+
+    def _current(self, target: str) -> float:
+        return self.beta if target == "actuator" else float(self.bias[SENSORS.index(target)])
+
+    def _level(self, target: str, value: float) -> None:
+        if target == "actuator":
+            self.beta = value
+        else:
+            self.bias[SENSORS.index(target)] = value

@@ -53,7 +53,12 @@ from turbojet_shared.bus import (
     resolve_spec,
     start_broker,
 )
-from turbojet_shared.cliargs import nonnegative_float_arg, positive_float_arg, seed_arg
+from turbojet_shared.cliargs import (
+    hardware_argv,
+    nonnegative_float_arg,
+    positive_float_arg,
+    seed_arg,
+)
 from turbojet_shared.keys import write_key_file
 from turbojet_shared.scenario import ScenarioError, load_scenario
 from turbojet_shared.wire.codec import Parser
@@ -203,7 +208,10 @@ def run(args: argparse.Namespace) -> int:
             scenario = scenario.model_copy(update={"duration_s": args.duration})
         else:
             scenario = truncate_scenario(scenario, args.duration)
-    config = build_config(args)
+    from turbojet.runs import plant_options
+    from turbojet.sim import told_hardware
+
+    config = told_hardware(build_config(args), plant_options(args), scenario)
     from ecu.core import design_model
     from turbojet_shared.model import TS
     from turbojet_shared.wire.check import check_contract
@@ -305,6 +313,7 @@ def run(args: argparse.Namespace) -> int:
                 plant_cmd += ["--b-scale", repr(args.plant_b_scale)]
             if args.plant_b_drift != 0.0:
                 plant_cmd += ["--b-drift", repr(args.plant_b_drift)]
+            plant_cmd += hardware_argv(args)
             t_plant = time.monotonic()
             plant = _spawn(plant_cmd, out / "plant.log")
             wait_until = None

@@ -41,6 +41,8 @@ def add_ecu_options(p: argparse.ArgumentParser) -> None:
 
 def add_plant_options(p: argparse.ArgumentParser) -> None:
     """The plant's truth model, configured apart from the ECU's (simulate and run)."""
+    from turbojet_shared.cliargs import add_hardware_options
+
     p.add_argument("--plant-model", default="linear", metavar="linear|clm|TOML",
                    help="the plant's truth model: 'linear' (the ECU's design model, default), "
                    "'clm' (the nonlinear component-level model, trimmed at the scenario's first "
@@ -50,6 +52,7 @@ def add_plant_options(p: argparse.ArgumentParser) -> None:
                    "the fuel reaching the burner times X")
     p.add_argument("--plant-b-drift", type=float, default=0.0, metavar="X",
                    help="clm: the fuel-path gain drifts by X per minute (default 0)")
+    add_hardware_options(p)
 
 
 def run(args: argparse.Namespace) -> int:
