@@ -11,8 +11,36 @@ numbers from the same (quantised) values. Definitions (docs/fd.md, docs/ftc.md):
 - per fault entry: ``detected``, ``detection_delay_s`` (onset until the supervisor names the
   target faulty and its estimate has moved at least half-way from the previous level to the new),
   ``isolated_as``, ``estimate_rmse`` (true minus estimate, detection to the next change).
-- ``false_alarms``: detection events (rising edges of "target named faulty") on a target whose
-  true level is zero at that tick.
+- ``false_alarms``: detection events (rising edges of "target named faulty") on a target that
+  is healthy at that tick (no fault of any kind active: the *truly faulty* mask below).
+
+Faults that clear. The level columns only carry loss and bias, and a rising edge misses an alarm
+that never clears, so these use the scenario's ``faults`` (:class:`FaultSchedule`, one tick per
+row, n = len(t)) for a per-tick *truly faulty* mask per target: the actuator when loss > 0, the
+valve is stuck or its rate is limited (finite); a sensor when its bias != 0, gain != 0, it is
+stuck or it has extra noise > 0 (any kind active). A *clear* is a tick where a target goes from
+truly faulty to healthy (whichever kind ended).
+
+- ``GRACE_AFTER_CLEAR_S`` (1.0 s): after a clear the ECU may keep naming that target this long.
+  The supervisor clears only after ``clear_ticks`` = 50 ticks (0.5 s) of its statistic below
+  the clear level (``clear_ratio`` x threshold), and the windowed statistics must first refill
+  with healthy samples before they drop there; 1 s covers both with margin, and anything
+  longer is an alarm that failed to clear.
+- ``wrongly_named_s``: {target: seconds} for all six targets, the time the target is named while
+  truly healthy, except the ticks inside the grace window after a clear of that same target
+  (up to its next onset). A sensor named while another sensor or the actuator is the faulty
+  one counts: that is misisolation.
+- ``stuck_alarms``: [{target, cleared_at_s, named_for_s}], one per clear whose target is named
+  at the clear and still named, continuously, when the grace ends (the grace ending inside the
+  run and before the next onset of that target). ``named_for_s``: how long it stayed named
+  continuously from the clear, up to the next onset of that target or the end of the run.
+- ``clears``: [{target, t_s, cleared_after_s}] for every clear: ``cleared_after_s`` = time from
+  the clear until the target is no longer named (0.0 if not named at the clear; null if still
+  named at the end of the run or at the next onset of that target).
+- ``alarms_total`` = ``false_alarms`` + len(``stuck_alarms``). ``false_alarms`` judges
+  healthiness by the same mask, so a detection of a gain, stuck, noise or valve fault is not a
+  false alarm, and an alarm is counted once as false (it rose on a healthy target) or as stuck
+  (it rose on a fault and outlived the clear's grace).
 """
 
 from __future__ import annotations
@@ -24,12 +52,22 @@ import numpy as np
 
 from ecu.status import Isolated
 from turbojet_shared.model import SENSORS, TS
-from turbojet_shared.scenario import Fault, onset_tick
+from turbojet_shared.scenario import Fault, FaultSchedule, onset_tick
 
-__all__ = ["PEAK_WINDOW_S", "SETTLING_BAND_RPM", "compute_metrics", "flagged"]
+__all__ = [
+    "GRACE_AFTER_CLEAR_S",
+    "PEAK_WINDOW_S",
+    "SETTLING_BAND_RPM",
+    "clear_metrics",
+    "compute_metrics",
+    "flagged",
+    "truly_faulty",
+]
 
 SETTLING_BAND_RPM = 100.0
 PEAK_WINDOW_S = 3.0
+GRACE_AFTER_CLEAR_S = 1.0
+TARGETS = ("actuator", *SENSORS)
 
 Columns = dict[str, np.ndarray]
 
@@ -129,19 +167,98 @@ def _named_targets(cols: Columns, window: slice) -> list[str]:
     return [t for _, t in sorted(first)]
 
 
-def false_alarm_events(cols: Columns) -> list[dict]:
-    """Rising edges of 'named faulty' on targets whose true level is zero at that tick."""
+def false_alarm_events(cols: Columns, faulty: dict[str, np.ndarray] | None = None
+                       ) -> list[dict]:
+    """Rising edges of 'named faulty' on targets that are healthy at that tick: by
+    ``faulty`` (:func:`truly_faulty`, every fault kind) where given, else by the level
+    columns (loss and bias)."""
     events = []
     for target in ("actuator", *SENSORS):
         fl = flagged(cols, target)
         rise = np.flatnonzero(fl[1:] & ~fl[:-1]) + 1
         if fl.size and fl[0]:
             rise = np.concatenate([[0], rise])
-        level = cols[_level_col(target)]
+        healthy = (~faulty[target] if faulty is not None
+                   else cols[_level_col(target)] == 0.0)
         for k in rise:
-            if level[k] == 0.0:
+            if healthy[k]:
                 events.append({"t": _round(float(cols["t"][k])), "target": target})
     return sorted(events, key=lambda e: e["t"])
+
+
+def _fault_row(fs: FaultSchedule) -> np.ndarray:
+    """Truly faulty per target (order TARGETS) at the schedule's current tick."""
+    act = fs.beta > 0.0 or fs.valve_stuck or math.isfinite(fs.valve_rate)
+    sens = (fs.bias != 0.0) | (fs.gain != 0.0) | fs.stuck | (fs.noise > 0.0)
+    return np.concatenate([[act], sens])
+
+
+def truly_faulty(faults: list[Fault], n: int) -> dict[str, np.ndarray]:
+    """{target: boolean per tick k = 0..n-1}: any fault kind of the target is active."""
+    fs = FaultSchedule(faults)
+    onsets = sorted({onset_tick(f.onset_s) for f in faults})
+    starts: list[int] = []
+    rows: list[np.ndarray] = []
+    k, j = 0, 0
+    while k < n:
+        fs.advance(k)
+        starts.append(k)
+        rows.append(_fault_row(fs))
+        if fs.ramping:
+            k += 1
+            continue
+        while j < len(onsets) and onsets[j] <= k:
+            j += 1
+        k = onsets[j] if j < len(onsets) else n  # nothing changes until the next onset
+    if not starts:
+        return {t: np.zeros(0, dtype=bool) for t in TARGETS}
+    lengths = np.diff([*starts, n])
+    mask = np.repeat(np.asarray(rows, dtype=bool), lengths, axis=0)
+    return {t: mask[:, i] for i, t in enumerate(TARGETS)}
+
+
+def _run_length(x: np.ndarray) -> int:
+    """Number of leading True values of ``x``."""
+    off = np.flatnonzero(~x)
+    return int(off[0]) if off.size else int(x.size)
+
+
+def clear_metrics(cols: Columns, faults: list[Fault]) -> dict[str, Any]:
+    """``wrongly_named_s``, ``stuck_alarms`` and ``clears`` (see the module docstring)."""
+    n = len(cols["t"])
+    t = cols["t"]
+    grace = round(GRACE_AFTER_CLEAR_S / TS)
+    faulty = truly_faulty(faults, n)
+    wrongly: dict[str, float | None] = {}
+    stuck: list[dict[str, Any]] = []
+    clears: list[dict[str, Any]] = []
+    for target in TARGETS:
+        bad, named = faulty[target], flagged(cols, target)
+        cleared = np.flatnonzero(bad[:-1] & ~bad[1:]) + 1
+        onsets = np.flatnonzero(~bad[:-1] & bad[1:]) + 1
+        excused = np.zeros(n, dtype=bool)
+        for k in cleared:
+            later = onsets[onsets > k]
+            k_end = int(later[0]) if later.size else n  # healthy span [k, k_end)
+            excused[k:min(k + grace, k_end)] = True
+            run = _run_length(named[k:k_end])
+            t_k = _round(float(t[k]))
+            clears.append({
+                "target": target,
+                "t_s": t_k,
+                "cleared_after_s": None if run == k_end - k else _round(run * TS),
+            })
+            if k + grace < k_end and run > grace:
+                stuck.append({"target": target, "cleared_at_s": t_k,
+                              "named_for_s": _round(run * TS)})
+        wrong = named & ~bad & ~excused
+        wrongly[target] = _round(float(np.count_nonzero(wrong)) * TS)
+
+    def key(e: dict[str, Any]) -> tuple[float, int]:
+        return (e.get("t_s", e.get("cleared_at_s")) or 0.0, TARGETS.index(e["target"]))
+
+    return {"wrongly_named_s": wrongly, "stuck_alarms": sorted(stuck, key=key),
+            "clears": sorted(clears, key=key)}
 
 
 def compute_metrics(
@@ -177,7 +294,7 @@ def compute_metrics(
                 "settling_time_s": _round(_settling(err, k0, k1)),
             }
         )
-    alarms = false_alarm_events(cols)
+    alarms = false_alarm_events(cols, truly_faulty(faults, n))
     out = {
         "scenario": scenario,
         "seed": seed,
@@ -194,6 +311,8 @@ def compute_metrics(
         "false_alarms": len(alarms),
         "false_alarm_events": alarms,
     }
+    out.update(clear_metrics(cols, faults))
+    out["alarms_total"] = out["false_alarms"] + len(out["stuck_alarms"])
     if limits is not None:
         out["protection"] = protection_metrics(cols, limits)
     return out

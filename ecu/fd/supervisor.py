@@ -5,9 +5,20 @@ Rules (docs/fd.md, 'Supervisor'):
 - **Actuator.** Candidate when d_beta > l_beta and the GLR bank does not explain the tick
   better by a sensor (l_sensor > l_actuator with l_sensor above its threshold), nor has found
   a sensor fault within the last ``holdoff`` ticks (a bias the sensor decisions have not yet
-  compensated -- PAM confirms later than the GLR -- moves beta_hat too). Detected after
-  ``act_confirm_ticks`` consecutive candidate ticks; latched until d_beta has stayed below
-  ``clear_ratio`` x l_beta (hysteresis) for ``clear_ticks`` consecutive ticks.
+  compensated -- PAM confirms later than the GLR -- moves beta_hat too). Neither veto holds
+  against d_beta above ``act_veto_max`` x l_beta while the bank's best sensor ratio is less
+  than ``VETO_RATIO`` times its actuator ratio (or threshold): a statistic hundreds of times
+  its threshold is an actuator fault unless a sensor explains the tick by far (a loss in a
+  reference step makes the bank's sensor ratios large too; a sensor gone mad makes one of
+  them astronomical). Detected after ``act_confirm_ticks`` consecutive
+  candidate ticks; latched until, for ``clear_ticks`` consecutive ticks, d_beta has stayed
+  below ``clear_ratio`` x l_beta (hysteresis), or below l_beta with the estimated loss
+  (``beta_rel``, relative to the health baseline) inside +-``clear_beta`` -- the second way
+  out is what a cleared loss takes when a residual mismatch keeps d_beta between the two
+  levels (it did for ever: a deadlock).
+- **After an actuator clear** the sensor decisions are held for ``holdoff`` ticks and the GLR
+  is re-armed (the core restarts it, as after a transient): the innovations of the clearing
+  transient are the actuator's.
 - **Actuator transient.** While the GLR's actuator hypothesis is the bank's best and above its
   threshold (the first ticks of a loss, or of a change of the loss), and for ``holdoff`` ticks
   after, sensor decisions are held: the innovations are the actuator's (Assumption 1). A hold
@@ -37,7 +48,11 @@ import numpy as np
 
 from turbojet_shared.model import SENSORS
 
-__all__ = ["Decision", "Supervisor"]
+__all__ = ["VETO_RATIO", "Decision", "Supervisor"]
+
+#: How much better than the actuator hypothesis a sensor must explain a tick to veto an
+#: overwhelming d_beta (docs/fd.md "Faults that come and go").
+VETO_RATIO = 10.0
 
 
 @dataclass(slots=True)
@@ -85,6 +100,8 @@ class Supervisor:
         bias_floor: float,
         clear_ratio: float = 0.2,
         hold_max: int | None = None,
+        clear_beta: float = 0.0,
+        act_veto_max: float = float("inf"),
     ) -> None:
         self.thr = thresholds
         self.method = method
@@ -92,6 +109,8 @@ class Supervisor:
         self.act_confirm = confirm_ticks if act_confirm_ticks is None else act_confirm_ticks
         self.bias_floor = bias_floor
         self.clear_ratio = clear_ratio
+        self.clear_beta = clear_beta
+        self.act_veto_max = act_veto_max
         self.out = Decision()
         self._act_count = 0
         self._act_below = 0
@@ -99,6 +118,7 @@ class Supervisor:
         self.hold_max = (holdoff + 1) if hold_max is None else hold_max
         self._hold_run = 0  # ticks the current hold has lasted
         self._hold_blocked = False  # a capped hold waits for the actuator lead to end
+        self._cleared_act = False  # the actuator alarm cleared last tick
         self._since_sensor = holdoff + 1  # ticks since the GLR last found a sensor fault
         self._glr = _Debounce()
         self._pam = _Debounce()
@@ -113,11 +133,13 @@ class Supervisor:
         d_tau: np.ndarray,
         *,
         suppress: bool = False,
+        beta_rel: float = 0.0,
     ) -> Decision:
         """Decide from this tick's statistics.
 
         ``glr_ratio`` (6,) is the bank's l per hypothesis (actuator first), ``glr_acc`` (5,)
-        the accepted GLR biases, ``d_tau`` (5,) the PAM statistics.
+        the accepted GLR biases, ``d_tau`` (5,) the PAM statistics, ``beta_rel`` the estimated
+        loss relative to the health baseline (the actuator's way out of a latched alarm).
         With ``suppress`` (learning) nothing is decided or counted.
         """
         o = self.out
@@ -134,10 +156,11 @@ class Supervisor:
         leads = l_act > thr_g and l_act >= l_sens[best_s]
         if not leads:
             self._hold_blocked = False
-        if leads and not self._hold_blocked:
+        if (leads and not self._hold_blocked) or self._cleared_act:
             self._hold = self.holdoff
         elif self._hold > 0:
             self._hold -= 1
+        self._cleared_act = False
         held = self._hold > 0
         self._hold_run = self._hold_run + 1 if held else 0
         if self._hold_run > self.hold_max:  # never longer than hold_max ticks
@@ -151,7 +174,11 @@ class Supervisor:
         sensor_recent = self._since_sensor <= self.holdoff
         self._since_sensor += 1
         if not o.act_detected:
-            if d_beta > thr_a and not sensor_explains and not sensor_recent:
+            # an overwhelming d_beta is the actuator's unless a sensor explains the tick by
+            # far (a sensor gone mad moves beta_hat too, and the bank sees it at once)
+            overwhelming = (d_beta > self.act_veto_max * thr_a
+                            and l_sens[best_s] < VETO_RATIO * max(l_act, thr_g))
+            if d_beta > thr_a and (overwhelming or not (sensor_explains or sensor_recent)):
                 self._act_count += 1
             else:
                 self._act_count = 0
@@ -160,11 +187,13 @@ class Supervisor:
                 self._act_below = 0
                 o.events.append(("fault_detected", "actuator"))
         else:
-            low = d_beta <= self.clear_ratio * thr_a
+            low = d_beta <= self.clear_ratio * thr_a or (
+                d_beta <= thr_a and abs(beta_rel) <= self.clear_beta)
             self._act_below = self._act_below + 1 if low else 0
             if self._act_below >= self.clear:
                 o.act_detected = False
                 self._act_count = 0
+                self._cleared_act = True  # the next tick holds the sensor decisions
                 o.events.append(("fault_cleared", "actuator"))
 
         # -- GLR: its own detect-estimate-compensate loop runs whichever method decides
