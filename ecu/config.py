@@ -92,6 +92,9 @@ class SupervisorConfig(_Strict):
     act_veto_max: float | None = Field(
         default=None, gt=1.0, description="d_beta above this x l_beta is an actuator fault "
         "whatever the GLR's sensors say (None: 20 envelope, never in paper mode)")
+    dominance: float | None = Field(
+        default=None, ge=1.0, description="in a fast speed change a GLR sensor candidate must be "
+        "this many times the runner-up (None: 2 envelope, 1 = off in paper mode)")
     rpm_bias_fail: bool = Field(
         default=True, description="may a bias estimate fail the RPM sensor, the controlled "
         "variable's own? (implausible samples fail any sensor)")
@@ -139,6 +142,25 @@ class HealthConfig(_Strict):
     limit: float = Field(default=0.3, gt=0.0, lt=1.0, description="largest |baseline| (health)")
     beta_min: float = Field(default=-0.5, ge=-1.0, le=0.0,
                             description="lower bound of beta_hat used (more fuel than designed)")
+    components: bool = Field(default=True, description="estimate component health (envelope "
+                             "data with health.toml): ecu/fd/health.py ComponentHealth")
+    p0_components: float = Field(default=0.03, gt=0.0, le=0.2,
+                                 description="prior std of each health parameter")
+    q_components_learn: float = Field(default=1e-3, gt=0.0, description="random-walk std per "
+                                      "tick while learning")
+    q_components: float = Field(default=5e-8, gt=0.0, description="random-walk std per tick "
+                                "after learning (a time constant of tens of seconds)")
+    components_limit: float = Field(default=0.1, gt=0.0, le=0.5,
+                                    description="largest |health parameter|")
+    degraded_level: float = Field(default=0.01, gt=0.0, le=0.5, description="a health "
+                                  "parameter beyond this annunciates a degraded engine")
+    steady_rate_rpm_s: float = Field(default=2000.0, gt=0.0, description="component health is "
+                                     "learned only while the speed changes slower than this")
+    settle_s: float = Field(default=0.5, ge=0.0, description="and this long after a fault, a "
+                            "hold or a faster change")
+    freeze_on_glr: bool = Field(default=True, description="component health also waits while a "
+                                "GLR sensor hypothesis is above its threshold (else: only after "
+                                "an accepted sensor fault)")
 
 
 class DynamicsConfig(_Strict):
@@ -218,6 +240,6 @@ class EcuConfig(_Strict):
         sv = self.supervisor
         defaults = {"clear_beta": 0.01 if env else 0.0,
                     "act_veto_max": 20.0 if env else float("inf"),
-                    "max_failed": 2 if env else 5}
+                    "max_failed": 2 if env else 5, "dominance": 2.0 if env else 1.0}
         sv = sv.model_copy(update={k: v for k, v in defaults.items() if getattr(sv, k) is None})
         return self.model_copy(update={"pam": pam, "glr": glr, "supervisor": sv})

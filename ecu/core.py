@@ -22,7 +22,7 @@ from ecu.control.smc import IntegralSMC
 from ecu.fd.actuator import ActuatorFD
 from ecu.fd.failure import SensorFailure
 from ecu.fd.glr import GLRBank, RobustKF
-from ecu.fd.health import HealthBaseline
+from ecu.fd.health import ComponentHealth, HealthBaseline
 from ecu.fd.pam import PAMFilter
 from ecu.fd.supervisor import Supervisor
 from ecu.fd.thresholds import resolved_thresholds
@@ -30,7 +30,7 @@ from ecu.protection import Protection, load_limits
 from ecu.schedule import DesignSchedule
 from ecu.status import EcuStatus, Isolated, Mode
 from turbojet_shared.dynamics import FuelSystem, first_order_coefficient
-from turbojet_shared.envelope import load_envelope
+from turbojet_shared.envelope import HealthSensitivity, load_envelope
 from turbojet_shared.model import SENSORS, DiscreteModel, load_model
 from turbojet_shared.scenario import Reference
 
@@ -53,9 +53,12 @@ def make_estimators(model: DiscreteModel, config: EcuConfig, schedule: DesignSch
     a, g, pm = config.actuator_fd, config.glr, config.pam
     q_x = np.diag((config.process_std * model.x0) ** 2)
     r = np.diag((config.measurement_std * model.y0) ** 2)
+    n_health = (len(schedule.health.params)
+                if schedule is not None and schedule.health is not None else 0)
     return (
         ActuatorFD(model, q_x * a.q_state_scale, r, q_beta=a.q_beta, lam=a.lam,
-                   window=a.window, schedule=schedule, batch=batch),
+                   window=a.window, schedule=schedule, batch=batch, n_health=n_health,
+                   p0_health=config.health.p0_components),
         RobustKF(model, q_x, r, scale_floor=g.scale_floor,
                  gate=float(chi2.ppf(0.999, model.p)), schedule=schedule, batch=batch),
         GLRBank(model, g.window, schedule=schedule, batch=batch),
@@ -98,7 +101,9 @@ class EcuCore:
         rpm0 = reference.at(0.0)
         if config.ecu_model == "envelope":
             bank, table = load_envelope(config.envelope_dir, model.ts)
-            self.schedule = DesignSchedule(model, bank, table, rpm0)
+            sens = (HealthSensitivity.load(config.envelope_dir) if config.health.components
+                    else None)
+            self.schedule = DesignSchedule(model, bank, table, rpm0, health=sens)
         else:
             self.schedule = DesignSchedule(model)
         sched = self.schedule
@@ -137,6 +142,7 @@ class EcuCore:
             hold_max=sv.hold_max_ticks,
             clear_beta=sv.clear_beta,
             act_veto_max=sv.act_veto_max,
+            dominance=sv.dominance,
         )
         hc = config.health
         pc = config.protection
@@ -150,6 +156,13 @@ class EcuCore:
         self.health = (HealthBaseline(model.ts, learn_s=hc.learn_s, tau_learn_s=hc.tau_learn_s,
                                       tau_s=hc.tau_s, limit=hc.limit)
                        if sched.scheduled else None)
+        self.components = (ComponentHealth(sched.health.params, learn_s=hc.learn_s,
+                                           q_learn=hc.q_components_learn, q=hc.q_components,
+                                           degraded=hc.degraded_level)
+                           if sched.health is not None else None)
+        self._settle = 0  # ticks until component health may be learned again
+        self._rpm_est_prev = float(sched.x0[0])
+        self._rpm_rate = 0.0
         self.mu_acc = np.zeros(model.p)  # accepted GLR biases, fraction of nominal
         self.refine = bool(config.glr.refine)
         self.mu_ref = np.zeros(model.p)  # accepted + refined (= mu_acc without refinement)
@@ -206,11 +219,17 @@ class EcuCore:
         one batched step of the estimators.
         """
         y_use = self.prepare(y, t, u_applied)
+        if self.schedule.scheduled:
+            self._track_rate()
+        if self.components is not None:
+            self._health_policy(t)
         self.actuator_fd.step(self._y_fd, self._u_in)
         if self.health is not None:  # frozen while a fault or a transient is on
             dec = self.supervisor.out
             self.health.update(self.actuator_fd.beta_hat, t,
                                frozen=dec.act_detected or dec.act_transient)
+        if self.components is not None:
+            self._health_judge(t)
         self.rkf.step(self._y_glr, self._du_eff)
         self.glr.step(self.rkf, self._u_in)
         self.pam.step(self._y_dev, self._du_eff)
@@ -271,9 +290,12 @@ class EcuCore:
             self.actuator_fd.d_beta, self.glr.ratio, self.mu_acc, self.pam.d_tau,
             suppress=health is not None and health.learning,
             beta_rel=beta_hat if health is None else health.relative(beta_hat),
+            fast=abs(self._rpm_rate) > self.config.health.steady_rate_rpm_s,
         )
         if dec.accept_glr >= 0:
             self._accept_glr(dec.accept_glr)
+        if health is not None and ("fault_detected", "actuator") in dec.events:
+            health.rollback()  # what the baseline absorbed of the loss before it was found
         if self._was_transient and not dec.act_transient:
             # re-arm the sensor FD after an actuator transient: its innovations were the
             # actuator's, not evidence about the sensors
@@ -344,6 +366,47 @@ class EcuCore:
         self._u_prev = u
         self._k += 1
         return u, st
+
+    def _track_rate(self) -> None:
+        """The estimated speed's rate, low-passed over 0.2 s (one tick's difference is noise,
+        ~3000 rpm/s): what tells a held speed from a transient (envelope)."""
+        rpm = float(self.schedule.x0[0] + self.actuator_fd.x_hat[0])
+        self._rpm_rate += 0.05 * ((rpm - self._rpm_est_prev) / self.model.ts - self._rpm_rate)
+        self._rpm_est_prev = rpm
+
+    def _health_policy(self, t: float) -> None:
+        """Whether and how fast the actuator filter may learn component health this tick: at
+        a held speed with nothing abrupt under way -- no actuator fault or hold, no sensor
+        hypothesis of the GLR above its threshold (a bias the supervisor has not accepted
+        yet), the speed changing slower than ``steady_rate_rpm_s``, and ``settle_s`` after any
+        of these (docs/fd.md "Component health"). While the baseline is learned (no decisions
+        yet) the GLR's hypotheses are the unlearned wear itself: only a fast change (or a
+        sensor not used) pauses."""
+        hc = self.config.health
+        dec = self.supervisor.out
+        fast = abs(self._rpm_rate) > hc.steady_rate_rpm_s
+        sensor_news = (float(self.glr.ratio[1:].max()) > self.thresholds["glr"]
+                       if hc.freeze_on_glr else self.supervisor.sensor_recent)
+        # a failed or unused sensor leaves the health states without the measurement they
+        # were identified from: they hold
+        abrupt = fast or bool(np.count_nonzero(self._unused)) or (not self.health.learning and (
+            dec.act_detected or dec.act_transient or sensor_news))
+        if abrupt:
+            self._settle = round(hc.settle_s / self.model.ts)
+        elif self._settle > 0:
+            self._settle -= 1
+        q, frozen = self.components.policy(t, self._settle > 0)
+        self.actuator_fd.q_health, self.actuator_fd.health_frozen = q, frozen
+
+    def _health_judge(self, t: float) -> None:
+        """Bound the estimate, and annunciate a degraded engine on its rising edge."""
+        h = self.actuator_fd.h_hat
+        np.clip(h, -self.config.health.components_limit, self.config.health.components_limit,
+                out=h)
+        was = self.components.degraded
+        if self.components.judge(h, t) and not was:
+            i = int(np.argmax(np.abs(h)))
+            self.status.events.append(("degraded", self.components.params[i]))
 
     def _bias_fail_allowed(self, dec) -> NDArray[np.bool_]:
         """The sensors a bias estimate beyond the plausible may fail this tick: none while an
@@ -459,6 +522,9 @@ class EcuCore:
             st.beta_hat = self.health.relative(st.beta_hat)
             st.health_beta = self.health.beta_b
             st.learning = self.health.learning
+        if self.components is not None:
+            st.health[:] = self.actuator_fd.h_hat
+            st.degraded = self.components.degraded
         st.sensor_hold = dec.act_transient
         st.sensor_failed[:] = self.failure.failed
         st.d_beta = self.actuator_fd.d_beta

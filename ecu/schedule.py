@@ -15,7 +15,15 @@ supplies the filters' matrices, interpolated at the estimated speed. Per tick k:
 3. each filter predicts x_dev[k] = Phi x_dev + Gamma du + d with the *offset*
    d = OBEM(x_abs[k-1], u_eff) - x0 - (Phi x_dev + Gamma du): the prediction is the
    nonlinear model's, the linear model carries the covariance, the gains and the fault
-   signatures (paper Eq. 22-26, 41-47, 52-54, 59-62 unchanged in form).
+   signatures (paper Eq. 22-26, 41-47, 52-54, 59-62 unchanged in form);
+4. the OBEM is the engine of the estimated component health h_hat (:meth:`set_health`, the
+   tuners of Kobayashi & Simon, estimated by :class:`~ecu.fd.health.ComponentHealth`): its
+   prediction moves by S h_hat + S2 h_hat^2 / 2 + sum X_ab h_a h_b, S, S2 and X the first,
+   second and mixed derivatives of the quasi-steady state by health at the prediction's speed
+   and fuel
+   (``health.toml``; the rotor's rows times Ts: one step of the acceleration); ``H_state`` =
+   S + S2 diag(h_hat) of the last prediction is its Jacobian, with which the actuator filter
+   propagates the covariance of its health states.
 
 Why this scheme (docs/fd.md, "Over the envelope"): the CLM's gas path is strongly nonlinear in
 fuel at a given speed (20 g/s off the operating line: 5-10 sigma of sensor noise of linear
@@ -32,7 +40,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
-from turbojet_shared.envelope import ModelBank, QuasiSteadyTable
+from turbojet_shared.envelope import HealthSensitivity, ModelBank, QuasiSteadyTable
 from turbojet_shared.model import DiscreteModel, FuelLimits
 
 __all__ = ["DesignSchedule"]
@@ -55,7 +63,8 @@ class DesignSchedule:
     """
 
     def __init__(self, nominal: DiscreteModel, bank: ModelBank | None = None,
-                 table: QuasiSteadyTable | None = None, rpm0: float | None = None) -> None:
+                 table: QuasiSteadyTable | None = None, rpm0: float | None = None,
+                 health: HealthSensitivity | None = None) -> None:
         if (bank is None) != (table is None):
             raise ValueError("an envelope schedule needs both the model bank and the table")
         self.scheduled = bank is not None
@@ -80,6 +89,16 @@ class DesignSchedule:
         self._x0_old = np.zeros(n)
         self._lin = np.zeros(n)
         self._obem = np.zeros(n)
+        #: component health: sensitivities at rho, the estimate, its shift of the prediction
+        self.health = health if self.scheduled else None
+        q = 0 if self.health is None else len(self.health.params)
+        self.S_state = np.zeros((n, q))
+        self.S_state2 = np.zeros((n, q))
+        self.S_cross = np.zeros((n, q * (q - 1) // 2))
+        self._hh = np.zeros(q * (q - 1) // 2)
+        self.H_state = np.zeros((n, q))
+        self.h_hat = np.zeros(q)
+        self._dh = np.zeros(n)
         if self.scheduled:
             self.fuel = bank.fuel
             self.update(float(rpm0 if rpm0 is not None else nominal.x0[0]))
@@ -97,6 +116,27 @@ class DesignSchedule:
         np.take(self.x0, self.sel, out=self.y0)
         self.rho = float(rho)
 
+    def set_health(self, h: Array) -> None:
+        """The component health the OBEM predicts with (fractions; 0: the healthy engine)."""
+        if self.health is not None:
+            self.h_hat[:] = h
+
+    def _health_shift(self, rpm: float, u: float) -> Array:
+        """S h + S2 h^2 / 2 at (rpm, u), the rotor's row times Ts; sets ``H_state``."""
+        h = self.h_hat
+        self.health.at(rpm, u, self.S_state, self.S_state2, self.S_cross)
+        np.multiply(self.S_state2, h, out=self.H_state)
+        np.matmul(self.H_state, 0.5 * h, out=self._dh)
+        self.H_state += self.S_state
+        self._dh += self.S_state @ h
+        for c, (a, b) in enumerate(self.health.pairs):  # the mixed terms X_ab h_a h_b
+            self._hh[c] = h[a] * h[b]
+            self.H_state[:, a] += self.S_cross[:, c] * h[b]
+            self.H_state[:, b] += self.S_cross[:, c] * h[a]
+        self._dh += self.S_cross @ self._hh
+        self._dh[0] *= self.ts  # the rotor: one step of the change of acceleration
+        return self._dh
+
     def offset(self, x_dev: Array, u_eff: float, lin: Array, out: Array) -> Array:
         """d = OBEM(x0 + x_dev, u_eff) - x0 - lin, where ``lin`` is the filter's own linear
         prediction of the deviation (envelope); zero for the paper's model."""
@@ -105,6 +145,8 @@ class DesignSchedule:
             return out
         rpm = float(self.x0[0] + x_dev[0])
         self.table.predict(rpm, u_eff, self.ts, self._obem)
+        if self.health is not None:
+            self._obem += self._health_shift(rpm, u_eff)
         np.subtract(self._obem, self.x0, out=out)
         out -= lin
         return out

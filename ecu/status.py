@@ -77,6 +77,9 @@ class EcuStatus:
     d_beta: float = 0.0
     health_beta: float = 0.0  # learned fuel-path baseline (envelope; ecu/fd/health.py)
     learning: bool = False  # the baseline is being learned: no decisions yet
+    #: estimated component health [etac, flowc, etat, flowt], fractions (envelope; health.py)
+    health: np.ndarray = field(default_factory=lambda: np.zeros(4))
+    degraded: bool = False  # a health parameter beyond HealthConfig.degraded_level
     sensor_hold: bool = False  # sensor decisions held (actuator transient)
     sensor_failed: NDArray[np.bool_] = field(default_factory=lambda: np.zeros(len(SENSORS), bool))
     bias_glr: NDArray[np.float64] = field(default_factory=_vec)  # fraction of nominal

@@ -192,3 +192,35 @@ def test_nominal_run_has_no_clears_and_an_alarm_from_tick_zero_counts():
     assert m["clears"] == [] and m["stuck_alarms"] == []
     assert m["wrongly_named_s"]["P4"] == 10.0
     assert m["false_alarms"] == 1 and m["alarms_total"] == 1
+
+
+def test_drift_and_other_kinds_are_scored_as_faults():
+    """A ramped bias is detected when the estimate is half-way to where the level is at that
+    tick (at the onset tick a ramp has not moved yet: it is no clear); a gain fault is
+    detected when its target is named (no level column carries it)."""
+    faults = [Fault(target="T4", kind="bias", onset_s=2.0, magnitude=0.02, ramp_s=2.0),
+              Fault(target="P2", kind="gain", onset_s=6.0, magnitude=0.03)]
+    cols = _cols(faults)
+    k = np.arange(len(cols["t"]))
+    ramp = np.clip((k - 200) / 200.0, 0.0, 1.0) * 0.02
+    cols["bias_true_T4"] = ramp
+    cols["bias_hat_glr_T4"] = np.where(k >= 250, ramp, 0.0)  # follows from 2.5 s
+    _name(cols, "T4", 2.4, 5.0)
+    _name(cols, "P2", 6.3, 8.0)
+    m = _metrics(cols, faults)
+    t4, p2 = m["faults"]
+    assert t4["detected"] is True and t4["detection_delay_s"] == pytest.approx(0.5)
+    assert p2["detected"] is True and p2["detection_delay_s"] == pytest.approx(0.3)
+    assert p2["isolated_as"] == "P2"
+
+
+def test_health_metrics_only_where_the_columns_are():
+    cols = _cols([])
+    assert "health" not in _metrics(cols, [])
+    n = len(cols["t"])
+    for p in ("etac", "flowc", "etat", "flowt"):
+        cols[f"health_{p}"] = np.linspace(0.0, -0.02, n) if p == "etac" else np.zeros(n)
+    cols["degraded"] = (np.arange(n) >= n - 150).astype(float)
+    h = _metrics(cols, [])["health"]
+    assert h["final"]["etac"] == pytest.approx(-0.02) and h["max_abs"]["etac"] == 0.02
+    assert h["degraded_s"] == pytest.approx(1.5)

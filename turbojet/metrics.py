@@ -37,6 +37,8 @@ truly faulty to healthy (whichever kind ended).
 - ``clears``: [{target, t_s, cleared_after_s}] for every clear: ``cleared_after_s`` = time from
   the clear until the target is no longer named (0.0 if not named at the clear; null if still
   named at the end of the run or at the next onset of that target).
+- ``health`` (envelope ECU, offline): the estimated component health at the end and its
+  largest magnitude per parameter, and ``degraded_s``.
 - ``alarms_total`` = ``false_alarms`` + len(``stuck_alarms``). ``false_alarms`` judges
   healthiness by the same mask, so a detection of a gain, stuck, noise or valve fault is not a
   false alarm, and an alarm is counted once as false (it rose on a healthy target) or as stuck
@@ -118,10 +120,6 @@ def _fault_entry(cols: Columns, faults: list[Fault], j: int, method: str, n: int
     k0 = min(onset_tick(f.onset_s), n - 1)
     later = [onset_tick(g.onset_s) for g in faults if g.target == f.target and g.onset_s > f.onset_s]
     k_end = min([n, *later])
-    level = cols[_level_col(f.target)]
-    prev = float(level[k0 - 1]) if k0 > 0 else 0.0
-    new = float(level[k0])
-    est = cols[_estimate_col(f.target, method)]
     flag = flagged(cols, f.target)
     entry: dict[str, Any] = {
         "target": f.target,
@@ -134,6 +132,25 @@ def _fault_entry(cols: Columns, faults: list[Fault], j: int, method: str, n: int
         "estimate_rmse": None,
     }
     window = slice(k0, k_end)
+    named = _named_targets(cols, window)
+    if f.kind not in ("loss", "bias"):  # gain, stuck, noise, valve: no level column
+        if f.magnitude == 0.0:
+            still = flag[window]
+            entry["detected"] = None
+            entry["cleared_after_s"] = (
+                _round(float(np.argmin(still)) * TS) if (~still).any() else None)
+            return entry
+        hits = np.flatnonzero(flag[window])
+        if hits.size:
+            entry.update(detected=True, detection_delay_s=_round(hits[0] * TS),
+                         isolated_as=f.target)
+        elif named:
+            entry["isolated_as"] = named[0]
+        return entry
+    level = cols[_level_col(f.target)]
+    prev = float(level[k0 - 1]) if k0 > 0 else 0.0
+    new = float(f.magnitude) if f.ramp_s > 0.0 else float(level[k0])
+    est = cols[_estimate_col(f.target, method)]
     if new == 0.0:
         # a clearing entry: report when the supervisor stopped naming the target
         still = flag[window]
@@ -142,9 +159,12 @@ def _fault_entry(cols: Columns, faults: list[Fault], j: int, method: str, n: int
             _round(float(np.argmin(still)) * TS) if (~still).any() else None
         )
         return entry
-    halfway = np.abs(est[window] - prev) >= 0.5 * abs(new - prev)
+    if f.ramp_s > 0.0:  # a drift: half-way to where the level is at that tick
+        moved = np.abs(level[window] - prev)
+        halfway = (moved > 0.0) & (np.abs(est[window] - prev) >= 0.5 * moved)
+    else:
+        halfway = np.abs(est[window] - prev) >= 0.5 * abs(new - prev)
     hits = np.flatnonzero(flag[window] & halfway)
-    named = _named_targets(cols, window)
     if hits.size:
         kd = k0 + int(hits[0])
         entry["detected"] = True
@@ -313,9 +333,30 @@ def compute_metrics(
     }
     out.update(clear_metrics(cols, faults))
     out["alarms_total"] = out["false_alarms"] + len(out["stuck_alarms"])
+    health = health_metrics(cols)
+    if health is not None:
+        out["health"] = health
     if limits is not None:
         out["protection"] = protection_metrics(cols, limits)
     return out
+
+
+def health_metrics(cols: Columns) -> dict[str, Any] | None:
+    """``health``: the ECU's estimated component health at the end of the run and its largest
+    magnitude, and the time the engine was annunciated degraded (envelope ECU with component
+    health; None where the columns are absent or empty, e.g. a bus log: no frame carries them)."""
+    names = ("etac", "flowc", "etat", "flowt")
+    if any(f"health_{p}" not in cols for p in names):
+        return None
+    h = {p: np.asarray(cols[f"health_{p}"], dtype=float) for p in names}
+    if not all(np.isfinite(v).any() for v in h.values()):
+        return None
+    deg = np.nan_to_num(np.asarray(cols.get("degraded", np.zeros(1)), dtype=float))
+    return {
+        "final": {p: _round(float(v[np.isfinite(v)][-1]), 6) for p, v in h.items()},
+        "max_abs": {p: _round(float(np.nanmax(np.abs(v))), 6) for p, v in h.items()},
+        "degraded_s": _round(float(np.count_nonzero(deg > 0.5)) * TS, 3),
+    }
 
 
 def protection_metrics(cols: Columns, limits: dict[str, float]) -> dict[str, Any]:

@@ -19,7 +19,7 @@ from ecu.config import EcuConfig
 from ecu.core import EcuCore, design_model
 from ecu.status import EcuStatus
 from plant_sim.build import DEFAULT_PLANT, PlantOptions, build_plants
-from turbojet.trace import BIAS_TRUE, MEAS_COLUMNS, TRUE_COLUMNS, Trace
+from turbojet.trace import BIAS_TRUE, HEALTH_COLUMNS, MEAS_COLUMNS, TRUE_COLUMNS, Trace
 from turbojet_shared.model import SENSORS, TS
 from turbojet_shared.scenario import FaultSchedule, Scenario
 
@@ -34,7 +34,8 @@ _BITS = 1 << np.arange(len(SENSORS))
 
 _SCALARS = ("beta_hat", "d_beta", "stat_innovation", "act_detected", "sens_detected",
             "isolated", "mode", "s", "u_l", "u_n", "e_r", "limiter", "achievable_rpm",
-            "health_beta", "learning", "sensor_hold", "sensors_failed")
+            "health_beta", "learning", "sensor_hold", "sensors_failed", "degraded",
+            *HEALTH_COLUMNS)
 _VECTORS = tuple((f"{block}_{s}" if block != "rec" else f"{s.lower()}_rec")
                  for block in ("bias_hat_glr", "stat_glr", "bias_hat_pam", "stat_pam", "rec")
                  for s in SENSORS)
@@ -71,17 +72,18 @@ class StatusRecorder:
 
     def __call__(self, k: int, st: EcuStatus) -> None:
         v = self._v
-        v[:17] = (st.beta_hat, st.d_beta, st.innov_stat, st.act_detected, st.sens_detected,
+        v[:18] = (st.beta_hat, st.d_beta, st.innov_stat, st.act_detected, st.sens_detected,
                   int(st.isolated), int(st.mode), st.s, st.u_l, st.u_n, st.e_r,
                   st.limiter if self._protect else np.nan, st.achievable_rpm,
                   st.health_beta, st.learning, st.sensor_hold,
-                  int(np.dot(st.sensor_failed, _BITS)))
-        p = self._p
-        v[17:17 + p] = st.bias_glr
-        v[17 + p:17 + 2 * p] = st.stat_glr
-        v[17 + 2 * p:17 + 3 * p] = st.bias_pam
-        v[17 + 3 * p:17 + 4 * p] = st.stat_pam
-        v[17 + 4 * p:17 + 5 * p] = st.y_corrected
+                  int(np.dot(st.sensor_failed, _BITS)), st.degraded)
+        v[18:22] = st.health
+        p, o = self._p, 22
+        v[o:o + p] = st.bias_glr
+        v[o + p:o + 2 * p] = st.stat_glr
+        v[o + 2 * p:o + 3 * p] = st.bias_pam
+        v[o + 3 * p:o + 4 * p] = st.stat_pam
+        v[o + 4 * p:o + 5 * p] = st.y_corrected
         self._data[self._rows, k] = v
 
 

@@ -31,7 +31,8 @@ from pydantic import BaseModel, ConfigDict, ValidationError, model_validator
 
 from turbojet_shared.model import TS, DiscreteModel, ModelError, load_model
 
-__all__ = ["ModelBank", "QuasiSteadyTable", "default_envelope_dir", "load_envelope"]
+__all__ = ["HealthSensitivity", "ModelBank", "QuasiSteadyTable", "default_envelope_dir",
+           "load_envelope", "load_health_sensitivity"]
 
 Array = NDArray[np.float64]
 N_GAS = 6  # P2, T2, P3, T3, P4, T4
@@ -213,6 +214,103 @@ class QuasiSteadyTable:
     def steady_fuel(self, rpm: float) -> float:
         """u_ss at ``rpm`` (linear in the grid; clamped)."""
         return float(np.interp(rpm, self.rpm, self.u_ss))
+
+
+class _HealthFile(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    description: str = ""
+    params: list[str]
+    rpm: list[float]
+    u_ss: list[float]
+    ratio: list[float]
+    state: list[list[list[list[float]]]]
+    state2: list[list[list[list[float]]]]
+    cross: list[list[list[list[float]]]]
+    steady: list[list[list[float]]]
+
+    @model_validator(mode="after")
+    def _shapes(self) -> _HealthFile:
+        n, m, q = len(self.rpm), len(self.ratio), len(self.params)
+        for name, grid in (("rpm", self.rpm), ("ratio", self.ratio)):
+            if len(grid) < 2 or any(b <= a for a, b in zip(grid, grid[1:])):
+                raise ValueError(f"{name} must have at least two increasing values")
+        if len(self.u_ss) != n:
+            raise ValueError(f"u_ss must have {n} values")
+        for name in ("state", "state2"):
+            if np.shape(getattr(self, name)) != (n, m, 7, q):
+                raise ValueError(f"{name} must be {n} x {m} x 7 x {q}")
+        if np.shape(self.cross) != (n, m, 7, q * (q - 1) // 2):
+            raise ValueError(f"cross must be {n} x {m} x 7 x {q * (q - 1) // 2}")
+        if np.shape(self.steady) != (n, 4, q):
+            raise ValueError(f"steady must be {n} x 4 x {q}")
+        return self
+
+
+class HealthSensitivity:
+    """The on-board model's sensitivity to component health (``health.toml``, written by
+    ``turbojet linearize --grid``): ``state`` (7 x q) d[dN/dt, P2, T2, P3, T3, P4, T4]/dh at
+    constant speed and fuel, ``state2`` its second derivatives parameter by parameter and
+    ``cross`` the mixed ones of the pairs (a, b) in order (0, 1), (0, 2), ... (the shift of a
+    prediction is S h + S2 h^2 / 2 + sum X_ab h_a h_b), tabulated over speed x fuel ratio
+    u / u_ss
+    and bilinear in between as the OBEM; ``steady`` (4 x q) d[P2, T2, P4, T4]/dh of the
+    steady state at the speed. q = len(``params``)."""
+
+    def __init__(self, f: _HealthFile) -> None:
+        self.params = tuple(f.params)
+        self.rpm = np.array(f.rpm)
+        self.ratio = np.array(f.ratio)
+        self._lists = (f.rpm, f.u_ss, f.ratio)
+        self._state = np.array(f.state)
+        self._state2 = np.array(f.state2)
+        self._cross = np.array(f.cross)
+        q = len(self.params)
+        self.pairs = tuple((a, b) for a in range(q) for b in range(a + 1, q))
+        self._steady = np.array(f.steady)
+
+    @classmethod
+    def load(cls, folder: str | Path | None = None) -> HealthSensitivity | None:
+        """The folder's ``health.toml``; None when it has none (an older envelope)."""
+        d = Path(folder) if folder is not None else default_envelope_dir()
+        path = d / "health.toml"
+        if not path.is_file():
+            return None
+        try:
+            return cls(_HealthFile.model_validate(tomllib.loads(path.read_text("utf-8"))))
+        except (tomllib.TOMLDecodeError, ValidationError) as exc:
+            raise ModelError(f"health sensitivity {path}: {exc}") from None
+
+    def at(self, rpm: float, u: float, state: Array, state2: Array, cross: Array) -> None:
+        """``state``, ``state2`` (7, q) and ``cross`` (7, pairs) at speed ``rpm`` and fuel
+        ``u`` (bilinear; clamped to the table)."""
+        g, u_ss, ratio = self._lists
+        r = min(max(rpm, g[0]), g[-1])
+        i = min(bisect_right(g, r) - 1, len(g) - 2)
+        w = (r - g[i]) / (g[i + 1] - g[i])
+        uss = (1.0 - w) * u_ss[i] + w * u_ss[i + 1]
+        qr = min(max(u / uss, ratio[0]), ratio[-1])
+        j = min(bisect_right(ratio, qr) - 1, len(ratio) - 2)
+        v = (qr - ratio[j]) / (ratio[j + 1] - ratio[j])
+        for t, out in ((self._state, state), (self._state2, state2), (self._cross, cross)):
+            np.multiply(t[i, j], (1 - w) * (1 - v), out=out)
+            out += ((1 - w) * v) * t[i, j + 1]
+            out += (w * (1 - v)) * t[i + 1, j]
+            out += (w * v) * t[i + 1, j + 1]
+
+    def steady_at(self, rpm: float, out: Array) -> Array:
+        """``steady`` (4, q) at ``rpm`` (linear in speed; clamped)."""
+        g = self._lists[0]
+        r = min(max(rpm, g[0]), g[-1])
+        i = min(bisect_right(g, r) - 1, len(g) - 2)
+        w = (r - g[i]) / (g[i + 1] - g[i])
+        np.multiply(self._steady[i], 1.0 - w, out=out)
+        out += w * self._steady[i + 1]
+        return out
+
+
+def load_health_sensitivity(folder: str | Path | None = None) -> HealthSensitivity | None:
+    return HealthSensitivity.load(folder)
 
 
 def load_envelope(folder: str | Path | None = None, ts: float = TS

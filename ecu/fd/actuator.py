@@ -20,6 +20,15 @@ With an envelope schedule (:mod:`ecu.schedule`) the matrices are the bank's at t
 speed, the estimate is moved into each tick's frame and the prediction of x is the on-board
 model's from the estimate with the effective fuel (1 - beta_hat) u[k-1] (hybrid KF).
 
+Component health (``n_health`` > 0, envelope): the health parameters h -- the tuners of
+Kobayashi & Simon's hybrid KF -- are states too, random walks between x and beta,
+z = [x; h; beta], with Phi_xhb = [[Phi, S_h, -Gamma u], [0, I, 0], [0, 0, 1]], S_h the
+sensitivity of the prediction to health at the estimated speed (the schedule's ``H_state``,
+the rotor's row times Ts); the on-board model predicts with h_hat (``DesignSchedule.
+set_health``). Their random walk (``q_health``, std per tick) is the caller's to set tick by
+tick (fast while learning, slow after), and ``health_frozen`` zeroes their rows of the gain
+(the Joseph update stays exact for any gain): a fault is never learned as wear.
+
 One filter or a batch: with ``batch=N`` the state, covariance and statistic carry a leading
 axis of N independent runs (``z`` (N, n+1), ``P`` (N, n+1, n+1), ``d_beta`` (N,)), ``step``
 takes ``y_dev`` (N, p) and ``u_prev`` (N,), and every run sees exactly the arithmetic it would
@@ -61,50 +70,69 @@ class ActuatorFD:
         Envelope mode: the design model of each tick (None: ``model``, fixed).
     batch:
         N independent runs along a leading axis (None: one run, no leading axis).
+    n_health, p0_health:
+        Component health parameters as states (envelope with the schedule's sensitivities;
+        0: none) and their prior standard deviation.
     """
 
     def __init__(
         self, model: DiscreteModel, q_x: Array, r: Array, *, q_beta: float, lam: float,
         window: int, schedule: DesignSchedule | None = None, batch: int | None = None,
+        n_health: int = 0, p0_health: float = 0.0,
     ) -> None:
         self.schedule = schedule if schedule is not None and schedule.scheduled else None
         if batch is not None and self.schedule is not None:
             raise ValueError("the envelope schedule is one run's: ActuatorFD(batch=None)")
+        if n_health and (self.schedule is None or self.schedule.health is None):
+            raise ValueError("health states need an envelope schedule with health sensitivities")
         self.batch = batch
         lead = () if batch is None else (batch,)
         n, p = model.n, model.p
+        nh = n_health
+        nz = n + nh + 1
         self.n, self.p, self.lam, self.window = n, p, lam, window
+        self.n_health = nh
+        self._h = slice(n, n + nh)
         self.u0 = model.u0
-        self._phi = np.zeros((*lead, n + 1, n + 1))  # per run: its column n is -Gamma u
+        self._phi = np.zeros((*lead, nz, nz))  # per run: its last column is -Gamma u
         self._phi[..., :n, :n] = model.Phi
-        self._phi[..., n, n] = 1.0
+        self._phi[..., n:, n:] = np.eye(nh + 1)
         self._gamma = model.Gamma[:, 0].copy()
-        self._cz = np.zeros((*lead, p, n + 1))
+        self._cz = np.zeros((*lead, p, nz))
         self._cz[..., :, :n] = model.C
         self._d = model.D[:, 0].copy()
-        self._q = np.zeros((n + 1, n + 1))
+        self._q = np.zeros((nz, nz))
         self._q[:n, :n] = q_x
-        self._q[n, n] = q_beta**2
+        self._q[-1, -1] = q_beta**2
         self._r = r
-        self.z = np.zeros((*lead, n + 1))
-        self.P = np.zeros((*lead, n + 1, n + 1))
+        self.z = np.zeros((*lead, nz))
+        self.P = np.zeros((*lead, nz, nz))
         self.P[...] = self._q * 10.0
-        self.P[..., n, n] = 1e-4
+        self.P[..., -1, -1] = 1e-4
+        self._eye_h = np.eye(nh)
+        self.P[..., self._h, self._h] = self._eye_h * p0_health**2
+        # the forgetting factor inflates x and beta, not the health states (slow by design)
+        f = np.full(nz, 1.0 / np.sqrt(lam))
+        f[self._h] = 1.0
+        self._fscale = np.outer(f, f) if nh else None
+        #: component health: random-walk std per tick, and whether the gain leaves h alone
+        self.q_health = 0.0
+        self.health_frozen = False
         self._ring = np.zeros((window, *lead))
         self._i = 0
         self.d_beta = 0.0 if batch is None else np.zeros(lead)
         self.innovation = np.zeros((*lead, p))
         self._d_off = np.zeros(n)
         # preallocated work arrays of step() (no allocation per tick but the gain's solve)
-        self._zp = np.zeros((*lead, n + 1))
+        self._zp = np.zeros((*lead, nz))
         self._tn = np.zeros((*lead, n))
-        self._tz = np.zeros((*lead, n + 1))
+        self._tz = np.zeros((*lead, nz))
         self._tp = np.zeros((*lead, p))
-        self._a = np.zeros((*lead, n + 1, n + 1))
-        self._pp = np.zeros((*lead, n + 1, n + 1))
-        self._pc = np.zeros((*lead, n + 1, p))
+        self._a = np.zeros((*lead, nz, nz))
+        self._pp = np.zeros((*lead, nz, nz))
+        self._pc = np.zeros((*lead, nz, p))
         self._s = np.zeros((*lead, p, p))
-        self._jw = JosephWork(n + 1, p, lead)
+        self._jw = JosephWork(nz, p, lead)
         #: the learned health baseline the statistic tests against (ecu/fd/health.py; 0: none)
         self.beta_ref = 0.0
 
@@ -119,6 +147,11 @@ class ActuatorFD:
         return self.z[..., : self.n]
 
     @property
+    def h_hat(self) -> Array:
+        """Component health estimate (view; empty without health states)."""
+        return self.z[..., self._h]
+
+    @property
     def p_beta(self) -> float | Array:
         return float(self.P[-1, -1]) if self.batch is None else self.P[:, -1, -1]
 
@@ -131,27 +164,37 @@ class ActuatorFD:
             self._phi[:n, :n] = sc.Phi
             self._gamma, self._d, self.u0 = sc.Gamma, sc.D, sc.u0
             self.z[:n] += sc.dx0
+        if self.n_health:  # the prediction's sensitivity to health, and the model's h_hat
+            sc.set_health(self.z[self._h])
+            self._q[self._h, self._h] = self._eye_h * self.q_health**2
         # Eq. 21: Phi_xb with Upsilon_f = -Gamma u[k-1]; Eq. 24 prediction. (Products into
         # preallocated arrays and LAPACK directly, ecu/fd/linalg.py: on these 8 x 8 matrices
         # the cost is the call overhead.)
         phi, cz, zp = self._phi, self._cz, self._zp
         u = np.asarray(u_prev, dtype=float)[..., None]  # (1,) one run, (N, 1) a batch
         du = u - self.u0
-        np.multiply(self._gamma, -u, out=phi[..., :n, n])
+        np.multiply(self._gamma, -u, out=phi[..., :n, -1])
         mv(phi, self.z, out=zp)
         np.multiply(self._gamma, du, out=self._tn)
         np.add(zp[..., :n], self._tn, out=zp[..., :n])
         if sc is not None:  # the on-board model's prediction (hybrid KF)
-            u_eff = (1.0 - self.z[n]) * float(u_prev)
+            u_eff = (1.0 - self.z[-1]) * float(u_prev)
             zp[:n] += sc.offset(self.z[:n], u_eff, zp[:n], self._d_off)
+            if self.n_health:  # the prediction's Jacobian by health, at its speed and fuel
+                hs = self._h
+                phi[:n, hs] = sc.H_state
+                phi[0, hs] *= sc.ts
         # Eq. 22 with lambda as divisor (docs/fd.md)
         pp = self._pp
         mm(phi, self.P, out=self._a)
         mm(self._a, tr(phi), out=pp)
-        np.divide(pp, self.lam, out=pp)
+        if self._fscale is None:
+            np.divide(pp, self.lam, out=pp)
+        else:
+            np.multiply(pp, self._fscale, out=pp)
         np.add(pp, self._q, out=pp)
         # Eq. 21, 25: C_xb = [C, Theta_f], Theta_f = -D u[k-1]
-        np.multiply(self._d, -u, out=cz[..., :, n])
+        np.multiply(self._d, -u, out=cz[..., :, -1])
         eps = self.innovation
         mv(cz, zp, out=eps)
         np.subtract(y_dev, eps, out=eps)
@@ -162,6 +205,8 @@ class ActuatorFD:
         mm(cz, pc, out=self._s)
         np.add(self._s, self._r, out=self._s)
         k_gain = tr(solve(self._s, tr(pc)))  # Eq. 23
+        if self.n_health and self.health_frozen:
+            k_gain[..., self._h, :] = 0.0
         mv(k_gain, eps, out=self._tz)
         np.add(zp, self._tz, out=self.z)
         joseph_update(self.P, pp, k_gain, cz, self._r, self._jw)  # Eq. 26, Joseph form
@@ -183,7 +228,7 @@ class ActuatorFD:
         sc = self.schedule
         z = self.z if run is None else self.z[run]
         x = z[..., :n] + sc.dx0 if sc is not None else z[..., :n].copy()
-        beta = z[..., n:]
+        beta = z[..., -1:]
         phi = (sc.Phi if sc is not None else
                self._phi[..., :n, :n] if run is None else self._phi[run, :n, :n])
         gamma, d, u0 = (sc.Gamma, sc.D, sc.u0) if sc is not None else (self._gamma, self._d,

@@ -1,4 +1,4 @@
-"""The engine's learned health baseline of the fuel path: mismatch is not a fault.
+"""The engine's learned health: the baseline of the fuel path and the components' health.
 
 The actuator filter's beta_hat (paper Eq. 20-26) estimates the loss of fuel effectiveness
 against the *design* model. An engine whose fuel path differs from the design by a few percent
@@ -24,7 +24,9 @@ Pure: no I/O, no clock (the caller passes the tick's time).
 
 from __future__ import annotations
 
-__all__ = ["HealthBaseline"]
+import numpy as np
+
+__all__ = ["ComponentHealth", "HealthBaseline"]
 
 
 class HealthBaseline:
@@ -41,7 +43,7 @@ class HealthBaseline:
     """
 
     def __init__(self, ts: float, *, learn_s: float, tau_learn_s: float, tau_s: float,
-                 limit: float) -> None:
+                 limit: float, rollback_ticks: int = 10) -> None:
         self.ts, self.learn_s = ts, learn_s
         self._w_learn = 1.0 / tau_learn_s
         self._w = 1.0 / tau_s
@@ -49,6 +51,9 @@ class HealthBaseline:
         self.beta_b = 0.0
         self.rate = 0.0  # d beta_b / dt of the tracker (the drift it follows)
         self.learning = True
+        #: the last ``rollback_ticks`` (beta_b, rate): what the baseline was before a fault
+        self._past = [(0.0, 0.0)] * max(rollback_ticks, 1)
+        self._i = 0
 
     def update(self, beta_hat: float, t: float, *, frozen: bool) -> float:
         """Advance the baseline with this tick's beta_hat at time ``t``; returns beta_b."""
@@ -59,8 +64,55 @@ class HealthBaseline:
             self.rate += w * w * e * self.ts
             self.beta_b += (self.rate + 2.0 * w * e) * self.ts
         self.beta_b = min(max(self.beta_b, -self.limit), self.limit)
+        self._past[self._i] = (self.beta_b, self.rate)
+        self._i = (self._i + 1) % len(self._past)
         return self.beta_b
+
+    def rollback(self) -> None:
+        """Back to the baseline of ``rollback_ticks`` ago: called when an actuator fault is
+        detected, it gives back what the tracker absorbed of the loss between its onset and
+        the detection (0.3 % of a 30 % loss in one tick; left in, it read as a T4 bias once
+        the loss cleared and the baseline learned it out again)."""
+        self.beta_b, self.rate = self._past[self._i]
 
     def relative(self, beta_hat: float) -> float:
         """The loss relative to the baseline: 1 - (1 - beta_hat) / (1 - beta_b)."""
         return 1.0 - (1.0 - beta_hat) / (1.0 - self.beta_b)
+
+
+class ComponentHealth:
+    """How the component health h is learned, and when it is annunciated.
+
+    h (the tuner vector of Kobayashi & Simon's hybrid KF: fractional map scalars,
+    :attr:`params`) is estimated as slowly varying states of the actuator filter
+    (:class:`~ecu.fd.actuator.ActuatorFD` with ``n_health``): the on-board model predicts the
+    engine of h_hat, so a worn engine is neither a loss of fuel effectiveness nor a sensor
+    bias. This object sets their random walk tick by tick -- ``q_learn`` (std per tick) while
+    the baseline is being learned (the first ``learn_s``, no decisions: 1-3 % of wear from
+    the start is learned there), ``q`` after (a time constant of tens of seconds: wear is
+    followed, a sensor bias -- abrupt, found by the GLR in ticks -- is not) -- and freezes
+    them (the caller's ``frozen``: a fault, a hold, a transient). Beyond ``degraded`` on any
+    parameter after learning the engine is annunciated as degraded: a slow change is
+    degradation, never absorbed silently.
+
+    Pure: no I/O, no clock (the caller passes the tick's time).
+    """
+
+    def __init__(self, params: tuple[str, ...], *, learn_s: float, q_learn: float, q: float,
+                 degraded: float, start_s: float = 0.2) -> None:
+        self.params = tuple(params)
+        self.learn_s, self.start_s = learn_s, start_s
+        self.q_learn, self.q = q_learn, q
+        self.degraded_level = degraded
+        self.degraded = False
+
+    def policy(self, t: float, frozen: bool) -> tuple[float, bool]:
+        """(random-walk std per tick, frozen) of the health states at time ``t``."""
+        if t < self.start_s:  # the filter's own start-up transient is not wear
+            return 0.0, True
+        return (self.q_learn if t < self.learn_s else self.q), frozen
+
+    def judge(self, h: np.ndarray, t: float) -> bool:
+        """Whether the engine is degraded with the estimate ``h`` at time ``t``."""
+        self.degraded = t >= self.learn_s and bool(np.max(np.abs(h)) > self.degraded_level)
+        return self.degraded

@@ -28,7 +28,9 @@ Rules (docs/fd.md, 'Supervisor'):
 - **Learning.** With ``suppress`` (the health baseline is being learned, :mod:`ecu.fd.health`)
   no decision is taken and no candidate counted.
 - **Sensor, GLR.** Candidate i = argmax of the sensor ratios when above l_GLR and at least the
-  actuator's ratio; after ``confirm_ticks`` consecutive ticks with the same i the bank's
+  actuator's ratio -- and, while the speed changes fast (``fast``), at least ``dominance``
+  times the runner-up's: in a fast transient a model error raises several hypotheses
+  together (measured on a worn engine at 85 krpm/s: RPM 63, P2 50, T4 41), a bias one; after ``confirm_ticks`` consecutive ticks with the same i the bank's
   estimate is accepted (compensation, see :mod:`ecu.fd.glr`). Sensor i is faulty while its
   accepted bias is at least ``bias_floor`` (fraction of nominal); cleared when an accepted
   change brings it below.
@@ -102,6 +104,7 @@ class Supervisor:
         hold_max: int | None = None,
         clear_beta: float = 0.0,
         act_veto_max: float = float("inf"),
+        dominance: float = 1.0,
     ) -> None:
         self.thr = thresholds
         self.method = method
@@ -111,6 +114,7 @@ class Supervisor:
         self.clear_ratio = clear_ratio
         self.clear_beta = clear_beta
         self.act_veto_max = act_veto_max
+        self.dominance = dominance
         self.out = Decision()
         self._act_count = 0
         self._act_below = 0
@@ -134,12 +138,14 @@ class Supervisor:
         *,
         suppress: bool = False,
         beta_rel: float = 0.0,
+        fast: bool = False,
     ) -> Decision:
         """Decide from this tick's statistics.
 
         ``glr_ratio`` (6,) is the bank's l per hypothesis (actuator first), ``glr_acc`` (5,)
         the accepted GLR biases, ``d_tau`` (5,) the PAM statistics, ``beta_rel`` the estimated
-        loss relative to the health baseline (the actuator's way out of a latched alarm).
+        loss relative to the health baseline (the actuator's way out of a latched alarm),
+        ``fast`` whether the speed is changing fast (then a sensor must dominate the bank).
         With ``suppress`` (learning) nothing is decided or counted.
         """
         o = self.out
@@ -152,6 +158,11 @@ class Supervisor:
         l_sens = glr_ratio[1:]
         best_s = int(l_sens.argmax())
         sensor_explains = l_sens[best_s] > thr_g and l_sens[best_s] > l_act
+        if sensor_explains and fast and self.dominance > 1.0:
+            # in a fast transient several hypotheses rise together when the model is off: a
+            # sensor's bias stands out of the bank by itself
+            second = float(np.partition(l_sens, -2)[-2])
+            sensor_explains = l_sens[best_s] >= self.dominance * second
         # actuator transient: GLR says "input" now
         leads = l_act > thr_g and l_act >= l_sens[best_s]
         if not leads:
@@ -221,6 +232,11 @@ class Supervisor:
             faulty = self._pam_faulty
         self._update_sensors(faulty)
         return o
+
+    @property
+    def sensor_recent(self) -> bool:
+        """The GLR found a sensor fault within the last ``holdoff`` ticks."""
+        return self._since_sensor <= self.holdoff
 
     def _update_sensors(self, faulty: np.ndarray) -> None:
         o = self.out

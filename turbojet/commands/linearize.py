@@ -21,7 +21,8 @@ import numpy as np
 
 from turbojet_shared.cliargs import positive_float_arg
 
-__all__ = ["add_parser", "comparison_table", "engine_file_dict", "parse_grid"]
+__all__ = ["add_parser", "comparison_table", "engine_file_dict", "health_sensitivity",
+           "parse_grid"]
 
 
 def parse_grid(text: str) -> list[float]:
@@ -119,6 +120,100 @@ def quasi_steady_table(clm, speeds: list[float], ratios: list[float]) -> dict:
     }
 
 
+#: The step of the health sensitivities' central differences (2 %: the wear they are for),
+#: and the fuel ratios u / u_ss they are tabulated at (the gas path's response to health
+#: changes with the fuel: at an acceleration's 1.5-2 x u_ss a worn compressor's T2 is not what
+#: it is on the operating line).
+HEALTH_STEP = 0.02
+HEALTH_RATIOS = (0.3, 0.5, 0.7, 0.85, 1.0, 1.15, 1.3, 1.5, 1.75, 2.0, 2.25, 2.5, 2.75, 3.0)
+#: the pairs of health parameters (indices) whose mixed derivatives are tabulated
+HEALTH_PAIRS = ((0, 1), (0, 2), (0, 3), (1, 2), (1, 3), (2, 3))
+
+
+def health_sensitivity(clm, speeds: list[float],
+                       ratios: tuple[float, ...] = HEALTH_RATIOS) -> dict:
+    """The on-board model's sensitivities to component health (``turbojet_shared.envelope.
+    HealthSensitivity``, docs/fd.md "Component health"), by central differences of
+    +-``HEALTH_STEP`` on each health parameter of the CLM (:meth:`~plant_sim.clm.
+    ComponentLevelModel.set_health`):
+
+    * ``state`` (speeds x ratios x 7 x 4): d[dN/dt (rpm/s), P2, T2, P3, T3, P4, T4] / dh at
+      the speed and the fuel ratio * u_ss (the quasi-steady gas path and the rotor at constant
+      N and u) -- what the prediction of a filter moves by -- and ``state2`` the second
+      derivatives d2/dh2, parameter by parameter, and ``cross`` the mixed ones d2/dh_a dh_b of
+      ``HEALTH_PAIRS`` (at 2-3 % of wear the first-order model misses 0.1-0.3 % of T4, as
+      much as the bias the GLR calls a fault; without the mixed terms a worn compressor and
+      turbine together still did); a ratio whose gas path has no solution takes the nearest
+      solved ratio's values;
+    * ``steady`` (speeds x 4 x 4): d[P2, T2, P4, T4] / dh of the steady state at the speed
+      (the fuel trimmed again) -- what the gas-path sensors show of a worn engine held there.
+    """
+    from turbojet_shared.scenario import HEALTH_PARAMS
+
+    gas_sensors = [1, 2, 5, 6]
+    d = HEALTH_STEP
+    state, state2, cross, steady, u_ss = [], [], [], [], []
+
+    def q_of(st0, u):
+        _, out = clm.gas_path(st0, u)
+        return (np.concatenate([[out.rpm_rate], out.x[1:]]) if out.converged
+                else np.full(7, np.nan))
+
+    for rpm in speeds:
+        clm.set_health()
+        st0, u0, _ = clm.trim(rpm)
+        u_ss.append(float(u0))
+        s_n = np.full((len(ratios), 7, len(HEALTH_PARAMS)), np.nan)
+        s2_n = np.full_like(s_n, np.nan)
+        x_n = np.full((len(ratios), 7, len(HEALTH_PAIRS)), np.nan)
+        for j, r in enumerate(ratios):
+            clm.set_health()
+            q0 = q_of(st0, r * u0)
+            for c, name in enumerate(HEALTH_PARAMS):
+                clm.set_health(**{name: d})
+                qp = q_of(st0, r * u0)
+                clm.set_health(**{name: -d})
+                qm = q_of(st0, r * u0)
+                s_n[j, :, c] = (qp - qm) / (2.0 * d)
+                s2_n[j, :, c] = (qp + qm - 2.0 * q0) / (d * d)
+            for c, (a, b) in enumerate(HEALTH_PAIRS):  # mixed: the four-point stencil
+                corners = []
+                for sa, sb in ((1, 1), (1, -1), (-1, 1), (-1, -1)):
+                    clm.set_health(**{HEALTH_PARAMS[a]: sa * d, HEALTH_PARAMS[b]: sb * d})
+                    corners.append(q_of(st0, r * u0))
+                x_n[j, :, c] = (corners[0] - corners[1] - corners[2] + corners[3]) / (4 * d * d)
+        ok = [j for j in range(len(ratios)) if np.all(np.isfinite(s_n[j]))
+              and np.all(np.isfinite(s2_n[j])) and np.all(np.isfinite(x_n[j]))]
+        if not ok:
+            raise ValueError(f"health sensitivity: no solved fuel ratio at {rpm:g} rpm")
+        for j in range(len(ratios)):
+            if j not in ok:
+                near = min(ok, key=lambda i: abs(i - j))
+                s_n[j], s2_n[j], x_n[j] = s_n[near], s2_n[near], x_n[near]
+        g_cols = []
+        for name in HEALTH_PARAMS:
+            ss = []
+            for sign in (1.0, -1.0):
+                clm.set_health(**{name: sign * d})
+                ss.append(np.asarray(clm.trim(rpm)[2].x)[gas_sensors])
+            g_cols.append((ss[0] - ss[1]) / (2.0 * d))
+        state.append(s_n.tolist())
+        state2.append(s2_n.tolist())
+        cross.append(x_n.tolist())
+        steady.append(np.array(g_cols).T.tolist())
+    clm.set_health()
+    return {
+        "description": ("sensitivities of the CLM to component health (etac, flowc, etat, flowt: "
+                        "fractional map scalars), central differences of +-"
+                        f"{HEALTH_STEP:g}; state (state2): d (d2) [dN/dt, P2, T2, P3, T3, P4, "
+                        "T4]/dh (/dh2) at (rpm, ratio * u_ss); steady: d[P2, T2, P4, T4]/dh of "
+                        "the steady state at the speed; turbojet linearize --grid"),
+        "params": list(HEALTH_PARAMS), "rpm": [float(r) for r in speeds], "u_ss": u_ss,
+        "ratio": [float(r) for r in ratios], "state": state, "state2": state2,
+        "cross": cross, "steady": steady,
+    }
+
+
 def engine_file_dict(lp, name: str, fuel: dict) -> dict:
     """A linear point of the CLM as an engine-model file (engine.toml's schema exactly)."""
     from turbojet_shared.model import SENSORS, STATES
@@ -205,6 +300,11 @@ def run(args: argparse.Namespace) -> int:
         table.write_text("# On-board engine model of the ECU (turbojet_shared/envelope.py)\n"
                          + tomli_w.dumps(quasi_steady_table(clm, speeds, args.ratios)))
         written.append(table)
+        sens = args.out / "health.toml"
+        sens.write_text("# The on-board model's sensitivity to component health "
+                        "(turbojet_shared/envelope.py)\n"
+                        + tomli_w.dumps(health_sensitivity(clm, speeds[::2])))
+        written.append(sens)
     if args.rpm is not None:
         print(comparison_table(load_model(written[0]), load_model()))
     for p in written:

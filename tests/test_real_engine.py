@@ -1,0 +1,205 @@
+"""Fault diagnosis on a real engine (issue 24), on the CLM with the envelope ECU: worn
+components, lagging hardware, faults that come and go. Where the failure the issue measured
+shows on the case (wear, lags), the test runs the old setting too and asserts the failure; the
+other cases guard the behaviour the issue asked for (on these cases the old logic happens to
+pass: the issue's hold-out references that broke it are not reproduced here)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from ecu.config import EcuConfig, HealthConfig, SupervisorConfig
+from ecu.status import Mode
+from plant_sim.build import PlantOptions
+from turbojet.metrics import compute_metrics
+from turbojet.runs import offline_run
+from turbojet_shared.scenario import Fault, PlantConditions, Reference, Scenario
+
+WEAR = {"etac": -0.02, "flowc": -0.03, "etat": -0.02}
+
+
+def _run(sc: Scenario, *, fd: str = "glr", conditions: PlantConditions | None = None,
+         config: EcuConfig | None = None, seed: int = 3):
+    cfg = (config or EcuConfig()).model_copy(update={"sensor_fd": fd, "ecu_model": "envelope"})
+    plant = PlantOptions(model="clm", conditions=conditions or PlantConditions())
+    cols = offline_run(sc, cfg, seed=seed, plant=plant)
+    m = compute_metrics(cols, scenario=sc.name, seed=seed, faults=list(sc.faults), method=fd)
+    return cols, m
+
+
+def _steps(points, duration: float, faults=(), name: str = "case") -> Scenario:
+    return Scenario(name=name, duration_s=duration, reference=Reference(rpm=points),
+                    faults=list(faults))
+
+
+def _steady_error(cols, settle_s: float = 1.5) -> np.ndarray:
+    ref = cols["rpm_ref"]
+    k = np.arange(ref.size)
+    change = np.zeros(ref.size, bool)
+    change[1:] = ref[1:] != ref[:-1]
+    last = np.maximum.accumulate(np.where(change, k, 0))
+    held = (k - last) * 0.01 > settle_s
+    return np.abs(cols["rpm_true"] - ref)[held]
+
+
+def test_worn_engine_is_learned_not_diagnosed():
+    """3 % of wear on three components: before, the ECU learned only a fuel-path scalar and the
+    GLR took the rest as biases of every sensor (measured: 6 false alarms and ~1 000 rpm of
+    steady speed error in 40 s); with component health as states of the hybrid KF the wear is
+    estimated, reported and neither a fault nor a bias."""
+    sc = _steps([(0.0, 26000.0), (5.0, 22500.0), (10.0, 25000.0), (15.0, 21000.0)], 20.0)
+    old = EcuConfig(health=HealthConfig(components=False))
+    cols_old, m_old = _run(sc, conditions=PlantConditions(health=WEAR), config=old)
+    assert m_old["false_alarms"] >= 2 or np.median(_steady_error(cols_old)) > 200.0
+    cols, m = _run(sc, conditions=PlantConditions(health=WEAR))
+    assert m["false_alarms"] == 0, m["false_alarm_events"]
+    assert np.median(_steady_error(cols)) < 50.0
+    h = np.array([cols[f"health_{p}"][-1] for p in ("etac", "flowc", "etat", "flowt")])
+    assert h[0] == pytest.approx(-0.02, abs=0.004) and h[2] == pytest.approx(-0.02, abs=0.005)
+    assert h[1] == pytest.approx(-0.03, abs=0.008) and abs(h[3]) < 0.005
+    assert cols["degraded"][-1] == 1.0  # annunciated, never absorbed silently
+    assert np.nanmax(np.abs(cols["health_beta"][400:])) < 0.01  # not a fuel-path "loss"
+
+
+def test_a_healthy_engine_learns_no_wear():
+    sc = _steps([(0.0, 27000.0), (4.0, 23000.0), (8.0, 28000.0)], 12.0)
+    cols, m = _run(sc, fd="pam")
+    assert m["false_alarms"] == 0
+    h = np.array([cols[f"health_{p}"][-1] for p in ("etac", "flowc", "etat", "flowt")])
+    assert np.max(np.abs(h)) < 0.002 and cols["degraded"][-1] == 0.0
+
+
+def test_lags_the_ecu_is_told_are_no_faults():
+    """A 50 ms fuel system after 8 ms and a 1 s thermocouple: told to the ECU's model (the rig
+    gives the plant's data), reference steps raise no alarm and a T4 bias is found; not told
+    (the ECU config states none), the healthy engine is diagnosed (measured: 11 false alarms
+    and both T4 biases missed in 30 s)."""
+    sc = _steps([(0.0, 26000.0), (3.5, 24000.0)], 9.0,
+                [Fault(target="T4", kind="bias", onset_s=6.0, magnitude=0.015)])
+    lags = PlantConditions(fuel_lag_s=0.05, fuel_delay_s=0.008, t4_lag_s=1.0)
+    deaf = EcuConfig.model_validate({"dynamics": {"fuel_lag_s": 0.0, "fuel_delay_s": 0.0,
+                                                  "t4_lag_s": 0.0}})
+    _, m_old = _run(sc, conditions=lags, config=deaf)
+    assert m_old["false_alarms"] > 0 or not m_old["faults"][0]["detected"]
+    _, m = _run(sc, conditions=lags)
+    assert m["false_alarms"] == 0, m["false_alarm_events"]
+    f = m["faults"][0]
+    assert f["detected"] and f["isolated_as"] == "T4" and f["detection_delay_s"] <= 0.2
+
+
+def test_an_actuator_alarm_clears_when_the_loss_does():
+    """A 30 % loss that clears at high power on a worn engine: the alarm ends within the grace
+    and the mode is nominal again (the issue measured the old clear, d_beta below 0.2 l_beta
+    only, holding it for good when a residual mismatch kept d_beta between the two levels), and
+    no sensor is named afterwards (before the baseline's rollback at detection, the 0.3 % it
+    had absorbed of the loss read as a T4 bias 2 s after the clear)."""
+    sc = _steps([(0.0, 26500.0)], 12.0,
+                [Fault(target="actuator", kind="loss", onset_s=4.0, magnitude=0.3),
+                 Fault(target="actuator", kind="loss", onset_s=7.0, magnitude=0.0)])
+    cols, m = _run(sc, conditions=PlantConditions(health={"etac": -0.015}))
+    assert m["faults"][0]["detected"] and m["faults"][0]["detection_delay_s"] <= 0.1
+    assert m["stuck_alarms"] == [] and m["wrongly_named_s"]["actuator"] == 0.0
+    assert m["faults"][1]["cleared_after_s"] is not None
+    assert cols["mode"][-1] == Mode.NOMINAL
+    assert m["false_alarms"] == 0, m["false_alarm_events"]
+
+
+def test_pam_follows_a_bias_that_clears_and_isolates_the_next_fault():
+    """PAM's isolated tau became a bias state for good: after a +2 % P4 bias cleared, the
+    estimate decayed over 18 s and the next fault (T4) was named P4. The GLR's finding the
+    same sensor change again lets tau move."""
+    sc = _steps([(0.0, 25000.0)], 14.0,
+                [Fault(target="P4", kind="bias", onset_s=4.0, magnitude=0.02),
+                 Fault(target="P4", kind="bias", onset_s=7.0, magnitude=0.0),
+                 Fault(target="T4", kind="bias", onset_s=10.0, magnitude=-0.015)])
+    cols, m = _run(sc, fd="pam")
+    p4, clear, t4 = m["faults"]
+    assert p4["detected"] and p4["isolated_as"] == "P4"
+    assert clear["cleared_after_s"] is not None and clear["cleared_after_s"] <= 1.0
+    assert t4["detected"] and t4["isolated_as"] == "T4", t4
+    assert abs(cols["bias_hat_pam_P4"][950]) < 0.004  # followed the clear
+    assert m["stuck_alarms"] == []
+
+
+def test_a_loss_in_a_reference_step_is_not_vetoed():
+    """PAM mode, a 45 % loss 0.05 s after a step: d_beta is hundreds of times its threshold from
+    the first tick while the GLR's sensor ratios are large too (the step); the issue measured
+    the old veto holding the actuator back 18 ticks."""
+    sc = _steps([(0.0, 23000.0), (4.0, 25500.0)], 7.0,
+                [Fault(target="actuator", kind="loss", onset_s=4.05, magnitude=0.45)])
+    _, m = _run(sc, fd="pam")
+    f = m["faults"][0]
+    assert f["detected"] and f["isolated_as"] == "actuator" and f["detection_delay_s"] <= 0.1
+
+
+def test_no_cascade_to_no_sensors():
+    """PI baseline, a 70 % loss at 19 000 rpm: the engine runs down and the deviations are the
+    actuator's (the issue measured the bias estimates passing the 10 % limit and all five
+    sensors failed one after another). No sensor is failed on what the loss explains, never
+    more than two, never the controlled variable's own on a bias estimate during the fault."""
+    sc = _steps([(0.0, 19000.0)], 8.0,
+                [Fault(target="actuator", kind="loss", onset_s=3.0, magnitude=0.7)])
+    cfg = EcuConfig(controller="pi")
+    cols, m = _run(sc, config=cfg)
+    failed = int(np.nanmax(cols["sensors_failed"]))
+    assert failed.bit_count() <= 2
+    assert not failed & 1  # never the controlled variable's own sensor
+    assert m["faults"][0]["detected"]
+
+
+def test_supervisor_config_defaults_by_design():
+    paper = EcuConfig().resolved().supervisor
+    env = EcuConfig(ecu_model="envelope").resolved().supervisor
+    assert (paper.clear_beta, paper.act_veto_max, paper.max_failed, paper.dominance) == (
+        0.0, float("inf"), 5, 1.0)
+    assert (env.clear_beta, env.act_veto_max, env.max_failed, env.dominance) == (
+        0.01, 20.0, 2, 2.0)
+    assert SupervisorConfig(max_failed=3).max_failed == 3
+
+
+def _sup(**kw):
+    from ecu.fd.supervisor import Supervisor
+
+    thr = {"actuator": 50.0, "glr": 40.0, "pam": 50.0}
+    return Supervisor(thresholds=thr, method="glr", confirm_ticks=2, act_confirm_ticks=1,
+                      clear_ticks=3, holdoff=2, bias_floor=0.002, **kw)
+
+
+def test_supervisor_actuator_alarm_has_a_way_out_of_the_deadlock():
+    """d_beta stuck between 0.2 l_beta and l_beta after a loss clears: the old rule never
+    clears; with beta_hat back at the baseline it clears after clear_ticks."""
+    low, acc0, tau0 = np.zeros(6), np.zeros(5), np.zeros(5)
+    for kw, expect in (({}, True), ({"clear_beta": 0.01}, False)):
+        s = _sup(**kw)
+        s.step(500.0, low, acc0, tau0, beta_rel=0.3)
+        assert s.out.act_detected
+        for _ in range(20):
+            d = s.step(25.0, low, acc0, tau0, beta_rel=0.004)
+        assert d.act_detected is expect
+    s = _sup(clear_beta=0.01)  # a real loss still held (beta_rel far from the baseline)
+    s.step(500.0, low, acc0, tau0, beta_rel=0.3)
+    for _ in range(20):
+        d = s.step(25.0, low, acc0, tau0, beta_rel=0.2)
+    assert d.act_detected
+
+
+def test_supervisor_overwhelming_d_beta_is_not_vetoed_by_a_comparable_sensor():
+    acc0, tau0 = np.zeros(5), np.zeros(5)
+    step = np.array([60.0, 80.0, 10.0, 10.0, 10.0, 10.0])  # a step: RPM a bit above actuator
+    assert not _sup().step(30000.0, step, acc0, tau0).act_detected  # vetoed
+    assert _sup(act_veto_max=20.0).step(30000.0, step, acc0, tau0).act_detected
+    mad = np.array([60.0, 5e6, 10.0, 10.0, 10.0, 10.0])  # a sensor gone mad explains it
+    assert not _sup(act_veto_max=20.0).step(30000.0, mad, acc0, tau0).act_detected
+
+
+def test_supervisor_sensor_must_dominate_in_a_fast_transient():
+    acc0, tau0 = np.zeros(5), np.zeros(5)
+    together = np.array([5.0, 63.0, 50.0, 1.0, 19.0, 41.0])
+    bias = np.array([5.0, 900.0, 50.0, 1.0, 19.0, 41.0])
+    for ratios, fast, named in ((together, False, True), (together, True, False),
+                                (bias, True, True)):
+        s = _sup(dominance=2.0)
+        for _ in range(2):
+            d = s.step(0.0, ratios, acc0, tau0, fast=fast)
+        assert (d.accept_glr == 0) is named, (ratios, fast)
