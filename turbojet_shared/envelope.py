@@ -19,6 +19,7 @@ Everything here is pure (no I/O after loading, no clock).
 
 from __future__ import annotations
 
+import itertools
 import tomllib
 from bisect import bisect_right
 from dataclasses import dataclass, field
@@ -107,6 +108,31 @@ class ModelBank:
         return float((1.0 - w) * self.u0[i] + w * self.u0[i + 1])
 
 
+def _cell(lists, rpm: float, u: float) -> tuple[int, float, int, float]:
+    """The bilinear cell of (rpm, u) on a speed x fuel-ratio grid ``lists`` = (speeds, u_ss
+    per speed, ratios, ...): lower indices and weights (i, w) in speed, (j, v) in u / u_ss
+    (clamped to the grid)."""
+    g, u_ss, ratio = lists[0], lists[1], lists[2]
+    r = min(max(rpm, g[0]), g[-1])
+    i = min(bisect_right(g, r) - 1, len(g) - 2)
+    w = (r - g[i]) / (g[i + 1] - g[i])
+    uss = (1.0 - w) * u_ss[i] + w * u_ss[i + 1]
+    q = min(max(u / uss, ratio[0]), ratio[-1])
+    j = min(bisect_right(ratio, q) - 1, len(ratio) - 2)
+    v = (q - ratio[j]) / (ratio[j + 1] - ratio[j])
+    return i, w, j, v
+
+
+def _blend(t: Array, cell: tuple[int, float, int, float], out: Array) -> Array:
+    """The bilinear blend of a table ``t`` (speeds, ratios, ...) in ``cell`` into ``out``."""
+    i, w, j, v = cell
+    np.multiply(t[i, j], (1 - w) * (1 - v), out=out)
+    out += ((1 - w) * v) * t[i, j + 1]
+    out += (w * (1 - v)) * t[i + 1, j]
+    out += (w * v) * t[i + 1, j + 1]
+    return out
+
+
 class _TableFile(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
@@ -172,15 +198,7 @@ class QuasiSteadyTable:
                    np.array(raw.fuel_air_ratio))
 
     def _cell(self, rpm: float, u: float) -> tuple[int, float, int, float]:
-        g, u_ss, ratio, _ = self._lists
-        r = min(max(rpm, g[0]), g[-1])
-        i = min(bisect_right(g, r) - 1, len(g) - 2)
-        w = (r - g[i]) / (g[i + 1] - g[i])
-        uss = (1.0 - w) * u_ss[i] + w * u_ss[i + 1]
-        q = min(max(u / uss, ratio[0]), ratio[-1])
-        j = min(bisect_right(ratio, q) - 1, len(ratio) - 2)
-        v = (q - ratio[j]) / (ratio[j + 1] - ratio[j])
-        return i, w, j, v
+        return _cell(self._lists, rpm, u)
 
     def rotor_rate(self, rpm: float, u: float) -> float:
         """dN/dt (rpm/s) at speed ``rpm`` and fuel ``u`` (bilinear; clamped to the table)."""
@@ -191,13 +209,7 @@ class QuasiSteadyTable:
 
     def gas_path(self, rpm: float, u: float, out: Array) -> Array:
         """The six gas-path states at (rpm, u) into ``out`` (bilinear; clamped to the table)."""
-        i, w, j, v = self._cell(float(rpm), float(u))
-        t = self.gas
-        np.multiply(t[i, j], (1 - w) * (1 - v), out=out)
-        out += ((1 - w) * v) * t[i, j + 1]
-        out += (w * (1 - v)) * t[i + 1, j]
-        out += (w * v) * t[i + 1, j + 1]
-        return out
+        return _blend(self.gas, self._cell(float(rpm), float(u)), out)
 
     def predict(self, rpm: float, u: float, ts: float, out: Array) -> Array:
         """The engine's state one period on from speed ``rpm`` with fuel ``u`` over it:
@@ -233,7 +245,7 @@ class _HealthFile(BaseModel):
     def _shapes(self) -> _HealthFile:
         n, m, q = len(self.rpm), len(self.ratio), len(self.params)
         for name, grid in (("rpm", self.rpm), ("ratio", self.ratio)):
-            if len(grid) < 2 or any(b <= a for a, b in zip(grid, grid[1:])):
+            if len(grid) < 2 or any(b <= a for a, b in itertools.pairwise(grid)):
                 raise ValueError(f"{name} must have at least two increasing values")
         if len(self.u_ss) != n:
             raise ValueError(f"u_ss must have {n} values")
@@ -284,19 +296,9 @@ class HealthSensitivity:
     def at(self, rpm: float, u: float, state: Array, state2: Array, cross: Array) -> None:
         """``state``, ``state2`` (7, q) and ``cross`` (7, pairs) at speed ``rpm`` and fuel
         ``u`` (bilinear; clamped to the table)."""
-        g, u_ss, ratio = self._lists
-        r = min(max(rpm, g[0]), g[-1])
-        i = min(bisect_right(g, r) - 1, len(g) - 2)
-        w = (r - g[i]) / (g[i + 1] - g[i])
-        uss = (1.0 - w) * u_ss[i] + w * u_ss[i + 1]
-        qr = min(max(u / uss, ratio[0]), ratio[-1])
-        j = min(bisect_right(ratio, qr) - 1, len(ratio) - 2)
-        v = (qr - ratio[j]) / (ratio[j + 1] - ratio[j])
+        cell = _cell(self._lists, rpm, u)
         for t, out in ((self._state, state), (self._state2, state2), (self._cross, cross)):
-            np.multiply(t[i, j], (1 - w) * (1 - v), out=out)
-            out += ((1 - w) * v) * t[i, j + 1]
-            out += (w * (1 - v)) * t[i + 1, j]
-            out += (w * v) * t[i + 1, j + 1]
+            _blend(t, cell, out)
 
     def steady_at(self, rpm: float, out: Array) -> Array:
         """``steady`` (4, q) at ``rpm`` (linear in speed; clamped)."""
