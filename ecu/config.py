@@ -175,6 +175,10 @@ class DynamicsConfig(_Strict):
     fuel_delay_s: float | None = Field(default=None, ge=0.0, le=0.1)
     t4_lag_s: float | None = Field(default=None, ge=0.0, le=5.0)
     p_lag_s: float | None = Field(default=None, ge=0.0, le=0.5)
+    completion_error: float = Field(
+        default=1.0, ge=0.0, le=5.0, description="a lagging sensor's reading is completed by "
+        "the model's prediction of what its lag holds back; its variance grows by (this x that "
+        "part)^2 (0: trusted exactly)")
 
     def values(self) -> tuple[float, float, float, float]:
         """(fuel lag, fuel delay, T4 lag, P lag), None taken as 0."""

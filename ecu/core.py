@@ -127,9 +127,11 @@ class EcuCore:
             x_start = sched.x0 - self.smc_model.x0 if sched.scheduled else None
             self._smc.reset(sched.u0, x_hat=x_start, rpm_ref=rpm0)
         sv = config.supervisor
+        self._own_estimators = estimators is None
         if estimators is None:
             estimators = make_estimators(model, config, sched)
         self.actuator_fd, self.rkf, self.glr, self.pam = estimators
+        self._r_nominal = np.diag(self.actuator_fd._r).copy()
         self.supervisor = Supervisor(
             thresholds=self.thresholds,
             method=config.sensor_fd,
@@ -185,6 +187,7 @@ class EcuCore:
         self._lagged = np.flatnonzero(taus > 0.0)
         self._lag_a = np.array([first_order_coefficient(model.ts, tau) for tau in taus])
         self._s_pred = np.zeros(model.p)  # the model's prediction of the lagging readings
+        self._kappa = config.dynamics.completion_error
         self._y_hat = np.zeros(model.p)
         self._y_lag = np.zeros(model.p)
         self._s_started = False
@@ -463,7 +466,14 @@ class EcuCore:
             self._s_pred[lag] = a * self._s_pred[lag] + (1.0 - a) * yh[lag]
         out = self._y_lag
         out[:] = y
-        out[lag] += yh[lag] - self._s_pred[lag]
+        held = yh[lag] - self._s_pred[lag]
+        out[lag] += held
+        if self._own_estimators and self._kappa > 0.0:
+            # the completion is the model's: trust it to kappa of what it adds (the actuator
+            # filter and the robust KF share this R; the GLR normalises with it)
+            r = self.actuator_fd._r
+            r[lag, lag] = self._r_nominal[lag] + (self._kappa * held) ** 2
+            self.rkf.set_r_diagonal(lag, r[lag, lag])
         return out
 
     def _substitute(self, y: NDArray[np.float64], unused: NDArray[np.bool_],

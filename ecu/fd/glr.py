@@ -111,6 +111,12 @@ class RobustKF:
         self._pct = np.zeros((*lead, n, p))
         self._ikc = np.zeros((*lead, n, n))
 
+    def set_r_diagonal(self, idx: Array, values: Array) -> None:
+        """Measurement variances of channels ``idx`` (R diagonal, one run): R is shared with
+        the actuator filter; its inverse here follows."""
+        self._r[idx, idx] = values
+        self._r_inv[idx, idx] = 1.0 / np.asarray(values)
+
     def step(self, y_dev: Array, du_prev: float | Array) -> None:
         """y_dev = y[k] - y0 - accepted biases; du_prev = effective fuel deviation over [k-1,k).
 
