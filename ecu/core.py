@@ -316,12 +316,19 @@ class EcuCore:
         self.failure.check_bias(self._bias_chk)
         for i in self.failure.newly_failed():
             self._fail(i, st)
-        if self.refine:  # an isolated sensor's tau is a bias state from now on ...
+        if self.refine:  # an isolated sensor's tau is a bias state (while the GLR, which runs
+            # beside PAM, has a bias there too) ...
             if dec.accept_glr >= 0:  # ... until the GLR sees that sensor change again: its
-                self._pam_free[dec.accept_glr] = self.config.supervisor.holdoff_ticks  # tau
+                i = dec.accept_glr  # tau random-walks for a while, or -- the GLR's bias gone
+                self._pam_free[i] = self.config.supervisor.holdoff_ticks  # -- starts again at 0
+                if (dec.sensor_faulty[i]
+                        and abs(self.mu_acc[i]) < self.config.supervisor.bias_floor):
+                    self.pam.reset_tau(self._one_hot(i))
             np.greater(self._pam_free, 0, out=self._pam_moving)  # random-walks for a while
             self._pam_free -= self._pam_moving
-            self.pam.hold_bias(dec.sensor_faulty & ~self.failure.failed & ~self._pam_moving)
+            glr_biased = np.abs(self.mu_acc) >= self.config.supervisor.bias_floor
+            self.pam.hold_bias(dec.sensor_faulty & ~self.failure.failed & ~self._pam_moving
+                               & glr_biased)
         if self.config.sensor_fd == "glr":
             self._bias_sel[:] = self.mu_ref
         else:
@@ -410,6 +417,11 @@ class EcuCore:
         if self.components.judge(h, t) and not was:
             i = int(np.argmax(np.abs(h)))
             self.status.events.append(("degraded", self.components.params[i]))
+
+    def _one_hot(self, i: int) -> NDArray[np.bool_]:
+        mask = np.zeros(self.model.p, dtype=bool)
+        mask[i] = True
+        return mask
 
     def _bias_fail_allowed(self, dec) -> NDArray[np.bool_]:
         """The sensors a bias estimate beyond the plausible may fail this tick: none while an
