@@ -196,6 +196,11 @@ class EcuBatch:
         if config.resolved().ecu_model != "paper":
             raise ValueError("a batch runs the paper's design model (ecu_model 'paper'): the "
                              "envelope schedule is one run's")
+        _, _, t4_lag, p_lag = config.dynamics.values()
+        if t4_lag > 0.0 or p_lag > 0.0:
+            raise ValueError("a batch runs no sensor lags (their completion is one run's: it "
+                             "weights the measurement noise the runs share); run them one at "
+                             "a time (batch 1)")
         if isinstance(references, Reference):
             references = [references] * n
         if len(references) != n:

@@ -95,6 +95,13 @@ class SupervisorConfig(_Strict):
     dominance: float | None = Field(
         default=None, ge=1.0, description="in a fast speed change a GLR sensor candidate must be "
         "this many times the runner-up (None: 2 envelope, 1 = off in paper mode)")
+    hold_after_clear: bool | None = Field(
+        default=None, description="hold and re-arm the sensor decisions after an actuator "
+        "alarm clears (None: envelope yes, paper no)")
+    bias_fail_in_actuator_fault: bool | None = Field(
+        default=None, description="may a bias estimate fail a sensor while an actuator fault "
+        "is detected or held? (None: envelope no -- the deviation is the actuator's --, paper "
+        "yes)")
     rpm_bias_fail: bool = Field(
         default=True, description="may a bias estimate fail the RPM sensor, the controlled "
         "variable's own? (implausible samples fail any sensor)")
@@ -244,6 +251,7 @@ class EcuConfig(_Strict):
         sv = self.supervisor
         defaults = {"clear_beta": 0.01 if env else 0.0,
                     "act_veto_max": 20.0 if env else float("inf"),
-                    "max_failed": 2 if env else 5, "dominance": 2.0 if env else 1.0}
+                    "max_failed": 2 if env else 5, "dominance": 2.0 if env else 1.0,
+                    "hold_after_clear": env, "bias_fail_in_actuator_fault": not env}
         sv = sv.model_copy(update={k: v for k, v in defaults.items() if getattr(sv, k) is None})
         return self.model_copy(update={"pam": pam, "glr": glr, "supervisor": sv})

@@ -131,7 +131,10 @@ class EcuCore:
         if estimators is None:
             estimators = make_estimators(model, config, sched)
         self.actuator_fd, self.rkf, self.glr, self.pam = estimators
-        self._r_nominal = np.diag(self.actuator_fd._r).copy()
+        # the nominal R of the lag completion's inflation (a core's own estimators only: a
+        # batch shares one R over its runs, and refuses sensor lags)
+        self._r_nominal = (np.diag(self.actuator_fd._r).copy() if self._own_estimators
+                           else None)
         self.supervisor = Supervisor(
             thresholds=self.thresholds,
             method=config.sensor_fd,
@@ -145,6 +148,7 @@ class EcuCore:
             clear_beta=sv.clear_beta,
             act_veto_max=sv.act_veto_max,
             dominance=sv.dominance,
+            hold_after_clear=sv.hold_after_clear,
         )
         hc = config.health
         pc = config.protection
@@ -380,7 +384,7 @@ class EcuCore:
     def _track_rate(self) -> None:
         """The estimated speed's rate, low-passed over 0.2 s (one tick's difference is noise,
         ~3000 rpm/s): what tells a held speed from a transient (envelope)."""
-        rpm = float(self.schedule.x0[0] + self.actuator_fd.x_hat[0])
+        rpm = self.schedule.rho  # the speed estimated last tick (this tick's frame)
         self._rpm_rate += 0.05 * ((rpm - self._rpm_est_prev) / self.model.ts - self._rpm_rate)
         self._rpm_est_prev = rpm
 
@@ -426,12 +430,13 @@ class EcuCore:
     def _bias_fail_allowed(self, dec) -> NDArray[np.bool_]:
         """The sensors a bias estimate beyond the plausible may fail this tick: none while an
         actuator fault is detected or its transient holds the sensor decisions (the deviation
-        is the actuator's), none once ``max_failed`` sensors have failed (analytical redundancy
+        is the actuator's; envelope -- ``bias_fail_in_actuator_fault``), none once
+        ``max_failed`` sensors have failed (analytical redundancy
         never replaces every sensor), and the RPM sensor -- the controlled variable's own --
         only where ``rpm_bias_fail`` allows (implausible samples fail any sensor)."""
         ok = self._fail_ok
         sv = self.config.supervisor
-        ok[:] = not (dec.act_detected or dec.act_transient)
+        ok[:] = sv.bias_fail_in_actuator_fault or not (dec.act_detected or dec.act_transient)
         if np.count_nonzero(self.failure.failed) >= sv.max_failed:
             ok[:] = False
         if not sv.rpm_bias_fail:

@@ -203,3 +203,26 @@ def test_supervisor_sensor_must_dominate_in_a_fast_transient():
         for _ in range(2):
             d = s.step(0.0, ratios, acc0, tau0, fast=fast)
         assert (d.accept_glr == 0) is named, (ratios, fast)
+
+
+def test_paper_mode_keeps_failing_a_sensor_during_an_actuator_fault():
+    """The paper design keeps the paper's logic: a 25 % P4 "bias" (beyond any bias) fails the
+    sensor even while an actuator fault is latched (the envelope ECU's rule that a deviation
+    the actuator explains fails no sensor is not the paper's)."""
+    from turbojet.sim import run_closed_loop
+
+    sc = _steps([(0.0, 27000.0)], 9.0,
+                [Fault(target="actuator", kind="loss", onset_s=3.0, magnitude=0.3),
+                 Fault(target="P4", kind="bias", onset_s=5.0, magnitude=0.25)])
+    cols = run_closed_loop(sc, EcuConfig(), seed=4).as_dict()
+    assert cols["act_detected"][480] == 1.0
+    assert int(cols["sensors_failed"][-1]) & (1 << 3)  # P4
+
+
+def test_a_batch_refuses_sensor_lags():
+    from ecu.batch import EcuBatch
+    from ecu.core import design_model
+
+    cfg = EcuConfig.model_validate({"dynamics": {"t4_lag_s": 1.0}})
+    with pytest.raises(ValueError, match="no sensor lags"):
+        EcuBatch(design_model(cfg, 0.01), Reference(rpm=[(0.0, 27000.0)]), cfg, 2)

@@ -351,6 +351,8 @@ def health_metrics(cols: Columns) -> dict[str, Any] | None:
     h = {p: np.asarray(cols[f"health_{p}"], dtype=float) for p in names}
     if not all(np.isfinite(v).any() for v in h.values()):
         return None
+    if not any(np.count_nonzero(np.nan_to_num(v)) for v in h.values()):
+        return None  # the paper's design estimates no health (its columns are zeros)
     deg = np.nan_to_num(np.asarray(cols.get("degraded", np.zeros(1)), dtype=float))
     return {
         "final": {p: _round(float(v[np.isfinite(v)][-1]), 6) for p, v in h.items()},

@@ -16,9 +16,9 @@ Rules (docs/fd.md, 'Supervisor'):
   (``beta_rel``, relative to the health baseline) inside +-``clear_beta`` -- the second way
   out is what a cleared loss takes when a residual mismatch keeps d_beta between the two
   levels (it did for ever: a deadlock).
-- **After an actuator clear** the sensor decisions are held for ``holdoff`` ticks and the GLR
-  is re-armed (the core restarts it, as after a transient): the innovations of the clearing
-  transient are the actuator's.
+- **After an actuator clear** (``hold_after_clear``) the sensor decisions are held for
+  ``holdoff`` ticks and the GLR is re-armed (the core restarts it, as after a transient): the
+  innovations of the clearing transient are the actuator's.
 - **Actuator transient.** While the GLR's actuator hypothesis is the bank's best and above its
   threshold (the first ticks of a loss, or of a change of the loss), and for ``holdoff`` ticks
   after, sensor decisions are held: the innovations are the actuator's (Assumption 1). A hold
@@ -105,6 +105,7 @@ class Supervisor:
         clear_beta: float = 0.0,
         act_veto_max: float = float("inf"),
         dominance: float = 1.0,
+        hold_after_clear: bool = False,
     ) -> None:
         self.thr = thresholds
         self.method = method
@@ -115,6 +116,7 @@ class Supervisor:
         self.clear_beta = clear_beta
         self.act_veto_max = act_veto_max
         self.dominance = dominance
+        self.hold_after_clear = hold_after_clear
         self.out = Decision()
         self._act_count = 0
         self._act_below = 0
@@ -204,7 +206,8 @@ class Supervisor:
             if self._act_below >= self.clear:
                 o.act_detected = False
                 self._act_count = 0
-                self._cleared_act = True  # the next tick holds the sensor decisions
+                # the next tick holds the sensor decisions (envelope)
+                self._cleared_act = self.hold_after_clear
                 o.events.append(("fault_cleared", "actuator"))
 
         # -- GLR: its own detect-estimate-compensate loop runs whichever method decides

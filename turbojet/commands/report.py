@@ -100,8 +100,12 @@ def with_log_faults(scenario: Scenario, cols: dict) -> Scenario:
 
     seen = scenario_from_columns(cols).faults
     own = scenario.faults
-    extra = [f for f in seen if not any(g.target == f.target and abs(g.onset_s - f.onset_s)
-                                        <= 1.5 * TS for g in own)]
+
+    def explained(f) -> bool:  # an entry of the scenario's at that tick, or inside its ramp
+        return any(g.target == f.target and g.onset_s - 1.5 * TS <= f.onset_s
+                   <= g.onset_s + g.ramp_s + 1.5 * TS for g in own)
+
+    extra = [f for f in seen if not explained(f)]
     if not extra:
         return scenario
     return scenario.model_copy(update={"faults": sorted([*own, *extra],
@@ -208,7 +212,10 @@ def run(args: argparse.Namespace) -> int:
         raise ScenarioError(f"bus log {log} holds no complete tick of the turbojet DBC")
     if dec.ecu:  # what ran, from ECU_STATUS
         config = config.model_copy(update=dec.ecu)
-    metrics, _ = outputs_from_log(log, out, scenario, config, args.seed, decoded=dec)
+    # faults the log's truth shows beyond the scenario's (drills) are faults of the run: their
+    # detection is no false alarm (metrics judge healthiness by the fault entries)
+    metrics, _ = outputs_from_log(log, out, scenario, config, args.seed, decoded=dec,
+                                  log_faults=True)
     print(summary(metrics, out=str(out), log=str(log)))
     return 0
 
