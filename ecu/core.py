@@ -262,14 +262,16 @@ class EcuCore:
         sched = self.schedule
         if sched.scheduled:  # this tick's frame at the speed estimated last tick
             sched.update(sched.x0[0] + self.actuator_fd.x_hat[0])
-        if self._lagged.size:
-            y = self._complete_lags(y, u_prev)
         y0 = self._y0
         dec = self.supervisor.out
         # -- plausibility: a sample the engine cannot produce is replaced by the model's
-        # prediction (with the bias in use), a sensor that keeps producing them has failed
+        # prediction (with the bias in use), a sensor that keeps producing them has failed;
+        # judged on the sensor's own reading (a lag's completion is the model's, not the
+        # sensor's: its jumps at a loss are no implausible samples)
         unused = self.failure.check(y)
         self._unused[:] = unused
+        if self._lagged.size:
+            y = self._complete_lags(y, u_prev)
         y = self._substitute(y, unused, u_prev)
         np.subtract(y, self._y_frame, out=self._y_dev)
         # -- estimators (Fig. 2): each sees the faults the supervisor has already confirmed

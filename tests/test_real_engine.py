@@ -226,3 +226,17 @@ def test_a_batch_refuses_sensor_lags():
     cfg = EcuConfig.model_validate({"dynamics": {"t4_lag_s": 1.0}})
     with pytest.raises(ValueError, match="no sensor lags"):
         EcuBatch(design_model(cfg, 0.01), Reference(rpm=[(0.0, 27000.0)]), cfg, 2)
+
+
+def test_plausibility_judges_the_sensor_not_the_lag_completion():
+    """A generated mixed run (seed 139: wear, a 0.8 s thermocouple, a 47 % loss at 7.26 s),
+    PAM: the completion of the T4 reading jumps with the model's prediction at the loss, which
+    is no implausible sample of the sensor. Judged on the completed value, T4 was failed and
+    the EGT limiter then ran on the model alone, starving the engine to 5 000 rpm."""
+    from turbojet.scengen import random_scenario
+
+    sc = random_scenario(139, duration_s=30.0, profile="mixed")
+    sc = sc.model_copy(update={"duration_s": 10.0,
+                               "faults": [f for f in sc.faults if f.onset_s < 10.0]})
+    cols, _ = _run(sc, fd="pam", seed=139)
+    assert int(np.nanmax(cols["sensors_failed"])) == 0
