@@ -92,12 +92,18 @@ class DesignSchedule:
         #: component health: sensitivities at rho, the estimate, its shift of the prediction
         self.health = health if self.scheduled else None
         q = 0 if self.health is None else len(self.health.params)
-        self.S_state = np.zeros((n, q))
-        self.S_state2 = np.zeros((n, q))
-        self.S_cross = np.zeros((n, q * (q - 1) // 2))
-        self._hh = np.zeros(q * (q - 1) // 2)
+        self.S_all = np.zeros((n, 0 if self.health is None else self.health.width))
         self.H_state = np.zeros((n, q))
         self.h_hat = np.zeros(q)
+        #: per tick from h_hat: the coefficients [h; h^2 / 2; h_a h_b] of S_all, and the
+        #: Jacobian's map [I; diag(h); d(h_a h_b)/dh] (S_all @ it = S + S2 diag(h) + X M(h))
+        self._coef = np.zeros(self.S_all.shape[1])
+        self._jmap = np.zeros((self.S_all.shape[1], q))
+        if self.health is not None:
+            self._jmap[:q] = np.eye(q)
+            self._pa = np.array([a for a, _ in self.health.pairs], dtype=int)
+            self._pb = np.array([b for _, b in self.health.pairs], dtype=int)
+            self._rows = 2 * q + np.arange(len(self.health.pairs))
         self._dh = np.zeros(n)
         if self.scheduled:
             self.fuel = bank.fuel
@@ -118,22 +124,24 @@ class DesignSchedule:
 
     def set_health(self, h: Array) -> None:
         """The component health the OBEM predicts with (fractions; 0: the healthy engine)."""
-        if self.health is not None:
-            self.h_hat[:] = h
+        if self.health is None:
+            return
+        self.h_hat[:] = h
+        q = h.size
+        c, j = self._coef, self._jmap
+        c[:q] = h
+        c[q:2 * q] = 0.5 * h * h
+        c[2 * q:] = h[self._pa] * h[self._pb]
+        j[q:2 * q] = np.diag(h)
+        j[self._rows, self._pa] = h[self._pb]
+        j[self._rows, self._pb] = h[self._pa]
 
     def _health_shift(self, rpm: float, u: float) -> Array:
-        """S h + S2 h^2 / 2 at (rpm, u), the rotor's row times Ts; sets ``H_state``."""
-        h = self.h_hat
-        self.health.at(rpm, u, self.S_state, self.S_state2, self.S_cross)
-        np.multiply(self.S_state2, h, out=self.H_state)
-        np.matmul(self.H_state, 0.5 * h, out=self._dh)
-        self.H_state += self.S_state
-        self._dh += self.S_state @ h
-        for c, (a, b) in enumerate(self.health.pairs):  # the mixed terms X_ab h_a h_b
-            self._hh[c] = h[a] * h[b]
-            self.H_state[:, a] += self.S_cross[:, c] * h[b]
-            self.H_state[:, b] += self.S_cross[:, c] * h[a]
-        self._dh += self.S_cross @ self._hh
+        """S h + S2 h^2 / 2 + sum X_ab h_a h_b at (rpm, u), the rotor's row times Ts; sets
+        ``H_state`` = S + S2 diag(h) + X dM/dh, its Jacobian."""
+        s_all = self.health.at_all(rpm, u, self.S_all)
+        np.matmul(s_all, self._coef, out=self._dh)
+        np.matmul(s_all, self._jmap, out=self.H_state)
         self._dh[0] *= self.ts  # the rotor: one step of the change of acceleration
         return self._dh
 

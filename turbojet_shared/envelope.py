@@ -274,11 +274,12 @@ class HealthSensitivity:
         self.rpm = np.array(f.rpm)
         self.ratio = np.array(f.ratio)
         self._lists = (f.rpm, f.u_ss, f.ratio)
-        self._state = np.array(f.state)
-        self._state2 = np.array(f.state2)
-        self._cross = np.array(f.cross)
         q = len(self.params)
         self.pairs = tuple((a, b) for a in range(q) for b in range(a + 1, q))
+        #: [state | state2 | cross] side by side: one blend a lookup (7, 2q + pairs)
+        self._all = np.concatenate([np.array(f.state), np.array(f.state2),
+                                    np.array(f.cross)], axis=-1)
+        self.width = self._all.shape[-1]
         self._steady = np.array(f.steady)
 
     @classmethod
@@ -293,12 +294,17 @@ class HealthSensitivity:
         except (tomllib.TOMLDecodeError, ValidationError) as exc:
             raise ModelError(f"health sensitivity {path}: {exc}") from None
 
+    def at_all(self, rpm: float, u: float, out: Array) -> Array:
+        """[state | state2 | cross] (7, 2q + pairs) at speed ``rpm`` and fuel ``u`` into
+        ``out`` (bilinear; clamped to the table)."""
+        return _blend(self._all, _cell(self._lists, rpm, u), out)
+
     def at(self, rpm: float, u: float, state: Array, state2: Array, cross: Array) -> None:
         """``state``, ``state2`` (7, q) and ``cross`` (7, pairs) at speed ``rpm`` and fuel
         ``u`` (bilinear; clamped to the table)."""
-        cell = _cell(self._lists, rpm, u)
-        for t, out in ((self._state, state), (self._state2, state2), (self._cross, cross)):
-            _blend(t, cell, out)
+        q = len(self.params)
+        both = self.at_all(rpm, u, np.empty((7, self.width)))
+        state[:], state2[:], cross[:] = both[:, :q], both[:, q:2 * q], both[:, 2 * q:]
 
     def steady_at(self, rpm: float, out: Array) -> Array:
         """``steady`` (4, q) at ``rpm`` (linear in speed; clamped)."""
