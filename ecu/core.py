@@ -149,6 +149,7 @@ class EcuCore:
             act_veto_max=sv.act_veto_max,
             dominance=sv.dominance,
             hold_after_clear=sv.hold_after_clear,
+            floor_hysteresis=0.5 if config.glr.refine else 1.0,
         )
         hc = config.health
         pc = config.protection
@@ -271,7 +272,7 @@ class EcuCore:
         unused = self.failure.check(y)
         self._unused[:] = unused
         if self._lagged.size:
-            y = self._complete_lags(y, u_prev)
+            y = self._complete_lags(y, u_prev, t)
         y = self._substitute(y, unused, u_prev)
         np.subtract(y, self._y_frame, out=self._y_dev)
         # -- estimators (Fig. 2): each sees the faults the supervisor has already confirmed
@@ -296,7 +297,8 @@ class EcuCore:
         # -- supervisor
         beta_hat = self.actuator_fd.beta_hat
         dec = self.supervisor.step(
-            self.actuator_fd.d_beta, self.glr.ratio, self.mu_acc, self.pam.d_tau,
+            self.actuator_fd.d_beta, self.glr.ratio,
+            self.mu_ref if self.refine else self.mu_acc, self.pam.d_tau,
             suppress=health is not None and health.learning,
             beta_rel=beta_hat if health is None else health.relative(beta_hat),
             fast=abs(self._rpm_rate) > self.config.health.steady_rate_rpm_s,
@@ -469,16 +471,22 @@ class EcuCore:
         return min(max(self.actuator_fd.beta_hat, self.config.health.beta_min),
                    self.config.smc.beta_max)
 
-    def _complete_lags(self, y: NDArray[np.float64], u_in: float) -> NDArray[np.float64]:
+    def _complete_lags(self, y: NDArray[np.float64], u_in: float,
+                       t: float) -> NDArray[np.float64]:
         """A lagging sensor's reading plus what its lag still holds back, by the model: the
         prediction y_hat of this tick (before the update) and its lagged image s_hat (the same
         first-order lag, s_hat[k] = a s_hat[k-1] + (1 - a) y_hat[k]) give
         y_c = y + (y_hat - s_hat) on the lagging channels. A bias (added after the lag) passes
-        unchanged; the engine's transients come through as fast as the model's prediction."""
+        unchanged; the engine's transients come through as fast as the model's prediction.
+        While the baseline is learned (envelope, the first ``health.learn_s``) nothing is
+        completed: the model is converging, the engine starts steady."""
         yh = self.actuator_fd.predict_outputs(u_in, self._y_hat)
         yh += self._y_frame
         lag, a = self._lagged, self._lag_a[self._lagged]
-        if not self._s_started:
+        if not self._s_started or (self.health is not None and t < self.config.health.learn_s):
+            # from a steady start, and while the baseline is learned: the model converging on
+            # the engine (a worn one runs T4 tens of degrees off the design) is no transient of
+            # the engine the lag would hold back
             self._s_pred[lag] = yh[lag]
             self._s_started = True
         else:

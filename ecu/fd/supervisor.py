@@ -34,6 +34,10 @@ Rules (docs/fd.md, 'Supervisor'):
   estimate is accepted (compensation, see :mod:`ecu.fd.glr`). Sensor i is faulty while its
   accepted bias is at least ``bias_floor`` (fraction of nominal); cleared when an accepted
   change brings it below.
+- **GLR sensor faulty** while its bias estimate (the refined one where the core refines:
+  envelope) is at least ``bias_floor``, and once named down to ``floor_hysteresis`` x
+  ``bias_floor`` (envelope 0.5): a refined estimate that falls back to nothing clears the
+  sensor instead of an accepted 0.28 % naming it for as long as no other change is accepted.
 - **Sensor, PAM.** Candidate i = argmax of d_tau above l_tau; detected after ``confirm_ticks``;
   latched until d_tau,i has stayed below ``clear_ratio`` x l_tau for ``clear_ticks`` ticks.
 - The GLR's detect-estimate-compensate loop runs whichever method feeds the decisions, so the
@@ -106,6 +110,7 @@ class Supervisor:
         act_veto_max: float = float("inf"),
         dominance: float = 1.0,
         hold_after_clear: bool = False,
+        floor_hysteresis: float = 1.0,
     ) -> None:
         self.thr = thresholds
         self.method = method
@@ -117,6 +122,7 @@ class Supervisor:
         self.act_veto_max = act_veto_max
         self.dominance = dominance
         self.hold_after_clear = hold_after_clear
+        self.floor_hysteresis = floor_hysteresis
         self.out = Decision()
         self._act_count = 0
         self._act_below = 0
@@ -231,6 +237,9 @@ class Supervisor:
         # -- the sensor decisions come from the configured method
         if self.method == "glr":
             faulty = np.abs(glr_acc) >= self.bias_floor
+            if self.floor_hysteresis < 1.0:  # a named sensor stays named down to a lower level
+                faulty |= o.sensor_faulty & (np.abs(glr_acc)
+                                             >= self.floor_hysteresis * self.bias_floor)
         else:
             faulty = self._pam_faulty
         self._update_sensors(faulty)
