@@ -39,7 +39,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 import time
 import traceback
@@ -50,7 +49,7 @@ import numpy as np
 
 from ecu.config import EcuConfig
 from plant_sim.build import PlantOptions
-from turbojet.metrics import compute_metrics, flagged
+from turbojet.metrics import compute_metrics, flagged, truly_faulty
 from turbojet.runs import offline_run
 from turbojet.scengen import DETECTION_FLOORS, PROFILES, STATED_DELAY_S, random_scenario
 from turbojet_shared.model import SENSORS, TS
@@ -68,17 +67,14 @@ def _group(target: str) -> str:
     return "actuator" if target == "actuator" else "sensor"
 
 
-def _truth(faults: list[Fault], n: int) -> tuple[dict[str, np.ndarray], np.ndarray]:
-    """{target: truly faulty per tick (any kind)}, and the valve-stuck mask."""
+def _valve_stuck(faults: list[Fault], n: int) -> np.ndarray:
+    """The valve-stuck mask per tick (no steady tracking is judged while it holds)."""
     fs = FaultSchedule(faults)
-    bad = np.zeros((n, len(TARGETS)), dtype=bool)
     stuck = np.zeros(n, dtype=bool)
     for k in range(n):
         fs.advance(k)
-        bad[k, 0] = fs.beta > 0.0 or fs.valve_stuck or math.isfinite(fs.valve_rate)
-        bad[k, 1:] = (fs.bias != 0.0) | (fs.gain != 0.0) | fs.stuck | (fs.noise > 0.0)
         stuck[k] = fs.valve_stuck
-    return {t: bad[:, i] for i, t in enumerate(TARGETS)}, stuck
+    return stuck
 
 
 def _named(cols: dict, k0: int, k1: int) -> list[str]:
@@ -187,10 +183,10 @@ def evaluate_run(seed: int, method: str = "glr", profile: str = "mixed",
         m = compute_metrics(cols, scenario=sc.name, seed=sc.seed, faults=list(sc.faults),
                             method=method)
         n = len(cols["t"])
-        truth, valve_stuck = _truth(list(sc.faults), n)
-        events = m.get("false_alarm_events", [])
-        false = [ev for ev in events
-                 if not truth[ev["target"]][min(round(ev["t"] / TS), n - 1)]]
+        valve_stuck = _valve_stuck(list(sc.faults), n)
+        truth = truly_faulty(list(sc.faults), n)
+        # the metrics judge healthiness by every fault kind (turbojet.metrics.truly_faulty)
+        false = m.get("false_alarm_events", [])
         err, t_err = _hold_errors(cols, list(sc.faults), valve_stuck)
         wrongly = m.get("wrongly_named_s") or {}
         res.update(

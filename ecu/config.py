@@ -165,9 +165,6 @@ class HealthConfig(_Strict):
                                      "learned only while the speed changes slower than this")
     settle_s: float = Field(default=0.5, ge=0.0, description="and this long after a fault, a "
                             "hold or a faster change")
-    freeze_on_glr: bool = Field(default=True, description="component health also waits while a "
-                                "GLR sensor hypothesis is above its threshold (else: only after "
-                                "an accepted sensor fault)")
 
 
 class DynamicsConfig(_Strict):

@@ -403,8 +403,7 @@ class EcuCore:
         hc = self.config.health
         dec = self.supervisor.out
         fast = abs(self._rpm_rate) > hc.steady_rate_rpm_s
-        sensor_news = (float(self.glr.ratio[1:].max()) > self.thresholds["glr"]
-                       if hc.freeze_on_glr else self.supervisor.sensor_recent)
+        sensor_news = float(self.glr.ratio[1:].max()) > self.thresholds["glr"]
         # a failed or unused sensor leaves the health states without the measurement they
         # were identified from: they hold
         abrupt = fast or bool(np.count_nonzero(self._unused)) or (not self.health.learning and (

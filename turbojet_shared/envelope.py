@@ -33,7 +33,7 @@ from pydantic import BaseModel, ConfigDict, ValidationError, model_validator
 from turbojet_shared.model import TS, DiscreteModel, ModelError, load_model
 
 __all__ = ["HealthSensitivity", "ModelBank", "QuasiSteadyTable", "default_envelope_dir",
-           "load_envelope", "load_health_sensitivity"]
+           "load_envelope"]
 
 Array = NDArray[np.float64]
 N_GAS = 6  # P2, T2, P3, T3, P4, T4
@@ -280,7 +280,6 @@ class HealthSensitivity:
         self._all = np.concatenate([np.array(f.state), np.array(f.state2),
                                     np.array(f.cross)], axis=-1)
         self.width = self._all.shape[-1]
-        self._steady = np.array(f.steady)
 
     @classmethod
     def load(cls, folder: str | Path | None = None) -> HealthSensitivity | None:
@@ -299,26 +298,6 @@ class HealthSensitivity:
         ``out`` (bilinear; clamped to the table)."""
         return _blend(self._all, _cell(self._lists, rpm, u), out)
 
-    def at(self, rpm: float, u: float, state: Array, state2: Array, cross: Array) -> None:
-        """``state``, ``state2`` (7, q) and ``cross`` (7, pairs) at speed ``rpm`` and fuel
-        ``u`` (bilinear; clamped to the table)."""
-        q = len(self.params)
-        both = self.at_all(rpm, u, np.empty((7, self.width)))
-        state[:], state2[:], cross[:] = both[:, :q], both[:, q:2 * q], both[:, 2 * q:]
-
-    def steady_at(self, rpm: float, out: Array) -> Array:
-        """``steady`` (4, q) at ``rpm`` (linear in speed; clamped)."""
-        g = self._lists[0]
-        r = min(max(rpm, g[0]), g[-1])
-        i = min(bisect_right(g, r) - 1, len(g) - 2)
-        w = (r - g[i]) / (g[i + 1] - g[i])
-        np.multiply(self._steady[i], 1.0 - w, out=out)
-        out += w * self._steady[i + 1]
-        return out
-
-
-def load_health_sensitivity(folder: str | Path | None = None) -> HealthSensitivity | None:
-    return HealthSensitivity.load(folder)
 
 
 def load_envelope(folder: str | Path | None = None, ts: float = TS

@@ -245,11 +245,6 @@ class Supervisor:
         self._update_sensors(faulty)
         return o
 
-    @property
-    def sensor_recent(self) -> bool:
-        """The GLR found a sensor fault within the last ``holdoff`` ticks."""
-        return self._since_sensor <= self.holdoff
-
     def _update_sensors(self, faulty: np.ndarray) -> None:
         o = self.out
         if not np.count_nonzero(faulty ^ o.sensor_faulty):  # almost every tick: no change
