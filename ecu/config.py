@@ -57,6 +57,11 @@ class GLRConfig(_Strict):
     scale_floor: float = Field(default=1.0, gt=0.0, description="lower bound of S_k (Eq. 44)")
     refine: bool | None = Field(default=None, description="keep refining an accepted estimate "
                                 "(ecu/fd/glr.py; None: in envelope mode only)")
+    health_uncertainty: float = Field(
+        default=0.02, ge=0.0, le=0.2, description="std of the learned component health in the "
+        "directions steady running cannot tell apart (fraction): the robust KF's innovation "
+        "covariance includes what it makes of the outputs off the operating line (ecu/core.py "
+        "_health_cov; 0: the model trusted exactly; no effect without health)")
 
 
 class PAMConfig(_Strict):
@@ -180,9 +185,13 @@ class DynamicsConfig(_Strict):
     t4_lag_s: float | None = Field(default=None, ge=0.0, le=5.0)
     p_lag_s: float | None = Field(default=None, ge=0.0, le=0.5)
     completion_error: float = Field(
-        default=1.0, ge=0.0, le=5.0, description="a lagging sensor's reading is completed by "
+        default=0.2, ge=0.0, le=5.0, description="a lagging sensor's reading is completed by "
         "the model's prediction of what its lag holds back; its variance grows by (this x that "
-        "part)^2 (0: trusted exactly)")
+        "part)^2, held at its peak and decaying with the lag (0: trusted exactly)")
+    slow_lag_std: float = Field(
+        default=0.0025, ge=0.0, le=0.05, description="a sensor lagging by more than 5 ticks "
+        "(the thermocouple) reads the model's error low-passed by its lag, a coloured "
+        "residual: its measurement variance grows by (this x nominal)^2")
 
     def values(self) -> tuple[float, float, float, float]:
         """(fuel lag, fuel delay, T4 lag, P lag), None taken as 0."""

@@ -193,7 +193,15 @@ class EcuCore:
         self._lag_a = np.array([first_order_coefficient(model.ts, tau) for tau in taus])
         self._s_pred = np.zeros(model.p)  # the model's prediction of the lagging readings
         self._kappa = config.dynamics.completion_error
+        self._consider = (config.glr.health_uncertainty
+                          if self.components is not None and self._own_estimators else 0.0)
+        nq = 0 if sched.health is None else len(sched.health.params)
+        self._hy = np.zeros((model.p, nq))
+        self._h_off = np.zeros((model.n, nq))
         self._y_hat = np.zeros(model.p)
+        self._held_var = np.zeros(model.p)
+        slow = taus > 5.0 * model.ts
+        self._slow_var = np.where(slow, (config.dynamics.slow_lag_std * model.y0) ** 2, 0.0)
         self._y_lag = np.zeros(model.p)
         self._s_started = False
         self._y_frame = sched.y0  # y0 of this tick's frame (view; the paper's: fixed)
@@ -238,6 +246,8 @@ class EcuCore:
                                frozen=dec.act_detected or dec.act_transient)
         if self.components is not None:
             self._health_judge(t)
+        if self._consider > 0.0:
+            self._health_cov()
         self.rkf.step(self._y_glr, self._du_eff)
         self.glr.step(self.rkf, self._u_in)
         self.pam.step(self._y_dev, self._du_eff)
@@ -470,6 +480,19 @@ class EcuCore:
         return min(max(self.actuator_fd.beta_hat, self.config.health.beta_min),
                    self.config.smc.beta_max)
 
+    def _health_cov(self) -> None:
+        """The robust KF's model uncertainty off the operating line: health learned in steady
+        running is known to sigma_h (``glr.health_uncertainty``) in the directions steady data
+        cannot tell apart, and off the line those directions show. With dH_y the outputs' rows
+        of the schedule's ``H_state`` less the same at the steady fuel of the prediction's
+        speed (the rotor's row times Ts): M = sigma_h^2 dH_y dH_y^T (0 in steady state)."""
+        sc = self.schedule
+        hy = self._hy
+        np.take(sc.health_off_line(self._h_off), sc.sel, axis=0, out=hy)
+        hy[0] *= sc.ts
+        np.matmul(hy, hy.T, out=self.rkf.model_cov)
+        self.rkf.model_cov *= self._consider**2
+
     def _complete_lags(self, y: NDArray[np.float64], u_in: float,
                        t: float) -> NDArray[np.float64]:
         """A lagging sensor's reading plus what its lag still holds back, by the model: the
@@ -494,11 +517,17 @@ class EcuCore:
         out[:] = y
         held = yh[lag] - self._s_pred[lag]
         out[lag] += held
-        if self._own_estimators and self._kappa > 0.0:
-            # the completion is the model's: trust it to kappa of what it adds (the actuator
-            # filter and the robust KF share this R; the GLR normalises with it)
+        if self._own_estimators and (self._kappa > 0.0 or self._slow_var.any()):
+            # the completion is the model's: trust it to kappa of what it adds, held at its
+            # peak and decaying with the lag (what it adds crosses zero in a transient, the
+            # lag's memory of the model's error does not), plus a slow lag's coloured
+            # residual (the actuator filter and the robust KF share this R; the GLR
+            # normalises with it)
             r = self.actuator_fd._r
-            r[lag, lag] = self._r_nominal[lag] + (self._kappa * held) ** 2
+            v = self._held_var[lag]
+            np.maximum((self._kappa * held) ** 2, a * a * v, out=v)
+            self._held_var[lag] = v
+            r[lag, lag] = self._r_nominal[lag] + self._slow_var[lag] + v
             self.rkf.set_r_diagonal(lag, r[lag, lag])
         return out
 

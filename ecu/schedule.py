@@ -105,6 +105,8 @@ class DesignSchedule:
             self._pb = np.array([b for _, b in self.health.pairs], dtype=int)
             self._rows = 2 * q + np.arange(len(self.health.pairs))
         self._dh = np.zeros(n)
+        self._at = (float(nominal.x0[0]), float(nominal.u0))  # (rpm, u) of the last shift
+        self._s_ss = np.zeros_like(self.S_all)
         if self.scheduled:
             self.fuel = bank.fuel
             self.update(float(rpm0 if rpm0 is not None else nominal.x0[0]))
@@ -139,11 +141,22 @@ class DesignSchedule:
     def _health_shift(self, rpm: float, u: float) -> Array:
         """S h + S2 h^2 / 2 + sum X_ab h_a h_b at (rpm, u), the rotor's row times Ts; sets
         ``H_state`` = S + S2 diag(h) + X dM/dh, its Jacobian."""
+        self._at = (rpm, u)
         s_all = self.health.at_all(rpm, u, self.S_all)
         np.matmul(s_all, self._coef, out=self._dh)
         np.matmul(s_all, self._jmap, out=self.H_state)
         self._dh[0] *= self.ts  # the rotor: one step of the change of acceleration
         return self._dh
+
+    def health_off_line(self, out: Array) -> Array:
+        """``H_state`` less the same Jacobian at the last prediction's speed on the operating
+        line (its steady fuel): how much more the outputs see of a health error off the line
+        than on it (zero in steady state, 7 x q)."""
+        rpm, _ = self._at
+        s_ss = self.health.at_all(rpm, self.health.u_steady(rpm), self._s_ss)
+        np.matmul(s_ss, self._jmap, out=out)
+        np.subtract(self.H_state, out, out=out)
+        return out
 
     def offset(self, x_dev: Array, u_eff: float, lin: Array, out: Array) -> Array:
         """d = OBEM(x0 + x_dev, u_eff) - x0 - lin, where ``lin`` is the filter's own linear

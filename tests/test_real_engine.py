@@ -240,3 +240,41 @@ def test_plausibility_judges_the_sensor_not_the_lag_completion():
                                "faults": [f for f in sc.faults if f.onset_s < 10.0]})
     cols, _ = _run(sc, fd="pam", seed=139)
     assert int(np.nanmax(cols["sensors_failed"])) == 0
+
+
+def _generated(seed: int, profile: str, config: EcuConfig | None = None):
+    """A scenario of the generator (turbojet.scengen), none written for a fix, on the CLM with
+    the envelope ECU as benchmarks/fd_generalise.py runs it."""
+    from turbojet.scengen import random_scenario
+    sc = random_scenario(seed, duration_s=30.0, profile=profile)
+    cfg = (config or EcuConfig()).model_copy(update={"sensor_fd": "glr",
+                                                     "ecu_model": "envelope"})
+    cols = offline_run(sc, cfg, seed=sc.seed, plant=PlantOptions(model="clm"))
+    return compute_metrics(cols, scenario=sc.name, seed=sc.seed, faults=list(sc.faults),
+                           method="glr")
+
+
+@pytest.mark.parametrize("seed", [108, 112])
+def test_wear_off_the_operating_line_is_no_sensor_fault(seed):
+    """Generated wear on four components (flowt too): the health learned in steady running is
+    off in directions steady data cannot tell apart, and in a fast transient those show as a
+    few kelvin of T4 or T2 -- the GLR took them as biases (measured on these seeds: 2 false
+    alarms each without the model uncertainty off the operating line, glr.health_uncertainty
+    0). With it: none."""
+    old = EcuConfig.model_validate({"glr": {"health_uncertainty": 0.0}})
+    assert _generated(seed, "wear-only", old)["false_alarms"] >= 1
+    m = _generated(seed, "wear-only")
+    assert m["false_alarms"] == 0, m["false_alarm_events"]
+
+
+@pytest.mark.parametrize("seed", [105, 108])
+def test_a_thermocouple_residual_is_coloured_not_a_fault(seed):
+    """A 0.7-0.8 s thermocouple: the completed reading's innovation is the model's error
+    low-passed by the lag (std ~1 K against 0.45 assumed, lag-1 autocorrelation 0.8-0.9), which
+    the GLR's window sums into T4 'biases'. Without the slow lag's variance
+    (dynamics.slow_lag_std 0; measured: 4 and 3 false alarms on these seeds): a false alarm at
+    every other reference step. With it: none."""
+    old = EcuConfig.model_validate({"dynamics": {"slow_lag_std": 0.0}})
+    assert _generated(seed, "lags-only", old)["false_alarms"] >= 2
+    m = _generated(seed, "lags-only")
+    assert m["false_alarms"] == 0, m["false_alarm_events"]

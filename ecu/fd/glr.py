@@ -6,7 +6,11 @@ believes in ((1 - beta_acc) u, beta_acc the accommodated actuator loss, 0 when n
     P- = Phi P Phi^T + Q,   x- = Phi x + Gamma du,   eps = y - C x- - D du_prev
     S_k = max(floor, (eps^T R^-1 eps - tr(C P- C^T R^-1)) / p)     (Eq. 44, whitened, see docs)
           only when eps^T (C P- C^T + R)^-1 eps exceeds its chi2_p(0.999) gate, else 1
-    P_y = C P- C^T + S_k R,  K = P- C^T P_y^-1,  x = x- + K eps,  P = (I - K C) P-
+    P_y = C P- C^T + M + S_k R,  K = P- C^T P_y^-1,  x = x- + K eps,  P = (I - K C) P-
+
+M (``model_cov``, our addition, envelope with component health): the on-board model's own
+uncertainty on the outputs this tick -- the learned health's in the directions steady running
+cannot tell apart, seen off the operating line (ecu/core.py ``_health_cov``); 0 otherwise.
 
 GLR (Eq. 49-56): for each hypothesis h and each hypothesised onset t in the moving window
 [k - L, k] the fault signatures are propagated with the filter's own gain K_k::
@@ -17,7 +21,7 @@ GLR (Eq. 49-56): for each hypothesis h and each hypothesised onset t in the movi
                G_k = C (nu_k - Phi J_{k-1}) - D u_{k-1},  J_k = Phi J_{k-1} + K_k G_k
 
 with a(t) = sum G^T V^-1 G, b(t) = sum G^T V^-1 eps, l(t) = b^2 / a (Eq. 49-51), where
-V = C P- C^T + R is the innovation covariance of the *nominal* filter (S_k = 1): under H0 that
+V = C P- C^T + M + R is the innovation covariance of the *nominal* filter (S_k = 1): under H0 that
 is the innovation's covariance, so l is chi2(1); normalising by the robust P_y (S_k R) would
 divide the fault out of its own test statistic (docs/fd.md).
 mu_hat = b / a at k_hat = argmax_t l(t) (Eq. 55-56). The actuator hypothesis is our addition:
@@ -97,6 +101,10 @@ class RobustKF:
         self.nis = 0.0 if batch is None else np.zeros(lead)  # eps^T V^-1 eps
         self._eye = np.eye(self.n)
         self._d_off = np.zeros(self.n)
+        #: the on-board model's own uncertainty on the outputs this tick (p x p, added to V
+        #: and P_y): the component-health estimate's covariance seen through the prediction's
+        #: sensitivity at its speed and fuel (ecu/core.py sets it; zero without health)
+        self.model_cov = np.zeros((*lead, self.p, self.p))
         if self.schedule is not None:
             sc = self.schedule
             self._phi, self._gamma, self._d = sc.Phi, sc.Gamma, sc.D
@@ -145,6 +153,7 @@ class RobustKF:
         cpc = self._cpc
         mm(c, pp, out=self._cp)
         mm(self._cp, c.T, out=cpc)
+        np.add(cpc, self.model_cov, out=cpc)
         self.v_inv = inv(cpc + self._r)
         # Eq. 44, whitened so that RPM (rpm^2) does not drown the other channels; gated so that
         # the gain drops below the nominal filter's only for an innovation H0 cannot explain
