@@ -589,6 +589,7 @@ class EcuCore:
             st.learning = self.health.learning
         if self.components is not None:
             st.health[:] = self.actuator_fd.h_hat
+            st.health_valid = True
             st.degraded = self.components.degraded
         st.sensor_hold = dec.act_transient
         st.sensor_failed[:] = self.failure.failed

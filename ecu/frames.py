@@ -6,7 +6,7 @@ Receive: :class:`SensorAssembler` collects the five ``PLANT_SENS_*`` frames and 
 applied over the interval that ended at the sample).
 
 Per control step: :func:`step_frames` builds ``ECU_STATUS`` (Tick), ``ECU_FUEL_CMD`` (Tick),
-``ECU_ACT_FD``, ``ECU_PROTECT``, ``ECU_GLR_RPM..T4``, ``ECU_PAM_RPM..T4``; the process sends
+``ECU_ACT_FD``, ``ECU_PROTECT``, ``ECU_HEALTH``, ``ECU_GLR_RPM..T4``, ``ECU_PAM_RPM..T4``; the process sends
 ``ECU_FUEL_CMD`` first (the command is out at once), then the others in this order and
 ``ECU_TIMING`` (see :func:`timing_frame`) last. The order is part of the contract: a log
 decoder associates the frames without a ``Tick`` with the ``ECU_STATUS`` before them.
@@ -30,7 +30,7 @@ from turbojet_shared.model import SENSORS
 from turbojet_shared.realtime import TICK_MODULUS
 from turbojet_shared.timing import us_field
 from turbojet_shared.wire.codec import Frame
-from turbojet_shared.wire.view import SENSOR_SIGNALS
+from turbojet_shared.wire.view import HEALTH_SIGNALS, SENSOR_SIGNALS
 
 __all__ = [
     "APPLIED_MESSAGE",
@@ -57,6 +57,7 @@ _APPLIED_BIT = 1 << len(SENSORS)
 _CONTROLLER = {"pi": 0, "pi-rec": 0, "smc": 1}
 _SENSOR_FD = {"glr": 0, "pam": 1}
 _FAILED_BITS = 1 << np.arange(len(SENSORS))
+_HEALTH_MAX = 0.2  # ECU_HEALTH's range (12 bits x 1e-4); the estimate is bounded to 0.1
 
 
 @dataclass(slots=True)
@@ -171,6 +172,11 @@ def step_frames(tick: int, fuel_cmd: float, st: EcuStatus) -> list[Values]:
             "SensorHold": int(bool(st.sensor_hold)),
             "Saturated": int(bool(st.saturated)),
             "SensorsFailed": int(np.dot(st.sensor_failed, _FAILED_BITS)),
+        }),
+        ("ECU_HEALTH", {
+            "Degraded": int(bool(st.degraded)), "HealthValid": int(bool(st.health_valid)),
+            **{sig: float(np.clip(v, -_HEALTH_MAX, _HEALTH_MAX))
+               for sig, v in zip(HEALTH_SIGNALS, st.health, strict=True)},
         }),
     ]
     for i, s in enumerate(SENSORS):

@@ -285,13 +285,21 @@ def test_step_frames_order_and_hold():
     st.rpm_ref, st.beta_hat = 28000.0, 0.25
     fr = step_frames(70000, 120.0, st)
     names = [n for n, _ in fr]
-    assert names[:4] == ["ECU_STATUS", "ECU_FUEL_CMD", "ECU_ACT_FD", "ECU_PROTECT"]
-    assert names[4:9] == [f"ECU_GLR_{s}" for s in ("RPM", "P2", "T2", "P4", "T4")]
-    assert names[9:] == [f"ECU_PAM_{s}" for s in ("RPM", "P2", "T2", "P4", "T4")]
+    assert names[:5] == ["ECU_STATUS", "ECU_FUEL_CMD", "ECU_ACT_FD", "ECU_PROTECT",
+                         "ECU_HEALTH"]
+    assert names[5:10] == [f"ECU_GLR_{s}" for s in ("RPM", "P2", "T2", "P4", "T4")]
+    assert names[10:] == [f"ECU_PAM_{s}" for s in ("RPM", "P2", "T2", "P4", "T4")]
     assert fr[0][1]["Tick"] == 70000 % 65536
+    assert fr[4][1]["HealthValid"] == 0  # no health estimated: the tester must not read zeros
     packer = Packer()
     for n, v in fr:
         packer.pack(n, v)  # every value encodable
+    st.health[:] = (-0.0213, 0.5, -0.5, 0.0)  # beyond the frame's range: bounded, not refused
+    st.health_valid = st.degraded = True
+    got = dict(step_frames(1, 120.0, st))["ECU_HEALTH"]
+    assert got["EtaC"] == -0.0213 and got["FlowC"] == 0.2 and got["EtaT"] == -0.2
+    assert got["Degraded"] == got["HealthValid"] == 1
+    packer.pack("ECU_HEALTH", got)
     hold = hold_frames(5, 99.0, st)
     assert hold[0][1]["Mode"] == int(Mode.DEGRADED_STALE_INPUT)
     assert hold[1][1]["CmdValid"] == 0 and hold[1][1]["FuelCmd"] == 99.0

@@ -170,12 +170,16 @@ def test_lockstep_rig_on_the_clm_equals_simulate(short_scenario, tmp_path, capsy
     capsys.readouterr()
     sim = json.loads((tmp_path / "sim" / "metrics.json").read_text())
     rig = json.loads((tmp_path / "run" / "metrics.json").read_text())
-    for key in ("faults", "false_alarms", "tracking", "protection"):
+    for key in ("faults", "false_alarms", "tracking", "protection", "health"):
         assert rig[key] == sim[key], key
     assert rig["protection"]["observed"]["surge_margin_min"] > 1.0
     assert any(f["detected"] for f in rig["faults"])
     cols = decode_bus_log(tmp_path / "run" / "bus.log").cols
     assert np.all(np.isfinite(cols["surge_margin"])) and np.all(np.isfinite(cols["limiter"]))
+    # the component health reaches the tester on ECU_HEALTH, as the offline trace has it
+    sim_trace = np.genfromtxt(tmp_path / "sim" / "trace.csv", delimiter=",", names=True)
+    for c in ("health_etac", "health_flowc", "health_etat", "health_flowt", "degraded"):
+        np.testing.assert_allclose(cols[c], sim_trace[c], atol=1e-4, err_msg=c)
 
 
 def test_lockstep_trace_equals_offline_trace(lockstep_run, short_scenario):
@@ -506,8 +510,13 @@ def test_monitor_state_names_faults_and_times_frames():
     assert st.timing["ecu lateness"].count == 2 and st.timing["ECU compute"].count == 1
     assert st.saturated_fields == 1
     assert st.events[-1].endswith("isolated P2") and "7.00" in st.events[-1]
+    assert st.health is None
+    st.add("ECU_HEALTH", {"Degraded": 1, "HealthValid": 1, "EtaC": -0.0213, "FlowC": 0.0,
+                          "EtaT": -0.011, "FlowT": 0.002}, 7.02)
+    assert st.degraded and st.health["EtaC"] == -0.0213 and "DEGRADED" in st.events[-1]
     text = render_text(st, {"rx": 9, "accepted": 7, "rejected": {"mac": 2}}, "test")
     assert "P2 bias (isolated)" in text and "mac 2" in text and "drill active" in text
+    assert "EtaC -2.13%" in text and "DEGRADED" in text
 
 
 def test_monitor_snapshot_never_crops(monkeypatch):

@@ -168,7 +168,7 @@ def test_ecu_steps_a_set_on_arrival_with_the_valves_fuel():
         proc.flush()
         names = [n for n, _ in sent if n != "ECU_HEARTBEAT"]
         assert names[:3] == ["ECU_FUEL_CMD", "ECU_STATUS", "ECU_ACT_FD"]
-        assert names[-1] == "ECU_TIMING" and len(names) == 15
+        assert names[-1] == "ECU_TIMING" and len(names) == 16
         t = proc.timing()
         assert t["latency_us"]["n"] == 1 and t["compute_us"]["n"] == 1
     finally:

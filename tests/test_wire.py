@@ -27,6 +27,7 @@ EXPECTED_IDS = {
     "ECU_STATUS": 0x300,
     "ECU_ACT_FD": 0x301,
     "ECU_PROTECT": 0x302,
+    "ECU_HEALTH": 0x303,
     **{f"ECU_GLR_{s}": 0x310 + i for i, s in enumerate(SENSORS)},
     **{f"ECU_PAM_{s}": 0x318 + i for i, s in enumerate(SENSORS)},
     "ECU_TIMING": 0x3F0,

@@ -19,7 +19,9 @@ the log's time span, whatever a sender puts in its Tick.
 * ``ECU_STATUS`` (Tick): ``rpm_ref``, ``mode``, ``act_detected``, ``sens_detected``,
   ``isolated``; ``ECU_FUEL_CMD`` (Tick; sent first of each step, before its ECU_STATUS):
   ``fuel_cmd``, ``cmd_valid``;
-* ``ECU_ACT_FD``, ``ECU_GLR_<S>``, ``ECU_PAM_<S>``, ``ECU_TIMING`` carry no Tick and belong to
+* ``ECU_ACT_FD``, ``ECU_PROTECT``, ``ECU_HEALTH`` (``health_etac .. health_flowt``,
+  ``degraded``; empty when HealthValid is 0), ``ECU_GLR_<S>``, ``ECU_PAM_<S>``, ``ECU_TIMING``
+  carry no Tick and belong to
   the ``ECU_STATUS`` the ECU sent before them (the ECU sends ECU_STATUS first in each batch):
   ``beta_hat``, ``d_beta``, ``bias_hat_glr_<S>``, ``stat_glr_<S>``, ``bias_hat_pam_<S>``,
   ``stat_pam_<S>``, ``lateness_us``, ``latency_us``, ``compute_us``.
@@ -55,7 +57,7 @@ from turbojet_shared.scenario import MAX_BIAS, Fault, Reference, Scenario
 from turbojet_shared.timing import summarize_us
 from turbojet_shared.wire.codec import Parser, decode_log, frame_counts
 from turbojet_shared.wire.secoc import KeyRing
-from turbojet_shared.wire.view import COLUMN_SIGNALS
+from turbojet_shared.wire.view import COLUMN_SIGNALS, HEALTH_COLUMNS, HEALTH_SIGNALS
 
 __all__ = ["DecodedLog", "decode_bus_log", "log_to_columns", "scenario_from_columns"]
 
@@ -70,7 +72,7 @@ for _s in SENSORS:
 ECU_COLS = ("rpm_ref", "mode", "act_detected", "sens_detected", "isolated", "fuel_cmd",
             "cmd_valid", "beta_hat", "d_beta", *(c for pair in _FD.values() for c in pair),
             "lateness_us", "latency_us", "compute_us", "limiter", "learning", "health_beta", "achievable_rpm",
-            "sensor_hold", "sensors_failed")
+            "sensor_hold", "sensors_failed", *HEALTH_COLUMNS, "degraded")
 PLANT_COLS = ("rpm_true", "beta_true", *(f"bias_true_{s}" for s in SENSORS),
               "surge_margin", "t4_true", "engine_flags",
               *(f"{s.lower()}_meas" for s in SENSORS), "fuel_cmd_stale", "drill_active",
@@ -259,6 +261,11 @@ def decode_bus_log(path: str | Path, keys: KeyRing | None = None,
                     rows["achievable_rpm"][ecu_k] = sg["AchievableRpm"] or np.nan
                     rows["sensor_hold"][ecu_k] = sg["SensorHold"]
                     rows["sensors_failed"][ecu_k] = sg["SensorsFailed"]
+            elif name == "ECU_HEALTH":
+                if ecu_k is not None and sg["HealthValid"]:
+                    for col, sig in zip(HEALTH_COLUMNS, HEALTH_SIGNALS, strict=True):
+                        rows[col][ecu_k] = sg[sig]
+                    rows["degraded"][ecu_k] = sg["Degraded"]
             elif name in _FD:
                 if ecu_k is not None:
                     bias_col, stat_col = _FD[name]

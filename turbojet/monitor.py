@@ -19,6 +19,7 @@ from ecu.status import Isolated, Mode
 from plant_sim.frames import Applied
 from turbojet_shared.model import SENSORS
 from turbojet_shared.timing import UsHistogram
+from turbojet_shared.wire.view import HEALTH_SIGNALS
 
 __all__ = ["MonitorState", "render", "render_text"]
 
@@ -54,6 +55,9 @@ class MonitorState:
     saturated: bool = False
     achievable_rpm: float | None = None
     sensors_failed: int = 0
+    #: ECU_HEALTH: estimated component health (None: the ECU estimates none), degradation
+    health: dict[str, float] | None = None
+    degraded: bool = False
     t4_true: float | None = None
     surge_margin: float | None = None
     fail_safe: bool = False
@@ -92,6 +96,12 @@ class MonitorState:
             self.saturated = bool(sg["Saturated"])
             self.achievable_rpm = float(sg["AchievableRpm"]) or None
             self.sensors_failed = int(sg["SensorsFailed"])
+        elif name == "ECU_HEALTH":
+            self.health = ({s: float(sg[s]) for s in HEALTH_SIGNALS} if sg["HealthValid"]
+                           else None)
+            if bool(sg["Degraded"]) and not self.degraded:
+                self._event("engine DEGRADED (component health beyond its level)")
+            self.degraded = bool(sg["Degraded"])
         elif name.startswith("ECU_GLR_"):
             self.bias_glr[name[8:]] = float(sg["BiasHat"])
         elif name.startswith("ECU_PAM_"):
@@ -207,6 +217,9 @@ def render(state: MonitorState, counts: dict[str, Any], source: str):
     ecu.add_row("limiter", st.limiter + ("  [yellow]SATURATED[/yellow]" if st.saturated else ""))
     ecu.add_row("achievable", _f(st.achievable_rpm, ".0f") + " rpm")
     ecu.add_row("sensor FD", st.sensor_fd)
+    ecu.add_row("health", "-" if st.health is None else
+                " ".join(f"{k} {100 * v:+.2f}%" for k, v in st.health.items())
+                + ("  [yellow]DEGRADED[/yellow]" if st.degraded else ""))
     fl = Table(title="faults named / injected", show_header=True)
     for col in ("fault", "estimate", "truth"):
         fl.add_column(col)

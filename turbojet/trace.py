@@ -20,7 +20,7 @@ for sensor biases, 0..1 for the actuator loss):
 - health and holds (envelope): ``health_beta`` (learned baseline), ``learning``,
   ``sensor_hold``; ``sensors_failed`` (bit i: SENSORS[i] failed, ecu/fd/failure.py);
   estimated component health ``health_etac, health_flowc, health_etat, health_flowt`` and
-  ``degraded`` (offline only)
+  ``degraded`` (both; on the bus ``ECU_HEALTH``)
 """
 
 from __future__ import annotations
@@ -31,6 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from turbojet_shared.model import SENSORS, STATES
+from turbojet_shared.wire.view import HEALTH_COLUMNS
 
 __all__ = [
     "BIAS_TRUE",
@@ -48,7 +49,6 @@ __all__ = [
 TRUE_COLUMNS = tuple(f"{s.lower()}_true" for s in STATES)
 MEAS_COLUMNS = tuple(f"{s.lower()}_meas" for s in SENSORS)
 #: estimated component health (envelope ECU, ecu/fd/health.py ComponentHealth)
-HEALTH_COLUMNS = tuple(f"health_{h}" for h in ("etac", "flowc", "etat", "flowt"))
 BIAS_TRUE = tuple(f"bias_true_{s}" for s in SENSORS)
 ENGINE_COLUMNS = ("surge_margin", "thrust_n", "engine_flags")
 ECU_COLUMNS = (
@@ -152,9 +152,9 @@ COLUMN_DOCS: dict[str, tuple[str, str, str]] = {
     "learning": ("0/1", "both", "the health baseline is being learned"),
     "sensor_hold": ("0/1", "both", "sensor decisions held (actuator transient)"),
     "sensors_failed": ("bits", "both", "bit i: sensor i (RPM, P2, T2, P4, T4) failed"),
-    **{c: ("frac", "offline", f"estimated component health {c[7:]} (ecu/fd/health.py)")
+    **{c: ("frac", "both", f"estimated component health {c[7:]} (ECU_HEALTH)")
        for c in HEALTH_COLUMNS},
-    "degraded": ("0/1", "offline", "a component health estimate beyond the degraded level"),
+    "degraded": ("0/1", "both", "a component health estimate beyond the degraded level"),
     "cmd_valid": ("0/1", "bus", "ECU_FUEL_CMD.CmdValid (0: a hold batch, stale input)"),
     "fuel_cmd_stale": ("0/1", "bus", "the plant holds the last command (no valid one for 30 ms)"),
     "drill_active": ("0/1", "bus", "a drill fault is active in the plant"),

@@ -12,7 +12,12 @@ import numpy as np
 from turbojet_shared.model import SENSORS
 from turbojet_shared.wire.quantize import Quantizer, quantize_array
 
-__all__ = ["COLUMN_SIGNALS", "SENSOR_SIGNALS", "WireView"]
+__all__ = ["COLUMN_SIGNALS", "HEALTH_COLUMNS", "HEALTH_SIGNALS", "SENSOR_SIGNALS", "WireView"]
+
+#: ``ECU_HEALTH`` signal of each component health parameter, in the ECU's order
+#: (etac, flowc, etat, flowt; ecu/fd/health.py).
+HEALTH_SIGNALS: tuple[str, ...] = ("EtaC", "FlowC", "EtaT", "FlowT")
+HEALTH_COLUMNS: tuple[str, ...] = ("health_etac", "health_flowc", "health_etat", "health_flowt")
 
 #: (message, signal) carrying each sensor, in SENSORS order.
 SENSOR_SIGNALS: tuple[tuple[str, str], ...] = (
@@ -41,6 +46,7 @@ COLUMN_SIGNALS: dict[str, tuple[str, str]] = {
     "health_beta": ("ECU_PROTECT", "HealthBeta"),
     "achievable_rpm": ("ECU_PROTECT", "AchievableRpm"),
     "d_beta": ("ECU_ACT_FD", "DBeta"),
+    **{c: ("ECU_HEALTH", sig) for c, sig in zip(HEALTH_COLUMNS, HEALTH_SIGNALS, strict=True)},
     **{f"{s.lower()}_meas": sig for s, sig in zip(SENSORS, SENSOR_SIGNALS)},
     **{f"bias_hat_glr_{s}": (f"ECU_GLR_{s}", "BiasHat") for s in SENSORS},
     **{f"stat_glr_{s}": (f"ECU_GLR_{s}", "Stat") for s in SENSORS},
