@@ -2,6 +2,7 @@
 
     .venv/bin/python benchmarks/fd_generalise.py --runs 6 --duration 30 --profile faults-only
     .venv/bin/python benchmarks/fd_generalise.py --runs 50 --profile mixed --out out/gen.json
+    .venv/bin/python benchmarks/fd_generalise.py --runs 40 --ecu-config variant.json  # a variant
 
 Seeds ``--first-seed`` ... ``--first-seed + runs - 1`` of :func:`turbojet.scengen.random_scenario`
 (``--profile``: mixed, faults-only, wear-only, lags-only, nominal), each run on the CLM with the
@@ -169,16 +170,18 @@ def _entries(sc: Scenario, cols: dict, m: dict, method: str, truth: dict) -> lis
 
 
 def evaluate_run(seed: int, method: str = "glr", profile: str = "mixed",
-                 duration_s: float = 60.0) -> dict:
+                 duration_s: float = 60.0, ecu: dict | None = None) -> dict:
     """Generate seed's scenario, run it on the CLM with ``method``, and measure it (module
-    docstring). A run that raises returns its error instead of the measurements."""
+    docstring); ``ecu``: EcuConfig fields over the defaults (``--ecu-config``). A run that
+    raises returns its error instead of the measurements."""
     t0 = time.perf_counter()
     res: dict = {"seed": seed, "method": method, "profile": profile, "duration_s": duration_s}
     try:
         sc = random_scenario(seed, duration_s=duration_s, profile=profile)
         res["scenario"] = sc.name
         res["description"] = sc.description
-        cfg = EcuConfig(sensor_fd=method, ecu_model="envelope")
+        cfg = EcuConfig.model_validate({**(ecu or {}), "sensor_fd": method,
+                                        "ecu_model": "envelope"})
         cols = offline_run(sc, cfg, seed=sc.seed, plant=PlantOptions(model="clm"))
         m = compute_metrics(cols, scenario=sc.name, seed=sc.seed, faults=list(sc.faults),
                             method=method)
@@ -295,14 +298,23 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--duration", type=float, default=60.0, help="s per run")
     ap.add_argument("--methods", default=",".join(METHODS))
     ap.add_argument("--out", type=Path, default=None, help="write every result as JSON")
+    ap.add_argument("--ecu-config", type=Path, default=None,
+                    help="a JSON file of EcuConfig fields over the defaults (a variant to compare)")
     a = ap.parse_args(argv)
+    ecu = None
+    if a.ecu_config is not None:
+        try:
+            ecu = json.loads(a.ecu_config.read_text("utf-8"))
+            EcuConfig.model_validate({**ecu, "ecu_model": "envelope"})
+        except (OSError, ValueError) as exc:  # pydantic's ValidationError is a ValueError
+            ap.error(f"--ecu-config {a.ecu_config}: {exc}")
     methods = [x for x in a.methods.split(",") if x]
     jobs = [(s, fd) for s in range(a.first_seed, a.first_seed + a.runs) for fd in methods]
     t0 = time.perf_counter()
     results: list[dict] = []
     try:
         with ProcessPoolExecutor(max_workers=max(1, a.workers)) as pool:
-            futs = {pool.submit(evaluate_run, s, fd, a.profile, a.duration): (s, fd)
+            futs = {pool.submit(evaluate_run, s, fd, a.profile, a.duration, ecu): (s, fd)
                     for s, fd in jobs}
             for i, fut in enumerate(as_completed(futs), 1):
                 s, fd = futs[fut]
