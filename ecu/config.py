@@ -115,6 +115,19 @@ class SupervisorConfig(_Strict):
         "envelope, 5 paper)")
 
 
+class ValveConfig(_Strict):
+    """Metering-valve monitoring (ecu/fd/valve.py): the applied fuel against the commands."""
+
+    enabled: bool = Field(default=True, description="judge the valve's servo error (needs the "
+                          "plant's applied fuel; without it nothing is judged)")
+    tol_abs: float = Field(default=0.5, gt=0.0, description="servo error allowed, g/s ...")
+    tol_rel: float = Field(default=0.01, ge=0.0, lt=0.5, description="... plus this x command")
+    window: int = Field(default=3, ge=1, le=20, description="the last commands any of which may "
+                        "be in force (a late command is an older one)")
+    confirm_ticks: int = Field(default=5, ge=1, le=100, description="mismatched ticks: failed")
+    clear_ticks: int = Field(default=20, ge=1, le=1000, description="matching ticks: follows")
+
+
 class PlausibilityConfig(_Strict):
     """What each sensor can physically read (ecu/fd/failure.py), in SENSORS order
     [RPM rpm, P2 hPa, T2 degC, P4 hPa, T4 degC]. Ranges: the sensors' spans (the DBC's wire
@@ -162,7 +175,7 @@ class HealthConfig(_Strict):
                                       "tick while learning")
     q_components: float = Field(default=5e-8, gt=0.0, description="random-walk std per tick "
                                 "after learning (a time constant of tens of seconds)")
-    components_limit: float = Field(default=0.1, gt=0.0, le=0.5,
+    components_limit: float = Field(default=0.1, gt=0.0, le=0.2,
                                     description="largest |health parameter|")
     degraded_level: float = Field(default=0.01, gt=0.0, le=0.5, description="a health "
                                   "parameter beyond this annunciates a degraded engine")
@@ -229,6 +242,7 @@ class EcuConfig(_Strict):
     supervisor: SupervisorConfig = SupervisorConfig()
     health: HealthConfig = HealthConfig()
     plausibility: PlausibilityConfig = PlausibilityConfig()
+    valve: ValveConfig = ValveConfig()
     protection: ProtectionConfig = ProtectionConfig()
     smc: SMCConfig = SMCConfig()
     dynamics: DynamicsConfig = DynamicsConfig()

@@ -26,6 +26,7 @@ from ecu.fd.health import ComponentHealth, HealthBaseline
 from ecu.fd.pam import PAMFilter
 from ecu.fd.supervisor import Supervisor
 from ecu.fd.thresholds import resolved_thresholds
+from ecu.fd.valve import ValveMonitor
 from ecu.protection import Protection, load_limits
 from ecu.schedule import DesignSchedule
 from ecu.status import EcuStatus, Isolated, Mode
@@ -202,10 +203,18 @@ class EcuCore:
         self._held_var = np.zeros(model.p)
         slow = taus > 5.0 * model.ts
         self._slow_var = np.where(slow, (config.dynamics.slow_lag_std * model.y0) ** 2, 0.0)
+        self._lag_a2 = self._lag_a[self._lagged] ** 2  # the peak's decay per tick
+        self._r_fixed = (None if self._r_nominal is None
+                         else self._r_nominal[self._lagged] + self._slow_var[self._lagged])
         self._y_lag = np.zeros(model.p)
         self._s_started = False
         self._y_frame = sched.y0  # y0 of this tick's frame (view; the paper's: fixed)
         self.failure = make_failure(model, config) if failure is None else failure
+        vc = config.valve
+        self.valve = (ValveMonitor(tol_abs=vc.tol_abs, tol_rel=vc.tol_rel, window=vc.window,
+                                   confirm=vc.confirm_ticks, clear=vc.clear_ticks)
+                      if vc.enabled else None)
+        self._valve_failed = False
         self._y_use = np.zeros(model.p)  # the measurement the estimators get
         self._y_pred = np.zeros(model.p)
         self._unused = np.zeros(model.p, dtype=bool)
@@ -264,6 +273,12 @@ class EcuCore:
         st.rpm_ref = self.reference.at(t)
         if u_applied is not None and np.isfinite(u_applied):
             self._u_prev = float(u_applied)
+        if self.valve is not None:  # the servo error: is the applied fuel one we commanded?
+            reported = u_applied is not None and np.isfinite(u_applied)
+            self._valve_failed, was = self.valve.check(float(u_applied) if reported else None)
+            if self._valve_failed != was:
+                st.events.append(("fault_detected" if self._valve_failed else "fault_cleared",
+                                  "valve"))
         if self.fuel_system.active:  # the burner's fuel over the interval, as the model has it
             self._fuel_buf[0] = self._u_prev
             self._u_in = float(self.fuel_system.step(self._fuel_buf)[0])
@@ -379,7 +394,10 @@ class EcuCore:
                 np.add(x_smc, sched.x0, out=self._x_smc)
                 self._x_smc -= self.smc_model.x0
                 x_smc = self._x_smc
+            e_r = self._smc.e_r
             u = self._smc.update(x_smc, rpm_fb, st.rpm_ref, beta_c, bounds)
+            if self._valve_failed:  # the command does not reach the engine: no integration
+                self._smc.e_r, self._smc.integrating = e_r, False
             demand = self._smc.demand
             st.s, st.u_l, st.u_n = self._smc.s, self._smc.u_l, self._smc.u_n
             st.e_r = self._smc.e_r
@@ -391,6 +409,8 @@ class EcuCore:
             st.limiter = int(self.protection.judge(demand, u))
             self._authority(st, 1.0 - beta_now)
         self._fill_status(st, dec, u)
+        if self.valve is not None:
+            self.valve.command(u)
         self._u_prev = u
         self._k += 1
         return u, st
@@ -484,11 +504,16 @@ class EcuCore:
         """The robust KF's model uncertainty off the operating line: health learned in steady
         running is known to sigma_h (``glr.health_uncertainty``) in the directions steady data
         cannot tell apart, and off the line those directions show. With dH_y the outputs' rows
-        of the schedule's ``H_state`` less the same at the steady fuel of the prediction's
-        speed (the rotor's row times Ts): M = sigma_h^2 dH_y dH_y^T (0 in steady state)."""
+        of the prediction's health Jacobian at last tick's speed estimate and the effective fuel
+        less the same on the operating line of the worn engine at that speed
+        (:meth:`DesignSchedule.health_off_line`; the rotor's row times Ts):
+        M = sigma_h^2 dH_y dH_y^T (0 in steady running)."""
         sc = self.schedule
         hy = self._hy
-        np.take(sc.health_off_line(self._h_off), sc.sel, axis=0, out=hy)
+        # the prediction's point: the speed estimated last tick (this tick's frame, from which
+        # the robust KF predicts) and the effective fuel it predicts with
+        np.take(sc.health_off_line(sc.rho, self._du_eff + sc.u0, self._h_off), sc.sel, axis=0,
+                out=hy)
         hy[0] *= sc.ts
         np.matmul(hy, hy.T, out=self.rkf.model_cov)
         self.rkf.model_cov *= self._consider**2
@@ -525,9 +550,9 @@ class EcuCore:
             # normalises with it)
             r = self.actuator_fd._r
             v = self._held_var[lag]
-            np.maximum((self._kappa * held) ** 2, a * a * v, out=v)
+            np.maximum((self._kappa * held) ** 2, self._lag_a2 * v, out=v)
             self._held_var[lag] = v
-            r[lag, lag] = self._r_nominal[lag] + self._slow_var[lag] + v
+            r[lag, lag] = self._r_fixed + v
             self.rkf.set_r_diagonal(lag, r[lag, lag])
         return out
 
@@ -574,11 +599,12 @@ class EcuCore:
 
     def _fill_status(self, st: EcuStatus, dec, u: float) -> None:
         st.fuel_cmd = u
-        st.act_detected = dec.act_detected
+        st.valve_failed = self._valve_failed
+        st.act_detected = dec.act_detected or self._valve_failed
         st.sens_detected = bool(np.count_nonzero(dec.sensor_faulty))
         if dec.isolated_sensor >= 0:
             st.isolated = Isolated(dec.isolated_sensor + 2)
-        elif dec.act_detected:
+        elif st.act_detected:
             st.isolated = Isolated.ACTUATOR
         else:
             st.isolated = Isolated.NONE
@@ -606,7 +632,7 @@ class EcuCore:
         # honest modes: accommodation only where the controller does it (the SMC with FTC and a
         # loss it divides by), reconstruction only where the controller is fed it
         accommodating = act and self._smc is not None and st.beta_used > 0.0
-        if dec.act_detected and not accommodating:
+        if st.act_detected and not accommodating:  # a failed valve is never accommodated
             act = False
             detected_only = True
         else:

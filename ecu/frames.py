@@ -54,7 +54,7 @@ APPLIED_MESSAGE = "PLANT_APPLIED"
 SET_MESSAGES: tuple[str, ...] = (APPLIED_MESSAGE, *SENSOR_MESSAGES)
 _SENSOR_INDEX = {m: (i, sig) for i, (m, sig) in enumerate(SENSOR_SIGNALS)}
 _APPLIED_BIT = 1 << len(SENSORS)
-_CONTROLLER = {"pi": 0, "pi-rec": 0, "smc": 1}
+_CONTROLLER = {"pi": 0, "smc": 1, "pi-rec": 2}  # ECU_STATUS.Controller
 _SENSOR_FD = {"glr": 0, "pam": 1}
 _FAILED_BITS = 1 << np.arange(len(SENSORS))
 _HEALTH_MAX = 0.2  # ECU_HEALTH's range (12 bits x 1e-4); the estimate is bounded to 0.1
@@ -157,7 +157,7 @@ def step_frames(tick: int, fuel_cmd: float, st: EcuStatus) -> list[Values]:
             "ActFaultDetected": int(bool(st.act_detected)),
             "SensFaultDetected": int(bool(st.sens_detected)),
             "Isolated": int(st.isolated),
-            "Controller": _CONTROLLER.get(st.controller, 0),
+            "Controller": _CONTROLLER[st.controller],
             "FtcEnabled": int(bool(st.ftc_enabled)),
             "SensorFdMethod": _SENSOR_FD.get(st.sensor_fd, 0),
         }),

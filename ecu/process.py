@@ -303,7 +303,7 @@ class EcuProcess:
 
     def flush(self) -> None:
         """Send the deferred rest of each step's batch, oldest first: ECU_STATUS, ECU_ACT_FD,
-        ECU_PROTECT, ECU_GLR_*, ECU_PAM_*, then ECU_TIMING (with the watchdog's lateness now)."""
+        ECU_PROTECT, ECU_HEALTH, ECU_GLR_*, ECU_PAM_*, then ECU_TIMING (with the watchdog's lateness now)."""
         while self._deferred:
             frames, latency, compute = self._deferred.pop(0)
             for name, values in frames:

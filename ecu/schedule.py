@@ -105,8 +105,9 @@ class DesignSchedule:
             self._pb = np.array([b for _, b in self.health.pairs], dtype=int)
             self._rows = 2 * q + np.arange(len(self.health.pairs))
         self._dh = np.zeros(n)
-        self._at = (float(nominal.x0[0]), float(nominal.u0))  # (rpm, u) of the last shift
         self._s_ss = np.zeros_like(self.S_all)
+        self._s_now = np.zeros_like(self.S_all)
+        self._h_now = np.zeros_like(self.H_state)
         if self.scheduled:
             self.fuel = bank.fuel
             self.update(float(rpm0 if rpm0 is not None else nominal.x0[0]))
@@ -141,21 +142,30 @@ class DesignSchedule:
     def _health_shift(self, rpm: float, u: float) -> Array:
         """S h + S2 h^2 / 2 + sum X_ab h_a h_b at (rpm, u), the rotor's row times Ts; sets
         ``H_state`` = S + S2 diag(h) + X dM/dh, its Jacobian."""
-        self._at = (rpm, u)
         s_all = self.health.at_all(rpm, u, self.S_all)
         np.matmul(s_all, self._coef, out=self._dh)
         np.matmul(s_all, self._jmap, out=self.H_state)
         self._dh[0] *= self.ts  # the rotor: one step of the change of acceleration
         return self._dh
 
-    def health_off_line(self, out: Array) -> Array:
-        """``H_state`` less the same Jacobian at the last prediction's speed on the operating
-        line (its steady fuel): how much more the outputs see of a health error off the line
-        than on it (zero in steady state, 7 x q)."""
-        rpm, _ = self._at
-        s_ss = self.health.at_all(rpm, self.health.u_steady(rpm), self._s_ss)
-        np.matmul(s_ss, self._jmap, out=out)
-        np.subtract(self.H_state, out, out=out)
+    def health_off_line(self, rpm: float, u: float, out: Array) -> Array:
+        """The prediction's health Jacobian at (``rpm``, ``u``) less the same at ``rpm`` on the
+        operating line of the engine of h_hat -- the fuel that holds that speed with this
+        health, u_ss + one Newton step on the rotor's rate (the healthy table's u_ss would be
+        off the line of a worn engine, which holds its speed with 2-16 % more fuel): how much
+        more the outputs see of a health error off the line than on it (zero in steady
+        running, 7 x q)."""
+        tb, hs = self.table, self.health
+        u_ss = tb.steady_fuel(rpm)
+        du = 0.02 * u_ss
+        slope = (tb.rotor_rate(rpm, u_ss + du) - tb.rotor_rate(rpm, u_ss - du)) / (2.0 * du)
+        s = hs.at_all(rpm, u_ss, self._s_ss)
+        shift = float(s[0] @ self._coef)  # the rotor's dN/dt at u_ss with this health
+        u_line = u_ss - shift / slope if slope > 0.0 else u_ss
+        u_line = min(max(u_line, 0.7 * u_ss), 1.5 * u_ss)
+        np.matmul(hs.at_all(rpm, u_line, self._s_ss), self._jmap, out=out)
+        np.matmul(hs.at_all(rpm, u, self._s_now), self._jmap, out=self._h_now)
+        np.subtract(self._h_now, out, out=out)
         return out
 
     def offset(self, x_dev: Array, u_eff: float, lin: Array, out: Array) -> Array:

@@ -300,6 +300,12 @@ def test_step_frames_order_and_hold():
     assert got["EtaC"] == -0.0213 and got["FlowC"] == 0.2 and got["EtaT"] == -0.2
     assert got["Degraded"] == got["HealthValid"] == 1
     packer.pack("ECU_HEALTH", got)
+    for name, code in (("pi", 0), ("smc", 1), ("pi-rec", 2)):  # every controller its own code
+        st.controller = name
+        status = dict(step_frames(1, 120.0, st))["ECU_STATUS"]
+        assert status["Controller"] == code
+        assert Parser().update(Sender(None).pack("ECU_STATUS", status), 0.0).signals[
+            "Controller"] == code
     hold = hold_frames(5, 99.0, st)
     assert hold[0][1]["Mode"] == int(Mode.DEGRADED_STALE_INPUT)
     assert hold[1][1]["CmdValid"] == 0 and hold[1][1]["FuelCmd"] == 99.0

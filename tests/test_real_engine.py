@@ -278,3 +278,53 @@ def test_a_thermocouple_residual_is_coloured_not_a_fault(seed):
     assert _generated(seed, "lags-only", old)["false_alarms"] >= 2
     m = _generated(seed, "lags-only")
     assert m["false_alarms"] == 0, m["false_alarm_events"]
+
+
+def test_valve_monitor_judges_the_servo_error_not_a_late_command():
+    from ecu.fd.valve import ValveMonitor
+    v = ValveMonitor(tol_abs=0.5, tol_rel=0.01, window=3, confirm=3, clear=4)
+    assert v.check(None) == (False, False)  # nothing commanded yet: nothing judged
+    for u in (60.0, 70.0, 80.0):
+        v.command(u)
+    assert v.check(70.0) == (False, False)  # a late command is an older one: no fault
+    assert v.check(float("nan")) == (False, False)  # not reported: not judged
+    for _ in range(2):
+        assert not v.check(50.0)[0]  # stuck below every command of the window...
+        v.command(90.0)
+    assert v.check(50.0) == (True, False) and v.error == pytest.approx(-30.0)  # ... 3 in a row
+    for k in range(4):
+        assert v.check(90.0)[0] is (k < 3)  # follows again: cleared after 4 matching ticks
+
+
+@pytest.mark.parametrize("kind, magnitude", [("stuck", 1.0), ("rate_limit", 40.0)])
+def test_a_failed_valve_is_named_and_clears(kind, magnitude):
+    """The estimators predict with the fuel the valve applied, so a stuck or slow valve leaves
+    them no residual (measured before the valve monitor: never named, in either design). The
+    servo error names it as soon as a command moves away from what the valve does (the
+    reference step at 6 s) and clears when it follows again."""
+    sc = _steps([(0.0, 24000.0), (6.0, 27000.0)], 10.0,
+                [Fault(target="actuator", kind=kind, onset_s=5.0, magnitude=magnitude),
+                 Fault(target="actuator", kind=kind, onset_s=8.0, magnitude=0.0)])
+    blind = EcuConfig.model_validate({"valve": {"enabled": False}})
+    cols, m = _run(sc, config=blind)
+    assert not np.any(cols["act_detected"] > 0)
+    cols, m = _run(sc)
+    t, named = cols["t"], cols["act_detected"] > 0
+    assert named.any() and 6.0 < t[named].min() <= 6.15 and t[named].max() < 8.4
+    assert np.all(cols["mode"][named] == float(Mode.ACTUATOR_DETECTED))
+    assert m["false_alarms"] == 0 and not m["stuck_alarms"]
+
+
+@pytest.mark.parametrize("fd", ["glr", "pam"])
+def test_the_issues_worn_lagging_engine_is_no_fault(fd):
+    """The issue's combined case: 3 % wear, a 60 ms fuel system after 8 ms and a 1 s
+    thermocouple, told to the ECU as the rig tells it: no false alarm, the wear learned, the
+    held speed on its reference (median; the tails are the light rotor's overshoot after a
+    step, issue "The engine a FADEC protects")."""
+    sc = _steps([(0.0, 26000.0), (5.0, 22500.0), (10.0, 25000.0), (15.0, 21000.0)], 20.0)
+    hw = PlantConditions(health=WEAR, fuel_lag_s=0.06, fuel_delay_s=0.008, t4_lag_s=1.0)
+    cols, m = _run(sc, fd=fd, conditions=hw)
+    assert m["false_alarms"] == 0, m["false_alarm_events"]
+    assert np.median(_steady_error(cols)) < 50.0
+    h = np.array([cols[f"health_{p}"][-1] for p in ("etac", "flowc", "etat", "flowt")])
+    np.testing.assert_allclose(h, [-0.02, -0.03, -0.02, 0.0], atol=0.008)

@@ -498,7 +498,8 @@ def test_monitor_state_names_faults_and_times_frames():
     st.add("ECU_STATUS", {"Mode": 0, "RpmRef": 28000.0, "Isolated": 0, "ActFaultDetected": 0,
                           "SensFaultDetected": 0, "SensorFdMethod": 0}, 7.0)
     st.add("ECU_STATUS", {"Mode": 2, "RpmRef": 28000.0, "Isolated": 3, "ActFaultDetected": 0,
-                          "SensFaultDetected": 1, "SensorFdMethod": 0}, 7.01)
+                          "SensFaultDetected": 1, "SensorFdMethod": 0, "Controller": 2,
+                          "FtcEnabled": 1}, 7.01)
     st.add("ECU_GLR_P2", {"BiasHat": 0.0198, "Stat": 50.0}, 7.01)
     st.add("PLANT_TRUTH_FAULT_A", {"BetaTrue": 0.0, "BiasRPM": 0.0, "BiasP2": 0.02}, 7.01)
     st.add("ECU_TIMING", {"LatenessUs": 80, "LatenessSat": 0, "LatencyUs": 1500,
@@ -517,6 +518,7 @@ def test_monitor_state_names_faults_and_times_frames():
     text = render_text(st, {"rx": 9, "accepted": 7, "rejected": {"mac": 2}}, "test")
     assert "P2 bias (isolated)" in text and "mac 2" in text and "drill active" in text
     assert "EtaC -2.13%" in text and "DEGRADED" in text
+    assert "PI_REC" in text  # every controller named (pi-rec was sent as PI)
 
 
 def test_monitor_snapshot_never_crops(monkeypatch):

@@ -79,7 +79,7 @@ PLANT_COLS = ("rpm_true", "beta_true", *(f"bias_true_{s}" for s in SENSORS),
               "fuel_applied", "applied_source", "apply_us")
 #: per-tick measurements: never forward-filled
 _NO_FILL = ("lateness_us", "latency_us", "compute_us", "apply_us")
-CONTROLLERS = ("pi", "smc")
+CONTROLLERS = ("pi", "smc", "pi-rec")  # ECU_STATUS.Controller 0, 1, 2
 SENSOR_FD = ("glr", "pam")
 
 

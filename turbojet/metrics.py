@@ -344,7 +344,8 @@ def compute_metrics(
 def health_metrics(cols: Columns) -> dict[str, Any] | None:
     """``health``: the ECU's estimated component health at the end of the run and its largest
     magnitude, and the time the engine was annunciated degraded (envelope ECU with component
-    health; None where the columns are absent or empty, e.g. a bus log: no frame carries them)."""
+    health; None where the columns are absent or empty: paper mode, whose ECU_HEALTH says
+    HealthValid 0)."""
     names = ("etac", "flowc", "etat", "flowt")
     if any(f"health_{p}" not in cols for p in names):
         return None

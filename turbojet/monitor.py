@@ -52,6 +52,8 @@ class MonitorState:
     bias_glr: dict[str, float] = field(default_factory=dict)
     bias_pam: dict[str, float] = field(default_factory=dict)
     sensor_fd: str = "glr"
+    controller: str = "-"
+    ftc: bool = True
     saturated: bool = False
     achievable_rpm: float | None = None
     sensors_failed: int = 0
@@ -144,6 +146,10 @@ class MonitorState:
         self.act_detected = bool(sg["ActFaultDetected"])
         self.sens_detected = bool(sg["SensFaultDetected"])
         self.sensor_fd = "pam" if int(sg["SensorFdMethod"]) else "glr"
+        code = int(sg.get("Controller", -1))
+        self.controller = (_CONTROLLER_NAMES[code] if 0 <= code < len(_CONTROLLER_NAMES)
+                           else str(code))
+        self.ftc = bool(sg.get("FtcEnabled", 1))
 
     def _timing(self, sg: dict[str, Any], pairs, step: bool = True) -> None:
         for key, sig in pairs:
@@ -174,6 +180,10 @@ class MonitorState:
                                 else ""),
                              f"{self.sensor_fd} {est.get(s, 0.0):+.4f}", f"{truth:+.4f}"))
         return rows
+
+
+#: ECU_STATUS.Controller codes (the DBC's value table)
+_CONTROLLER_NAMES = ("PI", "SMC", "PI_REC")
 
 
 def _name(enum: type, value: Any) -> str:
@@ -216,6 +226,7 @@ def render(state: MonitorState, counts: dict[str, Any], source: str):
     ecu.add_row("mode", f"[b]{st.mode}[/b]")
     ecu.add_row("limiter", st.limiter + ("  [yellow]SATURATED[/yellow]" if st.saturated else ""))
     ecu.add_row("achievable", _f(st.achievable_rpm, ".0f") + " rpm")
+    ecu.add_row("controller", st.controller + ("" if st.ftc else "  (FTC off)"))
     ecu.add_row("sensor FD", st.sensor_fd)
     ecu.add_row("health", "-" if st.health is None else
                 " ".join(f"{k} {100 * v:+.2f}%" for k, v in st.health.items())

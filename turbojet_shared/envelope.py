@@ -298,11 +298,6 @@ class HealthSensitivity:
         ``out`` (bilinear; clamped to the table)."""
         return _blend(self._all, _cell(self._lists, rpm, u), out)
 
-    def u_steady(self, rpm: float) -> float:
-        """The steady fuel at ``rpm`` of the table's grid (linear; clamped), g/s."""
-        g, u_ss = self._lists[0], self._lists[1]
-        return float(np.interp(rpm, g, u_ss))
-
 
 
 def load_envelope(folder: str | Path | None = None, ts: float = TS
