@@ -85,12 +85,16 @@ class SupervisorConfig(_Strict):
     clear_ratio: float = Field(
         default=0.2, gt=0.0, le=1.0, description="level statistics clear below this x threshold"
     )
-    holdoff_ticks: int = Field(default=30, ge=0, le=500, description="after an actuator transient")
+    holdoff_ticks: int | None = Field(
+        default=None, ge=0, le=500, description="sensor decisions held after an actuator "
+        "transient (None: 30; envelope with the GLR 15 -- its sensor half of an actuator + "
+        "sensor pair was found 0.33-0.36 s late with 30, docs/fd.md)")
     bias_floor: float = Field(
         default=0.002, gt=0.0, lt=0.3, description="accepted |bias| below which a sensor is healthy"
     )
-    hold_max_ticks: int = Field(default=30, ge=1, le=500,
-                                description="longest hold of the sensor decisions (0.3 s)")
+    hold_max_ticks: int | None = Field(
+        default=None, ge=1, le=500, description="longest hold of the sensor decisions (None: "
+        "as holdoff_ticks)")
     clear_beta: float | None = Field(
         default=None, ge=0.0, lt=0.5, description="an actuator alarm also clears below l_beta "
         "with |beta_hat - baseline| inside this (None: 0.01 envelope, off in paper mode)")
@@ -273,5 +277,8 @@ class EcuConfig(_Strict):
                     "act_veto_max": 20.0 if env else float("inf"),
                     "max_failed": 2 if env else 5, "dominance": 2.0 if env else 1.0,
                     "hold_after_clear": env, "bias_fail_in_actuator_fault": not env}
+        hold = 15 if env and self.sensor_fd == "glr" else 30
+        defaults["holdoff_ticks"] = hold
+        defaults["hold_max_ticks"] = sv.holdoff_ticks if sv.holdoff_ticks is not None else hold
         sv = sv.model_copy(update={k: v for k, v in defaults.items() if getattr(sv, k) is None})
         return self.model_copy(update={"pam": pam, "glr": glr, "supervisor": sv})

@@ -272,10 +272,10 @@ def test_a_thermocouple_residual_is_coloured_not_a_fault(seed):
     """A 0.7-0.8 s thermocouple: the completed reading's innovation is the model's error
     low-passed by the lag (std ~1 K against 0.45 assumed, lag-1 autocorrelation 0.8-0.9), which
     the GLR's window sums into T4 'biases'. Without the slow lag's variance
-    (dynamics.slow_lag_std 0; measured: 4 and 3 false alarms on these seeds): a false alarm at
-    every other reference step. With it: none."""
+    (dynamics.slow_lag_std 0; measured: 1 and 3 false alarms on these seeds, 4 and 3 with the
+    longer sensor hold of 30 ticks). With it: none."""
     old = EcuConfig.model_validate({"dynamics": {"slow_lag_std": 0.0}})
-    assert _generated(seed, "lags-only", old)["false_alarms"] >= 2
+    assert _generated(seed, "lags-only", old)["false_alarms"] >= 1
     m = _generated(seed, "lags-only")
     assert m["false_alarms"] == 0, m["false_alarm_events"]
 
