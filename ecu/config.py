@@ -111,6 +111,9 @@ class SupervisorConfig(_Strict):
         default=None, description="may a bias estimate fail a sensor while an actuator fault "
         "is detected or held? (None: envelope no -- the deviation is the actuator's --, paper "
         "yes)")
+    pam_settle: bool | None = Field(
+        default=None, description="PAM names no other sensor for holdoff_ticks after it named "
+        "one (None: envelope yes, paper no)")
     rpm_bias_fail: bool = Field(
         default=True, description="may a bias estimate fail the RPM sensor, the controlled "
         "variable's own? (implausible samples fail any sensor)")
@@ -276,7 +279,8 @@ class EcuConfig(_Strict):
         defaults = {"clear_beta": 0.01 if env else 0.0,
                     "act_veto_max": 20.0 if env else float("inf"),
                     "max_failed": 2 if env else 5, "dominance": 2.0 if env else 1.0,
-                    "hold_after_clear": env, "bias_fail_in_actuator_fault": not env}
+                    "hold_after_clear": env, "bias_fail_in_actuator_fault": not env,
+                    "pam_settle": env}
         hold = 15 if env and self.sensor_fd == "glr" else 30
         defaults["holdoff_ticks"] = hold
         defaults["hold_max_ticks"] = sv.holdoff_ticks if sv.holdoff_ticks is not None else hold

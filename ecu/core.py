@@ -151,6 +151,7 @@ class EcuCore:
             dominance=sv.dominance,
             hold_after_clear=sv.hold_after_clear,
             floor_hysteresis=0.5 if config.glr.refine else 1.0,
+            pam_settle=bool(sv.pam_settle),
         )
         hc = config.health
         pc = config.protection

@@ -205,6 +205,29 @@ def test_supervisor_sensor_must_dominate_in_a_fast_transient():
         assert (d.accept_glr == 0) is named, (ratios, fast)
 
 
+def test_supervisor_pam_names_no_second_sensor_in_the_first_ones_transient():
+    """Measured (generated seed 124, PAM): a 2.6 % RPM bias named in 0.03 s, then the SMC's
+    answer to the biased speed moved T4's tau past its threshold and the status named T4 for
+    0.1 s. With pam_settle no other sensor is newly named for holdoff ticks after one."""
+    from ecu.fd.supervisor import Supervisor
+
+    thr = {"actuator": 50.0, "glr": 40.0, "pam": 50.0}
+    rpm, t4 = np.array([900.0, 0, 0, 0, 0]), np.array([900.0, 0, 0, 0, 1500.0])
+    zeros6, acc0 = np.zeros(6), np.zeros(5)
+    for settle, t4_named in ((False, True), (True, False)):
+        s = Supervisor(thresholds=thr, method="pam", confirm_ticks=2, clear_ticks=50,
+                       holdoff=4, bias_floor=0.01, pam_settle=settle)
+        for _ in range(2):
+            d = s.step(0.0, zeros6, acc0, rpm)
+        assert d.isolated_sensor == 0
+        for _ in range(3):
+            d = s.step(0.0, zeros6, acc0, t4)
+        assert bool(d.sensor_faulty[4]) is t4_named
+    for _ in range(3):  # after the settle a second fault is named as ever
+        d = s.step(0.0, zeros6, acc0, t4)
+    assert d.sensor_faulty[4] and d.isolated_sensor == 4
+
+
 def test_paper_mode_keeps_failing_a_sensor_during_an_actuator_fault():
     """The paper design keeps the paper's logic: a 25 % P4 "bias" (beyond any bias) fails the
     sensor even while an actuator fault is latched (the envelope ECU's rule that a deviation

@@ -40,6 +40,9 @@ Rules (docs/fd.md, 'Supervisor'):
   sensor instead of an accepted 0.28 % naming it for as long as no other change is accepted.
 - **Sensor, PAM.** Candidate i = argmax of d_tau above l_tau; detected after ``confirm_ticks``;
   latched until d_tau,i has stayed below ``clear_ratio`` x l_tau for ``clear_ticks`` ticks.
+  With ``pam_settle`` (envelope), no other sensor is newly named for ``holdoff`` ticks after
+  PAM named one: the first bias's transient moves every tau (the SMC acts on a biased RPM, T4
+  follows the fuel), and the status would name the last one.
 - The GLR's detect-estimate-compensate loop runs whichever method feeds the decisions, so the
   trace always carries both methods' estimates.
 - Two sensors at once (outside Assumption 1): each sensor's estimate is kept and used for the
@@ -111,6 +114,7 @@ class Supervisor:
         dominance: float = 1.0,
         hold_after_clear: bool = False,
         floor_hysteresis: float = 1.0,
+        pam_settle: bool = False,
     ) -> None:
         self.thr = thresholds
         self.method = method
@@ -132,6 +136,8 @@ class Supervisor:
         self._hold_blocked = False  # a capped hold waits for the actuator lead to end
         self._cleared_act = False  # the actuator alarm cleared last tick
         self._since_sensor = holdoff + 1  # ticks since the GLR last found a sensor fault
+        self.pam_settle = pam_settle
+        self._since_pam = holdoff + 1  # ticks since PAM last named a new sensor
         self._glr = _Debounce()
         self._pam = _Debounce()
         self._pam_below = np.zeros(len(SENSORS), dtype=int)
@@ -226,12 +232,18 @@ class Supervisor:
         # -- PAM candidate (debounced the same way)
         best_p = int(d_tau.argmax())
         cand_p = best_p if (d_tau[best_p] > thr_p and not o.act_transient) else -1
+        self._since_pam += 1
+        if (cand_p >= 0 and self.pam_settle and self._since_pam <= self.holdoff
+                and not self._pam_faulty[cand_p]):
+            cand_p = -1  # another sensor so soon: the first one's transient (Assumption 1)
         self._pam.update(cand_p)
         low_p = d_tau <= self.clear_ratio * thr_p
         self._pam_below += 1
         self._pam_below[~low_p] = 0
         self._pam_faulty[self._pam_below >= self.clear] = False
         if cand_p >= 0 and self._pam.count >= self.confirm:
+            if not self._pam_faulty[cand_p]:
+                self._since_pam = 0
             self._pam_faulty[cand_p] = True
             self._pam_below[cand_p] = 0
         # -- the sensor decisions come from the configured method
