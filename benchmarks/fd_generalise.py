@@ -227,14 +227,14 @@ def table(method: str, results: list[dict], profile: str, duration_s: float) -> 
     lines = [(f"== {method.upper()}: {len(results)} runs x {duration_s:g} s, profile {profile}, "
               f"floors bias {100 * fl['sensor']:g} % / loss {100 * fl['actuator']:g} %; "
               f"{sum(r['wall_s'] for r in results):.0f} s wall, sum of runs =="),
-             (f"{'faults':<26}{'n':>4}{'in time':>14}{'late':>6}{'missed':>8}"
+             (f"{'faults':<26}{'n':>5}{'in time':>16}{'late':>6}{'missed':>8}"
               f"{'delay med/max s':>17}")]
 
     def row(label: str, es: list[dict]) -> None:
         it = sum(e["in_time"] for e in es)
         late = sum(e["detected"] and not e["in_time"] for e in es)
         ds = [e["delay_s"] for e in es if e["detected"] and e["delay_s"] is not None]
-        lines.append(f"{label:<26}{len(es):>4}{_pct(it, len(es)):>14}{late:>6}"
+        lines.append(f"{label:<26}{len(es):>5}{_pct(it, len(es)):>16}{late:>6}"
                      f"{len(es) - it - late:>8}{_fmt_delay(ds):>17}")
 
     judged = [e for _, e in entries if "above_floor" in e]
