@@ -201,10 +201,10 @@ class EcuCore:
         self._hy = np.zeros((model.p, nq))
         self._h_off = np.zeros((model.n, nq))
         self._y_hat = np.zeros(model.p)
-        self._held_var = np.zeros(model.p)
         slow = taus > 5.0 * model.ts
         self._slow_var = np.where(slow, (config.dynamics.slow_lag_std * model.y0) ** 2, 0.0)
         self._lag_a2 = self._lag_a[self._lagged] ** 2  # the peak's decay per tick
+        self._held_var = np.zeros(self._lagged.size)  # its peak-held variance, lagged channels
         self._r_fixed = (None if self._r_nominal is None
                          else self._r_nominal[self._lagged] + self._slow_var[self._lagged])
         self._y_lag = np.zeros(model.p)
@@ -275,8 +275,7 @@ class EcuCore:
         if u_applied is not None and np.isfinite(u_applied):
             self._u_prev = float(u_applied)
         if self.valve is not None:  # the servo error: is the applied fuel one we commanded?
-            reported = u_applied is not None and np.isfinite(u_applied)
-            self._valve_failed, was = self.valve.check(float(u_applied) if reported else None)
+            self._valve_failed, was = self.valve.check(u_applied)
             if self._valve_failed != was:
                 st.events.append(("fault_detected" if self._valve_failed else "fault_cleared",
                                   "valve"))
@@ -550,9 +549,8 @@ class EcuCore:
             # residual (the actuator filter and the robust KF share this R; the GLR
             # normalises with it)
             r = self.actuator_fd._r
-            v = self._held_var[lag]
+            v = self._held_var
             np.maximum((self._kappa * held) ** 2, self._lag_a2 * v, out=v)
-            self._held_var[lag] = v
             r[lag, lag] = self._r_fixed + v
             self.rkf.set_r_diagonal(lag, r[lag, lag])
         return out
@@ -600,7 +598,6 @@ class EcuCore:
 
     def _fill_status(self, st: EcuStatus, dec, u: float) -> None:
         st.fuel_cmd = u
-        st.valve_failed = self._valve_failed
         st.act_detected = dec.act_detected or self._valve_failed
         st.sens_detected = bool(np.count_nonzero(dec.sensor_faulty))
         if dec.isolated_sensor >= 0:

@@ -30,7 +30,7 @@ from turbojet_shared.model import SENSORS
 from turbojet_shared.realtime import TICK_MODULUS
 from turbojet_shared.timing import us_field
 from turbojet_shared.wire.codec import Frame
-from turbojet_shared.wire.view import HEALTH_SIGNALS, SENSOR_SIGNALS
+from turbojet_shared.wire.view import CONTROLLERS, HEALTH_SIGNALS, SENSOR_SIGNALS
 
 __all__ = [
     "APPLIED_MESSAGE",
@@ -54,7 +54,7 @@ APPLIED_MESSAGE = "PLANT_APPLIED"
 SET_MESSAGES: tuple[str, ...] = (APPLIED_MESSAGE, *SENSOR_MESSAGES)
 _SENSOR_INDEX = {m: (i, sig) for i, (m, sig) in enumerate(SENSOR_SIGNALS)}
 _APPLIED_BIT = 1 << len(SENSORS)
-_CONTROLLER = {"pi": 0, "smc": 1, "pi-rec": 2}  # ECU_STATUS.Controller
+_CONTROLLER = {c: i for i, c in enumerate(CONTROLLERS)}  # ECU_STATUS.Controller
 _SENSOR_FD = {"glr": 0, "pam": 1}
 _FAILED_BITS = 1 << np.arange(len(SENSORS))
 _HEALTH_MAX = 0.2  # ECU_HEALTH's range (12 bits x 1e-4); the estimate is bounded to 0.1

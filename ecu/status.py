@@ -81,7 +81,6 @@ class EcuStatus:
     health: np.ndarray = field(default_factory=lambda: np.zeros(4))
     degraded: bool = False  # a health parameter beyond HealthConfig.degraded_level
     health_valid: bool = False  # component health is estimated (envelope with health data)
-    valve_failed: bool = False  # the metering valve does not deliver the commands (ecu/fd/valve.py)
     sensor_hold: bool = False  # sensor decisions held (actuator transient)
     sensor_failed: NDArray[np.bool_] = field(default_factory=lambda: np.zeros(len(SENSORS), bool))
     bias_glr: NDArray[np.float64] = field(default_factory=_vec)  # fraction of nominal

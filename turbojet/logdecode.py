@@ -57,7 +57,7 @@ from turbojet_shared.scenario import MAX_BIAS, Fault, Reference, Scenario
 from turbojet_shared.timing import summarize_us
 from turbojet_shared.wire.codec import Parser, decode_log, frame_counts
 from turbojet_shared.wire.secoc import KeyRing
-from turbojet_shared.wire.view import COLUMN_SIGNALS, HEALTH_COLUMNS, HEALTH_SIGNALS
+from turbojet_shared.wire.view import COLUMN_SIGNALS, CONTROLLERS, HEALTH_COLUMNS, HEALTH_SIGNALS
 
 __all__ = ["DecodedLog", "decode_bus_log", "log_to_columns", "scenario_from_columns"]
 
@@ -79,7 +79,6 @@ PLANT_COLS = ("rpm_true", "beta_true", *(f"bias_true_{s}" for s in SENSORS),
               "fuel_applied", "applied_source", "apply_us")
 #: per-tick measurements: never forward-filled
 _NO_FILL = ("lateness_us", "latency_us", "compute_us", "apply_us")
-CONTROLLERS = ("pi", "smc", "pi-rec")  # ECU_STATUS.Controller 0, 1, 2
 SENSOR_FD = ("glr", "pam")
 
 

@@ -19,7 +19,7 @@ from ecu.status import Isolated, Mode
 from plant_sim.frames import Applied
 from turbojet_shared.model import SENSORS
 from turbojet_shared.timing import UsHistogram
-from turbojet_shared.wire.view import HEALTH_SIGNALS
+from turbojet_shared.wire.view import CONTROLLERS, HEALTH_SIGNALS
 
 __all__ = ["MonitorState", "render", "render_text"]
 
@@ -147,8 +147,8 @@ class MonitorState:
         self.sens_detected = bool(sg["SensFaultDetected"])
         self.sensor_fd = "pam" if int(sg["SensorFdMethod"]) else "glr"
         code = int(sg.get("Controller", -1))
-        self.controller = (_CONTROLLER_NAMES[code] if 0 <= code < len(_CONTROLLER_NAMES)
-                           else str(code))
+        self.controller = (CONTROLLERS[code].upper().replace("-", "_")  # the DBC's names
+                           if 0 <= code < len(CONTROLLERS) else str(code))
         self.ftc = bool(sg.get("FtcEnabled", 1))
 
     def _timing(self, sg: dict[str, Any], pairs, step: bool = True) -> None:
@@ -180,10 +180,6 @@ class MonitorState:
                                 else ""),
                              f"{self.sensor_fd} {est.get(s, 0.0):+.4f}", f"{truth:+.4f}"))
         return rows
-
-
-#: ECU_STATUS.Controller codes (the DBC's value table)
-_CONTROLLER_NAMES = ("PI", "SMC", "PI_REC")
 
 
 def _name(enum: type, value: Any) -> str:

@@ -299,7 +299,6 @@ class HealthSensitivity:
         return _blend(self._all, _cell(self._lists, rpm, u), out)
 
 
-
 def load_envelope(folder: str | Path | None = None, ts: float = TS
                   ) -> tuple[ModelBank, QuasiSteadyTable]:
     """The shipped (or given) bank and table."""

@@ -34,7 +34,6 @@ class ValveMonitor:
         self.confirm, self.clear = confirm, clear
         self._cmds: deque[float] = deque(maxlen=window)
         self.failed = False
-        self.mismatch = False
         self.error = 0.0  # applied - the nearest command of the window, g/s
         self._bad = 0
         self._good = 0
@@ -52,8 +51,7 @@ class ValveMonitor:
         err = min((u_applied - c for c in self._cmds), key=abs)
         self.error = err
         nearest = u_applied - err
-        self.mismatch = abs(err) > self.tol_abs + self.tol_rel * abs(nearest)
-        if self.mismatch:
+        if abs(err) > self.tol_abs + self.tol_rel * abs(nearest):
             self._bad, self._good = self._bad + 1, 0
             if self._bad >= self.confirm:
                 self.failed = True

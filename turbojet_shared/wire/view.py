@@ -12,7 +12,10 @@ import numpy as np
 from turbojet_shared.model import SENSORS
 from turbojet_shared.wire.quantize import Quantizer, quantize_array
 
-__all__ = ["COLUMN_SIGNALS", "HEALTH_COLUMNS", "HEALTH_SIGNALS", "SENSOR_SIGNALS", "WireView"]
+__all__ = ["COLUMN_SIGNALS", "CONTROLLERS", "HEALTH_COLUMNS", "HEALTH_SIGNALS", "SENSOR_SIGNALS", "WireView"]
+
+#: ``ECU_STATUS.Controller`` code of each controller: its index (the DBC's value table).
+CONTROLLERS: tuple[str, ...] = ("pi", "smc", "pi-rec")
 
 #: ``ECU_HEALTH`` signal of each component health parameter, in the ECU's order
 #: (etac, flowc, etat, flowt; ecu/fd/health.py).
