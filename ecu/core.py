@@ -230,7 +230,8 @@ class EcuCore:
         return self.model.fuel.clamp(u, self._u_prev, self.model.ts)
 
     def step(self, y: NDArray[np.float64], t: float,
-             u_applied: float | None = None) -> tuple[float, EcuStatus]:
+             u_applied: float | None = None, commanded: bool = True
+             ) -> tuple[float, EcuStatus]:
         """One control period at sample time ``t`` with measurement ``y`` (shape (5,)).
 
         ``u_applied``: the fuel the metering valve delivered over [t - Ts, t) as the plant reports
@@ -238,13 +239,16 @@ class EcuCore:
         u_{k-1}), and the actuator rate limit counts from it, so a command that reached the
         plant late is a known delay, not a fault. ``None`` (or non-finite): the core's own last
         command, which is what the plant applies when every command arrives in time.
+        ``commanded``: that fuel answers the ECU's commands (``PLANT_APPLIED.Source`` COMMAND
+        or LATE); False while the plant holds or runs its fail-safe schedule -- the valve
+        monitor (:mod:`ecu.fd.valve`) does not judge a fuel nobody commanded.
 
         The tick has three phases -- :meth:`prepare` (the estimators' inputs), the estimators'
         steps, :meth:`conclude` (supervisor, reconstruction, control, status) -- so that a
         batch of runs (:class:`ecu.batch.EcuBatch`) runs the same two per-run phases around
         one batched step of the estimators.
         """
-        y_use = self.prepare(y, t, u_applied)
+        y_use = self.prepare(y, t, u_applied, commanded)
         if self.schedule.scheduled:
             self._track_rate()
         if self.components is not None:
@@ -264,7 +268,7 @@ class EcuCore:
         return self.conclude(y_use, t)
 
     def prepare(self, y: NDArray[np.float64], t: float,
-                u_applied: float | None = None) -> NDArray[np.float64]:
+                u_applied: float | None = None, commanded: bool = True) -> NDArray[np.float64]:
         """Phase 1 of :meth:`step`: plausibility, the frame, and the estimators' inputs
         (``_y_fd``, ``_y_glr``, ``_y_dev``, ``_u_prev``, ``_u_in``, ``_du_eff``); returns the
         measurement as used (lag-completed, implausible samples substituted)."""
@@ -275,7 +279,7 @@ class EcuCore:
         if u_applied is not None and np.isfinite(u_applied):
             self._u_prev = float(u_applied)
         if self.valve is not None:  # the servo error: is the applied fuel one we commanded?
-            self._valve_failed, was = self.valve.check(u_applied)
+            self._valve_failed, was = self.valve.check(u_applied if commanded else None)
             if self._valve_failed != was:
                 st.events.append(("fault_detected" if self._valve_failed else "fault_cleared",
                                   "valve"))

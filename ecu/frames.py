@@ -75,6 +75,12 @@ class SensorSet:
     applied_source: int = 0  # PLANT_APPLIED.Source: 0 COMMAND, 1 LATE, 2 HOLD, 3 FAIL_SAFE
     cmd_age: int = 0  # PLANT_APPLIED.CmdAge: samples the applied command is older than due
 
+    @property
+    def commanded(self) -> bool:
+        """The valve applied one of the ECU's commands (Source COMMAND or LATE), not the
+        plant's own HOLD or FAIL_SAFE fuel."""
+        return self.applied_source <= 1
+
 
 @dataclass
 class _Pending:

@@ -351,3 +351,24 @@ def test_the_issues_worn_lagging_engine_is_no_fault(fd):
     assert np.median(_steady_error(cols)) < 50.0
     h = np.array([cols[f"health_{p}"][-1] for p in ("etac", "flowc", "etat", "flowt")])
     np.testing.assert_allclose(h, [-0.02, -0.03, -0.02, 0.0], atol=0.008)
+
+
+def test_fuel_nobody_commanded_is_no_valve_fault():
+    """Measured on a realtime rig with the ECU stopped 1 s (SIGSTOP): the plant ran its
+    fail-safe fuel, and once the ECU ran again the valve monitor named the valve for 2.4 s.
+    What the plant applies by its own HOLD or FAIL_SAFE (PLANT_APPLIED.Source) is not judged."""
+    from ecu.core import EcuCore, design_model
+    from turbojet_shared.model import TS
+
+    cfg = EcuConfig()
+    for commanded, named in ((True, True), (False, False)):
+        model = design_model(cfg, TS)
+        core = EcuCore(model, Reference(rpm=[(0.0, float(model.x0[0]))]), cfg)
+        y = model.y0.copy()
+        events = []
+        for k in range(20):  # the plant's fail-safe fuel: 30 g/s, whatever the ECU commands
+            _, st = core.step(y, k * TS, 30.0 if k >= 5 else None,
+                              commanded=commanded or k < 5)
+            events += st.events
+        assert core.valve.failed is named
+        assert (("fault_detected", "valve") in events) is named
