@@ -265,7 +265,7 @@ class EcuProcess:
             self.unusable += 1
             return False
         t0 = time.perf_counter()
-        u, st = self.core.step(y, k * TS, sset.u_applied, sset.commanded)
+        u, st = self.core.step(y, k * TS, sset.u_applied, commanded=sset.commanded)
         compute = time.perf_counter() - t0
         if self.settings.mode == "lockstep" and compute > DT:
             self.overruns += 1

@@ -146,9 +146,9 @@ def test_ecu_steps_a_set_on_arrival_with_the_valves_fuel():
         seen = []
         orig = proc.core.step
 
-        def spy(y, t, u_applied=None):
+        def spy(y, t, u_applied=None, commanded=True):
             seen.append(u_applied)
-            return orig(y, t, u_applied)
+            return orig(y, t, u_applied, commanded=commanded)
 
         proc.core.step = spy
         sc = load_scenario("nominal")
