@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 __all__ = [
     "ActuatorFDConfig",
@@ -135,6 +135,44 @@ class ValveConfig(_Strict):
     clear_ticks: int = Field(default=20, ge=1, le=1000, description="matching ticks: follows")
 
 
+class ReadingConfig(_Strict):
+    """A sensor's reading judged by itself (ecu/fd/reading.py): frozen, or noisier than the
+    sensor is. Sigma is each sensor's design noise (``measurement_std`` x nominal)."""
+
+    enabled: bool | None = Field(default=None, description="None: on with the envelope ECU, "
+                                 "off with the paper's design (which stays the paper's)")
+    stuck_tol: float = Field(default=0.01, gt=0.0, le=0.1, description="a repeat: consecutive "
+                             "samples within this x sigma")
+    stuck_ticks: int = Field(default=5, ge=2, le=100, description="repeats in a row: stuck")
+    window: int = Field(default=20, ge=5, le=500, description="ticks of the clear's and the "
+                        "scale's variance ratio")
+    clip: float = Field(default=4.0, gt=1.0, description="clip of each normalised second "
+                        "difference, sigmas")
+    noise_ratio: float = Field(default=9.0, gt=1.0, description="the CUSUM's variance ratio "
+                               "(3x the sensor's own noise std)")
+    noise_h: float = Field(default=30.0, gt=0.0, description="the CUSUM's alarm level")
+    noise_clear: float = Field(default=3.0, gt=1.0, description="variance ratio: quiet again")
+    hold_ticks: int = Field(default=10, ge=0, le=200, description="ticks without evidence after "
+                            "the engine's transient (several sensors beyond their noise at once)")
+    clear_ticks: int = Field(default=20, ge=1, le=1000, description="ticks below (moving, "
+                             "for a stuck one): the fault has cleared")
+    learn_s: float = Field(default=3.0, ge=0.0, description="the sensors' own noise is learned "
+                           "first (the engine's process noise and fuel chatter show in every "
+                           "reading); nothing is judged noisy meanwhile")
+    tau_learn_s: float = Field(default=0.5, gt=0.0, description="its time constant meanwhile")
+    tau_s: float = Field(default=10.0, gt=0.0, description="... and after (never while noisy)")
+    inflate: bool = Field(default=True, description="a noisy sensor's R times its estimated "
+                          "variance ratio in the actuator filter and the robust KF (a core's "
+                          "own estimators: a batch shares R)")
+
+    @model_validator(mode="after")
+    def _clear_below(self) -> ReadingConfig:
+        if not self.noise_clear < self.noise_ratio:
+            raise ValueError(f"reading.noise_clear ({self.noise_clear}) must be below "
+                             f"reading.noise_ratio ({self.noise_ratio})")
+        return self
+
+
 class PlausibilityConfig(_Strict):
     """What each sensor can physically read (ecu/fd/failure.py), in SENSORS order
     [RPM rpm, P2 hPa, T2 degC, P4 hPa, T4 degC]. Ranges: the sensors' spans (the DBC's wire
@@ -250,6 +288,7 @@ class EcuConfig(_Strict):
     health: HealthConfig = HealthConfig()
     plausibility: PlausibilityConfig = PlausibilityConfig()
     valve: ValveConfig = ValveConfig()
+    reading: ReadingConfig = ReadingConfig()
     protection: ProtectionConfig = ProtectionConfig()
     smc: SMCConfig = SMCConfig()
     dynamics: DynamicsConfig = DynamicsConfig()

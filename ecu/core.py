@@ -16,7 +16,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.stats import chi2
 
-from ecu.config import EcuConfig
+from ecu.config import EcuConfig, ReadingConfig
 from ecu.control.pi import PIController
 from ecu.control.smc import IntegralSMC
 from ecu.fd.actuator import ActuatorFD
@@ -24,6 +24,7 @@ from ecu.fd.failure import SensorFailure
 from ecu.fd.glr import GLRBank, RobustKF
 from ecu.fd.health import ComponentHealth, HealthBaseline
 from ecu.fd.pam import PAMFilter
+from ecu.fd.reading import ReadingMonitor
 from ecu.fd.supervisor import Supervisor
 from ecu.fd.thresholds import resolved_thresholds
 from ecu.fd.valve import ValveMonitor
@@ -77,6 +78,15 @@ def make_failure(model: DiscreteModel, config: EcuConfig,
         config.measurement_std * np.abs(model.y0), model.ts,
         fail_ticks=pl.fail_ticks, max_bias=pl.max_bias, noise_sigmas=pl.noise_sigmas,
         batch=batch)
+
+
+def make_reading(noise: NDArray[np.float64], rc: ReadingConfig, ts: float) -> ReadingMonitor:
+    """The reading checks of ``rc`` for sensors of noise std ``noise`` (p,)."""
+    return ReadingMonitor(noise, stuck_tol=rc.stuck_tol, stuck_ticks=rc.stuck_ticks,
+                          window=rc.window, clip=rc.clip, noise_ratio=rc.noise_ratio,
+                          noise_h=rc.noise_h, noise_clear=rc.noise_clear,
+                          clear_ticks=rc.clear_ticks, ts=ts, learn_s=rc.learn_s,
+                          tau_learn_s=rc.tau_learn_s, tau_s=rc.tau_s, hold_ticks=rc.hold_ticks)
 
 
 class EcuCore:
@@ -216,6 +226,16 @@ class EcuCore:
                                    confirm=vc.confirm_ticks, clear=vc.clear_ticks)
                       if vc.enabled else None)
         self._valve_failed = False
+        rc = config.reading
+        on = sched.scheduled if rc.enabled is None else rc.enabled
+        self.reading = (make_reading(config.measurement_std * np.abs(model.y0), rc, model.ts)
+                        if on else None)
+        self._reading_was = np.zeros(model.p, dtype=bool)
+        # the R each tick starts from: nominal, the lagged channels' completion variance; a
+        # noisy sensor's times its variance ratio (a core's own estimators only)
+        self._inflate = bool(on and rc.inflate and self._own_estimators)
+        self._r_base = None if self._r_nominal is None else self._r_nominal.copy()
+        self._r_scaled = np.zeros(model.p, dtype=bool)  # channels whose R is scaled now
         self._y_use = np.zeros(model.p)  # the measurement the estimators get
         self._y_pred = np.zeros(model.p)
         self._unused = np.zeros(model.p, dtype=bool)
@@ -298,11 +318,15 @@ class EcuCore:
         # prediction (with the bias in use), a sensor that keeps producing them has failed;
         # judged on the sensor's own reading (a lag's completion is the model's, not the
         # sensor's: its jumps at a loss are no implausible samples)
-        unused = self.failure.check(y)
-        self._unused[:] = unused
+        self._unused[:] = self.failure.check(y)
+        if self.reading is not None:  # a frozen reading is not used either (not latched)
+            self._unused |= self.reading.check(y)
+            self._reading_events(st)
         if self._lagged.size:
             y = self._complete_lags(y, u_prev, t)
-        y = self._substitute(y, unused, u_prev)
+        if self._inflate:
+            self._scale_r()
+        y = self._substitute(y, self._unused, u_prev)
         np.subtract(y, self._y_frame, out=self._y_dev)
         # -- estimators (Fig. 2): each sees the faults the supervisor has already confirmed
         beta_acc = self._beta_confirmed(dec)
@@ -555,9 +579,36 @@ class EcuCore:
             r = self.actuator_fd._r
             v = self._held_var
             np.maximum((self._kappa * held) ** 2, self._lag_a2 * v, out=v)
-            r[lag, lag] = self._r_fixed + v
+            self._r_base[lag] = self._r_fixed + v
+            r[lag, lag] = self._r_base[lag]
             self.rkf.set_r_diagonal(lag, r[lag, lag])
         return out
+
+    def _reading_events(self, st: EcuStatus) -> None:
+        """Events of the reading checks: a sensor stuck or noisy, and quiet again."""
+        rd = self.reading
+        if np.array_equal(rd.faulty, self._reading_was):
+            return
+        for i in np.flatnonzero(rd.faulty != self._reading_was):
+            if rd.faulty[i]:
+                st.events.append(("sensor_stuck" if rd.stuck[i] else "sensor_noisy",
+                                  SENSORS[i]))
+            else:
+                st.events.append(("reading_ok", SENSORS[i]))
+        self._reading_was[:] = rd.faulty
+
+    def _scale_r(self) -> None:
+        """A noisy sensor's R in the actuator filter and the robust KF (which share it; the
+        GLR normalises with it): its base times the reading's variance ratio, back to the base
+        once it is quiet (PAM's x_f noise is left as designed: docs/fd.md)."""
+        scale = self.reading.scale
+        idx = np.flatnonzero(self.reading.noisy | self._r_scaled)
+        if not idx.size:
+            return
+        r = self.actuator_fd._r
+        r[idx, idx] = self._r_base[idx] * scale[idx]
+        self.rkf.set_r_diagonal(idx, r[idx, idx])
+        np.copyto(self._r_scaled, self.reading.noisy)
 
     def _substitute(self, y: NDArray[np.float64], unused: NDArray[np.bool_],
                     u_prev: float) -> NDArray[np.float64]:
@@ -603,8 +654,12 @@ class EcuCore:
     def _fill_status(self, st: EcuStatus, dec, u: float) -> None:
         st.fuel_cmd = u
         st.act_detected = dec.act_detected or self._valve_failed
-        st.sens_detected = bool(np.count_nonzero(dec.sensor_faulty))
-        if dec.isolated_sensor >= 0:
+        reading = (self.reading.faulty if self.reading is not None
+                   and np.count_nonzero(self.reading.faulty) else None)
+        st.sens_detected = bool(np.count_nonzero(dec.sensor_faulty)) or reading is not None
+        if reading is not None:  # the reading's own evidence names its sensor first
+            st.isolated = Isolated(int(np.flatnonzero(reading)[0]) + 2)
+        elif dec.isolated_sensor >= 0:
             st.isolated = Isolated(dec.isolated_sensor + 2)
         elif st.act_detected:
             st.isolated = Isolated.ACTUATOR

@@ -372,3 +372,102 @@ def test_fuel_nobody_commanded_is_no_valve_fault():
             events += st.events
         assert core.valve.failed is named
         assert (("fault_detected", "valve") in events) is named
+
+
+def _monitor(p: int = 5):
+    """The shipped reading checks, their noise learned in 0.5 s, on unit-noise sensors."""
+    from ecu.config import ReadingConfig
+    from ecu.core import make_reading
+    return make_reading(np.ones(p), ReadingConfig(learn_s=0.5, tau_learn_s=0.1), 0.01)
+
+
+def test_reading_monitor_names_a_frozen_reading_until_it_moves():
+    rng = np.random.default_rng(7)
+    mon = _monitor()
+    y = rng.standard_normal((400, 5))
+    y[100:200, 3] = y[100, 3]  # P4 frozen for 1 s
+    stuck_at = []
+    for k in range(400):
+        unused = mon.check(y[k])
+        if unused[3]:
+            stuck_at.append(k)
+        assert not unused[[0, 1, 2, 4]].any()
+    # the 5th repeat (tick 105) names it; moving again for clear_ticks (20) clears it
+    assert stuck_at[0] == 105 and stuck_at[-1] == 218 and len(stuck_at) == 114
+    assert not mon.noisy.any()
+
+
+def test_reading_monitor_names_a_noisy_sensor_and_not_an_engine_transient():
+    rng = np.random.default_rng(8)
+    mon = _monitor()
+    n = 20_000
+    y = rng.standard_normal((n, 5)) * [1.0, 1.5, 1.0, 1.0, 2.5]  # the engine's own noise
+    y[:, :4] += np.where(np.arange(n) % 500 < 6, 40.0, 0.0)[:, None] * \
+        np.sin(np.arange(n) % 500)[:, None]  # a transient every 5 s: four sensors at once
+    y[15_100:16_100, 4] *= 5.0  # T4 five times noisier for 10 s, between two transients
+    noisy = np.zeros((n, 5), bool)
+    scale = np.zeros(n)
+    for k in range(n):
+        mon.check(y[k])
+        noisy[k] = mon.noisy
+        scale[k] = mon.scale[4]
+    assert not noisy[:15_100].any()  # neither its own noise nor the transients
+    first = np.flatnonzero(noisy[:, 4])[0]
+    assert 15_100 < first <= 15_120  # within 0.2 s
+    assert noisy[15_120:16_100, 4].all() and not noisy[16_160:, 4].any()  # cleared in 0.6 s
+    assert not noisy[:, :4].any()
+    assert np.median(scale[15_200:16_100]) == pytest.approx(25.0, rel=0.35)  # variance ratio
+    np.testing.assert_allclose(mon.baseline, [1.0, 2.25, 1.0, 1.0, 6.25], rtol=0.35)
+
+
+def test_reading_config_names_a_clear_level_above_the_alarm():
+    with pytest.raises(ValueError, match="noise_clear .* must be below reading.noise_ratio"):
+        EcuConfig.model_validate({"reading": {"noise_ratio": 4.0, "noise_clear": 5.0}})
+
+
+@pytest.mark.parametrize("fd", ["glr", "pam"])
+def test_a_noisy_rpm_is_named_not_read_as_other_biases(fd):
+    """Generated seed 1386 in miniature: RPM noise x15 (0.6 % of nominal) on a worn engine.
+    Before the reading checks the GLR named T2 and the actuator for it (30 false alarms in
+    that run); now RPM is named while noisy, its R is inflated, nothing else is named, and the
+    alarm clears with the noise. Named in 0.2-0.3 s, not the 0.05 s of a gas-path sensor: the
+    SMC closes the loop on the noisy speed, the fuel chatters and the whole gas path with it
+    (T4's second differences exceed RPM's), so most ticks are the engine's transient to the
+    reading check (docs/fd.md)."""
+    sc = _steps([(0.0, 24000.0), (8.0, 26500.0)], 14.0,
+                [Fault(target="RPM", kind="noise", onset_s=5.0, magnitude=0.006),
+                 Fault(target="RPM", kind="noise", onset_s=10.0, magnitude=0.0)])
+    cols, m = _run(sc, fd=fd, conditions=PlantConditions(health=WEAR))
+    t = cols["t"]
+    named = (cols["sens_detected"] > 0) & (cols["isolated"] == 2)
+    assert 5.0 < t[named].min() <= 5.3 and t[named].max() < 10.7
+    assert m["false_alarms"] == 0, m["false_alarm_events"]
+    assert not m["stuck_alarms"]
+
+
+@pytest.mark.parametrize("target", ["RPM", "T4"])
+def test_a_stuck_sensor_is_named_at_once_and_not_used(target):
+    """A frozen reading (generated seeds 1042 RPM, 1236 T4: named 0.19 s / 1.15 s late or
+    never before, the engine moving under it): named within 0.1 s, the model stands in for it
+    while frozen (the engine followed its reference), released when it moves again."""
+    i = ["RPM", "P2", "T2", "P4", "T4"].index(target)
+    sc = _steps([(0.0, 25000.0), (6.0, 21500.0)], 10.0,
+                [Fault(target=target, kind="stuck", onset_s=5.0, magnitude=1.0),
+                 Fault(target=target, kind="stuck", onset_s=8.0, magnitude=0.0)])
+    cols, m = _run(sc)
+    t = cols["t"]
+    named = (cols["sens_detected"] > 0) & (cols["isolated"] == i + 2)
+    assert 5.0 < t[named].min() <= 5.1 and t[named].max() < 8.3
+    assert m["false_alarms"] == 0, m["false_alarm_events"]
+    # the speed follows the reference as the fault-free engine does (the step's own settling
+    # is issue "The engine a FADEC protects"): measured within 6 rpm at 6.5-10 s
+    healthy, _ = _run(_steps([(0.0, 25000.0), (6.0, 21500.0)], 10.0))
+    late = t > 6.5
+    err = np.abs(cols["rpm_true"] - cols["rpm_ref"])[late]
+    err_ok = np.abs(healthy["rpm_true"] - healthy["rpm_ref"])[late]
+    assert np.median(err) < np.median(err_ok) + 30.0 and err.max() < err_ok.max() + 100.0
+    meas = cols[f"{target.lower()}_meas"]
+    held = (t > 6.5) & (t < 7.9)
+    assert np.ptp(meas[held]) == 0.0  # frozen ...
+    rec = cols[f"{target.lower()}_rec"]
+    assert np.ptp(rec[held]) > 0.0  # ... and the model's estimate used instead
