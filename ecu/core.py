@@ -506,11 +506,9 @@ class EcuCore:
 
     def _authority(self, st: EcuStatus, effectiveness: float) -> None:
         """SATURATED: the reference is beyond the speed the fuel can hold (the metering limit
-        at the effectiveness in use, the overspeed limit); ``achievable_rpm`` is that speed."""
-        t = self.schedule.table
-        fuel_max = max(effectiveness, 0.05) * self.model.fuel.max
-        n_fuel = float(np.interp(fuel_max, t.u_ss, t.rpm)) if fuel_max < t.u_ss[-1] else t.rpm[-1]
-        st.achievable_rpm = min(n_fuel, self.protection.limits.speed.rpm_max)
+        and the accommodation cap at the effectiveness in use, the overspeed limit);
+        ``achievable_rpm`` is that speed (:meth:`Protection.achievable`)."""
+        st.achievable_rpm = self.protection.achievable(effectiveness)
         short = st.rpm_ref > st.achievable_rpm + self.config.protection.saturated_margin_rpm
         self._short = self._short + 1 if short else 0
         st.saturated = self._short >= self.config.protection.saturated_ticks

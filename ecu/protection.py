@@ -22,6 +22,13 @@ accommodation of a confirmed loss:
 * **T4**: a one-step regulator on the measured EGT. At a given speed T4 is close to linear in
   the burner fuel, T4 = T4_0(N) + s(N) u_b (the table), so the valve command that brings T4 back
   to the limit is u_prev (T4_max - T4_0) / (T4 - T4_0), whatever the effectiveness;
+* **accommodation cap** (off unless limits.toml sets ``accommodation_k``; docs/ftc.md): the
+  valve command never exceeds ``accommodation_k`` x accel(N), and never goes below the fuel
+  that holds idle (the table's lowest speed) at the believed effectiveness: were the loss the
+  ECU accommodates to vanish in one sample, the burner would get no more than the acceleration
+  schedule at the present speed, not 1 / (1 - beta) times more. A loss beyond it is not fully
+  accommodated: the engine runs slower (SATURATED with the achievable speed,
+  :meth:`Protection.achievable`), down to idle;
 * **metering**: engine.toml's [fuel] range (the controller applies the slew).
 
 The effectiveness the schedules divide by is the larger of the one the ECU believes and the one
@@ -29,7 +36,8 @@ the measured T4 shows (u_b = (T4 - T4_0) / s against the valve command): when a 
 fuel at the burner jumps before the FD has seen it, and the schedules must hold at once.
 
 Which bound holds the command is the tick's ``limiter``: 0 speed (none), 1 accel, 2 decel,
-3 overspeed, 4 T4, 5 metering max, 6 metering min. Pure: no I/O, no clock.
+3 overspeed, 4 T4, 5 metering max, 6 metering min, 7 the accommodation cap. Pure: no I/O, no
+clock.
 """
 
 from __future__ import annotations
@@ -58,6 +66,7 @@ class Limiter(enum.IntEnum):
     T4 = 4
     METERING_MAX = 5
     METERING_MIN = 6
+    ACCOMMODATION = 7
 
 
 class _Strict(BaseModel):
@@ -79,6 +88,7 @@ class Schedules(_Strict):
     surge_margin_min: float = Field(gt=1.0)
     lean_far_margin: float = Field(ge=1.0)
     lean_far: float = Field(gt=0.0)
+    accommodation_k: float | None = Field(default=None, ge=1.0, le=3.0)
 
 
 class Limits(_Strict):
@@ -137,6 +147,7 @@ class Protection:
         self.decel = np.array(dec)
         self._t4_0 = np.array(t40)
         self._t4_s = np.array(slope)
+        self._idle_fuel = float(table.u_ss[0])  # burner fuel that holds the table's lowest speed
         self.limiter = Limiter.SPEED
         self.lo = fuel.min
         self.hi = fuel.max
@@ -170,6 +181,13 @@ class Protection:
         if os_ < hi_b:
             hi_b, which = os_, Limiter.OVERSPEED
         hi = hi_b / g_hi
+        # safe were the loss to clear now -- but never below what holds idle at the believed
+        # effectiveness (a loss beyond it runs the engine to idle, not out of its envelope)
+        k = lim.schedules.accommodation_k
+        if k is not None:
+            cap = max(k * acc, self._idle_fuel / g_believed)
+            if hi > cap:
+                hi, which = cap, Limiter.ACCOMMODATION
         t4max = lim.temperature.t4_max_degC
         if np.isfinite(t4) and t4 > t4max and t4 > t4_0 + 1.0:
             t4b = u_prev * (1.0 - lim.temperature.t4_gain * (t4 - t4max) / (t4 - t4_0))
@@ -184,6 +202,28 @@ class Protection:
         self.lo, self.hi = lo, hi
         self._lo_which, self._hi_which = lo_which, which
         return lo, hi
+
+    def achievable(self, effectiveness: float) -> float:
+        """The fastest speed the fuel can hold at ``effectiveness`` (1 - beta): the largest N
+        with effectiveness x min(metering max, accommodation_k x accel(N)) >= u_ss(N), and never
+        above the overspeed limit."""
+        t = self.table
+        g = max(float(effectiveness), 0.05)
+        k = self.limits.schedules.accommodation_k
+        valve = np.full(t.u_ss.shape, self.fuel.max)
+        if k is not None:
+            np.minimum(valve, np.maximum(k * self.accel, self._idle_fuel / g), out=valve)
+        margin = g * valve - t.u_ss  # burner fuel to spare at each speed of the table
+        ok = np.flatnonzero(margin >= 0.0)
+        if not ok.size:
+            n = float(t.rpm[0])
+        elif ok[-1] == margin.size - 1:
+            n = float(t.rpm[-1])
+        else:
+            i = int(ok[-1])  # margin crosses zero between i and i + 1
+            f = margin[i] / (margin[i] - margin[i + 1])
+            n = float(t.rpm[i] + f * (t.rpm[i + 1] - t.rpm[i]))
+        return min(n, self.limits.speed.rpm_max)
 
     def judge(self, demand: float, command: float) -> Limiter:
         """Which loop had the fuel: the demand if it passed, else the bound that held it."""

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import tomli_w
 
 from ecu.config import EcuConfig
 from ecu.protection import Limiter, Protection, load_limits
@@ -119,3 +120,54 @@ def test_the_pi_never_claims_an_accommodation_and_integrates_the_raw_rpm():
         np.mean(raw["rpm_true"][late]) < 27000.0 - 400.0
     assert abs(np.mean(rec["rpm_true"][late]) - 27000.0) < 30.0
     assert Mode.SENSOR_RECONSTRUCTED not in set(raw["mode"].astype(int))
+
+
+def _capped(prot, k: float = 1.0) -> Protection:
+    lim = prot.limits
+    return Protection(lim.model_copy(update={"schedules": lim.schedules.model_copy(
+        update={"accommodation_k": k})}), prot.table, prot.fuel)
+
+
+def test_the_accommodation_cap_bounds_the_valve_by_what_a_vanishing_loss_leaves_safe(prot):
+    assert prot.limits.schedules.accommodation_k is None  # shipped: off (docs/ftc.md)
+    cap = _capped(prot)
+    _, acc = cap.schedule(27000.0)
+    _, hi_free = prot.bounds(27000.0, float("nan"), 200.0, 0.5)
+    _, hi = cap.bounds(27000.0, float("nan"), 200.0, 0.5)
+    assert hi_free == pytest.approx(min(2 * acc, prot.fuel.max))  # 1 / (1 - beta) x accel
+    assert hi == pytest.approx(acc) and cap.judge(300.0, hi) is Limiter.ACCOMMODATION
+    _, hi = cap.bounds(27000.0, float("nan"), 100.0, 1.0)  # a healthy engine: nothing changes
+    assert hi == pytest.approx(prot.bounds(27000.0, float("nan"), 100.0, 1.0)[1])
+    # never below the fuel that holds idle at the believed effectiveness
+    _, hi = cap.bounds(16000.0, float("nan"), 100.0, 0.3)
+    assert hi == pytest.approx(max(cap.schedule(16000.0)[1], prot.table.u_ss[0] / 0.3))
+    # the speed the capped fuel holds: the table's, down to idle (measured 24 900 rpm at 35 %)
+    assert prot.achievable(0.65) == pytest.approx(prot.limits.speed.rpm_max)
+    assert 24_000.0 < cap.achievable(0.65) < 26_000.0
+    assert cap.achievable(0.3) == pytest.approx(prot.table.rpm[0])
+
+
+def test_a_capped_accommodation_stays_inside_the_limits_when_the_loss_clears(tmp_path):
+    """Issue 25's case: a 35 % loss at 26.8 krpm that clears. Uncapped the valve stands at
+    1 / 0.65 of the steady fuel and the clear overshoots T4 (measured 1 044 degC in the issue);
+    capped the engine runs slower while the loss lasts (SATURATED, the cap has the fuel) and
+    the clear stays below the T4 limit with K_p > 1.1 (measured 965 degC, 1.16)."""
+    text = load_limits().model_dump()
+    text["schedules"]["accommodation_k"] = 1.0
+    path = tmp_path / "limits.toml"
+    path.write_bytes(tomli_w.dumps(text).encode())
+    sc = Scenario(name="clear35", duration_s=16.0, seed=1,
+                  reference=Reference(rpm=[(0.0, 26800.0)]),
+                  faults=[Fault(target="actuator", kind="loss", onset_s=5.0, magnitude=0.35),
+                          Fault(target="actuator", kind="loss", onset_s=11.0, magnitude=0.0)])
+    free = run(sc)
+    capped = run(sc, protection={"limits_path": str(path)})
+    after = capped["t"] > 11.0
+    lim = load_limits().temperature.t4_max_degC
+    assert np.max(free["t4_true"][after]) > lim
+    assert np.max(capped["t4_true"][after]) < lim - 10.0
+    assert np.nanmin(capped["surge_margin"][capped["t"] > 5.0]) > 1.1
+    held = (capped["t"] > 9.0) & (capped["t"] < 11.0)
+    assert np.all(capped["mode"][held] == Mode.SATURATED)
+    assert np.all(capped["limiter"][held] == Limiter.ACCOMMODATION)
+    assert np.mean(capped["rpm_true"][capped["t"] > 15.0]) == pytest.approx(26800.0, abs=60.0)

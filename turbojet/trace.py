@@ -16,7 +16,7 @@ for sensor biases, 0..1 for the actuator loss):
   the wire carries the estimates, from which a log's reader can rebuild them)
 - controller and protection: ``e_r`` (the SMC's integral state, rpm s; NaN with the PI),
   ``limiter`` (``ecu.protection.Limiter``: 0 speed controller, 1 accel, 2 decel, 3 overspeed,
-  4 T4, 5 metering max, 6 metering min; NaN without protection), ``achievable_rpm``
+  4 T4, 5 metering max, 6 metering min, 7 accommodation cap; NaN without protection), ``achievable_rpm``
 - health and holds (envelope): ``health_beta`` (learned baseline), ``learning``,
   ``sensor_hold``; ``sensors_failed`` (bit i: SENSORS[i] failed, ecu/fd/failure.py);
   estimated component health ``health_etac, health_flowc, health_etat, health_flowt`` and
@@ -145,7 +145,7 @@ COLUMN_DOCS: dict[str, tuple[str, str, str]] = {
        for s in SENSORS},
     "e_r": ("rpm s", "offline", "the SMC's integral state (empty with the PI)"),
     "limiter": ("code", "both", ("which loop has the fuel (ecu.protection.Limiter: 0 speed, "
-                "1 accel, 2 decel, 3 overspeed, 4 T4, 5/6 metering max/min)")),
+                "1 accel, 2 decel, 3 overspeed, 4 T4, 5/6 metering max/min, 7 accommodation cap)")),
     "achievable_rpm": ("rpm", "both", ("fastest speed the fuel can hold at the effectiveness "
                        "in use (protection)")),
     "health_beta": ("frac", "both", "learned fuel-path health baseline (envelope)"),
