@@ -201,6 +201,10 @@ class EcuBatch:
             raise ValueError("a batch runs no sensor lags (their completion is one run's: it "
                              "weights the measurement noise the runs share); run them one at "
                              "a time (batch 1)")
+        if config.reading.enabled and config.reading.inflate:
+            raise ValueError("a batch cannot inflate a noisy sensor's R (reading.inflate: the "
+                             "runs share R); set reading.inflate false or run them one at a "
+                             "time (batch 1)")
         if isinstance(references, Reference):
             references = [references] * n
         if len(references) != n:

@@ -159,17 +159,24 @@ class ReadingConfig(_Strict):
     learn_s: float = Field(default=3.0, ge=0.0, description="the sensors' own noise is learned "
                            "first (the engine's process noise and fuel chatter show in every "
                            "reading); nothing is judged noisy meanwhile")
-    tau_learn_s: float = Field(default=0.5, gt=0.0, description="its time constant meanwhile")
-    tau_s: float = Field(default=10.0, gt=0.0, description="... and after (never while noisy)")
+    tau_learn_s: float = Field(default=0.5, ge=0.05, description="its time constant meanwhile")
+    tau_s: float = Field(default=10.0, ge=0.05, description="... and after (never while noisy)")
+    max_baseline: float = Field(default=25.0, gt=1.0, description="the most a healthy sensor's "
+                                "own noise may be, x the design variance (T4 measured 5-9)")
     inflate: bool = Field(default=True, description="a noisy sensor's R times its estimated "
                           "variance ratio in the actuator filter and the robust KF (a core's "
                           "own estimators: a batch shares R)")
 
     @model_validator(mode="after")
-    def _clear_below(self) -> ReadingConfig:
+    def _consistent(self) -> ReadingConfig:
         if not self.noise_clear < self.noise_ratio:
             raise ValueError(f"reading.noise_clear ({self.noise_clear}) must be below "
                              f"reading.noise_ratio ({self.noise_ratio})")
+        chance = (0.56 * self.stuck_tol) ** self.stuck_ticks  # a healthy sensor "stuck"
+        if chance > 1e-9:
+            raise ValueError(f"reading.stuck_tol ({self.stuck_tol}) and reading.stuck_ticks "
+                             f"({self.stuck_ticks}) name a healthy sensor stuck with probability "
+                             f"{chance:.1e} a tick (at most 1e-9: fewer ticks need a smaller tol)")
         return self
 
 

@@ -86,7 +86,8 @@ def make_reading(noise: NDArray[np.float64], rc: ReadingConfig, ts: float) -> Re
                           window=rc.window, clip=rc.clip, noise_ratio=rc.noise_ratio,
                           noise_h=rc.noise_h, noise_clear=rc.noise_clear,
                           clear_ticks=rc.clear_ticks, ts=ts, learn_s=rc.learn_s,
-                          tau_learn_s=rc.tau_learn_s, tau_s=rc.tau_s, hold_ticks=rc.hold_ticks)
+                          tau_learn_s=rc.tau_learn_s, tau_s=rc.tau_s, hold_ticks=rc.hold_ticks,
+                          max_baseline=rc.max_baseline)
 
 
 class EcuCore:
@@ -230,7 +231,7 @@ class EcuCore:
         on = sched.scheduled if rc.enabled is None else rc.enabled
         self.reading = (make_reading(config.measurement_std * np.abs(model.y0), rc, model.ts)
                         if on else None)
-        self._reading_was = np.zeros(model.p, dtype=bool)
+        self._reading_was = np.zeros((2, model.p), dtype=bool)
         # the R each tick starts from: nominal, the lagged channels' completion variance; a
         # noisy sensor's times its variance ratio (a core's own estimators only)
         self._inflate = bool(on and rc.inflate and self._own_estimators)
@@ -583,17 +584,20 @@ class EcuCore:
         return out
 
     def _reading_events(self, st: EcuStatus) -> None:
-        """Events of the reading checks: a sensor stuck or noisy, and quiet again."""
+        """Events of the reading checks: a sensor stuck or noisy (each kind when it starts),
+        and its reading fine again."""
         rd = self.reading
-        if np.array_equal(rd.faulty, self._reading_was):
+        was = self._reading_was  # (2, p): stuck, noisy
+        if np.array_equal(rd.stuck, was[0]) and np.array_equal(rd.noisy, was[1]):
             return
-        for i in np.flatnonzero(rd.faulty != self._reading_was):
-            if rd.faulty[i]:
-                st.events.append(("sensor_stuck" if rd.stuck[i] else "sensor_noisy",
-                                  SENSORS[i]))
-            else:
+        for i in range(rd.p):
+            if rd.stuck[i] and not was[0, i]:
+                st.events.append(("sensor_stuck", SENSORS[i]))
+            if rd.noisy[i] and not was[1, i]:
+                st.events.append(("sensor_noisy", SENSORS[i]))
+            if not rd.faulty[i] and (was[0, i] or was[1, i]):
                 st.events.append(("reading_ok", SENSORS[i]))
-        self._reading_was[:] = rd.faulty
+        was[0], was[1] = rd.stuck, rd.noisy
 
     def _scale_r(self) -> None:
         """A noisy sensor's R in the actuator filter and the robust KF (which share it; the
@@ -655,10 +659,10 @@ class EcuCore:
         reading = (self.reading.faulty if self.reading is not None
                    and np.count_nonzero(self.reading.faulty) else None)
         st.sens_detected = bool(np.count_nonzero(dec.sensor_faulty)) or reading is not None
-        if reading is not None:  # the reading's own evidence names its sensor first
-            st.isolated = Isolated(int(np.flatnonzero(reading)[0]) + 2)
-        elif dec.isolated_sensor >= 0:
+        if dec.isolated_sensor >= 0:  # the supervisor's (its compensation is in force) ...
             st.isolated = Isolated(dec.isolated_sensor + 2)
+        elif reading is not None:  # ... else the reading's own evidence
+            st.isolated = Isolated(int(np.flatnonzero(reading)[0]) + 2)
         elif st.act_detected:
             st.isolated = Isolated.ACTUATOR
         else:

@@ -249,6 +249,9 @@ def test_a_batch_refuses_sensor_lags():
     cfg = EcuConfig.model_validate({"dynamics": {"t4_lag_s": 1.0}})
     with pytest.raises(ValueError, match="no sensor lags"):
         EcuBatch(design_model(cfg, 0.01), Reference(rpm=[(0.0, 27000.0)]), cfg, 2)
+    cfg = EcuConfig.model_validate({"reading": {"enabled": True}})  # R shared by the runs
+    with pytest.raises(ValueError, match="reading.inflate"):
+        EcuBatch(design_model(cfg, 0.01), Reference(rpm=[(0.0, 27000.0)]), cfg, 2)
 
 
 def test_plausibility_judges_the_sensor_not_the_lag_completion():
@@ -425,24 +428,69 @@ def test_reading_config_names_a_clear_level_above_the_alarm():
         EcuConfig.model_validate({"reading": {"noise_ratio": 4.0, "noise_clear": 5.0}})
 
 
+def _noisy_runs(mon, y):
+    noisy = np.zeros(y.shape, bool)
+    for k in range(y.shape[0]):
+        mon.check(y[k])
+        noisy[k] = mon.noisy
+    return noisy
+
+
+def test_reading_monitor_names_two_noisy_sensors_and_one_noisy_from_power_up():
+    """The attack's cases: two sensors 10x noisier at once looked like the engine's transient
+    every tick (named 2 % of the time); a sensor noisy from power-up was learned as its own."""
+    rng = np.random.default_rng(9)
+    y = rng.standard_normal((3000, 5))
+    y[1000:, [1, 4]] *= 10.0  # P2 and T4 at once
+    noisy = _noisy_runs(_monitor(), y)
+    assert noisy[1100:, [1, 4]].mean() > 0.95 and not noisy[:, [0, 2, 3]].any()
+    y = rng.standard_normal((3000, 5))
+    y[:, 3] *= 20.0  # P4 noisy before the learning ends (0.5 s here), 4x the noisiest own
+    noisy = _noisy_runs(_monitor(), y)  # noise a healthy sensor may have (max_baseline 25)
+    assert noisy[100:, 3].all() and not noisy[:, [0, 1, 2, 4]].any()
+
+
+def test_reading_monitor_does_not_learn_a_long_noise_fault_as_the_sensors_own():
+    """A 3x noisier sensor for 60 s: named throughout, its learned noise where it was."""
+    rng = np.random.default_rng(10)
+    y = rng.standard_normal((8000, 5))
+    y[1000:7000, 2] *= 3.0
+    mon = _monitor()
+    noisy = _noisy_runs(mon, y)
+    assert noisy[1300:7000, 2].mean() > 0.9 and not noisy[7200:, 2].any()
+    assert mon.baseline[2] < 2.0
+
+
+def test_reading_config_refuses_a_stuck_test_a_healthy_sensor_fails():
+    with pytest.raises(ValueError, match="reading.stuck_tol .* reading.stuck_ticks"):
+        EcuConfig.model_validate({"reading": {"stuck_tol": 0.1, "stuck_ticks": 2}})
+    with pytest.raises(ValueError, match="tau_s"):
+        EcuConfig.model_validate({"reading": {"tau_s": 0.005}})
+
+
 @pytest.mark.parametrize("fd", ["glr", "pam"])
-def test_a_noisy_rpm_is_named_not_read_as_other_biases(fd):
-    """Generated seed 1386 in miniature: RPM noise x15 (0.6 % of nominal) on a worn engine.
-    Before the reading checks the GLR named T2 and the actuator for it (30 false alarms in
-    that run); now RPM is named while noisy, its R is inflated, nothing else is named, and the
-    alarm clears with the noise. Named in 0.2-0.3 s, not the 0.05 s of a gas-path sensor: the
-    SMC closes the loop on the noisy speed, the fuel chatters and the whole gas path with it
-    (T4's second differences exceed RPM's), so most ticks are the engine's transient to the
-    reading check (docs/fd.md)."""
-    sc = _steps([(0.0, 24000.0), (8.0, 26500.0)], 14.0,
-                [Fault(target="RPM", kind="noise", onset_s=5.0, magnitude=0.006),
-                 Fault(target="RPM", kind="noise", onset_s=10.0, magnitude=0.0)])
-    cols, m = _run(sc, fd=fd, conditions=PlantConditions(health=WEAR))
+def test_a_noisy_pressure_sensor_is_named_not_read_as_other_faults(fd):
+    """P4 noise x10 (0.4 % of nominal) on a worn engine through reference steps (generated
+    seed 1211 in miniature: PAM read it as T4, P2, T2 and RPM faults). Named within 0.2 s,
+    cleared with the noise, nothing else named; without the reading checks the methods name
+    P4 late, intermittently or not at all, or name other targets."""
+    sc = _steps([(0.0, 24000.0), (7.0, 27000.0), (10.0, 23000.0)], 14.0,
+                [Fault(target="P4", kind="noise", onset_s=5.0, magnitude=0.004),
+                 Fault(target="P4", kind="noise", onset_s=12.0, magnitude=0.0)])
+    cond = PlantConditions(health=WEAR)
+    cols, m = _run(sc, fd=fd, conditions=cond)
     t = cols["t"]
-    named = (cols["sens_detected"] > 0) & (cols["isolated"] == 2)
-    assert 5.0 < t[named].min() <= 5.3 and t[named].max() < 10.7
+    named = (cols["sens_detected"] > 0) & (cols["isolated"] == 5)
+    assert 5.0 < t[named].min() <= 5.2 and t[named].max() < 12.7
+    during = (t > 5.2) & (t < 12.0)
+    assert named[during].mean() > 0.95  # named throughout, not flickering
     assert m["false_alarms"] == 0, m["false_alarm_events"]
-    assert not m["stuck_alarms"]
+    blind, mb = _run(sc, fd=fd, conditions=cond,
+                     config=EcuConfig.model_validate({"reading": {"enabled": False}}))
+    named_b = (blind["sens_detected"] > 0) & (blind["isolated"] == 5)
+    # measured blind: GLR names it 59 % of the fault time (the bias test flickers on noise)
+    assert (not named_b.any() or t[named_b].min() > 5.2 or mb["false_alarms"] > 0
+            or named_b[during].mean() < 0.9)
 
 
 @pytest.mark.parametrize("target", ["RPM", "T4"])

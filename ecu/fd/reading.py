@@ -18,16 +18,22 @@ are no bias and show in the reading itself, whatever the model says:
   where sigma_b^2 is the sensor's *own* noise as the engine shows it (process noise and fuel
   chatter pass into every reading: on the CLM T4 reads 5-9x the design variance, P2-P4 ~2.4x,
   RPM ~1.5x), learned as an exponential mean of z -- fast for ``learn_s``, slowly after, never
-  while the sensor is noisy. A tick where two or more sensors exceed ``clip`` sigmas at once, or
+  while the sensor is noisy, and after learning only within [0.5, 2] x what was learned (a long
+  noise fault that slips below the clear level is not learned as the sensor's own). A sensor
+  learned noisier than ``max_baseline`` x the design (no healthy one is: the most measured is
+  T4's 9) is judged against ``max_baseline`` and never learns beyond it: a sensor noisy from
+  power-up is named when the learning ends if its variance is well above ``max_baseline``
+  (std above ~3 sqrt(max_baseline), 15x the design at 25). A tick where two or more sensors exceed ``clip`` sigmas at once, or
   three exceed 3 sigmas, is the engine's transient (the gas path and the rotor move together;
   independent noises coincide so with probability ~1e-11 and ~2e-7): no evidence for any
-  sensor, nor are the ``hold_ticks`` after it (a lagging channel -- a thermocouple, a
+  sensor -- unless such ticks fill more than ``transient_share`` of the last
+  ``transient_window`` (a transient is a burst of at most ~10; two noisy sensors at once, or a
+  noisy speed the fuel chatters with, fill them all): then they are evidence again -- nor are the ``hold_ticks`` after it (a lagging channel -- a thermocouple, a
   pressure line -- rings on after the rotor and the gas path have settled). Detection is Page's CUSUM of the log-likelihood ratio of variance rho (``noise_ratio``)
   against 1 for a Gaussian: S = max(0, S + (1 - 1/rho) z / 2 - ln(rho) / 2), each z clipped at
   ``clip``^2 (one tick adds at most ~(1 - 1/rho) clip^2 / 2); noisy when S exceeds ``noise_h``.
   The d2 are MA(2)-correlated, so the run length under no fault is shorter than the i.i.d.
-  theory's: measured on white noise, S's maximum over 2e6 ticks 21 at rho 9 and clip 6, and a
-  5x noisier sensor named in 5 ticks median, 16 at most (benchmarks: docs/fd.md). Clear when
+  theory's (measured: benchmarks/reading_check.py, docs/fd.md). Clear when
   the window mean of the clipped z over ``window`` ticks stays below ``noise_clear`` for
   ``clear_ticks``; ``scale``, while noisy, the same window mean unclipped (>= 1): the variance
   ratio the caller inflates the channel's R by.
@@ -52,7 +58,8 @@ class ReadingMonitor:
     def __init__(self, noise: Array, *, stuck_tol: float, stuck_ticks: int, window: int,
                  clip: float, noise_ratio: float, noise_h: float, noise_clear: float,
                  clear_ticks: int, ts: float, learn_s: float, tau_learn_s: float,
-                 tau_s: float, hold_ticks: int) -> None:
+                 tau_s: float, hold_ticks: int, max_baseline: float,
+                 transient_share: float = 0.35, transient_window: int = 50) -> None:
         noise = np.asarray(noise, dtype=float)
         if noise.ndim != 1 or not np.all(noise > 0.0):
             raise ValueError("ReadingMonitor: noise must be a (p,) vector of positive stds")
@@ -77,6 +84,18 @@ class ReadingMonitor:
         self._a = ts / tau_s
         self._k = 0
         self.hold = hold_ticks
+        self.max_baseline = max_baseline
+        self._b_lo = np.zeros(p)  # the baseline's band after learning: [0.5, 2] x learned
+        self._b_hi = np.full(p, np.inf)
+        if self._learn_ticks == 0:  # nothing to learn: the design's noise, the same band
+            self._b_lo[:], self._b_hi[:] = 0.5, 2.0
+        # the engine's transients are bursts; common-mode ticks in more than transient_share of
+        # the last transient_window are not one (several noisy sensors, a noisy speed the fuel
+        # chatters with): then the ticks are evidence again
+        self._cm_ring = np.zeros(transient_window, dtype=bool)
+        self._cm_i = 0
+        self._cm_n = 0
+        self._cm_max = transient_share * transient_window
         self._quiet = 0  # ticks left without evidence after the engine's transient
         self._ring = np.zeros((window, p))  # clipped z: the clear
         self._ring_u = np.zeros((window, p))  # unclipped: the variance ratio
@@ -106,7 +125,7 @@ class ReadingMonitor:
     def check(self, y: Array) -> Array:
         """Judge this tick's raw reading ``y`` (p,); returns the stuck mask (samples not to
         use). A non-finite sample (dropped, implausible by the other checks) counts as neither
-        frozen nor moving and is no evidence about the noise."""
+        frozen nor moving and is no evidence about the noise; the differences restart after it."""
         y = np.asarray(y, dtype=float)
         ok = np.isfinite(y) & np.isfinite(self._y1)
         # -- stuck: consecutive samples within tol
@@ -130,9 +149,15 @@ class ReadingMonitor:
             z *= self._inv6
         z /= self.baseline
         z[~evidence] = 1.0
-        if (np.count_nonzero(z > self._clip2) >= 2  # the engine moved, not one sensor's noise
-                or np.count_nonzero(z > 9.0) >= 3):
+        common = bool(np.count_nonzero(z > self._clip2) >= 2  # the engine moved, not one
+                      or np.count_nonzero(z > 9.0) >= 3)     # sensor's noise
+        self._cm_n += int(common) - int(self._cm_ring[self._cm_i])
+        self._cm_ring[self._cm_i] = common
+        self._cm_i = (self._cm_i + 1) % self._cm_ring.size
+        if common and self._cm_n <= self._cm_max:
             self._quiet = self.hold  # ... and its slower channels ring a little longer
+        elif self._cm_n > self._cm_max:
+            self._quiet = 0
         if self._quiet > 0:
             self._quiet -= 1
             z[:] = 1.0
@@ -147,6 +172,12 @@ class ReadingMonitor:
         w *= (self._a_learn if learning else self._a) * (evidence & ~self.noisy)
         w += 1.0
         self.baseline *= w
+        if self._k == self._learn_ticks:  # learned: a sensor noisier than any healthy one is
+            np.minimum(self.baseline, self.max_baseline, out=self.baseline)  # judged against
+            np.multiply(self.baseline, 0.5, out=self._b_lo)  # the most a healthy one has, and
+            np.multiply(self.baseline, 2.0, out=self._b_hi)  # the baseline stays near what
+            np.minimum(self._b_hi, self.max_baseline, out=self._b_hi)
+        np.clip(self.baseline, self._b_lo, self._b_hi, out=self.baseline)  # was learned
         # the window of the clear and the scale
         self._sum += z - self._ring[self._i]
         self._ring[self._i] = z
@@ -155,7 +186,7 @@ class ReadingMonitor:
         self._i = (self._i + 1) % self.window
         np.divide(self._sum, self.window, out=self.stat)
         self._y2[:] = self._y1
-        self._y1[:] = np.where(np.isfinite(y), y, self._y1)
+        self._y1[:] = y  # a missing sample breaks the differences (no jump across a gap)
         if not learning:
             # Page's CUSUM on the evidence ticks
             np.multiply(z, self._llr_a, out=w)
