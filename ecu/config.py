@@ -203,7 +203,8 @@ class PlausibilityConfig(_Strict):
 class ProtectionConfig(_Strict):
     """FADEC protection (ecu/protection.py, limits in turbojet_shared/data/limits.toml)."""
 
-    enabled: bool | None = Field(default=None, description="None: in envelope mode only")
+    enabled: bool | None = Field(default=None, description="None: on in every design (the "
+                                 "paper's: the overspeed and T4 regulators only)")
     limits_path: str | None = Field(default=None, description="limits file (default shipped)")
     saturated_margin_rpm: float = Field(default=100.0, ge=0.0,
                                         description="reference beyond achievable by this")

@@ -28,7 +28,7 @@ from ecu.fd.reading import ReadingMonitor
 from ecu.fd.supervisor import Supervisor
 from ecu.fd.thresholds import resolved_thresholds
 from ecu.fd.valve import ValveMonitor
-from ecu.protection import Protection, load_limits
+from ecu.protection import LinearProtection, Protection, load_limits
 from ecu.schedule import DesignSchedule
 from ecu.status import EcuStatus, Isolated, Mode
 from turbojet_shared.dynamics import FuelSystem, first_order_coefficient
@@ -166,12 +166,13 @@ class EcuCore:
         )
         hc = config.health
         pc = config.protection
-        protect = sched.scheduled if pc.enabled is None else pc.enabled
-        if protect and sched.table is None:
-            raise ValueError("protection needs the envelope's quasi-steady table (ecu_model "
-                             "'envelope')")
-        self.protection = (Protection(load_limits(pc.limits_path), sched.table, model.fuel)
-                           if protect else None)
+        protect = True if pc.enabled is None else pc.enabled
+        if not protect:
+            self.protection = None
+        elif sched.table is None:  # the paper's design: the limit regulators, no schedules
+            self.protection = LinearProtection(load_limits(pc.limits_path), model)
+        else:
+            self.protection = Protection(load_limits(pc.limits_path), sched.table, model.fuel)
         self._short = 0
         self.health = (HealthBaseline(model.ts, learn_s=hc.learn_s, tau_learn_s=hc.tau_learn_s,
                                       tau_s=hc.tau_s, limit=hc.limit)

@@ -43,6 +43,7 @@ clock.
 from __future__ import annotations
 
 import enum
+import math
 import tomllib
 from importlib import resources
 from pathlib import Path
@@ -51,9 +52,10 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from turbojet_shared.envelope import QuasiSteadyTable
-from turbojet_shared.model import FuelLimits, ModelError
+from turbojet_shared.model import DiscreteModel, FuelLimits, ModelError
 
-__all__ = ["Limiter", "Limits", "Protection", "default_limits_path", "load_limits"]
+__all__ = ["Limiter", "Limits", "LinearProtection", "Protection", "default_limits_path",
+           "load_limits"]
 
 
 class Limiter(enum.IntEnum):
@@ -154,6 +156,21 @@ class Protection:
         self._lo_which = Limiter.METERING_MIN
         self._hi_which = Limiter.METERING_MAX
 
+    def steady_fuel(self, rpm: float) -> float:
+        """The burner fuel that holds ``rpm`` steady (g/s)."""
+        return self.table.steady_fuel(rpm)
+
+    def _t4_line(self, rpm: float, t4: float, u_prev: float) -> tuple[float, float]:
+        """T4 ~ T4_0 + s u_b at this speed: (T4_0, s) from the table."""
+        g = self.table.rpm
+        return float(np.interp(rpm, g, self._t4_0)), float(np.interp(rpm, g, self._t4_s))
+
+    def _seen(self, t4: float, u_prev: float, t4_0: float, s: float, believed: float) -> float:
+        """The effectiveness the measured T4 shows (the believed one without a T4)."""
+        if np.isfinite(t4) and u_prev > 1e-6:
+            return min(max((t4 - t4_0) / s / u_prev, 0.05), 1.5)
+        return believed
+
     def schedule(self, rpm: float) -> tuple[float, float]:
         """(decel, accel) burner-fuel schedules at ``rpm`` (g/s)."""
         g = self.table.rpm
@@ -166,16 +183,12 @@ class Protection:
         ``rpm``: estimated speed; ``t4``: measured (or reconstructed) T4; ``u_prev``: last
         tick's valve command; ``effectiveness``: 1 - beta the ECU believes in."""
         lim = self.limits
-        g_rpm = self.table.rpm
-        t4_0 = float(np.interp(rpm, g_rpm, self._t4_0))
-        s = float(np.interp(rpm, g_rpm, self._t4_s))
+        t4_0, s = self._t4_line(rpm, t4, u_prev)
         g_believed = max(float(effectiveness), 0.05)
-        g_seen = g_believed
-        if np.isfinite(t4) and u_prev > 1e-6:
-            g_seen = min(max((t4 - t4_0) / s / u_prev, 0.05), 1.5)
+        g_seen = self._seen(t4, u_prev, t4_0, s, g_believed)
         g_hi, g_lo = max(g_believed, g_seen), min(g_believed, g_seen)
         dec, acc = self.schedule(rpm)
-        os_ = (self.table.steady_fuel(rpm)
+        os_ = (self.steady_fuel(rpm)
                + lim.speed.overspeed_gain * (lim.speed.rpm_setpoint - rpm))
         hi_b, which = acc, Limiter.ACCEL
         if os_ < hi_b:
@@ -234,3 +247,59 @@ class Protection:
         else:
             self.limiter = Limiter.SPEED
         return self.limiter
+
+
+class LinearProtection(Protection):
+    """The limit loops of a design without the CLM's quasi-steady table (the paper's one linear
+    model): the overspeed regulator and the T4 regulator on the measured values, and the
+    metering range -- no acceleration or deceleration schedule (there is no surge or flameout
+    model to schedule from) and no accommodation cap (it needs the accel schedule).
+
+    The steady fuel of a speed is the model's DC line, u_ss(N) = u0 + (N - N0) / G_N; the T4
+    regulator removes ``t4_gain`` of the excess per tick through the model's DC slope
+    G_T4 = dT4/du: u = u_prev - t4_gain (T4 - T4_max) / G_T4 (the table's regulator in the same
+    form, with T4 - T4_0 = G_T4 u_prev). The effectiveness is the believed one (a linear T4 has
+    no instantaneous relation to the burner fuel to see it by).
+    """
+
+    #: the share of the T4 regulator's correction taken per tick relative to the table's:
+    #: the linear model's T4 follows the fuel through its gas-path modes over several ticks,
+    #: not within the sample as the CLM's quasi-steady gas path does, so the one-step
+    #: correction would overshoot and chatter against the speed loop
+    LINEAR_T4_SHARE = 0.2
+
+    def __init__(self, limits: Limits, model: DiscreteModel) -> None:
+        self.limits, self.table, self.fuel = limits, None, model.fuel
+        dc = model.dc_gain()
+        self._rpm0, self._u0 = float(model.y0[0]), float(model.u0)
+        self._g_rpm = float(dc[0])  # rpm per g/s
+        self._g_t4 = max(float(dc[4]), 0.5)  # degC per g/s (>= 0.5: never divide by ~0)
+        if self._g_rpm <= 0.0:
+            raise ModelError("LinearProtection: the design model's RPM DC gain must be > 0")
+        self.accel = None
+        self.decel = None
+        self._idle_fuel = model.fuel.min
+        self.limiter = Limiter.SPEED
+        self.lo = self.fuel.min
+        self.hi = self.fuel.max
+        self._lo_which = Limiter.METERING_MIN
+        self._hi_which = Limiter.METERING_MAX
+
+    def steady_fuel(self, rpm: float) -> float:
+        return self._u0 + (rpm - self._rpm0) / self._g_rpm
+
+    def _t4_line(self, rpm: float, t4: float, u_prev: float) -> tuple[float, float]:
+        # the slope the regulator divides by: the DC slope / LINEAR_T4_SHARE (below)
+        s = self._g_t4 / self.LINEAR_T4_SHARE
+        return t4 - s * u_prev, s
+
+    def _seen(self, t4: float, u_prev: float, t4_0: float, s: float, believed: float) -> float:
+        return believed
+
+    def schedule(self, rpm: float) -> tuple[float, float]:
+        return 0.0, math.inf
+
+    def achievable(self, effectiveness: float) -> float:
+        g = max(float(effectiveness), 0.05)
+        n = self._rpm0 + self._g_rpm * (g * self.fuel.max - self._u0)
+        return min(n, self.limits.speed.rpm_max)

@@ -18,8 +18,12 @@ ACTUATOR_CASES = [
 
 @pytest.fixture(scope="module", params=range(len(ACTUATOR_CASES)))
 def actuator_runs(request):
+    """The paper's comparison, as the paper makes it: without the FADEC's limit loops. With
+    them (on in every design) the paper's PI overshoots into the overspeed regulator when the
+    loss of paper-actuator shrinks (31 265 rpm unprotected, held at 29 748) and the limiter,
+    not the PI, sets its peak; the SMC-FTC touches no limiter (tests/test_protection.py)."""
     sc = ACTUATOR_CASES[request.param]
-    return {c: run(sc, controller=c)[1] for c in ("pi", "smc")}
+    return {c: run(sc, controller=c, protection={"enabled": False})[1] for c in ("pi", "smc")}
 
 
 def test_smc_ftc_halves_the_peak_and_settles_sooner(actuator_runs):

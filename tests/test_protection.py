@@ -171,3 +171,48 @@ def test_a_capped_accommodation_stays_inside_the_limits_when_the_loss_clears(tmp
     assert np.all(capped["mode"][held] == Mode.SATURATED)
     assert np.all(capped["limiter"][held] == Limiter.ACCOMMODATION)
     assert np.mean(capped["rpm_true"][capped["t"] > 15.0]) == pytest.approx(26800.0, abs=60.0)
+
+
+def _paper(sc, **protection):
+    return offline_run(sc, EcuConfig(protection=protection), seed=1)
+
+
+@pytest.mark.parametrize("name", ["paper-actuator", "paper-sensor-RPM", "paper-sensor-T4"])
+def test_protection_in_the_paper_design_leaves_the_papers_scenarios_alone(name):
+    """Protection is on in every design; the paper's scenarios never reach a limit, so their
+    commands are bit for bit those without it (Table 1's runs are the same scenarios)."""
+    from turbojet_shared.scenario import load_scenario
+    sc = load_scenario(name)
+    on, off = _paper(sc), _paper(sc, enabled=False)
+    assert np.array_equal(on["fuel_cmd"], off["fuel_cmd"])
+    assert np.all(on["limiter"] == Limiter.SPEED) and np.all(np.isnan(off["limiter"]))
+    assert Mode.SATURATED not in set(on["mode"].astype(int))
+
+
+def test_the_paper_design_is_held_below_overspeed_and_its_t4_limit(tmp_path):
+    """The linear design's limit regulators (LinearProtection): a reference beyond the
+    overspeed limit is held at the regulator's setpoint, SATURATED (measured: 29 746 rpm at
+    most, 31 616 without protection); with the T4 limit lowered to 900 degC a 29.5 krpm hold is
+    held near it by the T4 regulator (measured median 909 degC against 959 without)."""
+    lim = load_limits()
+    sc = Scenario(name="os", duration_s=10.0, seed=1,
+                  reference=Reference(rpm=[(0.0, 27000.0), (3.0, 31500.0)]))
+    on, off = _paper(sc), _paper(sc, enabled=False)
+    assert np.max(off["rpm_true"]) > lim.speed.rpm_max + 1000.0
+    assert np.max(on["rpm_true"]) <= lim.speed.rpm_max
+    assert Limiter.OVERSPEED in set(on["limiter"].astype(int))
+    late = on["t"] > 7.0
+    assert np.all(on["mode"][late] == Mode.SATURATED)
+    assert np.median(on["rpm_true"][late]) == pytest.approx(lim.speed.rpm_setpoint, abs=50.0)
+    d = lim.model_dump(exclude_none=True)
+    d["temperature"]["t4_max_degC"] = 900.0
+    path = tmp_path / "limits.toml"
+    path.write_bytes(tomli_w.dumps(d).encode())
+    sc = Scenario(name="t4", duration_s=10.0, seed=1,
+                  reference=Reference(rpm=[(0.0, 27000.0), (3.0, 29500.0)]))
+    on = _paper(sc, limits_path=str(path))
+    off = _paper(sc, enabled=False)
+    late = on["t"] > 7.0
+    assert np.median(off["t4_true"][late]) > 950.0
+    assert np.median(on["t4_true"][late]) < 915.0
+    assert Limiter.T4 in set(on["limiter"].astype(int))
