@@ -15,28 +15,32 @@ are no bias and show in the reading itself, whatever the model says:
   again (``clear_ticks`` moving samples in a row).
 * **noisy**: the second difference d2 = y[k] - 2 y[k-1] + y[k-2] of white noise is
   N(0, 6 sigma^2), and removes the engine's speed and ramp. Per tick z = d2^2 / (6 sigma_b^2),
-  where sigma_b^2 is the sensor's *own* noise as the engine shows it (process noise and fuel
-  chatter pass into every reading: on the CLM T4 reads 5-9x the design variance, P2-P4 ~2.4x,
-  RPM ~1.5x), learned as an exponential mean of z -- fast for ``learn_s``, slowly after, never
-  while the sensor is noisy, and after learning only within [0.5, 2] x what was learned (a long
-  noise fault that slips below the clear level is not learned as the sensor's own). A sensor
-  learned noisier than ``max_baseline`` x the design (no healthy one is: the most measured is
-  T4's 9) is judged against ``max_baseline`` and never learns beyond it: a sensor noisy from
-  power-up is named when the learning ends if its variance is well above ``max_baseline``
-  (std above ~3 sqrt(max_baseline), 15x the design at 25). A tick where two or more sensors exceed ``clip`` sigmas at once, or
-  three exceed 3 sigmas, is the engine's transient (the gas path and the rotor move together;
-  independent noises coincide so with probability ~1e-11 and ~2e-7): no evidence for any
-  sensor -- unless such ticks fill more than ``transient_share`` of the last
+  sigma_b^2 the sensor's *own* noise as the engine shows it (process noise and fuel chatter
+  pass into every reading: on the CLM T4 reads 5-9x the design variance, P2-P4 ~2.4x, RPM
+  ~1.5x). It is learned as an exponential mean of z -- fast for ``learn_s``, slowly after,
+  never while the sensor is noisy, and after learning only within [0.5, 2] x what was learned
+  (a long noise fault that slips below the clear level is not learned as the sensor's own). A
+  sensor learned noisier than ``max_baseline`` x the design (no healthy one is: the most
+  measured is T4's 9) is judged against ``max_baseline`` and never learns beyond it: a sensor
+  noisy from power-up is named when the learning ends if its std is above ~3 sqrt(max_baseline)
+  x the design (15x at 25).
+
+  The engine's transients are no evidence: a tick where two or more sensors exceed ``clip``
+  sigmas at once, or three exceed 3 sigmas (the gas path and the rotor move together;
+  independent noises coincide so with probability ~1e-11 and ~2e-7), and the ``hold_ticks``
+  after it (a lagging channel -- a thermocouple, a pressure line -- rings on after the rotor and
+  the gas path have settled) -- unless such ticks fill more than ``transient_share`` of the last
   ``transient_window`` (a transient is a burst of at most ~10; two noisy sensors at once, or a
-  noisy speed the fuel chatters with, fill them all): then they are evidence again -- nor are the ``hold_ticks`` after it (a lagging channel -- a thermocouple, a
-  pressure line -- rings on after the rotor and the gas path have settled). Detection is Page's CUSUM of the log-likelihood ratio of variance rho (``noise_ratio``)
+  noisy speed the fuel chatters with, fill them all): then they are evidence again.
+
+  Detection is Page's CUSUM of the log-likelihood ratio of variance rho (``noise_ratio``)
   against 1 for a Gaussian: S = max(0, S + (1 - 1/rho) z / 2 - ln(rho) / 2), each z clipped at
   ``clip``^2 (one tick adds at most ~(1 - 1/rho) clip^2 / 2); noisy when S exceeds ``noise_h``.
   The d2 are MA(2)-correlated, so the run length under no fault is shorter than the i.i.d.
-  theory's (measured: benchmarks/reading_check.py, docs/fd.md). Clear when
-  the window mean of the clipped z over ``window`` ticks stays below ``noise_clear`` for
-  ``clear_ticks``; ``scale``, while noisy, the same window mean unclipped (>= 1): the variance
-  ratio the caller inflates the channel's R by.
+  theory's (measured: benchmarks/reading_check.py, docs/fd.md). Clear when the window mean of
+  the clipped z over ``window`` ticks stays below ``noise_clear`` for ``clear_ticks``;
+  ``scale``, while noisy, the same window mean unclipped (>= 1): the variance ratio the caller
+  inflates the channel's R by.
 
 Both are judged on the sensor's raw reading (before any lag completion or substitution).
 Neither latches: the sensor is named while its reading shows the fault. Pure: no I/O, no clock.
