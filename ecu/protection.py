@@ -256,10 +256,11 @@ class LinearProtection(Protection):
     model to schedule from) and no accommodation cap (it needs the accel schedule).
 
     The steady fuel of a speed is the model's DC line, u_ss(N) = u0 + (N - N0) / G_N; the T4
-    regulator removes ``t4_gain`` of the excess per tick through the model's DC slope
-    G_T4 = dT4/du: u = u_prev - t4_gain (T4 - T4_max) / G_T4 (the table's regulator in the same
-    form, with T4 - T4_0 = G_T4 u_prev). The effectiveness is the believed one (a linear T4 has
-    no instantaneous relation to the burner fuel to see it by).
+    regulator is the table's in the same form through the model's DC slope G_T4 = dT4/du,
+    u = u_prev - LINEAR_T4_SHARE t4_gain (T4 - T4_max) / G_T4 (T4 - T4_0 = G_T4 u_prev /
+    LINEAR_T4_SHARE). The effectiveness is the believed one (a linear T4 has no instantaneous
+    relation to the burner fuel to see it by). A limits file that sets ``accommodation_k`` is
+    refused: the cap needs the accel schedule.
     """
 
     #: the share of the T4 regulator's correction taken per tick relative to the table's:
@@ -269,6 +270,10 @@ class LinearProtection(Protection):
     LINEAR_T4_SHARE = 0.2
 
     def __init__(self, limits: Limits, model: DiscreteModel) -> None:
+        if limits.schedules.accommodation_k is not None:
+            raise ModelError("accommodation_k needs the envelope's acceleration schedule "
+                             "(ecu_model 'envelope'); the paper's design has none: remove it "
+                             "from the limits file")
         self.limits, self.table, self.fuel = limits, None, model.fuel
         dc = model.dc_gain()
         self._rpm0, self._u0 = float(model.y0[0]), float(model.u0)
@@ -289,7 +294,7 @@ class LinearProtection(Protection):
         return self._u0 + (rpm - self._rpm0) / self._g_rpm
 
     def _t4_line(self, rpm: float, t4: float, u_prev: float) -> tuple[float, float]:
-        # the slope the regulator divides by: the DC slope / LINEAR_T4_SHARE (below)
+        # the slope the regulator divides by: the DC slope / LINEAR_T4_SHARE (above)
         s = self._g_t4 / self.LINEAR_T4_SHARE
         return t4 - s * u_prev, s
 

@@ -216,3 +216,8 @@ def test_the_paper_design_is_held_below_overspeed_and_its_t4_limit(tmp_path):
     assert np.median(off["t4_true"][late]) > 950.0
     assert np.median(on["t4_true"][late]) < 915.0
     assert Limiter.T4 in set(on["limiter"].astype(int))
+    d["schedules"]["accommodation_k"] = 1.0  # the cap needs a schedule the paper has not
+    path.write_bytes(tomli_w.dumps(d).encode())
+    from turbojet_shared.model import ModelError
+    with pytest.raises(ModelError, match="accommodation_k needs the envelope"):
+        _paper(sc, limits_path=str(path))
