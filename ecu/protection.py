@@ -291,7 +291,8 @@ class LinearProtection(Protection):
         self._hi_which = Limiter.METERING_MAX
 
     def steady_fuel(self, rpm: float) -> float:
-        return self._u0 + (rpm - self._rpm0) / self._g_rpm
+        # the DC line, never below the metering minimum (it is a line far from N0)
+        return max(self._u0 + (rpm - self._rpm0) / self._g_rpm, self.fuel.min)
 
     def _t4_line(self, rpm: float, t4: float, u_prev: float) -> tuple[float, float]:
         # the slope the regulator divides by: the DC slope / LINEAR_T4_SHARE (above)
@@ -307,4 +308,4 @@ class LinearProtection(Protection):
     def achievable(self, effectiveness: float) -> float:
         g = max(float(effectiveness), 0.05)
         n = self._rpm0 + self._g_rpm * (g * self.fuel.max - self._u0)
-        return min(n, self.limits.speed.rpm_max)
+        return min(max(n, 0.0), self.limits.speed.rpm_max)

@@ -37,9 +37,10 @@ def write_trace(cols: dict[str, np.ndarray], path: Path) -> None:
 
 
 def protection_limits(config: EcuConfig) -> dict[str, float] | None:
-    """The limits the run is judged against when the ECU protects the engine (else None)."""
+    """The limits the run is judged against when the ECU protects the engine (else None):
+    in every design unless ``protection.enabled`` is false (as :class:`ecu.core.EcuCore`)."""
     c = config.resolved() if hasattr(config, "resolved") else config
-    on = c.protection.enabled if c.protection.enabled is not None else c.ecu_model == "envelope"
+    on = c.protection.enabled is not False
     if not on:
         return None
     from ecu.protection import load_limits
