@@ -20,17 +20,12 @@ import numpy as np
 
 from ecu.config import EcuConfig, ReadingConfig
 from ecu.core import design_model, make_reading
-from ecu.fd.reading import ReadingMonitor
 from turbojet_shared.model import SENSORS, TS
-
-
-def monitor(noise: np.ndarray, rc: ReadingConfig) -> ReadingMonitor:
-    return make_reading(noise, rc, TS)
 
 
 def white(rc: ReadingConfig, null_ticks: int, trials: int, seed: int) -> None:
     rng = np.random.default_rng(seed)
-    m = monitor(np.ones(1), rc)
+    m = make_reading(np.ones(1), rc, TS)
     y = rng.standard_normal(null_ticks)
     peak, named = 0.0, 0
     for k in range(null_ticks):
@@ -43,7 +38,7 @@ def white(rc: ReadingConfig, null_ticks: int, trials: int, seed: int) -> None:
     for ratio in (2.0, 3.0, 4.0, 5.0, 10.0):
         delays = []
         for _ in range(trials):
-            m = monitor(np.ones(1), rc)
+            m = make_reading(np.ones(1), rc, TS)
             y = rng.standard_normal(onset + 300)
             y[onset:] *= ratio
             d = None
@@ -69,7 +64,7 @@ def clm_run(args: tuple[str, int]) -> tuple[int, str, list[float], list[int]]:
                                     "reading": {"enabled": False}})
     cols = offline_run(sc, cfg, seed=sc.seed, plant=PlantOptions(model="clm"))
     model = design_model(cfg.resolved(), TS)
-    m = monitor(cfg.measurement_std * np.abs(model.y0), cfg.reading)
+    m = make_reading(cfg.measurement_std * np.abs(model.y0), cfg.reading, TS)
     y = np.stack([cols[f"{s.lower()}_meas"] for s in SENSORS], axis=1)
     peak = np.zeros(len(SENSORS))
     named = np.zeros(len(SENSORS), dtype=int)

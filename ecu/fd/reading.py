@@ -139,8 +139,10 @@ class ReadingMonitor:
             np.abs(d, out=d)
             same = ok & (d <= self.tol)
             moved = ok & ~same
-        self._same = np.where(same, self._same + 1, np.where(moved, 0, self._same))
-        self._moving = np.where(moved, self._moving + 1, np.where(same, 0, self._moving))
+        self._same += same  # a repeat counts on, a move restarts it, a gap leaves both
+        self._same[moved] = 0
+        self._moving += moved
+        self._moving[same] = 0
         self.stuck |= self._same >= self.stuck_ticks
         self.stuck &= ~(self._moving >= self.clear)
         # -- noise: z = d2^2 / (6 sigma_b^2), no evidence where a sample is missing or frozen
@@ -199,12 +201,14 @@ class ReadingMonitor:
             self.cusum += w
             np.maximum(self.cusum, 0.0, out=self.cusum)
             self.noisy |= self.cusum > self.h
-            self._lo = np.where(self.noisy & (self.stat < self.ratio_clear), self._lo + 1, 0)
+            self._lo += 1  # quiet ticks in a row while noisy
+            self._lo *= self.noisy & (self.stat < self.ratio_clear)
             cleared = self._lo >= self.clear
             self.noisy &= ~cleared
             self.cusum[cleared] = 0.0
             np.minimum(self.cusum, 2.0 * self.h, out=self.cusum)  # no unbounded memory
-        np.copyto(self.scale, np.where(self.noisy, np.maximum(self._sum_u / self.window, 1.0),
-                                       1.0))
+        np.divide(self._sum_u, self.window, out=self.scale)
+        np.maximum(self.scale, 1.0, out=self.scale)
+        self.scale[~self.noisy] = 1.0
         np.logical_or(self.stuck, self.noisy, out=self.faulty)
         return self.stuck
