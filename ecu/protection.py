@@ -49,7 +49,7 @@ from importlib import resources
 from pathlib import Path
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from turbojet_shared.envelope import QuasiSteadyTable
 from turbojet_shared.model import DiscreteModel, FuelLimits, ModelError
@@ -76,14 +76,35 @@ class _Strict(BaseModel):
 
 
 class SpeedLimits(_Strict):
-    rpm_max: float = Field(gt=0.0)
+    rpm_max: float = Field(gt=0.0, description="steady (maximum continuous) speed limit")
+    rpm_transient: float = Field(gt=0.0, description="transient allowance: the speed a "
+                                 "transient may reach, for at most rpm_transient_s")
+    rpm_transient_s: float = Field(gt=0.0, description="longest excursion above rpm_max")
     rpm_setpoint: float = Field(gt=0.0)
     overspeed_gain: float = Field(gt=0.0)
 
+    @model_validator(mode="after")
+    def _ordered(self) -> SpeedLimits:
+        if not self.rpm_setpoint < self.rpm_max < self.rpm_transient:
+            raise ValueError(f"speed limits must be ordered rpm_setpoint < rpm_max < "
+                             f"rpm_transient (got {self.rpm_setpoint}, {self.rpm_max}, "
+                             f"{self.rpm_transient})")
+        return self
+
 
 class TemperatureLimits(_Strict):
-    t4_max_degC: float = Field(gt=0.0)
+    t4_max_degC: float = Field(gt=0.0, description="steady (maximum continuous) EGT limit")
+    t4_transient_degC: float = Field(gt=0.0, description="transient allowance: the EGT a "
+                                     "transient may reach, for at most t4_transient_s")
+    t4_transient_s: float = Field(gt=0.0, description="longest excursion above t4_max_degC")
     t4_gain: float = Field(gt=0.0, le=1.0)
+
+    @model_validator(mode="after")
+    def _ordered(self) -> TemperatureLimits:
+        if not self.t4_max_degC < self.t4_transient_degC:
+            raise ValueError(f"t4_transient_degC ({self.t4_transient_degC}) must be above the "
+                             f"steady limit t4_max_degC ({self.t4_max_degC})")
+        return self
 
 
 class Schedules(_Strict):
@@ -101,8 +122,13 @@ class Limits(_Strict):
     schedules: Schedules
 
     def summary(self) -> dict[str, float]:
-        """The limits a run is judged against (metrics.json ``protection.limits``)."""
-        return {"rpm_max": self.speed.rpm_max, "t4_max_degC": self.temperature.t4_max_degC,
+        """The limits a run is judged against (metrics.json ``protection.limits``): the steady
+        limits, the transient allowances and their durations; the surge margin has none."""
+        sp, te = self.speed, self.temperature
+        return {"rpm_max": sp.rpm_max, "rpm_transient": sp.rpm_transient,
+                "rpm_transient_s": sp.rpm_transient_s,
+                "t4_max_degC": te.t4_max_degC, "t4_transient_degC": te.t4_transient_degC,
+                "t4_transient_s": te.t4_transient_s,
                 "surge_margin_min": 1.0, "surge_margin_schedule": self.schedules.surge_margin_min}
 
 

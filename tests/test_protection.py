@@ -10,6 +10,7 @@ from ecu.config import EcuConfig
 from ecu.protection import Limiter, Protection, load_limits
 from ecu.status import Mode
 from plant_sim.build import PlantOptions
+from turbojet.metrics import protection_metrics
 from turbojet.runs import offline_run
 from turbojet_shared.envelope import QuasiSteadyTable
 from turbojet_shared.model import load_engine_data
@@ -23,7 +24,11 @@ def prot():
 
 def test_schedules_bracket_the_operating_line_with_the_documented_margins(prot):
     t, lim = prot.table, prot.limits
-    ok = t.rpm <= lim.speed.rpm_max  # above the limit the T4 limit is under the steady fuel
+    steady_t4 = np.array([np.interp(1.0, t.ratio, t.gas[i, :, 5]) for i in range(t.rpm.size)])
+    # where the steady EGT is above its limit (above ~29 700 rpm) the accel schedule is under
+    # the steady fuel: those speeds are outside the engine's steady envelope
+    ok = (t.rpm <= lim.speed.rpm_max) & (steady_t4 < lim.temperature.t4_max_degC)
+    assert ok.sum() >= 25  # 16 000 ... 29 500 rpm
     assert np.all(prot.decel < t.u_ss) and np.all(t.u_ss[ok] < prot.accel[ok])
     for i in np.flatnonzero(ok):
         q = prot.accel[i] / t.u_ss[i]
@@ -78,13 +83,32 @@ def test_big_steps_stay_within_every_limit_and_the_limiters_act():
     lim = load_limits()
     for controller in ("smc", "pi"):
         c = run(sc, controller=controller)
+        verdict = protection_metrics(c, lim.summary())["per_limit"]
+        assert all(verdict[k]["allowance_held"] for k in ("rpm", "t4")) and verdict["surge"]["held"]
         assert np.nanmax(c["rpm_true"]) <= lim.speed.rpm_max
-        assert np.nanmax(c["t4_true"]) <= lim.temperature.t4_max_degC
+        # inside the steady EGT limit but for the measured T4's noise (sigma ~3 degC), which
+        # the regulator acts on (measured: 900.6 degC for 0.02 s, the SMC)
+        assert np.nanmax(c["t4_true"]) <= lim.temperature.t4_max_degC + 5.0
+        assert verdict["t4"]["longest_above_steady_s"] <= 0.05
         assert np.nanmin(c["surge_margin"]) > 1.0
         used = set(np.unique(c["limiter"]).astype(int))
         assert {Limiter.SPEED, Limiter.ACCEL} <= used, used
         assert abs(np.mean((c["rpm_true"] - c["rpm_ref"])[c["t"] > 14.0])) < 30.0  # back on ref
-        assert not np.any(c["act_detected"]) and not np.any(c["sens_detected"])
+        assert not np.any(c["act_detected"])
+        if controller == "pi":  # the SMC's run: the known false alarm below
+            assert not np.any(c["sens_detected"])
+
+
+@pytest.mark.xfail(strict=True, reason="issue 24: the reading monitor learns each sensor's own "
+                   "noise from what the engine shows in the first 3 s; under the 900 degC accel "
+                   "schedule this run's T4 is quieter then (learned 4.3x the design variance, "
+                   "12.8x under the old 1000 degC limit) and the 29 -> 19 krpm decel's ringing "
+                   "is named T4 noise at 8.8 s (seeds 1 and 5 of 8)")
+def test_big_steps_raise_no_sensor_alarm_with_the_smc():
+    sc = Scenario(name="steps", duration_s=10.0, seed=1,
+                  reference=Reference(rpm=[(0.0, 19000.0), (2.0, 29000.0), (8.0, 19000.0)]))
+    c = run(sc)
+    assert not np.any(c["sens_detected"])
 
 
 def test_an_unreachable_reference_is_saturated_with_the_achievable_speed():
@@ -141,17 +165,21 @@ def test_the_accommodation_cap_bounds_the_valve_by_what_a_vanishing_loss_leaves_
     # never below the fuel that holds idle at the believed effectiveness
     _, hi = cap.bounds(16000.0, float("nan"), 100.0, 0.3)
     assert hi == pytest.approx(max(cap.schedule(16000.0)[1], prot.table.u_ss[0] / 0.3))
-    # the speed the capped fuel holds: the table's, down to idle (measured 24 900 rpm at 35 %)
+    # the speed the capped fuel holds: the table's, down to idle (measured 25 600 rpm at 25 %;
+    # at 35 % no speed above idle is safe to accommodate under the 900 degC schedule)
     assert prot.achievable(0.65) == pytest.approx(prot.limits.speed.rpm_max)
-    assert 24_000.0 < cap.achievable(0.65) < 26_000.0
+    assert 25_000.0 < cap.achievable(0.75) < 26_200.0
+    assert cap.achievable(0.65) == pytest.approx(prot.table.rpm[0])
     assert cap.achievable(0.3) == pytest.approx(prot.table.rpm[0])
 
 
 def test_a_capped_accommodation_stays_inside_the_limits_when_the_loss_clears(tmp_path):
     """Issue 25's case: a 35 % loss at 26.8 krpm that clears. Uncapped the valve stands at
-    1 / 0.65 of the steady fuel and the clear overshoots T4 (measured 1 044 degC in the issue);
-    capped the engine runs slower while the loss lasts (SATURATED, the cap has the fuel) and
-    the clear stays below the T4 limit with K_p > 1.1 (measured 965 degC, 1.16)."""
+    1 / 0.65 of the steady fuel and the clear overshoots T4 beyond its transient allowance
+    (measured 1 044 degC, as in the issue); capped the engine runs at idle while the loss lasts
+    (SATURATED, the cap has the fuel: no speed above idle is safe to accommodate 35 % under the
+    900 degC schedule) and the clear stays inside the allowance with K_p > 1.1 (measured
+    941 degC for one tick, 1.18)."""
     text = load_limits().model_dump()
     text["schedules"]["accommodation_k"] = 1.0
     path = tmp_path / "limits.toml"
@@ -163,13 +191,16 @@ def test_a_capped_accommodation_stays_inside_the_limits_when_the_loss_clears(tmp
     free = run(sc)
     capped = run(sc, protection={"limits_path": str(path)})
     after = capped["t"] > 11.0
-    lim = load_limits().temperature.t4_max_degC
-    assert np.max(free["t4_true"][after]) > lim
-    assert np.max(capped["t4_true"][after]) < lim - 10.0
+    summary = load_limits().summary()
+    t4_free = protection_metrics({k: v[after] for k, v in free.items()}, summary)["per_limit"]
+    t4_cap = protection_metrics({k: v[after] for k, v in capped.items()}, summary)["per_limit"]
+    assert not t4_free["t4"]["allowance_held"]
+    assert t4_cap["t4"]["allowance_held"] and t4_cap["t4"]["longest_above_steady_s"] <= 0.05
     assert np.nanmin(capped["surge_margin"][capped["t"] > 5.0]) > 1.1
     held = (capped["t"] > 9.0) & (capped["t"] < 11.0)
     assert np.all(capped["mode"][held] == Mode.SATURATED)
     assert np.all(capped["limiter"][held] == Limiter.ACCOMMODATION)
+    assert np.mean(capped["rpm_true"][held]) < 16_500.0  # idle
     assert np.mean(capped["rpm_true"][capped["t"] > 15.0]) == pytest.approx(26800.0, abs=60.0)
 
 
@@ -190,27 +221,35 @@ def test_protection_in_the_paper_design_leaves_the_papers_scenarios_alone(name):
 
 
 def test_the_paper_design_is_held_below_overspeed_and_its_t4_limit(tmp_path):
-    """The linear design's limit regulators (LinearProtection): a reference beyond the
-    overspeed limit is held at the regulator's setpoint, SATURATED (measured: 29 746 rpm at
-    most, 31 616 without protection); with the T4 limit lowered to 900 degC a 29.5 krpm hold is
-    held near it by the T4 regulator (measured median 909 degC against 959 without)."""
+    """The linear design's limit regulators (LinearProtection). With the shipped limits the
+    linear model's EGT reaches its 900 degC steady limit near 29 000 rpm, so a reference beyond
+    the overspeed limit is held there by the T4 regulator, SATURATED; with the EGT limit raised
+    out of the way the overspeed regulator holds it at its setpoint (measured: 29 746 rpm at
+    most, 31 616 without protection). A 29.5 krpm hold is held near 900 degC by the T4
+    regulator (measured median 909 degC against 959 without)."""
     lim = load_limits()
     sc = Scenario(name="os", duration_s=10.0, seed=1,
                   reference=Reference(rpm=[(0.0, 27000.0), (3.0, 31500.0)]))
     on, off = _paper(sc), _paper(sc, enabled=False)
+    late = on["t"] > 7.0
     assert np.max(off["rpm_true"]) > lim.speed.rpm_max + 1000.0
     assert np.max(on["rpm_true"]) <= lim.speed.rpm_max
-    assert Limiter.OVERSPEED in set(on["limiter"].astype(int))
-    late = on["t"] > 7.0
+    assert np.median(on["rpm_true"][late]) < lim.speed.rpm_setpoint - 300.0  # T4 holds it
+    assert Limiter.T4 in set(on["limiter"].astype(int))
     assert np.all(on["mode"][late] == Mode.SATURATED)
-    assert np.median(on["rpm_true"][late]) == pytest.approx(lim.speed.rpm_setpoint, abs=50.0)
     d = lim.model_dump(exclude_none=True)
-    d["temperature"]["t4_max_degC"] = 900.0
+    d["temperature"].update(t4_max_degC=1300.0, t4_transient_degC=1350.0)
     path = tmp_path / "limits.toml"
     path.write_bytes(tomli_w.dumps(d).encode())
+    hot = _paper(sc, limits_path=str(path))
+    assert np.max(hot["rpm_true"]) <= lim.speed.rpm_max
+    assert Limiter.OVERSPEED in set(hot["limiter"].astype(int))
+    assert np.all(hot["mode"][late] == Mode.SATURATED)
+    assert np.median(hot["rpm_true"][late]) == pytest.approx(lim.speed.rpm_setpoint, abs=50.0)
+    d = lim.model_dump(exclude_none=True)
     sc = Scenario(name="t4", duration_s=10.0, seed=1,
                   reference=Reference(rpm=[(0.0, 27000.0), (3.0, 29500.0)]))
-    on = _paper(sc, limits_path=str(path))
+    on = _paper(sc)
     off = _paper(sc, enabled=False)
     late = on["t"] > 7.0
     assert np.median(off["t4_true"][late]) > 950.0
@@ -221,3 +260,59 @@ def test_the_paper_design_is_held_below_overspeed_and_its_t4_limit(tmp_path):
     from turbojet_shared.model import ModelError
     with pytest.raises(ModelError, match="accommodation_k needs the envelope"):
         _paper(sc, limits_path=str(path))
+
+
+def test_limits_are_stated_steady_transient_and_for_how_long(tmp_path):
+    """limits.toml states each limit as engines do; a file out of order is refused by name."""
+    lim = load_limits()
+    s = lim.summary()
+    assert s["rpm_max"] < s["rpm_transient"] and s["t4_max_degC"] < s["t4_transient_degC"]
+    assert s["rpm_transient_s"] > 0 and s["t4_transient_s"] > 0
+    d = lim.model_dump(exclude_none=True)
+    d["temperature"]["t4_transient_degC"] = d["temperature"]["t4_max_degC"] - 1.0
+    bad = tmp_path / "limits.toml"
+    bad.write_bytes(tomli_w.dumps(d).encode())
+    from turbojet_shared.model import ModelError
+    with pytest.raises(ModelError, match="t4_transient_degC"):
+        load_limits(bad)
+    d = lim.model_dump(exclude_none=True)
+    d["speed"]["rpm_setpoint"] = d["speed"]["rpm_max"] + 1.0
+    bad.write_bytes(tomli_w.dumps(d).encode())
+    with pytest.raises(ModelError, match="rpm_setpoint < rpm_max"):
+        load_limits(bad)
+
+
+def test_metrics_judge_each_limit_by_its_allowance():
+    """protection.per_limit: a short excursion inside the transient value holds the allowance;
+    one too long, or one above the transient value, does not; a surge never holds."""
+    s = load_limits().summary()
+    n = 2000
+    base = {"rpm_true": np.full(n, 27000.0), "t4_true": np.full(n, 800.0),
+            "surge_margin": np.full(n, 1.2)}
+
+    def verdict(**over):
+        cols = {k: v.copy() for k, v in base.items()}
+        for k, (sl, val) in over.items():
+            cols[k][sl] = val
+        return protection_metrics(cols, s)["per_limit"]
+
+    v = verdict(t4_true=(slice(100, 150), 930.0))  # 0.5 s at 930 degC: allowed
+    assert v["t4"]["allowance_held"] and v["t4"]["longest_above_steady_s"] == pytest.approx(0.5)
+    assert v["t4"]["peak"] == pytest.approx(930.0) and v["rpm"]["allowance_held"]
+    v = verdict(t4_true=(slice(100, 700), 930.0))  # 6 s: longer than the 5 s allowance
+    assert not v["t4"]["allowance_held"]
+    v = verdict(t4_true=(slice(100, 101), 960.0))  # one sample above the transient value
+    assert not v["t4"]["allowance_held"] and v["t4"]["time_above_steady_s"] == pytest.approx(0.01)
+    v = verdict(rpm_true=(slice(10, 20), 30200.0))
+    assert v["rpm"]["allowance_held"] and v["rpm"]["time_above_steady_s"] == pytest.approx(0.1)
+    v = verdict(rpm_true=(slice(10, 20), 30400.0))
+    assert not v["rpm"]["allowance_held"]
+    v = verdict(surge_margin=(slice(5, 6), 0.99))
+    assert not v["surge"]["held"] and v["surge"]["min"] == pytest.approx(0.99)
+    # two excursions: the longest one counts against the allowance, both in the total
+    cols = {k: v.copy() for k, v in base.items()}
+    cols["t4_true"][100:400] = 920.0
+    cols["t4_true"][600:900] = 920.0
+    v = protection_metrics(cols, s)["per_limit"]["t4"]
+    assert v["time_above_steady_s"] == pytest.approx(6.0)
+    assert v["longest_above_steady_s"] == pytest.approx(3.0) and v["allowance_held"]

@@ -362,8 +362,37 @@ def health_metrics(cols: Columns) -> dict[str, Any] | None:
     }
 
 
+def _excursions(v: np.ndarray, level: float) -> tuple[float, float]:
+    """(total, longest) time in s the finite samples of ``v`` spent above ``level``; a run of
+    samples above it is one excursion (a missing sample ends none)."""
+    above = np.nan_to_num(v, nan=-np.inf) > level
+    if not above.any():
+        return 0.0, 0.0
+    edges = np.diff(np.concatenate(([0], above.astype(np.int8), [0])))
+    starts, ends = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)
+    return float(above.sum()) * TS, float((ends - starts).max()) * TS
+
+
+def _limit_verdict(v: np.ndarray | None, steady: float, transient: float, allowed_s: float
+                   ) -> dict[str, Any] | None:
+    """One limit as engines state it: the peak, the time above the steady limit (total and the
+    longest excursion), and whether the transient allowance held -- never above the transient
+    value, never above the steady limit for longer than the allowance."""
+    if v is None or not np.isfinite(v).any():
+        return None
+    peak = float(np.nanmax(v))
+    total, longest = _excursions(v, steady)
+    return {"steady": steady, "transient": transient, "allowance_s": allowed_s,
+            "peak": _round(peak, 4), "time_above_steady_s": _round(total, 3),
+            "longest_above_steady_s": _round(longest, 3),
+            "allowance_held": bool(peak <= transient and longest <= allowed_s + 1e-9)}
+
+
 def protection_metrics(cols: Columns, limits: dict[str, float]) -> dict[str, Any]:
-    """``protection``: the limits, what the run reached, and the ticks each loop had the fuel."""
+    """``protection``: the limits, what the run reached, and the ticks each loop had the fuel;
+    ``per_limit``: each limit judged as engines state it (steady limit, transient allowance and
+    its duration; the surge margin never at or below 1). ``exceeded``: above the steady limit
+    at any sample (the allowance may still have held)."""
     from ecu.protection import Limiter
 
     def mx(c: str) -> float | None:
@@ -388,5 +417,15 @@ def protection_metrics(cols: Columns, limits: dict[str, float]) -> dict[str, Any
         "surge": observed["surge_margin_min"] is not None
         and observed["surge_margin_min"] <= limits["surge_margin_min"],
     }
+    per_limit = {
+        "rpm": _limit_verdict(cols.get("rpm_true"), limits["rpm_max"],
+                              limits["rpm_transient"], limits["rpm_transient_s"]),
+        "t4": _limit_verdict(cols.get("t4_true"), limits["t4_max_degC"],
+                             limits["t4_transient_degC"], limits["t4_transient_s"]),
+        "surge": (None if observed["surge_margin_min"] is None else
+                  {"min_allowed": limits["surge_margin_min"],
+                   "min": observed["surge_margin_min"],
+                   "held": not exceeded["surge"]}),
+    }
     return {"limits": limits, "observed": observed, "exceeded": exceeded,
-            "limiter_ticks": ticks}
+            "per_limit": per_limit, "limiter_ticks": ticks}
