@@ -8,7 +8,7 @@ and a summary; asserts nothing.
         [--limits limits.toml] [--fuel-lag-s S] [--controllers smc,pi] [--json out.json]
 
 The CLM plant with the envelope ECU (protection on, GLR), the speed held at the reference, the
-loss at 5 s and cleared at 11 s (16 s in all). Per run: the peak |true RPM - reference| in the
+loss at 5 s and cleared at 11 s (18 s in all). Per run: the peak |true RPM - reference| in the
 3 s after the onset and after the clear; whether the run was SATURATED while the loss lasted
 (the reference beyond what the protected fuel holds: there the peak says nothing about FTC)
 and the speed held then; after the clear the true T4 peak, its longest excursion above the
@@ -30,13 +30,15 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-ONSET_S, CLEAR_S, WINDOW_S, DURATION_S = 5.0, 11.0, 3.0, 16.0
-SATURATED = 6
+#: the run goes on 7 s after the clear: longer than the 5 s EGT allowance, so an excursion
+#: that starts at the clear and does not end fails it
+ONSET_S, CLEAR_S, WINDOW_S, DURATION_S = 5.0, 11.0, 3.0, 18.0
 
 
 def one(job: dict) -> dict:
     from ecu.config import EcuConfig
     from ecu.protection import load_limits
+    from ecu.status import Mode
     from plant_sim.build import PlantOptions
     from turbojet.metrics import protection_metrics
     from turbojet.sim import run_closed_loop
@@ -73,7 +75,7 @@ def one(job: dict) -> dict:
     return {**job,
             "onset_peak_rpm": round(float(err[on].max()), 1),
             "clear_peak_rpm": round(float(err[off].max()), 1),
-            "saturated": bool((tr["mode"][during] == SATURATED).any()),
+            "saturated": bool((tr["mode"][during] == Mode.SATURATED).any()),
             "held_rpm": round(float(np.mean(tr["rpm_true"][late])), 1),
             "t4_peak_after_clear": t4_after["t4"]["peak"],
             "t4_longest_above_steady_s": t4_after["t4"]["longest_above_steady_s"],

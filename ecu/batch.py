@@ -205,6 +205,9 @@ class EcuBatch:
             raise ValueError("a batch cannot inflate a noisy sensor's R (reading.inflate: the "
                              "runs share R); set reading.inflate false or run them one at a "
                              "time (batch 1)")
+        if config.flameout.enabled:
+            raise ValueError("a batch runs the paper's linear model, which has no combustor to "
+                             "go out: set flameout.enabled false (or leave it None)")
         if isinstance(references, Reference):
             references = [references] * n
         if len(references) != n:

@@ -15,6 +15,7 @@ __all__ = [
     "ActuatorFDConfig",
     "DynamicsConfig",
     "EcuConfig",
+    "FlameoutConfig",
     "GLRConfig",
     "HealthConfig",
     "PAMConfig",
@@ -280,6 +281,21 @@ class SMCConfig(_Strict):
                               description="envelope mode: the bank model the SMC is designed on")
 
 
+class FlameoutConfig(_Strict):
+    """Flameout annunciation (ecu/fd/flameout.py; docs/ftc.md "Flameout"): the combustor out
+    is told from a sensor fault by T4 - T2 and the speed running down."""
+
+    enabled: bool | None = Field(default=None, description="None: on with the envelope ECU "
+                                 "(the paper's linear model has no combustor to go out)")
+    dt_lit: float = Field(default=100.0, gt=0.0, description="T4 - T2 below this (K): the "
+                          "burner may be out (lit: >= ~165 K at the lean limit, unlit: <= 0)")
+    confirm_ticks: int = Field(default=3, ge=1, le=100, description="ticks in a row of that, "
+                               "with the speed down, confirm it")
+    drop_rpm: float = Field(default=300.0, gt=0.0, description="the measured speed fell by "
+                            "more than this over those ticks ...")
+    sub_idle_rpm: float = Field(default=10000.0, ge=0.0, description="... or is below this")
+
+
 class EcuConfig(_Strict):
     """All of the ECU core's configuration."""
 
@@ -297,6 +313,7 @@ class EcuConfig(_Strict):
     plausibility: PlausibilityConfig = PlausibilityConfig()
     valve: ValveConfig = ValveConfig()
     reading: ReadingConfig = ReadingConfig()
+    flameout: FlameoutConfig = FlameoutConfig()
     protection: ProtectionConfig = ProtectionConfig()
     smc: SMCConfig = SMCConfig()
     dynamics: DynamicsConfig = DynamicsConfig()

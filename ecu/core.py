@@ -21,6 +21,7 @@ from ecu.control.pi import PIController
 from ecu.control.smc import IntegralSMC
 from ecu.fd.actuator import ActuatorFD
 from ecu.fd.failure import SensorFailure
+from ecu.fd.flameout import FlameoutMonitor
 from ecu.fd.glr import GLRBank, RobustKF
 from ecu.fd.health import ComponentHealth, HealthBaseline
 from ecu.fd.pam import PAMFilter
@@ -28,13 +29,16 @@ from ecu.fd.reading import ReadingMonitor
 from ecu.fd.supervisor import Supervisor
 from ecu.fd.thresholds import resolved_thresholds
 from ecu.fd.valve import ValveMonitor
-from ecu.protection import LinearProtection, Protection, load_limits
+from ecu.protection import Limiter, LinearProtection, Protection, load_limits
 from ecu.schedule import DesignSchedule
 from ecu.status import EcuStatus, Isolated, Mode
 from turbojet_shared.dynamics import FuelSystem, first_order_coefficient
 from turbojet_shared.envelope import HealthSensitivity, load_envelope
 from turbojet_shared.model import SENSORS, DiscreteModel, load_model
 from turbojet_shared.scenario import Reference
+
+#: the limit loops that hold the fuel below the speed loop's demand (SATURATED's evidence)
+_UPPER_LOOPS = (Limiter.ACCEL, Limiter.OVERSPEED, Limiter.T4, Limiter.ACCOMMODATION)
 
 __all__ = ["EcuCore", "Estimators", "design_model", "make_estimators", "make_failure"]
 
@@ -233,6 +237,14 @@ class EcuCore:
         self.reading = (make_reading(config.measurement_std * np.abs(model.y0), rc, model.ts)
                         if on else None)
         self._reading_was = np.zeros((2, model.p), dtype=bool)
+        fc = config.flameout
+        self.flameout = (FlameoutMonitor(dt_lit=fc.dt_lit, confirm_ticks=fc.confirm_ticks,
+                                         drop_rpm=fc.drop_rpm, sub_idle_rpm=fc.sub_idle_rpm)
+                         if (sched.scheduled if fc.enabled is None else fc.enabled) else None)
+        self._nan_y = np.full(model.p, np.nan)
+        self._held_ring = np.zeros(50, dtype=bool)  # ticks an upper limit loop held the fuel
+        self._held_i = 0
+        self._held_n = 0
         # the R each tick starts from: nominal, the lagged channels' completion variance; a
         # noisy sensor's times its variance ratio (a core's own estimators only)
         self._inflate = bool(on and rc.inflate and self._own_estimators)
@@ -270,6 +282,9 @@ class EcuCore:
         batch of runs (:class:`ecu.batch.EcuBatch`) runs the same two per-run phases around
         one batched step of the estimators.
         """
+        fo = self.flameout
+        if fo is not None and fo.check(y):
+            return self._flamed_out(t, u_applied)
         y_use = self.prepare(y, t, u_applied, commanded)
         if self.schedule.scheduled:
             self._track_rate()
@@ -321,8 +336,10 @@ class EcuCore:
         # judged on the sensor's own reading (a lag's completion is the model's, not the
         # sensor's: its jumps at a loss are no implausible samples)
         self._unused[:] = self.failure.check(y)
+        suspect = self.flameout is not None and self.flameout.suspect
         if self.reading is not None:  # a frozen reading is not used either (not latched)
-            self._unused |= self.reading.check(y)
+            # a burner that may be out is no evidence about the readings (a missing sample)
+            self._unused |= self.reading.check(self._nan_y if suspect else y)
             self._reading_events(st)
         if self._lagged.size:
             y = self._complete_lags(y, u_prev, t)
@@ -354,7 +371,8 @@ class EcuCore:
         dec = self.supervisor.step(
             self.actuator_fd.d_beta, self.glr.ratio,
             self.mu_ref if self.refine else self.mu_acc, self.pam.d_tau,
-            suppress=health is not None and health.learning,
+            suppress=(health is not None and health.learning)
+            or (self.flameout is not None and self.flameout.suspect),
             beta_rel=beta_hat if health is None else health.relative(beta_hat),
             fast=abs(self._rpm_rate) > self.config.health.steady_rate_rpm_s,
         )
@@ -376,6 +394,8 @@ class EcuCore:
                     self._bias_fail_allowed(dec), out=self._bias_chk)
         if self.config.sensor_fd != "glr":
             self._bias_chk *= dec.sensor_faulty
+        if self.flameout is not None and self.flameout.suspect:
+            self._bias_chk[:] = 0.0  # T4 collapsing with the flame is no bias to fail it on
         self.failure.check_bias(self._bias_chk)
         for i in self.failure.newly_failed():
             self._fail(i, st)
@@ -445,6 +465,34 @@ class EcuCore:
         self._k += 1
         return u, st
 
+    def _flamed_out(self, t: float, u_applied: float | None) -> tuple[float, EcuStatus]:
+        """The combustor is out (:mod:`ecu.fd.flameout`, latched: no relight): the fuel goes
+        to the metering minimum at the slew limit -- no fuel into an unlit combustor beyond
+        what the valve cannot shut -- the estimators and the fault diagnosis stop (their model
+        is of a burning engine: every residual now is the flameout's, none a fault's), and the
+        status says FLAMEOUT, nothing isolated."""
+        st = self.status
+        st.events.clear()
+        st.k, st.t = self._k, t
+        st.rpm_ref = self.reference.at(t)
+        if u_applied is not None and np.isfinite(u_applied):
+            self._u_prev = float(u_applied)
+        if st.mode != Mode.FLAMEOUT:
+            st.events.append(("flameout", "burner"))
+        u = self._limit(self.model.fuel.min)
+        st.fuel_cmd = u
+        st.mode = Mode.FLAMEOUT
+        st.isolated = Isolated.NONE
+        st.act_detected = st.sens_detected = st.saturated = False
+        st.sensor_hold = False
+        if self.protection is not None:
+            st.limiter = int(Limiter.METERING_MIN)
+        if self.valve is not None:
+            self.valve.command(u)
+        self._u_prev = u
+        self._k += 1
+        return u, st
+
     def _track_rate(self) -> None:
         """The estimated speed's rate, low-passed over 0.2 s (one tick's difference is noise,
         ~3000 rpm/s): what tells a held speed from a transient (envelope)."""
@@ -508,10 +556,26 @@ class EcuCore:
 
     def _authority(self, st: EcuStatus, effectiveness: float) -> None:
         """SATURATED: the reference is beyond the speed the fuel can hold (the metering limit
-        and the accommodation cap at the effectiveness in use, the overspeed limit);
-        ``achievable_rpm`` is that speed (:meth:`Protection.achievable`)."""
-        st.achievable_rpm = self.protection.achievable(effectiveness)
-        short = st.rpm_ref > st.achievable_rpm + self.config.protection.saturated_margin_rpm
+        and the accommodation cap at the effectiveness in use, the top of the steady envelope,
+        the overspeed limit); ``achievable_rpm`` is that speed (:meth:`Protection.achievable`).
+        A limit loop that holds the command (accel, overspeed, T4, cap: in at least 20 % of the
+        last 50 ticks) while the speed stands (estimated rate below ``health.steady_rate_rpm_s``)
+        short of the reference also bounds it, at the speed it holds: the protection's tables
+        are the healthy engine's, and a worn one reaches its EGT limit sooner (27 850 rpm for
+        3 % wear where the table says 29 690)."""
+        achievable = self.protection.achievable(effectiveness)
+        holding = st.limiter in _UPPER_LOOPS
+        self._held_n += int(holding) - int(self._held_ring[self._held_i])
+        self._held_ring[self._held_i] = holding
+        self._held_i = (self._held_i + 1) % self._held_ring.size
+        margin = self.config.protection.saturated_margin_rpm
+        rpm_est = float(self.schedule.x0[0] + self.actuator_fd.x_hat[0])
+        if (self._held_n >= 0.2 * self._held_ring.size
+                and abs(self._rpm_rate) < self.config.health.steady_rate_rpm_s
+                and rpm_est < st.rpm_ref - margin):
+            achievable = min(achievable, rpm_est)
+        st.achievable_rpm = achievable
+        short = st.rpm_ref > st.achievable_rpm + margin
         self._short = self._short + 1 if short else 0
         st.saturated = self._short >= self.config.protection.saturated_ticks
 

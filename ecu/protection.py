@@ -153,6 +153,19 @@ def _crossing(ratios: np.ndarray, values: np.ndarray, level: float) -> float:
     return float(np.interp(level, v, ratios))
 
 
+def _top_speed(rpm: np.ndarray, margin: np.ndarray) -> float:
+    """The largest speed of the grid ``rpm`` at which ``margin`` (>= 0 allowed) is still >= 0,
+    linear between grid points; the grid's ends when it never or always is."""
+    ok = np.flatnonzero(margin >= 0.0)
+    if not ok.size:
+        return float(rpm[0])
+    if ok[-1] == margin.size - 1:
+        return float(rpm[-1])
+    i = int(ok[-1])  # margin crosses zero between i and i + 1
+    f = margin[i] / (margin[i] - margin[i + 1])
+    return float(rpm[i] + f * (rpm[i + 1] - rpm[i]))
+
+
 class Protection:
     """Fuel bounds per tick from the schedules and limit regulators (see module docstring)."""
 
@@ -173,6 +186,9 @@ class Protection:
             t40.append(t0_i)
         self.accel = np.array(acc)  # burner fuel, g/s, at table.rpm
         self.decel = np.array(dec)
+        #: the top of the steady envelope: the fastest speed whose steady fuel the accel
+        #: schedule still allows (steady T4 at its limit or K_p at its margin beyond it)
+        self.top_rpm = _top_speed(table.rpm, self.accel - table.u_ss)
         self._t4_0 = np.array(t40)
         self._t4_s = np.array(slope)
         self._idle_fuel = float(table.u_ss[0])  # burner fuel that holds the table's lowest speed
@@ -245,7 +261,10 @@ class Protection:
     def achievable(self, effectiveness: float) -> float:
         """The fastest speed the fuel can hold at ``effectiveness`` (1 - beta): the largest N
         with effectiveness x min(metering max, accommodation_k x accel(N)) >= u_ss(N), and never
-        above the overspeed limit."""
+        above the top of the steady envelope (:attr:`top_rpm`: the steady EGT limit) or the
+        overspeed limit. The table is the healthy engine's: a worn one reaches its EGT limit
+        sooner, which the core sees as a limit loop holding the speed short
+        (:meth:`ecu.core.EcuCore._authority`)."""
         t = self.table
         g = max(float(effectiveness), 0.05)
         k = self.limits.schedules.accommodation_k
@@ -253,15 +272,7 @@ class Protection:
         if k is not None:
             np.minimum(valve, np.maximum(k * self.accel, self._idle_fuel / g), out=valve)
         margin = g * valve - t.u_ss  # burner fuel to spare at each speed of the table
-        ok = np.flatnonzero(margin >= 0.0)
-        if not ok.size:
-            n = float(t.rpm[0])
-        elif ok[-1] == margin.size - 1:
-            n = float(t.rpm[-1])
-        else:
-            i = int(ok[-1])  # margin crosses zero between i and i + 1
-            f = margin[i] / (margin[i] - margin[i + 1])
-            n = float(t.rpm[i] + f * (t.rpm[i + 1] - t.rpm[i]))
+        n = min(_top_speed(t.rpm, margin), self.top_rpm)
         return min(n, self.limits.speed.rpm_max)
 
     def judge(self, demand: float, command: float) -> Limiter:
@@ -309,6 +320,10 @@ class LinearProtection(Protection):
             raise ModelError("LinearProtection: the design model's RPM DC gain must be > 0")
         self.accel = None
         self.decel = None
+        # the top of the steady envelope on the DC lines: T4_ss(N) = T4_0 + G_T4 (u_ss(N) - u0)
+        # reaches the steady EGT limit at N0 + G_N (T4_max - T4_0) / G_T4
+        self.top_rpm = self._rpm0 + self._g_rpm * (
+            limits.temperature.t4_max_degC - float(model.y0[4])) / self._g_t4
         self._idle_fuel = model.fuel.min
         self.limiter = Limiter.SPEED
         self.lo = self.fuel.min
@@ -334,4 +349,4 @@ class LinearProtection(Protection):
     def achievable(self, effectiveness: float) -> float:
         g = max(float(effectiveness), 0.05)
         n = self._rpm0 + self._g_rpm * (g * self.fuel.max - self._u0)
-        return min(max(n, 0.0), self.limits.speed.rpm_max)
+        return min(max(n, 0.0), self.top_rpm, self.limits.speed.rpm_max)

@@ -31,6 +31,7 @@ class Mode(IntEnum):
     SENSOR_FAILED = 5  # a sensor failed (ecu/fd/failure.py): the model's estimate stands in
     SATURATED = 6  # the reference is beyond what the fuel can hold: best safe speed
     ACTUATOR_DETECTED = 7  # a loss is confirmed but not accommodated (PI, no FTC, beta <= 0)
+    FLAMEOUT = 8  # the combustor is out (ecu/fd/flameout.py): fuel at the metering minimum
 
 
 class Isolated(IntEnum):

@@ -27,6 +27,15 @@ the linear plant, so a 2 % bias is the same number of hPa whatever the truth mod
 starts trimmed (steady state) at ``rpm0``, the scenario's first reference value.
 Surge, flameout, overspeed and a gas path that did not converge are flags of the sample, never
 an exception: the CLM holds its last good gas path and keeps the state finite.
+
+A flameout extinguishes (issue 25 item 4): once a converged step ends with the burner outside
+its stability limits (fuel-air ratio below ``burner.lean_far`` or above ``rich_far``, or its
+efficiency below ``eta_flameout``), the combustor is out -- ``lit`` False, the flag FLAMEOUT set
+on every later sample -- and the fuel that still reaches it releases no heat: the CLM is stepped
+with zero burner fuel (it solves the unlit gas path; the rotor runs down on the compressor's
+drag). Relight rule: none. A relight needs the igniters and a start sequence that neither
+the plant nor the ECU models, so the engine stays out until the plant is reset (a new run or a
+restarted plant process); docs/plant.md "Flameout".
 """
 
 from __future__ import annotations
@@ -138,6 +147,8 @@ class ClmPlantCore(PlantBase):
                                    else self.sensor_lags)
         self._one = np.empty(1)
         self._y2 = self._y.reshape(1, -1)
+        #: the combustor burns (False after a flameout, until :meth:`reset`; module docstring)
+        self.lit = True
 
     def _set_health(self, t: float) -> None:
         """The components' health at run time ``t`` (s) into the CLM."""
@@ -174,6 +185,7 @@ class ClmPlantCore(PlantBase):
         self._u_eff = self.u_trim * self.b_scale
         self.fuel_system.reset(self.u_trim)
         self.sensors.reset()
+        self.lit = True
         return self._measure(self._out0, self._out0.x)
 
     def step(self, fuel_cmd: float) -> PlantSample:
@@ -186,7 +198,11 @@ class ClmPlantCore(PlantBase):
         self._u_eff = self.path_gain() * (1.0 - self.beta) * u
         if self._drifting:
             self._set_health(self.k * self.ts)
-        state, out = self.clm.step(self._state, self._u_eff, self.ts)
+        # an extinguished combustor releases no heat from the fuel that still reaches it
+        state, out = self.clm.step(self._state, self._u_eff if self.lit else 0.0, self.ts)
+        if self.lit and out.flameout and out.converged:
+            self.lit = False  # blown out: stays out (no relight, module docstring)
+        out.flameout = out.flameout or not self.lit
         self.rng.standard_normal(out=self._noise_w)
         self._noise_w *= self._w_std
         # the rotor carries its noise on; the gas path's is white (see the module docstring)

@@ -89,7 +89,9 @@ def test_big_steps_stay_within_every_limit_and_the_limiters_act():
         # inside the steady EGT limit but for the measured T4's noise (sigma ~3 degC), which
         # the regulator acts on (measured: 900.6 degC for 0.02 s, the SMC)
         assert np.nanmax(c["t4_true"]) <= lim.temperature.t4_max_degC + 5.0
-        assert verdict["t4"]["longest_above_steady_s"] <= 0.05
+        # the accel schedule runs T4 at its limit: samples above it 0.12 s in all (one
+        # excursion of 0.75 s, the dips between shorter than the 1 s that would end it)
+        assert verdict["t4"]["time_above_steady_s"] <= 0.25
         assert np.nanmin(c["surge_margin"]) > 1.0
         used = set(np.unique(c["limiter"]).astype(int))
         assert {Limiter.SPEED, Limiter.ACCEL} <= used, used
@@ -167,7 +169,7 @@ def test_the_accommodation_cap_bounds_the_valve_by_what_a_vanishing_loss_leaves_
     assert hi == pytest.approx(max(cap.schedule(16000.0)[1], prot.table.u_ss[0] / 0.3))
     # the speed the capped fuel holds: the table's, down to idle (measured 25 600 rpm at 25 %;
     # at 35 % no speed above idle is safe to accommodate under the 900 degC schedule)
-    assert prot.achievable(0.65) == pytest.approx(prot.limits.speed.rpm_max)
+    assert prot.achievable(0.65) == pytest.approx(prot.top_rpm)  # where steady T4 = 900
     assert 25_000.0 < cap.achievable(0.75) < 26_200.0
     assert cap.achievable(0.65) == pytest.approx(prot.table.rpm[0])
     assert cap.achievable(0.3) == pytest.approx(prot.table.rpm[0])
@@ -316,3 +318,27 @@ def test_metrics_judge_each_limit_by_its_allowance():
     v = protection_metrics(cols, s)["per_limit"]["t4"]
     assert v["time_above_steady_s"] == pytest.approx(6.0)
     assert v["longest_above_steady_s"] == pytest.approx(3.0) and v["allowance_held"]
+
+
+def test_an_excursion_is_not_split_by_a_gap_or_a_dip():
+    """Review findings: a missing sample continues the excursion; a dip below the steady limit
+    shorter than 1 s (a regulator chattering about it) does not start a new one; one still
+    open when the run ends says so."""
+    s = load_limits().summary()
+    n = 4000
+    cols = {"rpm_true": np.full(n, 27000.0), "t4_true": np.full(n, 800.0),
+            "surge_margin": np.full(n, 1.2)}
+    cols["t4_true"][100:900] = 940.0  # 8 s ...
+    cols["t4_true"][500] = np.nan  # ... with a gap
+    v = protection_metrics(cols, s)["per_limit"]["t4"]
+    assert v["longest_above_steady_s"] == pytest.approx(8.0) and not v["allowance_held"]
+    cols["t4_true"][:] = 910.0  # 40 s at 910 with a 899 sample every 4 s
+    cols["t4_true"][::400] = 899.0
+    v = protection_metrics(cols, s)["per_limit"]["t4"]
+    assert v["longest_above_steady_s"] > 39.0 and not v["allowance_held"] and v["open_at_end"]
+    cols["t4_true"][:] = 800.0
+    cols["t4_true"][100:300] = 920.0
+    cols["t4_true"][450:650] = 920.0  # 1.5 s below between: two excursions of 2 s
+    v = protection_metrics(cols, s)["per_limit"]["t4"]
+    assert v["longest_above_steady_s"] == pytest.approx(2.0) and v["allowance_held"]
+    assert v["time_above_steady_s"] == pytest.approx(4.0) and not v["open_at_end"]

@@ -336,9 +336,34 @@ def compute_metrics(
     health = health_metrics(cols)
     if health is not None:
         out["health"] = health
+    fo = flameout_metrics(cols)
+    if fo is not None:
+        out["flameout"] = fo
     if limits is not None:
         out["protection"] = protection_metrics(cols, limits)
     return out
+
+
+def flameout_metrics(cols: Columns) -> dict[str, Any] | None:
+    """``flameout`` when the plant's combustor went out (engine_flags bit 2): when it did, when
+    the ECU annunciated it (Mode FLAMEOUT) and the delay; None when it burned throughout."""
+    from ecu.status import Mode
+    from plant_sim.core import EngineFlags
+
+    flags = cols.get("engine_flags")
+    if flags is None:
+        return None
+    out_ = np.flatnonzero(np.nan_to_num(flags).astype(int) & int(EngineFlags.FLAMEOUT))
+    if not out_.size:
+        return None
+    t = cols["t"]
+    mode = cols.get("mode")
+    ann = (np.flatnonzero(np.nan_to_num(mode, nan=-1) == Mode.FLAMEOUT)
+           if mode is not None else np.zeros(0, dtype=int))
+    at = float(t[out_[0]])
+    seen = float(t[ann[0]]) if ann.size else None
+    return {"plant_s": _round(at, 3), "annunciated_s": None if seen is None else _round(seen, 3),
+            "delay_s": None if seen is None else _round(seen - at, 3)}
 
 
 def health_metrics(cols: Columns) -> dict[str, Any] | None:
@@ -362,29 +387,47 @@ def health_metrics(cols: Columns) -> dict[str, Any] | None:
     }
 
 
-def _excursions(v: np.ndarray, level: float) -> tuple[float, float]:
-    """(total, longest) time in s the finite samples of ``v`` spent above ``level``; a run of
-    samples above it is one excursion (a missing sample ends none)."""
-    above = np.nan_to_num(v, nan=-np.inf) > level
+#: an excursion above a steady limit ends only after this long below it: a dip shorter than
+#: that (a regulator chattering about the limit) is part of the excursion, not a new one
+EXCURSION_DWELL_S = 1.0
+
+
+def _excursions(v: np.ndarray, level: float) -> tuple[float, float, bool]:
+    """(total, longest, open) for the samples of ``v`` above ``level``: the time in s above it,
+    the longest excursion (dips below it shorter than :data:`EXCURSION_DWELL_S` do not end
+    one) and whether the last one is still open at the end of the run. A missing sample
+    continues the last finite one (the gap neither ends nor starts an excursion)."""
+    x = np.asarray(v, dtype=float)
+    fin = np.isfinite(x)
+    if not fin.any():
+        return 0.0, 0.0, False
+    idx = np.maximum.accumulate(np.where(fin, np.arange(x.size), 0))
+    above = (x[idx] > level) & (np.cumsum(fin) > 0)
     if not above.any():
-        return 0.0, 0.0
+        return 0.0, 0.0, False
     edges = np.diff(np.concatenate(([0], above.astype(np.int8), [0])))
     starts, ends = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)
-    return float(above.sum()) * TS, float((ends - starts).max()) * TS
+    dwell = round(EXCURSION_DWELL_S / TS)
+    keep = np.concatenate(([True], starts[1:] - ends[:-1] >= dwell))  # a run that starts anew
+    m_starts = starts[keep]
+    m_ends = np.concatenate((ends[:-1][keep[1:]], ends[-1:]))
+    return (float(above.sum()) * TS, float((m_ends - m_starts).max()) * TS,
+            bool(above[-1]))
 
 
 def _limit_verdict(v: np.ndarray | None, steady: float, transient: float, allowed_s: float
                    ) -> dict[str, Any] | None:
     """One limit as engines state it: the peak, the time above the steady limit (total and the
-    longest excursion), and whether the transient allowance held -- never above the transient
-    value, never above the steady limit for longer than the allowance."""
+    longest excursion), whether an excursion is still open when the run ends, and whether the
+    transient allowance held -- never above the transient value, never above the steady limit
+    for longer than the allowance (an open excursion counts as long as it has lasted)."""
     if v is None or not np.isfinite(v).any():
         return None
     peak = float(np.nanmax(v))
-    total, longest = _excursions(v, steady)
+    total, longest, still = _excursions(v, steady)
     return {"steady": steady, "transient": transient, "allowance_s": allowed_s,
             "peak": _round(peak, 4), "time_above_steady_s": _round(total, 3),
-            "longest_above_steady_s": _round(longest, 3),
+            "longest_above_steady_s": _round(longest, 3), "open_at_end": still,
             "allowance_held": bool(peak <= transient and longest <= allowed_s + 1e-9)}
 
 

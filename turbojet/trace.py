@@ -136,7 +136,7 @@ COLUMN_DOCS: dict[str, tuple[str, str, str]] = {
     "sens_detected": ("0/1", "both", "sensor fault detected"),
     "isolated": ("code", "both", ("isolated to: 0 none, 1 actuator, 2 RPM, 3 P2, 4 T2, 5 P4, "
                  "6 T4")),
-    "mode": ("code", "both", ("FTC mode (ecu.status.Mode: 0 nominal ... 7 actuator detected; "
+    "mode": ("code", "both", ("FTC mode (ecu.status.Mode: 0 nominal ... 7 actuator detected, 8 flameout; "
              "4 = degraded, stale input)")),
     "s": ("-", "offline", "SMC sliding variable (Eq. 28)"),
     "u_l": ("g/s", "offline", "SMC equivalent (linear) part of the command"),
@@ -147,7 +147,8 @@ COLUMN_DOCS: dict[str, tuple[str, str, str]] = {
     "limiter": ("code", "both", ("which loop has the fuel (ecu.protection.Limiter: 0 speed, "
                 "1 accel, 2 decel, 3 overspeed, 4 T4, 5/6 metering max/min, 7 accommodation cap)")),
     "achievable_rpm": ("rpm", "both", ("fastest speed the fuel can hold at the effectiveness "
-                       "in use (protection)")),
+                       "in use, within the steady limits; the speed a limit loop holds it at "
+                       "(protection)")),
     "health_beta": ("frac", "both", "learned fuel-path health baseline (envelope)"),
     "learning": ("0/1", "both", "the health baseline is being learned"),
     "sensor_hold": ("0/1", "both", "sensor decisions held (actuator transient)"),

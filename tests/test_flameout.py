@@ -1,0 +1,122 @@
+"""A flameout that extinguishes (issue 25 item 4): the CLM's combustor goes out and stays out;
+the ECU annunciates it and never diagnoses it as a sensor fault."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from pydantic import ValidationError
+
+from ecu.config import EcuConfig, FlameoutConfig
+from ecu.fd.flameout import FlameoutMonitor
+from ecu.status import Mode
+from plant_sim.build import PlantOptions
+from plant_sim.core import EngineFlags
+from turbojet.metrics import compute_metrics
+from turbojet.runs import offline_run
+from turbojet_shared.scenario import Fault, Reference, Scenario
+
+
+def _monitor(**kw) -> FlameoutMonitor:
+    c = FlameoutConfig(**kw)
+    return FlameoutMonitor(dt_lit=c.dt_lit, confirm_ticks=c.confirm_ticks, drop_rpm=c.drop_rpm,
+                           sub_idle_rpm=c.sub_idle_rpm)
+
+
+def _y(rpm: float, t2: float, t4: float) -> np.ndarray:
+    return np.array([rpm, 3000.0, t2, 1500.0, t4])
+
+
+def test_a_cold_turbine_with_the_speed_falling_is_a_flameout():
+    m = _monitor()
+    for _ in range(5):
+        assert not m.check(_y(19000.0, 120.0, 640.0)) and not m.suspect
+    seen = []
+    for k, rpm in enumerate((17800.0, 16400.0, 15000.0, 13800.0)):
+        seen.append(m.check(_y(rpm, 110.0, 100.0 - k)))
+        if not seen[-1]:
+            assert m.suspect  # the fault diagnosis is held meanwhile
+    assert seen == [False, False, True, True]  # confirm_ticks = 3
+    assert m.check(_y(25000.0, 120.0, 700.0))  # latched: no relight
+
+
+def test_a_t4_reading_low_with_the_speed_held_is_no_flameout():
+    """A T4 sensor reading low (no modelled fault gets there, but a gain fault could): the
+    speed does not confirm it, the suspicion ends after 2 x confirm_ticks and is not raised
+    again until T4 - T2 has been above dt_lit -- the fault diagnosis judges the sensor."""
+    m = _monitor()
+    m.check(_y(19000.0, 120.0, 640.0))
+    flags = []
+    for _ in range(12):
+        flags.append((m.check(_y(19000.0 + np.random.default_rng(0).normal(0, 50), 120.0,
+                                 150.0)), m.suspect))
+    assert not any(f for f, _ in flags)
+    assert [s for _, s in flags][:6] == [True] * 5 + [False]
+    assert not any(s for _, s in flags[6:])
+    assert not m.check(_y(19000.0, 120.0, 640.0))  # T4 back: armed again
+    assert not m.check(_y(18900.0, 120.0, 100.0)) and m.suspect
+    # while refuted, a speed below sub-idle still confirms a flameout
+    m2 = _monitor()
+    m2.check(_y(19000.0, 120.0, 640.0))
+    for _ in range(7):
+        m2.check(_y(19000.0, 120.0, 150.0))
+    assert not m2.flameout and not m2.suspect
+    assert m2.check(_y(9000.0, 60.0, 70.0))
+
+
+def test_missing_samples_and_bad_settings():
+    m = _monitor()
+    assert not m.check(np.full(5, np.nan)) and not m.suspect
+    with pytest.raises(ValidationError, match="confirm_ticks"):
+        FlameoutConfig(confirm_ticks=0)
+    with pytest.raises(ValueError, match="dt_lit"):
+        FlameoutMonitor(dt_lit=0.0, confirm_ticks=3, drop_rpm=300.0, sub_idle_rpm=0.0)
+
+
+def _loss70(ctl: str, duration: float = 6.0, clear: bool = False):
+    faults = [Fault(target="actuator", kind="loss", onset_s=3.0, magnitude=0.7)]
+    if clear:
+        faults.append(Fault(target="actuator", kind="loss", onset_s=4.0, magnitude=0.0))
+    sc = Scenario(name="fo", duration_s=duration, seed=1,
+                  reference=Reference(rpm=[(0.0, 19000.0)]), faults=faults)
+    return sc, offline_run(sc, EcuConfig(ecu_model="envelope", controller=ctl), seed=1,
+                           plant=PlantOptions(model="clm"))
+
+
+@pytest.mark.parametrize("ctl", ["smc", "pi"])
+def test_a_lean_blowout_goes_out_is_annunciated_and_is_no_sensor_fault(ctl):
+    """A 70 % loss at 19 000 rpm puts the fuel-air ratio at 0.3 x 0.0164 = 0.0049, below the
+    lean limit 0.006: the combustor goes out in that sample and stays out -- even when the loss
+    clears a second later (no relight); the rotor runs down. The ECU says FLAMEOUT within
+    0.05 s (measured 0.03), takes the fuel to the metering minimum, and names no sensor and
+    fails none at any tick."""
+    sc, c = _loss70(ctl, clear=True)
+    out = (c["engine_flags"].astype(int) & int(EngineFlags.FLAMEOUT)) > 0
+    first = int(np.argmax(out))
+    assert c["t"][first] == pytest.approx(3.01) and np.all(out[first:])
+    assert c["t4_true"][-1] - c["t2_true"][-1] < 50.0  # cold turbine to the end
+    assert c["rpm_true"][-1] < 3000.0  # the rotor ran down, loss cleared or not
+    fo = np.flatnonzero(c["mode"] == Mode.FLAMEOUT)
+    assert fo.size and c["t"][fo[0]] - c["t"][first] <= 0.05
+    assert np.all(c["mode"][fo[0]:] == Mode.FLAMEOUT)
+    assert not np.any(c["sens_detected"]) and np.nanmax(c["sensors_failed"]) == 0
+    assert np.all(c["isolated"][fo[0]:] == 0)
+    assert c["fuel_cmd"][-1] == pytest.approx(30.0)  # engine.toml [fuel] min
+    m = compute_metrics(c, scenario=sc.name, seed=1, faults=list(sc.faults), method="glr")
+    assert m["flameout"]["plant_s"] == pytest.approx(3.01)
+    assert 0.0 < m["flameout"]["delay_s"] <= 0.05
+    assert m["faults"][0]["detected"]  # the loss that blew it out was found first (3.01 s)
+
+
+def test_no_flameout_in_the_paper_design_and_none_without_one():
+    """The paper's linear model has no combustor: no monitor there, and a batch refuses one; a
+    healthy envelope run never suspects a flameout (no metrics block)."""
+    from ecu.batch import EcuBatch
+    from turbojet_shared.model import load_model
+    with pytest.raises(ValueError, match="no combustor"):
+        EcuBatch(load_model(), Reference(rpm=[(0.0, 27000.0)]),
+                 EcuConfig(flameout={"enabled": True}), n=2)
+    sc = Scenario(name="ok", duration_s=3.0, seed=1, reference=Reference(rpm=[(0.0, 19000.0)]))
+    c = offline_run(sc, EcuConfig(ecu_model="envelope"), seed=1, plant=PlantOptions(model="clm"))
+    assert Mode.FLAMEOUT not in set(c["mode"].astype(int))
+    assert "flameout" not in compute_metrics(c, scenario="ok", seed=1, faults=[], method="glr")
