@@ -16,7 +16,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.stats import chi2
 
-from ecu.config import EcuConfig, ReadingConfig
+from ecu.config import EcuConfig, ReadingConfig, SMCConfig
 from ecu.control.pi import PIController
 from ecu.control.smc import IntegralSMC
 from ecu.fd.actuator import ActuatorFD
@@ -33,14 +33,15 @@ from ecu.protection import Limiter, LinearProtection, Protection, load_limits
 from ecu.schedule import DesignSchedule
 from ecu.status import EcuStatus, Isolated, Mode
 from turbojet_shared.dynamics import FuelSystem, first_order_coefficient
-from turbojet_shared.envelope import HealthSensitivity, load_envelope
+from turbojet_shared.envelope import DesignValues, HealthSensitivity, load_envelope
 from turbojet_shared.model import SENSORS, DiscreteModel, load_model
 from turbojet_shared.scenario import Reference
 
 #: the limit loops that hold the fuel below the speed loop's demand (SATURATED's evidence)
 _UPPER_LOOPS = (Limiter.ACCEL, Limiter.OVERSPEED, Limiter.T4, Limiter.ACCOMMODATION)
 
-__all__ = ["EcuCore", "Estimators", "design_model", "make_estimators", "make_failure"]
+__all__ = ["EcuCore", "Estimators", "design_model", "make_estimators", "make_failure",
+           "with_design_values"]
 
 
 def design_model(config: EcuConfig, ts: float) -> DiscreteModel:
@@ -94,6 +95,15 @@ def make_reading(noise: NDArray[np.float64], rc: ReadingConfig, ts: float) -> Re
                           max_baseline=rc.max_baseline)
 
 
+def with_design_values(config: EcuConfig, design: DesignValues) -> EcuConfig:
+    """The envelope folder's design values (``design.toml``) where ``config`` keeps the
+    default: an engine of its own tuning (the physical rotor's SMC reaching rate)."""
+    phi = design.smc.phi
+    if phi is not None and config.smc.phi == SMCConfig.model_fields["phi"].default:
+        return config.model_copy(update={"smc": config.smc.model_copy(update={"phi": phi})})
+    return config
+
+
 class EcuCore:
     """Pure ECU step: measurement and time in, fuel command and status out.
 
@@ -116,6 +126,7 @@ class EcuCore:
         config = config.resolved()
         rpm0 = reference.at(0.0)
         if config.ecu_model == "envelope":
+            config = with_design_values(config, DesignValues.load(config.envelope_dir))
             bank, table = load_envelope(config.envelope_dir, model.ts)
             sens = (HealthSensitivity.load(config.envelope_dir) if config.health.components
                     else None)

@@ -49,9 +49,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scenario", default="nominal", help="built-in name or scenario TOML")
     p.add_argument("--seed", type=seed_arg, default=None, help="override the scenario's seed")
     p.add_argument("--drills", action="store_true", help="accept TESTER_DRILL frames (once armed)")
-    p.add_argument("--model", default="linear", metavar="linear|clm|TOML",
+    p.add_argument("--model", default="linear", metavar="linear|clm|clm-physical|TOML",
                    help="truth model: 'linear' (the ECU's design model, default), 'clm' (the "
-                   "component-level model, trimmed at the scenario's first reference speed) or "
+                   "component-level model, trimmed at the scenario's first reference speed), "
+                   "'clm-physical' (the same with a rotor of this engine's size) or "
                    "an engine TOML (linear)")
     p.add_argument("--b-drift", type=float, default=0.0, metavar="X",
                    help="clm: the fuel-path gain drifts by X per minute (default 0)")

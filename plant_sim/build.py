@@ -31,7 +31,9 @@ __all__ = ["DEFAULT_PLANT", "HARDWARE_DEFAULTS", "PLANT_MODELS", "PlantOptions",
            "build_plants", "hardware"]
 
 #: named truth models; anything else is a path to an engine TOML (linear)
-PLANT_MODELS = ("linear", "clm")
+PLANT_MODELS = ("linear", "clm", "clm-physical")
+#: the component-level truth models and their rotor (plant_sim.clm.load_clm)
+CLM_ROTORS = {"clm": "design", "clm-physical": "physical"}
 
 #: The hardware dynamics of each truth model where neither the scenario nor the command line
 #: sets them: (fuel_lag_s, fuel_delay_s, t4_lag_s, p_lag_s). The linear plant is the paper's
@@ -42,7 +44,8 @@ PLANT_MODELS = ("linear", "clm")
 #: undershoot by 3.4 krpm below the envelope's model bank (measured: 2-3 false alarms in 60 s
 #: where there were none). So the default stays off until the physical rotor (docs/plant.md,
 #: "Hardware dynamics and wear"); every dynamic is there to be asked for, and the ECU models it.
-HARDWARE_DEFAULTS = {"linear": (0.0, 0.0, 0.0, 0.0), "clm": (0.0, 0.0, 0.0, 0.0)}
+HARDWARE_DEFAULTS = {"linear": (0.0, 0.0, 0.0, 0.0), "clm": (0.0, 0.0, 0.0, 0.0),
+                     "clm-physical": (0.0, 0.0, 0.0, 0.0)}
 
 
 class PlantOptions(BaseModel):
@@ -59,9 +62,9 @@ class PlantOptions(BaseModel):
 
     @model_validator(mode="after")
     def _drift_is_clm(self) -> PlantOptions:
-        if self.b_drift_per_min != 0.0 and self.model != "clm":
+        if self.b_drift_per_min != 0.0 and not self.is_clm:
             raise ValueError("b_drift_per_min needs the component-level plant (model 'clm')")
-        if self.conditions.wear and self.model != "clm":
+        if self.conditions.wear and not self.is_clm:
             raise ValueError("component health needs the component-level plant (model 'clm')")
         return self
 
@@ -74,7 +77,7 @@ class PlantOptions(BaseModel):
 
     @property
     def is_clm(self) -> bool:
-        return self.model == "clm"
+        return self.model in CLM_ROTORS
 
     @property
     def model_path(self) -> str | None:
@@ -94,7 +97,7 @@ def hardware(options: PlantOptions, scenario: Scenario) -> tuple[PlantConditions
     if cond.wear and not options.is_clm:
         raise ModelError(f"scenario {scenario.name!r}: component health needs the "
                          f"component-level plant (--plant-model clm)")
-    lag, delay, t4, p = HARDWARE_DEFAULTS["clm" if options.is_clm else "linear"]
+    lag, delay, t4, p = HARDWARE_DEFAULTS[options.model if options.is_clm else "linear"]
     lag = lag if cond.fuel_lag_s is None else cond.fuel_lag_s
     delay = delay if cond.fuel_delay_s is None else cond.fuel_delay_s
     t4 = t4 if cond.t4_lag_s is None else cond.t4_lag_s
@@ -124,7 +127,7 @@ def build_plant(options: PlantOptions, scenario: Scenario, rng: np.random.Genera
     data = load_engine_data()
     rpm0 = float(scenario.reference.rpm[0][1])
     try:
-        return ClmPlantCore(clm=load_clm(), rng=rng, fuel=data.fuel,
+        return ClmPlantCore(clm=load_clm(rotor=CLM_ROTORS[options.model]), rng=rng, fuel=data.fuel,
                             x_nominal=np.array(data.x0, dtype=float), rpm0=rpm0,
                             b_scale=options.b_scale,
                             b_drift_per_s=options.b_drift_per_min / 60.0,

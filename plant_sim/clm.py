@@ -198,6 +198,8 @@ class NozzleCfg(_Strict):
 class RotorCfg(_Strict):
     inertia: Pos
     rpm_max: Pos
+    #: the 'clm-physical' variant's inertia (load_clm(rotor="physical")); None: no such variant
+    physical_inertia: Pos | None = None
 
 
 class VolumesCfg(_Strict):
@@ -254,14 +256,26 @@ def read_clm_config(path: str | Path) -> ClmConfig:
         raise ClmError(f"{path}: " + "; ".join(msgs)) from None
 
 
-def load_clm(path: str | Path | None = None) -> ComponentLevelModel:
+def load_clm(path: str | Path | None = None, *, rotor: str = "design") -> ComponentLevelModel:
     """Load a CLM data file (default :func:`default_clm_path`), calibrate, return the model.
 
-    Raises :class:`ClmError` naming the file and the field on bad data, including data whose
-    design point cannot be calibrated (e.g. a power balance that does not close).
+    ``rotor``: "design" (``rotor.inertia``, the light rotor that places the paper's pole) or
+    "physical" (``rotor.physical_inertia``, a rotor of this engine's size; docs/plant.md
+    "Rotor inertia"). Raises :class:`ClmError` naming the file and the field on bad data,
+    including data whose design point cannot be calibrated (e.g. a power balance that does not
+    close), and for a physical rotor the file does not give.
     """
     p = Path(path) if path is not None else default_clm_path()
-    return ComponentLevelModel(read_clm_config(p), source=str(p))
+    cfg = read_clm_config(p)
+    if rotor == "physical":
+        j = cfg.rotor.physical_inertia
+        if j is None:
+            raise ClmError(f"{p}: rotor.physical_inertia is not given (the 'clm-physical' "
+                           "variant needs it)")
+        cfg = cfg.model_copy(update={"rotor": cfg.rotor.model_copy(update={"inertia": j})})
+    elif rotor != "design":
+        raise ClmError(f"unknown rotor {rotor!r} (design or physical)")
+    return ComponentLevelModel(cfg, source=str(p) if rotor == "design" else f"{p} (physical rotor)")
 
 
 # --------------------------------------------------------------------------------------------

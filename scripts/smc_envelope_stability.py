@@ -1,6 +1,9 @@
 """The SMC over the envelope: one design, its closed loop against every model of the bank.
 
-    .venv/bin/python scripts/smc_envelope_stability.py
+    .venv/bin/python scripts/smc_envelope_stability.py [--envelope-dir DIR]
+
+(``--envelope-dir turbojet_shared/data/envelope-physical``: the physical rotor's bank, with the
+folder's design values -- its SMC reaching rate.)
 
 Issue 10, item 1 (the second option): the integral SMC is designed once, on the CLM's
 linearization at ``smc.design_rpm`` (27 000 rpm); here its linear closed loop (inside the
@@ -11,16 +14,20 @@ tests/test_smc.py asserts the same (every radius < 1).
 
 from __future__ import annotations
 
+import argparse
+
 import numpy as np
 
 from ecu.config import EcuConfig
 from ecu.control.smc import IntegralSMC, closed_loop_eigenvalues
-from turbojet_shared.envelope import ModelBank
+from ecu.core import with_design_values
+from turbojet_shared.envelope import DesignValues, ModelBank
 
 
-def rows(cfg: EcuConfig | None = None):
+def rows(cfg: EcuConfig | None = None, folder: str | None = None):
     cfg = cfg or EcuConfig()
-    bank = ModelBank.load()
+    bank = ModelBank.load(folder)
+    cfg = with_design_values(cfg, DesignValues.load(folder))
     smc = IntegralSMC(bank.at(cfg.smc.design_rpm), cfg.smc)
     speeds = sorted(set(bank.rpm.tolist()) | set(((bank.rpm[:-1] + bank.rpm[1:]) / 2).tolist()))
     for rpm in speeds:
@@ -30,9 +37,12 @@ def rows(cfg: EcuConfig | None = None):
 
 
 def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--envelope-dir", default=None)
+    args = ap.parse_args()
     print(f"{'plant model (rpm)':>18} {'spectral radius':>16}  three slowest |lambda|")
     worst = 0.0
-    for rpm, rad, slow in rows():
+    for rpm, rad, slow in rows(folder=args.envelope_dir):
         worst = max(worst, rad)
         print(f"{rpm:>18.0f} {rad:>16.6f}  " + ", ".join(f"{v:.5f}" for v in slow))
     print(f"largest spectral radius over the bank: {worst:.6f} ({'stable' if worst < 1 else 'UNSTABLE'})")

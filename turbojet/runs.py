@@ -38,7 +38,7 @@ def build_config(args: argparse.Namespace) -> EcuConfig:
     base = load_ecu_config(getattr(args, "ecu_config", None))
     update = {"controller": args.controller, "ftc": not args.no_ftc, "sensor_fd": args.sensor_fd}
     ecu_model = getattr(args, "ecu_model", None)
-    if ecu_model is None and getattr(args, "plant_model", "linear") == "clm":
+    if ecu_model is None and getattr(args, "plant_model", "linear") in ("clm", "clm-physical"):
         ecu_model = "envelope"  # a plant over the envelope wants the ECU's envelope models
     if ecu_model is not None:
         update["ecu_model"] = ecu_model

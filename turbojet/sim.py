@@ -46,7 +46,8 @@ def told_hardware(config: EcuConfig, plant: PlantOptions, scenario: Scenario) ->
     unset (None), the ECU is given the value the plant runs with (the fuel system's and the
     sensors' data sheets of the installed hardware; docs/fd.md "Known dynamics"). Component
     health is never given: the ECU estimates it. A field the ECU config sets is kept (a test
-    of a mismatched model)."""
+    of a mismatched model). The engine type is the rig's data too: a 'clm-physical' plant gives
+    the ECU that engine's envelope folder where ``envelope_dir`` is unset."""
     from plant_sim.build import hardware
 
     _, lag, delay, sensor_lags = hardware(plant, scenario)
@@ -54,9 +55,13 @@ def told_hardware(config: EcuConfig, plant: PlantOptions, scenario: Scenario) ->
              "p_lag_s": sensor_lags[1]}
     dyn = config.dynamics
     update = {k: v for k, v in given.items() if getattr(dyn, k) is None}
-    if not update:
-        return config
-    return config.model_copy(update={"dynamics": dyn.model_copy(update=update)})
+    if update:
+        config = config.model_copy(update={"dynamics": dyn.model_copy(update=update)})
+    if plant.model == "clm-physical" and config.envelope_dir is None:
+        # the installed engine's on-board model: its rotor is the physical one
+        from turbojet_shared.envelope import physical_envelope_dir
+        config = config.model_copy(update={"envelope_dir": str(physical_envelope_dir())})
+    return config
 
 
 class StatusRecorder:

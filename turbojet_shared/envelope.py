@@ -28,12 +28,19 @@ from pathlib import Path
 
 import numpy as np
 from numpy.typing import NDArray
-from pydantic import BaseModel, ConfigDict, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from turbojet_shared.model import TS, DiscreteModel, ModelError, load_model
 
-__all__ = ["HealthSensitivity", "ModelBank", "QuasiSteadyTable", "default_envelope_dir",
-           "load_envelope"]
+__all__ = [
+    "DesignValues",
+    "HealthSensitivity",
+    "ModelBank",
+    "QuasiSteadyTable",
+    "default_envelope_dir",
+    "load_envelope",
+    "physical_envelope_dir",
+]
 
 Array = NDArray[np.float64]
 N_GAS = 6  # P2, T2, P3, T3, P4, T4
@@ -42,6 +49,36 @@ N_GAS = 6  # P2, T2, P3, T3, P4, T4
 def default_envelope_dir() -> Path:
     """The shipped envelope data (``turbojet_shared/data/envelope``)."""
     return Path(str(resources.files("turbojet_shared") / "data" / "envelope"))
+
+
+def physical_envelope_dir() -> Path:
+    """The envelope data of the 'clm-physical' engine (``turbojet_shared/data/envelope-physical``:
+    the CLM with a rotor of this engine's size, docs/plant.md "Rotor inertia")."""
+    return Path(str(resources.files("turbojet_shared") / "data" / "envelope-physical"))
+
+
+class _DesignSMC(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+    phi: float | None = Field(default=None, lt=0.0)
+
+
+class DesignValues(BaseModel):
+    """``design.toml`` of an envelope folder: ECU design values tuned for that engine, used
+    where the ECU config keeps its defaults (optional; the shipped light-rotor folder has none)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+    smc: _DesignSMC = _DesignSMC()
+
+    @classmethod
+    def load(cls, folder: str | Path | None = None) -> DesignValues:
+        d = Path(folder) if folder is not None else default_envelope_dir()
+        p = d / "design.toml"
+        if not p.is_file():
+            return cls()
+        try:
+            return cls.model_validate(tomllib.loads(p.read_text(encoding="utf-8")))
+        except (tomllib.TOMLDecodeError, ValidationError) as exc:
+            raise ModelError(f"invalid design values {p}: {exc}") from None
 
 
 class ModelBank:

@@ -27,7 +27,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("envelope", help="steady states of the component-level model, idle to max",
                        description=__doc__.split("\n\n")[2],
                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    p.add_argument("--plant-model", choices=("clm",), default="clm",
+    p.add_argument("--plant-model", choices=("clm", "clm-physical"), default="clm",
                    help="the model whose steady states are listed")
     p.add_argument("--rpm", type=parse_grid, default="19000:29000:500", metavar="R1:R2:STEP",
                    help="speeds of the steady states")
@@ -83,7 +83,8 @@ def run(args: argparse.Namespace) -> int:
 
     speeds = args.rpm if isinstance(args.rpm, list) else parse_grid(args.rpm)
     try:
-        rows = envelope_rows(load_clm(), speeds)
+        rows = envelope_rows(load_clm(rotor="physical" if args.plant_model == "clm-physical"
+                                      else "design"), speeds)
     except ClmError as exc:
         raise ModelError(f"envelope: {exc}") from None
     args.out.mkdir(parents=True, exist_ok=True)

@@ -46,7 +46,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         description=__doc__.split("\n\n")[2],
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
-    p.add_argument("--plant-model", choices=("clm",), default="clm",
+    p.add_argument("--plant-model", choices=("clm", "clm-physical"), default="clm",
                    help="the nonlinear model to linearize")
     where = p.add_mutually_exclusive_group(required=True)
     where.add_argument("--rpm", type=positive_float_arg,
@@ -276,7 +276,7 @@ def run(args: argparse.Namespace) -> int:
     from plant_sim.clm import ClmError, load_clm
     from turbojet_shared.model import ModelError, load_engine_data, load_model
 
-    clm = load_clm()
+    clm = load_clm(rotor="physical" if args.plant_model == "clm-physical" else "design")
     data = load_engine_data()
     fuel = data.fuel.model_dump()
     speeds = [args.rpm] if args.rpm is not None else args.grid

@@ -43,10 +43,11 @@ def add_plant_options(p: argparse.ArgumentParser) -> None:
     """The plant's truth model, configured apart from the ECU's (simulate and run)."""
     from turbojet_shared.cliargs import add_hardware_options
 
-    p.add_argument("--plant-model", default="linear", metavar="linear|clm|TOML",
+    p.add_argument("--plant-model", default="linear", metavar="linear|clm|clm-physical|TOML",
                    help="the plant's truth model: 'linear' (the ECU's design model, default), "
                    "'clm' (the nonlinear component-level model, trimmed at the scenario's first "
-                   "reference speed) or an engine TOML (linear)")
+                   "reference speed), 'clm-physical' (the same with a rotor of this engine's "
+                   "size; the ECU gets its on-board model) or an engine TOML (linear)")
     p.add_argument("--plant-b-scale", type=positive_float_arg, default=1.0, metavar="X",
                    help="fuel-path gain of the plant (default 1): linear, B and D times X; clm, "
                    "the fuel reaching the burner times X")

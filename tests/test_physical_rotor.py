@@ -1,0 +1,69 @@
+"""The physical rotor (issue 25 item 5): the CLM with a rotor of this engine's size, its own
+envelope data and design values, paired with the ECU by the rig."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from ecu.config import EcuConfig
+from ecu.core import EcuCore
+from plant_sim.build import PlantOptions
+from plant_sim.clm import ClmError, load_clm
+from turbojet.commands.linearize import engine_file_dict
+from turbojet.metrics import compute_metrics
+from turbojet.runs import offline_run
+from turbojet.sim import told_hardware
+from turbojet_shared.envelope import DesignValues, ModelBank, physical_envelope_dir
+from turbojet_shared.model import load_engine_data, load_model
+from turbojet_shared.scenario import Fault, Reference, Scenario
+
+
+def test_the_physical_rotor_is_eight_times_heavier_and_its_data_are_its_own():
+    light, heavy = load_clm(), load_clm(rotor="physical")
+    assert heavy.cfg.rotor.inertia == pytest.approx(8.0 * light.cfg.rotor.inertia, rel=1e-3)
+    # the shipped folder is what `turbojet linearize --plant-model clm-physical` writes
+    lp = heavy.linearize(27000.0)
+    shipped = load_model(physical_envelope_dir() / "linear_27000.toml")
+    fresh = engine_file_dict(lp, "x", load_engine_data().fuel.model_dump())
+    assert np.allclose(np.array(fresh["A"]), shipped.A, rtol=1e-9, atol=1e-12)
+    pole = max(np.linalg.eigvals(shipped.A).real)
+    assert pole == pytest.approx(-2.6, abs=0.05)  # the light rotor's: -20.8
+    assert ModelBank.load(physical_envelope_dir()).rpm.size == 31
+    with pytest.raises(ClmError, match="unknown rotor"):
+        load_clm(rotor="feather")
+
+
+def test_the_rig_gives_the_ecu_that_engines_data_and_its_tuning():
+    sc = Scenario(name="x", duration_s=1.0, reference=Reference(rpm=[(0.0, 27000.0)]))
+    cfg = told_hardware(EcuConfig(ecu_model="envelope"), PlantOptions(model="clm-physical"), sc)
+    assert cfg.envelope_dir == str(physical_envelope_dir())
+    assert told_hardware(EcuConfig(ecu_model="envelope"), PlantOptions(model="clm"),
+                         sc).envelope_dir is None
+    phi = DesignValues.load(physical_envelope_dir()).smc.phi
+    assert phi == pytest.approx(-5.64)
+    core = EcuCore(load_model().discretize(0.01), sc.reference, cfg)
+    assert core.config.smc.phi == pytest.approx(phi)  # the folder's, the config kept the default
+    mine = cfg.model_copy(update={"smc": cfg.smc.model_copy(update={"phi": -9.0})})
+    assert EcuCore(load_model().discretize(0.01), sc.reference, mine).config.smc.phi == -9.0
+    assert DesignValues.load().smc.phi is None  # the light rotor's folder has none
+
+
+def test_on_the_physical_rotor_the_smc_accommodates_smoothly_and_far_better_than_the_pi():
+    """A 35 % loss at 27 000 rpm (measured, seed 1): SMC-FTC peak 80 rpm against the paper's PI
+    1 902 -- 0.04, where the light rotor gives 0.31 -- with a smooth fuel command (std of its
+    second difference 0.27 g/s; 2.6 at the light rotor's reaching rate, which chattered and
+    named T4 noisy) and no false alarm."""
+    sc = Scenario(name="h", duration_s=9.0, seed=1, reference=Reference(rpm=[(0.0, 27000.0)]),
+                  faults=[Fault(target="actuator", kind="loss", onset_s=5.0, magnitude=0.35)])
+    peaks = {}
+    for ctl in ("smc", "pi"):
+        c = offline_run(sc, EcuConfig(ecu_model="envelope", controller=ctl), seed=1,
+                        plant=PlantOptions(model="clm-physical"))
+        w = (c["t"] >= 5.0) & (c["t"] < 8.0)
+        peaks[ctl] = float(np.max(np.abs(c["rpm_true"][w] - 27000.0)))
+        m = compute_metrics(c, scenario="h", seed=1, faults=list(sc.faults), method="glr")
+        assert m["false_alarms"] == 0 and m["faults"][0]["detected"]
+        u = c["fuel_cmd"][100:500]
+        assert np.std(u[2:] - 2 * u[1:-1] + u[:-2]) < 1.0
+    assert peaks["smc"] < 0.1 * peaks["pi"]
