@@ -170,9 +170,11 @@ def _entries(sc: Scenario, cols: dict, m: dict, method: str, truth: dict) -> lis
 
 
 def evaluate_run(seed: int, method: str = "glr", profile: str = "mixed",
-                 duration_s: float = 60.0, ecu: dict | None = None) -> dict:
+                 duration_s: float = 60.0, ecu: dict | None = None,
+                 plant_model: str = "clm") -> dict:
     """Generate seed's scenario, run it on the CLM with ``method``, and measure it (module
-    docstring); ``ecu``: EcuConfig fields over the defaults (``--ecu-config``). A run that
+    docstring); ``ecu``: EcuConfig fields over the defaults (``--ecu-config``);
+    ``plant_model``: "clm" or "clm-physical" (``--plant-model``). A run that
     raises returns its error instead of the measurements."""
     t0 = time.perf_counter()
     res: dict = {"seed": seed, "method": method, "profile": profile, "duration_s": duration_s}
@@ -182,7 +184,7 @@ def evaluate_run(seed: int, method: str = "glr", profile: str = "mixed",
         res["description"] = sc.description
         cfg = EcuConfig.model_validate({**(ecu or {}), "sensor_fd": method,
                                         "ecu_model": "envelope"})
-        cols = offline_run(sc, cfg, seed=sc.seed, plant=PlantOptions(model="clm"))
+        cols = offline_run(sc, cfg, seed=sc.seed, plant=PlantOptions(model=plant_model))
         m = compute_metrics(cols, scenario=sc.name, seed=sc.seed, faults=list(sc.faults),
                             method=method)
         n = len(cols["t"])
@@ -300,6 +302,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", type=Path, default=None, help="write every result as JSON")
     ap.add_argument("--ecu-config", type=Path, default=None,
                     help="a JSON file of EcuConfig fields over the defaults (a variant to compare)")
+    ap.add_argument("--plant-model", default="clm", choices=("clm", "clm-physical"),
+                    help="the CLM's rotor: the light one or the physical one")
     a = ap.parse_args(argv)
     ecu = None
     if a.ecu_config is not None:
@@ -314,7 +318,8 @@ def main(argv: list[str] | None = None) -> int:
     results: list[dict] = []
     try:
         with ProcessPoolExecutor(max_workers=max(1, a.workers)) as pool:
-            futs = {pool.submit(evaluate_run, s, fd, a.profile, a.duration, ecu): (s, fd)
+            futs = {pool.submit(evaluate_run, s, fd, a.profile, a.duration, ecu,
+                                a.plant_model): (s, fd)
                     for s, fd in jobs}
             for i, fut in enumerate(as_completed(futs), 1):
                 s, fd = futs[fut]

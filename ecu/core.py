@@ -16,7 +16,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.stats import chi2
 
-from ecu.config import EcuConfig, ReadingConfig, SMCConfig
+from ecu.config import EcuConfig, PIConfig, ReadingConfig, SMCConfig
 from ecu.control.pi import PIController
 from ecu.control.smc import IntegralSMC
 from ecu.fd.actuator import ActuatorFD
@@ -97,10 +97,15 @@ def make_reading(noise: NDArray[np.float64], rc: ReadingConfig, ts: float) -> Re
 
 def with_design_values(config: EcuConfig, design: DesignValues) -> EcuConfig:
     """The envelope folder's design values (``design.toml``) where ``config`` keeps the
-    default: an engine of its own tuning (the physical rotor's SMC reaching rate)."""
+    default: an engine of its own tuning (the physical rotor's SMC reaching rate and PI
+    gains)."""
     phi = design.smc.phi
     if phi is not None and config.smc.phi == SMCConfig.model_fields["phi"].default:
-        return config.model_copy(update={"smc": config.smc.model_copy(update={"phi": phi})})
+        config = config.model_copy(update={"smc": config.smc.model_copy(update={"phi": phi})})
+    pi = {k: v for k, v in design.pi.model_dump().items()
+          if v is not None and getattr(config.pi, k) == PIConfig.model_fields[k].default}
+    if pi:
+        config = config.model_copy(update={"pi": config.pi.model_copy(update=pi)})
     return config
 
 

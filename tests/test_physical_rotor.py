@@ -46,24 +46,31 @@ def test_the_rig_gives_the_ecu_that_engines_data_and_its_tuning():
     assert core.config.smc.phi == pytest.approx(phi)  # the folder's, the config kept the default
     mine = cfg.model_copy(update={"smc": cfg.smc.model_copy(update={"phi": -9.0})})
     assert EcuCore(load_model().discretize(0.01), sc.reference, mine).config.smc.phi == -9.0
+    assert (core.config.pi.kp, core.config.pi.ki) == (0.064, 0.16)  # x 8: same bandwidth
     assert DesignValues.load().smc.phi is None  # the light rotor's folder has none
 
 
-def test_on_the_physical_rotor_the_smc_accommodates_smoothly_and_far_better_than_the_pi():
-    """A 35 % loss at 27 000 rpm (measured, seed 1): SMC-FTC peak 80 rpm against the paper's PI
-    1 902 -- 0.04, where the light rotor gives 0.31 -- with a smooth fuel command (std of its
-    second difference 0.27 g/s; 2.6 at the light rotor's reaching rate, which chattered and
-    named T4 noisy) and no false alarm."""
+def test_on_the_physical_rotor_the_smc_accommodates_smoothly_and_beats_a_tuned_pi():
+    """A 35 % loss at 27 000 rpm (measured, seed 1): SMC-FTC peak 80 rpm, no false alarm, a
+    smooth fuel command (std of its second difference 0.27 g/s; 2.6 at the light rotor's
+    reaching rate, which chattered and named T4 noisy). The PI tuned for this rotor (design.toml,
+    same nominal bandwidth) peaks at 565 rpm (0.14; the light rotor's pair gives 0.31); the
+    paper's untuned gains at 1 902 (0.04)."""
     sc = Scenario(name="h", duration_s=9.0, seed=1, reference=Reference(rpm=[(0.0, 27000.0)]),
                   faults=[Fault(target="actuator", kind="loss", onset_s=5.0, magnitude=0.35)])
     peaks = {}
-    for ctl in ("smc", "pi"):
-        c = offline_run(sc, EcuConfig(ecu_model="envelope", controller=ctl), seed=1,
+    for name, cfg in (("smc", {}), ("pi", {"controller": "pi"}),
+                      # a value equal to the default is taken as unset (the folder's design
+                      # values apply): the paper's kp to 1e-7, and its ki at 0.02 over it
+                      ("paper-pi", {"controller": "pi", "pi": {"kp": 0.0080001, "ki": 0.0200001}})):
+        c = offline_run(sc, EcuConfig(ecu_model="envelope", **cfg), seed=1,
                         plant=PlantOptions(model="clm-physical"))
         w = (c["t"] >= 5.0) & (c["t"] < 8.0)
-        peaks[ctl] = float(np.max(np.abs(c["rpm_true"][w] - 27000.0)))
+        peaks[name] = float(np.max(np.abs(c["rpm_true"][w] - 27000.0)))
         m = compute_metrics(c, scenario="h", seed=1, faults=list(sc.faults), method="glr")
-        assert m["false_alarms"] == 0 and m["faults"][0]["detected"]
-        u = c["fuel_cmd"][100:500]
-        assert np.std(u[2:] - 2 * u[1:-1] + u[:-2]) < 1.0
-    assert peaks["smc"] < 0.1 * peaks["pi"]
+        assert m["faults"][0]["detected"]
+        if name == "smc":
+            assert m["false_alarms"] == 0
+            u = c["fuel_cmd"][100:500]
+            assert np.std(u[2:] - 2 * u[1:-1] + u[:-2]) < 1.0
+    assert peaks["smc"] < 0.3 * peaks["pi"] and peaks["pi"] < 0.5 * peaks["paper-pi"]

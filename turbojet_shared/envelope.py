@@ -62,12 +62,19 @@ class _DesignSMC(BaseModel):
     phi: float | None = Field(default=None, lt=0.0)
 
 
+class _DesignPI(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+    kp: float | None = Field(default=None, ge=0.0)
+    ki: float | None = Field(default=None, ge=0.0)
+
+
 class DesignValues(BaseModel):
     """``design.toml`` of an envelope folder: ECU design values tuned for that engine, used
     where the ECU config keeps its defaults (optional; the shipped light-rotor folder has none)."""
 
     model_config = ConfigDict(extra="forbid", frozen=True)
     smc: _DesignSMC = _DesignSMC()
+    pi: _DesignPI = _DesignPI()
 
     @classmethod
     def load(cls, folder: str | Path | None = None) -> DesignValues:
