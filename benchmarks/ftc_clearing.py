@@ -13,7 +13,8 @@ loss at 5 s and cleared at 11 s (18 s in all). Per run: the peak |true RPM - ref
 (the reference beyond what the protected fuel holds: there the peak says nothing about FTC)
 and the speed held then; after the clear the true T4 peak, its longest excursion above the
 steady limit, the smallest surge margin over the whole run, and whether every limit's
-allowance held (``turbojet.metrics.protection_metrics``); and for the SMC the re-adaptation
+allowance held (``turbojet.metrics.protection_metrics``) -- or, when the combustor blew out
+(a loss that takes the fuel-air ratio below the lean limit), when; and for the SMC the re-adaptation
 time of the loss estimate: the first time after the clear from which |beta_hat| stays below
 0.05.
 """
@@ -66,6 +67,8 @@ def one(job: dict) -> dict:
     verdict = protection_metrics(tr, load_limits(job["limits"]).summary())["per_limit"]
     after = {k: v[t >= CLEAR_S] for k, v in tr.items()}
     t4_after = protection_metrics(after, load_limits(job["limits"]).summary())["per_limit"]
+    flags = np.nan_to_num(tr["engine_flags"]).astype(int) & 2  # plant_sim EngineFlags.FLAMEOUT
+    out = np.flatnonzero(flags)
     beta = tr["beta_hat"]
     readapt = None
     if job["controller"] == "smc":
@@ -80,8 +83,11 @@ def one(job: dict) -> dict:
             "t4_peak_after_clear": t4_after["t4"]["peak"],
             "t4_longest_above_steady_s": t4_after["t4"]["longest_above_steady_s"],
             "kp_min": verdict["surge"]["min"],
-            "limits_held": bool(verdict["rpm"]["allowance_held"]
-                                and verdict["t4"]["allowance_held"] and verdict["surge"]["held"]),
+            # a combustor that blew out holds every limit and accommodates nothing: no verdict
+            "flameout_s": round(float(t[out[0]]), 2) if out.size else None,
+            "limits_held": (None if out.size else
+                            bool(verdict["rpm"]["allowance_held"]
+                                 and verdict["t4"]["allowance_held"] and verdict["surge"]["held"])),
             "readapt_s": readapt}
 
 
@@ -110,13 +116,17 @@ def main() -> int:
         for r in ex.map(one, jobs):
             rows.append(r)
             sat = f"yes ({r['held_rpm']:.0f})" if r["saturated"] else ""
+            fo = r["flameout_s"]
+            verdict = (f"FLAMEOUT {fo:.2f} s" if fo is not None
+                       else "yes" if r["limits_held"] else "NO")
             print(f"| {r['controller']} | {r['rpm']:.0f} | {r['loss']:.0%} | {r['b_scale']:g} | "
                   f"{r['seed']} | {r['onset_peak_rpm']:.0f} | {r['clear_peak_rpm']:.0f} | {sat} | "
                   f"{r['t4_peak_after_clear']:.0f} ({r['t4_longest_above_steady_s']:.2f} s) | "
-                  f"{r['kp_min']:.3f} | {'yes' if r['limits_held'] else 'NO'} | "
+                  f"{r['kp_min']:.3f} | {verdict} | "
                   f"{'' if r['readapt_s'] is None else r['readapt_s']} |", flush=True)
-    held = sum(r["limits_held"] for r in rows)
-    print(f"\nlimits held in {held} of {len(rows)} runs")
+    held = sum(bool(r["limits_held"]) for r in rows)
+    lit = sum(r["flameout_s"] is None for r in rows)
+    print(f"\nlimits held in {held} of the {lit} runs that stayed lit ({len(rows) - lit} blew out)")
     if args.json is not None:
         args.json.write_text(json.dumps(rows, indent=1))
     return 0
