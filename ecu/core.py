@@ -299,8 +299,12 @@ class EcuCore:
         one batched step of the estimators.
         """
         fo = self.flameout
-        if fo is not None and fo.check(y):
-            return self._flamed_out(t, u_applied)
+        if fo is not None:
+            was = fo.flameout
+            if fo.check(y, trusted=not self._flameout_blind()):
+                return self._flamed_out(y, t, u_applied)
+            if was:  # a false annunciation the engine refuted: control resumes bumpless
+                self._resume_after_flameout(t)
         y_use = self.prepare(y, t, u_applied, commanded)
         if self.schedule.scheduled:
             self._track_rate()
@@ -481,7 +485,30 @@ class EcuCore:
         self._k += 1
         return u, st
 
-    def _flamed_out(self, t: float, u_applied: float | None) -> tuple[float, EcuStatus]:
+    #: the sensors the flameout check reads (RPM, T2, T4)
+    _FLAMEOUT_SENSORS = np.array([0, 2, 4])
+
+    def _flameout_blind(self) -> bool:
+        """The fault diagnosis distrusts a sensor the flameout check reads (failed, isolated,
+        or named stuck or noisy by the reading checks, as of the last tick)."""
+        i = self._FLAMEOUT_SENSORS
+        bad = self.failure.failed[i].any() or self.supervisor.out.sensor_faulty[i].any()
+        return bool(bad or (self.reading is not None and self.reading.faulty[i].any()))
+
+    def _resume_after_flameout(self, t: float) -> None:
+        """Leave a FLAMEOUT the engine refuted: the speed loop restarts bumpless from the fuel
+        now applied (the estimators pick up from their last state)."""
+        self.status.events.append(("flameout_refuted", "burner"))
+        if self._smc is not None:
+            x = self.actuator_fd.x_hat
+            sched = self.schedule
+            x_start = x + sched.x0 - self.smc_model.x0 if sched.scheduled else x
+            self._smc.reset(self._u_prev, x_hat=x_start, rpm_ref=self.reference.at(t))
+        else:
+            self._pi.reset(self._u_prev)
+
+    def _flamed_out(self, y: NDArray[np.float64], t: float,
+                    u_applied: float | None) -> tuple[float, EcuStatus]:
         """The combustor is out (:mod:`ecu.fd.flameout`, latched: no relight): the fuel goes
         to the metering minimum at the slew limit -- no fuel into an unlit combustor beyond
         what the valve cannot shut -- the estimators and the fault diagnosis stop (their model
@@ -501,6 +528,12 @@ class EcuCore:
         st.isolated = Isolated.NONE
         st.act_detected = st.sens_detected = st.saturated = False
         st.sensor_hold = False
+        # nothing estimated stands: no reconstruction, no biases, no loss, no speed to hold
+        st.y_corrected[:] = y
+        st.bias_glr[:] = 0.0
+        st.bias_pam[:] = 0.0
+        st.beta_hat = st.beta_used = 0.0
+        st.achievable_rpm = 0.0
         if self.protection is not None:
             st.limiter = int(Limiter.METERING_MIN)
         if self.valve is not None:
@@ -592,8 +625,14 @@ class EcuCore:
             achievable = min(achievable, rpm_est)
         st.achievable_rpm = achievable
         short = st.rpm_ref > st.achievable_rpm + margin
-        self._short = self._short + 1 if short else 0
-        st.saturated = self._short >= self.config.protection.saturated_ticks
+        # debounced both ways: saturated_ticks short to set it, as many not short to clear it
+        # (a speed held near ref - margin by a limit loop flickered tick by tick)
+        n = self.config.protection.saturated_ticks
+        self._short = min(self._short + 1, n) if short else max(self._short - 1, 0)
+        if self._short >= n:
+            st.saturated = True
+        elif self._short == 0:
+            st.saturated = False
 
     def _beta_confirmed(self, dec) -> float:
         """beta_hat once the supervisor confirmed the actuator fault, else 0 (envelope: the

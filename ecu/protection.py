@@ -348,5 +348,8 @@ class LinearProtection(Protection):
 
     def achievable(self, effectiveness: float) -> float:
         g = max(float(effectiveness), 0.05)
+        # not capped at top_rpm: the DC lines put the EGT limit ~300 rpm below where the T4
+        # regulator holds the linear plant, so it would call a reachable speed SATURATED; the
+        # core's held-by-a-limit-loop rule bounds it at the speed actually held
         n = self._rpm0 + self._g_rpm * (g * self.fuel.max - self._u0)
-        return min(max(n, 0.0), self.top_rpm, self.limits.speed.rpm_max)
+        return min(max(n, 0.0), self.limits.speed.rpm_max)

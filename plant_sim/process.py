@@ -167,7 +167,8 @@ class PlantLoop:
         for flag in EngineFlags:
             if flag and (flag in s.flags) != (flag in self.flags):
                 self.engine_events.append({
-                    "k": self.k, "event": flag.name.lower(), "active": flag in s.flags,
+                    # "flag", not "event": structlog's event is the message ("engine_event")
+                    "k": self.k, "flag": flag.name.lower(), "active": flag in s.flags,
                     "rpm": round(float(s.x_true[0]), 1),
                     "surge_margin": round(s.surge_margin, 4), "fuel": s.fuel_effective})
         self.flags = s.flags

@@ -120,3 +120,73 @@ def test_no_flameout_in_the_paper_design_and_none_without_one():
     c = offline_run(sc, EcuConfig(ecu_model="envelope"), seed=1, plant=PlantOptions(model="clm"))
     assert Mode.FLAMEOUT not in set(c["mode"].astype(int))
     assert "flameout" not in compute_metrics(c, scenario="ok", seed=1, faults=[], method="glr")
+
+
+def test_a_distrusted_sensor_is_no_evidence_and_a_refuted_latch_is_left():
+    """Review findings: a T4 the FD distrusts starts no suspicion; the speed a suspicion is
+    measured from is the tick before it, not one from long ago; a latched FLAMEOUT whose engine
+    shows it burns (hot again, the speed not falling) is left."""
+    m = _monitor()
+    m.check(_y(19000.0, 120.0, 640.0))
+    for _ in range(5):
+        assert not m.check(_y(15000.0, 110.0, 50.0), trusted=False) and not m.suspect
+    m = _monitor()
+    m.check(_y(21000.0, 120.0, 640.0))
+    for _ in range(7):  # refuted: cold, speed steady
+        m.check(_y(21000.0, 120.0, 150.0))
+    rpm = 21000.0
+    for _ in range(20):  # a slow decel, warm again
+        rpm -= 5.0
+        m.check(_y(rpm, 120.0, 640.0))
+    seen = [m.check(_y(rpm - 5.0 * k, 120.0, 150.0)) for k in range(1, 4)]
+    assert not any(seen)  # 15 rpm over the suspicion, not 500 since the refutation
+    m = _monitor()
+    m.check(_y(19000.0, 120.0, 640.0))
+    for r in (17000.0, 15000.0, 13000.0):
+        m.check(_y(r, 110.0, 90.0))
+    assert m.flameout
+    for _ in range(14):
+        assert m.check(_y(13000.0, 110.0, 500.0))
+    assert not m.check(_y(13000.0, 110.0, 500.0))  # 15 hot ticks with the speed held
+
+
+def test_a_t4_biased_low_and_failed_is_no_flameout_on_a_decel():
+    """A review's case: a T4 bias drifting to -30 % (failed by the FD at 8.4 s), then a step
+    from 26 000 to 19 000 rpm: the lit engine's T4 - T2 falls to ~270 K in the decel, 45 K as
+    read, and the speed falls fast -- before, a FLAMEOUT was declared on the burning engine and
+    the fuel cut to the minimum (8 000 rpm at the end). The FD distrusts T4: no FLAMEOUT."""
+    sc = Scenario(name="t4low", duration_s=16.0, seed=1,
+                  reference=Reference(rpm=[(0.0, 26000.0), (12.0, 19000.0)]),
+                  faults=[Fault(target="T4", kind="bias", onset_s=2.0, magnitude=-0.3,
+                                ramp_s=10.0)])
+    c = offline_run(sc, EcuConfig(ecu_model="envelope"), seed=1, plant=PlantOptions(model="clm"))
+    assert Mode.FLAMEOUT not in set(c["mode"].astype(int))
+    assert abs(np.mean(c["rpm_true"][c["t"] > 15.0]) - 19000.0) < 1500.0
+
+
+def test_the_rig_logs_a_flameout_and_decodes_mode_8(tmp_path):
+    """Both processes on the broker (lockstep): the plant logs the flag change (before, its log
+    call passed 'event' twice and the plant process died at the first engine-flag change); the
+    bus log decodes to FLAMEOUT and metrics.json has the flameout block."""
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    scn = tmp_path / "fo.toml"
+    scn.write_text('name = "fo-rig"\nduration_s = 5.0\nseed = 1\n[reference]\n'
+                   'rpm = [[0.0, 19000.0]]\n[[faults]]\ntarget = "actuator"\nkind = "loss"\n'
+                   'onset_s = 3.0\nmagnitude = 0.7\n')
+    out = tmp_path / "rig"
+    proc = subprocess.run([sys.executable, "-m", "turbojet", "run", "--scenario", str(scn),
+                           "--bus", "remote", "--mode", "lockstep", "--plant-model", "clm",
+                           "--out", str(out)], cwd=Path(__file__).resolve().parents[1],
+                          capture_output=True, text=True, timeout=240, check=False)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["flameout"]["plant_s"] == pytest.approx(3.01)
+    assert 0.0 < m["flameout"]["delay_s"] <= 0.05
+    plant_log = [json.loads(ln) for ln in (out / "plant.log").read_text().splitlines()
+                 if ln.startswith("{")]
+    assert any(e.get("event") == "engine_event" and e.get("flag") == "flameout"
+               for e in plant_log)

@@ -19,9 +19,15 @@ exit is at or below the compressor exit (the CLM's unlit gas path at 27 000 rpm:
   167 = 353 K at the design point). Meanwhile a speed below ``sub_idle_rpm`` still confirms a
   flameout.
 
-Judged on the raw readings (before plausibility or lag completion); a missing T2, T4 or RPM
-sample leaves the state as it was. A thermocouple with a lag of its own delays the suspicion
-(T4 falls with its time constant). Pure: no I/O, no clock.
+Judged on the raw readings (before plausibility or lag completion), and only while the fault
+diagnosis trusts RPM, T2 and T4 (none failed or isolated): a T4 the FD has found reading low is
+no flameout (a review drove a -30 % T4 bias, failed at 8.4 s, to a false FLAMEOUT on a decel:
+a lit engine's T4 - T2 falls to ~270 K there, 45 K with the bias). A missing sample, or a
+distrusted one, leaves the state as it was (a suspicion restarts). The latch is left only if
+the engine shows it burns: T4 - T2 above 2 ``dt_lit`` for 5 ``confirm_ticks`` with the speed
+not falling (a false annunciation; the plant never relights). Not seen: a flameout while the
+FD distrusts one of the three (a stuck T4, a failed RPM) or behind a slow thermocouple (a
+1 s lag delays it ~1.8 s, 3 s past the rundown). Pure: no I/O, no clock.
 """
 
 from __future__ import annotations
@@ -53,18 +59,31 @@ class FlameoutMonitor:
         self._rpm_before = math.nan  # the speed on the last tick before the suspicion
         self._rpm_last = math.nan
         self._refuted = False  # a suspicion the speed did not confirm, T4 - T2 still low
+        self._lit_n = 0  # ticks a latched flameout's engine showed it burns
         #: T4 - T2 says the burner may be out (the caller holds its fault decisions)
         self.suspect = False
         #: the combustor is out (latched)
         self.flameout = False
 
-    def check(self, y: NDArray[np.float64]) -> bool:
-        """Judge this tick's raw reading ``y`` (5,); returns :attr:`flameout`."""
-        if self.flameout:
-            return True
+    def check(self, y: NDArray[np.float64], trusted: bool = True) -> bool:
+        """Judge this tick's raw reading ``y`` (5,); returns :attr:`flameout`. ``trusted``:
+        the fault diagnosis has not failed or isolated RPM, T2 or T4 -- a reading it judges
+        faulty is no evidence of a flameout (nor of a relight), so the check then waits."""
         rpm, t2, t4 = float(y[_RPM]), float(y[_T2]), float(y[_T4])
-        if not (math.isfinite(t2) and math.isfinite(t4)):
-            return False
+        if not (trusted and math.isfinite(t2) and math.isfinite(t4)):
+            self._n, self.suspect, self._lit_n = 0, False, 0
+            return self.flameout
+        rpm_last = self._rpm_last
+        if math.isfinite(rpm):
+            self._rpm_last = rpm
+        if self.flameout:  # latched -- unless the engine shows it burns after all (a false
+            # annunciation): hot again for confirm_ticks and the speed not falling
+            hot = t4 - t2 > 2.0 * self.dt_lit and not (math.isfinite(rpm_last)
+                                                        and rpm < rpm_last - self.drop_rpm)
+            self._lit_n = self._lit_n + 1 if hot else 0
+            if self._lit_n >= 5 * self.confirm:
+                self.flameout, self._lit_n, self._n = False, 0, 0
+            return self.flameout
         cold = t4 - t2 < self.dt_lit
         if self._refuted:
             self._refuted = cold
@@ -73,13 +92,11 @@ class FlameoutMonitor:
             return self.flameout
         if cold:
             if self._n == 0:
-                self._rpm_before = self._rpm_last
+                self._rpm_before = rpm_last
             self._n += 1
         else:
             self._n = 0
         self.suspect = self._n > 0
-        if math.isfinite(rpm):
-            self._rpm_last = rpm
         if self._n >= self.confirm and math.isfinite(rpm):
             fell = math.isfinite(self._rpm_before) and rpm < self._rpm_before - self.drop_rpm
             if fell or rpm < self.sub_idle_rpm:
