@@ -611,7 +611,8 @@ class EcuCore:
         last 50 ticks) while the speed stands (estimated rate below ``health.steady_rate_rpm_s``)
         short of the reference also bounds it, at the speed it holds: the protection's tables
         are the healthy engine's, and a worn one reaches its EGT limit sooner (27 850 rpm for
-        3 % wear where the table says 29 690)."""
+        3 % wear where the table says 29 690). Not while the valve has failed: then the valve,
+        not a limit, keeps the speed short (ACTUATOR_DETECTED)."""
         achievable = self.protection.achievable(effectiveness)
         holding = st.limiter in _UPPER_LOOPS
         self._held_n += int(holding) - int(self._held_ring[self._held_i])
@@ -619,7 +620,7 @@ class EcuCore:
         self._held_i = (self._held_i + 1) % self._held_ring.size
         margin = self.config.protection.saturated_margin_rpm
         rpm_est = float(self.schedule.x0[0] + self.actuator_fd.x_hat[0])
-        if (self._held_n >= 0.2 * self._held_ring.size
+        if (self._held_n >= 0.2 * self._held_ring.size and not self._valve_failed
                 and abs(self._rpm_rate) < self.config.health.steady_rate_rpm_s
                 and rpm_est < st.rpm_ref - margin):
             achievable = min(achievable, rpm_est)
