@@ -299,13 +299,15 @@ class EcuCore:
         one batched step of the estimators.
         """
         fo = self.flameout
+        refuted = False
         if fo is not None:
             was = fo.flameout
             if fo.check(y, trusted=not self._flameout_blind()):
                 return self._flamed_out(y, t, u_applied)
-            if was:  # a false annunciation the engine refuted: control resumes bumpless
-                self._resume_after_flameout(t)
+            refuted = was  # a false annunciation the engine refuted
         y_use = self.prepare(y, t, u_applied, commanded)
+        if refuted:  # control resumes bumpless (after prepare: the tick's events and fuel)
+            self._resume_after_flameout(t)
         if self.schedule.scheduled:
             self._track_rate()
         if self.components is not None:
@@ -329,12 +331,7 @@ class EcuCore:
         """Phase 1 of :meth:`step`: plausibility, the frame, and the estimators' inputs
         (``_y_fd``, ``_y_glr``, ``_y_dev``, ``_u_prev``, ``_u_in``, ``_du_eff``); returns the
         measurement as used (lag-completed, implausible samples substituted)."""
-        st = self.status
-        st.events.clear()
-        st.k, st.t = self._k, t
-        st.rpm_ref = self.reference.at(t)
-        if u_applied is not None and np.isfinite(u_applied):
-            self._u_prev = float(u_applied)
+        st = self._begin_tick(t, u_applied)
         if self.valve is not None:  # the servo error: is the applied fuel one we commanded?
             self._valve_failed, was = self.valve.check(u_applied if commanded else None)
             if self._valve_failed != was:
@@ -485,6 +482,16 @@ class EcuCore:
         self._k += 1
         return u, st
 
+    def _begin_tick(self, t: float, u_applied: float | None) -> EcuStatus:
+        """The tick's status record, cleared of last tick's events, and the applied fuel."""
+        st = self.status
+        st.events.clear()
+        st.k, st.t = self._k, t
+        st.rpm_ref = self.reference.at(t)
+        if u_applied is not None and np.isfinite(u_applied):
+            self._u_prev = float(u_applied)
+        return st
+
     #: the sensors the flameout check reads (RPM, T2, T4)
     _FLAMEOUT_SENSORS = np.array([0, 2, 4])
 
@@ -514,12 +521,7 @@ class EcuCore:
         what the valve cannot shut -- the estimators and the fault diagnosis stop (their model
         is of a burning engine: every residual now is the flameout's, none a fault's), and the
         status says FLAMEOUT, nothing isolated."""
-        st = self.status
-        st.events.clear()
-        st.k, st.t = self._k, t
-        st.rpm_ref = self.reference.at(t)
-        if u_applied is not None and np.isfinite(u_applied):
-            self._u_prev = float(u_applied)
+        st = self._begin_tick(t, u_applied)
         if st.mode != Mode.FLAMEOUT:
             st.events.append(("flameout", "burner"))
         u = self._limit(self.model.fuel.min)

@@ -190,3 +190,34 @@ def test_the_rig_logs_a_flameout_and_decodes_mode_8(tmp_path):
                  if ln.startswith("{")]
     assert any(e.get("event") == "engine_event" and e.get("flag") == "flameout"
                for e in plant_log)
+
+
+def test_a_refuted_flameout_resumes_control_and_says_so(monkeypatch):
+    """The core's side of the latch's exit: a FLAMEOUT forced on a burning engine (the monitor
+    told so directly) is left when T4 - T2 stays hot with the speed held; the event says it and
+    the speed loop takes the engine back to its reference."""
+    from ecu.core import EcuCore
+    from turbojet.sim import run_closed_loop
+
+    cores: list[EcuCore] = []
+    orig = EcuCore.__init__
+
+    def grab(self, *a, **kw):
+        orig(self, *a, **kw)
+        cores.append(self)
+
+    monkeypatch.setattr(EcuCore, "__init__", grab)
+    events = []
+
+    def on_tick(k, st):
+        if k == 200:
+            cores[0].flameout.flameout = True  # a false annunciation
+        events.extend(e for e in st.events if e[0].startswith("flameout"))
+
+    sc = Scenario(name="r", duration_s=6.0, seed=1, reference=Reference(rpm=[(0.0, 19000.0)]))
+    tr = run_closed_loop(sc, EcuConfig(ecu_model="envelope"), plant=PlantOptions(model="clm"),
+                         on_tick=on_tick).as_dict()
+    assert ("flameout", "burner") in events and ("flameout_refuted", "burner") in events
+    fo = np.flatnonzero(tr["mode"] == Mode.FLAMEOUT)
+    assert fo.size and fo.size <= 30  # left within 15 hot ticks (+ the annunciation's)
+    assert abs(np.mean(tr["rpm_true"][tr["t"] > 5.0]) - 19000.0) < 100.0
