@@ -77,7 +77,7 @@ class FlameoutMonitor:
         if math.isfinite(rpm):
             self._rpm_last = rpm
         if self.flameout:  # latched -- unless the engine shows it burns after all (a false
-            # annunciation): hot again for confirm_ticks and the speed not falling
+            # annunciation): hot again for 5 confirm_ticks and the speed not falling
             hot = t4 - t2 > 2.0 * self.dt_lit and not (math.isfinite(rpm_last)
                                                         and rpm < rpm_last - self.drop_rpm)
             self._lit_n = self._lit_n + 1 if hot else 0
