@@ -5,7 +5,8 @@ the SMC-FTC's peak RPM error at most half the PI's? Prints one row per (speed, l
         [--losses 0.2,0.35,0.5] [--seed 1] [--plant-model clm|clm-physical] [--pi KP,KI]
 
 ``--plant-model clm-physical``: the rotor of this engine's size, the ECU on its own envelope
-data (and design values); ``--pi``: other PI gains than the paper's (g/s per rpm, per rpm s).
+data (and design values: its tuned PI); ``--pi``: the PI gains to run instead (g/s per rpm,
+per rpm s; ``--pi 0.008,0.02`` the paper's on either rotor).
 
 The CLM plant with the envelope ECU (protection on), the speed held at the reference, the
 loss at 5 s; the peak is max |true RPM - reference| over the 3 s after the onset. A row where
@@ -54,7 +55,8 @@ def main() -> int:
     ap.add_argument("--losses", default="0.2,0.35,0.5")
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--plant-model", default="clm", choices=("clm", "clm-physical"))
-    ap.add_argument("--pi", default=None, help="KP,KI of the PI baseline (default: the paper's)")
+    ap.add_argument("--pi", default=None, help="KP,KI of the PI baseline (default: the design's -- the paper's on the "
+                    "light rotor, the folder's tuned pair on the physical one)")
     args = ap.parse_args()
     pi = None if args.pi is None else tuple(float(v) for v in args.pi.split(","))
     speeds = [float(x) for x in args.speeds.split(",")]

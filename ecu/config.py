@@ -31,11 +31,18 @@ class _Strict(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
 
-class PIConfig(_Strict):
-    """Paper Sec. 4.1 gains converted from kg/s to g/s (x 1000)."""
+#: the paper's PI gains (Sec. 4.1, converted from kg/s to g/s: x 1000) and the SMC reaching rate
+#: of the shipped design (docs/ftc.md "Design values")
+PAPER_PI_KP, PAPER_PI_KI, DEFAULT_SMC_PHI = 8.0e-3, 2.0e-2, -45.0
 
-    kp: float = Field(default=8.0e-3, ge=0.0, description="g/s per rpm")
-    ki: float = Field(default=2.0e-2, ge=0.0, description="g/s per rpm s")
+
+class PIConfig(_Strict):
+    """PI baseline gains. None (both): the envelope folder's tuned pair (``design.toml``,
+    docs/ftc.md "The physical rotor") if it has one, else the paper's (Sec. 4.1); one given
+    and the other None: the other is the paper's."""
+
+    kp: float | None = Field(default=None, ge=0.0, description="g/s per rpm (None: above)")
+    ki: float | None = Field(default=None, ge=0.0, description="g/s per rpm s (None: above)")
 
 
 class ActuatorFDConfig(_Strict):
@@ -269,7 +276,8 @@ class DynamicsConfig(_Strict):
 class SMCConfig(_Strict):
     """Integral sliding-mode controller (Eq. 28-37, Appendix A); docs/ftc.md for each value."""
 
-    phi: float = Field(default=-45.0, lt=0.0, description="reaching rate of s (rad/s)")
+    phi: float | None = Field(default=None, lt=0.0, description="reaching rate of s (rad/s); "
+                              "None: the envelope folder's design.toml, else -45")
     rho: float = Field(default=1.0, ge=0.0, description="unit-vector gain (g/s)")
     boundary: float = Field(default=100.0, gt=0.0, description="boundary layer width on s")
     q_integral: float = Field(default=1e-2, gt=0.0)

@@ -16,7 +16,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.stats import chi2
 
-from ecu.config import EcuConfig, PIConfig, ReadingConfig, SMCConfig
+from ecu.config import DEFAULT_SMC_PHI, PAPER_PI_KI, PAPER_PI_KP, EcuConfig, ReadingConfig
 from ecu.control.pi import PIController
 from ecu.control.smc import IntegralSMC
 from ecu.fd.actuator import ActuatorFD
@@ -95,18 +95,24 @@ def make_reading(noise: NDArray[np.float64], rc: ReadingConfig, ts: float) -> Re
                           max_baseline=rc.max_baseline)
 
 
-def with_design_values(config: EcuConfig, design: DesignValues) -> EcuConfig:
-    """The envelope folder's design values (``design.toml``) where ``config`` keeps the
-    default: an engine of its own tuning (the physical rotor's SMC reaching rate and PI
-    gains)."""
-    phi = design.smc.phi
-    if phi is not None and config.smc.phi == SMCConfig.model_fields["phi"].default:
-        config = config.model_copy(update={"smc": config.smc.model_copy(update={"phi": phi})})
-    pi = {k: v for k, v in design.pi.model_dump().items()
-          if v is not None and getattr(config.pi, k) == PIConfig.model_fields[k].default}
-    if pi:
-        config = config.model_copy(update={"pi": config.pi.model_copy(update=pi)})
-    return config
+def with_design_values(config: EcuConfig, design: DesignValues | None = None) -> EcuConfig:
+    """``config`` with the controller values it leaves None filled in: from the envelope
+    folder's design values (``design.toml``: an engine of its own tuning, the physical rotor's
+    SMC reaching rate and PI gains) where it has them, else the shipped ones (-45 rad/s, the
+    paper's PI). The PI pair is taken as a unit: the folder's only when both gains are None
+    (its kp and ki are tuned together); one gain given, the other is the paper's."""
+    design = design or DesignValues()
+    update = {}
+    if config.smc.phi is None:
+        phi = DEFAULT_SMC_PHI if design.smc.phi is None else design.smc.phi
+        update["smc"] = config.smc.model_copy(update={"phi": phi})
+    kp, ki = config.pi.kp, config.pi.ki
+    if kp is None and ki is None and design.pi.kp is not None and design.pi.ki is not None:
+        kp, ki = design.pi.kp, design.pi.ki
+    if (kp, ki) != (config.pi.kp, config.pi.ki) or kp is None or ki is None:
+        update["pi"] = config.pi.model_copy(update={
+            "kp": PAPER_PI_KP if kp is None else kp, "ki": PAPER_PI_KI if ki is None else ki})
+    return config.model_copy(update=update) if update else config
 
 
 class EcuCore:
@@ -130,8 +136,9 @@ class EcuCore:
                  failure: SensorFailure | None = None) -> None:
         config = config.resolved()
         rpm0 = reference.at(0.0)
+        config = with_design_values(config, DesignValues.load(config.envelope_dir)
+                                    if config.ecu_model == "envelope" else None)
         if config.ecu_model == "envelope":
-            config = with_design_values(config, DesignValues.load(config.envelope_dir))
             bank, table = load_envelope(config.envelope_dir, model.ts)
             sens = (HealthSensitivity.load(config.envelope_dir) if config.health.components
                     else None)

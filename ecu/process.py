@@ -354,8 +354,11 @@ class EcuProcess:
     def run(self, stop: StopFlag | None = None) -> int:
         stop = stop or StopFlag()
         s = self.settings
+        c = self.core.config  # as the core runs it (the envelope folder's design values in)
         self.log.info("started", mode=s.mode, bus=s.bus, scenario=s.scenario,
-                      controller=s.core.controller, ftc=s.core.ftc, sensor_fd=s.core.sensor_fd,
+                      controller=c.controller, ftc=c.ftc, sensor_fd=c.sensor_fd,
+                      ecu_model=c.ecu_model, envelope_dir=c.envelope_dir, smc_phi=c.smc.phi,
+                      pi_kp=c.pi.kp, pi_ki=c.pi.ki,
                       session=self.session, authenticated=self.authenticated)
         if s.mode == "realtime":
             self.log.info("warmed_up", seconds=round(self.warm_up(), 3))

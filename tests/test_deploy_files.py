@@ -393,6 +393,8 @@ def test_dockerfile_copy_set_builds_the_wheel(tmp_path):
         "turbojet_shared/__init__.py",
         "turbojet_shared/data/engine.toml",
         "turbojet_shared/data/turbojet.dbc",
+        "turbojet_shared/data/envelope-physical/design.toml",
+        "turbojet_shared/data/envelope-physical/quasi_steady.toml",
         "turbojet_shared/data/campaigns/table1.toml",
     ):
         assert needed in names, needed

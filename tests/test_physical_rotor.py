@@ -47,6 +47,16 @@ def test_the_rig_gives_the_ecu_that_engines_data_and_its_tuning():
     mine = cfg.model_copy(update={"smc": cfg.smc.model_copy(update={"phi": -9.0})})
     assert EcuCore(load_model().discretize(0.01), sc.reference, mine).config.smc.phi == -9.0
     assert (core.config.pi.kp, core.config.pi.ki) == (0.064, 0.16)  # x 8: same bandwidth
+    # an explicit choice is kept, even the paper's own values; the PI pair is one unit
+    paper = cfg.model_copy(update={"smc": cfg.smc.model_copy(update={"phi": -45.0}),
+                                   "pi": cfg.pi.model_copy(update={"kp": 0.008, "ki": 0.02})})
+    c2 = EcuCore(load_model().discretize(0.01), sc.reference, paper).config
+    assert (c2.smc.phi, c2.pi.kp, c2.pi.ki) == (-45.0, 0.008, 0.02)
+    half = cfg.model_copy(update={"pi": cfg.pi.model_copy(update={"kp": 0.02})})
+    c3 = EcuCore(load_model().discretize(0.01), sc.reference, half).config
+    assert (c3.pi.kp, c3.pi.ki) == (0.02, 0.02)  # the other gain the paper's, not the folder's
+    light = EcuCore(load_model().discretize(0.01), sc.reference, EcuConfig()).config
+    assert (light.smc.phi, light.pi.kp, light.pi.ki) == (-45.0, 0.008, 0.02)
     assert DesignValues.load().smc.phi is None  # the light rotor's folder has none
 
 
@@ -60,9 +70,7 @@ def test_on_the_physical_rotor_the_smc_accommodates_smoothly_and_beats_a_tuned_p
                   faults=[Fault(target="actuator", kind="loss", onset_s=5.0, magnitude=0.35)])
     peaks = {}
     for name, cfg in (("smc", {}), ("pi", {"controller": "pi"}),
-                      # a value equal to the default is taken as unset (the folder's design
-                      # values apply): the paper's kp to 1e-7, and its ki at 0.02 over it
-                      ("paper-pi", {"controller": "pi", "pi": {"kp": 0.0080001, "ki": 0.0200001}})):
+                      ("paper-pi", {"controller": "pi", "pi": {"kp": 0.008, "ki": 0.02}})):
         c = offline_run(sc, EcuConfig(ecu_model="envelope", **cfg), seed=1,
                         plant=PlantOptions(model="clm-physical"))
         w = (c["t"] >= 5.0) & (c["t"] < 8.0)

@@ -193,8 +193,9 @@ def test_design_rejects_bad_parameters(model):
 
 def test_accepts_config_object(model):
     c = IntegralSMC(model, SMCConfig(), q_integral=1e-2)  # config fields + keyword override
-    assert c.params["phi"] == SMCConfig().phi and c.params["q_integral"] == 1e-2
-    assert c.design.phi_s == pytest.approx(math.exp(SMCConfig().phi * TS))
+    assert c.params["phi"] == -45.0 and c.params["q_integral"] == 1e-2  # phi None: -45
+    assert c.design.phi_s == pytest.approx(math.exp(-45.0 * TS))
+    assert IntegralSMC(model, SMCConfig(phi=-20.0)).params["phi"] == -20.0
 
 
 # -- 2. nominal tracking ------------------------------------------------------------------------

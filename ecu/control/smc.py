@@ -279,7 +279,7 @@ class IntegralSMC:
         p = dict(_DEFAULTS)
         if config is not None:
             for key in _DEFAULTS:
-                if hasattr(config, key):
+                if getattr(config, key, None) is not None:  # None: the default here
                     p[key] = float(getattr(config, key))
         p.update({k: float(v) for k, v in overrides.items()})
         if not 0.0 < p["beta_max"] < 1.0:

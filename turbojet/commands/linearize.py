@@ -305,6 +305,11 @@ def run(args: argparse.Namespace) -> int:
                         "(turbojet_shared/envelope.py)\n"
                         + tomli_w.dumps(health_sensitivity(clm, speeds[::2])))
         written.append(sens)
+    if args.grid is not None and args.plant_model == "clm-physical":
+        print("note: the ECU's design values for this rotor (its SMC reaching rate and PI "
+              "gains) are not written here: copy turbojet_shared/data/envelope-physical/"
+              "design.toml into the folder, or the ECU runs the light rotor's (which chatter "
+              "on this one; docs/ftc.md \"The physical rotor\")")
     if args.rpm is not None:
         print(comparison_table(load_model(written[0]), load_model()))
     for p in written:
