@@ -41,6 +41,7 @@ def one(job: dict) -> dict:
     from ecu.protection import load_limits
     from ecu.status import Mode
     from plant_sim.build import PlantOptions
+    from plant_sim.core import EngineFlags
     from turbojet.metrics import protection_metrics
     from turbojet.sim import run_closed_loop
     from turbojet_shared.scenario import Scenario
@@ -67,7 +68,7 @@ def one(job: dict) -> dict:
     verdict = protection_metrics(tr, load_limits(job["limits"]).summary())["per_limit"]
     after = {k: v[t >= CLEAR_S] for k, v in tr.items()}
     t4_after = protection_metrics(after, load_limits(job["limits"]).summary())["per_limit"]
-    flags = np.nan_to_num(tr["engine_flags"]).astype(int) & 2  # plant_sim EngineFlags.FLAMEOUT
+    flags = np.nan_to_num(tr["engine_flags"]).astype(int) & int(EngineFlags.FLAMEOUT)
     out = np.flatnonzero(flags)
     beta = tr["beta_hat"]
     readapt = None

@@ -265,6 +265,7 @@ class EcuCore:
                                          drop_rpm=fc.drop_rpm, sub_idle_rpm=fc.sub_idle_rpm)
                          if (sched.scheduled if fc.enabled is None else fc.enabled) else None)
         self._nan_y = np.full(model.p, np.nan)
+        self._suspect = False  # this tick: the flameout check suspects the burner is out
         self._held_ring = np.zeros(50, dtype=bool)  # ticks an upper limit loop held the fuel
         self._held_i = 0
         self._held_n = 0
@@ -360,7 +361,7 @@ class EcuCore:
         # judged on the sensor's own reading (a lag's completion is the model's, not the
         # sensor's: its jumps at a loss are no implausible samples)
         self._unused[:] = self.failure.check(y)
-        suspect = self.flameout is not None and self.flameout.suspect
+        self._suspect = suspect = self.flameout is not None and self.flameout.suspect
         if self.reading is not None:  # a frozen reading is not used either (not latched)
             # a burner that may be out is no evidence about the readings (a missing sample)
             self._unused |= self.reading.check(self._nan_y if suspect else y)
@@ -395,8 +396,7 @@ class EcuCore:
         dec = self.supervisor.step(
             self.actuator_fd.d_beta, self.glr.ratio,
             self.mu_ref if self.refine else self.mu_acc, self.pam.d_tau,
-            suppress=(health is not None and health.learning)
-            or (self.flameout is not None and self.flameout.suspect),
+            suppress=(health is not None and health.learning) or self._suspect,
             beta_rel=beta_hat if health is None else health.relative(beta_hat),
             fast=abs(self._rpm_rate) > self.config.health.steady_rate_rpm_s,
         )
@@ -418,7 +418,7 @@ class EcuCore:
                     self._bias_fail_allowed(dec), out=self._bias_chk)
         if self.config.sensor_fd != "glr":
             self._bias_chk *= dec.sensor_faulty
-        if self.flameout is not None and self.flameout.suspect:
+        if self._suspect:
             self._bias_chk[:] = 0.0  # T4 collapsing with the flame is no bias to fail it on
         self.failure.check_bias(self._bias_chk)
         for i in self.failure.newly_failed():
@@ -463,13 +463,8 @@ class EcuCore:
         else:
             # reconfiguration (Eq. 29, 34): beta_hat only once the supervisor confirmed it
             beta_c = beta_now if ftc else 0.0
-            x_smc = self.actuator_fd.x_hat
-            if sched.scheduled:  # its deviation from the SMC's own design point
-                np.add(x_smc, sched.x0, out=self._x_smc)
-                self._x_smc -= self.smc_model.x0
-                x_smc = self._x_smc
             e_r = self._smc.e_r
-            u = self._smc.update(x_smc, rpm_fb, st.rpm_ref, beta_c, bounds)
+            u = self._smc.update(self._smc_state(), rpm_fb, st.rpm_ref, beta_c, bounds)
             if self._valve_failed:  # the command does not reach the engine: no integration
                 self._smc.e_r, self._smc.integrating = e_r, False
             demand = self._smc.demand
@@ -481,13 +476,23 @@ class EcuCore:
             u = u_prev
         if self.protection is not None:
             st.limiter = int(self.protection.judge(demand, u))
-            self._authority(st, 1.0 - beta_now)
+            self._authority(st, 1.0 - beta_now, rpm_est)
         self._fill_status(st, dec, u)
         if self.valve is not None:
             self.valve.command(u)
         self._u_prev = u
         self._k += 1
         return u, st
+
+    def _smc_state(self) -> NDArray[np.float64]:
+        """The SMC's state: the estimate as a deviation from the SMC's own design point (over
+        the envelope the estimate is the scheduled frame's; a view of ``_x_smc`` then)."""
+        x = self.actuator_fd.x_hat
+        if not self.schedule.scheduled:
+            return x
+        np.add(x, self.schedule.x0, out=self._x_smc)
+        self._x_smc -= self.smc_model.x0
+        return self._x_smc
 
     def _begin_tick(self, t: float, u_applied: float | None) -> EcuStatus:
         """The tick's status record, cleared of last tick's events, and the applied fuel."""
@@ -499,13 +504,10 @@ class EcuCore:
             self._u_prev = float(u_applied)
         return st
 
-    #: the sensors the flameout check reads (RPM, T2, T4)
-    _FLAMEOUT_SENSORS = np.array([0, 2, 4])
-
     def _flameout_blind(self) -> bool:
         """The fault diagnosis distrusts a sensor the flameout check reads (failed, isolated,
         or named stuck or noisy by the reading checks, as of the last tick)."""
-        i = self._FLAMEOUT_SENSORS
+        i = FlameoutMonitor.READS
         bad = self.failure.failed[i].any() or self.supervisor.out.sensor_faulty[i].any()
         return bool(bad or (self.reading is not None and self.reading.faulty[i].any()))
 
@@ -514,10 +516,8 @@ class EcuCore:
         now applied (the estimators pick up from their last state)."""
         self.status.events.append(("flameout_refuted", "burner"))
         if self._smc is not None:
-            x = self.actuator_fd.x_hat
-            sched = self.schedule
-            x_start = x + sched.x0 - self.smc_model.x0 if sched.scheduled else x
-            self._smc.reset(self._u_prev, x_hat=x_start, rpm_ref=self.reference.at(t))
+            self._smc.reset(self._u_prev, x_hat=self._smc_state().copy(),
+                            rpm_ref=self.reference.at(t))
         else:
             self._pi.reset(self._u_prev)
 
@@ -612,7 +612,7 @@ class EcuCore:
             ok[0] = False
         return ok
 
-    def _authority(self, st: EcuStatus, effectiveness: float) -> None:
+    def _authority(self, st: EcuStatus, effectiveness: float, rpm_est: float) -> None:
         """SATURATED: the reference is beyond the speed the fuel can hold (the metering limit
         and the accommodation cap at the effectiveness in use, the top of the steady envelope,
         the overspeed limit); ``achievable_rpm`` is that speed (:meth:`Protection.achievable`).
@@ -628,7 +628,6 @@ class EcuCore:
         self._held_ring[self._held_i] = holding
         self._held_i = (self._held_i + 1) % self._held_ring.size
         margin = self.config.protection.saturated_margin_rpm
-        rpm_est = float(self.schedule.x0[0] + self.actuator_fd.x_hat[0])
         if (self._held_n >= 0.2 * self._held_ring.size and not self._valve_failed
                 and abs(self._rpm_rate) < self.config.health.steady_rate_rpm_s
                 and rpm_est < st.rpm_ref - margin):

@@ -192,9 +192,12 @@ class Protection:
         self._t4_0 = np.array(t40)
         self._t4_s = np.array(slope)
         self._idle_fuel = float(table.u_ss[0])  # burner fuel that holds the table's lowest speed
+        self._start_selection()
+
+    def _start_selection(self) -> None:
+        """The min-max selection before its first tick: the metering range, the speed loop."""
         self.limiter = Limiter.SPEED
-        self.lo = fuel.min
-        self.hi = fuel.max
+        self.lo, self.hi = self.fuel.min, self.fuel.max
         self._lo_which = Limiter.METERING_MIN
         self._hi_which = Limiter.METERING_MAX
 
@@ -320,16 +323,8 @@ class LinearProtection(Protection):
             raise ModelError("LinearProtection: the design model's RPM DC gain must be > 0")
         self.accel = None
         self.decel = None
-        # the top of the steady envelope on the DC lines: T4_ss(N) = T4_0 + G_T4 (u_ss(N) - u0)
-        # reaches the steady EGT limit at N0 + G_N (T4_max - T4_0) / G_T4
-        self.top_rpm = self._rpm0 + self._g_rpm * (
-            limits.temperature.t4_max_degC - float(model.y0[4])) / self._g_t4
         self._idle_fuel = model.fuel.min
-        self.limiter = Limiter.SPEED
-        self.lo = self.fuel.min
-        self.hi = self.fuel.max
-        self._lo_which = Limiter.METERING_MIN
-        self._hi_which = Limiter.METERING_MAX
+        self._start_selection()
 
     def steady_fuel(self, rpm: float) -> float:
         # the DC line, never below the metering minimum (it is a line far from N0)
@@ -348,8 +343,8 @@ class LinearProtection(Protection):
 
     def achievable(self, effectiveness: float) -> float:
         g = max(float(effectiveness), 0.05)
-        # not capped at top_rpm: the DC lines put the EGT limit ~300 rpm below where the T4
-        # regulator holds the linear plant, so it would call a reachable speed SATURATED; the
-        # core's held-by-a-limit-loop rule bounds it at the speed actually held
+        # no top of the steady envelope here: the DC lines put the EGT limit (28 818 rpm) ~300
+        # rpm below where the T4 regulator holds the linear plant, so it would call a reachable
+        # speed SATURATED; the core's held-by-a-limit-loop rule bounds it at the speed held
         n = self._rpm0 + self._g_rpm * (g * self.fuel.max - self._u0)
         return min(max(n, 0.0), self.limits.speed.rpm_max)

@@ -11,7 +11,7 @@ import numpy as np
 from pydantic import ValidationError
 
 from ecu.config import EcuConfig
-from plant_sim.build import DEFAULT_PLANT, PlantOptions
+from plant_sim.build import CLM_ROTORS, DEFAULT_PLANT, PlantOptions
 from turbojet.sim import run_closed_loop, run_closed_loop_batch
 from turbojet_shared.cliargs import format_validation_error
 from turbojet_shared.scenario import Scenario, ScenarioError
@@ -38,7 +38,7 @@ def build_config(args: argparse.Namespace) -> EcuConfig:
     base = load_ecu_config(getattr(args, "ecu_config", None))
     update = {"controller": args.controller, "ftc": not args.no_ftc, "sensor_fd": args.sensor_fd}
     ecu_model = getattr(args, "ecu_model", None)
-    if ecu_model is None and getattr(args, "plant_model", "linear") in ("clm", "clm-physical"):
+    if ecu_model is None and getattr(args, "plant_model", "linear") in CLM_ROTORS:
         ecu_model = "envelope"  # a plant over the envelope wants the ECU's envelope models
     if ecu_model is not None:
         update["ecu_model"] = ecu_model

@@ -46,6 +46,9 @@ _RPM, _T2, _T4 = 0, 2, 4
 class FlameoutMonitor:
     """The module docstring's rule on one engine."""
 
+    #: the sensors it reads (indices of y): the ones the fault diagnosis must trust
+    READS = np.array([_RPM, _T2, _T4])
+
     def __init__(self, *, dt_lit: float, confirm_ticks: int, drop_rpm: float,
                  sub_idle_rpm: float) -> None:
         if confirm_ticks < 1:

@@ -38,6 +38,7 @@ from typing import Literal
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from ecu.config import EcuConfig
+from plant_sim.build import CLM_ROTORS, PLANT_MODELS  # the plant's own model names
 from turbojet_shared.cliargs import format_validation_error
 from turbojet_shared.scenario import (
     MAX_BIAS,
@@ -49,7 +50,6 @@ from turbojet_shared.scenario import (
 
 __all__ = ["CampaignSpec", "Grid", "GridPoint", "RunSpec", "batches", "expand", "load_spec"]
 
-PLANT_MODELS = ("linear", "clm", "clm-physical")
 ECU_MODELS = ("paper", "envelope")
 SENSOR_FD = ("glr", "pam")
 CONTROLLERS = ("smc", "pi", "pi-rec")
@@ -210,7 +210,7 @@ def _check_point(p: GridPoint, path: Path) -> None:
     if p.plant_model not in PLANT_MODELS and not Path(p.plant_model).is_file():
         raise ScenarioError(f"campaign spec {path}: grid.plant_model: {p.plant_model!r} is "
                             f"neither one of {', '.join(PLANT_MODELS)} nor an engine TOML file")
-    if p.plant_b_drift != 0.0 and p.plant_model not in ("clm", "clm-physical"):
+    if p.plant_b_drift != 0.0 and p.plant_model not in CLM_ROTORS:
         raise ScenarioError(f"campaign spec {path}: grid.plant_b_drift needs plant_model 'clm' "
                             f"(got drift {p.plant_b_drift} with {p.plant_model!r})")
 

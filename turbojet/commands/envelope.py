@@ -78,13 +78,13 @@ def plot_envelope(rows: list[dict[str, float]], path: Path) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from plant_sim.build import CLM_ROTORS
     from plant_sim.clm import ClmError, load_clm
     from turbojet_shared.model import ModelError
 
     speeds = args.rpm if isinstance(args.rpm, list) else parse_grid(args.rpm)
     try:
-        rows = envelope_rows(load_clm(rotor="physical" if args.plant_model == "clm-physical"
-                                      else "design"), speeds)
+        rows = envelope_rows(load_clm(rotor=CLM_ROTORS[args.plant_model]), speeds)
     except ClmError as exc:
         raise ModelError(f"envelope: {exc}") from None
     args.out.mkdir(parents=True, exist_ok=True)

@@ -273,10 +273,11 @@ def _c(z: complex) -> str:
 def run(args: argparse.Namespace) -> int:
     import tomli_w
 
+    from plant_sim.build import CLM_ROTORS
     from plant_sim.clm import ClmError, load_clm
     from turbojet_shared.model import ModelError, load_engine_data, load_model
 
-    clm = load_clm(rotor="physical" if args.plant_model == "clm-physical" else "design")
+    clm = load_clm(rotor=CLM_ROTORS[args.plant_model])
     data = load_engine_data()
     fuel = data.fuel.model_dump()
     speeds = [args.rpm] if args.rpm is not None else args.grid
