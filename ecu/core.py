@@ -201,6 +201,8 @@ class EcuCore:
         else:
             self.protection = Protection(load_limits(pc.limits_path), sched.table, model.fuel)
         self._short = 0
+        #: the largest healthy effectiveness seen (the accommodation cap's, _healthy)
+        self._healthy_max = 1.0
         self.health = (HealthBaseline(model.ts, learn_s=hc.learn_s, tau_learn_s=hc.tau_learn_s,
                                       tau_s=hc.tau_s, limit=hc.limit)
                        if sched.scheduled else None)
@@ -456,7 +458,7 @@ class EcuCore:
         if self.protection is not None:  # min-max selection: the limit loops' bounds
             rpm_est = float(sched.x0[0] + self.actuator_fd.x_hat[0])
             bounds = self.protection.bounds(rpm_est, float(st.y_corrected[4]), u_prev,
-                                            1.0 - beta_now)
+                                            1.0 - beta_now, self._healthy())
         if self._smc is None:
             u = self._pi.update(st.rpm_ref, rpm_fb, bounds)
             demand = self._pi.demand
@@ -622,7 +624,7 @@ class EcuCore:
         are the healthy engine's, and a worn one reaches its EGT limit sooner (27 850 rpm for
         3 % wear where the table says 29 690). Not while the valve has failed: then the valve,
         not a limit, keeps the speed short (ACTUATOR_DETECTED)."""
-        achievable = self.protection.achievable(effectiveness)
+        achievable = self.protection.achievable(effectiveness, self._healthy_max, rpm_est)
         holding = st.limiter in _UPPER_LOOPS
         self._held_n += int(holding) - int(self._held_ring[self._held_i])
         self._held_ring[self._held_i] = holding
@@ -642,6 +644,19 @@ class EcuCore:
             st.saturated = True
         elif self._short == 0:
             st.saturated = False
+
+    def _healthy(self) -> float:
+        """The effectiveness were a loss to vanish now (the accommodation cap's ``healthy``,
+        :meth:`ecu.protection.Protection.cap`), updated once a tick: the largest 1 - beta_b
+        the learned baseline has shown since its learning ended (envelope: a fuel path that
+        gives more than the design's, b-scale 1.1, is learned as beta_b -0.1), never below 1.
+        Never lower than before, because a baseline that says less reaches the burner may be a
+        loss that came on slowly (it learns up to 30 % without an alarm), which can clear as
+        any other -- and one learned on top of a b-scale-1.1 path would otherwise wipe out the
+        only evidence of it (a review: cleared at 994 degC)."""
+        if self.health is not None and not self.health.learning:
+            self._healthy_max = max(self._healthy_max, 1.0 - self.health.beta_b)
+        return self._healthy_max
 
     def _beta_confirmed(self, dec) -> float:
         """beta_hat once the supervisor confirmed the actuator fault, else 0 (envelope: the

@@ -121,6 +121,22 @@ def test_absurd_samples_fail_the_sensor_for_good_and_the_model_stands_in():
     assert abs(np.mean(err[750:])) < 60.0
 
 
+@pytest.fixture(scope="module")
+def uncapped(tmp_path_factory):
+    """The ECU config with the shipped limits but the accommodation cap off: the FD's own
+    acceptance (issue 9) judges the diagnosis with the loss accommodated at the reference; with
+    the cap a 50 % loss at 29 000 rpm is held at idle instead (docs/ftc.md "Accommodation
+    cap"), a different run -- its run-down is the next test's."""
+    import tomli_w
+
+    from ecu.protection import load_limits
+    d = load_limits().model_dump(exclude_none=True)
+    d["accommodation"]["enabled"] = False
+    path = tmp_path_factory.mktemp("limits") / "limits.toml"
+    path.write_bytes(tomli_w.dumps(d).encode())
+    return EcuConfig(protection={"limits_path": str(path)})
+
+
 @pytest.mark.parametrize("case", [
     fault_case("actuator", 0.2, 19000.0, b_scale=1.1),
     fault_case("actuator", 0.5, 29000.0, during_step=True, b_scale=0.9, sensor_fd="pam"),
@@ -130,9 +146,18 @@ def test_absurd_samples_fail_the_sensor_for_good_and_the_model_stands_in():
     fault_case("T2", -0.02, 29000.0, during_step=True, sensor_fd="pam"),
     fault_case("P4", 0.01, 26500.0, b_scale=1.1),
 ], ids=lambda c: c.label)
-def test_acceptance_subset_faults(case):
-    r = evaluate(case)
+def test_acceptance_subset_faults(case, uncapped):
+    r = evaluate(case, uncapped)
     assert r["ok"], r
+
+
+@pytest.mark.xfail(strict=True, reason="issue 25: the accommodation cap holds a 50 % loss at "
+                   "29 000 rpm at idle; in the 12 krpm run-down PAM names T4 at 7.3 s (b 0.9); "
+                   "on generated scenarios GLR too (fd_generalise seed 1010, T4 at 9.6 s)")
+def test_the_caps_run_down_raises_no_false_alarm():
+    case = fault_case("actuator", 0.5, 29000.0, during_step=True, b_scale=0.9, sensor_fd="pam")
+    r = evaluate(case)
+    assert r["false_alarms"] == 0, r
 
 
 @pytest.mark.parametrize("b,fd", [(0.9, "glr"), (1.1, "pam")])

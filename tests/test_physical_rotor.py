@@ -61,13 +61,14 @@ def test_the_rig_gives_the_ecu_that_engines_data_and_its_tuning():
 
 
 def test_on_the_physical_rotor_the_smc_accommodates_smoothly_and_beats_a_tuned_pi():
-    """A 35 % loss at 27 000 rpm (measured, seed 1): SMC-FTC peak 80 rpm, no false alarm, a
-    smooth fuel command (std of its second difference 0.27 g/s; 2.6 at the light rotor's
-    reaching rate, which chattered and named T4 noisy). The PI tuned for this rotor (design.toml,
-    same nominal bandwidth) peaks at 565 rpm (0.14; the light rotor's pair gives 0.31); the
-    paper's untuned gains at 1 902 (0.04)."""
+    """A 20 % loss at 27 000 rpm (measured, seed 1; inside the accommodation cap's authority
+    there, ~23 %: a 35 % loss is held at ~21 800 rpm by the cap, SMC and PI alike -- docs/ftc.md
+    "Accommodation cap"): SMC-FTC peak 70 rpm, no false alarm, a smooth fuel command (std of
+    its second difference 0.27 g/s; the light rotor's reaching rate chattered and named T4
+    noisy). The PI tuned for this rotor (design.toml, same nominal bandwidth) peaks at 275 rpm
+    (0.25); the paper's untuned gains at 950 (0.07)."""
     sc = Scenario(name="h", duration_s=9.0, seed=1, reference=Reference(rpm=[(0.0, 27000.0)]),
-                  faults=[Fault(target="actuator", kind="loss", onset_s=5.0, magnitude=0.35)])
+                  faults=[Fault(target="actuator", kind="loss", onset_s=5.0, magnitude=0.2)])
     peaks = {}
     for name, cfg in (("smc", {}), ("pi", {"controller": "pi"}),
                       ("paper-pi", {"controller": "pi", "pi": {"kp": 0.008, "ki": 0.02}})):

@@ -22,6 +22,14 @@ def prot():
     return Protection(load_limits(), QuasiSteadyTable.load(), load_engine_data().fuel)
 
 
+@pytest.fixture(scope="module")
+def free(prot):
+    """The same protection without the accommodation cap (limits.toml [accommodation])."""
+    lim = prot.limits
+    return Protection(lim.model_copy(update={"accommodation": lim.accommodation.model_copy(
+        update={"enabled": False})}), prot.table, prot.fuel)
+
+
 def test_schedules_bracket_the_operating_line_with_the_documented_margins(prot):
     t, lim = prot.table, prot.limits
     steady_t4 = np.array([np.interp(1.0, t.ratio, t.gas[i, :, 5]) for i in range(t.rpm.size)])
@@ -44,7 +52,9 @@ def test_schedules_bracket_the_operating_line_with_the_documented_margins(prot):
                                     rel=2e-3)
 
 
-def test_bounds_divide_by_the_effectiveness_so_an_accommodation_is_not_blocked(prot):
+def test_bounds_divide_by_the_effectiveness_so_an_accommodation_is_not_blocked(free):
+    """The schedules themselves (the cap, which does bound an accommodation, is off here)."""
+    prot = free
     t4_line = float(np.interp(27000, prot.table.rpm, prot.table.gas[:, 20, 5]))
     lo1, hi1 = prot.bounds(27000.0, float("nan"), 100.0, 1.0)
     lo2, hi2 = prot.bounds(27000.0, float("nan"), 200.0, 0.5)
@@ -55,6 +65,31 @@ def test_bounds_divide_by_the_effectiveness_so_an_accommodation_is_not_blocked(p
     _, hi3 = prot.bounds(27000.0, 990.0, 200.0, 0.5)
     assert hi3 < hi2
     assert t4_line < 990.0
+
+
+def test_a_hot_t4_wins_over_the_flameout_floor(prot):
+    """The decel floor divides by the believed effectiveness; an estimate gone wrong (beta_hat
+    at its bound, 0.8) makes it 5 x the schedule. A T4 far above its limit says the burner is
+    anything but lean: the ceiling (here the accel schedule at the effectiveness that T4 shows,
+    or the T4 regulator) wins over the floor (measured before: a floor of 250 g/s held an
+    engine at 34 500 rpm and 1 320 degC)."""
+    lo_free, _ = prot.bounds(27000.0, float("nan"), 200.0, 0.2)
+    assert lo_free == pytest.approx(min(5 * prot.schedule(27000.0)[0], prot.fuel.max), rel=1e-6)
+    lo, hi = prot.bounds(27000.0, 1300.0, 200.0, 0.2)
+    assert hi < lo_free and lo == pytest.approx(hi) and hi < 200.0
+    assert prot.judge(250.0, hi) in (Limiter.T4, Limiter.ACCEL)
+    # a normal tick is untouched: the floor stands below the ceiling
+    lo, hi = prot.bounds(27000.0, 800.0, 100.0, 1.0)
+    assert lo == pytest.approx(prot.schedule(27000.0)[0]) and hi > lo
+
+
+def test_the_cap_floor_holds_the_engine_inside_its_table(prot):
+    """The floor is the steady fuel IDLE_MARGIN_RPM above the table's lowest speed, so that a
+    few % of error in the believed effectiveness leaves the engine in the table."""
+    assert prot.idle_rpm == prot.table.rpm[0] + Protection.IDLE_MARGIN_RPM
+    _, hi = prot.bounds(prot.idle_rpm, float("nan"), 200.0, 0.3)
+    assert 0.3 * hi == pytest.approx(prot.steady_fuel(prot.idle_rpm))
+    assert 0.3 * 0.97 * hi > prot.steady_fuel(prot.table.rpm[0])  # 3 % short: still inside
 
 
 def test_the_t4_regulator_and_the_overspeed_regulator_cut_the_fuel(prot):
@@ -113,10 +148,12 @@ def test_big_steps_raise_no_sensor_alarm_with_the_smc():
     assert not np.any(c["sens_detected"])
 
 
-def test_an_unreachable_reference_is_saturated_with_the_achievable_speed():
+def test_an_unreachable_reference_is_saturated_with_the_achievable_speed(tmp_path):
+    """The metering maximum's authority (the accommodation cap off: with it on, a 70 % loss
+    is held at idle, the cap's floor -- docs/ftc.md "Accommodation cap")."""
     sc = Scenario(name="l70", duration_s=12.0, seed=1, reference=Reference(rpm=[(0.0, 28000.0)]),
                   faults=[Fault(target="actuator", kind="loss", onset_s=5.0, magnitude=0.7)])
-    c = run(sc)
+    c = run(sc, protection={"limits_path": str(_uncapped_limits(tmp_path))})
     late = c["t"] > 9.0
     assert np.all(c["mode"][late] == Mode.SATURATED)
     fuel_max = 0.3 * load_engine_data().fuel.max  # what reaches the burner at full stroke
@@ -148,50 +185,142 @@ def test_the_pi_never_claims_an_accommodation_and_integrates_the_raw_rpm():
     assert Mode.SENSOR_RECONSTRUCTED not in set(raw["mode"].astype(int))
 
 
-def _capped(prot, k: float = 1.0) -> Protection:
+def _clear_t4_kp(prot, rpm: float, burner: float) -> tuple[float, float]:
+    """The quasi-steady T4 and K_p at ``rpm`` with ``burner`` g/s, read off the table directly
+    (bilinear: the two grid speeds around rpm, the ratio interpolated on each)."""
+    t = prot.table
+    i = int(np.searchsorted(t.rpm, rpm)) - 1
+    w = (rpm - t.rpm[i]) / (t.rpm[i + 1] - t.rpm[i])
+    out = []
+    for col in (t.gas[:, :, 5], t.surge_margin):
+        a = np.interp(burner / t.u_ss[i], t.ratio, col[i])
+        b = np.interp(burner / t.u_ss[i + 1], t.ratio, col[i + 1])
+        out.append((1 - w) * a + w * b)
+    return out[0], out[1]
+
+
+def test_the_accommodation_cap_bounds_the_valve_by_what_a_vanishing_loss_leaves_safe(prot,
+                                                                                     free):
+    """The cap (on by default in the envelope design): the valve never opens beyond the fuel
+    that, the loss gone, keeps the quasi-steady T4 at the transient allowance less the margin
+    and K_p above its clear margin -- judged here on the table itself, not the schedule."""
     lim = prot.limits
-    return Protection(lim.model_copy(update={"schedules": lim.schedules.model_copy(
-        update={"accommodation_k": k})}), prot.table, prot.fuel)
+    assert prot.capped and lim.accommodation.enabled is None  # shipped: on where the table is
+    t4_clear = lim.temperature.t4_transient_degC - lim.accommodation.t4_margin_degC
+    for rpm in (19000.0, 23000.0, 26800.0, 28000.0):  # 30 %: above the idle floor here
+        _, hi = prot.bounds(rpm, float("nan"), 200.0, 0.7)
+        assert prot.judge(300.0, hi) is Limiter.ACCOMMODATION
+        t4, kp = _clear_t4_kp(prot, rpm, hi)  # the loss vanishes: all of it reaches the burner
+        assert t4 <= t4_clear + 2.0 and kp >= lim.accommodation.surge_margin - 2e-3
+        t4_more, kp_more = _clear_t4_kp(prot, rpm, 1.03 * hi)  # and it is the bound, not less
+        assert t4_more > t4_clear or kp_more < lim.accommodation.surge_margin
+        # a fuel path that gives more than the design (b-scale 1.1, learned as beta -0.1):
+        # the clear brings 1.1 x the valve, so the cap is 1 / 1.1 of it
+        _, hi_b = prot.bounds(rpm, float("nan"), 200.0, 0.7, healthy=1.1)
+        assert hi_b == pytest.approx(hi / 1.1)
+    # a healthy engine: the cap is above the accel schedule, nothing changes
+    _, hi = prot.bounds(27000.0, float("nan"), 100.0, 1.0)
+    assert hi == pytest.approx(prot.schedule(27000.0)[1]) and prot.judge(200.0, hi) is Limiter.ACCEL
+    off = free
+    _, hi_free = off.bounds(27000.0, float("nan"), 200.0, 0.5)
+    assert hi_free == pytest.approx(min(2 * prot.schedule(27000.0)[1], prot.fuel.max))
+    # never below the fuel that holds idle (the floor) at the believed effectiveness ...
+    _, hi = prot.bounds(17500.0, float("nan"), 100.0, 0.5)
+    assert hi == pytest.approx(prot.steady_fuel(prot.idle_rpm) / 0.5)
+    # ... and below idle a regulator towards it, the overspeed regulator's form mirrored
+    gain = lim.speed.overspeed_gain
+    assert prot.floor(16500.0) == pytest.approx(prot.steady_fuel(16500.0) + gain * 500.0)
+    assert prot.floor(18000.0) == pytest.approx(prot.steady_fuel(prot.idle_rpm))
+    # the speed the capped fuel holds (the largest whose steady fuel (1 - beta) x cap reaches)
+    for g in (0.8, 0.75, 0.66):
+        n = prot.achievable(g)
+        assert g * prot.cap(n - 50.0, g) >= prot.steady_fuel(n - 50.0)
+        assert g * prot.cap(n + 50.0, g) < prot.steady_fuel(n + 50.0)
+    assert off.achievable(0.65) == pytest.approx(prot.top_rpm)  # uncapped: where steady T4 = 900
+    assert prot.achievable(0.5) == pytest.approx(prot.idle_rpm, abs=5.0)  # idle, the floor
 
 
-def test_the_accommodation_cap_bounds_the_valve_by_what_a_vanishing_loss_leaves_safe(prot):
-    assert prot.limits.schedules.accommodation_k is None  # shipped: off (docs/ftc.md)
-    cap = _capped(prot)
-    _, acc = cap.schedule(27000.0)
-    _, hi_free = prot.bounds(27000.0, float("nan"), 200.0, 0.5)
-    _, hi = cap.bounds(27000.0, float("nan"), 200.0, 0.5)
-    assert hi_free == pytest.approx(min(2 * acc, prot.fuel.max))  # 1 / (1 - beta) x accel
-    assert hi == pytest.approx(acc) and cap.judge(300.0, hi) is Limiter.ACCOMMODATION
-    _, hi = cap.bounds(27000.0, float("nan"), 100.0, 1.0)  # a healthy engine: nothing changes
-    assert hi == pytest.approx(prot.bounds(27000.0, float("nan"), 100.0, 1.0)[1])
-    # never below the fuel that holds idle at the believed effectiveness
-    _, hi = cap.bounds(16000.0, float("nan"), 100.0, 0.3)
-    assert hi == pytest.approx(max(cap.schedule(16000.0)[1], prot.table.u_ss[0] / 0.3))
-    # the speed the capped fuel holds: the table's, down to idle (measured 25 600 rpm at 25 %;
-    # at 35 % no speed above idle is safe to accommodate under the 900 degC schedule)
-    assert prot.achievable(0.65) == pytest.approx(prot.top_rpm)  # where steady T4 = 900
-    assert 25_000.0 < cap.achievable(0.75) < 26_200.0
-    assert cap.achievable(0.65) == pytest.approx(prot.table.rpm[0])
-    assert cap.achievable(0.3) == pytest.approx(prot.table.rpm[0])
+def test_the_achievable_speed_is_one_the_engine_can_get_to(prot):
+    """Capped, a 35 % loss holds 19-21 800 rpm but not 17 500-18 500 (the clear schedule's
+    ratio dips there): from 17 000 the engine cannot climb through, from above it falls to
+    the band's top, not below it (a review: SATURATED toggled on 52 % of the ticks and the
+    achievable speed jumped between 16 806 and 22 273 with the highest speed anywhere)."""
+    assert prot.achievable(0.65) > 21_000.0  # the highest anywhere
+    assert prot.achievable(0.65, rpm_now=17_000.0) == pytest.approx(prot.idle_rpm, abs=300.0)
+    assert prot.achievable(0.65, rpm_now=21_000.0) == pytest.approx(prot.achievable(0.65))
+    assert prot.achievable(0.65, rpm_now=28_000.0) == pytest.approx(prot.achievable(0.65))
+    for g in (0.8, 0.7, 0.5):  # where the band is one piece, the start does not matter
+        assert {round(prot.achievable(g, rpm_now=r)) for r in (16e3, 21e3, 28e3)} == {
+            round(prot.achievable(g))}
+
+
+def _clear_case(rpm: float, loss: float, *, onset: float = 5.0, health=None,
+                duration: float = 16.0) -> dict:
+    plant = {} if health is None else {"plant": {"health": health}}
+    sc = Scenario.model_validate({
+        "name": "clear", "duration_s": duration, "seed": 1, "reference": {"rpm": [[0.0, rpm]]},
+        "faults": [{"target": "actuator", "kind": "loss", "onset_s": onset, "magnitude": loss},
+                   {"target": "actuator", "kind": "loss", "onset_s": 11.0, "magnitude": 0.0}],
+        **plant})
+    return run(sc)
+
+
+def test_the_cap_knows_a_worn_engine_runs_hot_and_needs_more_fuel():
+    """Found by a review (3 % wear on the compressor's and turbine's efficiencies, and the
+    generator's 3 % corner on four components): the table's clear schedule and floor are the
+    healthy engine's. A 15 % loss at 27 000 rpm cleared at 951 degC (the worn engine 50-100
+    degC hotter than the table, the margin 10); a 30 % loss at 23 000 rpm ran the engine to
+    14 670 rpm, out of the table, and cleared at 1 003 degC. With the measured T4's excess over
+    the table in the clear schedule and a regulator in the floor: 928 degC, and 16 775 rpm at
+    the least (measured)."""
+    summary = load_limits().summary()
+    corner = {"etac": -0.03, "etat": -0.03, "flowc": -0.03, "flowt": 0.03}
+    c = _clear_case(27000.0, 0.15, health=corner)
+    assert protection_metrics(c, summary)["per_limit"]["t4"]["allowance_held"]
+    c = _clear_case(23000.0, 0.30, health={"etac": -0.03, "etat": -0.03})
+    assert np.min(c["rpm_true"]) > 16_000.0  # inside the table
+    # (its clear from idle is 953 degC: 30 % on this worn engine is beyond what idle can hold
+    # safely, the class docs/ftc.md "Accommodation cap" names)
+
+
+def test_a_loss_learned_into_the_baseline_is_still_capped():
+    """Found by a review: a loss that sets in during the baseline's learning (or ramps slowly)
+    is learned as the fuel path's own beta_b (up to 30 %); with healthy = 1 - beta_b the cap
+    stood 43 % too loose and the clear reached 1 054 degC. The cap never takes the healthy
+    path below the design's (healthy >= 1): measured 913 degC."""
+    c = _clear_case(28000.0, 0.30, onset=1.0)
+    assert protection_metrics(c, load_limits().summary())["per_limit"]["t4"]["allowance_held"]
+    assert np.nanmax(c["health_beta"]) > 0.2  # it was learned into the baseline
+
+
+def test_a_loss_learned_on_top_of_a_strong_fuel_path_is_still_capped():
+    """Found by a second review: on a b-scale 1.1 engine (learned beta_b -0.1) a 30 % loss
+    ramped over 40 s is learned into the baseline (beta_b to +0.23) and healthy = max(1, 1 -
+    beta_b) fell to 1, so the clear brought 1.1 x a valve capped for 1.0: 994 degC for a tick.
+    healthy never comes down: measured 913 degC."""
+    sc = Scenario.model_validate({
+        "name": "ramp", "duration_s": 52.0, "seed": 1, "reference": {"rpm": [[0.0, 28000.0]]},
+        "faults": [{"target": "actuator", "kind": "loss", "onset_s": 5.0, "magnitude": 0.3,
+                    "ramp_s": 40.0},
+                   {"target": "actuator", "kind": "loss", "onset_s": 48.0, "magnitude": 0.0}]})
+    c = offline_run(sc, EcuConfig(ecu_model="envelope"), seed=1,
+                    plant=PlantOptions(model="clm", b_scale=1.1))
+    assert np.nanmax(c["health_beta"]) > 0.15  # learned into the baseline, no alarm
+    assert protection_metrics(c, load_limits().summary())["per_limit"]["t4"]["allowance_held"]
 
 
 def test_a_capped_accommodation_stays_inside_the_limits_when_the_loss_clears(tmp_path):
     """Issue 25's case: a 35 % loss at 26.8 krpm that clears. Uncapped the valve stands at
     1 / 0.65 of the steady fuel and the clear overshoots T4 beyond its transient allowance
-    (measured 1 044 degC, as in the issue); capped the engine runs at idle while the loss lasts
-    (SATURATED, the cap has the fuel: no speed above idle is safe to accommodate 35 % under the
-    900 degC schedule) and the clear stays inside the allowance with K_p > 1.1 (measured
-    941 degC for one tick, 1.18)."""
-    text = load_limits().model_dump()
-    text["schedules"]["accommodation_k"] = 1.0
-    path = tmp_path / "limits.toml"
-    path.write_bytes(tomli_w.dumps(text).encode())
+    (measured 1 058 degC); capped (the default) the engine is held where a clear stays inside
+    it while the loss lasts (SATURATED at ~21 800 rpm, the cap has the fuel) and the clear stays
+    inside the allowance with K_p > 1.1 (measured 903 degC for one tick, 1.18)."""
     sc = Scenario(name="clear35", duration_s=16.0, seed=1,
                   reference=Reference(rpm=[(0.0, 26800.0)]),
                   faults=[Fault(target="actuator", kind="loss", onset_s=5.0, magnitude=0.35),
                           Fault(target="actuator", kind="loss", onset_s=11.0, magnitude=0.0)])
-    free = run(sc)
-    capped = run(sc, protection={"limits_path": str(path)})
+    free = run(sc, protection={"limits_path": str(_uncapped_limits(tmp_path))})
+    capped = run(sc)
     after = capped["t"] > 11.0
     summary = load_limits().summary()
     t4_free = protection_metrics({k: v[after] for k, v in free.items()}, summary)["per_limit"]
@@ -202,8 +331,19 @@ def test_a_capped_accommodation_stays_inside_the_limits_when_the_loss_clears(tmp
     held = (capped["t"] > 9.0) & (capped["t"] < 11.0)
     assert np.all(capped["mode"][held] == Mode.SATURATED)
     assert np.all(capped["limiter"][held] == Limiter.ACCOMMODATION)
-    assert np.mean(capped["rpm_true"][held]) < 16_500.0  # idle
+    achievable = np.median(capped["achievable_rpm"][held])
+    assert 20_500.0 < achievable < 23_000.0
+    assert np.mean(capped["rpm_true"][held]) == pytest.approx(achievable, abs=150.0)
     assert np.mean(capped["rpm_true"][capped["t"] > 15.0]) == pytest.approx(26800.0, abs=60.0)
+
+
+def _uncapped_limits(folder):
+    """A copy of the shipped limits.toml with the cap off."""
+    d = load_limits().model_dump(exclude_none=True)
+    d["accommodation"]["enabled"] = False
+    p = folder / "limits.toml"
+    p.write_bytes(tomli_w.dumps(d).encode())
+    return p
 
 
 def _paper(sc, **protection):
@@ -257,10 +397,10 @@ def test_the_paper_design_is_held_below_overspeed_and_its_t4_limit(tmp_path):
     assert np.median(off["t4_true"][late]) > 950.0
     assert np.median(on["t4_true"][late]) < 915.0
     assert Limiter.T4 in set(on["limiter"].astype(int))
-    d["schedules"]["accommodation_k"] = 1.0  # the cap needs a schedule the paper has not
+    d["accommodation"]["enabled"] = True  # the cap needs a table the paper has not
     path.write_bytes(tomli_w.dumps(d).encode())
     from turbojet_shared.model import ModelError
-    with pytest.raises(ModelError, match="accommodation_k needs the envelope"):
+    with pytest.raises(ModelError, match=r"\[accommodation\] enabled = true needs the"):
         _paper(sc, limits_path=str(path))
 
 
