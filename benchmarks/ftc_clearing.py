@@ -5,9 +5,11 @@ and a summary; asserts nothing.
 
     .venv/bin/python benchmarks/ftc_clearing.py [--speeds 19000,23000,27000,29000]
         [--losses 0.2,0.35,0.5,0.7] [--b-scales 1.0] [--seeds 1,2,3] [--workers 2]
-        [--limits limits.toml] [--fuel-lag-s S] [--controllers smc,pi] [--json out.json]
+        [--limits limits.toml] [--plant-model clm|clm-physical] [--fuel-lag-s S]
+        [--controllers smc,pi] [--json out.json]
 
-The CLM plant with the envelope ECU (protection on, GLR), the speed held at the reference, the
+The CLM plant (light rotor, or ``clm-physical`` with its own envelope data; the fuel lag the
+plant model's default unless given, and the ECU told it) with the envelope ECU (protection on, GLR), the speed held at the reference, the
 loss at 5 s and cleared at 11 s (18 s in all). Per run: the peak |true RPM - reference| in the
 3 s after the onset and after the clear; whether the run was SATURATED while the loss lasted
 (the reference beyond what the protected fuel holds: there the peak says nothing about FTC)
@@ -57,7 +59,7 @@ def one(job: dict) -> dict:
     prot = {} if job["limits"] is None else {"limits_path": job["limits"]}
     cfg = EcuConfig(controller=job["controller"], ecu_model="envelope", protection=prot)
     cond = {} if job["fuel_lag_s"] is None else {"fuel_lag_s": job["fuel_lag_s"]}
-    plant = PlantOptions(model="clm", b_scale=job["b_scale"], conditions=cond)
+    plant = PlantOptions(model=job["plant_model"], b_scale=job["b_scale"], conditions=cond)
     tr = run_closed_loop(sc, cfg, plant=plant).as_dict()
     t = tr["t"]
     err = np.abs(tr["rpm_true"] - tr["rpm_ref"])
@@ -100,12 +102,15 @@ def main() -> int:
     ap.add_argument("--seeds", default="1,2,3")
     ap.add_argument("--controllers", default="smc,pi")
     ap.add_argument("--limits", default=None, help="limits TOML (default: the shipped one)")
-    ap.add_argument("--fuel-lag-s", type=float, default=None, help="the plant's fuel lag")
+    ap.add_argument("--plant-model", default="clm", choices=("clm", "clm-physical"))
+    ap.add_argument("--fuel-lag-s", type=float, default=None,
+                    help="the plant's fuel lag (default: the plant model's)")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args()
     jobs = [{"rpm": float(r), "loss": float(x), "b_scale": float(b), "seed": int(s),
-             "controller": c, "limits": args.limits, "fuel_lag_s": args.fuel_lag_s}
+             "controller": c, "limits": args.limits, "fuel_lag_s": args.fuel_lag_s,
+             "plant_model": args.plant_model}
             for r in args.speeds.split(",") for x in args.losses.split(",")
             for b in args.b_scales.split(",") for s in args.seeds.split(",")
             for c in args.controllers.split(",")]
