@@ -152,8 +152,7 @@ def test_acceptance_subset_faults(case, uncapped):
 
 
 @pytest.mark.xfail(strict=True, reason="issue 25: the accommodation cap holds a 50 % loss at "
-                   "29 000 rpm at idle; in the 12 krpm run-down PAM names T4 at 7.3 s (b 0.9); "
-                   "on generated scenarios GLR too (fd_generalise seed 1010, T4 at 9.6 s)")
+                   "29 000 rpm at idle; in the 12 krpm run-down PAM names T4 at 7.3 s (b 0.9)")
 def test_the_caps_run_down_raises_no_false_alarm():
     case = fault_case("actuator", 0.5, 29000.0, during_step=True, b_scale=0.9, sensor_fd="pam")
     r = evaluate(case)
