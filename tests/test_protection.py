@@ -18,11 +18,18 @@ from turbojet_shared.scenario import Fault, Reference, Scenario
 
 
 @pytest.fixture(scope="module")
-def prot():
-    return Protection(load_limits(), QuasiSteadyTable.load(), load_engine_data().fuel)
+def _engine():
+    return QuasiSteadyTable.load(), load_engine_data().fuel
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture
+def prot(_engine):
+    """A fresh protection per test: it carries state from tick to tick (the selection, the
+    low-passed ``hot``), so one test's hot T4 must not tighten another's cap."""
+    return Protection(load_limits(), *_engine)
+
+
+@pytest.fixture
 def free(prot):
     """The same protection without the accommodation cap (limits.toml [accommodation])."""
     lim = prot.limits
