@@ -256,6 +256,7 @@ class Protection:
         #: where the estimates it is held by mean nothing), by a regulator (floor())
         self.idle_rpm = float(table.rpm[0]) + self.IDLE_MARGIN_RPM
         self._idle_fuel = table.steady_fuel(self.idle_rpm)
+        self._floor_grid = np.array([self.floor(n) for n in table.rpm])  # at table.rpm
         self._start_selection()
 
     def _start_selection(self) -> None:
@@ -386,8 +387,7 @@ class Protection:
         g_h = max(float(healthy), 0.05)
         valve = np.full(t.u_ss.shape, self.fuel.max)
         if self.capped:
-            floor = np.array([self.floor(n) for n in t.rpm]) / g
-            np.minimum(valve, np.maximum(self.clear / g_h, floor), out=valve)
+            np.minimum(valve, np.maximum(self.clear / g_h, self._floor_grid / g), out=valve)
         margin = g * valve - t.u_ss  # burner fuel to spare at each speed of the table
         top = (_top_speed(t.rpm, margin) if rpm_now is None
                else _reachable_top(t.rpm, margin, float(rpm_now)))
