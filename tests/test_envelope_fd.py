@@ -122,19 +122,12 @@ def test_absurd_samples_fail_the_sensor_for_good_and_the_model_stands_in():
 
 
 @pytest.fixture(scope="module")
-def uncapped(tmp_path_factory):
+def uncapped(uncapped_limits):
     """The ECU config with the shipped limits but the accommodation cap off: the FD's own
     acceptance (issue 9) judges the diagnosis with the loss accommodated at the reference; with
     the cap a 50 % loss at 29 000 rpm is held at idle instead (docs/ftc.md "Accommodation
     cap"), a different run -- its run-down is the next test's."""
-    import tomli_w
-
-    from ecu.protection import load_limits
-    d = load_limits().model_dump(exclude_none=True)
-    d["accommodation"]["enabled"] = False
-    path = tmp_path_factory.mktemp("limits") / "limits.toml"
-    path.write_bytes(tomli_w.dumps(d).encode())
-    return EcuConfig(protection={"limits_path": str(path)})
+    return EcuConfig(protection={"limits_path": str(uncapped_limits)})
 
 
 @pytest.mark.parametrize("case", [

@@ -155,12 +155,12 @@ def test_big_steps_raise_no_sensor_alarm_with_the_smc():
     assert not np.any(c["sens_detected"])
 
 
-def test_an_unreachable_reference_is_saturated_with_the_achievable_speed(tmp_path):
+def test_an_unreachable_reference_is_saturated_with_the_achievable_speed(uncapped_limits):
     """The metering maximum's authority (the accommodation cap off: with it on, a 70 % loss
     is held at idle, the cap's floor -- docs/ftc.md "Accommodation cap")."""
     sc = Scenario(name="l70", duration_s=12.0, seed=1, reference=Reference(rpm=[(0.0, 28000.0)]),
                   faults=[Fault(target="actuator", kind="loss", onset_s=5.0, magnitude=0.7)])
-    c = run(sc, protection={"limits_path": str(_uncapped_limits(tmp_path))})
+    c = run(sc, protection={"limits_path": str(uncapped_limits)})
     late = c["t"] > 9.0
     assert np.all(c["mode"][late] == Mode.SATURATED)
     fuel_max = 0.3 * load_engine_data().fuel.max  # what reaches the burner at full stroke
@@ -316,7 +316,7 @@ def test_a_loss_learned_on_top_of_a_strong_fuel_path_is_still_capped():
     assert protection_metrics(c, load_limits().summary())["per_limit"]["t4"]["allowance_held"]
 
 
-def test_a_capped_accommodation_stays_inside_the_limits_when_the_loss_clears(tmp_path):
+def test_a_capped_accommodation_stays_inside_the_limits_when_the_loss_clears(uncapped_limits):
     """Issue 25's case: a 35 % loss at 26.8 krpm that clears. Uncapped the valve stands at
     1 / 0.65 of the steady fuel and the clear overshoots T4 beyond its transient allowance
     (measured 1 058 degC); capped (the default) the engine is held where a clear stays inside
@@ -326,7 +326,7 @@ def test_a_capped_accommodation_stays_inside_the_limits_when_the_loss_clears(tmp
                   reference=Reference(rpm=[(0.0, 26800.0)]),
                   faults=[Fault(target="actuator", kind="loss", onset_s=5.0, magnitude=0.35),
                           Fault(target="actuator", kind="loss", onset_s=11.0, magnitude=0.0)])
-    free = run(sc, protection={"limits_path": str(_uncapped_limits(tmp_path))})
+    free = run(sc, protection={"limits_path": str(uncapped_limits)})
     capped = run(sc)
     after = capped["t"] > 11.0
     summary = load_limits().summary()
@@ -342,15 +342,6 @@ def test_a_capped_accommodation_stays_inside_the_limits_when_the_loss_clears(tmp
     assert 20_500.0 < achievable < 23_000.0
     assert np.mean(capped["rpm_true"][held]) == pytest.approx(achievable, abs=150.0)
     assert np.mean(capped["rpm_true"][capped["t"] > 15.0]) == pytest.approx(26800.0, abs=60.0)
-
-
-def _uncapped_limits(folder):
-    """A copy of the shipped limits.toml with the cap off."""
-    d = load_limits().model_dump(exclude_none=True)
-    d["accommodation"]["enabled"] = False
-    p = folder / "limits.toml"
-    p.write_bytes(tomli_w.dumps(d).encode())
-    return p
 
 
 def _paper(sc, **protection):
