@@ -196,11 +196,14 @@ class EcuBatch:
         if config.resolved().ecu_model != "paper":
             raise ValueError("a batch runs the paper's design model (ecu_model 'paper'): the "
                              "envelope schedule is one run's")
-        _, _, t4_lag, p_lag = config.dynamics.values()
+        fuel_lag, _, t4_lag, p_lag = config.dynamics.values()
         if t4_lag > 0.0 or p_lag > 0.0:
             raise ValueError("a batch runs no sensor lags (their completion is one run's: it "
                              "weights the measurement noise the runs share); run them one at "
                              "a time (batch 1)")
+        if fuel_lag > 0.0:
+            raise ValueError("a batch runs no fuel-system lag (its state in the actuator "
+                             "filter is one run's); run them one at a time (batch 1)")
         if config.reading.enabled and config.reading.inflate:
             raise ValueError("a batch cannot inflate a noisy sensor's R (reading.inflate: the "
                              "runs share R); set reading.inflate false or run them one at a "

@@ -62,10 +62,12 @@ def make_estimators(model: DiscreteModel, config: EcuConfig, schedule: DesignSch
     r = np.diag((config.measurement_std * model.y0) ** 2)
     n_health = (len(schedule.health.params)
                 if schedule is not None and schedule.health is not None else 0)
+    fuel_lag, fuel_delay, _, _ = config.dynamics.values()
     return (
         ActuatorFD(model, q_x * a.q_state_scale, r, q_beta=a.q_beta, lam=a.lam,
                    window=a.window, schedule=schedule, batch=batch, n_health=n_health,
-                   p0_health=config.health.p0_components),
+                   p0_health=config.health.p0_components, fuel_lag_s=fuel_lag,
+                   fuel_delay_s=fuel_delay),
         RobustKF(model, q_x, r, scale_floor=g.scale_floor,
                  gate=float(chi2.ppf(0.999, model.p)), schedule=schedule, batch=batch),
         GLRBank(model, g.window, schedule=schedule, batch=batch),
@@ -229,6 +231,12 @@ class EcuCore:
         lag, delay, t4_lag, p_lag = config.dynamics.values()
         self.fuel_system = FuelSystem(1, model.ts, lag, delay)
         self.fuel_system.reset(sched.u0)
+        # the loss is the valve's, upstream of the lag (plant_sim; docs/fd.md "Known
+        # dynamics"): the estimators that take the confirmed loss as known get the lag of the
+        # effective valve; the actuator filter carries the lag's state itself
+        self._lag_state = lag > 0.0
+        self._fuel_eff = FuelSystem(1, model.ts, lag, delay)
+        self._fuel_eff.reset(sched.u0)
         self._fuel_buf = np.empty(1)
         self._u_in = sched.u0  # the burner-side fuel the estimators get (u_{k-1} of Eq. 22-26)
         taus = np.array([0.0, p_lag, 0.0, p_lag, t4_lag])
@@ -352,6 +360,8 @@ class EcuCore:
             self._u_in = float(self.fuel_system.step(self._fuel_buf)[0])
         else:
             self._u_in = self._u_prev
+        if self._lag_state:
+            self.actuator_fd.fuel_input(self._u_prev)
         u_prev = self._u_in
         sched = self.schedule
         if sched.scheduled:  # this tick's frame at the speed estimated last tick
@@ -376,7 +386,11 @@ class EcuCore:
         np.subtract(y, self._y_frame, out=self._y_dev)
         # -- estimators (Fig. 2): each sees the faults the supervisor has already confirmed
         beta_acc = self._beta_confirmed(dec)
-        self._du_eff = (1.0 - beta_acc) * u_prev - self.schedule.u0
+        if self._lag_state:
+            self._fuel_buf[0] = (1.0 - beta_acc) * self._u_prev
+            self._du_eff = float(self._fuel_eff.step(self._fuel_buf)[0]) - self.schedule.u0
+        else:
+            self._du_eff = (1.0 - beta_acc) * u_prev - self.schedule.u0
         np.multiply(self._bias_sel, y0, out=self._y_fd)
         np.subtract(self._y_dev, self._y_fd, out=self._y_fd)
         if self.health is not None:

@@ -6,9 +6,11 @@ Per sample k, given the fuel command u[k] (absolute, g/s), the same order as the
 
 1. actuator: clip u to the fuel limits and slew-limit it against the last applied value, then
    the valve faults (stuck, rate-limited; :mod:`plant_sim.hardware`);
-2. fuel system, fault (paper Eq. 18) and fuel-path gain: the burner receives b (1 - beta) u_b,
-   where u_b is the valve's fuel through the fuel system's transport delay and first-order lag
-   (the interval's mean), b the plant's ``b_scale`` (a metering gain unlike the ECU's design
+2. fault (paper Eq. 18), fuel system and fuel-path gain: the burner receives b u_b, where u_b
+   is the effective valve fuel (1 - beta) u through the fuel system's transport delay and
+   first-order lag (the interval's mean: the loss is the metering valve's, upstream of the
+   lines and manifold the lag stands for, so a loss and its clear reach the burner through
+   the lag), b the plant's ``b_scale`` (a metering gain unlike the ECU's design
    model; 1 by default), drifting by ``b_drift_per_s`` per second if given (b = b_scale +
    drift t: a slow change of the fuel path); the components' health (``health``, drifting by
    ``health_drift_per_h``) scales the CLM's map scalars (:meth:`~plant_sim.clm.
@@ -192,10 +194,11 @@ class ClmPlantCore(PlantBase):
         """Apply ``fuel_cmd`` (g/s, absolute) over one period; return the sample at k + 1."""
         u = self.limit(float(fuel_cmd))
         self._u_applied = u
+        u *= 1.0 - self.beta  # the loss is the valve's (Eq. 18), upstream of the fuel lines
         if self.fuel_system.active:
             self._one[0] = u
             u = float(self.fuel_system.step(self._one)[0])
-        self._u_eff = self.path_gain() * (1.0 - self.beta) * u
+        self._u_eff = self.path_gain() * u
         if self._drifting:
             self._set_health(self.k * self.ts)
         # an extinguished combustor releases no heat from the fuel that still reaches it

@@ -5,8 +5,9 @@ Per sample k the plant holds the deviation state x[k] and, given the fuel comman
 
 1. actuator: clip u to [fuel.min, fuel.max] and slew-limit it against the last applied value
    (then the valve faults: stuck, rate-limited; :mod:`plant_sim.hardware`);
-2. fault (paper Eq. 18): the engine receives the effective fuel (1 - beta) * u (u through the
-   fuel system's delay and lag when the run has one: the interval's mean burner fuel);
+2. fault (paper Eq. 18): the engine receives the effective fuel (1 - beta) * u (through the
+   fuel system's delay and lag when the run has one: the interval's mean burner fuel; the loss
+   is the valve's, upstream of the lag);
 3. dynamics (paper Eq. 15): x[k+1] = Phi x[k] + Gamma du_eff[k] + w[k],
    du_eff = (1 - beta) u - u0,  w ~ N(0, diag(process_std * |x0|)^2);
 4. sensors (paper Eq. 16 with Eq. 40): y[k+1] = y0 + C x[k+1] + D du_eff[k]
@@ -248,9 +249,11 @@ class LinearPlantBatch(PlantBatch):
         if np.count_nonzero(self.valve_stuck) or np.isfinite(self.valve_rate).any():
             valve(self._cmd, u, self.valve_stuck, self.valve_rate, self.ts, out=self._cmd)
         u[:] = self._cmd
-        # 2. loss of effectiveness (Eq. 18) of the fuel the burner gets
+        # 2. loss of effectiveness (Eq. 18): the valve's, upstream of the fuel lines' lag
         np.subtract(1.0, self.beta, out=self.fuel_effective)
-        self.fuel_effective *= self.fuel_system.step(u) if self.fuel_system.active else u
+        self.fuel_effective *= u
+        if self.fuel_system.active:
+            self.fuel_effective[:] = self.fuel_system.step(self.fuel_effective)
         # 3. x[k+1] = Phi x[k] + Gamma du + w   (in place, no allocation)
         np.subtract(self.fuel_effective, self.model.u0, out=self._du)
         np.matvec(self._phi, self._x, out=self._xn)

@@ -10,6 +10,7 @@ from ecu.fd.glr import GLRBank, RobustKF
 from ecu.fd.pam import PAMFilter
 from ecu.fd.supervisor import Supervisor
 from ecu.fd.thresholds import chi2_threshold, resolved_thresholds
+from turbojet_shared.dynamics import FuelSystem
 from turbojet_shared.model import TS, load_model
 
 
@@ -178,3 +179,63 @@ def test_supervisor_holds_sensor_decisions_during_actuator_transient():
     for _ in range(3):
         d = s.step(0.0, act, np.zeros(5), np.zeros(5))
         assert d.act_transient and d.accept_glr == -1
+
+
+def _lagged_plant(dm, n, lag, delay, onset, clear, beta):
+    """Noise-free plant whose loss is the valve's, upstream of the fuel system's lag
+    (plant_sim's order): y[k] and the valve u[k] per k."""
+    fs = FuelSystem(1, TS, lag, delay)
+    fs.reset(dm.u0)
+    x, mean_prev = np.zeros(dm.n), dm.u0
+    ys, us = np.zeros((n, dm.p)), np.zeros(n)
+    for k in range(n):
+        ys[k] = dm.C @ x + dm.D[:, 0] * (mean_prev - dm.u0)
+        us[k] = 100.0 + 5 * np.sin(k / 7)
+        b = beta if onset <= k < clear else 0.0
+        mean_prev = fs.step(np.array([(1 - b) * us[k]]))[0]
+        x = dm.Phi @ x + dm.Gamma[:, 0] * (mean_prev - dm.u0)
+    return ys, us
+
+
+def test_actuator_kf_with_the_fuel_lag_follows_a_loss_as_fast_as_the_burner(dm):
+    """The fuel system's state in z (docs/fd.md "Known dynamics"): a 30 % loss before a 50 ms
+    lag and its clear are followed within 6 ticks; the filter that puts the loss after the lag
+    (the burner fuel of the valve, times 1 - beta) lags the estimate by the lag's own dynamics."""
+    q, r = covs(dm)
+    lag, delay = 0.05, 0.008
+    ys, us = _lagged_plant(dm, 600, lag, delay, 200, 400, 0.3)
+    new = ActuatorFD(dm, q, r, q_beta=2.5e-3, lam=0.9, window=5, fuel_lag_s=lag,
+                     fuel_delay_s=delay)
+    old = ActuatorFD(dm, q, r, q_beta=2.5e-3, lam=0.9, window=5)
+    burner = FuelSystem(1, TS, lag, delay)
+    burner.reset(dm.u0)
+    b_new, b_old = np.zeros(600), np.zeros(600)
+    u_prev = dm.u0
+    for k in range(600):
+        new.fuel_input(u_prev)
+        new.step(ys[k], np.nan)  # the lagged filter's fuel is fuel_input's
+        old.step(ys[k], burner.step(np.array([u_prev]))[0])
+        b_new[k], b_old[k] = new.beta_hat, old.beta_hat
+        u_prev = us[k]
+    assert np.all(np.abs(b_new[:200]) < 1e-6)
+    assert np.all(np.abs(b_new[206:400] - 0.3) < 0.02)  # 0.06 s after the valve's onset
+    assert np.all(np.abs(b_new[406:]) < 0.02)  # and after its clear
+    assert abs(b_old[206] - 0.3) > 0.08 and abs(b_old[406]) > 0.08  # the loss-after-lag model
+    assert b_old[599] == pytest.approx(0.0, abs=1e-3)  # (which gets there in the end)
+
+
+def test_actuator_kf_with_a_vanishing_lag_is_the_plain_filter(dm):
+    """Lag -> 0: A = 0, B = u, the states s and m are (1 - beta) u -- Eq. 21 again."""
+    q, r = covs(dm)
+    ys, us = simulate(dm, 300, beta_at=(100, 0.2), u_of_k=lambda k: 100.0 + 5 * np.sin(k / 7))
+    plain = ActuatorFD(dm, q, r, q_beta=2.5e-3, lam=0.9, window=5)
+    lagged = ActuatorFD(dm, q, r, q_beta=2.5e-3, lam=0.9, window=5, fuel_lag_s=1e-9)
+    for y, u in zip(ys, us):
+        plain.step(y, u)
+        lagged.fuel_input(u)
+        lagged.step(y, np.nan)
+        assert lagged.beta_hat == pytest.approx(plain.beta_hat, abs=2e-3)
+        assert np.allclose(lagged.x_hat, plain.x_hat, atol=1e-3 * np.abs(dm.x0))
+    assert lagged.beta_hat == pytest.approx(0.2, abs=1e-4)
+    with pytest.raises(ValueError, match="one run"):
+        ActuatorFD(dm, q, r, q_beta=2.5e-3, lam=0.9, window=5, batch=2, fuel_lag_s=0.05)

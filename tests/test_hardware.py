@@ -51,6 +51,29 @@ def test_fuel_system_means_equal_an_independent_simulation(lag, delay):
     assert np.max(np.abs(ours - u)) > 5.0  # and the lag is not a pass-through
 
 
+@pytest.mark.parametrize("lag,delay", [(0.05, 0.008), (0.02, 0.0)])
+def test_fuel_system_is_affine_in_its_state(lag, delay):
+    """mean = A_m z + B_m, z' = A_s z + B_s (the form the actuator filter carries): a second
+    fuel system fed the same valve from another lag state differs by exactly A x the state's
+    difference; B is the response from a zero state."""
+    rng = np.random.default_rng(3)
+    u = 60.0 + 25.0 * rng.standard_normal(20)
+    a, b, affine = (FuelSystem(1, TS, lag, delay) for _ in range(3))
+    a.reset(60.0), b.reset(60.0), affine.reset(60.0)
+    am, as_ = affine.free_response()
+    assert as_ == pytest.approx(np.exp(-TS / lag)) and am == pytest.approx(lag * (1 - as_) / TS)
+    for fs in (a, b, affine):  # one valve history for all three
+        fs.step(np.array([95.0]))
+    b._z[:] = a._z + 7.0  # b's lag state 7 g/s above a's
+    for x in u:
+        za = float(a._z[0])
+        ma, mb = a.step(np.array([x]))[0], b.step(np.array([x]))[0]
+        bm, bs = affine.zero_state_step(np.array([x]))
+        assert mb - ma == pytest.approx(am * (float(b._z[0]) - float(a._z[0])) / as_)
+        assert ma == pytest.approx(am * za + bm[0]) and a._z[0] == pytest.approx(as_ * za + bs[0])
+    assert FuelSystem(1, TS).free_response() == (0.0, 0.0)
+
+
 def test_fuel_system_pure_delay_and_none():
     fs = FuelSystem(2, TS, 0.0, 0.015)  # 1.5 samples: half of u[k-2], half of u[k-1]
     fs.reset(np.array([10.0, 10.0]))

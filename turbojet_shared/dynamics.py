@@ -67,6 +67,24 @@ class FuelSystem:
         self._z[:] = u
         self.mean[:] = u
 
+    def free_response(self) -> tuple[float, float]:
+        """(A_m, A_s): the mean over one interval and the end state of the lag from state 1
+        under zero input (the lag's own decay; 0, 0 without a lag)."""
+        if self.lag_s <= 0.0:
+            return 0.0, 0.0
+        a = math.exp(-self.ts / self.lag_s)
+        return self.lag_s * (1.0 - a) / self.ts, a
+
+    def zero_state_step(self, u: Array) -> tuple[Array, Array]:
+        """The valve at ``u`` (N,) over [k, k+1), from a zero lag state: (B_m, B_s), the mean
+        burner fuel over the interval and the lag's end state that the valve history alone
+        brings (buffers). With :meth:`free_response` the lag is affine in its state z:
+        mean = A_m z + B_m, z_next = A_s z + B_s -- the form a filter that carries z as a
+        state needs (:class:`ecu.fd.actuator.ActuatorFD`)."""
+        self._z[:] = 0.0
+        mean = self.step(u)
+        return mean, self._z
+
     def step(self, u: Array) -> Array:
         """The valve at ``u`` (N,) over [k, k+1); returns the mean burner fuel (a buffer)."""
         if not self.active:

@@ -29,6 +29,25 @@ set_health``). Their random walk (``q_health``, std per tick) is the caller's to
 tick (fast while learning, slow after), and ``health_frozen`` zeroes their rows of the gain
 (the Joseph update stays exact for any gain): a fault is never learned as wear.
 
+The fuel system (``fuel_lag_s`` > 0, envelope or paper model, one run): the loss is the
+metering valve's (Eq. 18), upstream of the lines and manifold the lag stands for, so the burner
+gets the lag of the *effective* valve (1 - beta) u. Its state s (the lag's, g/s) and the mean
+burner fuel m of the last interval are states too, z = [x; h; s; m; beta]; with the lag affine
+in its state over one interval (:meth:`turbojet_shared.dynamics.FuelSystem.free_response`,
+``zero_state_step``: mean = A_m s + B_m[k], s' = A_s s + B_s[k], the B's the valve history's
+through the transport delay)::
+
+    mean[k] = A_m s[k] + (1 - beta) B_m[k]
+    x[k+1]  = Phi x[k] + Gamma (mean[k] - u0),   s[k+1] = A_s s[k] + (1 - beta) B_s[k]
+    m[k+1]  = mean[k],                           y[k+1] = C x[k+1] + D (m[k+1] - u0)
+
+so beta's column in Phi_z is -Gamma B_m (x), -B_s (s), -B_m (m) and C_z = [C, 0, 0, D, 0]. A
+change of beta reaches the burner through the lag, as the plant's (plant_sim: the loss before
+the lag); the valve history before a change is taken at the current beta (the delay is
+5-10 ms, under one tick). With the lag -> 0 (A = 0, B = u) it is the model above. The
+valve position comes by :meth:`fuel_input` once a tick, before :meth:`predict_outputs` and
+:meth:`step`, whose ``u_prev`` it replaces.
+
 One filter or a batch: with ``batch=N`` the state, covariance and statistic carry a leading
 axis of N independent runs (``z`` (N, n+1), ``P`` (N, n+1, n+1), ``d_beta`` (N,)), ``step``
 takes ``y_dev`` (N, p) and ``u_prev`` (N,), and every run sees exactly the arithmetic it would
@@ -42,6 +61,7 @@ from numpy.typing import NDArray
 
 from ecu.fd.linalg import JosephWork, joseph_update, mm, mv, solve, tr
 from ecu.schedule import DesignSchedule
+from turbojet_shared.dynamics import FuelSystem
 from turbojet_shared.model import DiscreteModel
 
 __all__ = ["ActuatorFD"]
@@ -73,30 +93,40 @@ class ActuatorFD:
     n_health, p0_health:
         Component health parameters as states (envelope with the schedule's sensitivities;
         0: none) and their prior standard deviation.
+    fuel_lag_s, fuel_delay_s:
+        The fuel system between the valve and the burner (the ECU's known dynamics); a lag
+        > 0 makes its state part of z (one run only).
     """
 
     def __init__(
         self, model: DiscreteModel, q_x: Array, r: Array, *, q_beta: float, lam: float,
         window: int, schedule: DesignSchedule | None = None, batch: int | None = None,
-        n_health: int = 0, p0_health: float = 0.0,
+        n_health: int = 0, p0_health: float = 0.0, fuel_lag_s: float = 0.0,
+        fuel_delay_s: float = 0.0,
     ) -> None:
         self.schedule = schedule if schedule is not None and schedule.scheduled else None
         if batch is not None and self.schedule is not None:
             raise ValueError("the envelope schedule is one run's: ActuatorFD(batch=None)")
         if n_health and (self.schedule is None or self.schedule.health is None):
             raise ValueError("health states need an envelope schedule with health sensitivities")
+        self.lagged = fuel_lag_s > 0.0
+        if batch is not None and self.lagged:
+            raise ValueError("the fuel lag's state is one run's: ActuatorFD(batch=None) or "
+                             "fuel_lag_s = 0")
         self.batch = batch
         lead = () if batch is None else (batch,)
         n, p = model.n, model.p
         nh = n_health
-        nz = n + nh + 1
+        nl = 2 if self.lagged else 0  # s and m: the fuel system's state, the last mean
+        nz = n + nh + nl + 1
         self.n, self.p, self.lam, self.window = n, p, lam, window
         self.n_health = nh
         self._h = slice(n, n + nh)
         self.u0 = model.u0
         self._phi = np.zeros((*lead, nz, nz))  # per run: its last column is -Gamma u
         self._phi[..., :n, :n] = model.Phi
-        self._phi[..., n:, n:] = np.eye(nh + 1)
+        self._phi[..., n:n + nh, n:n + nh] = np.eye(nh)
+        self._phi[..., -1, -1] = 1.0
         self._gamma = model.Gamma[:, 0].copy()
         self._cz = np.zeros((*lead, p, nz))
         self._cz[..., :, :n] = model.C
@@ -111,6 +141,22 @@ class ActuatorFD:
         self.P[..., -1, -1] = 1e-4
         self._eye_h = np.eye(nh)
         self.P[..., self._h, self._h] = self._eye_h * p0_health**2
+        self._ks, self._km = n + nh, n + nh + 1  # s and m (lagged only)
+        if self.lagged:
+            self._fuel = FuelSystem(1, model.ts, fuel_lag_s, fuel_delay_s)
+            self._fuel.reset(model.u0)
+            self._am, self._as = self._fuel.free_response()
+            self._bm = self._bs = float(model.u0)  # this tick's valve-history terms
+            self._buf1 = np.empty(1)
+            self.z[self._ks] = self.z[self._km] = model.u0
+            ls = slice(self._ks, self._km + 1)
+            # known dynamics: their process noise only keeps P well-conditioned
+            self._q[ls, ls] = np.eye(2) * (1e-4 * model.u0) ** 2
+            self.P[ls, ls] = np.eye(2) * (1e-3 * model.u0) ** 2
+            self._phi[self._ks, self._ks] = self._as
+            self._phi[self._km, self._ks] = self._am
+            self._phi[:n, self._ks] = self._gamma * self._am
+            self._cz[:, self._km] = self._d
         # the forgetting factor inflates x and beta, not the health states (slow by design)
         f = np.full(nz, 1.0 / np.sqrt(lam))
         f[self._h] = 1.0
@@ -171,14 +217,23 @@ class ActuatorFD:
         # preallocated arrays and LAPACK directly, ecu/fd/linalg.py: on these 8 x 8 matrices
         # the cost is the call overhead.)
         phi, cz, zp = self._phi, self._cz, self._zp
+        if self.lagged:  # the fuel system's state: the valve history's terms B_m, B_s
+            u_prev = self._bm
+            ks, km = self._ks, self._km
+            phi[:n, ks] = self._gamma * self._am
+            phi[ks, -1], phi[km, -1] = -self._bs, -self._bm
         u = np.asarray(u_prev, dtype=float)[..., None]  # (1,) one run, (N, 1) a batch
         du = u - self.u0
         np.multiply(self._gamma, -u, out=phi[..., :n, -1])
         mv(phi, self.z, out=zp)
         np.multiply(self._gamma, du, out=self._tn)
         np.add(zp[..., :n], self._tn, out=zp[..., :n])
+        if self.lagged:
+            zp[ks] += self._bs
+            zp[km] += self._bm
         if sc is not None:  # the on-board model's prediction (hybrid KF)
-            u_eff = (1.0 - self.z[-1]) * float(u_prev)
+            u_eff = (self.burner_fuel() if self.lagged
+                     else (1.0 - self.z[-1]) * float(u_prev))
             zp[:n] += sc.offset(self.z[:n], u_eff, zp[:n], self._d_off)
             if self.n_health:  # the prediction's Jacobian by health, at its speed and fuel
                 hs = self._h
@@ -193,13 +248,18 @@ class ActuatorFD:
         else:
             np.multiply(pp, self._fscale, out=pp)
         np.add(pp, self._q, out=pp)
-        # Eq. 21, 25: C_xb = [C, Theta_f], Theta_f = -D u[k-1]
-        np.multiply(self._d, -u, out=cz[..., :, -1])
         eps = self.innovation
-        mv(cz, zp, out=eps)
-        np.subtract(y_dev, eps, out=eps)
-        np.multiply(self._d, du, out=self._tp)
-        np.subtract(eps, self._tp, out=eps)
+        if self.lagged:  # C_z = [C, 0, 0, D, 0]: the burner fuel is the state m
+            cz[:, km] = self._d
+            mv(cz, zp, out=eps)
+            np.subtract(y_dev, eps, out=eps)
+            eps += self._d * self.u0
+        else:  # Eq. 21, 25: C_xb = [C, Theta_f], Theta_f = -D u[k-1]
+            np.multiply(self._d, -u, out=cz[..., :, -1])
+            mv(cz, zp, out=eps)
+            np.subtract(y_dev, eps, out=eps)
+            np.multiply(self._d, du, out=self._tp)
+            np.subtract(eps, self._tp, out=eps)
         pc = self._pc
         mm(pp, tr(cz), out=pc)
         mm(cz, pc, out=self._s)
@@ -219,6 +279,20 @@ class ActuatorFD:
             np.sum(self._ring, axis=0, out=self.d_beta)
         return self.d_beta
 
+    def fuel_input(self, valve: float) -> None:
+        """The valve position over [k-1, k), once a tick before :meth:`predict_outputs` and
+        :meth:`step` (with a fuel lag; without one the burner fuel comes as their ``u_prev``)."""
+        self._buf1[0] = valve
+        bm, bs = self._fuel.zero_state_step(self._buf1)
+        self._bm, self._bs = float(bm[0]), float(bs[0])
+
+    def burner_fuel(self) -> float:
+        """The burner fuel over [k-1, k) this tick's prediction has (lag: A_m s + (1 - beta)
+        B_m, from the last estimate)."""
+        if not self.lagged:
+            raise ValueError("burner_fuel() is the lagged filter's (fuel_lag_s > 0)")
+        return float(self._am * self.z[self._ks] + (1.0 - self.z[-1]) * self._bm)
+
     def predict_outputs(self, u_prev: float | Array, out: Array, run: int | None = None
                         ) -> Array:
         """The outputs this tick's prediction expects (deviation in this tick's frame), from
@@ -233,11 +307,16 @@ class ActuatorFD:
                self._phi[..., :n, :n] if run is None else self._phi[run, :n, :n])
         gamma, d, u0 = (sc.Gamma, sc.D, sc.u0) if sc is not None else (self._gamma, self._d,
                                                                          self.u0)
-        u = np.asarray(u_prev, dtype=float)[..., None]
-        du_eff = u - u0 - beta * u
+        if self.lagged:  # the burner fuel of the lag's state (u_prev is not used)
+            u_eff = self.burner_fuel()
+            du_eff = np.array([u_eff - u0])
+        else:
+            u = np.asarray(u_prev, dtype=float)[..., None]
+            du_eff = u - u0 - beta * u
+            u_eff = (1.0 - float(beta[0])) * float(u_prev) if sc is not None else 0.0
         x_pred = np.matvec(phi, x) + gamma * du_eff
         if sc is not None:
-            x_pred += sc.offset(x, (1.0 - float(beta[0])) * float(u_prev), x_pred, self._d_off)
+            x_pred += sc.offset(x, u_eff, x_pred, self._d_off)
         cz = self._cz if run is None else self._cz[run]
         np.matvec(cz[..., :, :n], x_pred, out=out)
         out += d * du_eff
