@@ -6,6 +6,7 @@ and a summary; asserts nothing.
     .venv/bin/python benchmarks/ftc_clearing.py [--speeds 19000,23000,27000,29000]
         [--losses 0.2,0.35,0.5,0.7] [--b-scales 1.0] [--seeds 1,2,3] [--workers 2]
         [--limits limits.toml] [--plant-model clm|clm-physical] [--fuel-lag-s S]
+        [--fuel-delay-s S]
         [--controllers smc,pi] [--json out.json]
 
 The CLM plant (light rotor, or ``clm-physical`` with its own envelope data; the fuel lag the
@@ -58,7 +59,7 @@ def one(job: dict) -> dict:
                     "magnitude": 0.0}]})
     prot = {} if job["limits"] is None else {"limits_path": job["limits"]}
     cfg = EcuConfig(controller=job["controller"], ecu_model="envelope", protection=prot)
-    cond = {} if job["fuel_lag_s"] is None else {"fuel_lag_s": job["fuel_lag_s"]}
+    cond = {k: job[k] for k in ("fuel_lag_s", "fuel_delay_s") if job[k] is not None}
     plant = PlantOptions(model=job["plant_model"], b_scale=job["b_scale"], conditions=cond)
     tr = run_closed_loop(sc, cfg, plant=plant).as_dict()
     t = tr["t"]
@@ -105,12 +106,14 @@ def main() -> int:
     ap.add_argument("--plant-model", default="clm", choices=("clm", "clm-physical"))
     ap.add_argument("--fuel-lag-s", type=float, default=None,
                     help="the plant's fuel lag (default: the plant model's)")
+    ap.add_argument("--fuel-delay-s", type=float, default=None,
+                    help="the plant's fuel transport delay (default: the plant model's)")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args()
     jobs = [{"rpm": float(r), "loss": float(x), "b_scale": float(b), "seed": int(s),
              "controller": c, "limits": args.limits, "fuel_lag_s": args.fuel_lag_s,
-             "plant_model": args.plant_model}
+             "fuel_delay_s": args.fuel_delay_s, "plant_model": args.plant_model}
             for r in args.speeds.split(",") for x in args.losses.split(",")
             for b in args.b_scales.split(",") for s in args.seeds.split(",")
             for c in args.controllers.split(",")]

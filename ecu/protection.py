@@ -36,9 +36,11 @@ accommodation of a confirmed loss:
   holds :attr:`Protection.idle_rpm` (the table's lowest speed + 1 000 rpm) at the believed
   effectiveness, a regulator towards it below: a loss beyond the cap is not fully accommodated
   -- the engine runs slower (SATURATED with the achievable speed, :meth:`Protection.achievable`)
-  -- but it is held at idle, not run out of its table; a loss beyond what idle can hold safely
-  (~32 %: clear / u_ss = 1.47 there) has no safe operating point on this engine and a clear at
-  idle exceeds the allowance (docs/ftc.md "Accommodation cap");
+  -- but it is held at idle, not run out of its table. On a plant whose burner gets the valve's
+  fuel within the sample, a loss beyond what idle can hold safely (~32 %: clear / u_ss = 1.47
+  there) has no safe operating point and a clear at idle exceeds the allowance; through a fuel
+  system's lag (the loss at the valve, before it) up to 50 % clears safely from idle, 70 % does
+  not -- the valve's slew cannot close it in time (docs/ftc.md "Accommodation cap");
 * **metering**: engine.toml's [fuel] range (the controller applies the slew).
 
 The effectiveness the schedules divide by is the larger of the one the ECU believes and the one

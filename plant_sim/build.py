@@ -37,15 +37,16 @@ CLM_ROTORS = {"clm": "design", "clm-physical": "physical"}
 
 #: The hardware dynamics of each truth model where neither the scenario nor the command line
 #: sets them: (fuel_lag_s, fuel_delay_s, t4_lag_s, p_lag_s). The linear plant is the paper's
-#: (Sec. 2.2: "ignoring a time lag between the actuator and the fuel system"). The CLM's would be
-#: a fuel system of 20-60 ms after 5-10 ms (a small engine's metering unit and manifold,
-#: docs/plant.md), but its rotor is 8-16 times too light (tau 48 ms, chosen to place the paper's
-#: pole): against it a 40 ms lag acts like 0.3-0.6 s on a real rotor, and busy references then
-#: undershoot by 3.4 krpm below the envelope's model bank (measured: 2-3 false alarms in 60 s
-#: where there were none). So the default stays off until the physical rotor (docs/plant.md,
-#: "Hardware dynamics and wear"); every dynamic is there to be asked for, and the ECU models it.
+#: (Sec. 2.2: "ignoring a time lag between the actuator and the fuel system"). The CLM's is a
+#: fuel system of 20-60 ms after 5-10 ms (a small engine's metering unit and manifold,
+#: docs/plant.md): on the physical rotor the middle of both ranges, 40 ms after 8 ms. The light
+#: rotor is 8-16 times too light (tau 48 ms, chosen to place the paper's pole): against it a
+#: 40 ms lag acts like 0.3-0.6 s on a real rotor, and busy references then undershoot by 3.4
+#: krpm below the envelope's model bank (measured: 2-3 false alarms in 60 s where there were
+#: none), so its default stays off (docs/plant.md, "Hardware dynamics and wear"); every dynamic
+#: is there to be asked for, and the ECU models what it is told.
 HARDWARE_DEFAULTS = {"linear": (0.0, 0.0, 0.0, 0.0), "clm": (0.0, 0.0, 0.0, 0.0),
-                     "clm-physical": (0.0, 0.0, 0.0, 0.0)}
+                     "clm-physical": (0.04, 0.008, 0.0, 0.0)}
 
 
 class PlantOptions(BaseModel):

@@ -38,8 +38,10 @@ def test_the_rig_gives_the_ecu_that_engines_data_and_its_tuning():
     sc = Scenario(name="x", duration_s=1.0, reference=Reference(rpm=[(0.0, 27000.0)]))
     cfg = told_hardware(EcuConfig(ecu_model="envelope"), PlantOptions(model="clm-physical"), sc)
     assert cfg.envelope_dir == str(physical_envelope_dir())
-    assert told_hardware(EcuConfig(ecu_model="envelope"), PlantOptions(model="clm"),
-                         sc).envelope_dir is None
+    # this engine's fuel system (40 ms after 8 ms, on by default), which the ECU is told
+    assert cfg.dynamics.values() == (0.04, 0.008, 0.0, 0.0)
+    light_cfg = told_hardware(EcuConfig(ecu_model="envelope"), PlantOptions(model="clm"), sc)
+    assert light_cfg.envelope_dir is None and light_cfg.dynamics.values() == (0.0,) * 4
     phi = DesignValues.load(physical_envelope_dir()).smc.phi
     assert phi == pytest.approx(-5.64)
     core = EcuCore(load_model().discretize(0.01), sc.reference, cfg)
@@ -63,10 +65,11 @@ def test_the_rig_gives_the_ecu_that_engines_data_and_its_tuning():
 def test_on_the_physical_rotor_the_smc_accommodates_smoothly_and_beats_a_tuned_pi():
     """A 20 % loss at 27 000 rpm (measured, seed 1; inside the accommodation cap's authority
     there, ~23 %: a 35 % loss is held at ~21 800 rpm by the cap, SMC and PI alike -- docs/ftc.md
-    "Accommodation cap"): SMC-FTC peak 70 rpm, no false alarm, a smooth fuel command (std of
-    its second difference 0.27 g/s; the light rotor's reaching rate chattered and named T4
-    noisy). The PI tuned for this rotor (design.toml, same nominal bandwidth) peaks at 275 rpm
-    (0.25); the paper's untuned gains at 950 (0.07)."""
+    "Accommodation cap"), through this rotor's default fuel system (40 ms after 8 ms):
+    SMC-FTC peak 81 rpm, no false alarm, a smooth fuel command (std of its second difference
+    0.26 g/s; the light rotor's reaching rate chattered and named T4 noisy). The PI tuned for
+    this rotor (design.toml, same nominal bandwidth) peaks at 349 rpm (0.23); the paper's
+    untuned gains at 991 (0.08). (Without the fuel system: 70 / 275 / 950.)"""
     sc = Scenario(name="h", duration_s=9.0, seed=1, reference=Reference(rpm=[(0.0, 27000.0)]),
                   faults=[Fault(target="actuator", kind="loss", onset_s=5.0, magnitude=0.2)])
     peaks = {}
