@@ -3,6 +3,8 @@ plus the pure pieces of the processes: sensor assembly, frames, settings."""
 
 from __future__ import annotations
 
+import contextlib
+import json
 import math
 import signal
 import socket
@@ -22,6 +24,7 @@ from turbojet_shared.bus import (
     BusSpecError,
     CandumpLogWriter,
     Sender,
+    free_port,
     open_bus,
     parse_bus_spec,
     resolve_spec,
@@ -418,3 +421,88 @@ def test_us_histogram_records_counts_like_single_values():
     assert a.summary() == b.summary() and a.summary()["saturated"] == 2
     a.record_us(5, 0)  # nothing recorded
     assert a.count == 10
+
+
+def _raw_client(url: str, config: dict | None = None):
+    """A websocket speaking the broker's JSON protocol itself: what any process on the host
+    can send, whatever python-can's client would check."""
+    from can_remote.websocket import WebSocket
+
+    ws = WebSocket(url, ["can.json.v1"])
+    ws.send(json.dumps({"type": "bus_request", "payload": {"config": config or {}}}))
+    assert ws.wait(5.0) and json.loads(ws.read())["type"] == "bus_response"
+    return ws
+
+
+#: events no CAN bus can carry: an ID beyond 32 bits, an 11-bit ID past 0x7FF, 12 bytes in a
+#: classic frame, a non-finite timestamp (json.dumps writes it as Infinity)
+_BAD_EVENTS = [
+    {"arbitration_id": 1 << 40, "is_extended_id": True, "dlc": 1, "data": [1]},
+    {"arbitration_id": 0x800, "is_extended_id": False, "dlc": 1, "data": [1]},
+    {"arbitration_id": 0x123, "is_extended_id": False, "dlc": 8, "data": list(range(12))},
+    {"arbitration_id": 0x124, "is_extended_id": False, "dlc": 1, "data": [1],
+     "timestamp": math.inf},
+]
+
+
+def _after_bad_events(spec: str, url: str) -> tuple[list[int], float]:
+    """Send the bad events from a raw client, then a valid frame stamped +100 s from it and one
+    from a python-can client; what a third (python-can) client receives: IDs, and the +100 s
+    frame's timestamp less now."""
+    rx, crx = open_bus(spec)
+    tx, ctx = open_bus(spec)
+    raw = _raw_client(url, config={"preserve_timestamps": True})
+    try:
+        for ev in _BAD_EVENTS:
+            raw.send(json.dumps({"type": "message", "payload": ev}))
+        raw.send(json.dumps({"type": "message", "payload": {
+            "arbitration_id": 0x201, "dlc": 1, "data": [7], "timestamp": time.time() + 100.0}}))
+        time.sleep(0.3)
+        tx.send(_frame(0x202))
+        got, stamp = [], math.nan
+        while (m := rx.recv(1.0)) is not None:
+            got.append(m.arbitration_id)
+            if m.arbitration_id == 0x201:
+                stamp = m.timestamp - time.time()
+        return got, stamp
+    finally:
+        raw.close()
+        ctx()
+        crx()
+
+
+def test_one_event_cannot_silence_the_broker(tmp_path):
+    """Issue "Real time under faults" item 4: python-can-remote's server puts a frame no bus
+    can carry on its virtual bus, and every receiving client's delivery thread dies packing it
+    (reproduced here on the upstream server: the receiver is blind after the first bad event);
+    a client's ``preserve_timestamps`` lets it stamp frames with any time. Ours drops and counts
+    such frames, delivers the rest, and stamps every frame itself."""
+    broker = start_broker(log_path=tmp_path / "broker.log")
+    try:
+        got, stamp = _after_bad_events(broker.spec, broker.url)
+    finally:
+        broker.stop()
+    assert got == [0x201, 0x202]  # the bad ones dropped, the receiver still served
+    assert abs(stamp) < 2.0  # the broker's clock, not the sender's +100 s
+    log = (tmp_path / "broker.log").read_text()
+    assert log.count("dropped frame") == len(_BAD_EVENTS)
+    assert "0x10000000000 out of range for an extended" in log and "0x800 out of range" in log
+    assert "12 data bytes" in log
+    assert "not finite" in log and "ignored a client's bus options ['preserve_timestamps']" in log
+
+    port = free_port("127.0.0.1")  # the upstream server, started the way we used to
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "can_remote", "--interface", "virtual", "--channel",
+         f"upstream-{port}", "--host", "127.0.0.1", "--port", str(port)],
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    try:
+        for _ in range(100):
+            with contextlib.suppress(OSError), socket.create_connection(("127.0.0.1", port), 0.2):
+                break
+            time.sleep(0.05)
+        url = f"ws://127.0.0.1:{port}"
+        got, _ = _after_bad_events(f"remote:{url}", url)
+    finally:
+        proc.terminate()
+        proc.wait(5)
+    assert got == []  # blind: the first bad event killed its delivery thread

@@ -6,8 +6,9 @@ Bus specs (``--bus``):
     Linux SocketCAN, e.g. ``socketcan:vcan0`` (the primary target) or ``socketcan:can0``.
 ``remote``
     The shared loopback broker at ``ws://127.0.0.1:54701`` (:data:`DEFAULT_BROKER_PORT`), a
-    python-can-remote broker (``python -m can_remote --interface virtual``): every process
-    started with ``--bus remote`` joins it, so an ECU and a plant started by hand meet. The
+    python-can-remote broker (``python -m turbojet_shared.broker``: its server, hardened):
+    every process started with ``--bus remote`` joins it, so an ECU and a plant started by
+    hand meet. The
     first process that finds none there starts it (its log says ``broker_started`` with the
     address) and it ends with that process; ``turbojet broker`` runs one in the foreground
     instead, outliving the processes that come and go. For hosts without SocketCAN (this
@@ -210,7 +211,8 @@ def start_broker(
     timeout: float = 15.0,
     priority: int | None = None,
 ) -> Broker:
-    """Start ``python -m can_remote --interface virtual`` bound to ``host`` and wait until it
+    """Start the broker (:mod:`turbojet_shared.broker`: python-can-remote's server on a virtual
+    bus, hardened so that one event cannot silence it) bound to ``host`` and wait until it
     accepts TCP connections. Its own log goes to ``log_path`` (default: discarded).
     ``priority``: run it (all its threads) at SCHED_FIFO ``priority``, as the bus it stands in
     for would be served by a realtime IRQ thread; where the OS refuses, it runs normally
@@ -218,7 +220,7 @@ def start_broker(
     port = port or free_port(host)
     log = (open(log_path, "ab")  # noqa: SIM115 -- the broker's log, closed by Broker.stop
            if log_path is not None else subprocess.DEVNULL)
-    cmd = [sys.executable, "-m", "can_remote", "--interface", "virtual",
+    cmd = [sys.executable, "-m", "turbojet_shared.broker",
            "--channel", f"{VIRTUAL_CHANNEL}-{port}", "--host", host, "--port", str(port)]
     kwargs: dict = {}
     if sys.platform.startswith("linux"):
