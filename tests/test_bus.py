@@ -138,14 +138,60 @@ def test_candump_writer_lines_read_back(tmp_path):
     w = CandumpLogWriter(path, channel="vcan0")
     msgs = [Packer().pack("ECU_FUEL_CMD", {"Tick": i, "FuelCmd": 100.0 + i, "CmdValid": 1,
                                            "FailSafe": 0}) for i in range(3)]
+    t0 = round(w.clock(), 6) - 0.5  # received half a second ago: the stamp is kept
     for i, m in enumerate(msgs):
-        m.timestamp = 1700000000.0 + i * 0.01
+        m.timestamp = t0 + i * 0.01
         w.on_message_received(m)
     w.stop()
     lines = path.read_text().splitlines()
-    assert lines[0].startswith("(1700000000.000000) vcan0 200##0")  # CAN FD, no BRS/ESI
+    assert lines[0].startswith(f"({t0:.6f}) vcan0 200##0")  # CAN FD, no BRS/ESI
+    assert w.replaced == 0
     back = list(can.LogReader(str(path)))
     assert [bytes(m.data) for m in back] == [bytes(m.data) for m in msgs]
+
+
+def test_candump_writer_stamps_with_its_own_clock(tmp_path):
+    """Issue "Real time under faults" item 5: a receive stamp that is not a time near the
+    recorder's own (+100 s, inf, NaN, an hour old) is replaced by the recorder's clock, the
+    log's times never go backwards, and an error frame is recorded as candump does."""
+    path = tmp_path / "x.log"
+    w = CandumpLogWriter(path, channel="vcan0")
+    now = w.clock()
+    stamps = [now, now + 100.0, math.inf, math.nan, now - 3600.0, -math.inf, now + 0.01]
+    for i, ts in enumerate(stamps):
+        m = Packer().pack("ECU_FUEL_CMD", {"Tick": i, "FuelCmd": 100.0, "CmdValid": 1,
+                                           "FailSafe": 0})
+        m.timestamp = ts
+        w.on_message_received(m)
+    w.on_message_received(can.Message(timestamp=now, is_error_frame=True,  # bus error, ctrl
+                                      arbitration_id=0x084, data=bytes(8)))
+    w.stop()
+    assert w.replaced == 5 and w.error_frames == 1 and w.count == len(stamps) + 1
+    back = list(can.LogReader(str(path)))
+    times = [m.timestamp for m in back]
+    assert all(math.isfinite(t) for t in times)
+    assert times == sorted(times)  # never backwards
+    assert times[0] == pytest.approx(now, abs=1e-6)
+    assert max(times) - now < 1.0  # the +100 s stamp did not carry the log forward
+    assert back[-1].is_error_frame  # can.LogReader knows one with the bus-error class set
+    assert path.read_text().splitlines()[-1].split()[2] == "20000084#0000000000000000"
+    assert sum(not m.is_error_frame for m in back) == len(stamps)
+
+
+@pytest.mark.parametrize("ts", [math.inf, -math.inf, math.nan])
+def test_parser_rejects_a_frame_stamped_with_no_time(ts):
+    """A receive time of inf/NaN (a hand-edited log, a transport's stamp) is a rejected frame
+    (freshness: nothing to judge it by), never a crash, and the next frame is decoded."""
+    p = Parser()
+    bad = Packer().pack("ECU_FUEL_CMD", {"Tick": 1, "FuelCmd": 100.0, "CmdValid": 1,
+                                         "FailSafe": 0})
+    bad.timestamp = ts
+    assert p.update(bad, ts) is None
+    good = Packer().pack("ECU_FUEL_CMD", {"Tick": 2, "FuelCmd": 100.0, "CmdValid": 1,
+                                          "FailSafe": 0})
+    good.timestamp = 1700000000.0
+    assert p.update(good, good.timestamp) is not None
+    assert p.stats()["freshness_errors"] == 1
 
 
 # --- safe sending --------------------------------------------------------------------------

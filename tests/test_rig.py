@@ -13,6 +13,7 @@ from __future__ import annotations
 import json
 import os
 import re
+import shutil
 import signal
 import subprocess
 import sys
@@ -212,6 +213,7 @@ def test_report_reproduces_the_metrics(lockstep_run, short_scenario, capsys):
     capsys.readouterr()
     a = json.loads((out / "run" / "metrics.json").read_text())
     b = json.loads((out / "rep" / "metrics.json").read_text())
+    assert a.pop("recorder")["frames"] > 0  # what only the live recorder knows
     assert a == b
 
 
@@ -570,3 +572,27 @@ def test_run_extends_a_scenario_only_when_told(short_scenario, tmp_path):
     assert m["ticks"] == 900
     assert [f["onset_s"] for f in m["faults"]] == [
         f.onset_s for f in load_scenario(short_scenario).faults]
+
+
+def test_a_log_with_timestamps_that_are_no_time(lockstep_run, tmp_path, capsys):
+    """Issue "Real time under faults" item 5: a log holding inf / NaN times (another tool's,
+    edited by hand) is reported and replayed with those frames rejected, never a traceback.
+    The run's own log is the recorder's: metrics.json says how many lines it wrote."""
+    out, _ = lockstep_run
+    run = out / "run"
+    m = json.loads((run / "metrics.json").read_text())
+    lines = (run / "bus.log").read_text().splitlines()
+    assert m["recorder"]["frames"] == len(lines) and m["recorder"]["error_frames"] == 0
+    for p in run.iterdir():  # the keys and settings beside the log
+        if p.is_file() and p.name not in ("bus.log", "metrics.json", "trace.csv"):
+            shutil.copy2(p, tmp_path / p.name)
+    bad = {len(lines) // 3: "inf", len(lines) // 2: "nan", 2 * len(lines) // 3: "-inf"}
+    for i, word in bad.items():
+        lines[i] = f"({word}) " + lines[i].split(" ", 1)[1]
+    (tmp_path / "bus.log").write_text("\n".join(lines) + "\n")
+    assert cli(["report", str(tmp_path / "bus.log"), "--out", str(tmp_path / "rep")]) == 0
+    r = json.loads((tmp_path / "rep" / "metrics.json").read_text())
+    assert r["frames"]["rejected"]["freshness"] == len(bad)
+    assert r["ticks"] == m["ticks"]  # everything else decoded
+    assert cli(["monitor", "--replay", str(tmp_path / "bus.log"), "--snapshot"]) == 0
+    assert f"Tick {m['ticks'] - 1}" in capsys.readouterr().out

@@ -536,19 +536,52 @@ class CandumpLogWriter(can.Listener):
 
     python-can's own CanutilsLogWriter appends a direction flag (`` R``/`` T``); these lines
     are the plain format of ``candump -l`` that canplayer, ``cantools decode`` and
-    ``can.LogReader`` all read. Timestamps never go backwards (a late one repeats the last).
+    ``can.LogReader`` all read.
+
+    The times are the recorder's: a frame's receive stamp (the kernel's on SocketCAN, the
+    broker's on ``remote``) is kept only when it is finite and no more than
+    :attr:`AHEAD_S` ahead of / :attr:`BEHIND_S` behind the recorder's own clock (its wall time
+    at start moved on by the monotonic clock: a wall-clock step does not move it), else the
+    recorder's clock stands in (``replaced`` counts them). A sender's stamp never reaches the
+    log: measured before, one frame stamped +100 s held every later line at +100 s (times
+    never go backwards), and the decoder then rejected every genuine frame as forged. Times
+    never go backwards (a late one repeats the last). Error frames are recorded as candump
+    does (the CAN_ERR_FLAG in the ID; ``error_frames`` counts them).
     """
+
+    #: a receive stamp further ahead of the recorder's clock than this is not believed (s)
+    AHEAD_S = 0.05
+    #: ... or further behind (a frame queued this long is stamped when it is recorded)
+    BEHIND_S = 5.0
 
     def __init__(self, path: str | Path, channel: str = "vcan0") -> None:
         self.channel = channel
         self._file = open(path, "w", encoding="ascii", buffering=1 << 16)  # noqa: SIM115
         self._last = 0.0
+        self._wall0, self._mono0 = time.time(), time.monotonic()
         self.count = 0
+        self.replaced = 0
+        self.error_frames = 0
+
+    def clock(self) -> float:
+        """The recorder's clock: wall time at start + monotonic time since."""
+        return self._wall0 + (time.monotonic() - self._mono0)
 
     def on_message_received(self, msg: can.Message) -> None:
-        ts = msg.timestamp if msg.timestamp and msg.timestamp >= self._last else self._last
+        own = self.clock()
+        ts = msg.timestamp
+        if not (isinstance(ts, (int, float)) and math.isfinite(ts)
+                and own - self.BEHIND_S <= ts <= own + self.AHEAD_S):
+            ts = own
+            self.replaced += 1
+        ts = max(float(ts), self._last)
         self._last = ts
-        if msg.is_error_frame:
+        if msg.is_error_frame:  # candump -l: the error class in the ID, CAN_ERR_FLAG set
+            self.error_frames += 1
+            err = (msg.arbitration_id & 0x1FFFFFFF) | 0x20000000
+            self._file.write(f"({ts:.6f}) {self.channel} {err:08X}#"
+                             f"{bytes(msg.data).hex().upper()}\n")
+            self.count += 1
             return
         aid = f"{msg.arbitration_id:08X}" if msg.is_extended_id else f"{msg.arbitration_id:03X}"
         if msg.is_remote_frame:

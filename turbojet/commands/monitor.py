@@ -16,6 +16,7 @@ the dashboard as plain text and exits (a log: after all of it; a bus: after --se
 from __future__ import annotations
 
 import argparse
+import math
 import time
 from pathlib import Path
 
@@ -68,7 +69,7 @@ def run(args: argparse.Namespace) -> int:
     state = MonitorState()
     source = f"replay {args.replay}" if args.replay is not None else f"bus {args.bus}"
 
-    def feed(msg: can.Message, t: float, now_us: int) -> None:
+    def feed(msg: can.Message, t: float, now_us: int | None) -> None:
         f = parser.update(msg, t, now_us)
         if f is not None:
             state.add(f.name, f.signals, t)
@@ -80,8 +81,8 @@ def run(args: argparse.Namespace) -> int:
         try:
             msgs = can.LogReader(str(args.replay))
             if args.snapshot:
-                for msg in msgs:
-                    feed(msg, msg.timestamp, round(msg.timestamp * 1e6))
+                for msg in msgs:  # the freshness reference: each frame's logged time
+                    feed(msg, msg.timestamp, None)
                 print(render_text(state, counts(), source, args.width))
                 return 0
             return _live(args, state, counts, source, render,
@@ -131,16 +132,19 @@ def _replayed(msgs, feed):
                     return False
                 pending.append(msg)
             msg = pending[0]
+            if not math.isfinite(msg.timestamp):  # no time to pace by; the parser rejects it
+                feed(pending.pop(0), msg.timestamp, None)
+                continue
             if not t0:
                 t0.extend((msg.timestamp, time.monotonic()))
             due = t0[1] + (msg.timestamp - t0[0])
             if due > until:
                 time.sleep(max(0.0, until - time.monotonic()))
                 return True
-            if due > time.monotonic():
-                time.sleep(due - time.monotonic())
+            if (wait := due - time.monotonic()) > 0:
+                time.sleep(wait)
             pending.pop(0)
-            feed(msg, msg.timestamp, round(msg.timestamp * 1e6))
+            feed(msg, msg.timestamp, None)
 
     return pump
 

@@ -176,6 +176,7 @@ def summary(metrics: dict[str, Any], **more: Any) -> str:
                                          "overruns", "applied_late_fraction", "ticks_per_s")},
         "frames": {k: fr.get(k) for k in ("rx", "accepted", "rejected", "lost",
                                           "ticks_missing_ecu", "ecu_hold_batches")},
+        **({"recorder": metrics["recorder"]} if "recorder" in metrics else {}),
     }, indent=2)
 
 

@@ -385,12 +385,20 @@ def run(args: argparse.Namespace) -> int:
     if not log_path.exists():
         return 130 if interrupted else 1
     try:
+        recorder = None if writer is None else {
+            "frames": writer.count, "stamps_replaced": writer.replaced,
+            "error_frames": writer.error_frames}
         metrics, _ = outputs_from_log(log_path, out, scenario, config, seed, keys=keys,
-                                      log_faults=args.drills)
+                                      log_faults=args.drills,
+                                      extra=None if recorder is None else {"recorder": recorder})
     except ScenarioError as exc:
         print(f"turbojet run: no outputs: {exc}", file=sys.stderr)
         return 130 if interrupted else 1
     print(summary(metrics, **info))
+    if recorder is not None and (recorder["stamps_replaced"] or recorder["error_frames"]):
+        print(f"turbojet run: the recorder replaced {recorder['stamps_replaced']} receive "
+              f"stamp(s) not near its own clock and recorded {recorder['error_frames']} error "
+              "frame(s) (metrics.json recorder)", file=sys.stderr)
     if interrupted:
         return 130
     return 1 if error else 0

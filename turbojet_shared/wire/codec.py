@@ -606,6 +606,10 @@ class Parser:
             return None
         spec, st, check_ranges = slot
         st.received += 1
+        if now_us is None and not math.isfinite(float(msg.timestamp)):
+            st.freshness_errors += 1  # a receive time that is no time: nothing to judge by
+            self._reject(spec.name, "freshness", t, bytes(msg.data))
+            return None
         data = bytes(msg.data)
         if len(data) != DLC:
             st.dlc_errors += 1
