@@ -14,7 +14,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from turbojet_shared.keys import KeyFileError, dev_key_path, find_key, read_key_file, write_key_file
-from turbojet_shared.wire.codec import Packer, Parser, load_database
+from turbojet_shared.wire.codec import Packer, Parser, frame_counts, load_database
 from turbojet_shared.wire.e2e import compute_crc
 from turbojet_shared.wire.secoc import (
     FRAME_LEN,
@@ -126,10 +126,12 @@ def test_replays_are_refused_fast_or_old():
     for i, m in enumerate(msgs):  # replayed at once: not newer than the last accepted
         assert rx.update(m, 0.0, now_of(10)) is None
     assert rx.stats()["freshness_errors"] == 10
-    # an old recording played to a receiver that just started: outside the window
+    # an old recording played to a receiver that just started: outside the window, and
+    # never seen by it -- counted late (as a genuine frame held up on the way would be), not
+    # as a replay: the two cannot be told apart by the freshness value alone
     fresh_rx = parser()
     assert fresh_rx.update(msgs[0], 0.0, T0 + WINDOW_US + 1) is None
-    assert fresh_rx.stats()["freshness_errors"] == 1
+    assert fresh_rx.stats()["late_errors"] == 1 and fresh_rx.stats()["freshness_errors"] == 0
     # older than the 24-bit span (+-8.4 s): rebuilt to a different FV, the MAC fails
     assert fresh_rx.update(msgs[1], 0.0, T0 + 60_000_000) is None
     assert fresh_rx.stats()["mac_errors"] == 1
@@ -148,6 +150,23 @@ def test_restarted_sender_and_receiver_resynchronise_without_state():
     assert rx.stats()["counter_errors"] == 1 and rx.stats()["freshness_errors"] == 0
     rx2 = parser()  # the receiver restarted
     assert rx2.update(sensor(later, 3), 0.0, T0 + 3_040_000) is not None
+
+
+def test_late_frames_are_told_from_replays():
+    """Item 1 of "Real time under faults": a genuine frame held up on the way for longer than
+    the window (in order, never seen) is ``late``; the same frame again is a replay
+    (``freshness``); a frame from the sender's future beyond the window is ``freshness``."""
+    p, _ = keyed()
+    rx = parser()
+    msgs = [sensor(p, k) for k in range(4)]
+    assert rx.update(msgs[0], 0.0, now_of(0)) is not None
+    assert rx.update(msgs[1], 0.0, now_of(1) + WINDOW_US + 1) is None  # delayed past it
+    assert rx.update(msgs[1], 0.0, now_of(1)) is not None  # the same, in time: accepted
+    assert rx.update(msgs[1], 0.0, now_of(1) + WINDOW_US + 1) is None  # again: a replay
+    assert rx.update(msgs[3], 0.0, now_of(3) - WINDOW_US - 1) is None  # ahead of the clock
+    s = rx.stats()
+    assert (s["late_errors"], s["freshness_errors"]) == (1, 2)
+    assert frame_counts(s)["rejected"]["late"] == 1
 
 
 def test_sender_clock_off_by_more_than_the_window_is_refused_not_accepted():

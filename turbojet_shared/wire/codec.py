@@ -192,7 +192,7 @@ class Rejection:
     name : str
         Message name.
     reason : str
-        ``"dlc"``, ``"crc"``, ``"mac"``, ``"freshness"``, ``"counter_repeated"``,
+        ``"dlc"``, ``"crc"``, ``"mac"``, ``"freshness"``, ``"late"``, ``"counter_repeated"``,
         ``"counter_wrong_sequence"``, ``"counter_invalid"`` or ``"range"``.
     t : float
         Receive time as given by the caller.
@@ -440,8 +440,10 @@ class MessageState:
         Receive time of `last`.
     received, accepted : int
         Frames seen / accepted.
-    dlc_errors, crc_errors, mac_errors, freshness_errors, counter_errors, range_errors : int
-        Frames dropped per reason.
+    dlc_errors, crc_errors, mac_errors, freshness_errors, late_errors, counter_errors, range_errors : int
+        Frames dropped per reason: ``freshness`` a freshness value already seen (a replay or
+        a duplicate) or ahead of the receiver's clock by more than the window; ``late`` one
+        never seen, in order, but older than the window (a genuine frame held up on the way).
     last_fv : int
         Freshness value of the last authentic, fresh frame (0: none yet).
     lost : int
@@ -460,6 +462,7 @@ class MessageState:
     crc_errors: int = 0
     mac_errors: int = 0
     freshness_errors: int = 0
+    late_errors: int = 0
     counter_errors: int = 0
     range_errors: int = 0
     lost: int = 0
@@ -483,6 +486,7 @@ class MessageState:
             "crc_errors": self.crc_errors,
             "mac_errors": self.mac_errors,
             "freshness_errors": self.freshness_errors,
+            "late_errors": self.late_errors,
             "counter_errors": self.counter_errors,
             "range_errors": self.range_errors,
             "lost": self.lost,
@@ -490,7 +494,7 @@ class MessageState:
 
 
 _COUNT_KEYS = ("received", "accepted", "dlc_errors", "crc_errors", "mac_errors",
-               "freshness_errors", "counter_errors", "range_errors", "lost")
+               "freshness_errors", "late_errors", "counter_errors", "range_errors", "lost")
 
 
 class Parser:
@@ -628,7 +632,11 @@ class Parser:
                 st.mac_errors += 1
                 self._reject(spec.name, "mac", t, data)
                 return None
-            if fv <= st.last_fv or abs(fv - ref) > self.window_us:
+            if fv > st.last_fv and ref - fv > self.window_us:
+                st.late_errors += 1  # authentic, never seen, in order: held up on the way
+                self._reject(spec.name, "late", t, data)
+                return None
+            if fv <= st.last_fv or fv - ref > self.window_us:
                 st.freshness_errors += 1
                 self._reject(spec.name, "freshness", t, data)
                 return None
@@ -681,6 +689,7 @@ class Parser:
         dict
             ``{"unknown": int, "not_subscribed": int, "received": int, "accepted": int,
             "dlc_errors": int, "crc_errors": int, "mac_errors": int, "freshness_errors": int,
+            "late_errors": int,
             "counter_errors": int, "range_errors": int, "lost": int,
             "messages": {name: {...same per-message keys...}}}``
         """
@@ -736,20 +745,24 @@ def decode_log(
             yield frame
 
 
-def frame_counts(stats: dict, *, stale: int = 0, range_samples: int = 0) -> dict:
-    """``{rx, accepted, rejected: {unknown_id, dlc, crc, mac, freshness, counter, range,
-    stale}}`` from a Parser's stats plus what the receiver dropped after the parser: ``stale``
-    (authentic frames outside the Tick window) and ``range_samples`` (samples the
-    plausibility check dropped). ``rx`` = ``accepted`` + the parser's rejections."""
+def frame_counts(stats: dict, *, stale: int = 0, range_samples: int = 0,
+                 late: int = 0) -> dict:
+    """``{rx, accepted, rejected: {unknown_id, dlc, crc, mac, freshness, late, counter,
+    range, stale}}`` from a Parser's stats plus what the receiver dropped after the parser:
+    ``stale`` (authentic frames outside the Tick window), ``range_samples`` (samples the
+    plausibility check dropped) and ``late`` (authentic frames past the receiver's deadline in
+    control periods, added to the parser's late ones). ``rx`` = ``accepted`` + the parser's
+    rejections."""
     rejected = {
         "unknown_id": stats["unknown"] + stats["not_subscribed"],
         "dlc": stats["dlc_errors"],
         "crc": stats["crc_errors"],
         "mac": stats["mac_errors"],
         "freshness": stats["freshness_errors"],
+        "late": stats.get("late_errors", 0) + late,
         "counter": stats["counter_errors"],
         "range": stats["range_errors"] + range_samples,
         "stale": stale,
     }
     rx = stats["received"] + stats["unknown"] + stats["not_subscribed"]
-    return {"rx": rx, "accepted": stats["accepted"] - stale, "rejected": rejected}
+    return {"rx": rx, "accepted": stats["accepted"] - stale - late, "rejected": rejected}
