@@ -23,7 +23,10 @@ sample is dropped (NaN, counted as ``range``).
 soon as k's complete, fresh set has arrived, and the command goes out at once, so it reaches the
 plant well before sample k+1 whatever the two processes' start times (the phase of the plant's
 clock does not matter). A backlog (sets that arrived together after a stall) is stepped oldest
-first, at most ``max_catchup``; older ones are dropped and counted as ``skipped``.
+first, at most ``max_catchup``; older ones are dropped and counted as ``skipped``. A set whose
+samples the plant sent more than ``sample_deadline_periods`` ago (its authenticated freshness
+value against this ECU's clock) is not stepped at all (``late``, ``set_late``): a command
+from it would answer a sample past the plant's deadline.
 The ECU's own 10 ms clock (a :class:`~turbojet_shared.realtime.Ratekeeper` on absolute
 deadlines) is the **watchdog** for missing or late sets. It is phased half a period away from
 the sets' arrival (re-phased whenever a set lands within a quarter period of it: ``watchdog_phased``
@@ -51,9 +54,11 @@ running span and the count of sets whose fuel was not the command for their inte
 structlog JSON events: ``started``, ``fault_detected`` / ``fault_isolated`` / ``fault_cleared``
 (whatever the supervisor reports in ``status.events``), ``mode_changed``, ``overrun``,
 ``frame_rejected``, ``value_fixed`` (a non-finite or out-of-range value made sendable),
-``sample_dropped`` (plausibility), ``tick_rejected``, ``plant_restart``, ``fail_safe``,
+``sample_dropped`` (plausibility), ``tick_rejected``, ``set_late``, ``plant_restart``,
+``fail_safe``,
 ``development_key`` / ``key_loaded``, ``stopped`` (with counts: ``frames`` =
-``{rx, accepted, rejected: {unknown_id, dlc, crc, mac, freshness, counter, range, stale}}``).
+``{rx, accepted, rejected: {unknown_id, dlc, crc, mac, freshness, late, counter, range,
+stale}}``).
 """
 
 from __future__ import annotations
@@ -83,7 +88,7 @@ from ecu.status import Mode
 from turbojet_shared.bus import Sender
 from turbojet_shared.keys import new_session_id
 from turbojet_shared.model import TS
-from turbojet_shared.realtime import DT, TICK_MODULUS, Ratekeeper, StopFlag
+from turbojet_shared.realtime import DT, TICK_MODULUS, QuietWatch, Ratekeeper, StopFlag
 from turbojet_shared.scenario import Scenario, load_scenario
 from turbojet_shared.timing import UsHistogram
 from turbojet_shared.wire.codec import Parser, Rejection, frame_counts, load_database
@@ -149,6 +154,9 @@ class EcuProcess:
         self.plausibility = PlausibilityChecker()
         self.stale_sets = 0
         self.stale_frames = 0
+        self.late_sets = 0  # sets whose samples were past the deadline when they came
+        self.quiet = QuietWatch(settings.bus_quiet_periods * DT)
+        self.plant_stopping = False  # its STOPPING heartbeat: a quiet bus is then expected
         self.unusable = 0
         self.fail_safe = False
         self.last_fv: int | None = None
@@ -201,6 +209,8 @@ class EcuProcess:
 
     def receive(self, msg: can.Message, now: float, now_us: int | None = None) -> None:
         """Check one received frame; completed sensor sets are queued for stepping."""
+        if (ev := self.quiet.heard(now)) is not None:
+            self.log.info(ev[0], **ev[1])
         frame = self.parser.update(msg, now, time.time_ns() // 1000 if now_us is None
                                    else now_us)
         if frame is None:
@@ -210,6 +220,7 @@ class EcuProcess:
             if self.plant_session is not None and session != self.plant_session:
                 self._restart(session)
             self.plant_session = session
+            self.plant_stopping = int(frame.signals["State"]) == HB_STOPPING
             if int(frame.signals["State"]) == HB_INIT:  # a plant waiting for us: answer now
                 self.heartbeat(now, force=True)
             return
@@ -375,7 +386,9 @@ class EcuProcess:
             self.log.info("stopped", steps=self.steps, skipped=self.skipped, holds=self.holds,
                           overruns=self.overruns, plant_restarts=self.restarts,
                           incomplete_ticks=self.assembler.incomplete,
-                          stale_sets=self.stale_sets, unusable_sets=self.unusable,
+                          stale_sets=self.stale_sets, late_sets=self.late_sets,
+                          bus_quiet=self.quiet.summary(time.monotonic()),
+                          unusable_sets=self.unusable,
                           samples_dropped=self.plausibility.drops,
                           signal=stop.signal, frames=self.frames(),
                           parser=self.parser.stats(), timing=self.timing())
@@ -417,17 +430,25 @@ class EcuProcess:
     def frames(self) -> dict:
         """Frame counts in the shape of metrics.json's ``frames``."""
         return frame_counts(self.parser.stats(), stale=self.stale_frames,
-                            range_samples=self.plausibility.drops)
+                            range_samples=self.plausibility.drops,
+                            late=self.late_sets * len(SET_MESSAGES))
 
     def _max_steps(self) -> int | None:
         d = self.settings.duration_s
         return None if d is None else round(d / DT)
+
+    def quiet_check(self, now: float) -> None:
+        """Say once when the bus has gone quiet (:class:`QuietWatch`)."""
+        if (ev := self.quiet.check(now)) is not None:
+            (self.log.info if self.plant_stopping else self.log.warning)(
+                ev[0], **ev[1], last_k=self.last_k, plant_stopping=self.plant_stopping)
 
     def _run_lockstep(self, stop: StopFlag) -> None:
         bus, max_steps = self.bus, self._max_steps()
         while not stop.set:
             msg = bus.recv(timeout=0.1)
             now = time.monotonic()
+            self.quiet_check(now)
             if msg is not None:
                 self.receive(msg, now)
                 while self._ready:
@@ -465,6 +486,7 @@ class EcuProcess:
                 reported_overruns = rk.overruns
                 self._overrun_flag = True
             self.overruns = rk.overruns
+            self.quiet_check(now)
             self.flush()
             if (self.last_set_t is not None and now - self.last_set_t > stale_after) or (
                     self.last_set_t is None and now - self._started > stale_after
@@ -477,8 +499,9 @@ class EcuProcess:
     def _step_ready(self, now: float, fresh_s: float) -> bool:
         """Step the sets that are ready (normally exactly one, at once); True if one stepped."""
         ready, self._ready = self._ready, []
-        fresh = [x for x in ready if now - x.t_last <= fresh_s]
-        self.skipped += len(ready) - len(fresh)
+        current = [x for x in ready if not self._late(x)]
+        fresh = [x for x in current if now - x.t_last <= fresh_s]
+        self.skipped += len(current) - len(fresh)
         if len(fresh) > self.settings.max_catchup:
             self.skipped += len(fresh) - self.settings.max_catchup
             fresh = fresh[-self.settings.max_catchup:]
@@ -491,6 +514,25 @@ class EcuProcess:
         if stepped and self._hb_state != HB_RUNNING:
             self.heartbeat(now, HB_RUNNING, force=True)
         return stepped
+
+    def _late(self, sset: SensorSet, now_us: int | None = None) -> bool:
+        """True (counted, logged at a bounded rate) if ``sset``'s samples were taken more
+        than ``sample_deadline_periods`` ago: the plant's authenticated send time (the set's
+        newest freshness value) against this ECU's wall clock. A command computed from them
+        would answer a sample the plant no longer applies commands for. Unauthenticated sets
+        carry no send time: only their arrival is judged (``fresh_s``)."""
+        if sset.fv is None:
+            return False
+        now_us = time.time_ns() // 1000 if now_us is None else now_us
+        age_s = (now_us - sset.fv) * 1e-6
+        if age_s <= self.settings.sample_deadline_periods * DT:
+            return False
+        self.late_sets += 1
+        if self._limited("late"):
+            self.log.warning("set_late", tick=sset.tick, age_ms=round(age_s * 1e3, 3),
+                             deadline_periods=self.settings.sample_deadline_periods,
+                             late_sets=self.late_sets)
+        return True
 
     def _phase(self, rk: Ratekeeper, t_set: float) -> None:
         """Keep the watchdog half a period away from the sets' arrival: when a set arrived

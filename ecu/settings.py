@@ -68,7 +68,12 @@ class EcuSettings(BaseSettings):
                                  description="realtime: input older than this -> DEGRADED")
     max_catchup: int = Field(default=3, ge=1, le=20,
                              description="realtime: most sensor sets stepped in one period")
+    sample_deadline_periods: int = Field(default=3, ge=1, le=200, description=(
+        "realtime: a sensor set sampled more than this many periods ago (the plant's "
+        "authenticated send time against this ECU's clock) is not stepped: counted late"))
     heartbeat_s: float = Field(default=1.0, gt=0.0, le=60.0)
+    bus_quiet_periods: int = Field(default=10, ge=1, le=100_000, description=(
+        "no frame at all for this many periods (after the first) -> a bus_quiet event"))
     key_file: Path | None = Field(
         default=None, description="SecOC bus key (32 hex digits); None: $TURBOJET_KEY_FILE, "
         "then $CREDENTIALS_DIRECTORY/turbojet-secoc.key, then the per-user development key")

@@ -25,6 +25,7 @@ from turbojet_shared.cliargs import (
     cpus_arg,
     format_validation_error,
     nonnegative_float_arg,
+    periods_arg,
     positive_float_arg,
     seed_arg,
 )
@@ -68,6 +69,15 @@ def build_parser() -> argparse.ArgumentParser:
                    help="lockstep: how long to wait for the ECU to appear")
     p.add_argument("--stale-periods", type=positive_float_arg, default=3.0,
                    help="realtime: hold + FuelCmdStale after this many periods without command")
+    p.add_argument("--cmd-deadline-periods", type=periods_arg(0, 32767), default=None,
+                   metavar="N",
+                   help="apply a fuel command only while it answers one of the last N+1 "
+                   "samples (its Tick at most N periods old; default "
+                   "plant_sim.process.CMD_DEADLINE_PERIODS, 2); older ones are refused as late")
+    p.add_argument("--bus-quiet-periods", type=periods_arg(1, 100_000), default=10,
+                   metavar="N",
+                   help="no frame at all for N periods (after the first) -> a bus_quiet "
+                   "event (default 10)")
     p.add_argument("--failsafe-s", type=positive_float_arg, default=0.1, metavar="S",
                    help="no valid fuel command for S seconds -> fail-safe schedule to idle "
                    "(default 0.1)")
@@ -158,7 +168,10 @@ def main(argv: list[str] | None = None) -> int:
                             lockstep_timeout=args.lockstep_timeout,
                             startup_timeout=args.startup_timeout,
                             stale_periods=args.stale_periods, log=log, keys=keys,
-                            failsafe_s=args.failsafe_s, failsafe_rate=args.failsafe_rate)
+                            failsafe_s=args.failsafe_s, failsafe_rate=args.failsafe_rate,
+                            bus_quiet_periods=args.bus_quiet_periods,
+                            **({} if args.cmd_deadline_periods is None else
+                               {"cmd_deadline_periods": args.cmd_deadline_periods}))
         return proc.run(stop)
 
     return run_on_bus("plant_sim", args.bus, ids, log, body)

@@ -19,7 +19,11 @@ event, the plant stops (exit 3): a lockstep run is only meaningful complete.
 **realtime**: a :class:`~turbojet_shared.realtime.Ratekeeper` on absolute 10 ms deadlines; between
 deadlines it receives, at each deadline it applies the latest valid command (CmdValid = 1,
 authentic, fresh, in range) over the coming interval and publishes the next sample, then
-``PLANT_TIMING``. ``CmdValid = 0`` is never applied. Only the ECU's set (``PLANT_APPLIED``
+``PLANT_TIMING``. ``CmdValid = 0`` is never applied. A command is applied (or obeyed) only
+before its deadline: its Tick answers one of the last ``cmd_deadline_periods`` + 1 samples
+(default 2) and is not older than the command in force; others are refused as ``late``
+(``command_late``, counted apart from replays), so a bus that delays commands is, to the
+plant, one whose commands stopped (hold, then fail-safe). Only the ECU's set (``PLANT_APPLIED``
 and the five sensors) goes out at the deadline; the truth frames and ``PLANT_TIMING`` follow
 once the command answering the sample is in (or at the next deadline, before the next sample).
 
@@ -82,15 +86,18 @@ from plant_sim.frames import (
 )
 from turbojet_shared.bus import Sender
 from turbojet_shared.keys import new_session_id
-from turbojet_shared.realtime import DT, TICK_MODULUS, Ratekeeper, StopFlag
+from turbojet_shared.realtime import DT, TICK_MODULUS, QuietWatch, Ratekeeper, StopFlag
 from turbojet_shared.scenario import FaultSchedule, Scenario
 from turbojet_shared.timing import UsHistogram
 from turbojet_shared.wire.codec import Frame, Parser, Rejection, frame_counts, load_database
 from turbojet_shared.wire.secoc import KeyRing
 
-__all__ = ["LockstepTimeout", "PlantLoop", "PlantProcess", "receive_ids"]
+__all__ = ["CMD_DEADLINE_PERIODS", "LockstepTimeout", "PlantLoop", "PlantProcess",
+           "receive_ids"]
 
 HB_INIT, HB_RUNNING, HB_STOPPING, HB_FAULT = 0, 1, 2, 3
+#: a command answering a sample more than this many periods old is refused (late)
+CMD_DEADLINE_PERIODS = 2
 _RECEIVES = ("ECU_FUEL_CMD", "TESTER_DRILL", "ECU_HEARTBEAT")
 
 
@@ -192,6 +199,8 @@ class PlantProcess:
         failsafe_s: float = 0.1,
         failsafe_rate: float = 50.0,
         freshness_window_s: float = 2.0,
+        cmd_deadline_periods: int = CMD_DEADLINE_PERIODS,
+        bus_quiet_periods: int = 10,
     ) -> None:
         self.loop = loop
         self.bus = bus
@@ -209,6 +218,13 @@ class PlantProcess:
         self.ecu_session: int | None = None
         self.failsafe_s = failsafe_s
         self.failsafe_rate = failsafe_rate
+        if not 0 <= cmd_deadline_periods < TICK_MODULUS // 2:
+            raise ValueError(f"cmd_deadline_periods must be 0..{TICK_MODULUS // 2 - 1}, "
+                             f"got {cmd_deadline_periods}")
+        self.cmd_deadline_periods = int(cmd_deadline_periods)
+        self.late_commands = 0  # authentic ECU_FUEL_CMD frames past the deadline: refused
+        self.quiet = QuietWatch(bus_quiet_periods * DT)
+        self.cmd_age_max = 0  # the oldest command seen, in periods (unsaturated)
         self.idle_fuel = float(loop.core.fuel.min) if hasattr(loop.core, "fuel") else 30.0
         self.fail_safe = False
         self.fail_safe_idle = False
@@ -312,9 +328,10 @@ class PlantProcess:
         elif self.cmd_tick is None or self.stale:
             src = Applied.HOLD
             age = CMD_AGE_NONE if self.cmd_tick is None else (k - self.cmd_tick) % TICK_MODULUS
-        else:
+        else:  # an older command within the deadline is LATE; beyond it the valve holds it
             age = (k - self.cmd_tick) % TICK_MODULUS
-            src = Applied.COMMAND if age == 0 else Applied.LATE
+            src = (Applied.COMMAND if age == 0 else Applied.LATE
+                   if age <= self.cmd_deadline_periods else Applied.HOLD)
         self.source, self.cmd_age = src, min(age, CMD_AGE_NONE)
         self.intervals += 1
         self.late_intervals += src is not Applied.COMMAND
@@ -332,6 +349,8 @@ class PlantProcess:
 
     def receive(self, msg: can.Message, now: float) -> Frame | None:
         """Check one frame; drills are handled here; returns accepted fuel-command frames."""
+        if (ev := self.quiet.heard(now)) is not None:
+            self.log.info(ev[0], **ev[1], k=self.loop.k)
         self._drill_check.reset()  # any counter accepted on drills (MAC + freshness checked)
         frame = self.parser.update(msg, now, time.time_ns() // 1000)
         if frame is None:
@@ -367,10 +386,35 @@ class PlantProcess:
         else:
             self.log.warning("drill_refused", **fields)
 
+    def tick_age(self, tick: int) -> int:
+        """How many periods ago the sample that ``tick`` answers was published (0: the
+        current one); negative for a Tick the plant has not published yet."""
+        age = (self.loop.k - int(tick)) % TICK_MODULUS
+        return age - TICK_MODULUS if age >= TICK_MODULUS // 2 else age
+
+    def _late(self, tick: int) -> bool:
+        """True (and counted, logged at a bounded rate) if a command for ``tick`` is past
+        the deadline: it answers a sample more than ``cmd_deadline_periods`` old, one not yet
+        published, or one older than the command already in force."""
+        age = self.tick_age(tick)
+        self.cmd_age_max = max(self.cmd_age_max, age)
+        held = None if self.cmd_tick is None else self.tick_age(self.cmd_tick)
+        if 0 <= age <= self.cmd_deadline_periods and (held is None or age <= held):
+            return False
+        self.late_commands += 1
+        if self.late_commands <= 20 or self.late_commands % 1000 == 0:
+            self.log.warning("command_late", tick=int(tick), k=self.loop.k, age_periods=age,
+                             deadline_periods=self.cmd_deadline_periods,
+                             late_commands=self.late_commands)
+        return True
+
     def _accept_cmd(self, frame: Frame, now: float) -> bool:
         """A command is applied only with CmdValid = 1 (CmdValid = 0 never is); FailSafe = 1
-        asks for the fail-safe schedule at once."""
+        asks for the fail-safe schedule at once. A command past its deadline (:meth:`_late`)
+        is neither applied nor obeyed: it says nothing about now."""
         sg = frame.signals
+        if self._late(int(sg["Tick"])):
+            return False
         if not int(sg["CmdValid"]):
             if int(sg.get("FailSafe", 0)) and not self.fail_safe_requested:
                 self.fail_safe_requested = True
@@ -384,6 +428,13 @@ class PlantProcess:
             self.fail_safe = self.fail_safe_idle = False
             self.log.info("fail_safe_cleared", k=self.loop.k, fuel=self.u)
         return True
+
+    def quiet_check(self, now: float) -> None:
+        """Say once when the bus has gone quiet (:class:`QuietWatch`): no frame from anyone,
+        which is more than commands that stopped."""
+        if (ev := self.quiet.check(now)) is not None:
+            (self.log.info if self.ecu_stopping else self.log.warning)(
+                ev[0], **ev[1], k=self.loop.k, ecu_stopping=self.ecu_stopping)
 
     def _enter_fail_safe(self, reason: str, age_s: float | None) -> None:
         self.fail_safe = True
@@ -439,7 +490,10 @@ class PlantProcess:
                           signal=stop.signal, session=self.session,
                           drills={"accepted": d.accepted, "refused": d.refused,
                                   "frames_refused": self.drill_frames_refused},
-                          frames=frame_counts(self.parser.stats()),
+                          frames=frame_counts(self.parser.stats(), late=self.late_commands),
+                          late_commands=self.late_commands,
+                          bus_quiet=self.quiet.summary(time.monotonic()),
+                          cmd_age_max_periods=self.cmd_age_max,
                           parser=self.parser.stats(), timing=self.timing())
         return rc
 
@@ -478,6 +532,7 @@ class PlantProcess:
                         break
                 if stop.set:
                     return 0
+                self.quiet_check(now)
                 if now > deadline or self.ecu_stopping or self.fail_safe_requested:
                     if now > deadline:
                         self.log.error("lockstep_timeout", k=loop.k,
@@ -543,6 +598,7 @@ class PlantProcess:
                 reported = rk.overruns
                 self.log.warning("overrun", lateness_ms=round(lateness * 1e3, 3),
                                  overruns=rk.overruns, k=loop.k)
+            self.quiet_check(now)
             age = now - self.last_cmd_t
             stale = age > stale_after
             if stale != self.stale:

@@ -552,3 +552,24 @@ def test_one_event_cannot_silence_the_broker(tmp_path):
         proc.terminate()
         proc.wait(5)
     assert got == []  # blind: the first bad event killed its delivery thread
+
+
+def test_quiet_watch_says_once_when_the_bus_goes_quiet_and_comes_back():
+    """Issue "Real time under faults" item 4: a receiver notices a bus that went quiet (no
+    frame at all for ``quiet_s`` after the first), once per silence, and when it comes back."""
+    from turbojet_shared.realtime import QuietWatch
+
+    q = QuietWatch(0.1)
+    assert q.check(5.0) is None  # nothing heard yet: waiting, not deaf
+    assert q.heard(10.0) is None
+    assert q.check(10.1) is None  # not longer than quiet_s
+    ev = q.check(10.15)
+    assert ev is not None and ev[0] == "bus_quiet" and ev[1]["since_s"] == pytest.approx(0.15)
+    assert q.quiet and q.check(11.0) is None  # said once
+    assert q.summary(10.5) == {"episodes": 1, "quiet_s": 0.5}  # still going
+    ev = q.heard(10.75)
+    assert ev == ("bus_active", {"quiet_s": 0.75, "episodes": 1}) and not q.quiet
+    assert q.heard(10.76) is None and q.check(10.8) is None
+    assert q.check(11.0)[0] == "bus_quiet" and q.episodes == 2
+    with pytest.raises(ValueError, match="quiet_s"):
+        QuietWatch(0.0)

@@ -260,6 +260,7 @@ def _dbc_with_fuel_range(tmp_path: Path, hi: str) -> Path:
 @pytest.mark.parametrize("case", [
     "ecu-model-path-empty", "ecu-duration-1e400", "ecu-env-misspelled", "ecu-bus-notaport",
     "ecu-bad-key-file", "plant-duration-nan", "plant-duration-inf", "plant-stale-negative",
+    "plant-deadline-negative", "plant-quiet-zero",
     "plant-lockstep-timeout-negative", "plant-bus-space", "plant-env-unknown",
     "plant-dbc-missing", "plant-dbc-truncated", "plant-dbc-fuel-range", "ecu-dbc-fuel-range",
     "run-bus-notaport", "run-lockstep-timeout-negative", "run-dbc-fuel-range",
@@ -287,6 +288,11 @@ def test_bad_input_is_one_line_naming_the_field(case, tmp_path):
         argv, words = [PY, "-m", "plant_sim", "--duration", case.rsplit("-", 1)[1]], "--duration"
     elif case == "plant-stale-negative":
         argv, words = [PY, "-m", "plant_sim", "--stale-periods", "-1"], "--stale-periods"
+    elif case == "plant-deadline-negative":
+        argv = [PY, "-m", "plant_sim", "--cmd-deadline-periods", "-1"]
+        words = "--cmd-deadline-periods"
+    elif case == "plant-quiet-zero":
+        argv, words = [PY, "-m", "plant_sim", "--bus-quiet-periods", "0"], "1..100000 periods"
     elif case == "plant-lockstep-timeout-negative":
         argv, words = [PY, "-m", "plant_sim", "--lockstep-timeout", "-1"], "--lockstep-timeout"
     elif case == "plant-bus-space":

@@ -24,9 +24,14 @@ def test_flood_into_a_live_realtime_rig(tmp_path):
     ecu = fig["ecu_frames"]
     assert ecu["rx"] == ecu["accepted"] + sum(ecu["rejected"].values())
     assert ecu["rejected"]["mac"] + ecu["rejected"]["freshness"] > 0
-    # the ECU kept stepping through the flood (a starved or stalled loop answers far fewer);
-    # how close to every sample it gets is a timing figure of the host, printed above and
-    # measured by benchmarks/bench_flood.py, not judged here
-    assert fig["ecu_steps"] >= 0.5 * fig["plant_samples"], fig
+    # the ECU kept judging the sets through the flood (a starved or stalled loop sees far
+    # fewer): each one stepped, or refused as late because the flood held it up on the broker
+    # (issue "Real time under faults" item 1); how many were in time is a timing figure of the
+    # host, printed above and measured by benchmarks/bench_flood.py, not judged here
+    assert fig["ecu_steps"] + fig["ecu_late_sets"] >= 0.5 * fig["plant_samples"], fig
+    assert fig["applied_past_deadline"] == 0  # no command drove an interval past its deadline
+    if fig["plant_late_commands"]:  # late commands are a degraded loop, and it says so
+        assert fig["plant_fail_safe_ticks"] > 0 or fig["ecu_holds"] > 0, fig
+    assert ecu["rejected"]["late"] == 6 * fig["ecu_late_sets"]
     assert fig["ticks_missing_ecu"] <= 0.5 * fig["ticks"], fig
     assert fig["ticks"] <= 10.0 / 0.01 + 1  # rows bounded by the scenario, spoofed Ticks or not

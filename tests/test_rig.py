@@ -596,3 +596,39 @@ def test_a_log_with_timestamps_that_are_no_time(lockstep_run, tmp_path, capsys):
     assert r["ticks"] == m["ticks"]  # everything else decoded
     assert cli(["monitor", "--replay", str(tmp_path / "bus.log"), "--snapshot"]) == 0
     assert f"Tick {m['ticks'] - 1}" in capsys.readouterr().out
+
+
+def test_the_rig_knows_what_its_recorder_missed(lockstep_run, tmp_path, monkeypatch):
+    """Issue "Real time under faults" item 4: metrics.json ``recorder`` sets the samples the
+    plant says it sent against the ones the recorder heard (authentic truth frames only), so a
+    recorder that went blind is a non-zero exit, not a clean run over part of the log."""
+    from turbojet.commands.run import _recorder_figures, _Watch
+    from turbojet_shared.bus import CandumpLogWriter
+    from turbojet_shared.wire.secoc import KeyRing
+
+    out, _ = lockstep_run
+    rec = json.loads((out / "run" / "metrics.json").read_text())["recorder"]
+    assert rec["samples_sent"] == rec["samples_heard"] == load_scenario_ticks(out)
+    assert rec["samples_missed"] == 0
+
+    clock = [100.0]
+    monkeypatch.setattr("turbojet.commands.run.time.monotonic", lambda: clock[0])
+    keys = KeyRing(bytes(range(16)), bytes(range(16, 32)))
+    watch = _Watch(keys)
+    good, forged = Sender(None, keys=keys), Sender(None, keys=KeyRing(bytes(16), bytes(16)))
+    watch.on_message_received(good.pack("ECU_HEARTBEAT", {"State": 1, "Session": 7, "UptimeS": 0}))
+    clock[0] += 1.0  # a heartbeat, then the plant starting: no sample lost, no gap
+    for k in range(30):
+        clock[0] += 0.01 if k != 20 else 2.5  # the bus silent for 2.5 s after sample 19
+        watch.on_message_received(good.pack("PLANT_TRUTH_RPM", {"Tick": k, "RpmTrue": 27000}))
+        clock[0] += 0.5 if k == 10 else 0.0  # only forgeries for 0.5 s: a gap too
+        watch.on_message_received(forged.pack("PLANT_TRUTH_RPM", {"Tick": k, "RpmTrue": 1}))
+    assert watch.truth_frames == 30
+    (tmp_path / "plant.log").write_text('{"event": "stopped", "samples": 100}\n')
+    fig = _recorder_figures(CandumpLogWriter(tmp_path / "bus.log"), watch, tmp_path)
+    assert (fig["samples_sent"], fig["samples_heard"], fig["samples_missed"]) == (100, 30, 70)
+    assert (fig["gaps"], fig["longest_gap_s"]) == (2, 2.5)
+
+
+def load_scenario_ticks(out: Path) -> int:
+    return json.loads((out / "run" / "metrics.json").read_text())["ticks"]

@@ -21,7 +21,7 @@ from plant_sim.process import PlantLoop, PlantProcess
 from turbojet_shared.model import TS
 from turbojet_shared.realtime import Ratekeeper
 from turbojet_shared.scenario import load_scenario
-from turbojet_shared.wire.codec import Packer, Parser
+from turbojet_shared.wire.codec import Packer, Parser, frame_counts
 
 PY = sys.executable
 REPO = Path(__file__).resolve().parents[1]
@@ -231,3 +231,83 @@ def test_bench_writes_its_figures(tmp_path):
                                  "frame_to_command_p99_le_1ms"}
     for png in ("lateness_hist.png", "per_tick.png"):
         assert (out / png).stat().st_size > 10_000, png
+
+
+def test_plant_applies_a_command_only_before_its_deadline():
+    """Item 1 of "Real time under faults": a command is applied only while its Tick is at most
+    ``cmd_deadline_periods`` (2) samples old and not older than the command in force; a later
+    one, one for a sample not yet published, and a late fail-safe request are refused and
+    counted late (the age unsaturated), and the valve holds, then fails safe, as when
+    commands stop."""
+    from turbojet_shared.bus import open_bus
+
+    bus, cleanup = open_bus("virtual")
+    try:
+        proc = _plant_process(bus)
+        proc.loop.start()
+        proc.publish(t_start=0.0)
+        for k in range(5):  # commands on time for samples 0..4
+            assert proc._accept_cmd(_cmd(k, 100.0 + k), 0.01 * k + 0.004)
+            proc._interval(False)
+            proc._step(proc.u)
+            proc.publish(t_start=0.01 * (k + 1))
+        assert proc.loop.k == 5 and proc.u == 104.0 and proc.late_commands == 0
+        assert proc.tick_age(4) == 1 and proc.tick_age(65535) == 6 and proc.tick_age(7) == -2
+        assert not proc._accept_cmd(_cmd(2, 150.0), 0.055)  # 3 samples old
+        assert not proc._accept_cmd(_cmd(3, 150.0), 0.056)  # older than the one in force (4)
+        assert not proc._accept_cmd(_cmd(6, 150.0), 0.057)  # a sample not yet published
+        fs = Parser().update(Packer().pack("ECU_FUEL_CMD", {"Tick": 1, "FuelCmd": 30.0,
+                                                            "CmdValid": 0, "FailSafe": 1}), 0.0)
+        assert not proc._accept_cmd(fs, 0.058) and not proc.fail_safe_requested
+        assert proc.u == 104.0 and proc.cmd_tick == 4 and proc.late_commands == 4
+        assert proc.cmd_age_max == 4  # the oldest seen, in periods
+        assert proc._accept_cmd(_cmd(5, 120.0), 0.059)  # its own sample: applied
+        assert proc.u == 120.0
+        proc._interval(False)
+        proc._step(proc.u)
+        proc.publish(t_start=0.06)
+        # a delayed bus: only commands 3 samples old arrive -> nothing is applied, the
+        # plant holds, and then fails safe on the command timeout, as with no commands
+        assert proc.loop.k == 6 and not proc._accept_cmd(_cmd(3, 200.0), 0.065)
+        assert frame_counts(proc.parser.stats(), late=proc.late_commands)["rejected"]["late"] == 5
+        # no newer command: the one of 5 drives 6 and 7 late, then the valve only holds it
+        for want in ((Applied.LATE, 1), (Applied.LATE, 2), (Applied.HOLD, 3)):
+            proc._interval(False)
+            assert (proc.source, proc.cmd_age) == want
+            proc._step(proc.u)
+            proc.publish(t_start=0.01 * proc.loop.k)
+    finally:
+        cleanup()
+    from plant_sim.__main__ import build_parser
+    from plant_sim.process import CMD_DEADLINE_PERIODS
+
+    assert proc.cmd_deadline_periods == CMD_DEADLINE_PERIODS == 2  # the issue's 1-2 periods
+    parser = build_parser()
+    assert parser.parse_args(["--scenario", "nominal"]).cmd_deadline_periods is None  # its own
+    assert parser.parse_args(["--cmd-deadline-periods", "0"]).cmd_deadline_periods == 0
+
+
+def test_ecu_steps_only_on_current_samples(monkeypatch):
+    """Item 1: a sensor set whose samples the plant sent more than ``sample_deadline_periods``
+    (3) periods ago by its authenticated clock is not stepped (counted late), however fresh
+    its arrival; a current one is."""
+    import ecu.process
+    from ecu.frames import SensorSet
+    from ecu.process import EcuProcess
+    from ecu.settings import load_settings
+    from turbojet_shared.bus import open_bus
+
+    bus, cleanup = open_bus("virtual")
+    try:
+        proc = EcuProcess(load_settings(None, bus="virtual", mode="realtime"), bus)
+        y0 = np.array(proc.core.model.y0, dtype=float)
+        now_us = 1_800_000_000_000_000
+        monkeypatch.setattr(ecu.process.time, "time_ns", lambda: now_us * 1000)
+        old = SensorSet(10, y0.copy(), 0.0, 0.0, fv=now_us - 31_000)  # 3.1 periods ago
+        current = SensorSet(11, y0.copy(), 0.0, 0.0, fv=now_us - 29_000)
+        proc._ready = [old, current]
+        assert proc._step_ready(0.0, fresh_s=0.1)
+        assert proc.steps == 1 and proc.last_tick == 11 and proc.late_sets == 1
+        assert proc.frames()["rejected"]["late"] == 6  # the set's six frames
+    finally:
+        cleanup()

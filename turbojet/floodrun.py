@@ -12,6 +12,8 @@ from typing import Any
 
 import can
 
+from plant_sim.frames import Applied
+from plant_sim.process import CMD_DEADLINE_PERIODS
 from turbojet.flood import Attacker
 from turbojet.proclog import last_event
 from turbojet_shared.bus import open_bus
@@ -59,10 +61,14 @@ def flood_rig(out: Path, *, duration_s: float, frames: int | None, rate: float,
     parser = Parser(keys=keys, max_rejections=0)
     accepted_spoofed = 0
     accepted_twice: Counter = Counter()
+    past_deadline = 0  # intervals a command drove although it answered a sample too old
     for msg in can.LogReader(str(out / "bus.log")):
         f = parser.update(msg, msg.timestamp)
         if f is None:
             continue
+        if f.name == "PLANT_APPLIED" and int(f.signals["Source"]) in (Applied.COMMAND,
+                                                                       Applied.LATE):
+            past_deadline += int(f.signals["CmdAge"]) > CMD_DEADLINE_PERIODS
         key = (msg.arbitration_id, bytes(msg.data))
         if key in attacker.sent_bytes:
             accepted_spoofed += 1
@@ -87,7 +93,11 @@ def flood_rig(out: Path, *, duration_s: float, frames: int | None, rate: float,
         "ecu_frames": ecu_stop.get("frames"),
         "ecu_steps": ecu_stop.get("steps"),
         "ecu_holds": ecu_stop.get("holds"),
+        "ecu_late_sets": ecu_stop.get("late_sets"),
         "plant_samples": plant_stop.get("samples"),
+        "plant_late_commands": plant_stop.get("late_commands"),
+        "plant_cmd_age_max_periods": plant_stop.get("cmd_age_max_periods"),
+        "applied_past_deadline": past_deadline,
         "plant_frames": plant_stop.get("frames"),
         "plant_fail_safe_ticks": plant_stop.get("fail_safe_ticks"),
         "ticks": metrics.get("ticks"),

@@ -69,6 +69,23 @@ def seed_arg(text: str) -> int:
     return value
 
 
+def periods_arg(low: int, high: int):
+    """A whole number of control periods in [low, high] (deadlines, silences)."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(
+                f"expected a whole number of periods, got {text!r}") from None
+        if not low <= value <= high:
+            raise argparse.ArgumentTypeError(f"expected {low}..{high} periods, got {value}")
+        return value
+
+    parse.__name__ = "periods"
+    return parse
+
+
 def _finite_float(text: str, *, strict: bool) -> float:
     """A finite number above 0 (``strict``) or at least 0; the message says which."""
     try:

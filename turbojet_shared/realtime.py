@@ -26,6 +26,7 @@ import structlog
 __all__ = [
     "DT",
     "TICK_MODULUS",
+    "QuietWatch",
     "Ratekeeper",
     "StopFlag",
     "TickUnwrapper",
@@ -228,3 +229,50 @@ class TickUnwrapper:
         if self.last is None or k > self.last:
             self.last = k
         return k
+
+
+class QuietWatch:
+    """Notices a bus that went quiet: no frame at all (accepted or not) for ``quiet_s`` after
+    the first one (before it the receiver is waiting, not deaf). Pure: the caller passes its
+    monotonic clock. :meth:`heard` on every frame, :meth:`check` at every deadline; each
+    returns an event to log once per episode -- ``("bus_quiet", {"since_s": ...})`` when the
+    silence passes ``quiet_s``, ``("bus_active", {"quiet_s": ...})`` when frames come again.
+    ``episodes`` and ``quiet_total_s`` sum them (the ``stopped`` summaries)."""
+
+    __slots__ = ("_last", "_quiet_since", "episodes", "quiet_s", "quiet_total_s")
+
+    def __init__(self, quiet_s: float) -> None:
+        if not quiet_s > 0.0:
+            raise ValueError(f"quiet_s must be > 0, got {quiet_s}")
+        self.quiet_s = float(quiet_s)
+        self._last: float | None = None
+        self._quiet_since: float | None = None
+        self.episodes = 0
+        self.quiet_total_s = 0.0
+
+    @property
+    def quiet(self) -> bool:
+        return self._quiet_since is not None
+
+    def heard(self, now: float) -> tuple[str, dict] | None:
+        self._last = now
+        if self._quiet_since is None:
+            return None
+        gap = now - self._quiet_since
+        self._quiet_since = None
+        self.quiet_total_s += gap
+        return "bus_active", {"quiet_s": round(gap, 3), "episodes": self.episodes}
+
+    def check(self, now: float) -> tuple[str, dict] | None:
+        if self._last is None or self._quiet_since is not None:
+            return None
+        if now - self._last <= self.quiet_s:
+            return None
+        self._quiet_since = self._last
+        self.episodes += 1
+        return "bus_quiet", {"since_s": round(now - self._last, 3), "episodes": self.episodes}
+
+    def summary(self, now: float) -> dict:
+        """``{episodes, quiet_s}``: the silences so far (one still going counted to ``now``)."""
+        going = 0.0 if self._quiet_since is None else now - self._quiet_since
+        return {"episodes": self.episodes, "quiet_s": round(self.quiet_total_s + going, 3)}

@@ -19,8 +19,11 @@ When the ECU dies during the run the rig keeps the plant running through its fai
 the plant logs ``fail_safe_idle``, at most ``FAILSAFE_WAIT_S`` after the loss; lockstep: plus
 the lockstep timeout), then stops, names the ECU's exit code and exits 1. When the bus dies
 (the broker gone), the processes end with exit code 4 and the rig says so in one line, exit 1.
+A recorder that missed samples (fewer authentic ``PLANT_TRUTH_RPM`` frames than the plant says
+it sent) makes the run exit 1 too, with one line: its outputs cover only part of the run.
 
-Then ``DIR/metrics.json`` (the keys of ``turbojet simulate`` plus ``timing`` and ``frames``),
+Then ``DIR/metrics.json`` (the keys of ``turbojet simulate`` plus ``timing``, ``frames`` and
+``recorder``),
 ``DIR/trace.csv`` and the figures are computed from ``DIR/bus.log`` (see ``turbojet report``).
 """
 
@@ -61,12 +64,14 @@ from turbojet_shared.cliargs import (
 )
 from turbojet_shared.keys import write_key_file
 from turbojet_shared.scenario import ScenarioError, load_scenario
-from turbojet_shared.wire.codec import Parser
+from turbojet_shared.wire.codec import Parser, load_database
 from turbojet_shared.wire.secoc import KeyRing
 
 __all__ = ["add_parser", "run"]
 
 ECU_HB, PLANT_HB, ECU_STATUS_ID = 0x700, 0x701, 0x300
+#: the recorder hearing nothing for longer than this while the plant runs is a gap (s)
+QUIET_S = 0.1
 HB_STOPPING = 2
 #: After the ECU died: how long the rig lets the plant run its fail-safe at most.
 FAILSAFE_WAIT_S = 10.0
@@ -114,16 +119,29 @@ class _Watch(can.Listener):
         self.state: dict[int, int | None] = {ECU_HB: None, PLANT_HB: None}
         self.status_frames = 0
         self.frames = 0
+        self.truth_frames = 0  # authentic PLANT_TRUTH_RPM: one per sample the plant sent
+        #: (start, length) of silences > QUIET_S between two samples heard (authentic truth
+        #: frames): the plant's start-up and shutdown, heartbeats only, are no gap
+        self.gaps: list[tuple[float, float]] = []
+        self.last_truth: float | None = None
         self.bus_error: str | None = None
-        self._parser = Parser(names=["ECU_HEARTBEAT", "PLANT_HEARTBEAT"], keys=keys,
-                              max_rejections=0)
+        self._parser = Parser(names=["ECU_HEARTBEAT", "PLANT_HEARTBEAT", "PLANT_TRUTH_RPM"],
+                              keys=keys, max_rejections=0)
+        self._truth_id = load_database().get_message_by_name("PLANT_TRUTH_RPM").frame_id
 
     def on_message_received(self, msg: can.Message) -> None:
-        self.last_rx = time.monotonic()
+        now = time.monotonic()
+        self.last_rx = now
         self.frames += 1
         aid = msg.arbitration_id
         if aid == ECU_STATUS_ID:
             self.status_frames += 1
+        elif aid == self._truth_id:
+            if self._parser.update(msg, now, time.time_ns() // 1000) is not None:
+                self.truth_frames += 1
+                if self.last_truth is not None and now - self.last_truth > QUIET_S:
+                    self.gaps.append((self.last_truth, now - self.last_truth))
+                self.last_truth = now
         elif aid in self.state:
             f = self._parser.update(msg, self.last_rx, time.time_ns() // 1000)
             if f is not None:
@@ -239,7 +257,7 @@ def run(args: argparse.Namespace) -> int:
     key_paths, keys = _make_keys(out)
     ecu_death: str | None = None
     broker: Broker | None = None
-    rec_bus = rec_cleanup = notifier = writer = None
+    rec_bus = rec_cleanup = notifier = writer = watch = None
     ecu = plant = None
     interrupted = False
     error: str | None = None
@@ -385,9 +403,7 @@ def run(args: argparse.Namespace) -> int:
     if not log_path.exists():
         return 130 if interrupted else 1
     try:
-        recorder = None if writer is None else {
-            "frames": writer.count, "stamps_replaced": writer.replaced,
-            "error_frames": writer.error_frames}
+        recorder = None if writer is None else _recorder_figures(writer, watch, out)
         metrics, _ = outputs_from_log(log_path, out, scenario, config, seed, keys=keys,
                                       log_faults=args.drills,
                                       extra=None if recorder is None else {"recorder": recorder})
@@ -399,9 +415,34 @@ def run(args: argparse.Namespace) -> int:
         print(f"turbojet run: the recorder replaced {recorder['stamps_replaced']} receive "
               f"stamp(s) not near its own clock and recorded {recorder['error_frames']} error "
               "frame(s) (metrics.json recorder)", file=sys.stderr)
+    missed = None if recorder is None else recorder["samples_missed"]
+    if missed:
+        print(f"turbojet run: the recorder missed {missed} of the {recorder['samples_sent']} "
+              "samples the plant sent: bus.log, and the metrics computed from it, cover only "
+              f"part of the run (longest silence {recorder['longest_gap_s']} s)", file=sys.stderr)
     if interrupted:
         return 130
-    return 1 if error else 0
+    return 1 if error or missed else 0
+
+
+def _recorder_figures(writer: CandumpLogWriter, watch: _Watch | None, out: Path) -> dict:
+    """metrics.json ``recorder``: what it wrote, the stamps it replaced, the error frames,
+    the silences between two samples heard (> ``QUIET_S``), and the samples the plant says it
+    sent (its ``stopped`` event) against the ones the recorder heard (authentic
+    PLANT_TRUTH_RPM frames; a silence at the end shows only there). ``samples_missed`` None:
+    the plant logged no count."""
+    from turbojet.proclog import last_event
+
+    gaps = [] if watch is None else watch.gaps
+    sent = last_event(out / "plant.log", "stopped").get("samples")
+    heard = None if watch is None else watch.truth_frames
+    return {
+        "frames": writer.count, "stamps_replaced": writer.replaced,
+        "error_frames": writer.error_frames,
+        "gaps": len(gaps), "longest_gap_s": round(max((g for _, g in gaps), default=0.0), 3),
+        "samples_sent": sent, "samples_heard": heard,
+        "samples_missed": (None if sent is None or heard is None else max(0, sent - heard)),
+    }
 
 
 run = guarded(run)
