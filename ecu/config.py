@@ -128,6 +128,17 @@ class SupervisorConfig(_Strict):
     max_failed: int | None = Field(
         default=None, ge=1, le=5, description="most sensors a bias estimate may fail (None: 2 "
         "envelope, 5 paper)")
+    resync_settle_s: float = Field(
+        default=0.3, ge=0.0, le=10.0, description="after a re-synchronisation (a gap in the "
+        "samples: EcuCore.resync) no fault is newly decided, counted or cleared, and no bias "
+        "fails a sensor, for this long: the estimates re-converge and the statistics' windows "
+        "refill with their innovations (plus three time constants of the slowest known "
+        "sensor lag, dynamics: its reading catching up); over the envelope the time counts only while the "
+        "estimated speed changes slower than health.steady_rate_rpm_s (a recovery from idle "
+        "is a transient the on-board model follows only roughly)")
+    resync_max_s: float = Field(
+        default=5.0, ge=0.0, le=60.0, description="the longest such hold-off, however fast the "
+        "speed changes")
 
 
 class ValveConfig(_Strict):

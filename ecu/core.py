@@ -292,6 +292,15 @@ class EcuCore:
         self._pam_moving = np.zeros(model.p, dtype=bool)
         self._bias_chk = np.zeros(model.p)
         self._x_smc = np.zeros(model.n)  # the SMC's state: deviation from its design point
+        # -- re-synchronisation after a gap in the samples (:meth:`resync`)
+        self._resync_pending = False  # at the next step
+        self._resync_now = False  # this tick re-synchronises
+        self._resync_hold = 0  # ticks the fault decisions still wait (at a steady speed)
+        self._resync_cap = 0  # ... and at most
+        self._commanded = True  # this tick's fuel answers our commands
+        self._t_start: float | None = None  # sample time of the core's first step
+        self._t_age = 0.0  # this tick's time since then (what the health learning counts)
+        self._sel = np.array([int(np.flatnonzero(row)[0]) for row in model.C])  # y_i = x_sel[i]
 
     def _limit(self, u: float) -> float:
         """The actuator's limits, applied by the ECU too so that command = applied fuel."""
@@ -323,20 +332,27 @@ class EcuCore:
             if fo.check(y, trusted=not self._flameout_blind()):
                 return self._flamed_out(y, t, u_applied)
             refuted = was  # a false annunciation the engine refuted
+        resync = self._resync_now = self._resync_pending
+        if resync:  # the histories of the last interval's fuel, before prepare uses them
+            self._resync_inputs(u_applied)
         y_use = self.prepare(y, t, u_applied, commanded)
+        if resync:
+            self._resync_estimators()
+            self._resync_pending = False
         if refuted:  # control resumes bumpless (after prepare: the tick's events and fuel)
             self._resume_after_flameout(t)
         if self.schedule.scheduled:
             self._track_rate()
         if self.components is not None:
-            self._health_policy(t)
+            self._health_policy(self._t_age)
         self.actuator_fd.step(self._y_fd, self._u_in)
         if self.health is not None:  # frozen while a fault or a transient is on
             dec = self.supervisor.out
-            self.health.update(self.actuator_fd.beta_hat, t,
-                               frozen=dec.act_detected or dec.act_transient)
+            self.health.update(self.actuator_fd.beta_hat, self._t_age,  # nor re-converging
+                               frozen=dec.act_detected or dec.act_transient
+                               or self.settling)
         if self.components is not None:
-            self._health_judge(t)
+            self._health_judge(self._t_age)
         if self._consider > 0.0:
             self._health_cov()
         self.rkf.step(self._y_glr, self._du_eff)
@@ -350,8 +366,10 @@ class EcuCore:
         (``_y_fd``, ``_y_glr``, ``_y_dev``, ``_u_prev``, ``_u_in``, ``_du_eff``); returns the
         measurement as used (lag-completed, implausible samples substituted)."""
         st = self._begin_tick(t, u_applied)
+        self._commanded = commanded
         if self.valve is not None:  # the servo error: is the applied fuel one we commanded?
-            self._valve_failed, was = self.valve.check(u_applied if commanded else None)
+            judged = commanded and not (self._resync_pending or self.settling)
+            self._valve_failed, was = self.valve.check(u_applied if judged else None)
             if self._valve_failed != was:
                 st.events.append(("fault_detected" if self._valve_failed else "fault_cleared",
                                   "valve"))
@@ -365,7 +383,10 @@ class EcuCore:
         u_prev = self._u_in
         sched = self.schedule
         if sched.scheduled:  # this tick's frame at the speed estimated last tick
-            sched.update(sched.x0[0] + self.actuator_fd.x_hat[0])
+            rho = sched.x0[0] + self.actuator_fd.x_hat[0]
+            if self._resync_pending and np.isfinite(y[0]) and not self.failure.failed[0]:
+                rho = float(y[0])  # after a gap: the speed measured now
+            sched.update(rho)
         y0 = self._y0
         dec = self.supervisor.out
         # -- plausibility: a sample the engine cannot produce is replaced by the model's
@@ -375,11 +396,13 @@ class EcuCore:
         self._unused[:] = self.failure.check(y)
         self._suspect = suspect = self.flameout is not None and self.flameout.suspect
         if self.reading is not None:  # a frozen reading is not used either (not latched)
-            # a burner that may be out is no evidence about the readings (a missing sample)
-            self._unused |= self.reading.check(self._nan_y if suspect else y)
+            # a burner that may be out is no evidence about the readings (a missing sample),
+            # nor is the engine recovering from a gap while the decisions settle
+            blind = suspect or self.settling or self._resync_pending
+            self._unused |= self.reading.check(self._nan_y if blind else y)
             self._reading_events(st)
         if self._lagged.size:
-            y = self._complete_lags(y, u_prev, t)
+            y = self._complete_lags(y, u_prev, self._t_age)
         if self._inflate:
             self._scale_r()
         y = self._substitute(y, self._unused, u_prev)
@@ -409,10 +432,18 @@ class EcuCore:
         health = self.health
         # -- supervisor
         beta_hat = self.actuator_fd.beta_hat
+        settling = self.settling
+        if settling:
+            self._resync_cap -= 1
+            if not (sched.scheduled
+                    and abs(self._rpm_rate) > self.config.health.steady_rate_rpm_s):
+                self._resync_hold -= 1
+            if not self.settling:
+                st.events.append(("resync_settled", "supervisor"))
         dec = self.supervisor.step(
             self.actuator_fd.d_beta, self.glr.ratio,
             self.mu_ref if self.refine else self.mu_acc, self.pam.d_tau,
-            suppress=(health is not None and health.learning) or self._suspect,
+            suppress=(health is not None and health.learning) or self._suspect or settling,
             beta_rel=beta_hat if health is None else health.relative(beta_hat),
             fast=abs(self._rpm_rate) > self.config.health.steady_rate_rpm_s,
         )
@@ -434,8 +465,10 @@ class EcuCore:
                     self._bias_fail_allowed(dec), out=self._bias_chk)
         if self.config.sensor_fd != "glr":
             self._bias_chk *= dec.sensor_faulty
-        if self._suspect:
-            self._bias_chk[:] = 0.0  # T4 collapsing with the flame is no bias to fail it on
+        if self._suspect or settling:
+            # T4 collapsing with the flame is no bias to fail it on; nor are the estimates
+            # re-converging after a gap
+            self._bias_chk[:] = 0.0
         self.failure.check_bias(self._bias_chk)
         for i in self.failure.newly_failed():
             self._fail(i, st)
@@ -473,6 +506,10 @@ class EcuCore:
             rpm_est = float(sched.x0[0] + self.actuator_fd.x_hat[0])
             bounds = self.protection.bounds(rpm_est, float(st.y_corrected[4]), u_prev,
                                             1.0 - beta_now, self._healthy())
+        if self._resync_now or not self._commanded:
+            # bumpless: after a gap, and while the valve applies the plant's own fuel (hold,
+            # fail-safe), the speed loop's integrator tracks the fuel applied
+            self._track_applied(rpm_fb, float(st.rpm_ref))
         if self._smc is None:
             u = self._pi.update(st.rpm_ref, rpm_fb, bounds)
             demand = self._pi.demand
@@ -500,6 +537,93 @@ class EcuCore:
         self._k += 1
         return u, st
 
+    def resync(self) -> None:
+        """Re-synchronise with the engine at the next :meth:`step`: after a gap in the samples
+        (a stalled or restarted ECU process, a bus that held them up) every estimate is of the
+        engine as it was. At that step the fuel histories restart at the fuel applied; each
+        estimator's state is set from the measurement -- the measured states from the
+        samples used (corrected for the biases that estimator carries), the unmeasured ones at
+        their steady state given those and the fuel, x_u = (I - Phi_uu)^-1 (Phi_um x_m +
+        Gamma_u du) -- with its initial covariance (the loss beta, the sensor biases and the
+        component health keep theirs); the GLR forgets its onsets; the rate and reading checks
+        take no difference across the gap; no fault is newly decided, counted or cleared for
+        ``supervisor.resync_settle_s`` (the decisions made before stand) and no bias fails a
+        sensor meanwhile; the speed loop restarts bumpless from the fuel applied. The process
+        shell calls it (docs/fd.md "Re-synchronisation"); one run's core only."""
+        if not self._own_estimators:
+            raise ValueError("resync is a core's with its own estimators (not a batch row)")
+        self._resync_pending = True
+
+    @property
+    def settling(self) -> bool:
+        """A re-synchronisation's hold-off is on (:meth:`resync`): no fault newly decided."""
+        return self._resync_hold > 0 and self._resync_cap > 0
+
+    def _resync_inputs(self, u_applied: float | None) -> None:
+        """Phase 0 of a re-synchronising step: the fuel systems' histories at the fuel the
+        valve applied over the last interval, the lag completion from a steady start, the
+        rate and reading checks without a last sample."""
+        u = self._u_prev if u_applied is None or not np.isfinite(u_applied) else float(u_applied)
+        self.fuel_system.reset(u)
+        self._fuel_eff.reset((1.0 - self._beta_confirmed(self.supervisor.out)) * u)
+        if self._lag_state:
+            self.actuator_fd.resync_fuel(u)
+        self._s_started = False
+        self.failure.restart_rate()
+        if self.reading is not None:
+            self.reading.restart()
+        hc = self.config.health
+        self._settle = max(self._settle, round(hc.settle_s / self.model.ts))
+        sv = self.config.supervisor
+        _, _, t4_lag, p_lag = self.config.dynamics.values()  # a lagging reading catches up
+        self._resync_hold = round((sv.resync_settle_s + 3.0 * max(t4_lag, p_lag))
+                                  / self.model.ts)  # (95 % in three time constants)
+        self._resync_cap = round(sv.resync_max_s / self.model.ts)
+
+    def _resync_state(self, y_dev: NDArray[np.float64], du: float) -> NDArray[np.float64]:
+        """The state deviation (n,) in this tick's frame that the samples used, ``y_dev``
+        (deviation, corrected for an estimator's biases), and the fuel deviation ``du`` make
+        of the engine: measured states y_i - D_i du, the rest at their steady state given
+        those (a sample not used counts as not measured)."""
+        sched, model = self.schedule, self.model
+        phi, gamma, d = ((sched.Phi, sched.Gamma, sched.D) if sched.scheduled
+                         else (model.Phi, model.Gamma[:, 0], model.D[:, 0]))
+        used = ~self._unused & np.isfinite(y_dev)
+        m = self._sel[used]
+        rest = np.setdiff1d(np.arange(model.n), m)
+        x = np.zeros(model.n)
+        x[m] = y_dev[used] - d[used] * du
+        if rest.size:
+            a = np.eye(rest.size) - phi[np.ix_(rest, rest)]
+            x[rest] = np.linalg.solve(a, phi[np.ix_(rest, m)] @ x[m] + gamma[rest] * du)
+        return x
+
+    def _resync_estimators(self) -> None:
+        """Phase 1b of a re-synchronising step (after :meth:`prepare`, before the
+        estimators' steps): each estimator's state from this tick's measurement, in the frame
+        its step moves from (``dx0``: the frame's shift this tick)."""
+        self.status.events.append(("resync", "estimators"))
+        sched = self.schedule
+        dx0 = sched.dx0 if sched.scheduled else 0.0
+        dy0 = sched.dy0 if sched.scheduled else 0.0
+        du = self._du_eff
+        self.actuator_fd.resync(self._resync_state(self._y_fd, du) - dx0)
+        self.rkf.resync(self._resync_state(self._y_glr, du) - dx0)
+        self.glr.restart()
+        tau = self.pam.tau_hat * self._y0
+        xf = np.where(np.isfinite(self._y_dev), self._y_dev, 0.0)
+        self.pam.resync(self._resync_state(self._y_dev - tau, du) - dx0, xf - dy0, du)
+
+    def _track_applied(self, rpm_fb: float, rpm_ref: float) -> None:
+        """The speed loop bumpless at the fuel the valve applied: its next command, with this
+        tick's state and error, is that fuel (SMC: e_r solved for it; PI: the integral less
+        the proportional part)."""
+        if self._smc is not None:
+            self._smc.reset(self._u_prev, x_hat=self._smc_state().copy(), rpm_ref=rpm_ref,
+                            beta_hat=self._smc.beta_hat)
+        else:
+            self._pi.reset(self._u_prev - self._pi.kp * (rpm_ref - rpm_fb))
+
     def _smc_state(self) -> NDArray[np.float64]:
         """The SMC's state: the estimate as a deviation from the SMC's own design point (over
         the envelope the estimate is the scheduled frame's; a view of ``_x_smc`` then)."""
@@ -515,6 +639,9 @@ class EcuCore:
         st = self.status
         st.events.clear()
         st.k, st.t = self._k, t
+        if self._t_start is None:  # the health baseline is learned from the core's start
+            self._t_start = t  # (a restarted ECU joins a running engine: t >> learn_s)
+        self._t_age = t - self._t_start
         st.rpm_ref = self.reference.at(t)
         if u_applied is not None and np.isfinite(u_applied):
             self._u_prev = float(u_applied)

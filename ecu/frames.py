@@ -74,12 +74,14 @@ class SensorSet:
     u_applied: float = float("nan")  # PLANT_APPLIED.FuelApplied: the valve over [k-1, k), g/s
     applied_source: int = 0  # PLANT_APPLIED.Source: 0 COMMAND, 1 LATE, 2 HOLD, 3 FAIL_SAFE
     cmd_age: int = 0  # PLANT_APPLIED.CmdAge: samples the applied command is older than due
+    fail_safe: bool = False  # a sensor frame's FailSafe bit: the plant runs its fail-safe
 
     @property
     def commanded(self) -> bool:
         """The valve applied one of the ECU's commands (Source COMMAND or LATE), not the
-        plant's own HOLD or FAIL_SAFE fuel."""
-        return self.applied_source <= 1
+        plant's own HOLD or FAIL_SAFE fuel; a sensor frame's FailSafe bit says the same as
+        Source FAIL_SAFE and is honoured whatever Source says."""
+        return self.applied_source <= 1 and not self.fail_safe
 
 
 @dataclass
@@ -89,6 +91,7 @@ class _Pending:
     t_first: float = 0.0
     stale: bool = False
     drill: bool = False
+    fail_safe: bool = False
     fv: int | None = None
     u_applied: float = float("nan")
     source: int = 0
@@ -135,6 +138,7 @@ class SensorAssembler:
             p.have |= 1 << i
             p.stale |= bool(sg["FuelCmdStale"])
             p.drill |= bool(sg["DrillActive"])
+            p.fail_safe |= bool(sg["FailSafe"])
         if frame.fv is not None:
             p.fv = frame.fv if p.fv is None else max(p.fv, frame.fv)
         if p.have != self.FULL:
@@ -145,7 +149,7 @@ class SensorAssembler:
             del self._pending[old]
             self.incomplete += 1
         return SensorSet(tick, p.y, p.t_first, frame.t, p.stale, p.drill, p.fv, p.u_applied,
-                         p.source, p.cmd_age)
+                         p.source, p.cmd_age, p.fail_safe)
 
 
 def _tick(tick: int) -> int:

@@ -155,6 +155,7 @@ class EcuProcess:
         self.stale_sets = 0
         self.stale_frames = 0
         self.late_sets = 0  # sets whose samples were past the deadline when they came
+        self.resyncs = 0  # re-synchronisations of the core with the engine (after gaps)
         self.quiet = QuietWatch(settings.bus_quiet_periods * DT)
         self.plant_stopping = False  # its STOPPING heartbeat: a quiet bus is then expected
         self.unusable = 0
@@ -275,6 +276,12 @@ class EcuProcess:
         if y is None:
             self.unusable += 1
             return False
+        gap = k - (-1 if self.last_k is None else self.last_k) - 1  # samples not stepped
+        if gap >= self.settings.resync_gap_periods:
+            self.core.resync()
+            self.resyncs += 1
+            self.log.warning("resync", k=k, gap_periods=gap,
+                             reason="joined" if self.last_k is None else "gap")
         t0 = time.perf_counter()
         u, st = self.core.step(y, k * TS, sset.u_applied, commanded=sset.commanded)
         compute = time.perf_counter() - t0
@@ -387,6 +394,7 @@ class EcuProcess:
                           overruns=self.overruns, plant_restarts=self.restarts,
                           incomplete_ticks=self.assembler.incomplete,
                           stale_sets=self.stale_sets, late_sets=self.late_sets,
+                          resyncs=self.resyncs,
                           bus_quiet=self.quiet.summary(time.monotonic()),
                           unusable_sets=self.unusable,
                           samples_dropped=self.plausibility.drops,

@@ -71,6 +71,10 @@ class EcuSettings(BaseSettings):
     sample_deadline_periods: int = Field(default=3, ge=1, le=200, description=(
         "realtime: a sensor set sampled more than this many periods ago (the plant's "
         "authenticated send time against this ECU's clock) is not stepped: counted late"))
+    resync_gap_periods: int = Field(default=5, ge=1, le=1000, description=(
+        "a sensor set more than this many periods after the last one stepped (a stall, a "
+        "bus that held the samples up) or a first set past Tick 0 (joining a running "
+        "engine): the core re-synchronises with the engine (EcuCore.resync)"))
     heartbeat_s: float = Field(default=1.0, gt=0.0, le=60.0)
     bus_quiet_periods: int = Field(default=10, ge=1, le=100_000, description=(
         "no frame at all for this many periods (after the first) -> a bus_quiet event"))

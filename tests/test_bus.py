@@ -301,13 +301,25 @@ def test_timing_fields_never_saturate_silently():
 
 
 def _sensor_msgs(packer: Packer, tick: int, y=(27000.0, 4000.0, 150.0, 1500.0, 600.0),
-                 fuel: float = 100.0, source: int = 0, age: int = 0):
+                 fuel: float = 100.0, source: int = 0, age: int = 0, fail_safe: int = 0):
     sigs = ("Rpm", "P2", "T2", "P4", "T4")
     applied = packer.pack("PLANT_APPLIED", {"Tick": tick, "Source": source,
                                             "FuelApplied": fuel, "CmdAge": age})
     return [applied] + [
-        packer.pack(m, {"Tick": tick, "FuelCmdStale": 0, "DrillActive": 0, "FailSafe": 0, s: v})
-        for m, s, v in zip(SENSOR_MESSAGES, sigs, y)]
+        packer.pack(m, {"Tick": tick, "FuelCmdStale": 0, "DrillActive": 0,
+                        "FailSafe": fail_safe if i == 2 else 0, s: v})
+        for i, (m, s, v) in enumerate(zip(SENSOR_MESSAGES, sigs, y))]
+
+
+def test_a_sensor_frames_fail_safe_bit_is_honoured():
+    """Issue "Real time under faults" item 2: a set one of whose sensor frames says FailSafe
+    is not the ECU's fuel whatever PLANT_APPLIED.Source says (the integrator then tracks the
+    fuel applied, the valve monitor does not judge it)."""
+    packer, parser, asm = Packer(), Parser(), SensorAssembler()
+    got = [asm.add(parser.update(m, 0.0)) for m in _sensor_msgs(packer, 1, fail_safe=1)]
+    own = [asm.add(parser.update(m, 0.0)) for m in _sensor_msgs(packer, 2)]
+    assert got[-1].fail_safe and not got[-1].commanded
+    assert not own[-1].fail_safe and own[-1].commanded
 
 
 def test_sensor_assembler_completes_sets_and_drops_stale_ticks():

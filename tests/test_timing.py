@@ -311,3 +311,29 @@ def test_ecu_steps_only_on_current_samples(monkeypatch):
         assert proc.frames()["rejected"]["late"] == 6  # the set's six frames
     finally:
         cleanup()
+
+
+def test_ecu_resynchronises_after_a_gap_and_when_it_joins_a_running_engine():
+    """Item 2: the ECU process re-synchronises its core (EcuCore.resync) when a set comes
+    ``resync_gap_periods`` (5) or more samples after the last one stepped, or when its first set
+    is past Tick 0 (a restarted ECU joining a running engine); not on consecutive sets."""
+    from ecu.frames import SensorSet
+    from ecu.process import EcuProcess
+    from ecu.settings import load_settings
+    from turbojet_shared.bus import open_bus
+
+    bus, cleanup = open_bus("virtual")
+    try:
+        proc = EcuProcess(load_settings(None, bus="virtual", mode="lockstep"), bus)
+        y0 = np.array(proc.core.model.y0, dtype=float)
+        for tick in (0, 1, 2, 6):  # 3 samples missed: no re-synchronisation
+            assert proc.step(SensorSet(tick, y0.copy(), 0.0, 0.0, u_applied=100.0), 0.0)
+        assert proc.resyncs == 0 and not proc.core.settling
+        assert proc.step(SensorSet(12, y0.copy(), 0.0, 0.0, u_applied=100.0), 0.0)  # 5 missed
+        assert proc.resyncs == 1 and proc.core.settling
+        assert "resync" in [e for e, _ in proc.core.status.events]
+        joined = EcuProcess(load_settings(None, bus="virtual", mode="lockstep"), bus)
+        assert joined.step(SensorSet(900, y0.copy(), 0.0, 0.0, u_applied=100.0), 0.0)
+        assert joined.resyncs == 1
+    finally:
+        cleanup()

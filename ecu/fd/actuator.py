@@ -152,7 +152,8 @@ class ActuatorFD:
             ls = slice(self._ks, self._km + 1)
             # known dynamics: their process noise only keeps P well-conditioned
             self._q[ls, ls] = np.eye(2) * (1e-4 * model.u0) ** 2
-            self.P[ls, ls] = np.eye(2) * (1e-3 * model.u0) ** 2
+            self._p_lag = np.eye(2) * (1e-3 * model.u0) ** 2
+            self.P[ls, ls] = self._p_lag
             self._phi[self._ks, self._ks] = self._as
             self._phi[self._km, self._ks] = self._am
             self._phi[:n, self._ks] = self._gamma * self._am
@@ -321,6 +322,32 @@ class ActuatorFD:
         np.matvec(cz[..., :, :n], x_pred, out=out)
         out += d * du_eff
         return out
+
+    def resync_fuel(self, u: float) -> None:
+        """The fuel lag's state at the steady state of valve position ``u`` (absolute, g/s)
+        with its initial covariance: after a gap in the samples the filter's valve history is
+        seconds old (:meth:`ecu.core.EcuCore.resync`; before :meth:`fuel_input`). No lag: no-op."""
+        if not self.lagged:
+            return
+        ls = slice(self._ks, self._km + 1)
+        self._fuel.reset(u)
+        self.z[ls] = u
+        self.P[ls, :] = 0.0
+        self.P[:, ls] = 0.0
+        self.P[ls, ls] = self._p_lag
+
+    def resync(self, x: Array) -> None:
+        """Re-initialise the state deviation to ``x`` (n,), in the frame of the last tick (the
+        step moves it into this tick's), with its initial covariance and no correlation with
+        the rest; beta and component health keep their estimates and variances
+        (:meth:`ecu.core.EcuCore.resync`). One run only."""
+        if self.batch is not None:
+            raise ValueError("resync is one run's: ActuatorFD(batch=None)")
+        n = self.n
+        self.z[:n] = x
+        self.P[:n, :] = 0.0
+        self.P[:, :n] = 0.0
+        self.P[:n, :n] = self._q[:n, :n] * 10.0
 
     def reset_beta(self, runs: Array | None = None) -> None:
         """Re-arm after a transient that was not an actuator fault: beta_hat back to the

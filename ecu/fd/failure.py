@@ -92,6 +92,11 @@ class SensorFailure:
         np.logical_or(self.failed, bad, out=self.unused)
         return self.unused
 
+    def restart_rate(self) -> None:
+        """Forget the previous sample: the next one gets no rate check (after a gap in the
+        samples the engine has moved on; failures stand)."""
+        self._last[:] = np.nan
+
     def _where(self, mask: Array) -> list:
         """Sensor indices (one run) or (run, sensor) pairs of a mask."""
         if self.batch is None:

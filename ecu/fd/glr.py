@@ -125,6 +125,15 @@ class RobustKF:
         self._r[idx, idx] = values
         self._r_inv[idx, idx] = 1.0 / np.asarray(values)
 
+    def resync(self, x: Array) -> None:
+        """Re-initialise the estimate to ``x`` (n,), in the last tick's frame, with the initial
+        covariance and the nominal innovation scale (:meth:`ecu.core.EcuCore.resync`)."""
+        if self.batch is not None:
+            raise ValueError("resync is one run's: RobustKF(batch=None)")
+        self.x[:] = x
+        self.P[...] = self._q * 10.0
+        self.scale = 1.0
+
     def step(self, y_dev: Array, du_prev: float | Array) -> None:
         """y_dev = y[k] - y0 - accepted biases; du_prev = effective fuel deviation over [k-1,k).
 

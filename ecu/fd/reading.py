@@ -126,6 +126,12 @@ class ReadingMonitor:
         self.scale = np.ones(p)
         self.faulty = np.zeros(p, dtype=bool)  # stuck or noisy
 
+    def restart(self) -> None:
+        """Forget the last two samples, as after a missing one: no difference across a gap in
+        the samples (the stuck and noise evidence so far stands)."""
+        self._y1[:] = np.nan
+        self._y2[:] = np.nan
+
     def check(self, y: Array) -> Array:
         """Judge this tick's raw reading ``y`` (p,); returns the stuck mask (samples not to
         use). A non-finite sample (dropped, implausible by the other checks) counts as neither

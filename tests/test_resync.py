@@ -1,0 +1,144 @@
+"""Recovery after a gap in the samples (issue "Real time under faults" item 2; docs/fd.md
+"Re-synchronisation"): a stalled or restarted ECU re-synchronises its core with the engine --
+no false alarm, no healthy sensor failed, the speed loop bumpless from the fuel applied -- and
+while the plant applies its own fuel the integrator tracks it. Behaviour only; the sweep over
+generated scenarios is benchmarks/gap_recovery.py."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from ecu.config import EcuConfig
+from ecu.core import EcuCore, design_model
+from plant_sim.build import PlantOptions
+from plant_sim.process import PlantLoop
+from turbojet.sim import told_hardware
+from turbojet_shared.model import SENSORS, TS
+from turbojet_shared.scenario import Scenario, load_scenario
+
+IDLE = 30.0
+
+
+def _stall(scenario: str | Scenario, at_s: float, gap_s: float, *, resync: bool,
+           restart: bool = False, duration_s: float = 14.0,
+           plant: PlantOptions | None = None) -> dict:
+    """The core silent for ``gap_s`` from ``at_s`` while the plant holds 0.1 s and then ramps
+    to idle at 50 g/s^2 (plant_sim's fail-safe); then it steps again (a new core: ``restart``)."""
+    sc = load_scenario(scenario) if isinstance(scenario, str) else scenario
+    plant = plant or PlantOptions()
+    cfg = told_hardware(EcuConfig(ecu_model="envelope") if plant.is_clm else EcuConfig(),
+                        plant, sc)
+    model = design_model(cfg, TS)
+    core = EcuCore(model, sc.reference, cfg)
+    loop = PlantLoop(sc, sc.seed, plant=plant)
+    loop.start()
+    g0, g1 = round(at_s / TS), round((at_s + gap_s) / TS)
+    u, commanded, silent = float(loop.sample.fuel_applied), True, 0
+    err, events, failed = [], [], set()
+    for k in range(round(duration_s / TS)):
+        s = loop.sample
+        if k >= g1:
+            err.append(float(s.x_true[0] - sc.reference.at(k * TS)))
+        if g0 <= k < g1:
+            silent += 1
+            if silent > 10:
+                u, commanded = max(IDLE, u - 0.5), False
+            loop.step(u)
+            continue
+        if k == g1:
+            core = EcuCore(model, sc.reference, cfg) if restart else core
+            if resync:
+                core.resync()
+        u, st = core.step(s.y_meas.copy(), k * TS, float(s.fuel_applied), commanded=commanded)
+        commanded = True
+        if k >= g1:
+            events += [(round(k * TS, 2), e, t) for e, t in st.events]
+            failed |= {SENSORS[i] for i in np.flatnonzero(st.sensor_failed)}
+        loop.step(u)
+    err = np.array(err)
+    ref = abs(sc.reference.at(g1 * TS))
+    out = np.flatnonzero(np.abs(err) > 0.02 * ref)
+    return {"alarms": [e for e in events if e[1] == "fault_detected"], "failed": failed,
+            "events": [e[1] for e in events], "over": float(err.max()),
+            "back_s": (out[-1] + 1) * TS if out.size else 0.0}
+
+
+@pytest.mark.parametrize("gap_s", [0.5, 3.0])
+def test_a_stalled_core_resynchronises_without_false_alarms(gap_s):
+    """Measured before: a stall of 0.5 s raised 4 false alarms, one of 3 s 4 and failed a
+    healthy sensor. Re-synchronised: none, the speed back within 2 % of the reference in
+    3 s of the resume (from fail-safe idle after 3 s), no overshoot beyond 1 000 rpm."""
+    plain = _stall("nominal", 5.0, gap_s, resync=False)
+    assert plain["alarms"]  # what the gap did without re-synchronisation
+    r = _stall("nominal", 5.0, gap_s, resync=True)
+    assert r["alarms"] == [] and r["failed"] == set()
+    assert r["events"][:1] == ["resync"] and "resync_settled" in r["events"]
+    assert r["back_s"] <= 3.0 and r["over"] <= 1000.0
+
+
+def test_a_lagging_thermocouple_is_waited_for():
+    """Generated seed 2008 (mixed, no fault events: a worn CLM, a 0.55 s thermocouple): after
+    its 1.4 s stall T4's reading catches up with the recovery for three of its time constants,
+    and the decisions wait for it -- with a 0.3 s hold-off alone T4 was named at 13.17 s."""
+    from turbojet.scengen import random_scenario
+
+    sc = random_scenario(2008, duration_s=30.0, profile="mixed")
+    assert sc.faults == [] and sc.plant.t4_lag_s > 0.5
+    plant = PlantOptions(model="clm")
+    r = _stall(sc, 9.62, 1.39, resync=True, duration_s=16.0, plant=plant)
+    assert r["alarms"] == [] and r["failed"] == set()
+
+
+def test_a_fault_found_before_the_gap_stands_after_it():
+    """paper-actuator: the 50 % loss of 7 s is known when the core stalls at 10 s; after the
+    re-synchronisation it is still the loss in use -- not re-detected, no other alarm."""
+    r = _stall("paper-actuator", 10.0, 1.0, resync=True, duration_s=16.0)
+    assert r["alarms"] == [] and r["failed"] == set()
+
+
+def test_a_restarted_core_learns_from_its_own_start():
+    """A restarted ECU joins a running worn engine (the CLM, etac -3 %): its health baseline is
+    learned from its first step, not from the engine's -- before, a core started at t = 10 s
+    took t > learn_s as learned and named the wear as faults."""
+    plant = PlantOptions(model="clm", conditions={"health": {"etac": -0.03}})
+    r = _stall("nominal", 10.0, 0.5, resync=True, restart=True, duration_s=18.0, plant=plant)
+    assert r["alarms"] == [] and r["failed"] == set()
+
+
+def test_the_integrator_tracks_the_fuel_the_plant_applies_itself():
+    """While the valve applies the plant's fail-safe fuel (``commanded`` False), the speed
+    loop's output is that fuel: its first command when the plant obeys again is within one
+    rate-limited step of it. Told it was its own fuel, the SMC's demand winds far above."""
+    sc = load_scenario("nominal")
+    cfg = EcuConfig()
+    demands = {}
+    for tell in (True, False):
+        core = EcuCore(design_model(cfg, TS), sc.reference, cfg)
+        loop = PlantLoop(sc, 1)
+        loop.start()
+        u = float(loop.sample.fuel_applied)
+        for k in range(800):
+            s = loop.sample
+            own = 500 <= k
+            u_c, _ = core.step(s.y_meas.copy(), k * TS, float(s.fuel_applied),
+                               commanded=not (own and tell))
+            u = max(IDLE, u - 0.5) if own else u_c
+            loop.step(u)
+        demands[tell] = (core._smc.demand, float(loop.sample.fuel_applied))
+    demand, applied = demands[True]
+    assert applied == IDLE and abs(demand - applied) < 1.0
+    assert demands[False][0] > applied + 50.0
+
+
+def test_resync_is_a_single_cores():
+    """A batch row's core shares its estimators: re-synchronising one row is refused."""
+    from ecu.core import make_estimators
+
+    cfg = EcuConfig().resolved()
+    model = design_model(cfg, TS)
+    sc = load_scenario("nominal")
+    est = make_estimators(model, cfg, None)
+    core = EcuCore(model, sc.reference, cfg, estimators=est)
+    with pytest.raises(ValueError, match="own estimators"):
+        core.resync()
