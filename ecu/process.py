@@ -54,7 +54,8 @@ running span and the count of sets whose fuel was not the command for their inte
 structlog JSON events: ``started``, ``fault_detected`` / ``fault_isolated`` / ``fault_cleared``
 (whatever the supervisor reports in ``status.events``), ``mode_changed``, ``overrun``,
 ``frame_rejected``, ``value_fixed`` (a non-finite or out-of-range value made sendable),
-``sample_dropped`` (plausibility), ``tick_rejected``, ``set_late``, ``plant_restart``,
+``sample_dropped`` (plausibility), ``tick_rejected``, ``set_late``, ``sample_gap`` (then the
+core's ``resync`` / ``resync_settled``), ``plant_restart``,
 ``fail_safe``,
 ``development_key`` / ``key_loaded``, ``stopped`` (with counts: ``frames`` =
 ``{rx, accepted, rejected: {unknown_id, dlc, crc, mac, freshness, late, counter, range,
@@ -280,7 +281,7 @@ class EcuProcess:
         if gap >= self.settings.resync_gap_periods:
             self.core.resync()
             self.resyncs += 1
-            self.log.warning("resync", k=k, gap_periods=gap,
+            self.log.warning("sample_gap", k=k, gap_periods=gap,  # the core then logs resync
                              reason="joined" if self.last_k is None else "gap")
         t0 = time.perf_counter()
         u, st = self.core.step(y, k * TS, sset.u_applied, commanded=sset.commanded)

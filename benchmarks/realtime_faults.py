@@ -1,0 +1,147 @@
+"""Process faults on a live realtime rig (issue "Real time under faults"): prints a table.
+
+    .venv/bin/python benchmarks/realtime_faults.py                       # both scenarios, 3 runs
+    .venv/bin/python benchmarks/realtime_faults.py --runs 5 --faults stop0.5,stop3
+
+Each run is ``turbojet run --mode realtime --bus remote`` (the loopback broker, no priority)
+for ``--duration`` s; ``--at`` s after the plant process appeared the ECU process is stopped
+(SIGSTOP) for 0.5 s (``stop0.5``) or 3 s (``stop3``), then continued. ``none`` is the same
+run without a fault (what the host gives anyway). From the run's outputs:
+
+* **fail-safe s** -- the plant's ``fail_safe`` event's command age (how long after the last
+  command it acted; must be <= 0.2 s);
+* **FA** -- metrics.json ``false_alarms`` (the scenario's own faults are not false);
+  **failed** -- the trace's last ``sensors_failed`` bits (bit i: SENSORS[i] failed);
+* **resync** -- the ECU's ``sample_gap`` events (the gap in periods; each re-synchronises);
+* **over** -- the largest rpm - reference from the resume on (rpm; the trace's true speed),
+  **back s** -- when |rpm - ref| stays within 2 % of the reference after the resume;
+* **late** -- metrics.json ``applied_late_fraction``, the plant's ``late_commands``.
+
+It measures, it never judges: it prints and exits 0 (a run whose rig failed is listed with its
+exit code). Timing on a shared host varies from run to run; compare columns, not single runs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from turbojet.proclog import events, last_event
+
+FAULTS = {"none": 0.0, "stop0.5": 0.5, "stop3": 3.0}
+
+
+def _find(out: Path, module: str, timeout: float) -> int | None:
+    """The pid of ``python -m module`` started for the rig writing ``out``."""
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        for d in Path("/proc").iterdir():
+            if not d.name.isdigit():
+                continue
+            try:
+                cmd = (d / "cmdline").read_bytes().split(b"\0")
+            except OSError:
+                continue
+            if b"-m" in cmd and module.encode() in cmd and str(out).encode() in b" ".join(cmd):
+                return int(d.name)
+        time.sleep(0.05)
+    return None
+
+
+def one_run(scenario: str, fault: str, duration: float, at: float, out: Path) -> dict:
+    cmd = [sys.executable, "-m", "turbojet", "run", "--scenario", scenario, "--mode",
+           "realtime", "--bus", "remote", "--duration", str(duration), "--out", str(out)]
+    rig = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    stopped_at = None
+    try:
+        ecu = _find(out, "ecu", 120.0)
+        plant = _find(out, "plant_sim", 120.0)
+        if ecu is not None and plant is not None and FAULTS[fault] > 0.0:
+            time.sleep(at)
+            os.kill(ecu, signal.SIGSTOP)
+            stopped_at = time.monotonic()
+            time.sleep(FAULTS[fault])
+            os.kill(ecu, signal.SIGCONT)
+        _, err = rig.communicate(timeout=duration + 300)
+    finally:
+        if rig.poll() is None:
+            rig.kill()
+    res: dict = {"rc": rig.returncode}
+    if not (out / "metrics.json").exists():
+        res["error"] = err.strip().splitlines()[-1:] if err else "no metrics"
+        return res
+    m = json.loads((out / "metrics.json").read_text())
+    fs = [e for e in events(out / "plant.log") if e.get("event") == "fail_safe"]
+    rs = [e for e in events(out / "ecu.log") if e.get("event") == "sample_gap"]
+    pstop = last_event(out / "plant.log", "stopped")
+    with open(out / "trace.csv") as f:
+        rows = list(csv.DictReader(f))
+    rpm = np.array([float(r["rpm_true"] or "nan") for r in rows])
+    ref = np.array([float(r["rpm_ref"] or "nan") for r in rows])
+    failed = [r["sensors_failed"] for r in rows if r.get("sensors_failed")]
+    res.update({
+        "fail_safe_s": min((e.get("command_age_s") or 0.0 for e in fs), default=None),
+        "fail_safes": len(fs),
+        "false_alarms": m.get("false_alarms"),
+        "failed_bits": int(float(failed[-1])) if failed else 0,
+        "resyncs": [e.get("gap_periods") for e in rs],
+        "late_fraction": m.get("timing", {}).get("applied_late_fraction"),
+        "late_commands": pstop.get("late_commands"),
+    })
+    k_resume = int(rs[0]["k"]) if rs else (int(fs[0]["k"]) if fs else None)
+    if k_resume is not None and k_resume < len(rpm):
+        e = rpm[k_resume:] - ref[k_resume:]
+        out_ = np.flatnonzero(~(np.abs(e) <= 0.02 * np.abs(ref[k_resume:])))
+        res["over"] = round(float(np.nanmax(e)))
+        res["back_s"] = round((out_[-1] + 1) * 0.01, 2) if out_.size else 0.0
+    res["stopped"] = stopped_at is not None
+    return res
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--scenarios", default="nominal,paper-actuator")
+    p.add_argument("--faults", default="none,stop0.5,stop3")
+    p.add_argument("--runs", type=int, default=3)
+    p.add_argument("--duration", type=float, default=20.0)
+    p.add_argument("--at", type=float, default=9.0, help="s after the plant appeared")
+    p.add_argument("--keep", type=Path, default=None, help="keep the run folders here")
+    a = p.parse_args(argv)
+    faults = a.faults.split(",")
+    unknown = [f for f in faults if f not in FAULTS]
+    if unknown:
+        p.error(f"unknown fault(s) {', '.join(unknown)}: one of {', '.join(FAULTS)}")
+    base = a.keep or Path(tempfile.mkdtemp(prefix="rt-faults-"))
+    print(f"realtime faults: broker, no priority, {a.duration:g} s runs, fault at {a.at:g} s; "
+          f"load {os.getloadavg()[0]:.2f}; outputs {base}")
+    print(f"{'scenario':>15} {'fault':>8} {'run':>3} {'rc':>3} {'fail-safe s':>11} "
+          f"{'FA':>3} {'failed':>6} {'resync':>10} {'over':>6} {'back s':>6} "
+          f"{'late frac':>9} {'late cmds':>9}")
+    for sc in a.scenarios.split(","):
+        for fault in faults:
+            for i in range(a.runs):
+                r = one_run(sc, fault, a.duration, a.at, base / f"{sc}-{fault}-{i}")
+                if "error" in r:
+                    print(f"{sc:>15} {fault:>8} {i:>3} {r['rc']:>3} error: {r['error']}")
+                    continue
+                fs = "-" if r["fail_safe_s"] is None else f"{r['fail_safe_s']:.3f}"
+                print(f"{sc:>15} {fault:>8} {i:>3} {r['rc']:>3} {fs:>11} "
+                      f"{r['false_alarms']!s:>3} {r['failed_bits']:>6} "
+                      f"{','.join(map(str, r['resyncs'])) or '-':>10} "
+                      f"{r.get('over', '-')!s:>6} {r.get('back_s', '-')!s:>6} "
+                      f"{r['late_fraction']!s:>9} {r['late_commands']!s:>9}", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
