@@ -387,6 +387,8 @@ class EcuCore:
             if self._resync_pending and np.isfinite(y[0]) and not self.failure.failed[0]:
                 rho = float(y[0])  # after a gap: the speed measured now
             sched.update(rho)
+            if self._resync_pending:  # the frame's jump is no acceleration of the engine
+                self._rpm_est_prev, self._rpm_rate = sched.rho, 0.0
         y0 = self._y0
         dec = self.supervisor.out
         # -- plausibility: a sample the engine cannot produce is replaced by the model's
@@ -506,16 +508,16 @@ class EcuCore:
             rpm_est = float(sched.x0[0] + self.actuator_fd.x_hat[0])
             bounds = self.protection.bounds(rpm_est, float(st.y_corrected[4]), u_prev,
                                             1.0 - beta_now, self._healthy())
+        # reconfiguration (Eq. 29, 34): beta_hat only once the supervisor confirmed it
+        beta_c = beta_now if ftc else 0.0
         if self._resync_now or not self._commanded:
             # bumpless: after a gap, and while the valve applies the plant's own fuel (hold,
             # fail-safe), the speed loop's integrator tracks the fuel applied
-            self._track_applied(rpm_fb, float(st.rpm_ref))
+            self._track_applied(rpm_fb, float(st.rpm_ref), beta_c)
         if self._smc is None:
             u = self._pi.update(st.rpm_ref, rpm_fb, bounds)
             demand = self._pi.demand
         else:
-            # reconfiguration (Eq. 29, 34): beta_hat only once the supervisor confirmed it
-            beta_c = beta_now if ftc else 0.0
             e_r = self._smc.e_r
             u = self._smc.update(self._smc_state(), rpm_fb, st.rpm_ref, beta_c, bounds)
             if self._valve_failed:  # the command does not reach the engine: no integration
@@ -613,16 +615,21 @@ class EcuCore:
         tau = self.pam.tau_hat * self._y0
         xf = np.where(np.isfinite(self._y_dev), self._y_dev, 0.0)
         self.pam.resync(self._resync_state(self._y_dev - tau, du) - dx0, xf - dy0, du)
+        # this tick's lag completion ran on the old estimate (as a steady start: nothing held
+        # back); the next one starts steady again, from the re-synchronised prediction
+        self._s_started = False
 
-    def _track_applied(self, rpm_fb: float, rpm_ref: float) -> None:
+    def _track_applied(self, rpm_fb: float, rpm_ref: float, beta: float) -> None:
         """The speed loop bumpless at the fuel the valve applied: its next command, with this
-        tick's state and error, is that fuel (SMC: e_r solved for it; PI: the integral less
-        the proportional part)."""
+        tick's state, error and the loss it is reconfigured with (``beta``), is that fuel
+        (SMC: e_r solved for it; PI: the integral less the proportional part, its slew
+        window at the applied fuel)."""
         if self._smc is not None:
             self._smc.reset(self._u_prev, x_hat=self._smc_state().copy(), rpm_ref=rpm_ref,
-                            beta_hat=self._smc.beta_hat)
+                            beta_hat=beta)
         else:
             self._pi.reset(self._u_prev - self._pi.kp * (rpm_ref - rpm_fb))
+            self._pi.last_u = self._u_prev
 
     def _smc_state(self) -> NDArray[np.float64]:
         """The SMC's state: the estimate as a deviation from the SMC's own design point (over

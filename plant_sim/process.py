@@ -19,9 +19,10 @@ event, the plant stops (exit 3): a lockstep run is only meaningful complete.
 **realtime**: a :class:`~turbojet_shared.realtime.Ratekeeper` on absolute 10 ms deadlines; between
 deadlines it receives, at each deadline it applies the latest valid command (CmdValid = 1,
 authentic, fresh, in range) over the coming interval and publishes the next sample, then
-``PLANT_TIMING``. ``CmdValid = 0`` is never applied. A command is applied (or obeyed) only
-before its deadline: its Tick answers one of the last ``cmd_deadline_periods`` + 1 samples
-(default 2) and is not older than the command in force; others are refused as ``late``
+``PLANT_TIMING``. ``CmdValid = 0`` is never applied (a hold's FailSafe = 1 request, which
+carries the ECU's last Tick, is obeyed whenever it is authentic and fresh). A command is
+applied only before its deadline: its Tick answers one of the last ``cmd_deadline_periods`` + 1
+samples (default 2) and is not older than the command in force; others are refused as ``late``
 (``command_late``, counted apart from replays), so a bus that delays commands is, to the
 plant, one whose commands stopped (hold, then fail-safe). Only the ECU's set (``PLANT_APPLIED``
 and the five sensors) goes out at the deadline; the truth frames and ``PLANT_TIMING`` follow
@@ -395,10 +396,14 @@ class PlantProcess:
     def _late(self, tick: int) -> bool:
         """True (and counted, logged at a bounded rate) if a command for ``tick`` is past
         the deadline: it answers a sample more than ``cmd_deadline_periods`` old, one not yet
-        published, or one older than the command already in force."""
+        published, or one older than the command in force while that is itself within the
+        deadline (an older one says nothing: after 327 s without commands its Tick reads as
+        the future)."""
         age = self.tick_age(tick)
         self.cmd_age_max = max(self.cmd_age_max, age)
         held = None if self.cmd_tick is None else self.tick_age(self.cmd_tick)
+        if not (held is not None and 0 <= held <= self.cmd_deadline_periods):
+            held = None
         if 0 <= age <= self.cmd_deadline_periods and (held is None or age <= held):
             return False
         self.late_commands += 1
@@ -411,13 +416,16 @@ class PlantProcess:
     def _accept_cmd(self, frame: Frame, now: float) -> bool:
         """A command is applied only with CmdValid = 1 (CmdValid = 0 never is); FailSafe = 1
         asks for the fail-safe schedule at once. A command past its deadline (:meth:`_late`)
-        is neither applied nor obeyed: it says nothing about now."""
+        is not applied: it says nothing about now. A hold (CmdValid = 0) carries the Tick of
+        the ECU's last step, by design older than the deadline: it is judged by its
+        authenticated freshness only, and a fail-safe request -- the safe direction -- is
+        obeyed whenever it comes."""
         sg = frame.signals
-        if self._late(int(sg["Tick"])):
-            return False
         if not int(sg["CmdValid"]):
             if int(sg.get("FailSafe", 0)) and not self.fail_safe_requested:
                 self.fail_safe_requested = True
+            return False
+        if self._late(int(sg["Tick"])):
             return False
         self.fail_safe_requested = False
         self.u = float(sg["FuelCmd"])

@@ -142,3 +142,79 @@ def test_resync_is_a_single_cores():
     core = EcuCore(model, sc.reference, cfg, estimators=est)
     with pytest.raises(ValueError, match="own estimators"):
         core.resync()
+
+
+# -- regressions of the review of the resync path (each failed on the code before) ------------
+
+
+def _steady_core(cfg: EcuConfig, ticks: int = 100) -> EcuCore:
+    """A core stepped at the design point (measured y0, the trim fuel) for ``ticks``."""
+    model = design_model(cfg, TS)
+    core = EcuCore(model, load_scenario("nominal").reference, cfg)
+    for k in range(ticks):
+        core.step(model.y0.copy(), k * TS, float(model.u0))
+    return core
+
+
+def test_resync_completes_a_lagging_reading_from_the_new_estimate():
+    """A 0.55 s thermocouple and an engine steady 20 g/s below trim after the gap: the reading
+    is the truth, the completion adds nothing (before: 21 K low for ticks, the old
+    prediction's lagged image decaying with the lag)."""
+    cfg = EcuConfig(dynamics={"t4_lag_s": 0.55})
+    core = _steady_core(cfg)
+    model = core.model
+    u = float(model.u0) - 20.0
+    y = model.y0 + model.dc_gain() * (u - model.u0)
+    core.resync()
+    for k in range(100, 106):
+        core.step(y.copy(), (k + 200) * TS, u)
+        assert abs(core._y_lag[4] - y[4]) < 2.0, k
+
+
+def test_resync_keeps_the_loss_in_the_fuel_lag_state():
+    """The actuator filter's fuel-lag state is of the fuel after the loss: with beta 0.2 and
+    100 g/s at the valve the burner gets 80 (before: 97.7)."""
+    from ecu.fd.actuator import ActuatorFD
+
+    model = design_model(EcuConfig(), TS)
+    q = np.diag((1e-3 * model.x0) ** 2)
+    r = np.diag((1e-3 * model.y0) ** 2)
+    fd = ActuatorFD(model, q, r, q_beta=1e-3, lam=0.99, window=5, fuel_lag_s=0.04)
+    fd.z[-1] = 0.2
+    fd.resync_fuel(100.0)
+    fd.fuel_input(100.0)
+    assert fd.burner_fuel() == pytest.approx(80.0, abs=1e-6)
+
+
+def test_the_pi_restarts_at_the_applied_fuel():
+    """PI bumpless: 60 g/s applied, the engine 8 000 rpm below the reference -- the next command
+    is 60 g/s, not the slew window around the integral (before: 46 g/s, kp e = 64 beyond the
+    50 g/s a tick the valve can move)."""
+    core = _steady_core(EcuConfig(controller="pi"), ticks=5)
+    core._u_prev = 60.0
+    core._track_applied(20_000.0, 28_000.0, 0.0)
+    assert core._pi.update(28_000.0, 20_000.0) == pytest.approx(60.0)
+
+
+def test_the_frames_jump_at_resync_is_no_acceleration():
+    """Over the envelope the frame moves to the measured speed at the resync: the speed-rate
+    filter (the supervisor's "fast", the hold-off's clock) restarts there instead of reading the
+    jump from the old estimate as 5 x its size in rpm/s."""
+    plant = PlantOptions(model="clm")
+    sc = load_scenario("nominal")
+    cfg = told_hardware(EcuConfig(ecu_model="envelope"), plant, sc)
+    model = design_model(cfg, TS)
+    core = EcuCore(model, sc.reference, cfg)
+    loop = PlantLoop(sc, sc.seed, plant=plant)
+    loop.start()
+    for k in range(100):
+        u, _ = core.step(loop.sample.y_meas.copy(), k * TS, float(loop.sample.fuel_applied))
+        loop.step(u)
+    stale = core.schedule.rho
+    for _ in range(300):  # the core silent for 3 s, the engine running down to idle
+        loop.step(IDLE)
+    core.resync()
+    core.step(loop.sample.y_meas.copy(), 400 * TS, float(loop.sample.fuel_applied),
+              commanded=False)
+    assert abs(core.schedule.rho - stale) > 2000.0  # the frame did jump
+    assert abs(core._rpm_rate) < 500.0

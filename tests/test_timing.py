@@ -236,9 +236,11 @@ def test_bench_writes_its_figures(tmp_path):
 def test_plant_applies_a_command_only_before_its_deadline():
     """Item 1 of "Real time under faults": a command is applied only while its Tick is at most
     ``cmd_deadline_periods`` (2) samples old and not older than the command in force; a later
-    one, one for a sample not yet published, and a late fail-safe request are refused and
-    counted late (the age unsaturated), and the valve holds, then fails safe, as when
-    commands stop."""
+    one and one for a sample not yet published are refused and counted late (the age
+    unsaturated), and the valve holds, then fails safe, as when commands stop. A fail-safe
+    request carries the ECU's last Tick, older by design: it is obeyed, never late. After a
+    silence long enough for the old command's Tick to read as the future, a current
+    command is applied again."""
     from turbojet_shared.bus import open_bus
 
     bus, cleanup = open_bus("virtual")
@@ -258,9 +260,9 @@ def test_plant_applies_a_command_only_before_its_deadline():
         assert not proc._accept_cmd(_cmd(6, 150.0), 0.057)  # a sample not yet published
         fs = Parser().update(Packer().pack("ECU_FUEL_CMD", {"Tick": 1, "FuelCmd": 30.0,
                                                             "CmdValid": 0, "FailSafe": 1}), 0.0)
-        assert not proc._accept_cmd(fs, 0.058) and not proc.fail_safe_requested
-        assert proc.u == 104.0 and proc.cmd_tick == 4 and proc.late_commands == 4
-        assert proc.cmd_age_max == 4  # the oldest seen, in periods
+        assert not proc._accept_cmd(fs, 0.058) and proc.fail_safe_requested  # obeyed
+        assert proc.u == 104.0 and proc.cmd_tick == 4 and proc.late_commands == 3
+        assert proc.cmd_age_max == 3  # the oldest seen, in periods
         assert proc._accept_cmd(_cmd(5, 120.0), 0.059)  # its own sample: applied
         assert proc.u == 120.0
         proc._interval(False)
@@ -269,13 +271,17 @@ def test_plant_applies_a_command_only_before_its_deadline():
         # a delayed bus: only commands 3 samples old arrive -> nothing is applied, the
         # plant holds, and then fails safe on the command timeout, as with no commands
         assert proc.loop.k == 6 and not proc._accept_cmd(_cmd(3, 200.0), 0.065)
-        assert frame_counts(proc.parser.stats(), late=proc.late_commands)["rejected"]["late"] == 5
+        assert frame_counts(proc.parser.stats(), late=proc.late_commands)["rejected"]["late"] == 4
         # no newer command: the one of 5 drives 6 and 7 late, then the valve only holds it
         for want in ((Applied.LATE, 1), (Applied.LATE, 2), (Applied.HOLD, 3)):
             proc._interval(False)
             assert (proc.source, proc.cmd_age) == want
             proc._step(proc.u)
             proc.publish(t_start=0.01 * proc.loop.k)
+        proc.loop.k += 40_000  # 400 s later (no command since): Tick 5 now reads as future
+        now_tick = proc.loop.k % 65536
+        assert proc.tick_age(proc.cmd_tick) < 0
+        assert proc._accept_cmd(_cmd(now_tick, 90.0), 400.0) and proc.u == 90.0
     finally:
         cleanup()
     from plant_sim.__main__ import build_parser

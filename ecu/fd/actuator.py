@@ -325,13 +325,13 @@ class ActuatorFD:
 
     def resync_fuel(self, u: float) -> None:
         """The fuel lag's state at the steady state of valve position ``u`` (absolute, g/s)
-        with its initial covariance: after a gap in the samples the filter's valve history is
+        less the estimated loss, with its initial covariance: after a gap in the samples the filter's valve history is
         seconds old (:meth:`ecu.core.EcuCore.resync`; before :meth:`fuel_input`). No lag: no-op."""
         if not self.lagged:
             return
         ls = slice(self._ks, self._km + 1)
         self._fuel.reset(u)
-        self.z[ls] = u
+        self.z[ls] = (1.0 - self.z[-1]) * u  # the lag's state is of the fuel after the loss
         self.P[ls, :] = 0.0
         self.P[:, ls] = 0.0
         self.P[ls, ls] = self._p_lag
