@@ -549,7 +549,9 @@ class EcuCore:
         Gamma_u du) -- with its initial covariance (the loss beta, the sensor biases and the
         component health keep theirs); the GLR forgets its onsets; the rate and reading checks
         take no difference across the gap; no fault is newly decided, counted or cleared for
-        ``supervisor.resync_settle_s`` (the decisions made before stand) and no bias fails a
+        ``supervisor.resync_settle_s`` plus three time constants of the slowest known sensor
+        lag (over the envelope counted only at a steady speed, at most
+        ``supervisor.resync_max_s``; the decisions made before stand) and no bias fails a
         sensor meanwhile; the speed loop restarts bumpless from the fuel applied. The process
         shell calls it (docs/fd.md "Re-synchronisation"); one run's core only."""
         if not self._own_estimators:
