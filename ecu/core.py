@@ -510,9 +510,12 @@ class EcuCore:
                                             1.0 - beta_now, self._healthy())
         # reconfiguration (Eq. 29, 34): beta_hat only once the supervisor confirmed it
         beta_c = beta_now if ftc else 0.0
-        if self._resync_now or not self._commanded:
+        if self._resync_now or (not self._commanded and self._k > 0):
             # bumpless: after a gap, and while the valve applies the plant's own fuel (hold,
-            # fail-safe), the speed loop's integrator tracks the fuel applied
+            # fail-safe), the speed loop's integrator tracks the fuel applied (not at the
+            # first step: nothing has been integrated yet, the controller starts at the trim
+            # point, and the plant's first sample is always its own HOLD of the trim fuel --
+            # a lockstep rig equals the offline simulator)
             self._track_applied(rpm_fb, float(st.rpm_ref), beta_c)
         if self._smc is None:
             u = self._pi.update(st.rpm_ref, rpm_fb, bounds)
