@@ -13,8 +13,9 @@ run without a fault (what the host gives anyway). From the run's outputs:
 * **FA** -- metrics.json ``false_alarms`` (the scenario's own faults are not false);
   **failed** -- the trace's last ``sensors_failed`` bits (bit i: SENSORS[i] failed);
 * **resync** -- the ECU's ``sample_gap`` events (the gap in periods; each re-synchronises);
-* **over** -- the largest rpm - reference from the resume on (rpm; the trace's true speed),
-  **back s** -- when |rpm - ref| stays within 2 % of the reference after the resume;
+* **over** -- the largest rpm - reference from the resume (the ECU's longest gap) on (rpm;
+  the trace's true speed), **back s** -- when |rpm - ref| stays within 2 % of the reference
+  after the resume (both "-" for runs without a stop);
 * **late** -- metrics.json ``applied_late_fraction``, the plant's ``late_commands``.
 
 It measures, it never judges: it prints and exits 0 (a run whose rig failed is listed with its
@@ -98,7 +99,9 @@ def one_run(scenario: str, fault: str, duration: float, at: float, out: Path) ->
         "late_fraction": m.get("timing", {}).get("applied_late_fraction"),
         "late_commands": pstop.get("late_commands"),
     })
-    k_resume = int(rs[0]["k"]) if rs else (int(fs[0]["k"]) if fs else None)
+    # the resume: the longest gap the ECU saw (a busy host adds short ones before the stop)
+    big = max(rs, key=lambda e: e.get("gap_periods") or 0, default=None)
+    k_resume = int(big["k"]) if big is not None and stopped_at is not None else None
     if k_resume is not None and k_resume < len(rpm):
         e = rpm[k_resume:] - ref[k_resume:]
         out_ = np.flatnonzero(~(np.abs(e) <= 0.02 * np.abs(ref[k_resume:])))
