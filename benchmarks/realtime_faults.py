@@ -6,7 +6,9 @@
 Each run is ``turbojet run --mode realtime --bus remote`` (the loopback broker, no priority)
 for ``--duration`` s; ``--at`` s after the plant process appeared the ECU process is stopped
 (SIGSTOP) for 0.5 s (``stop0.5``) or 3 s (``stop3``), then continued. ``none`` is the same
-run without a fault (what the host gives anyway). From the run's outputs:
+run without a fault (what the host gives anyway). ``second``: the ECU is stopped, a second ECU
+process is started with the same command line and environment (``ecu2.log``), 6 s later the
+first is continued; the second runs to the end of the run. From the run's outputs:
 
 * **fail-safe s** -- the plant's ``fail_safe`` event's command age (how long after the last
   command it acted; must be <= 0.2 s);
@@ -16,7 +18,12 @@ run without a fault (what the host gives anyway). From the run's outputs:
 * **over** -- the largest rpm - reference from the resume (the ECU's longest gap) on (rpm;
   the trace's true speed), **back s** -- when |rpm - ref| stays within 2 % of the reference
   after the resume (both "-" for runs without a stop);
-* **late** -- metrics.json ``applied_late_fraction``, the plant's ``late_commands``.
+* **late** -- metrics.json ``applied_late_fraction``, the plant's ``late_commands``;
+* ``second`` only, a line below the row: the handovers and alarms (metrics.json ``control``,
+  from bus.log), the alarm's delay after the first ECU's first step on resuming (its
+  ``sample_gap``; plant and ECU ticks, so no clocks are compared), the commands the plant
+  refused per tag, the standby steps of each ECU; ``over``/``back s`` there are from the
+  handover to the second ECU.
 
 It measures, it never judges: it prints and exits 0 (a run whose rig failed is listed with its
 exit code). Timing on a shared host varies from run to run; compare columns, not single runs.
@@ -39,7 +46,7 @@ import numpy as np
 
 from turbojet.proclog import events, last_event
 
-FAULTS = {"none": 0.0, "stop0.5": 0.5, "stop3": 3.0}
+FAULTS = {"none": 0.0, "stop0.5": 0.5, "stop3": 3.0, "second": 6.0}
 
 
 def _find(out: Path, module: str, timeout: float) -> int | None:
@@ -64,6 +71,7 @@ def one_run(scenario: str, fault: str, duration: float, at: float, out: Path) ->
            "realtime", "--bus", "remote", "--duration", str(duration), "--out", str(out)]
     rig = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     stopped_at = None
+    second = None
     try:
         ecu = _find(out, "ecu", 120.0)
         plant = _find(out, "plant_sim", 120.0)
@@ -71,12 +79,25 @@ def one_run(scenario: str, fault: str, duration: float, at: float, out: Path) ->
             time.sleep(at)
             os.kill(ecu, signal.SIGSTOP)
             stopped_at = time.monotonic()
+            if fault == "second":  # the same ECU again, as a user restarting it would
+                argv = Path(f"/proc/{ecu}/cmdline").read_bytes().rstrip(b"\0").split(b"\0")
+                env = dict(line.split(b"=", 1) for line in
+                           Path(f"/proc/{ecu}/environ").read_bytes().split(b"\0") if b"=" in line)
+                with open(out / "ecu2.log", "wb") as log2:
+                    second = subprocess.Popen(argv, env=env, stdout=subprocess.DEVNULL,
+                                              stderr=log2, cwd=Path(f"/proc/{ecu}/cwd").resolve())
             time.sleep(FAULTS[fault])
             os.kill(ecu, signal.SIGCONT)
         _, err = rig.communicate(timeout=duration + 300)
     finally:
         if rig.poll() is None:
             rig.kill()
+        if second is not None:
+            second.send_signal(signal.SIGTERM)
+            try:
+                second.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                second.kill()
     res: dict = {"rc": rig.returncode}
     if not (out / "metrics.json").exists():
         res["error"] = err.strip().splitlines()[-1:] if err else "no metrics"
@@ -102,6 +123,9 @@ def one_run(scenario: str, fault: str, duration: float, at: float, out: Path) ->
     # the resume: the longest gap the ECU saw (a busy host adds short ones before the stop)
     big = max(rs, key=lambda e: e.get("gap_periods") or 0, default=None)
     k_resume = int(big["k"]) if big is not None and stopped_at is not None else None
+    if fault == "second":
+        res["second"] = _second(out, m, pstop, k_resume)
+        k_resume = res["second"].get("k_handover")
     if k_resume is not None and k_resume < len(rpm):
         e = rpm[k_resume:] - ref[k_resume:]
         out_ = np.flatnonzero(~(np.abs(e) <= 0.02 * np.abs(ref[k_resume:])))
@@ -109,6 +133,25 @@ def one_run(scenario: str, fault: str, duration: float, at: float, out: Path) ->
         res["back_s"] = round((out_[-1] + 1) * 0.01, 2) if out_.size else 0.0
     res["stopped"] = stopped_at is not None
     return res
+
+
+def _second(out: Path, m: dict, pstop: dict, k_resume: int | None) -> dict:
+    """Two controllers: what the bus, the plant and both ECUs said."""
+    plant = events(out / "plant.log")
+    alarms = [e for e in plant if e.get("event") == "second_controller"]
+    handovers = [e for e in plant if e.get("event") == "control_handover"]
+    after = [e["k"] for e in alarms if k_resume is not None and e.get("k", -1) >= k_resume - 5]
+    standby = {}
+    for name in ("ecu", "ecu2"):
+        st = last_event(out / f"{name}.log", "stopped") if (out / f"{name}.log").exists() else {}
+        standby[name] = (st.get("control") or {}).get("standby_steps")
+    ctl = m.get("control", {})
+    return {"bus_handovers": len(ctl.get("handovers", [])), "bus_alarms": ctl.get("alarms"),
+            "plant_handovers": len(handovers), "plant_alarms": len(alarms),
+            "alarm_delay_s": (round((after[0] - k_resume) * 0.01, 2) if after else None),
+            "refused_by_tag": (pstop.get("control") or {}).get("refused_by_tag"),
+            "standby_steps": standby,
+            "k_handover": int(handovers[0]["k"]) if handovers else None}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -143,6 +186,9 @@ def main(argv: list[str] | None = None) -> int:
                       f"{','.join(map(str, r['resyncs'])) or '-':>10} "
                       f"{r.get('over', '-')!s:>6} {r.get('back_s', '-')!s:>6} "
                       f"{r['late_fraction']!s:>9} {r['late_commands']!s:>9}", flush=True)
+                if "second" in r:
+                    print(f"{'':>15} {'':>8} {'':>3} two ECUs: {json.dumps(r['second'])}",
+                          flush=True)
     return 0
 
 

@@ -26,6 +26,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ecu.status import EcuStatus, Mode
+from turbojet_shared.keys import session_tag
 from turbojet_shared.model import SENSORS
 from turbojet_shared.realtime import TICK_MODULUS
 from turbojet_shared.timing import us_field
@@ -39,6 +40,7 @@ __all__ = [
     "SensorAssembler",
     "SensorSet",
     "Values",
+    "command_tag",
     "heartbeat_frame",
     "hold_frames",
     "step_frames",
@@ -156,8 +158,18 @@ def _tick(tick: int) -> int:
     return int(tick) % TICK_MODULUS
 
 
-def step_frames(tick: int, fuel_cmd: float, st: EcuStatus) -> list[Values]:
-    """The frames of one control step except ECU_TIMING, in contract order."""
+def command_tag(session: int) -> int:
+    """``ECU_FUEL_CMD.SessionTag`` of this ECU's ``Session``: its low 8 bits, never 0
+    (the ECU draws its Session with ``new_session_id(tagged=True)``)."""
+    tag = session_tag(session)
+    if tag == 0:
+        raise ValueError(f"session {session:#x} has SessionTag 0, which no command may carry")
+    return tag
+
+
+def step_frames(tick: int, fuel_cmd: float, st: EcuStatus, session: int) -> list[Values]:
+    """The frames of one control step except ECU_TIMING, in contract order; ``session``:
+    this ECU's Session, whose tag every command carries (one controller in charge)."""
     tk = _tick(tick)
     out: list[Values] = [
         ("ECU_STATUS", {
@@ -171,7 +183,8 @@ def step_frames(tick: int, fuel_cmd: float, st: EcuStatus) -> list[Values]:
             "FtcEnabled": int(bool(st.ftc_enabled)),
             "SensorFdMethod": _SENSOR_FD.get(st.sensor_fd, 0),
         }),
-        ("ECU_FUEL_CMD", {"Tick": tk, "FuelCmd": fuel_cmd, "CmdValid": 1, "FailSafe": 0}),
+        ("ECU_FUEL_CMD", {"Tick": tk, "FuelCmd": fuel_cmd, "CmdValid": 1, "FailSafe": 0,
+                          "SessionTag": command_tag(session)}),
         ("ECU_ACT_FD", {"BetaHat": st.beta_hat, "DBeta": st.d_beta}),
         ("ECU_PROTECT", {
             "Limiter": int(st.limiter),
@@ -198,12 +211,12 @@ def step_frames(tick: int, fuel_cmd: float, st: EcuStatus) -> list[Values]:
     return out
 
 
-def hold_frames(tick: int, fuel_cmd: float, st: EcuStatus, fail_safe: bool = False
-                ) -> list[Values]:
+def hold_frames(tick: int, fuel_cmd: float, st: EcuStatus, session: int,
+                fail_safe: bool = False) -> list[Values]:
     """Stale input: status in DEGRADED_STALE_INPUT for the last Tick, the held command
     flagged invalid (the plant never applies it; it holds its last valid command) and, with
     ``fail_safe``, the request for the plant's fail-safe fuel schedule."""
-    status, fuel, *_ = step_frames(tick, fuel_cmd, st)
+    status, fuel, *_ = step_frames(tick, fuel_cmd, st, session)
     status[1]["Mode"] = int(Mode.DEGRADED_STALE_INPUT)
     fuel[1]["CmdValid"] = 0
     fuel[1]["FailSafe"] = int(bool(fail_safe))

@@ -55,7 +55,9 @@ structlog JSON events: ``started``, ``fault_detected`` / ``fault_isolated`` / ``
 (whatever the supervisor reports in ``status.events``), ``mode_changed``, ``overrun``,
 ``frame_rejected``, ``value_fixed`` (a non-finite or out-of-range value made sendable),
 ``sample_dropped`` (plausibility), ``tick_rejected``, ``set_late``, ``sample_gap`` (then the
-core's ``resync`` / ``resync_settled``), ``plant_restart``,
+core's ``resync`` / ``resync_settled``), ``plant_restart``, ``not_in_charge`` / ``in_charge``
+(the plant's ``PLANT_CONTROL`` names another session / this one again: a standby's commands
+carry its own ``SessionTag`` and are refused by the plant, its integrator tracks the valve),
 ``fail_safe``,
 ``development_key`` / ``key_loaded``, ``stopped`` (with counts: ``frames`` =
 ``{rx, accepted, rejected: {unknown_id, dlc, crc, mac, freshness, late, counter, range,
@@ -78,6 +80,7 @@ from ecu.frames import (
     SET_MESSAGES,
     SensorAssembler,
     SensorSet,
+    command_tag,
     heartbeat_frame,
     hold_frames,
     step_frames,
@@ -99,6 +102,7 @@ __all__ = ["HB_INIT", "HB_RUNNING", "HB_STOPPING", "EcuProcess", "receive_ids"]
 
 HB_INIT, HB_RUNNING, HB_STOPPING, HB_FAULT = 0, 1, 2, 3
 _PLANT_HB = "PLANT_HEARTBEAT"
+_PLANT_CONTROL = "PLANT_CONTROL"
 #: Tick window: a set may be at most JUMP_TICKS + 2 x (elapsed / 10 ms) ahead of the last step.
 JUMP_TICKS = 10
 
@@ -106,7 +110,8 @@ JUMP_TICKS = 10
 def receive_ids() -> list[int]:
     """What the ECU listens to (bus filters): a sample's set and the plant heartbeat."""
     db = load_database()
-    return [db.get_message_by_name(n).frame_id for n in (*SET_MESSAGES, _PLANT_HB)]
+    return [db.get_message_by_name(n).frame_id
+            for n in (*SET_MESSAGES, _PLANT_HB, _PLANT_CONTROL)]
 
 
 
@@ -144,13 +149,18 @@ class EcuProcess:
         self.u_hold = float(self.core.model.u0)
         keys = keys if keys is not None else KeyRing(None)
         self.authenticated = keys.has_bus_key
-        self.parser = Parser(names=[*SET_MESSAGES, _PLANT_HB], keys=keys if
+        self.parser = Parser(names=[*SET_MESSAGES, _PLANT_HB, _PLANT_CONTROL], keys=keys if
                              keys.has_bus_key else None,
                              window_us=round(settings.freshness_window_s * 1e6),
                              unchecked_ranges=SENSOR_MESSAGES, on_reject=self._on_reject)
         self.sender = Sender(bus, on_fix=self._on_fix, keys=keys if keys.has_bus_key else None)
-        self.session = new_session_id()
+        self.session = new_session_id(tagged=True)
         self.plant_session: int | None = None
+        #: what the plant's PLANT_CONTROL last said: True (it obeys this ECU), False (another
+        #: session is in charge: this one is a standby whose commands are refused), None
+        #: (not said yet)
+        self.in_charge: bool | None = None
+        self.standby_steps = 0  # steps while another session was in charge
         self.assembler = SensorAssembler()
         self.plausibility = PlausibilityChecker()
         self.stale_sets = 0
@@ -226,9 +236,27 @@ class EcuProcess:
             if int(frame.signals["State"]) == HB_INIT:  # a plant waiting for us: answer now
                 self.heartbeat(now, force=True)
             return
+        if frame.name == _PLANT_CONTROL:
+            self._control(frame.signals)
+            return
         sset = self.assembler.add(frame)
         if sset is not None:
             self._ready.append(sset)
+
+    def _control(self, sg: dict) -> None:
+        """PLANT_CONTROL: which session the plant obeys. Not this one: a ``not_in_charge``
+        warning, and the core takes the valve's fuel as not its own (its integrator tracks
+        it, as in the plant's fail-safe), so it can take over bumplessly."""
+        tag = int(sg["InCharge"])
+        now_in = None if tag == 0 else tag == command_tag(self.session)
+        if now_in is False and self.in_charge is not False:
+            self.log.warning("not_in_charge", in_charge_tag=tag,
+                             tag=command_tag(self.session), session=self.session,
+                             alarm=bool(sg["Alarm"]), collision=bool(sg["Collision"]),
+                             k=self.last_k)
+        elif now_in is True and self.in_charge is False:
+            self.log.info("in_charge", tag=tag, session=self.session, k=self.last_k)
+        self.in_charge = now_in
 
     # -- stepping -----------------------------------------------------------------------
     def _tick_window(self, tick: int, now: float, fv: int | None = None) -> int | None:
@@ -284,7 +312,10 @@ class EcuProcess:
             self.log.warning("sample_gap", k=k, gap_periods=gap,  # the core then logs resync
                              reason="joined" if self.last_k is None else "gap")
         t0 = time.perf_counter()
-        u, st = self.core.step(y, k * TS, sset.u_applied, commanded=sset.commanded)
+        standby = self.in_charge is False
+        self.standby_steps += standby
+        u, st = self.core.step(y, k * TS, sset.u_applied,
+                               commanded=sset.commanded and not standby)
         compute = time.perf_counter() - t0
         if self.settings.mode == "lockstep" and compute > DT:
             self.overruns += 1
@@ -302,7 +333,7 @@ class EcuProcess:
         if self.fail_safe:
             self.log.info("fail_safe_cleared", k=k)
             self.fail_safe = False
-        frames = step_frames(sset.tick, u, st)
+        frames = step_frames(sset.tick, u, st, self.session)
         self._send(*frames[1])  # ECU_FUEL_CMD first: the command is out
         t_sent = time.monotonic()
         latency = t_sent - sset.t_first
@@ -336,6 +367,7 @@ class EcuProcess:
         history, Tick window from the next set."""
         self.log.warning("plant_restart", last_k=self.last_k, previous_session=self.plant_session,
                          session=session)
+        self.in_charge = None  # the new plant locks afresh (its PLANT_CONTROL says to whom)
         self.flush()
         cfg = self.settings.core
         self.core = EcuCore(self.core.model, self.core.reference, cfg)
@@ -363,7 +395,7 @@ class EcuProcess:
                              reason="no usable sensor input")
         self.flush()
         for name, values in hold_frames(self.last_tick, self.u_hold, self.core.status,
-                                        self.fail_safe):
+                                        self.session, self.fail_safe):
             self._send(name, values)
         self._send(*timing_frame(self._lateness, 0.0, 0.0, self._overrun_flag))
         self._overrun_flag = False
@@ -396,6 +428,9 @@ class EcuProcess:
                           incomplete_ticks=self.assembler.incomplete,
                           stale_sets=self.stale_sets, late_sets=self.late_sets,
                           resyncs=self.resyncs,
+                          control={"in_charge": self.in_charge,
+                                   "standby_steps": self.standby_steps,
+                                   "tag": command_tag(self.session)},
                           bus_quiet=self.quiet.summary(time.monotonic()),
                           unusable_sets=self.unusable,
                           samples_dropped=self.plausibility.drops,

@@ -16,6 +16,7 @@ import sys
 
 from pydantic import ValidationError
 
+from plant_sim.control import HANDOVER_S
 from turbojet_shared.bus import SPEC_HELP, environ_bus_default
 from turbojet_shared.cliargs import (
     HelpFormatter,
@@ -78,6 +79,11 @@ def build_parser() -> argparse.ArgumentParser:
                    metavar="N",
                    help="no frame at all for N periods (after the first) -> a bus_quiet "
                    "event (default 10)")
+    p.add_argument("--handover-s", type=positive_float_arg, default=HANDOVER_S, metavar="S",
+                   help="one controller in charge: the valve obeys the ECU session of the "
+                   "first command and hands over to another only when that one has sent no "
+                   "command for S seconds; meanwhile the other's commands are refused and "
+                   f"raise the second_controller alarm (default {HANDOVER_S})")
     p.add_argument("--failsafe-s", type=positive_float_arg, default=0.1, metavar="S",
                    help="no valid fuel command for S seconds -> fail-safe schedule to idle "
                    "(default 0.1)")
@@ -170,6 +176,7 @@ def main(argv: list[str] | None = None) -> int:
                             stale_periods=args.stale_periods, log=log, keys=keys,
                             failsafe_s=args.failsafe_s, failsafe_rate=args.failsafe_rate,
                             bus_quiet_periods=args.bus_quiet_periods,
+                            handover_s=args.handover_s,
                             **({} if args.cmd_deadline_periods is None else
                                {"cmd_deadline_periods": args.cmd_deadline_periods}))
         return proc.run(stop)

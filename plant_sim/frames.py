@@ -42,6 +42,7 @@ __all__ = [
     "Result",
     "Values",
     "ack_frame",
+    "control_frame",
     "heartbeat_frame",
     "plant_timing_frame",
     "sample_frames",
@@ -155,6 +156,11 @@ def plant_timing_frame(lateness_s: float, apply_s: float, step_s: float,
 def ack_frame(result: Result, command: int, armed: bool) -> Values:
     return ("PLANT_DRILL_ACK", {"Result": int(result), "EchoCommand": int(command) & 0xF,
                                 "Armed": int(bool(armed))})
+
+
+def control_frame(signals: dict[str, int]) -> Values:
+    """PLANT_CONTROL: the ECU session the valve obeys (``ControlLock.signals``)."""
+    return ("PLANT_CONTROL", dict(signals))
 
 
 def heartbeat_frame(state: int, uptime_s: float, drills_enabled: bool, session: int = 1

@@ -55,6 +55,13 @@ In lockstep the plant waits for each command by design; when the ECU is gone (it
 heartbeat, or no answer within ``lockstep_timeout``) it runs the same fail-safe on the wall
 clock until idle is reached (+0.5 s), then stops with exit code 3.
 
+Both: **one controller in charge** (:mod:`plant_sim.control`): every authentic
+``ECU_FUEL_CMD`` is first judged by its ``SessionTag``; the valve obeys the session of the
+first command, refuses another's while that one is active (``command_refused``, counted as
+``session``; the ``second_controller`` alarm) and hands over after ``handover_s`` (0.5 s) of
+its silence (``control_handover``); ``PLANT_CONTROL`` says which session is obeyed. Only the
+ECU in charge saying STOPPING ends a lockstep run.
+
 Both: drills answered with PLANT_DRILL_ACK (see :class:`~plant_sim.frames.DrillState`);
 refusals (and drill frames that fail the MAC or freshness check: forged or replayed) logged as
 ``drill_refused`` and counted. ``TESTER_DRILL`` frames are authenticated with the *drill key*;
@@ -72,6 +79,7 @@ import numpy as np
 import structlog
 
 from plant_sim.build import DEFAULT_PLANT, PlantOptions, build_plant
+from plant_sim.control import HANDOVER_S, ControlLock, Verdict
 from plant_sim.core import EngineFlags, PlantSample
 from plant_sim.frames import (
     CMD_AGE_NONE,
@@ -81,16 +89,24 @@ from plant_sim.frames import (
     DrillState,
     Result,
     ack_frame,
+    control_frame,
     heartbeat_frame,
     plant_timing_frame,
     sample_frames,
 )
 from turbojet_shared.bus import Sender
-from turbojet_shared.keys import new_session_id
+from turbojet_shared.keys import new_session_id, session_tag
 from turbojet_shared.realtime import DT, TICK_MODULUS, QuietWatch, Ratekeeper, StopFlag
 from turbojet_shared.scenario import FaultSchedule, Scenario
 from turbojet_shared.timing import UsHistogram
-from turbojet_shared.wire.codec import Frame, Parser, Rejection, frame_counts, load_database
+from turbojet_shared.wire.codec import (
+    ECU_STREAMS,
+    Frame,
+    Parser,
+    Rejection,
+    frame_counts,
+    load_database,
+)
 from turbojet_shared.wire.secoc import KeyRing
 
 __all__ = ["CMD_DEADLINE_PERIODS", "LockstepTimeout", "PlantLoop", "PlantProcess",
@@ -202,6 +218,7 @@ class PlantProcess:
         freshness_window_s: float = 2.0,
         cmd_deadline_periods: int = CMD_DEADLINE_PERIODS,
         bus_quiet_periods: int = 10,
+        handover_s: float = HANDOVER_S,
     ) -> None:
         self.loop = loop
         self.bus = bus
@@ -213,10 +230,16 @@ class PlantProcess:
         self.log = log or structlog.get_logger()
         self.authenticated = keys is not None and keys.has_bus_key
         self.parser = Parser(names=_RECEIVES, keys=keys if self.authenticated else None,
-                             window_us=round(freshness_window_s * 1e6), on_reject=self._on_reject)
+                             window_us=round(freshness_window_s * 1e6), on_reject=self._on_reject,
+                             streams=ECU_STREAMS)  # two ECUs: two senders
         self.sender = Sender(bus, on_fix=self._on_fix, keys=keys if self.authenticated else None)
         self.session = new_session_id()
-        self.ecu_session: int | None = None
+        self.ecu_session: int | None = None  # the latest heard of the ECU in charge
+        self.control = ControlLock(handover_s=handover_s)
+        self.session_refused = 0  # authentic commands of a session not in charge
+        self._control_sent: tuple | None = None
+        self._next_control = 0.0
+        self._ecu_sessions: set[int] = set()  # every ECU Session heard (bounded)
         self.failsafe_s = failsafe_s
         self.failsafe_rate = failsafe_rate
         if not 0 <= cmd_deadline_periods < TICK_MODULUS // 2:
@@ -285,6 +308,7 @@ class PlantProcess:
             self.sender.send(*heartbeat_frame(self._hb_state, now - self._started,
                                               self.loop.drills.enabled, self.session))
             self._next_hb = now + (0.5 if self._hb_state == HB_INIT else 1.0)
+        self.announce(now)
 
     def publish(self, t_start: float | None = None, defer: bool = False) -> None:
         """Send the current sample's frames; ``t_start`` (monotonic): the start of the
@@ -357,21 +381,58 @@ class PlantProcess:
         if frame is None:
             return None
         if frame.name == "ECU_FUEL_CMD":
-            return frame
+            verdict = self.control.admit(int(frame.signals["SessionTag"]), now)
+            self.announce(now)
+            if verdict is Verdict.ADMIT:
+                return frame
+            self.session_refused += 1
+            if self.session_refused <= 20 or self.session_refused % 1000 == 0:
+                self.log.warning("command_refused", reason=verdict.name.lower(),
+                                 tag=int(frame.signals["SessionTag"]),
+                                 in_charge=self.control.in_charge, k=self.loop.k,
+                                 refused=self.session_refused)
+            return None
         if frame.name == "ECU_HEARTBEAT":
             sg = frame.signals
             session, state = int(sg["Session"]), int(sg["State"])
-            if not self.ecu_seen:
-                self.log.info("ecu_seen", state=state, session=session)
-            elif session != self.ecu_session:
-                self.log.warning("ecu_restart", previous_session=self.ecu_session,
-                                 session=session)
+            if session not in self._ecu_sessions and len(self._ecu_sessions) < 64:
+                self._ecu_sessions.add(session)
+                if not self.ecu_seen:
+                    self.log.info("ecu_seen", state=state, session=session)
+                else:  # a restarted ECU, or a second one
+                    self.log.warning("ecu_restart", previous_session=self.ecu_session,
+                                     session=session, sessions=len(self._ecu_sessions))
             self.ecu_seen = True
-            self.ecu_session = session
-            self.ecu_stopping = state == HB_STOPPING
+            self.control.heartbeat(session, now)
+            in_charge = self.control.in_charge
+            if in_charge is None or session_tag(session) == in_charge:
+                # only the ECU in charge stopping means the valve has lost its controller
+                self.ecu_session = session
+                self.ecu_stopping = state == HB_STOPPING
+            self.announce(now)
         elif frame.name == "TESTER_DRILL":
             self._drill(frame, now)
         return None
+
+    def announce(self, now: float) -> None:
+        """Log what the control lock decided and send ``PLANT_CONTROL``: at once on a change,
+        else at 1 Hz (10 Hz while the alarm or a collision stands)."""
+        lock = self.control
+        lock.check(now)
+        while lock.events:
+            event, fields = lock.events.pop(0)
+            level = (self.log.info if event in ("control_locked", "second_controller_cleared",
+                                                "session_tag_collision_cleared")
+                     else self.log.error if event == "session_tag_collision"
+                     else self.log.warning)
+            level(event, **fields, k=self.loop.k)
+        if lock.in_charge is None:
+            return
+        state = lock.state()
+        if state != self._control_sent or now >= self._next_control:
+            self.sender.send(*control_frame(lock.signals()))
+            self._control_sent = state
+            self._next_control = now + (0.1 if lock.alarm or lock.collision else 1.0)
 
     def _drill(self, frame: Frame, now: float) -> None:
         sg = frame.signals
@@ -498,8 +559,10 @@ class PlantProcess:
                           signal=stop.signal, session=self.session,
                           drills={"accepted": d.accepted, "refused": d.refused,
                                   "frames_refused": self.drill_frames_refused},
-                          frames=frame_counts(self.parser.stats(), late=self.late_commands),
+                          frames=frame_counts(self.parser.stats(), late=self.late_commands,
+                                              session=self.session_refused),
                           late_commands=self.late_commands,
+                          control=self.control.summary(),
                           bus_quiet=self.quiet.summary(time.monotonic()),
                           cmd_age_max_periods=self.cmd_age_max,
                           parser=self.parser.stats(), timing=self.timing())

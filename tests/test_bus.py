@@ -136,7 +136,7 @@ def test_remote_filters_apply_in_the_broker():
 def test_candump_writer_lines_read_back(tmp_path):
     path = tmp_path / "x.log"
     w = CandumpLogWriter(path, channel="vcan0")
-    msgs = [Packer().pack("ECU_FUEL_CMD", {"Tick": i, "FuelCmd": 100.0 + i, "CmdValid": 1,
+    msgs = [Packer().pack("ECU_FUEL_CMD", {"SessionTag": 1, "Tick": i, "FuelCmd": 100.0 + i, "CmdValid": 1,
                                            "FailSafe": 0}) for i in range(3)]
     t0 = round(w.clock(), 6) - 0.5  # received half a second ago: the stamp is kept
     for i, m in enumerate(msgs):
@@ -159,7 +159,7 @@ def test_candump_writer_stamps_with_its_own_clock(tmp_path):
     now = w.clock()
     stamps = [now, now + 100.0, math.inf, math.nan, now - 3600.0, -math.inf, now + 0.01]
     for i, ts in enumerate(stamps):
-        m = Packer().pack("ECU_FUEL_CMD", {"Tick": i, "FuelCmd": 100.0, "CmdValid": 1,
+        m = Packer().pack("ECU_FUEL_CMD", {"SessionTag": 1, "Tick": i, "FuelCmd": 100.0, "CmdValid": 1,
                                            "FailSafe": 0})
         m.timestamp = ts
         w.on_message_received(m)
@@ -183,11 +183,11 @@ def test_parser_rejects_a_frame_stamped_with_no_time(ts):
     """A receive time of inf/NaN (a hand-edited log, a transport's stamp) is a rejected frame
     (freshness: nothing to judge it by), never a crash, and the next frame is decoded."""
     p = Parser()
-    bad = Packer().pack("ECU_FUEL_CMD", {"Tick": 1, "FuelCmd": 100.0, "CmdValid": 1,
+    bad = Packer().pack("ECU_FUEL_CMD", {"SessionTag": 1, "Tick": 1, "FuelCmd": 100.0, "CmdValid": 1,
                                          "FailSafe": 0})
     bad.timestamp = ts
     assert p.update(bad, ts) is None
-    good = Packer().pack("ECU_FUEL_CMD", {"Tick": 2, "FuelCmd": 100.0, "CmdValid": 1,
+    good = Packer().pack("ECU_FUEL_CMD", {"SessionTag": 1, "Tick": 2, "FuelCmd": 100.0, "CmdValid": 1,
                                           "FailSafe": 0})
     good.timestamp = 1700000000.0
     assert p.update(good, good.timestamp) is not None
@@ -344,7 +344,7 @@ def test_sensor_assembler_completes_sets_and_drops_stale_ticks():
 def test_step_frames_order_and_hold():
     st = EcuStatus()
     st.rpm_ref, st.beta_hat = 28000.0, 0.25
-    fr = step_frames(70000, 120.0, st)
+    fr = step_frames(70000, 120.0, st, 0x123456)
     names = [n for n, _ in fr]
     assert names[:5] == ["ECU_STATUS", "ECU_FUEL_CMD", "ECU_ACT_FD", "ECU_PROTECT",
                          "ECU_HEALTH"]
@@ -357,19 +357,23 @@ def test_step_frames_order_and_hold():
         packer.pack(n, v)  # every value encodable
     st.health[:] = (-0.0213, 0.5, -0.5, 0.0)  # beyond the frame's range: bounded, not refused
     st.health_valid = st.degraded = True
-    got = dict(step_frames(1, 120.0, st))["ECU_HEALTH"]
+    got = dict(step_frames(1, 120.0, st, 0x123456))["ECU_HEALTH"]
     assert got["EtaC"] == -0.0213 and got["FlowC"] == 0.2 and got["EtaT"] == -0.2
     assert got["Degraded"] == got["HealthValid"] == 1
     packer.pack("ECU_HEALTH", got)
     for name, code in (("pi", 0), ("smc", 1), ("pi-rec", 2)):  # every controller its own code
         st.controller = name
-        status = dict(step_frames(1, 120.0, st))["ECU_STATUS"]
+        status = dict(step_frames(1, 120.0, st, 0x123456))["ECU_STATUS"]
         assert status["Controller"] == code
         assert Parser().update(Sender(None).pack("ECU_STATUS", status), 0.0).signals[
             "Controller"] == code
-    hold = hold_frames(5, 99.0, st)
+    assert fr[1][1]["SessionTag"] == 0x56  # every command says which ECU sent it
+    hold = hold_frames(5, 99.0, st, 0x123456)
     assert hold[0][1]["Mode"] == int(Mode.DEGRADED_STALE_INPUT)
     assert hold[1][1]["CmdValid"] == 0 and hold[1][1]["FuelCmd"] == 99.0
+    assert hold[1][1]["SessionTag"] == 0x56
+    with pytest.raises(ValueError, match="SessionTag 0"):
+        step_frames(1, 120.0, st, 0x123400)  # a Session new_session_id(tagged=True) never draws
 
 
 # --- ECU settings --------------------------------------------------------------------------

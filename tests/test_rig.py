@@ -111,7 +111,7 @@ def test_wire_path_equals_offline(short_scenario):
         got["rpm_meas"][k] = sset.y[0]
         u, st = core.step(sset.y, k * TS, sset.u_applied)  # the valve's fuel, from the wire
         frames = {name: plant_rx.update(ecu_tx.pack(name, v), k * TS)
-                  for name, v in step_frames(k, u, st)}
+                  for name, v in step_frames(k, u, st, 1)}
         got["fuel_cmd"][k] = frames["ECU_FUEL_CMD"].signals["FuelCmd"]
         got["beta_hat"][k] = frames["ECU_ACT_FD"].signals["BetaHat"]
         loop.step(got["fuel_cmd"][k])
@@ -154,6 +154,15 @@ def test_lockstep_rig_metrics_equal_simulate(lockstep_run, short_scenario, capsy
     assert fr["ticks_missing_ecu"] == fr["ticks_missing_sensors"] == 0
     assert fr["per_message"]["ECU_FUEL_CMD"] == 800
     assert fr["per_message"]["PLANT_SENS_T4"] == 800
+    ctl = rig["control"]  # one ECU: one session, locked at its first command, no alarm
+    assert ctl["sessions"] == 1 and list(ctl["commands_by_tag"].values()) == [800]
+    assert ctl["in_charge"] == int(next(iter(ctl["commands_by_tag"])))
+    assert ctl["alarms"] == ctl["collisions"] == ctl["ignored_commands"] == 0
+    assert ctl["handovers"] == [] and ctl["control_frames"] >= 1
+    # from bus.log, apart from the plant's word: its one ECU drove every applied interval
+    assert list(ctl["applied_by_tag"]) == list(ctl["commands_by_tag"])
+    assert ctl["applied_switches"] == ctl["applied_unattributed"] == 0
+    assert sum(ctl["applied_by_tag"].values()) >= 790
     print("lockstep timing:", json.dumps(rig["timing"]))
     for f in ("trace.csv", "response.png", "fd_actuator.png", "fd_P2.png", "ecu.log",
               "plant.log", "ecu-settings.json"):
@@ -521,6 +530,14 @@ def test_monitor_state_names_faults_and_times_frames():
     assert "P2 bias (isolated)" in text and "mac 2" in text and "drill active" in text
     assert "EtaC -2.13%" in text and "DEGRADED" in text
     assert "PI_REC" in text  # every controller named (pi-rec was sent as PI)
+    ctl = {"Alarm": 0, "Collision": 0, "InCharge": 7, "Other": 0, "Refused": 0, "Handovers": 0}
+    st.add("PLANT_CONTROL", ctl, 7.03)
+    assert "valve obeys ECU tag 7" in render_text(st, {}, "test")
+    st.add("PLANT_CONTROL", {**ctl, "Alarm": 1, "Other": 9}, 7.04)
+    assert "SECOND CONTROLLER: ECU tag 9 refused, tag 7 in charge" in st.events[-1]
+    assert "TWO CONTROLLERS" in render_text(st, {}, "test")
+    st.add("PLANT_CONTROL", {**ctl, "InCharge": 9}, 7.5)
+    assert "control handed over: ECU tag 7 -> 9" in st.events[-1]
 
 
 def test_monitor_snapshot_never_crops(monkeypatch):

@@ -192,7 +192,7 @@ def test_receiver_checks_dbc_ranges():
     """FuelCmd is a u24 x 1e-4: raw values up to 1677 g/s fit the field; the DBC says
     [30, 250]. A frame outside is dropped (range), even when authentic."""
     p, _ = keyed()
-    m = p.pack("ECU_FUEL_CMD", {"Tick": 1, "FuelCmd": 100.0, "CmdValid": 1, "FailSafe": 0})
+    m = p.pack("ECU_FUEL_CMD", {"SessionTag": 1, "Tick": 1, "FuelCmd": 100.0, "CmdValid": 1, "FailSafe": 0})
     payload = bytearray(m.data[:8])
     payload[4:7] = (15_770_000).to_bytes(3, "little")  # 1577 g/s
     payload[0] = compute_crc(0x200, payload)

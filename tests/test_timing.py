@@ -78,7 +78,7 @@ def _applied(proc: PlantProcess) -> dict:
 
 
 def _cmd(tick: int, fuel: float = 101.0):
-    return Parser().update(Packer().pack("ECU_FUEL_CMD", {"Tick": tick, "FuelCmd": fuel,
+    return Parser().update(Packer().pack("ECU_FUEL_CMD", {"SessionTag": 1, "Tick": tick, "FuelCmd": fuel,
                                                           "CmdValid": 1, "FailSafe": 0}), 0.0)
 
 
@@ -258,7 +258,7 @@ def test_plant_applies_a_command_only_before_its_deadline():
         assert not proc._accept_cmd(_cmd(2, 150.0), 0.055)  # 3 samples old
         assert not proc._accept_cmd(_cmd(3, 150.0), 0.056)  # older than the one in force (4)
         assert not proc._accept_cmd(_cmd(6, 150.0), 0.057)  # a sample not yet published
-        fs = Parser().update(Packer().pack("ECU_FUEL_CMD", {"Tick": 1, "FuelCmd": 30.0,
+        fs = Parser().update(Packer().pack("ECU_FUEL_CMD", {"SessionTag": 1, "Tick": 1, "FuelCmd": 30.0,
                                                             "CmdValid": 0, "FailSafe": 1}), 0.0)
         assert not proc._accept_cmd(fs, 0.058) and proc.fail_safe_requested  # obeyed
         assert proc.u == 104.0 and proc.cmd_tick == 4 and proc.late_commands == 3

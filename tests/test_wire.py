@@ -40,8 +40,9 @@ EXPECTED_IDS = {
     "PLANT_DRILL_ACK": 0x501,
     "ECU_HEARTBEAT": 0x700,
     "PLANT_HEARTBEAT": 0x701,
+    "PLANT_CONTROL": 0x702,
 }
-EVENT_MESSAGES = {"TESTER_DRILL", "PLANT_DRILL_ACK"}
+EVENT_MESSAGES = {"TESTER_DRILL", "PLANT_DRILL_ACK", "PLANT_CONTROL"}
 HEARTBEATS = {"ECU_HEARTBEAT", "PLANT_HEARTBEAT"}
 UNBOUNDED_FLOAT_TEST = (-1.0e30, 1.0e30, 1.2345)
 
@@ -246,9 +247,13 @@ def test_round_trip_every_signal(message, signal):
 
 
 def test_reserved_bits_are_zero():
-    data = Packer().pack("ECU_FUEL_CMD", {"Tick": 0xFFFF, "FuelCmd": 250, "CmdValid": 1,
-                                          "FailSafe": 1}).data
-    assert data[1] & 0xF0 == 0 and data[7] & 0xFC == 0
+    data = Packer().pack("PLANT_CONTROL", {"Alarm": 1, "Collision": 1, "InCharge": 255,
+                                           "Other": 255, "Refused": 65535,
+                                           "Handovers": 255}).data
+    assert data[1] & 0xC0 == 0  # bits 14..15
+    data = Packer().pack("PLANT_APPLIED", {"Source": 3, "Tick": 0xFFFF, "FuelApplied": 250,
+                                           "CmdAge": 63}).data
+    assert data[1] & 0xC0 == 0 and data[7] & 0xC0 == 0  # bits 14..15, 62..63
 
 
 @pytest.mark.parametrize(
@@ -272,7 +277,7 @@ def test_out_of_range_encode_names_message_and_signal(message, signal, value):
 
 def test_numpy_scalars_are_accepted():
     values = {"Tick": np.uint16(9), "FuelCmd": np.float32(100.5), "CmdValid": np.bool_(True),
-              "FailSafe": np.bool_(False)}
+              "FailSafe": np.bool_(False), "SessionTag": np.uint8(7)}
     frame = Parser().update(Packer().pack("ECU_FUEL_CMD", values), 0.0)
     assert frame.signals == {**frame.signals, "Tick": 9, "FuelCmd": 100.5, "CmdValid": 1}
     with pytest.raises(ValueError, match=r"ECU_FUEL_CMD\.FuelCmd: value 300"):

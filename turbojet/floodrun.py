@@ -18,7 +18,7 @@ from turbojet.flood import Attacker
 from turbojet.proclog import last_event
 from turbojet_shared.bus import open_bus
 from turbojet_shared.keys import read_key_file
-from turbojet_shared.wire.codec import Parser
+from turbojet_shared.wire.codec import ECU_STREAMS, Parser
 from turbojet_shared.wire.secoc import KeyRing
 
 __all__ = ["flood_rig"]
@@ -58,7 +58,7 @@ def flood_rig(out: Path, *, duration_s: float, frames: int | None, rate: float,
         if rig.poll() is None:
             rig.kill()
     keys = KeyRing(read_key_file(out / "secoc.key")[0], read_key_file(out / "drill.key")[0])
-    parser = Parser(keys=keys, max_rejections=0)
+    parser = Parser(keys=keys, max_rejections=0, streams=ECU_STREAMS)
     accepted_spoofed = 0
     accepted_twice: Counter = Counter()
     past_deadline = 0  # intervals a command drove although it answered a sample too old

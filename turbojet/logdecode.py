@@ -55,7 +55,7 @@ from turbojet_shared.model import SENSORS, TS
 from turbojet_shared.realtime import TICK_MODULUS, TickUnwrapper
 from turbojet_shared.scenario import MAX_BIAS, Fault, Reference, Scenario
 from turbojet_shared.timing import summarize_us
-from turbojet_shared.wire.codec import Parser, decode_log, frame_counts
+from turbojet_shared.wire.codec import ECU_STREAMS, Parser, decode_log, frame_counts
 from turbojet_shared.wire.secoc import KeyRing
 from turbojet_shared.wire.view import COLUMN_SIGNALS, CONTROLLERS, HEALTH_COLUMNS, HEALTH_SIGNALS
 
@@ -125,6 +125,16 @@ class DecodedLog:
     frames: dict[str, Any]
     ecu: dict[str, Any] = field(default_factory=dict)  # controller/ftc/sensor_fd from ECU_STATUS
     drills: list[dict[str, Any]] = field(default_factory=list)
+    #: which ECU sessions commanded, which one the plant obeyed (PLANT_CONTROL), alarms
+    control: dict[str, Any] = field(default_factory=dict)
+
+
+def _fill_cmd(rows: dict, k: int | None, fuel: float, valid: int) -> None:
+    """The first valid command of a Tick fills its row; a hold's (CmdValid 0, the last Tick
+    again) only where no valid one came."""
+    if k is not None and (k not in rows["fuel_cmd"] or (valid and not rows["cmd_valid"][k])):
+        rows["fuel_cmd"][k] = fuel
+        rows["cmd_valid"][k] = valid
 
 
 def decode_bus_log(path: str | Path, keys: KeyRing | None = None,
@@ -133,7 +143,9 @@ def decode_bus_log(path: str | Path, keys: KeyRing | None = None,
 
     ``keys``: authenticate every frame (None: payload checks only -- not for a run's
     metrics). ``max_ticks``: at most this many rows (the scenario's ticks)."""
-    parser = Parser(max_rejections=100_000, keys=keys)
+    # two ECUs on one bus are two streams of commands and heartbeats, as the plant sees them
+    parser = Parser(max_rejections=100_000, keys=keys,
+                    streams=ECU_STREAMS)
     gate = _TickGate(max_ticks)
     rows: dict[str, dict[int, float]] = {c: {} for c in (*ECU_COLS, *PLANT_COLS)}
     status_ticks: set[int] = set()
@@ -153,6 +165,18 @@ def decode_bus_log(path: str | Path, keys: KeyRing | None = None,
     overruns = 0
     ecu: dict[str, Any] = {}
     drills: list[dict[str, Any]] = []
+    commands_by_tag: dict[int, int] = {}
+    in_charge: int | None = None  # the tag PLANT_CONTROL names
+    control_frames = alarms = collisions = ignored_commands = 0
+    alarm_t: list[float] = []
+    handovers: list[dict[str, Any]] = []
+    alarm = collision = False
+    pending_cmd: dict[int, tuple] = {}  # each refused tag's latest command since PLANT_CONTROL
+    #: valid commands of the last Ticks: {Tick: [(tag, fuel)]}, to name who drove each interval
+    recent_cmds: dict[int, list[tuple[int, float]]] = {}
+    applied_by: dict[int, int] = {}
+    applied_unknown = applied_switches = 0
+    last_applied_tag: int | None = None
     t_first = t_last = None
     frames_total = 0
 
@@ -183,6 +207,19 @@ def decode_bus_log(path: str | Path, keys: KeyRing | None = None,
                     applied_late += int(sg["Source"]) != 0
                 rows["fuel_applied"][k - 1] = sg["FuelApplied"]
                 rows["applied_source"][k - 1] = sg["Source"]
+                if int(sg["Source"]) <= 1:  # an ECU's command drove [k-1, k): whose?
+                    answered = (int(sg["Tick"]) - 1 - int(sg["CmdAge"])) % TICK_MODULUS
+                    cands = recent_cmds.get(answered, [])
+                    tags = {tg for tg, _ in cands}
+                    if len(tags) > 1:
+                        tags = {tg for tg, u in cands if abs(u - sg["FuelApplied"]) < 5e-5}
+                    if len(tags) == 1:
+                        (tag,) = tags
+                        applied_by[tag] = applied_by.get(tag, 0) + 1
+                        applied_switches += last_applied_tag is not None and tag != last_applied_tag
+                        last_applied_tag = tag
+                    else:
+                        applied_unknown += 1
             elif name == "PLANT_TIMING":
                 apply.append(sg["ApplyUs"])
                 if applied_k is not None:
@@ -231,14 +268,22 @@ def decode_bus_log(path: str | Path, keys: KeyRing | None = None,
                        "ftc": bool(sg["FtcEnabled"]),
                        "sensor_fd": SENSOR_FD[int(sg["SensorFdMethod"])]}
             elif name == "ECU_FUEL_CMD":
-                # sent first of its step (before the ECU_STATUS of its Tick): the first valid
-                # command of a Tick fills the row; a hold's (CmdValid 0, the last Tick again)
-                # only where no valid one came
+                # sent first of its step (before the ECU_STATUS of its Tick); rows: _fill_cmd
+                tag = int(sg["SessionTag"])
+                commands_by_tag[tag] = commands_by_tag.get(tag, 0) + 1
+                if sg["CmdValid"]:
+                    tick16 = int(sg["Tick"])
+                    recent_cmds.setdefault(tick16, []).append((tag, float(sg["FuelCmd"])))
+                    if len(recent_cmds) > 256:
+                        del recent_cmds[next(iter(recent_cmds))]
                 k = gate(sg["Tick"], f.t)
-                if k is not None and (k not in rows["fuel_cmd"]
-                                      or (sg["CmdValid"] and not rows["cmd_valid"][k])):
-                    rows["fuel_cmd"][k] = sg["FuelCmd"]
-                    rows["cmd_valid"][k] = sg["CmdValid"]
+                if in_charge is not None and tag != in_charge:
+                    # a session the valve does not obey: not the row's -- unless the plant
+                    # hands over to it on this very command (its PLANT_CONTROL comes after)
+                    ignored_commands += 1
+                    pending_cmd[tag] = (k, sg["FuelCmd"], sg["CmdValid"])
+                    continue
+                _fill_cmd(rows, k, sg["FuelCmd"], sg["CmdValid"])
             elif name == "ECU_TIMING":
                 lateness.append(sg["LatenessUs"])
                 overruns += int(sg["Overrun"])
@@ -270,6 +315,21 @@ def decode_bus_log(path: str | Path, keys: KeyRing | None = None,
                     bias_col, stat_col = _FD[name]
                     rows[bias_col][ecu_k] = sg["BiasHat"]
                     rows[stat_col][ecu_k] = sg["Stat"]
+            elif name == "PLANT_CONTROL":
+                control_frames += 1
+                tag = int(sg["InCharge"]) or None
+                if tag != in_charge and in_charge is not None:
+                    handovers.append({"t": round(f.t, 6), "tag": tag, "previous": in_charge})
+                    if tag in pending_cmd:  # the command the plant handed over on
+                        _fill_cmd(rows, *pending_cmd[tag])
+                        ignored_commands -= 1
+                pending_cmd.clear()
+                in_charge = tag
+                if sg["Alarm"] and not alarm:
+                    alarms += 1
+                    alarm_t.append(round(f.t, 6))
+                collisions += bool(sg["Collision"] and not collision)
+                alarm, collision = bool(sg["Alarm"]), bool(sg["Collision"])
             elif name in ("TESTER_DRILL", "PLANT_DRILL_ACK"):
                 drills.append({"t": f.t, "message": name,
                                **{k: v for k, v in sg.items() if k not in ("Crc", "Counter")}})
@@ -346,7 +406,23 @@ def decode_bus_log(path: str | Path, keys: KeyRing | None = None,
         "ticks_per_s": (round(run_span[0] / run_span[1], 2)
                         if run_span and run_span[1] > 0 else None),
     }
-    return DecodedLog(cols, timing, frames, ecu, drills)
+    control = {
+        "commands_by_tag": {str(k): v for k, v in sorted(commands_by_tag.items())},
+        "sessions": len(commands_by_tag),
+        "in_charge": in_charge,
+        "handovers": handovers,
+        "alarms": alarms,
+        "alarm_t": alarm_t[:100],
+        "collisions": collisions,
+        "control_frames": control_frames,
+        "ignored_commands": ignored_commands,
+        # who drove each interval the valve applied an ECU's command (PLANT_APPLIED against
+        # the commands on the bus): one controller in charge <=> switches <= handovers
+        "applied_by_tag": {str(k): v for k, v in sorted(applied_by.items())},
+        "applied_switches": applied_switches,
+        "applied_unattributed": applied_unknown,
+    }
+    return DecodedLog(cols, timing, frames, ecu, drills, control)
 
 
 def log_to_columns(path: str | Path) -> dict[str, np.ndarray]:

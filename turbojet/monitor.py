@@ -64,6 +64,10 @@ class MonitorState:
     surge_margin: float | None = None
     fail_safe: bool = False
     drill_active: bool = False
+    #: PLANT_CONTROL: the ECU SessionTag the valve obeys, the second-controller alarm
+    in_charge: int | None = None
+    control_alarm: bool = False
+    collision: bool = False
     ecu_state: str = "-"
     plant_state: str = "-"
     events: list[str] = field(default_factory=list)
@@ -130,6 +134,8 @@ class MonitorState:
                 self.ecu_state = state
             else:
                 self.plant_state = state
+        elif name == "PLANT_CONTROL":
+            self._control(sg)
         elif name == "PLANT_DRILL_ACK":
             self._event(f"drill ack {('ACCEPTED', 'REFUSED_DRILLS_DISABLED', 'REFUSED_NOT_ARMED', 'REFUSED_INVALID')[int(sg['Result']) & 3]}")
 
@@ -150,6 +156,18 @@ class MonitorState:
         self.controller = (CONTROLLERS[code].upper().replace("-", "_")  # the DBC's names
                            if 0 <= code < len(CONTROLLERS) else str(code))
         self.ftc = bool(sg.get("FtcEnabled", 1))
+
+    def _control(self, sg: dict[str, Any]) -> None:
+        tag = int(sg["InCharge"]) or None
+        if self.in_charge is not None and tag != self.in_charge:
+            self._event(f"control handed over: ECU tag {self.in_charge} -> {tag}")
+        if sg["Alarm"] and not self.control_alarm:
+            self._event(f"SECOND CONTROLLER: ECU tag {int(sg['Other'])} refused, "
+                        f"tag {tag} in charge")
+        if sg["Collision"] and not self.collision:
+            self._event(f"SESSION TAG COLLISION: two ECUs share tag {tag}, neither obeyed")
+        self.in_charge = tag
+        self.control_alarm, self.collision = bool(sg["Alarm"]), bool(sg["Collision"])
 
     def _timing(self, sg: dict[str, Any], pairs, step: bool = True) -> None:
         for key, sig in pairs:
@@ -201,10 +219,16 @@ def render(state: MonitorState, counts: dict[str, Any], source: str):
 
     st = state
     head = Table.grid(padding=(0, 2))
-    head.add_row(f"[b]{source}[/b]", f"Tick {st.tick if st.tick is not None else '-'}",
-                 f"ECU {st.ecu_state}", f"plant {st.plant_state}",
-                 "[red]FAIL-SAFE[/red]" if st.fail_safe else "",
-                 "[yellow]drill active[/yellow]" if st.drill_active else "")
+    cells = [f"[b]{source}[/b]", f"Tick {st.tick if st.tick is not None else '-'}",
+             f"ECU {st.ecu_state}", f"plant {st.plant_state}",
+             "[red]FAIL-SAFE[/red]" if st.fail_safe else "",
+             "[yellow]drill active[/yellow]" if st.drill_active else "",
+             "[red]TWO CONTROLLERS[/red]" if st.control_alarm
+             else "[red]TAG COLLISION[/red]" if st.collision
+             else f"valve obeys ECU tag {st.in_charge}" if st.in_charge else ""]
+    # no empty cells: rich measures a grid's empty last column narrower than it renders it,
+    # and the snapshot's natural width then wraps the source
+    head.add_row(*(c for c in cells if c))
     eng = Table(title="engine", show_header=True, expand=False)
     eng.add_column("", justify="left", no_wrap=True)
     for col in ("measured", "true", "reference"):

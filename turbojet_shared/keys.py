@@ -35,7 +35,9 @@ __all__ = [
     "KeySource",
     "dev_key_path",
     "find_key",
+    "new_session_id",
     "read_key_file",
+    "session_tag",
     "write_key_file",
 ]
 
@@ -155,9 +157,20 @@ def log_key(log, source: KeySource, kind: str) -> None:
                     hint="group or others can read it: chmod 600")
 
 
-def new_session_id() -> int:
-    """A random non-zero 24-bit identifier of one process run (heartbeat ``Session``)."""
-    return 1 + secrets.randbelow((1 << 24) - 1)
+def new_session_id(tagged: bool = False) -> int:
+    """A random non-zero 24-bit identifier of one process run (heartbeat ``Session``); with
+    ``tagged`` one whose :func:`session_tag` is not 0 either (an ECU's: its commands carry
+    the tag)."""
+    while True:
+        session = 1 + secrets.randbelow((1 << 24) - 1)
+        if not tagged or session_tag(session):
+            return session
+
+
+def session_tag(session: int) -> int:
+    """The low 8 bits of a ``Session``: what ``ECU_FUEL_CMD.SessionTag`` and
+    ``PLANT_CONTROL`` carry to say which ECU sent or is obeyed (0: none)."""
+    return int(session) & 0xFF
 
 
 def load_keyring(bus_file=None, drill_file=None, *, bus: bool = True, drill: bool = False,

@@ -59,13 +59,13 @@ def run(args: argparse.Namespace) -> int:
 
     from turbojet.monitor import MonitorState, render, render_text
     from turbojet_shared.scenario import ScenarioError
-    from turbojet_shared.wire.codec import Parser, frame_counts
+    from turbojet_shared.wire.codec import ECU_STREAMS, Parser, frame_counts
 
     if not args.rate > 0:
         raise ScenarioError(f"--rate must be > 0, got {args.rate}")
     if args.replay is not None and not args.replay.is_file():
         raise ScenarioError(f"bus log {args.replay} does not exist")
-    parser = Parser(keys=_keys(args), max_rejections=1000)
+    parser = Parser(keys=_keys(args), max_rejections=1000, streams=ECU_STREAMS)
     state = MonitorState()
     source = f"replay {args.replay}" if args.replay is not None else f"bus {args.bus}"
 

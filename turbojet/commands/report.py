@@ -147,7 +147,8 @@ def outputs_from_log(
             scenario = with_log_faults(scenario, dec.cols)
     seed = scenario.seed if seed is None else seed
     metrics = write_outputs(dec.cols, scenario, config, seed, out,
-                            {"timing": dec.timing, "frames": dec.frames, **(extra or {})})
+                            {"timing": dec.timing, "frames": dec.frames,
+                             "control": dec.control, **(extra or {})})
     return metrics, dec
 
 

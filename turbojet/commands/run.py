@@ -64,7 +64,7 @@ from turbojet_shared.cliargs import (
 )
 from turbojet_shared.keys import write_key_file
 from turbojet_shared.scenario import ScenarioError, load_scenario
-from turbojet_shared.wire.codec import Parser, load_database
+from turbojet_shared.wire.codec import ECU_STREAMS, Parser, load_database
 from turbojet_shared.wire.secoc import KeyRing
 
 __all__ = ["add_parser", "run"]
@@ -117,6 +117,7 @@ class _Watch(can.Listener):
     def __init__(self, keys: KeyRing) -> None:
         self.last_rx = time.monotonic()
         self.state: dict[int, int | None] = {ECU_HB: None, PLANT_HB: None}
+        self.ecu_session: int | None = None
         self.status_frames = 0
         self.frames = 0
         self.truth_frames = 0  # authentic PLANT_TRUTH_RPM: one per sample the plant sent
@@ -126,7 +127,8 @@ class _Watch(can.Listener):
         self.last_truth: float | None = None
         self.bus_error: str | None = None
         self._parser = Parser(names=["ECU_HEARTBEAT", "PLANT_HEARTBEAT", "PLANT_TRUTH_RPM"],
-                              keys=keys, max_rejections=0)
+                              keys=keys, max_rejections=0,
+                              streams=ECU_STREAMS)  # a second ECU: apart
         self._truth_id = load_database().get_message_by_name("PLANT_TRUTH_RPM").frame_id
 
     def on_message_received(self, msg: can.Message) -> None:
@@ -145,6 +147,12 @@ class _Watch(can.Listener):
         elif aid in self.state:
             f = self._parser.update(msg, self.last_rx, time.time_ns() // 1000)
             if f is not None:
+                if aid == ECU_HB:  # the rig's own ECU is the first one heard; another
+                    session = int(f.signals["Session"])  # (started by hand) is not it
+                    if self.ecu_session is None:
+                        self.ecu_session = session
+                    elif session != self.ecu_session:
+                        return
                 self.state[aid] = int(f.signals["State"])
 
     def on_error(self, exc: Exception) -> None:  # the recorder's bus died (broker gone)

@@ -23,7 +23,7 @@ import importlib.resources
 import math
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator, Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -51,6 +51,8 @@ from turbojet_shared.wire.secoc import (
 
 __all__ = [
     "DLC",
+    "ECU_STREAMS",
+    "MAX_STREAMS",
     "SECOC_SIGNALS",
     "DbcError",
     "EncodeValueError",
@@ -65,6 +67,11 @@ __all__ = [
     "load_database",
 ]
 
+MAX_STREAMS = 16
+"""Senders remembered per message with a stream signal (see :class:`Parser` ``streams``)."""
+ECU_STREAMS = {"ECU_FUEL_CMD": "SessionTag", "ECU_HEARTBEAT": "Session"}
+"""The messages two ECUs on one bus both send, with the signal naming the sender: the
+``streams`` of every receiver of them (plant, recorder, monitor, log decoder)."""
 DLC = FRAME_LEN
 """Every frame of the contract is a 16-byte CAN FD frame: 8 payload bytes + the SecOC trailer."""
 SECOC_SIGNALS = ("Freshness", "Mac")
@@ -445,7 +452,11 @@ class MessageState:
         a duplicate) or ahead of the receiver's clock by more than the window; ``late`` one
         never seen, in order, but older than the window (a genuine frame held up on the way).
     last_fv : int
-        Freshness value of the last authentic, fresh frame (0: none yet).
+        Freshness value of the last authentic, fresh frame (0: none yet; with streams the
+        newest over all streams).
+    stream_fv, stream_counters : dict
+        For a message with a stream signal: the last freshness value and the alive-counter
+        check of each stream (each sender), keyed by the signal's raw value.
     lost : int
         Frames missed inside accepted OK_SOME_LOST steps (counter delta - 1).
     """
@@ -467,6 +478,9 @@ class MessageState:
     range_errors: int = 0
     lost: int = 0
     last_fv: int = 0
+    #: per-sender receive state of a message several senders share (``streams``)
+    stream_fv: dict[int, int] = field(default_factory=dict)
+    stream_counters: dict[int, CounterCheck] = field(default_factory=dict)
 
     def fresh(self, t: float) -> bool:
         """True if a good frame arrived within the timeout before `t`.
@@ -522,6 +536,13 @@ class Parser:
         Called with each :class:`Rejection` (e.g. to log it).
     max_rejections : int, default 1024
         Length of the :attr:`rejections` ring buffer.
+    streams : mapping of str to str, optional
+        Messages more than one sender may send, each with the (unsigned, Intel) signal that
+        names its sender, e.g. ``{"ECU_FUEL_CMD": "SessionTag"}``: the freshness value and
+        the alive counter are then checked per sender (two ECUs on one ID are two streams,
+        not one stream of counter errors and replays). The signal is read after the MAC
+        (it is authenticated); at most :data:`MAX_STREAMS` senders are remembered per
+        message (the oldest is forgotten).
 
     Notes
     -----
@@ -546,8 +567,10 @@ class Parser:
         unchecked_ranges: Iterable[str] = (),
         on_reject: Callable[[Rejection], None] | None = None,
         max_rejections: int = 1024,
+        streams: Mapping[str, str] | None = None,
     ) -> None:
         self.db = db if db is not None else load_database()
+        self._max_delta = int(max_counter_delta)
         self.keys = keys
         self.window_us = int(window_us)
         self._unchecked = frozenset(unchecked_ranges)
@@ -559,6 +582,14 @@ class Parser:
                 raise KeyError(f"no such message(s) in the DBC: {sorted(missing)}")
         self._slots: dict[int, tuple[_Spec, MessageState, bool]] = {}
         self._by_name: dict[str, MessageState] = {}
+        self._streams: dict[int, tuple[int, int]] = {}  # frame id -> (start bit, mask)
+        for name, sig_name in (streams or {}).items():
+            msg = self.db.get_message_by_name(name)  # KeyError names an unknown message
+            sig = msg.get_signal_by_name(sig_name)
+            if sig.byte_order != "little_endian" or sig.is_signed or sig.is_float:
+                raise ValueError(f"stream signal {name}.{sig_name} must be an unsigned "
+                                 "Intel integer")
+            self._streams[msg.frame_id] = (sig.start, (1 << sig.length) - 1)
         for m in self.db.messages:
             if wanted is not None and m.name not in wanted:
                 continue
@@ -632,18 +663,35 @@ class Parser:
                 st.mac_errors += 1
                 self._reject(spec.name, "mac", t, data)
                 return None
-            if fv > st.last_fv and ref - fv > self.window_us:
+        stream = self._streams.get(msg.arbitration_id)
+        if stream is not None:
+            stream = (int.from_bytes(data[:PAYLOAD_LEN], "little") >> stream[0]) & stream[1]
+        if fv is not None:
+            last_fv = st.last_fv if stream is None else st.stream_fv.get(stream, 0)
+            if fv > last_fv and ref - fv > self.window_us:
                 st.late_errors += 1  # authentic, never seen, in order: held up on the way
                 self._reject(spec.name, "late", t, data)
                 return None
-            if fv <= st.last_fv or fv - ref > self.window_us:
+            if fv <= last_fv or fv - ref > self.window_us:
                 st.freshness_errors += 1
                 self._reject(spec.name, "freshness", t, data)
                 return None
-            st.last_fv = fv
+            st.last_fv = max(st.last_fv, fv)
+            if stream is not None:
+                st.stream_fv[stream] = fv
+        if stream is None:
+            check = st.counter_check
+        else:
+            check = st.stream_counters.get(stream)
+            if check is None:
+                check = st.stream_counters[stream] = CounterCheck(self._max_delta)
+                if len(st.stream_counters) > MAX_STREAMS:  # forget the oldest sender
+                    old = next(iter(st.stream_counters))
+                    del st.stream_counters[old]
+                    st.stream_fv.pop(old, None)
         counter = data[1] & 0x0F
-        previous = st.counter_check.last
-        status = st.counter_check.update(counter)
+        previous = check.last
+        status = check.update(counter)
         if not status.accepted:
             st.counter_errors += 1
             self._reject(spec.name, _COUNTER_REASON[status], t, data)
@@ -746,12 +794,13 @@ def decode_log(
 
 
 def frame_counts(stats: dict, *, stale: int = 0, range_samples: int = 0,
-                 late: int = 0) -> dict:
+                 late: int = 0, session: int = 0) -> dict:
     """``{rx, accepted, rejected: {unknown_id, dlc, crc, mac, freshness, late, counter,
-    range, stale}}`` from a Parser's stats plus what the receiver dropped after the parser:
-    ``stale`` (authentic frames outside the Tick window), ``range_samples`` (samples the
-    plausibility check dropped) and ``late`` (authentic frames past the receiver's deadline in
-    control periods, added to the parser's late ones). ``rx`` = ``accepted`` + the parser's
+    range, stale, session}}`` from a Parser's stats plus what the receiver dropped after the
+    parser: ``stale`` (authentic frames outside the Tick window), ``range_samples`` (samples
+    the plausibility check dropped), ``late`` (authentic frames past the receiver's deadline in
+    control periods, added to the parser's late ones) and ``session`` (authentic commands of
+    an ECU session that is not in charge). ``rx`` = ``accepted`` + the parser's
     rejections."""
     rejected = {
         "unknown_id": stats["unknown"] + stats["not_subscribed"],
@@ -763,6 +812,8 @@ def frame_counts(stats: dict, *, stale: int = 0, range_samples: int = 0,
         "counter": stats["counter_errors"],
         "range": stats["range_errors"] + range_samples,
         "stale": stale,
+        "session": session,
     }
     rx = stats["received"] + stats["unknown"] + stats["not_subscribed"]
-    return {"rx": rx, "accepted": stats["accepted"] - stale - late, "rejected": rejected}
+    return {"rx": rx, "accepted": stats["accepted"] - stale - late - session,
+            "rejected": rejected}
