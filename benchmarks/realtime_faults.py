@@ -20,10 +20,10 @@ first is continued; the second runs to the end of the run. From the run's output
   after the resume (both "-" for runs without a stop);
 * **late** -- metrics.json ``applied_late_fraction``, the plant's ``late_commands``;
 * ``second`` only, a line below the row: the handovers and alarms (metrics.json ``control``,
-  from bus.log), the alarm's delay after the first ECU's first step on resuming (its
-  ``sample_gap``; plant and ECU ticks, so no clocks are compared), the commands the plant
-  refused per tag, the standby steps of each ECU; ``over``/``back s`` there are from the
-  handover to the second ECU.
+  from bus.log, and the plant's events), the alarm's delay after the first command of the
+  session not in charge (``control.second_sessions``: both times on the recorder's clock),
+  the commands the plant refused per tag, the standby steps of each ECU; ``over``/``back s``
+  there are from the handover to the second ECU.
 
 It measures, it never judges: it prints and exits 0 (a run whose rig failed is listed with its
 exit code). Timing on a shared host varies from run to run; compare columns, not single runs.
@@ -124,7 +124,7 @@ def one_run(scenario: str, fault: str, duration: float, at: float, out: Path) ->
     big = max(rs, key=lambda e: e.get("gap_periods") or 0, default=None)
     k_resume = int(big["k"]) if big is not None and stopped_at is not None else None
     if fault == "second":
-        res["second"] = _second(out, m, pstop, k_resume)
+        res["second"] = _second(out, m, pstop)
         k_resume = res["second"].get("k_handover")
     if k_resume is not None and k_resume < len(rpm):
         e = rpm[k_resume:] - ref[k_resume:]
@@ -135,12 +135,11 @@ def one_run(scenario: str, fault: str, duration: float, at: float, out: Path) ->
     return res
 
 
-def _second(out: Path, m: dict, pstop: dict, k_resume: int | None) -> dict:
+def _second(out: Path, m: dict, pstop: dict) -> dict:
     """Two controllers: what the bus, the plant and both ECUs said."""
     plant = events(out / "plant.log")
     alarms = [e for e in plant if e.get("event") == "second_controller"]
     handovers = [e for e in plant if e.get("event") == "control_handover"]
-    after = [e["k"] for e in alarms if k_resume is not None and e.get("k", -1) >= k_resume - 5]
     standby = {}
     for name in ("ecu", "ecu2"):
         st = last_event(out / f"{name}.log", "stopped") if (out / f"{name}.log").exists() else {}
@@ -148,7 +147,9 @@ def _second(out: Path, m: dict, pstop: dict, k_resume: int | None) -> dict:
     ctl = m.get("control", {})
     return {"bus_handovers": len(ctl.get("handovers", [])), "bus_alarms": ctl.get("alarms"),
             "plant_handovers": len(handovers), "plant_alarms": len(alarms),
-            "alarm_delay_s": (round((after[0] - k_resume) * 0.01, 2) if after else None),
+            "alarm_after_s": [ep["alarm_after_s"] for ep in ctl.get("second_sessions", [])],
+            "applied_switches": ctl.get("applied_switches"),
+            "applied_by_tag": ctl.get("applied_by_tag"),
             "refused_by_tag": (pstop.get("control") or {}).get("refused_by_tag"),
             "standby_steps": standby,
             "k_handover": int(handovers[0]["k"]) if handovers else None}

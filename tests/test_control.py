@@ -301,3 +301,6 @@ def test_the_log_shows_who_drove_each_interval(tmp_path):
     assert ctl["ignored_commands"] == 25  # tag 2's, 5..29 (at 30 it answers after the frame)
     assert ctl["applied_by_tag"] == {"1": 20, "2": 9} and ctl["applied_switches"] == 1
     assert ctl["applied_unattributed"] == 0
+    # tag 2 started commanding at tick 5 while tag 1 was in charge; the alarm came after it
+    assert ctl["second_sessions"] == [{"tag": 2, "t": pytest.approx(0.05, abs=0.005),
+                                       "alarm_after_s": pytest.approx(0.0, abs=0.005)}]

@@ -44,6 +44,7 @@ so :func:`turbojet.report.write_outputs` computes the same metrics as the offlin
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -51,6 +52,7 @@ from typing import Any
 import can
 import numpy as np
 
+from plant_sim.control import HANDOVER_S
 from turbojet_shared.model import SENSORS, TS
 from turbojet_shared.realtime import TICK_MODULUS, TickUnwrapper
 from turbojet_shared.scenario import MAX_BIAS, Fault, Reference, Scenario
@@ -172,6 +174,11 @@ def decode_bus_log(path: str | Path, keys: KeyRing | None = None,
     handovers: list[dict[str, Any]] = []
     alarm = collision = False
     pending_cmd: dict[int, tuple] = {}  # each refused tag's latest command since PLANT_CONTROL
+    #: a session not in charge starting to command (its first command after 0.5 s without
+    #: any): when, and how long until the plant's alarm
+    second: list[dict[str, Any]] = []
+    last_ignored_t: dict[int, float] = {}
+    last_control_t = -math.inf
     #: valid commands of the last Ticks: {Tick: [(tag, fuel)]}, to name who drove each interval
     recent_cmds: dict[int, list[tuple[int, float]]] = {}
     applied_by: dict[int, int] = {}
@@ -282,6 +289,10 @@ def decode_bus_log(path: str | Path, keys: KeyRing | None = None,
                     # hands over to it on this very command (its PLANT_CONTROL comes after)
                     ignored_commands += 1
                     pending_cmd[tag] = (k, sg["FuelCmd"], sg["CmdValid"])
+                    if f.t - last_ignored_t.get(tag, -math.inf) > HANDOVER_S:
+                        second.append({"tag": tag, "t": round(f.t, 6),
+                                       "alarm_after_s": 0.0 if alarm else None})
+                    last_ignored_t[tag] = f.t
                     continue
                 _fill_cmd(rows, k, sg["FuelCmd"], sg["CmdValid"])
             elif name == "ECU_TIMING":
@@ -317,17 +328,26 @@ def decode_bus_log(path: str | Path, keys: KeyRing | None = None,
                     rows[stat_col][ecu_k] = sg["Stat"]
             elif name == "PLANT_CONTROL":
                 control_frames += 1
+                since, last_control_t = last_control_t, f.t  # the previous frame's time
                 tag = int(sg["InCharge"]) or None
                 if tag != in_charge and in_charge is not None:
                     handovers.append({"t": round(f.t, 6), "tag": tag, "previous": in_charge})
                     if tag in pending_cmd:  # the command the plant handed over on
                         _fill_cmd(rows, *pending_cmd[tag])
                         ignored_commands -= 1
+                    # the one that took over: the commands it sent before this frame said so
+                    # were its start, not a second session
+                    second[:] = [ep for ep in second
+                                 if not (ep["tag"] == tag and ep["t"] >= since)]
+                    last_ignored_t.pop(tag, None)
                 pending_cmd.clear()
                 in_charge = tag
                 if sg["Alarm"] and not alarm:
                     alarms += 1
                     alarm_t.append(round(f.t, 6))
+                    for ep in second:
+                        if ep["alarm_after_s"] is None:
+                            ep["alarm_after_s"] = round(f.t - ep["t"], 6)
                 collisions += bool(sg["Collision"] and not collision)
                 alarm, collision = bool(sg["Alarm"]), bool(sg["Collision"])
             elif name in ("TESTER_DRILL", "PLANT_DRILL_ACK"):
@@ -416,6 +436,9 @@ def decode_bus_log(path: str | Path, keys: KeyRing | None = None,
         "collisions": collisions,
         "control_frames": control_frames,
         "ignored_commands": ignored_commands,
+        # each time a session not in charge started commanding, and the alarm's delay after
+        # its first command (None: no alarm followed)
+        "second_sessions": second[:100],
         # who drove each interval the valve applied an ECU's command (PLANT_APPLIED against
         # the commands on the bus): one controller in charge <=> switches <= handovers
         "applied_by_tag": {str(k): v for k, v in sorted(applied_by.items())},
