@@ -57,7 +57,8 @@ structlog JSON events: ``started``, ``fault_detected`` / ``fault_isolated`` / ``
 ``sample_dropped`` (plausibility), ``tick_rejected``, ``set_late``, ``sample_gap`` (then the
 core's ``resync`` / ``resync_settled``), ``plant_restart``, ``not_in_charge`` / ``in_charge``
 (the plant's ``PLANT_CONTROL`` names another session / this one again: a standby's commands
-carry its own ``SessionTag`` and are refused by the plant, its integrator tracks the valve),
+carry its own ``SessionTag`` and are refused by the plant, its integrator tracks the valve, it
+sends no tester frames), ``session_tag_collision``,
 ``fail_safe``,
 ``development_key`` / ``key_loaded``, ``stopped`` (with counts: ``frames`` =
 ``{rx, accepted, rejected: {unknown_id, dlc, crc, mac, freshness, late, counter, range,
@@ -161,6 +162,7 @@ class EcuProcess:
         #: (not said yet)
         self.in_charge: bool | None = None
         self.standby_steps = 0  # steps while another session was in charge
+        self._collision = False  # PLANT_CONTROL says another ECU shares this tag
         self.assembler = SensorAssembler()
         self.plausibility = PlausibilityChecker()
         self.stale_sets = 0
@@ -246,9 +248,16 @@ class EcuProcess:
     def _control(self, sg: dict) -> None:
         """PLANT_CONTROL: which session the plant obeys. Not this one: a ``not_in_charge``
         warning, and the core takes the valve's fuel as not its own (its integrator tracks
-        it, as in the plant's fail-safe), so it can take over bumplessly."""
+        it, as in the plant's fail-safe), so it can take over bumplessly; it sends its
+        commands only (no tester frames). A collision on this ECU's tag is said once."""
         tag = int(sg["InCharge"])
         now_in = None if tag == 0 else tag == command_tag(self.session)
+        collision = bool(sg["Collision"]) and now_in is True
+        if collision and not self._collision:
+            self.log.error("session_tag_collision", tag=tag, session=self.session,
+                           action="another ECU shares this SessionTag: the plant obeys "
+                           "neither; restart one of them (it draws a new Session)")
+        self._collision = collision
         if now_in is False and self.in_charge is not False:
             self.log.warning("not_in_charge", in_charge_tag=tag,
                              tag=command_tag(self.session), session=self.session,
@@ -341,8 +350,11 @@ class EcuProcess:
         self.h_latency.record_s(latency)
         self.h_set.record_s(sset.t_last - sset.t_first)
         # the rest of the batch (ECU_STATUS ... ECU_TIMING) is for the tester: in realtime it
-        # goes out at the next watchdog wake-up, half a period later, off the command's path
-        self._deferred.append((frames[:1] + frames[2:], latency, compute))
+        # goes out at the next watchdog wake-up, half a period later, off the command's path.
+        # A standby sends none: those frames carry no session, and the tester must see the
+        # ECU in charge's (its commands, refused, keep telling the plant it is there)
+        if not standby:
+            self._deferred.append((frames[:1] + frames[2:], latency, compute))
         if self.settings.mode != "realtime":
             self.flush()
         if self._t_first_step is None:
@@ -394,11 +406,15 @@ class EcuProcess:
                              input_age_s=None if age is None else round(age, 3),
                              reason="no usable sensor input")
         self.flush()
-        for name, values in hold_frames(self.last_tick, self.u_hold, self.core.status,
-                                        self.session, self.fail_safe):
-            self._send(name, values)
-        self._send(*timing_frame(self._lateness, 0.0, 0.0, self._overrun_flag))
-        self._overrun_flag = False
+        status, fuel = hold_frames(self.last_tick, self.u_hold, self.core.status,
+                                   self.session, self.fail_safe)
+        if self.in_charge is False:  # a standby: the command only (see step)
+            self._send(*fuel)
+        else:
+            self._send(*status)
+            self._send(*fuel)
+            self._send(*timing_frame(self._lateness, 0.0, 0.0, self._overrun_flag))
+            self._overrun_flag = False
         self.holds += 1
 
     # -- loops --------------------------------------------------------------------------

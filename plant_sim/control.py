@@ -26,6 +26,7 @@ Rules (docs/can.md "One controller in charge"):
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from enum import IntEnum
 
@@ -37,6 +38,7 @@ __all__ = ["HANDOVER_S", "ControlLock", "Verdict"]
 HANDOVER_S = 0.5
 #: heartbeats are 1 Hz: a Session unheard for 3 s is gone
 COLLISION_S = 3.0
+_PER_TAG = 4  # Sessions remembered per tag
 
 
 class Verdict(IntEnum):
@@ -67,9 +69,9 @@ class ControlLock:
     events: list[tuple[str, dict]] = field(default_factory=list)
 
     def __post_init__(self) -> None:
-        if not self.handover_s > 0 or not self.collision_s > 0:
-            raise ValueError(f"handover_s and collision_s must be > 0, got {self.handover_s}, "
-                             f"{self.collision_s}")
+        if not (0 < self.handover_s < math.inf and 0 < self.collision_s < math.inf):
+            raise ValueError("handover_s and collision_s must be finite and > 0, got "
+                             f"{self.handover_s}, {self.collision_s}")
 
     def heartbeat(self, session: int, now: float) -> None:
         """An authentic ECU_HEARTBEAT of ``session`` at ``now``."""
@@ -79,6 +81,8 @@ class ControlLock:
             if now - t > self.collision_s:
                 del heard[s]
         heard[int(session)] = now
+        if len(heard) > _PER_TAG:  # a collision needs two: keep the latest few
+            del heard[min(heard, key=heard.__getitem__)]
         if len(self.sessions) > 256:  # bounded: one entry per tag
             self.sessions.pop(next(iter(self.sessions)))
         self._collision_check()
@@ -111,11 +115,11 @@ class ControlLock:
             if self.alarm and self.other == tag:  # the refused one took over: one active
                 self._clear_alarm()
             self._collision_check()
-        self.last_t = now
-        if self.collision:
+        if self.collision:  # not obeyed, so no sign of a controller: another may take over
             self.refused += 1
             self.refused_by[tag] = self.refused_by.get(tag, 0) + 1
             return Verdict.COLLISION
+        self.last_t = now
         return Verdict.ADMIT
 
     def _refuse(self, tag: int, now: float) -> Verdict:
@@ -148,9 +152,17 @@ class ControlLock:
                     del heard[s]
             self._collision_check()
 
+    def other_heard(self, now: float) -> bool:
+        """An ECU of another tag than the one in charge has sent a heartbeat within
+        ``collision_s``: a controller that could take over."""
+        return any(tag != self.in_charge and any(now - t <= self.collision_s
+                                                 for t in heard.values())
+                   for tag, heard in self.sessions.items())
+
     def state(self) -> tuple:
-        """What PLANT_CONTROL carries; a change of it is announced at once."""
-        return (self.alarm, self.collision, self.in_charge, self.other)
+        """What PLANT_CONTROL carries that is announced at once when it changes (``Other``
+        is not: with two refused sessions it would flip on every command)."""
+        return (self.alarm, self.collision, self.in_charge)
 
     def signals(self) -> dict[str, int]:
         """PLANT_CONTROL's signals."""

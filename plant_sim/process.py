@@ -13,7 +13,9 @@
 
 **lockstep**: waits until the ECU is there (ECU_HEARTBEAT; the plant's INIT heartbeats ask
 for one), then per k publishes the sample and waits for the ECU_FUEL_CMD whose Tick answers k
-(other Ticks are ignored). No answer within ``lockstep_timeout`` -> ``lockstep_timeout`` error
+(other Ticks are ignored). While it waits, once every ``handover_s``, if an ECU of another
+session is heard (heartbeats), the sample's set goes out again (``sample_republished``): a
+second ECU started while the first is frozen can then answer it and take over. No answer within ``lockstep_timeout`` -> ``lockstep_timeout`` error
 event, the plant stops (exit 3): a lockstep run is only meaningful complete.
 
 **realtime**: a :class:`~turbojet_shared.realtime.Ratekeeper` on absolute 10 ms deadlines; between
@@ -269,6 +271,7 @@ class PlantProcess:
         self.stale = False
         self.stale_ticks = 0
         self.published = 0
+        self.republished = 0  # lockstep: sets sent again for an ECU that joined
         # what the valve applied over the interval that ends at the current sample
         self.source = Applied.HOLD
         self.cmd_age = CMD_AGE_NONE
@@ -328,6 +331,15 @@ class PlantProcess:
         self._deferred.extend(frames[SET_FRAME_COUNT:])
         if not defer:
             self.flush()
+
+    def republish(self) -> None:
+        """Lockstep: send the current sample's set again (PLANT_APPLIED and the five sensors,
+        not the truth frames), for an ECU that joined while the plant waited."""
+        for name, values in self.loop.frames(self.stale, self.fail_safe, self.source,
+                                             self.cmd_age)[:SET_FRAME_COUNT]:
+            self.sender.send(name, values)
+        self.republished += 1
+        self.log.info("sample_republished", k=self.loop.k, republished=self.republished)
 
     def flush(self) -> None:
         """Send the deferred truth (and timing) frames of the current sample."""
@@ -562,7 +574,7 @@ class PlantProcess:
                           frames=frame_counts(self.parser.stats(), late=self.late_commands,
                                               session=self.session_refused),
                           late_commands=self.late_commands,
-                          control=self.control.summary(),
+                          control=self.control.summary(), republished=self.republished,
                           bus_quiet=self.quiet.summary(time.monotonic()),
                           cmd_age_max_periods=self.cmd_age_max,
                           parser=self.parser.stats(), timing=self.timing())
@@ -593,9 +605,15 @@ class PlantProcess:
             self.publish(time.monotonic())
             want = loop.k % TICK_MODULUS
             deadline = time.monotonic() + self.lockstep_timeout
+            sent = time.monotonic()
             while True:
                 msg = bus.recv(timeout=0.1)
                 now = time.monotonic()
+                if now - sent >= self.control.handover_s and self.control.other_heard(now):
+                    # the ECU in charge is silent and another is there: it can only answer
+                    # (and take over) a sample it has seen, so the set goes out again
+                    self.republish()
+                    sent = now
                 if msg is not None:
                     frame = self.receive(msg, now)
                     if frame is not None and int(frame.signals["Tick"]) == want \

@@ -69,9 +69,30 @@ def test_two_ecus_sharing_a_tag_are_a_collision_nobody_is_obeyed():
     assert lock.admit(1, 3.46) is Verdict.ADMIT
 
 
-def test_bad_handover_time_is_refused():
+def test_a_collision_does_not_hold_the_valve_against_a_healthy_ecu():
+    """Commands of a colliding tag are obeyed by nobody, so they are no sign of a controller:
+    a third ECU with its own tag takes over after the handover time."""
+    lock = ControlLock()
+    lock.heartbeat(0x111101, 0.0)
+    lock.admit(1, 0.0)
+    lock.heartbeat(0x222201, 0.1)
+    assert lock.collision
+    for i in range(100):
+        assert lock.admit(1, 0.11 + 0.01 * i) is Verdict.COLLISION
+    assert lock.admit(3, 0.2) is Verdict.REFUSE  # the lock's own 0.5 s from its last admit
+    assert lock.admit(3, 0.6) is Verdict.ADMIT and lock.in_charge == 3
+    assert not lock.collision  # tag 3 is one ECU's
+    assert lock.admit(1, 0.61) is Verdict.REFUSE and lock.alarm  # the colliding pair: refused
+    assert lock.other_heard(0.7)  # they are still there (heartbeats)
+    for n in range(100):  # many Sessions on one tag: a few remembered, enough for a collision
+        lock.heartbeat(0x100000 + (n << 8) + 5, 1.0 + n * 1e-3)
+    assert len(lock.sessions[5]) <= 4
+
+
+@pytest.mark.parametrize("bad", [0, -1.0, float("inf"), float("nan")])
+def test_bad_handover_time_is_refused(bad):
     with pytest.raises(ValueError, match="handover_s"):
-        ControlLock(handover_s=0)
+        ControlLock(handover_s=bad)
 
 
 def test_an_ecu_session_always_has_a_tag():
@@ -97,6 +118,23 @@ def test_parser_checks_counter_and_freshness_per_session():
             got_streams += streams.update(m, 0.0) is not None
     assert got_streams == 80 and streams.stats()["counter_errors"] == 0
     assert got_mixed < 60 and mixed.stats()["counter_errors"] > 20
+    # one-shot senders do not push out one that keeps sending (the sender forgotten is the
+    # one silent longest, not the first seen): right after the 16th other sender, a replay of
+    # the active one's first frame still meets its counter state and is refused
+    lru = Parser(names=["ECU_FUEL_CMD"], streams={"ECU_FUEL_CMD": "SessionTag"})
+    p1 = Packer()
+
+    def cmd(p, tag):
+        return p.pack("ECU_FUEL_CMD", {"SessionTag": tag, "Tick": 0, "FuelCmd": 90.0,
+                                       "CmdValid": 1, "FailSafe": 0})
+
+    first = cmd(p1, 1)
+    assert lru.update(first, 0.0) is not None
+    for tag in range(2, 18):
+        assert lru.update(cmd(Packer(), tag), 0.0) is not None
+        if tag < 17:
+            assert lru.update(cmd(p1, 1), 0.0) is not None
+    assert lru.update(first, 0.0) is None and lru.stats()["counter_errors"] == 1
     with pytest.raises(ValueError, match="unsigned"):
         Parser(streams={"PLANT_SENS_RPM": "Rpm"})
 
@@ -160,6 +198,13 @@ def test_plant_obeys_one_session_and_announces_the_alarm_on_the_bus():
             if (f := parser.update(m, 0.0)) is not None:
                 ctl.append((f.signals["InCharge"], f.signals["Alarm"], f.signals["Other"]))
         assert ctl[:2] == [(1, 0, 0), (1, 1, 2)]
+        # two refused sessions taking turns: PLANT_CONTROL at 10 Hz, not at every flip of Other
+        for i in range(50):
+            _cmd(proc, 3 + i % 2, 5, 200.0, 0.06 + i * 1e-3)
+        n = 0
+        while (m := rx.recv(timeout=0.05)) is not None:
+            n += parser.update(m, 0.0) is not None
+        assert n <= 2
         # the first goes silent: the second's commands take over after the handover time
         t = 0.06 + HANDOVER_S + 0.01
         frame = _cmd(proc, 2, proc.loop.k % 65536, 150.0, t)
@@ -201,6 +246,7 @@ def test_ecu_that_is_not_in_charge_tracks_the_valve(monkeypatch):
     from ecu.settings import load_settings
 
     bus, cleanup = open_bus("virtual")
+    rx, cleanup_rx = open_bus("virtual")
     try:
         log = _Log()
         ecu = EcuProcess(load_settings(None, bus="virtual", mode="lockstep"), bus, log=log)
@@ -228,12 +274,23 @@ def test_ecu_that_is_not_in_charge_tracks_the_valve(monkeypatch):
         y = ecu.core.model.y0.copy()
         sset = SensorSet(0, y, 0.0, 0.0, False, False, None, float(ecu.core.model.u0), 0,
                          0, False)
+        while rx.recv(timeout=0.01) is not None:
+            pass
         assert ecu.step(sset, 0.0)
         assert seen == [False] and ecu.standby_steps == 1
+        ecu.hold(1.0)  # a standby's hold batch: its command only, too
+        sent = []
+        while (m := rx.recv(timeout=0.05)) is not None:
+            sent.append(m.arbitration_id)
+        assert sent == [0x200, 0x200]  # commands only: the tester sees the ECU in charge's
         control(mine)
         assert ecu.in_charge is True and "in_charge" in [e for e, _ in log.events]
+        ecu.receive(p.pack("PLANT_CONTROL", {"Alarm": 0, "Collision": 1, "InCharge": mine,
+                                             "Other": 0, "Refused": 0, "Handovers": 0}), 0.0)
+        assert [e for e, _ in log.events].count("session_tag_collision") == 1
     finally:
         cleanup()
+        cleanup_rx()
 
 
 def _defaults(name: str) -> dict:

@@ -542,7 +542,8 @@ class Parser:
         the alive counter are then checked per sender (two ECUs on one ID are two streams,
         not one stream of counter errors and replays). The signal is read after the MAC
         (it is authenticated); at most :data:`MAX_STREAMS` senders are remembered per
-        message (the oldest is forgotten).
+        message (the one silent longest is forgotten: its frames of the last window could
+        then be replayed once -- it takes 16 other authentic senders within that window).
 
     Notes
     -----
@@ -678,17 +679,17 @@ class Parser:
                 return None
             st.last_fv = max(st.last_fv, fv)
             if stream is not None:
+                st.stream_fv.pop(stream, None)
                 st.stream_fv[stream] = fv
         if stream is None:
             check = st.counter_check
-        else:
-            check = st.stream_counters.get(stream)
-            if check is None:
-                check = st.stream_counters[stream] = CounterCheck(self._max_delta)
-                if len(st.stream_counters) > MAX_STREAMS:  # forget the oldest sender
-                    old = next(iter(st.stream_counters))
-                    del st.stream_counters[old]
-                    st.stream_fv.pop(old, None)
+        else:  # authentic and fresh: this sender is the most recent (dicts keep that order)
+            check = st.stream_counters.pop(stream, None) or CounterCheck(self._max_delta)
+            st.stream_counters[stream] = check
+            if len(st.stream_counters) > MAX_STREAMS:  # forget the longest-silent sender
+                old = next(iter(st.stream_counters))
+                del st.stream_counters[old]
+                st.stream_fv.pop(old, None)
         counter = data[1] & 0x0F
         previous = check.last
         status = check.update(counter)
