@@ -21,7 +21,9 @@ Rules (docs/can.md "One controller in charge"):
    Session of each tag from the heartbeats (1 Hz): two full Sessions with one tag, both heard
    within ``collision_s``, is a **collision** (``session_tag_collision``): commands of that tag
    are refused (the plant falls to its fail-safe) until one of the two has been silent for
-   ``collision_s``. Restart one of the ECUs (it draws a new Session).
+   ``collision_s``; being obeyed by nobody, they are no sign of a controller, so an ECU of
+   another tag takes over after ``handover_s``. Restart one of the ECUs (it draws a new
+   Session). At most four Sessions are remembered per tag.
 """
 
 from __future__ import annotations
