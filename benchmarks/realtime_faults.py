@@ -6,7 +6,8 @@
 Each run is ``turbojet run --mode realtime --bus remote`` (the loopback broker, no priority)
 for ``--duration`` s; ``--at`` s after the plant process appeared the ECU process is stopped
 (SIGSTOP) for 0.5 s (``stop0.5``) or 3 s (``stop3``), then continued. ``none`` is the same
-run without a fault (what the host gives anyway). ``second``: the ECU is stopped, a second ECU
+run without a fault (what the host gives anyway); ``--hogs N`` adds N busy loops at nice 0
+for each whole run, ``--priority P`` runs the rig with ``--realtime-priority P``. ``second``: the ECU is stopped, a second ECU
 process is started with the same command line and environment (``ecu2.log``), 6 s later the
 first is continued; the second runs to the end of the run. From the run's outputs:
 
@@ -66,9 +67,15 @@ def _find(out: Path, module: str, timeout: float) -> int | None:
     return None
 
 
-def one_run(scenario: str, fault: str, duration: float, at: float, out: Path) -> dict:
+def one_run(scenario: str, fault: str, duration: float, at: float, out: Path,
+            hogs: int = 0, priority: int | None = None) -> dict:
     cmd = [sys.executable, "-m", "turbojet", "run", "--scenario", scenario, "--mode",
            "realtime", "--bus", "remote", "--duration", str(duration), "--out", str(out)]
+    if priority:
+        cmd += ["--realtime-priority", str(priority)]
+    # CPU hogs at nice 0 for the whole run: busy loops, one process each
+    hog_procs = [subprocess.Popen([sys.executable, "-c", "while True: pass"])
+                 for _ in range(hogs)]
     rig = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     stopped_at = None
     second = None
@@ -92,6 +99,9 @@ def one_run(scenario: str, fault: str, duration: float, at: float, out: Path) ->
     finally:
         if rig.poll() is None:
             rig.kill()
+        for h in hog_procs:
+            h.kill()
+            h.wait()
         if second is not None:
             second.send_signal(signal.SIGTERM)
             try:
@@ -163,13 +173,19 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--duration", type=float, default=20.0)
     p.add_argument("--at", type=float, default=9.0, help="s after the plant appeared")
     p.add_argument("--keep", type=Path, default=None, help="keep the run folders here")
+    p.add_argument("--hogs", type=int, default=0, metavar="N",
+                   help="N CPU hogs (busy loops at nice 0) for each whole run")
+    p.add_argument("--priority", type=int, default=None, metavar="P",
+                   help="run the rig with --realtime-priority P (SCHED_FIFO)")
     a = p.parse_args(argv)
     faults = a.faults.split(",")
     unknown = [f for f in faults if f not in FAULTS]
     if unknown:
         p.error(f"unknown fault(s) {', '.join(unknown)}: one of {', '.join(FAULTS)}")
     base = a.keep or Path(tempfile.mkdtemp(prefix="rt-faults-"))
-    print(f"realtime faults: broker, no priority, {a.duration:g} s runs, fault at {a.at:g} s; "
+    print(f"realtime faults: broker, "
+          f"{f'SCHED_FIFO {a.priority}' if a.priority else 'no priority'}, {a.hogs} CPU hogs, "
+          f"{a.duration:g} s runs, fault at {a.at:g} s; "
           f"load {os.getloadavg()[0]:.2f}; outputs {base}")
     print(f"{'scenario':>15} {'fault':>8} {'run':>3} {'rc':>3} {'fail-safe s':>11} "
           f"{'FA':>3} {'failed':>6} {'resync':>10} {'over':>6} {'back s':>6} "
@@ -177,7 +193,8 @@ def main(argv: list[str] | None = None) -> int:
     for sc in a.scenarios.split(","):
         for fault in faults:
             for i in range(a.runs):
-                r = one_run(sc, fault, a.duration, a.at, base / f"{sc}-{fault}-{i}")
+                r = one_run(sc, fault, a.duration, a.at, base / f"{sc}-{fault}-{i}",
+                            a.hogs, a.priority)
                 if "error" in r:
                     print(f"{sc:>15} {fault:>8} {i:>3} {r['rc']:>3} error: {r['error']}")
                     continue
