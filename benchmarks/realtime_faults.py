@@ -9,7 +9,9 @@ for ``--duration`` s; ``--at`` s after the plant process appeared the ECU proces
 run without a fault (what the host gives anyway); ``--hogs N`` adds N busy loops at nice 0
 for each whole run, ``--priority P`` runs the rig with ``--realtime-priority P``. ``second``: the ECU is stopped, a second ECU
 process is started with the same command line and environment (``ecu2.log``), 6 s later the
-first is continued; the second runs to the end of the run. From the run's outputs:
+first is continued; the second runs to the end of the run. ``kill9``: the ECU is killed
+(SIGKILL) and the rig restarts it 0.5 s later (``--restart-ecu 0.5``; ``ecu.1.log``); over
+and back from the plant's handover to it. From the run's outputs:
 
 * **fail-safe s** -- the plant's ``fail_safe`` event's command age (how long after the last
   command it acted; must be <= 0.2 s);
@@ -47,7 +49,7 @@ import numpy as np
 
 from turbojet.proclog import events, last_event
 
-FAULTS = {"none": 0.0, "stop0.5": 0.5, "stop3": 3.0, "second": 6.0}
+FAULTS = {"none": 0.0, "stop0.5": 0.5, "stop3": 3.0, "second": 6.0, "kill9": 0.0}
 
 
 def _find(out: Path, module: str, timeout: float) -> int | None:
@@ -73,6 +75,8 @@ def one_run(scenario: str, fault: str, duration: float, at: float, out: Path,
            "realtime", "--bus", "remote", "--duration", str(duration), "--out", str(out)]
     if priority:
         cmd += ["--realtime-priority", str(priority)]
+    if fault == "kill9":  # the rig restarts its ECU 0.5 s after it died
+        cmd += ["--restart-ecu", "0.5"]
     # CPU hogs at nice 0 for the whole run: busy loops, one process each
     hog_procs = [subprocess.Popen([sys.executable, "-c", "while True: pass"])
                  for _ in range(hogs)]
@@ -82,7 +86,11 @@ def one_run(scenario: str, fault: str, duration: float, at: float, out: Path,
     try:
         ecu = _find(out, "ecu", 120.0)
         plant = _find(out, "plant_sim", 120.0)
-        if ecu is not None and plant is not None and FAULTS[fault] > 0.0:
+        if ecu is not None and plant is not None and fault == "kill9":
+            time.sleep(at)
+            os.kill(ecu, signal.SIGKILL)
+            stopped_at = time.monotonic()
+        elif ecu is not None and plant is not None and FAULTS[fault] > 0.0:
             time.sleep(at)
             os.kill(ecu, signal.SIGSTOP)
             stopped_at = time.monotonic()
@@ -136,6 +144,12 @@ def one_run(scenario: str, fault: str, duration: float, at: float, out: Path,
     if fault == "second":
         res["second"] = _second(out, m, pstop)
         k_resume = res["second"].get("k_handover")
+    elif fault == "kill9":  # from the handover to the restarted ECU
+        hand = [e for e in events(out / "plant.log") if e.get("event") == "control_handover"]
+        k_resume = int(hand[0]["k"]) if hand else None
+        res["resyncs"] = [e.get("gap_periods") for e in events(out / "ecu.1.log")
+                          if e.get("event") == "sample_gap"] if (out / "ecu.1.log").exists() \
+            else []
     if k_resume is not None and k_resume < len(rpm):
         e = rpm[k_resume:] - ref[k_resume:]
         out_ = np.flatnonzero(~(np.abs(e) <= 0.02 * np.abs(ref[k_resume:])))

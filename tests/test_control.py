@@ -361,3 +361,58 @@ def test_the_log_shows_who_drove_each_interval(tmp_path):
     # tag 2 started commanding at tick 5 while tag 1 was in charge; the alarm came after it
     assert ctl["second_sessions"] == [{"tag": 2, "t": pytest.approx(0.05, abs=0.005),
                                        "alarm_after_s": pytest.approx(0.0, abs=0.005)}]
+
+
+def test_a_killed_ecu_restarted_by_the_rig_takes_over_in_lockstep(tmp_path):
+    """kill -9 of the ECU in a lockstep rig with --restart-ecu: the plant waits, hears the new
+    ECU, sends its sample again, the new ECU answers it and the valve is handed over -- the run
+    completes every tick, one controller at every tick (from bus.log)."""
+    import json
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+    from pathlib import Path
+
+    out = tmp_path / "restart"
+    repo = Path(__file__).resolve().parents[1]
+    rig = subprocess.Popen([sys.executable, "-m", "turbojet", "run", "--scenario", "nominal",
+                            "--mode", "lockstep", "--bus", "remote", "--duration", "12",
+                            "--lockstep-timeout", "120", "--restart-ecu", "0.5",
+                            "--out", str(out)], cwd=repo, stdout=subprocess.PIPE,
+                           stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 180
+        ecu_pid = None
+        while time.monotonic() < deadline and ecu_pid is None:
+            assert rig.poll() is None, rig.communicate()
+            if (out / "plant.log").exists() and '"started"' in (out / "plant.log").read_text():
+                for d in Path("/proc").iterdir():
+                    try:
+                        cmd = (d / "cmdline").read_bytes().split(b"\0")
+                    except OSError:
+                        continue
+                    if b"ecu" in cmd and str(out).encode() in b" ".join(cmd):
+                        ecu_pid = int(d.name)
+            time.sleep(0.1)
+        assert ecu_pid is not None
+        time.sleep(1.0)
+        os.kill(ecu_pid, signal.SIGKILL)
+        stdout, stderr = rig.communicate(timeout=300)
+    finally:
+        if rig.poll() is None:
+            rig.kill()
+    assert rig.returncode == 0, stderr
+    assert "restarting it in 0.5 s" in stderr and "Traceback" not in stderr
+    summary = json.loads(stdout)
+    assert summary["ecu_restarts"] == 1 and summary["ecu_exits"] == [-9]
+    assert summary["ticks"] == 1200  # every sample answered
+    plant = (out / "plant.log").read_text()
+    assert "sample_republished" in plant and "control_handover" in plant
+    assert "lockstep_timeout" not in plant
+    ctl = json.loads((out / "metrics.json").read_text())["control"]
+    assert ctl["sessions"] == 2 and len(ctl["handovers"]) == 1
+    assert ctl["applied_switches"] == 1 and ctl["alarms"] == 0  # the dead one never resumed
+    print("\nrestart in lockstep:", json.dumps({k: summary[k] for k in
+                                                ("false_alarms", "tracking", "ecu_exits")}))

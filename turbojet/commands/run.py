@@ -75,6 +75,7 @@ QUIET_S = 0.1
 HB_STOPPING = 2
 #: After the ECU died: how long the rig lets the plant run its fail-safe at most.
 FAILSAFE_WAIT_S = 10.0
+MAX_ECU_RESTARTS = 5
 #: --duration 0: the scenario's length as far as the plant is concerned (it runs until stopped)
 UNTIL_STOPPED_S = 1e6
 KEY_FILES = {"bus": "secoc.key", "drill": "drill.key"}
@@ -106,6 +107,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="SCHED_FIFO priority of the rig's realtime processes: the ECU, the "
                         "plant and the broker (the bus's stand-in); needs CAP_SYS_NICE")
     p.add_argument("--cpu", default=None, metavar="N[,M]", help="pin the ECU to CPU(s)")
+    p.add_argument("--restart-ecu", type=nonnegative_float_arg, default=None, metavar="S",
+                   help="restart the ECU S seconds after it dies during the run (as a "
+                        f"supervisor's Restart=on-failure; at most {MAX_ECU_RESTARTS} times): "
+                        "the new ECU joins the running engine and the plant hands the valve "
+                        "over to it; its log is ecu.N.log. Without it an ECU death ends the run")
     add_ecu_options(p)
     add_plant_options(p)
     p.set_defaults(func=run)
@@ -264,6 +270,8 @@ def run(args: argparse.Namespace) -> int:
         (out / name).unlink(missing_ok=True)
     key_paths, keys = _make_keys(out)
     ecu_death: str | None = None
+    ecu_exits: list[int | None] = []  # exit codes of the ECUs --restart-ecu replaced
+    restart_at: float | None = None
     broker: Broker | None = None
     rec_bus = rec_cleanup = notifier = writer = watch = None
     ecu = plant = None
@@ -310,8 +318,8 @@ def run(args: argparse.Namespace) -> int:
             }
             settings_path = out / "ecu-settings.json"
             settings_path.write_text(json.dumps(settings, indent=2) + "\n")
-            ecu = _spawn([sys.executable, "-m", "ecu", "--config", str(settings_path)],
-                         out / "ecu.log")
+            ecu_cmd = [sys.executable, "-m", "ecu", "--config", str(settings_path)]
+            ecu = _spawn(ecu_cmd, out / "ecu.log")
             deadline = time.monotonic() + args.startup_timeout
             while watch.state[ECU_HB] is None:
                 if ecu.poll() is not None:
@@ -349,7 +357,19 @@ def run(args: argparse.Namespace) -> int:
                                    f"{broker.proc.returncode}")
                 if watch.bus_error is not None:
                     raise RigError(f"the bus is gone: {watch.bus_error}")
-                if ecu_death is None and ecu.poll() is not None:
+                now = time.monotonic()
+                if restart_at is None and ecu.poll() is not None and \
+                        args.restart_ecu is not None and len(ecu_exits) < MAX_ECU_RESTARTS:
+                    ecu_exits.append(ecu.returncode)
+                    restart_at = now + args.restart_ecu
+                    print(f"turbojet run: the ECU exited (exit code {ecu.returncode}); "
+                          f"restarting it in {args.restart_ecu:g} s "
+                          f"(ecu.{len(ecu_exits)}.log)", file=sys.stderr, flush=True)
+                if restart_at is not None and now >= restart_at:
+                    ecu = _spawn(ecu_cmd, out / f"ecu.{len(ecu_exits)}.log")
+                    watch.ecu_session, watch.state[ECU_HB] = None, None  # the new one's
+                    restart_at = None
+                if ecu_death is None and restart_at is None and ecu.poll() is not None:
                     ecu_death = (f"the ECU died (exit code {ecu.returncode}) during the run; "
                                  "the plant ran its fail-safe")
                     wait_until = time.monotonic() + FAILSAFE_WAIT_S + (
@@ -400,7 +420,9 @@ def run(args: argparse.Namespace) -> int:
 
     wall = round(t_end - (t_plant or t_start), 3)
     info = {"out": str(out), "mode": args.mode, "bus": str(spec), "wall_s": wall,
-            "plant_rc": plant_rc, "ecu_rc": ecu_rc}
+            "plant_rc": plant_rc, "ecu_rc": ecu_rc,
+            **({"ecu_restarts": len(ecu_exits), "ecu_exits": ecu_exits}
+               if args.restart_ecu is not None else {})}
     if interrupted and until_stopped:  # the way a run until stopped ends
         interrupted = False
         print("turbojet run: stopped; plant, ECU and recorder ended", file=sys.stderr)
