@@ -5,6 +5,7 @@ hands over only after the one in charge has been silent for the handover time.""
 from __future__ import annotations
 
 import pytest
+from rigutil import run_killing_the_ecu
 
 from plant_sim.control import HANDOVER_S, ControlLock, Verdict
 from plant_sim.process import PlantLoop, PlantProcess
@@ -368,42 +369,16 @@ def test_a_killed_ecu_restarted_by_the_rig_takes_over_in_lockstep(tmp_path):
     ECU, sends its sample again, the new ECU answers it and the valve is handed over -- the run
     completes every tick, one controller at every tick (from bus.log)."""
     import json
-    import os
-    import signal
-    import subprocess
     import sys
-    import time
     from pathlib import Path
 
     out = tmp_path / "restart"
     repo = Path(__file__).resolve().parents[1]
-    rig = subprocess.Popen([sys.executable, "-m", "turbojet", "run", "--scenario", "nominal",
-                            "--mode", "lockstep", "--bus", "remote", "--duration", "12",
-                            "--lockstep-timeout", "120", "--restart-ecu", "0.5",
-                            "--out", str(out)], cwd=repo, stdout=subprocess.PIPE,
-                           stderr=subprocess.PIPE, text=True)
-    try:
-        deadline = time.monotonic() + 180
-        ecu_pid = None
-        while time.monotonic() < deadline and ecu_pid is None:
-            assert rig.poll() is None, rig.communicate()
-            if (out / "plant.log").exists() and '"started"' in (out / "plant.log").read_text():
-                for d in Path("/proc").iterdir():
-                    try:
-                        cmd = (d / "cmdline").read_bytes().split(b"\0")
-                    except OSError:
-                        continue
-                    if b"ecu" in cmd and str(out).encode() in b" ".join(cmd):
-                        ecu_pid = int(d.name)
-            time.sleep(0.1)
-        assert ecu_pid is not None
-        time.sleep(1.0)
-        os.kill(ecu_pid, signal.SIGKILL)
-        stdout, stderr = rig.communicate(timeout=300)
-    finally:
-        if rig.poll() is None:
-            rig.kill()
-    assert rig.returncode == 0, stderr
+    rc, stdout, stderr = run_killing_the_ecu(
+        [sys.executable, "-m", "turbojet", "run", "--scenario", "nominal", "--mode", "lockstep",
+         "--bus", "remote", "--duration", "12", "--lockstep-timeout", "120",
+         "--restart-ecu", "0.5", "--out", str(out)], out, 1.0, repo)
+    assert rc == 0, stderr
     assert "restarting it in 0.5 s" in stderr and "Traceback" not in stderr
     summary = json.loads(stdout)
     assert summary["ecu_restarts"] == 1 and summary["ecu_exits"] == [-9]

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import json
 import math
-import signal
 import subprocess
 import sys
 import time
@@ -16,6 +15,7 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from rigutil import run_killing_the_ecu
 
 from ecu.config import EcuConfig
 from ecu.core import EcuCore, design_model
@@ -127,25 +127,6 @@ def test_drill_arm_window_and_counts():
 # --- the ECU dies: the plant's fail-safe, the rig reports ---------------------------------
 
 
-def _children(pid: int) -> list[int]:
-    out = []
-    for p in Path("/proc").glob("[0-9]*"):
-        try:
-            fields = (p / "stat").read_text().rsplit(")", 1)[1].split()
-            if int(fields[1]) == pid:
-                out.append(int(p.name))
-        except (OSError, ValueError, IndexError):
-            continue
-    return out
-
-
-def _cmdline(pid: int) -> str:
-    try:
-        return (Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ")).decode()
-    except OSError:
-        return ""
-
-
 def _keyring(out: Path) -> KeyRing:
     from turbojet_shared.keys import read_key_file
 
@@ -154,30 +135,10 @@ def _keyring(out: Path) -> KeyRing:
 
 def test_ecu_killed_plant_runs_its_fail_safe_and_the_rig_reports_it(tmp_path):
     out = tmp_path / "kill"
-    rig = subprocess.Popen([PY, "-m", "turbojet", "run", "--scenario", "nominal", "--mode",
-                            "realtime", "--bus", "remote", "--duration", "20", "--out",
-                            str(out)], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                           text=True)
-    try:
-        deadline = time.monotonic() + 120
-        ecu_pid = None
-        while time.monotonic() < deadline:
-            assert rig.poll() is None, rig.communicate()
-            if (out / "plant.log").exists() and '"started"' in (out / "plant.log").read_text():
-                ecu_pid = next((p for p in _children(rig.pid) if " -m ecu " in _cmdline(p)),
-                               None)
-                break
-            time.sleep(0.2)
-        assert ecu_pid is not None
-        time.sleep(2.0)
-        import os
-
-        os.kill(ecu_pid, signal.SIGKILL)
-        stdout, stderr = rig.communicate(timeout=120)
-    finally:
-        if rig.poll() is None:
-            rig.kill()
-    assert rig.returncode == 1, stderr
+    rc, stdout, stderr = run_killing_the_ecu(
+        [PY, "-m", "turbojet", "run", "--scenario", "nominal", "--mode", "realtime", "--bus",
+         "remote", "--duration", "20", "--out", str(out)], out, 2.0, REPO, timeout=120)
+    assert rc == 1, stderr
     assert "the ECU died (exit code -9)" in stderr and "fail-safe" in stderr
     assert "Traceback" not in stderr
     plant_log = [json.loads(ln) for ln in (out / "plant.log").read_text().splitlines()

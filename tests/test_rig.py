@@ -23,6 +23,7 @@ from pathlib import Path
 import can
 import numpy as np
 import pytest
+from rigutil import children
 
 from ecu.config import EcuConfig
 from ecu.core import EcuCore, design_model
@@ -273,18 +274,6 @@ def test_realtime_rig_runs_and_reports_timing(tmp_path):
 # --- Ctrl-C ----------------------------------------------------------------------------------
 
 
-def _children(pid: int) -> list[int]:
-    kids = []
-    for st in Path("/proc").glob("[0-9]*/stat"):
-        try:
-            fields = st.read_text().rsplit(")", 1)[1].split()
-        except OSError:
-            continue
-        if int(fields[1]) == pid:
-            kids.append(int(st.parent.name))
-    return kids
-
-
 def _alive(pid: int) -> bool:
     try:
         state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
@@ -314,9 +303,9 @@ def test_ctrl_c_stops_everything(tmp_path):
                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         kids: set[int] = set()
-        _wait_for_plant(rig, out, lambda: kids.update(_children(rig.pid)))  # 3 children
+        _wait_for_plant(rig, out, lambda: kids.update(children(rig.pid)))  # 3 children
         time.sleep(3.0)
-        kids |= set(_children(rig.pid))
+        kids |= set(children(rig.pid))
         assert len(kids) >= 3, kids  # broker, ECU, plant
         t0 = time.monotonic()
         rig.send_signal(signal.SIGINT)
