@@ -7,7 +7,9 @@ Each run is ``turbojet run --mode realtime --bus remote`` (the loopback broker, 
 for ``--duration`` s; ``--at`` s after the plant process appeared the ECU process is stopped
 (SIGSTOP) for 0.5 s (``stop0.5``) or 3 s (``stop3``), then continued. ``none`` is the same
 run without a fault (what the host gives anyway); ``--hogs N`` adds N busy loops at nice 0
-for each whole run, ``--priority P`` runs the rig with ``--realtime-priority P``. ``second``: the ECU is stopped, a second ECU
+for each whole run, ``--priority P`` runs the rig with ``--realtime-priority P``,
+``--rig-args`` adds any other ``turbojet run`` arguments (another plant model, a b-scale);
+``--scenarios`` takes built-in names or scenario TOML files (e.g. generated ones). ``second``: the ECU is stopped, a second ECU
 process is started with the same command line and environment (``ecu2.log``), 6 s later the
 first is continued; the second runs to the end of the run. ``kill9``: the ECU is killed
 (SIGKILL) and the rig restarts it 0.5 s later (``--restart-ecu 0.5``; ``ecu.1.log``); over
@@ -20,7 +22,8 @@ and back from the plant's handover to it. From the run's outputs:
 * **resync** -- the ECU's ``sample_gap`` events (the gap in periods; each re-synchronises);
 * **over** -- the largest rpm - reference from the resume (the ECU's longest gap) on (rpm;
   the trace's true speed), **back s** -- when |rpm - ref| stays within 2 % of the reference
-  after the resume (both "-" for runs without a stop);
+  after the resume (both "-" for runs without a stop; both only up to the next change of the
+  reference, whose own transient is not the recovery);
 * **late** -- metrics.json ``applied_late_fraction``, the plant's ``late_commands``;
 * ``second`` only, a line below the row: the handovers and alarms (metrics.json ``control``,
   from bus.log, and the plant's events), the alarm's delay after the first command of the
@@ -38,6 +41,7 @@ import argparse
 import csv
 import json
 import os
+import shlex
 import signal
 import subprocess
 import sys
@@ -70,9 +74,10 @@ def _find(out: Path, module: str, timeout: float) -> int | None:
 
 
 def one_run(scenario: str, fault: str, duration: float, at: float, out: Path,
-            hogs: int = 0, priority: int | None = None) -> dict:
+            hogs: int = 0, priority: int | None = None, rig_args: tuple[str, ...] = ()) -> dict:
     cmd = [sys.executable, "-m", "turbojet", "run", "--scenario", scenario, "--mode",
-           "realtime", "--bus", "remote", "--duration", str(duration), "--out", str(out)]
+           "realtime", "--bus", "remote", "--duration", str(duration), "--out", str(out),
+           *rig_args]
     if priority:
         cmd += ["--realtime-priority", str(priority)]
     if fault == "kill9":  # the rig restarts its ECU 0.5 s after it died
@@ -151,8 +156,11 @@ def one_run(scenario: str, fault: str, duration: float, at: float, out: Path,
                           if e.get("event") == "sample_gap"] if (out / "ecu.1.log").exists() \
             else []
     if k_resume is not None and k_resume < len(rpm):
-        e = rpm[k_resume:] - ref[k_resume:]
-        out_ = np.flatnonzero(~(np.abs(e) <= 0.02 * np.abs(ref[k_resume:])))
+        # up to the next reference change: a later step's own transient is not the recovery
+        steps = np.flatnonzero(ref[k_resume + 1:] != ref[k_resume:-1])
+        end = k_resume + 1 + int(steps[0]) if steps.size else len(rpm)
+        e = rpm[k_resume:end] - ref[k_resume:end]
+        out_ = np.flatnonzero(~(np.abs(e) <= 0.02 * np.abs(ref[k_resume:end])))
         res["over"] = round(float(np.nanmax(e)))
         res["back_s"] = round((out_[-1] + 1) * 0.01, 2) if out_.size else 0.0
     res["stopped"] = stopped_at is not None
@@ -191,6 +199,9 @@ def main(argv: list[str] | None = None) -> int:
                    help="N CPU hogs (busy loops at nice 0) for each whole run")
     p.add_argument("--priority", type=int, default=None, metavar="P",
                    help="run the rig with --realtime-priority P (SCHED_FIFO)")
+    p.add_argument("--rig-args", default="", metavar="ARGS",
+                   help="more `turbojet run` arguments, e.g. '--plant-model clm "
+                        "--plant-b-scale 0.9' (split like a shell)")
     a = p.parse_args(argv)
     faults = a.faults.split(",")
     unknown = [f for f in faults if f not in FAULTS]
@@ -207,8 +218,9 @@ def main(argv: list[str] | None = None) -> int:
     for sc in a.scenarios.split(","):
         for fault in faults:
             for i in range(a.runs):
-                r = one_run(sc, fault, a.duration, a.at, base / f"{sc}-{fault}-{i}",
-                            a.hogs, a.priority)
+                r = one_run(sc, fault, a.duration, a.at,
+                            base / f"{Path(sc).stem}-{fault}-{i}", a.hogs, a.priority,
+                            tuple(shlex.split(a.rig_args)))
                 if "error" in r:
                     print(f"{sc:>15} {fault:>8} {i:>3} {r['rc']:>3} error: {r['error']}")
                     continue
