@@ -78,16 +78,20 @@ class ControlLock:
     def heartbeat(self, session: int, now: float) -> None:
         """An authentic ECU_HEARTBEAT of ``session`` at ``now``."""
         tag = session_tag(session)
-        heard = self.sessions.setdefault(tag, {})
-        for s, t in list(heard.items()):
-            if now - t > self.collision_s:
-                del heard[s]
+        heard = self._prune(self.sessions.setdefault(tag, {}), now)
         heard[int(session)] = now
         if len(heard) > _PER_TAG:  # a collision needs two: keep the latest few
             del heard[min(heard, key=heard.__getitem__)]
         if len(self.sessions) > 256:  # bounded: one entry per tag
             self.sessions.pop(next(iter(self.sessions)))
         self._collision_check()
+
+    def _prune(self, heard: dict[int, float], now: float) -> dict[int, float]:
+        """Forget the Sessions of ``heard`` unheard for more than ``collision_s``."""
+        for s, t in list(heard.items()):
+            if now - t > self.collision_s:
+                del heard[s]
+        return heard
 
     def _collision_check(self) -> None:
         tag = self.in_charge
@@ -118,17 +122,19 @@ class ControlLock:
                 self._clear_alarm()
             self._collision_check()
         if self.collision:  # not obeyed, so no sign of a controller: another may take over
-            self.refused += 1
-            self.refused_by[tag] = self.refused_by.get(tag, 0) + 1
+            self._count_refused(tag)
             return Verdict.COLLISION
         self.last_t = now
         return Verdict.ADMIT
 
-    def _refuse(self, tag: int, now: float) -> Verdict:
+    def _count_refused(self, tag: int) -> None:
         self.refused += 1
         self.refused_by[tag] = self.refused_by.get(tag, 0) + 1
         if len(self.refused_by) > 256:
             self.refused_by.pop(next(iter(self.refused_by)))
+
+    def _refuse(self, tag: int, now: float) -> Verdict:
+        self._count_refused(tag)
         self.other, self.other_t = tag, now
         if not self.alarm:
             self.alarm = True
@@ -148,10 +154,7 @@ class ControlLock:
         if self.alarm and now - self.other_t >= self.handover_s:
             self._clear_alarm()
         if self.collision:  # heartbeats that stopped end a collision
-            heard = self.sessions.get(self.in_charge, {})
-            for s, t in list(heard.items()):
-                if now - t > self.collision_s:
-                    del heard[s]
+            self._prune(self.sessions.get(self.in_charge, {}), now)
             self._collision_check()
 
     def other_heard(self, now: float) -> bool:

@@ -238,7 +238,6 @@ class PlantProcess:
         self.session = new_session_id()
         self.ecu_session: int | None = None  # the latest heard of the ECU in charge
         self.control = ControlLock(handover_s=handover_s)
-        self.session_refused = 0  # authentic commands of a session not in charge
         self._control_sent: tuple | None = None
         self._next_control = 0.0
         self._ecu_sessions: set[int] = set()  # every ECU Session heard (bounded)
@@ -397,7 +396,6 @@ class PlantProcess:
             self.announce(now)
             if verdict is Verdict.ADMIT:
                 return frame
-            self.session_refused += 1
             if self.session_refused <= 20 or self.session_refused % 1000 == 0:
                 self.log.warning("command_refused", reason=verdict.name.lower(),
                                  tag=int(frame.signals["SessionTag"]),
@@ -425,6 +423,12 @@ class PlantProcess:
         elif frame.name == "TESTER_DRILL":
             self._drill(frame, now)
         return None
+
+    @property
+    def session_refused(self) -> int:
+        """Authentic commands refused because another session is in charge (or a tag
+        collision): the ``session`` rejections."""
+        return self.control.refused
 
     def announce(self, now: float) -> None:
         """Log what the control lock decided and send ``PLANT_CONTROL``: at once on a change,
