@@ -13,7 +13,11 @@ for each whole run, ``--priority P`` runs the rig with ``--realtime-priority P``
 process is started with the same command line and environment (``ecu2.log``), 6 s later the
 first is continued; the second runs to the end of the run. ``kill9``: the ECU is killed
 (SIGKILL) and the rig restarts it 0.5 s later (``--restart-ecu 0.5``; ``ecu.1.log``); over
-and back from the plant's handover to it. From the run's outputs:
+and back from the plant's handover to it. ``kill9-plant``: the plant is killed and the rig
+restarts it 0.5 s later (``--restart-plant 0.5``; ``plant.1.log``), resuming the run at the
+sample reached, trimmed at the reference with the faults in force; over and back from the
+resumed plant's first sample (no fail-safe: the plant was the one gone). From the run's
+outputs:
 
 * **fail-safe s** -- the plant's ``fail_safe`` event's command age (how long after the last
   command it acted; must be <= 0.2 s);
@@ -53,7 +57,8 @@ import numpy as np
 
 from turbojet.proclog import events, last_event
 
-FAULTS = {"none": 0.0, "stop0.5": 0.5, "stop3": 3.0, "second": 6.0, "kill9": 0.0}
+FAULTS = {"none": 0.0, "stop0.5": 0.5, "stop3": 3.0, "second": 6.0, "kill9": 0.0,
+          "kill9-plant": 0.0}
 
 
 def _find(out: Path, module: str, timeout: float) -> int | None:
@@ -82,6 +87,8 @@ def one_run(scenario: str, fault: str, duration: float, at: float, out: Path,
         cmd += ["--realtime-priority", str(priority)]
     if fault == "kill9":  # the rig restarts its ECU 0.5 s after it died
         cmd += ["--restart-ecu", "0.5"]
+    if fault == "kill9-plant":  # ... its plant
+        cmd += ["--restart-plant", "0.5"]
     # CPU hogs at nice 0 for the whole run: busy loops, one process each
     hog_procs = [subprocess.Popen([sys.executable, "-c", "while True: pass"])
                  for _ in range(hogs)]
@@ -91,9 +98,9 @@ def one_run(scenario: str, fault: str, duration: float, at: float, out: Path,
     try:
         ecu = _find(out, "ecu", 120.0)
         plant = _find(out, "plant_sim", 120.0)
-        if ecu is not None and plant is not None and fault == "kill9":
+        if ecu is not None and plant is not None and fault.startswith("kill9"):
             time.sleep(at)
-            os.kill(ecu, signal.SIGKILL)
+            os.kill(plant if fault == "kill9-plant" else ecu, signal.SIGKILL)
             stopped_at = time.monotonic()
         elif ecu is not None and plant is not None and FAULTS[fault] > 0.0:
             time.sleep(at)
@@ -146,6 +153,12 @@ def one_run(scenario: str, fault: str, duration: float, at: float, out: Path,
     # the resume: the longest gap the ECU saw (a busy host adds short ones before the stop)
     big = max(rs, key=lambda e: e.get("gap_periods") or 0, default=None)
     k_resume = int(big["k"]) if big is not None and stopped_at is not None else None
+    if fault == "kill9-plant":  # from the resumed plant's first sample
+        started = last_event(out / "plant.1.log", "started") if (out / "plant.1.log").exists() \
+            else {}
+        k_resume = started.get("start_k")
+        pstop = last_event(out / "plant.1.log", "stopped") if k_resume is not None else pstop
+        res["late_commands"] = pstop.get("late_commands")
     if fault == "second":
         res["second"] = _second(out, m, pstop)
         k_resume = res["second"].get("k_handover")

@@ -9,9 +9,11 @@ waiting for the answer, times out). Older or repeated Ticks are ignored.
 
 Every frame is authenticated (SecOC MAC + freshness, :mod:`turbojet_shared.wire.secoc`) before
 anything else looks at it. A plant restart is recognised from the authenticated ``Session`` of
-``PLANT_HEARTBEAT`` (a new value: ``plant_restart`` event, a fresh core, Ticks unwrapped from
-the next set), never from a Tick jump. A sensor set whose Tick is not ahead of the last step,
-or further ahead than the time since then allows (``Tick window``: 10 + 2 x elapsed/10 ms), is
+``PLANT_HEARTBEAT`` (a new value: ``plant_restart`` event; Ticks unwrapped afresh from the
+next set: a plant resuming the run -- its Tick ahead of the last step, ``plant_resumed`` -- is
+a gap to the core, which keeps its decisions and learned health and re-synchronises; a new run
+-- the Tick went back -- gets a fresh core, ``plant_new_run``), never from a Tick jump. A
+sensor set whose Tick is not ahead of the last step, or further ahead than the time since then allows (``Tick window``: 10 + 2 x elapsed/10 ms), is
 rejected (``stale``): a spoofed or replayed Tick can neither reset the core nor move it. The
 elapsed time is the plant's own, from the authenticated freshness values of the sets (so a
 backlog arriving at once after a delay on the bus is not refused), else the receive times.
@@ -55,7 +57,8 @@ structlog JSON events: ``started``, ``fault_detected`` / ``fault_isolated`` / ``
 (whatever the supervisor reports in ``status.events``), ``mode_changed``, ``overrun``,
 ``frame_rejected``, ``value_fixed`` (a non-finite or out-of-range value made sendable),
 ``sample_dropped`` (plausibility), ``tick_rejected``, ``set_late``, ``sample_gap`` (then the
-core's ``resync`` / ``resync_settled``), ``plant_restart``, ``not_in_charge`` / ``in_charge``
+core's ``resync`` / ``resync_settled``), ``plant_restart`` (then ``plant_resumed`` or
+``plant_new_run``), ``not_in_charge`` / ``in_charge``
 (the plant's ``PLANT_CONTROL`` names another session / this one again: a standby's commands
 carry its own ``SessionTag`` and are refused by the plant, its integrator tracks the valve, it
 sends no tester frames), ``session_tag_collision``,
@@ -182,6 +185,10 @@ class EcuProcess:
         self.skipped = 0
         self.holds = 0
         self.restarts = 0
+        #: (last_k, last_tick) before the plant restarted, until its first set; that set
+        #: resumed the run (:meth:`_join_plant`)
+        self._before_restart: tuple[int, int] | None = None
+        self._resumed = False
         self.overruns = 0
         self._started = time.monotonic()
         self._next_hb = 0.0
@@ -271,6 +278,8 @@ class EcuProcess:
     def _tick_window(self, tick: int, now: float, fv: int | None = None) -> int | None:
         """The sample index k of ``tick`` if it is inside the Tick window, else None."""
         if self.last_k is None:
+            if self._before_restart is not None:  # a restarted plant's first set
+                return self._join_plant(tick)
             return int(tick) % TICK_MODULUS
         d = (int(tick) - self.last_tick) % TICK_MODULUS
         if fv is not None and self.last_fv is not None:
@@ -319,7 +328,9 @@ class EcuProcess:
             self.core.resync()
             self.resyncs += 1
             self.log.warning("sample_gap", k=k, gap_periods=gap,  # the core then logs resync
-                             reason="joined" if self.last_k is None else "gap")
+                             reason="joined" if self.last_k is None else
+                             "plant_resumed" if self._resumed else "gap")
+        self._resumed = False
         t0 = time.perf_counter()
         standby = self.in_charge is False
         self.standby_steps += standby
@@ -374,21 +385,39 @@ class EcuProcess:
             self._overrun_flag = False
 
     def _restart(self, session: int) -> None:
-        """The plant's heartbeat names a new session: a restarted plant (at its trim point,
-        Tick 0). The ECU starts afresh too: new core (estimators, controller), plausibility
-        history, Tick window from the next set."""
+        """The plant's heartbeat names a new session: a restarted plant. Plausibility
+        history and the Tick window start afresh from its first set; what that set's Tick
+        says decides the core (:meth:`_join_plant`)."""
         self.log.warning("plant_restart", last_k=self.last_k, previous_session=self.plant_session,
                          session=session)
         self.in_charge = None  # the new plant locks afresh (its PLANT_CONTROL says to whom)
         self.flush()
-        cfg = self.settings.core
-        self.core = EcuCore(self.core.model, self.core.reference, cfg)
+        if self.last_k is not None:
+            self._before_restart = (self.last_k, self.last_tick)
         self.plausibility.reset()
         self.assembler = SensorAssembler()
         self._ready.clear()
         self.last_k = None
         self.mode = None
         self.restarts += 1
+
+    def _join_plant(self, tick: int) -> int:
+        """The first set of a restarted plant: its sample index k. A plant that resumes the
+        run (``plant_sim --start-tick``: its Tick ahead of the last one stepped, within half
+        the Tick range) is a gap to the core -- it keeps its decisions and learned health and
+        re-synchronises (``sample_gap`` reason ``plant_resumed``); one whose Tick went back (a
+        new run from Tick 0) gets a fresh core (estimators, controller)."""
+        last_k, last_tick = self._before_restart
+        self._before_restart = None
+        d = (int(tick) - last_tick) % TICK_MODULUS
+        if 0 < d < TICK_MODULUS // 2:
+            self.log.info("plant_resumed", k=last_k + d, last_k=last_k)
+            self.last_k = last_k  # the gap (and its resync) is counted from here
+            self._resumed = True
+            return last_k + d
+        self.core = EcuCore(self.core.model, self.core.reference, self.settings.core)
+        self.log.info("plant_new_run", tick=int(tick), last_k=last_k)
+        return int(tick) % TICK_MODULUS
 
     def hold(self, now: float | None = None) -> None:
         """Realtime, stale input: hold the last command (CmdValid = 0), report

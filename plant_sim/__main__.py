@@ -64,6 +64,11 @@ def build_parser() -> argparse.ArgumentParser:
     add_hardware_options(p, prefix="")
     p.add_argument("--duration", type=nonnegative_float_arg, default=None, metavar="S",
                    help="seconds of samples (default: the scenario's; 0: until signalled)")
+    p.add_argument("--start-tick", type=periods_arg(0, 10**9), default=0, metavar="K",
+                   help="resume a run at sample K (a restarted plant process, e.g. `turbojet "
+                   "run --restart-plant`): the faults in force then, the engine trimmed at "
+                   "the reference of that time with the loss in force; its Ticks go on from "
+                   "K (default 0: the run's start)")
     p.add_argument("--lockstep-timeout", type=positive_float_arg, default=5.0, metavar="S",
                    help="lockstep: stop when no fuel command answers a sample within S")
     p.add_argument("--startup-timeout", type=positive_float_arg, default=60.0, metavar="S",
@@ -138,8 +143,17 @@ def main(argv: list[str] | None = None) -> int:
                          DrillState(enabled=args.drills, arm_window_s=args.arm_window),
                          plant=PlantOptions(model=args.model, b_scale=args.b_scale,
                                             b_drift_per_min=args.b_drift,
-                                            conditions=hardware_conditions(args)))
+                                            conditions=hardware_conditions(args)),
+                         start_k=args.start_tick)
         check_contract(loop.core.fuel)
+        if ticks is not None and args.start_tick >= ticks:
+            raise ScenarioError(f"--start-tick {args.start_tick} is at or beyond the run's "
+                                f"end ({ticks} samples)")
+        if args.start_tick:  # the resumed engine must exist (a trim the CLM can find)
+            try:
+                loop.start()
+            except ValueError as exc:  # (ClmError is one)
+                raise ScenarioError(f"--start-tick {args.start_tick}: {exc}") from None
         ids = receive_ids()
     except (ScenarioError, ModelError, DbcError) as exc:
         print(f"plant_sim: {exc}", file=sys.stderr)

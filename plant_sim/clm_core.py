@@ -190,6 +190,30 @@ class ClmPlantCore(PlantBase):
         self.lit = True
         return self._measure(self._out0, self._out0.x)
 
+    def resume(self, k0: int, rpm: float, beta: float = 0.0) -> PlantSample:
+        """Start trimmed at ``rpm`` at sample ``k0`` with the loss ``beta`` in force and the
+        health and fuel-path gain of that time (a restarted plant process resuming a run):
+        the valve at the trim's burner fuel / (b (1 - beta)), within the fuel limits (else
+        ValueError); return the sample at k0."""
+        self.k = int(k0)
+        self._set_health(self.k * self.ts)
+        state, fuel, out = self.clm.trim(rpm)
+        b = self.path_gain()
+        keep = 1.0 - float(beta)
+        valve = fuel / (b * keep) if keep > 0.0 else math.inf
+        if not self.fuel.min <= valve <= self.fuel.max:
+            raise ValueError(
+                f"the engine needs {valve:.1f} g/s at {rpm:g} rpm (path gain {b:g}, loss "
+                f"{beta:g}), outside the fuel limits [{self.fuel.min:g}, {self.fuel.max:g}]")
+        self.beta = float(beta)
+        self._state = state
+        self._u_applied = valve
+        self._u_eff = fuel
+        self.fuel_system.reset(valve * keep)
+        self.sensors.reset()
+        self.lit = True
+        return self._measure(out, out.x)
+
     def step(self, fuel_cmd: float) -> PlantSample:
         """Apply ``fuel_cmd`` (g/s, absolute) over one period; return the sample at k + 1."""
         u = self.limit(float(fuel_cmd))

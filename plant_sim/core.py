@@ -90,6 +90,11 @@ class PlantBase:
     ts: float = field(init=False, repr=False)
     u_trim: float = field(init=False, repr=False)
 
+    def resume(self, k0: int, rpm: float, beta: float = 0.0) -> PlantSample:
+        """Start in steady state at ``rpm`` with the loss ``beta`` in force, at sample ``k0``
+        (a restarted plant process resuming a run); return that sample."""
+        raise NotImplementedError(f"{type(self).__name__} cannot resume a run")
+
     def set_actuator_loss(self, beta: float) -> None:
         """Loss of fuel-control effectiveness beta in [0, 1] (0: healthy, 1: no fuel)."""
         if not 0.0 <= beta <= 1.0:
@@ -236,6 +241,27 @@ class LinearPlantBatch(PlantBatch):
         self.sensors.reset()
         self._measure()
 
+    def resume(self, k0: int, rpm: float, beta: float = 0.0) -> None:
+        """Every run in steady state at ``rpm`` with the loss ``beta`` in force, at sample
+        ``k0`` (a restarted plant process resuming a run): x = (I - Phi)^-1 Gamma du with du
+        the effective fuel deviation whose steady speed is ``rpm`` (y_RPM = y0 + C x + D du),
+        the valve at (u0 + du) / (1 - beta) within the fuel limits (clipped: then the steady
+        state of the fuel the valve can give); the samples at k0."""
+        m = self.model
+        g = np.linalg.solve(np.eye(m.n) - self._phi, self._gamma)  # steady state per g/s
+        gain_rpm = float(self._c[0] @ g + self._d[0])
+        du = (float(rpm) - float(self._y0[0])) / gain_rpm
+        keep = max(1.0 - float(beta), 1e-6)
+        valve = min(max((m.u0 + du) / keep, m.fuel.min), m.fuel.max)
+        effective = valve * (1.0 - float(beta))
+        self.k = int(k0)
+        self._x[:] = g * (effective - m.u0)
+        self.fuel_applied[:] = valve
+        self.fuel_effective[:] = effective
+        self.fuel_system.reset(effective)
+        self.sensors.reset()
+        self._measure()
+
     def step(self, fuel_cmd: Array) -> None:
         """Apply ``fuel_cmd`` (N,) (g/s, absolute) over one period; the samples at k + 1."""
         self.check_levels()
@@ -374,6 +400,14 @@ class PlantCore(PlantBase):
         """Start at the operating point in steady state; return the sample at k = 0."""
         self.k = 0
         self._run.reset()
+        return self._sample()
+
+    def resume(self, k0: int, rpm: float, beta: float = 0.0) -> PlantSample:
+        """Steady state at ``rpm`` with the loss ``beta`` in force, at sample ``k0``
+        (:meth:`LinearPlantBatch.resume`); return that sample."""
+        self.k = int(k0)
+        self.beta = float(beta)
+        self._run.resume(k0, rpm, beta)
         return self._sample()
 
     def step(self, fuel_cmd: float) -> PlantSample:

@@ -135,8 +135,11 @@ class PlantLoop:
 
     def __init__(self, scenario: Scenario, seed: int | None = None,
                  drills: DrillState | None = None, *,
-                 plant: PlantOptions = DEFAULT_PLANT) -> None:
+                 plant: PlantOptions = DEFAULT_PLANT, start_k: int = 0) -> None:
+        if start_k < 0:
+            raise ValueError(f"start_k must be >= 0, got {start_k}")
         self.scenario = scenario
+        self.start_k = int(start_k)  # > 0: a restarted plant resuming the run (start())
         rng = np.random.default_rng(scenario.seed if seed is None else seed)
         # the plant's truth model, configured apart from the ECU's design model
         self.core = build_plant(plant, scenario, rng)
@@ -156,10 +159,18 @@ class PlantLoop:
         self.drills.effective_bias(self.faults.bias, self.core.bias)
 
     def start(self) -> PlantSample:
-        self.faults.advance(0)
+        """Sample 0 of the run, trimmed where the scenario starts; or, ``start_k`` k0 > 0, a
+        restarted plant resuming the run at sample k0: the faults in force then, the engine
+        trimmed at the reference of that time with the loss in force (``core.resume``)."""
+        k0 = self.start_k
+        self.faults.advance(k0)
         self._apply()
-        self.sample = self.core.reset()
-        self.k = 0
+        if k0:
+            beta = self.drills.effective_beta(self.faults.beta)
+            self.sample = self.core.resume(k0, self.scenario.reference.at(k0 * DT), beta)
+        else:
+            self.sample = self.core.reset()
+        self.k = k0
         self._levels()
         return self.sample
 
@@ -559,6 +570,7 @@ class PlantProcess:
         stop = stop or StopFlag()
         sc = self.loop.scenario
         self.log.info("started", mode=self.mode, scenario=sc.name, ticks=self.ticks,
+                      start_k=self.loop.start_k,
                       drills_enabled=self.loop.drills.enabled, session=self.session,
                       authenticated=self.authenticated)
         rc = 0
@@ -604,6 +616,7 @@ class PlantProcess:
         self.heartbeat(time.monotonic(), HB_RUNNING, force=True)
         loop, bus = self.loop, self.bus
         loop.start()
+        self.u = float(loop.sample.fuel_applied)  # a resumed plant's valve: where it stands
         n = self.ticks
         while not stop.set:
             self.publish(time.monotonic())
@@ -670,6 +683,7 @@ class PlantProcess:
         stale_after = self.stale_periods * DT
         self.last_cmd_t = time.monotonic()
         loop.start()
+        self.u = float(loop.sample.fuel_applied)  # a resumed plant's valve: where it stands
         self.publish(time.monotonic(), defer=True)
         n = self.ticks
         reported = 0

@@ -27,33 +27,36 @@ def cmdline(pid: int) -> str:
         return ""
 
 
-def rig_ecu(rig: subprocess.Popen, out: Path, timeout: float = 120.0) -> int:
-    """The pid of the rig's ECU process once its plant has started (the rig must not end
-    before; the test fails with the rig's output if it does)."""
+def rig_process(rig: subprocess.Popen, out: Path, module: str = "ecu",
+                timeout: float = 120.0) -> int:
+    """The pid of the rig's ``python -m module`` process (``ecu`` or ``plant_sim``) once its
+    plant has started (the rig must not end before; the test fails with the rig's output if
+    it does)."""
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         assert rig.poll() is None, rig.communicate()
         if (out / "plant.log").exists() and '"started"' in (out / "plant.log").read_text():
-            pid = next((p for p in children(rig.pid) if " -m ecu " in cmdline(p)), None)
+            pid = next((p for p in children(rig.pid) if f" -m {module} " in cmdline(p)), None)
             if pid is not None:
                 return pid
         time.sleep(0.1)
-    raise AssertionError(f"no ECU of the rig writing {out} within {timeout} s")
+    raise AssertionError(f"no {module} process of the rig writing {out} within {timeout} s")
 
 
-def run_killing_the_ecu(argv: list[str], out: Path, after_s: float, cwd: Path,
-                        timeout: float = 300.0) -> tuple[int, str, str]:
-    """Run ``argv`` (a ``turbojet run`` writing ``out``), SIGKILL its ECU ``after_s`` s after
-    the plant started, wait for the rig; (exit code, stdout, stderr)."""
+def run_killing(argv: list[str], out: Path, after_s: float, cwd: Path, module: str = "ecu",
+                timeout: float = 300.0) -> tuple[int, str, str]:
+    """Run ``argv`` (a ``turbojet run`` writing ``out``), SIGKILL its ``module`` process
+    (``ecu`` or ``plant_sim``) ``after_s`` s after the plant started, wait for the rig;
+    (exit code, stdout, stderr)."""
     import os
     import signal
 
     rig = subprocess.Popen(argv, cwd=cwd, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                            text=True)
     try:
-        ecu_pid = rig_ecu(rig, out, timeout=180.0)
+        pid = rig_process(rig, out, module, timeout=180.0)
         time.sleep(after_s)
-        os.kill(ecu_pid, signal.SIGKILL)
+        os.kill(pid, signal.SIGKILL)
         stdout, stderr = rig.communicate(timeout=timeout)
     finally:
         if rig.poll() is None:

@@ -254,3 +254,17 @@ def test_figure_helpers_label_onsets_mark_detections_and_shade_stale_input():
     labels = ax.get_legend_handles_labels()[1]
     assert "detected" in labels and "stale input / held command" in labels
     plt.close(fig)
+
+
+def test_plant_start_tick_beyond_the_run_or_unreachable_is_a_clear_error(capsys):
+    """plant_sim --start-tick at or beyond the run's end: one line and exit 2 (before any bus
+    is opened); a negative one is argparse's error."""
+    from plant_sim.__main__ import main as plant_main
+
+    assert plant_main(["--scenario", "nominal", "--bus", "virtual", "--start-tick",
+                       "999999"]) == 2
+    err = capsys.readouterr().err
+    assert "--start-tick 999999" in err and "beyond the run's end" in err
+    with pytest.raises(SystemExit) as exc:  # argparse's own exit 2
+        plant_main(["--scenario", "nominal", "--bus", "virtual", "--start-tick", "-3"])
+    assert exc.value.code == 2 and "--start-tick" in capsys.readouterr().err

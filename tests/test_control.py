@@ -5,7 +5,7 @@ hands over only after the one in charge has been silent for the handover time.""
 from __future__ import annotations
 
 import pytest
-from rigutil import run_killing_the_ecu
+from rigutil import run_killing
 
 from plant_sim.control import HANDOVER_S, ControlLock, Verdict
 from plant_sim.process import PlantLoop, PlantProcess
@@ -374,7 +374,7 @@ def test_a_killed_ecu_restarted_by_the_rig_takes_over_in_lockstep(tmp_path):
 
     out = tmp_path / "restart"
     repo = Path(__file__).resolve().parents[1]
-    rc, stdout, stderr = run_killing_the_ecu(
+    rc, stdout, stderr = run_killing(
         [sys.executable, "-m", "turbojet", "run", "--scenario", "nominal", "--mode", "lockstep",
          "--bus", "remote", "--duration", "12", "--lockstep-timeout", "120",
          "--restart-ecu", "0.5", "--out", str(out)], out, 1.0, repo)
@@ -391,3 +391,42 @@ def test_a_killed_ecu_restarted_by_the_rig_takes_over_in_lockstep(tmp_path):
     assert ctl["applied_switches"] == 1 and ctl["alarms"] == 0  # the dead one never resumed
     print("\nrestart in lockstep:", json.dumps({k: summary[k] for k in
                                                 ("false_alarms", "tracking", "ecu_exits")}))
+
+
+def test_lockstep_rig_restarts_a_killed_plant_and_the_ecu_resumes_with_it(tmp_path):
+    """`turbojet run --restart-plant`: the plant killed, started again resuming the run at
+    the sample reached (plant_sim --start-tick); the ECU sees a new plant Session whose Tick
+    is ahead, keeps its core (``plant_resumed``); the record has every sample, no rejected
+    frame (the new plant's counters restart after its silence: ``counter_restarts``)."""
+    import csv
+    import json
+    import sys
+    from pathlib import Path
+
+    import numpy as np
+
+    out = tmp_path / "plant-restart"
+    repo = Path(__file__).resolve().parents[1]
+    rc, stdout, stderr = run_killing(
+        [sys.executable, "-m", "turbojet", "run", "--scenario", "nominal", "--mode", "lockstep",
+         "--bus", "remote", "--duration", "12", "--lockstep-timeout", "120",
+         "--restart-plant", "0.5", "--out", str(out)], out, 1.0, repo, module="plant_sim")
+    assert rc == 0, stderr
+    assert "restarting it in 0.5 s (plant.1.log)" in stderr and "Traceback" not in stderr
+    summary = json.loads(stdout)
+    assert summary["plant_restarts"] == 1 and summary["plant_exits"] == [-9]
+    k0 = summary["plant_resumed_at"][0]
+    assert 0 < k0 < 1200 and summary["ticks"] == 1200
+    m = json.loads((out / "metrics.json").read_text())
+    assert sum(m["frames"]["rejected"].values()) == 0 and m["frames"]["counter_restarts"] > 0
+    assert m["recorder"]["samples_missed"] == 0 and m["false_alarms"] == 0
+    ecu_log = (out / "ecu.log").read_text()
+    assert "plant_restart" in ecu_log and "plant_resumed" in ecu_log
+    assert "plant_new_run" not in ecu_log
+    from turbojet.proclog import last_event
+
+    assert last_event(out / "plant.1.log", "started")["start_k"] == k0
+    with open(out / "trace.csv") as f:
+        rows = [r for r in csv.DictReader(f) if int(r["k"]) >= k0]
+    err = np.array([float(r["rpm_true"]) - float(r["rpm_ref"]) for r in rows])
+    assert np.nanmax(np.abs(err)) < 1000.0  # the reference steps of nominal included

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-from rigutil import run_killing_the_ecu
+from rigutil import run_killing
 
 from ecu.config import EcuConfig
 from ecu.core import EcuCore, design_model
@@ -135,7 +135,7 @@ def _keyring(out: Path) -> KeyRing:
 
 def test_ecu_killed_plant_runs_its_fail_safe_and_the_rig_reports_it(tmp_path):
     out = tmp_path / "kill"
-    rc, stdout, stderr = run_killing_the_ecu(
+    rc, stdout, stderr = run_killing(
         [PY, "-m", "turbojet", "run", "--scenario", "nominal", "--mode", "realtime", "--bus",
          "remote", "--duration", "20", "--out", str(out)], out, 2.0, REPO, timeout=120)
     assert rc == 1, stderr

@@ -183,3 +183,29 @@ def test_clm_rows_equal_the_clm_cores():
         for r, p in enumerate(alone):
             p.set_actuator_loss(float(rows.beta[r]))
             samples[r] = p.step(float(u[r]))
+
+
+@pytest.mark.parametrize("model", ["linear", "clm"])
+def test_a_resumed_plant_starts_in_steady_state_at_the_reference_with_the_loss(model):
+    """PlantLoop start_k (plant_sim --start-tick, a restarted plant resuming the run): the
+    faults in force at k0, the engine trimmed at that time's reference with the loss in
+    force -- holding the valve holds the speed -- and the Ticks going on from k0."""
+    from plant_sim.build import PlantOptions
+    from plant_sim.process import PlantLoop
+    from turbojet_shared.scenario import load_scenario
+
+    sc = load_scenario("paper-actuator")  # 28 000 rpm from 2 s, a 50 % loss from 7 s
+    before = PlantLoop(sc, 1, plant=PlantOptions(model=model), start_k=600).start()
+    u_healthy = before.fuel_applied
+    loop = PlantLoop(sc, 1, plant=PlantOptions(model=model), start_k=1400)
+    s = loop.start()
+    assert loop.k == 1400 and loop.beta == 0.5
+    assert s.x_true[0] == pytest.approx(28000.0, abs=5.0)
+    assert before.x_true[0] == pytest.approx(28000.0, abs=5.0)
+    u = s.fuel_applied
+    assert u == pytest.approx(2.0 * u_healthy, rel=1e-3)  # the valve holds the loss
+    for _ in range(100):
+        s = loop.step(u)
+    assert loop.k == 1500 and abs(s.x_true[0] - 28000.0) < 150.0  # steady: noise only
+    with pytest.raises(ValueError, match="start_k"):
+        PlantLoop(sc, 1, start_k=-1)

@@ -427,9 +427,18 @@ def test_ecu_serves_a_restarted_plant():
         assert proc.restarts == 0
         heartbeat(8)  # the plant restarted
         assert proc.restarts == 1 and proc.last_k is None
-        assert proc.step(SensorSet(0, y0.copy(), 0.0, 0.0), 0.0)
-        assert proc.last_k == 0 and proc.core.status.k == 0
+        core = proc.core
+        assert proc.step(SensorSet(0, y0.copy(), 0.0, 0.0), 0.0)  # Tick 0: a new run
+        assert proc.last_k == 0 and proc.core.status.k == 0 and proc.core is not core
         assert proc.step(SensorSet(1, y0.copy(), 0.0, 0.0), 0.0)
+        # a plant resuming the run (plant_sim --start-tick): its first Tick ahead of the last
+        # step -- a gap to the same core, which re-synchronises and keeps its decisions
+        core, resyncs = proc.core, proc.resyncs
+        heartbeat(9)
+        assert proc.restarts == 2 and proc.last_k is None
+        assert proc.step(SensorSet(60, y0.copy(), 0.0, 0.0), 0.0)
+        assert proc.core is core and proc.last_k == 60 and proc.resyncs == resyncs + 1
+        assert proc.step(SensorSet(61, y0.copy(), 0.0, 0.0), 0.0)
     finally:
         cleanup()
 

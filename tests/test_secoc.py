@@ -144,10 +144,17 @@ def test_restarted_sender_and_receiver_resynchronise_without_state():
         assert rx.update(sensor(p, k), 0.0, now_of(k)) is not None
     later, _ = keyed(fv0=T0 + 3_000_000)  # the sender restarted 3 s later: counters from 0
     got = [rx.update(sensor(later, k), 0.0, T0 + 3_000_000 + 10_000 * k) for k in range(3)]
-    # authentic and fresh at once; the E2E counter jumped (4 -> 0): that one frame is dropped
-    # and the counter re-synchronises on it, as E2E Profile 1 / opendbc do
-    assert got[0] is None and got[1] is not None and got[2] is not None
-    assert rx.stats()["counter_errors"] == 1 and rx.stats()["freshness_errors"] == 0
+    # authentic and fresh at once; the E2E counter jumped (4 -> 0) after the sender was
+    # silent 3 s by its own authenticated clock: the sequence starts afresh (E2E's
+    # re-initialisation after no data), counted as a restart, not as a counter error
+    assert all(g is not None for g in got)
+    s = rx.stats()
+    assert (s["counter_errors"], s["restarts"], s["freshness_errors"]) == (0, 1, 0)
+    # a counter 0 out of sequence with no silence is still an error (and resynchronises)
+    zero = later.pack("PLANT_SENS_RPM", {"Tick": 3, "FuelCmdStale": 0, "DrillActive": 0,
+                                         "FailSafe": 0, "Rpm": 27000.0, "Counter": 0})
+    assert rx.update(zero, 0.0, T0 + 3_030_000) is None
+    assert rx.stats()["counter_errors"] == 1
     rx2 = parser()  # the receiver restarted
     assert rx2.update(sensor(later, 3), 0.0, T0 + 3_040_000) is not None
 

@@ -316,7 +316,21 @@ def test_long_sequence_accepted_and_counter_wraps():
         "counter_errors": 0,
         "range_errors": 0,
         "lost": 0,
+        "restarts": 0,
     }
+
+
+def test_a_restarted_sender_without_keys_restarts_by_the_receive_times():
+    """No keys: the silence before a counter 0 is judged on the receive times."""
+    packer, parser = Packer(), Parser()
+    for k in range(5):
+        assert parser.update(sensor(packer, k), 0.01 * k) is not None
+    again = Packer()  # the sender restarted: its counter starts at 0
+    assert parser.update(sensor(again, 5), 0.045) is None  # 5 ms on: a counter error
+    again = Packer()
+    assert parser.update(sensor(again, 6), 0.07) is not None  # 25 ms silent: a restart
+    st = parser.stats()["messages"]["PLANT_SENS_RPM"]
+    assert (st["counter_errors"], st["restarts"]) == (1, 1)
 
 
 def test_repeated_skipped_corrupt_and_short_frames_are_dropped_and_counted():
@@ -351,6 +365,7 @@ def test_repeated_skipped_corrupt_and_short_frames_are_dropped_and_counted():
         "counter_errors": 2,
         "range_errors": 0,
         "lost": 1,
+        "restarts": 0,
     }
     assert (st["received"], st["crc_errors"], st["counter_errors"]) == (11, 1, 2)
     assert [(r.name, r.reason) for r in seen] == [

@@ -395,6 +395,7 @@ def decode_bus_log(path: str | Path, keys: KeyRing | None = None,
         "dlc_errors": stats["dlc_errors"],
         "authenticated": keys is not None,
         "lost": stats["lost"],
+        "counter_restarts": stats["restarts"],  # a sender restarted (its counter from 0)
         "unknown": stats["unknown"],
         "ticks": n,
         "ticks_missing_sensors": int(sum(1 for k in range(k0, k1 + 1)

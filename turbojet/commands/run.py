@@ -17,7 +17,12 @@ them there.
 
 When the ECU dies during the run the rig keeps the plant running through its fail-safe (until
 the plant logs ``fail_safe_idle``, at most ``FAILSAFE_WAIT_S`` after the loss; lockstep: plus
-the lockstep timeout), then stops, names the ECU's exit code and exits 1. When the bus dies
+the lockstep timeout), then stops, names the ECU's exit code and exits 1 -- or, with
+``--restart-ecu S``, starts it again S s later (``DIR/ecu.N.log``). A plant that exits with a
+non-zero code before the run's end is a failed run (exit 1) -- or, with ``--restart-plant S``,
+started again S s later (``DIR/plant.N.log``) resuming the run (``plant_sim --start-tick``) at
+the sample the run has reached: the last sample heard + 1, plus the periods since then in
+realtime; the ECU sees a new plant Session and joins it. When the bus dies
 (the broker gone), the processes end with exit code 4 and the rig says so in one line, exit 1.
 A recorder that missed samples (fewer authentic ``PLANT_TRUTH_RPM`` frames than the plant says
 it sent) makes the run exit 1 too, with one line: its outputs cover only part of the run.
@@ -63,6 +68,7 @@ from turbojet_shared.cliargs import (
     seed_arg,
 )
 from turbojet_shared.keys import write_key_file
+from turbojet_shared.realtime import DT, TickUnwrapper
 from turbojet_shared.scenario import ScenarioError, load_scenario
 from turbojet_shared.wire.codec import ECU_STREAMS, Parser, load_database
 from turbojet_shared.wire.secoc import KeyRing
@@ -76,6 +82,7 @@ HB_STOPPING = 2
 #: After the ECU died: how long the rig lets the plant run its fail-safe at most.
 FAILSAFE_WAIT_S = 10.0
 MAX_ECU_RESTARTS = 5
+MAX_PLANT_RESTARTS = 5
 #: --duration 0: the scenario's length as far as the plant is concerned (it runs until stopped)
 UNTIL_STOPPED_S = 1e6
 KEY_FILES = {"bus": "secoc.key", "drill": "drill.key"}
@@ -112,6 +119,13 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                         f"supervisor's Restart=on-failure; at most {MAX_ECU_RESTARTS} times): "
                         "the new ECU joins the running engine and the plant hands the valve "
                         "over to it; its log is ecu.N.log. Without it an ECU death ends the run")
+    p.add_argument("--restart-plant", type=nonnegative_float_arg, default=None, metavar="S",
+                   help="restart the plant S seconds after it failed (a non-zero exit before "
+                        f"the run's end; at most {MAX_PLANT_RESTARTS} times): the new plant "
+                        "resumes the run at the sample reached, trimmed at the reference of "
+                        "that time with the faults in force (plant_sim --start-tick), the ECU "
+                        "joins it; its log is plant.N.log. Without it a plant failure ends the "
+                        "run")
     add_ecu_options(p)
     add_plant_options(p)
     p.set_defaults(func=run)
@@ -131,6 +145,10 @@ class _Watch(can.Listener):
         #: frames): the plant's start-up and shutdown, heartbeats only, are no gap
         self.gaps: list[tuple[float, float]] = []
         self.last_truth: float | None = None
+        self.last_k: int | None = None  # the newest sample heard (unwrapped truth Tick)
+        self._unwrap = TickUnwrapper()
+        #: authentic truth frames heard from each plant process of the run (--restart-plant)
+        self.truth_by_plant: list[int] = [0]
         self.bus_error: str | None = None
         self._parser = Parser(names=["ECU_HEARTBEAT", "PLANT_HEARTBEAT", "PLANT_TRUTH_RPM"],
                               keys=keys, max_rejections=0,
@@ -145,8 +163,12 @@ class _Watch(can.Listener):
         if aid == ECU_STATUS_ID:
             self.status_frames += 1
         elif aid == self._truth_id:
-            if self._parser.update(msg, now, time.time_ns() // 1000) is not None:
+            f = self._parser.update(msg, now, time.time_ns() // 1000)
+            if f is not None:
                 self.truth_frames += 1
+                self.truth_by_plant[-1] += 1
+                k = self._unwrap(int(f.signals["Tick"]))
+                self.last_k = k if self.last_k is None else max(self.last_k, k)
                 if self.last_truth is not None and now - self.last_truth > QUIET_S:
                     self.gaps.append((self.last_truth, now - self.last_truth))
                 self.last_truth = now
@@ -268,9 +290,14 @@ def run(args: argparse.Namespace) -> int:
     log_path = out / "bus.log"
     for name in ("bus.log", "ecu.log", "plant.log", "broker.log"):
         (out / name).unlink(missing_ok=True)
+    for old in (*out.glob("ecu.[0-9]*.log"), *out.glob("plant.[0-9]*.log")):
+        old.unlink()  # an earlier run's restarted processes
     key_paths, keys = _make_keys(out)
     ecu_death: str | None = None
     ecu_exits: list[int | None] = []  # exit codes of the ECUs --restart-ecu replaced
+    plant_exits: list[int | None] = []  # ... of the plants --restart-plant replaced
+    plant_restarts: list[int] = []  # the sample each restarted plant resumed at
+    plant_log = out / "plant.log"
     restart_at: float | None = None
     broker: Broker | None = None
     rec_bus = rec_cleanup = notifier = writer = watch = None
@@ -349,9 +376,33 @@ def run(args: argparse.Namespace) -> int:
                 plant_cmd += ["--b-drift", repr(args.plant_b_drift)]
             plant_cmd += hardware_argv(args)
             t_plant = time.monotonic()
-            plant = _spawn(plant_cmd, out / "plant.log")
+            plant = _spawn(plant_cmd, plant_log)
             wait_until = None
-            while plant.poll() is None:
+            plant_restart_at: float | None = None
+            while True:
+                now = time.monotonic()
+                if plant_restart_at is None and plant.poll() is not None:
+                    if plant.returncode == 0 or args.restart_plant is None or \
+                            len(plant_exits) >= MAX_PLANT_RESTARTS or ecu_death is not None:
+                        break
+                    plant_exits.append(plant.returncode)
+                    plant_restart_at = now + args.restart_plant
+                    print(f"turbojet run: the plant exited (exit code {plant.returncode}); "
+                          f"restarting it in {args.restart_plant:g} s "
+                          f"(plant.{len(plant_exits)}.log)", file=sys.stderr, flush=True)
+                if plant_restart_at is not None and now >= plant_restart_at:
+                    # resume at the sample the run has reached (realtime: its clock went on)
+                    k = 0 if watch.last_k is None else watch.last_k + 1
+                    if args.mode == "realtime" and watch.last_truth is not None:
+                        k += round((now - watch.last_truth) / DT)
+                    if k >= round(scenario.duration_s / DT):
+                        break  # nothing of the run left to resume
+                    plant_log = out / f"plant.{len(plant_exits)}.log"
+                    watch.truth_by_plant.append(0)
+                    watch.state[PLANT_HB] = None
+                    plant = _spawn([*plant_cmd, "--start-tick", str(k)], plant_log)
+                    plant_restarts.append(k)
+                    plant_restart_at = None
                 if broker is not None and broker.proc.poll() is not None:
                     raise RigError(f"the bus is gone: the can_remote broker exited with code "
                                    f"{broker.proc.returncode}")
@@ -375,17 +426,19 @@ def run(args: argparse.Namespace) -> int:
                     wait_until = time.monotonic() + FAILSAFE_WAIT_S + (
                         args.lockstep_timeout if args.mode == "lockstep" else 0.0)
                 if wait_until is not None and (time.monotonic() > wait_until
-                                               or _logged(out / "plant.log", "fail_safe_idle")):
+                                               or _logged(plant_log, "fail_safe_idle")):
                     time.sleep(0.3)  # a few idle samples on the record
                     break
                 time.sleep(0.05)
             if ecu_death is not None:
-                reached = _logged(out / "plant.log", "fail_safe_idle")
+                reached = _logged(plant_log, "fail_safe_idle")
                 error = (ecu_death + (" down to idle fuel" if reached else
                                       " (idle fuel not reached before the rig stopped it)")
                          + ", then the rig stopped:\n" + _tail(out / "ecu.log", 4))
             elif plant.returncode != 0:
-                error = f"the plant exited with code {plant.returncode}:\n" + _tail(out / "plant.log")
+                error = (f"the plant exited with code {plant.returncode}"
+                         + (f" (after {len(plant_exits)} restart(s))" if plant_exits else "")
+                         + ":\n" + _tail(plant_log))
         except KeyboardInterrupt:
             interrupted = True
     except (RigError, BusSpecError) as exc:
@@ -422,7 +475,10 @@ def run(args: argparse.Namespace) -> int:
     info = {"out": str(out), "mode": args.mode, "bus": str(spec), "wall_s": wall,
             "plant_rc": plant_rc, "ecu_rc": ecu_rc,
             **({"ecu_restarts": len(ecu_exits), "ecu_exits": ecu_exits}
-               if args.restart_ecu is not None else {})}
+               if args.restart_ecu is not None else {}),
+            **({"plant_restarts": len(plant_exits), "plant_exits": plant_exits,
+                "plant_resumed_at": plant_restarts}
+               if args.restart_plant is not None else {})}
     if interrupted and until_stopped:  # the way a run until stopped ends
         interrupted = False
         print("turbojet run: stopped; plant, ECU and recorder ended", file=sys.stderr)
@@ -458,14 +514,24 @@ def run(args: argparse.Namespace) -> int:
 def _recorder_figures(writer: CandumpLogWriter, watch: _Watch | None, out: Path) -> dict:
     """metrics.json ``recorder``: what it wrote, the stamps it replaced, the error frames,
     the silences between two samples heard (> ``QUIET_S``), and the samples the plant says it
-    sent (its ``stopped`` event) against the ones the recorder heard (authentic
-    PLANT_TRUTH_RPM frames; a silence at the end shows only there). ``samples_missed`` None:
-    the plant logged no count."""
+    sent (its ``stopped`` event; with restarted plants the sum over them, a killed one's taken
+    as heard) against the ones the recorder heard (authentic PLANT_TRUTH_RPM frames; a
+    silence at the end shows only there). ``samples_missed`` None: the plant logged no
+    count."""
     from turbojet.proclog import last_event
 
     gaps = [] if watch is None else watch.gaps
-    sent = last_event(out / "plant.log", "stopped").get("samples")
     heard = None if watch is None else watch.truth_frames
+    logs = [out / "plant.log", *sorted(out.glob("plant.[0-9]*.log"),
+                                       key=lambda p: int(p.name.split(".")[1]))]
+    sent = last_event(logs[-1], "stopped").get("samples")
+    if sent is not None and len(logs) > 1 and watch is not None:
+        # a plant that was killed logged no count: what was heard of it is what it sent (a
+        # loss in its last milliseconds is not seen); a restarted one that stopped did
+        for i, log in enumerate(logs[:-1]):
+            n = last_event(log, "stopped").get("samples")
+            sent += n if n is not None else (watch.truth_by_plant[i]
+                                             if i < len(watch.truth_by_plant) else 0)
     return {
         "frames": writer.count, "stamps_replaced": writer.replaced,
         "error_frames": writer.error_frames,

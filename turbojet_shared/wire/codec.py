@@ -69,6 +69,9 @@ __all__ = [
 
 MAX_STREAMS = 16
 """Senders remembered per message with a stream signal (see :class:`Parser` ``streams``)."""
+#: An event-driven message's silence after which a frame with counter 0 starts its sequence
+#: afresh (a restarted sender; cyclic messages: 1.5 periods), s
+RESTART_SILENCE_S = 1.0
 ECU_STREAMS = {"ECU_FUEL_CMD": "SessionTag", "ECU_HEARTBEAT": "Session"}
 """The messages two ECUs on one bus both send, with the signal naming the sender: the
 ``streams`` of every receiver of them (plant, recorder, monitor, log decoder)."""
@@ -459,6 +462,11 @@ class MessageState:
         check of each stream (each sender), keyed by the signal's raw value.
     lost : int
         Frames missed inside accepted OK_SOME_LOST steps (counter delta - 1).
+    restarts : int
+        Counter sequences started afresh: a frame with counter 0 after the stream was silent
+        for more than 1.5 periods (:data:`RESTART_SILENCE_S` for event-driven messages) by
+        the sender's authenticated freshness values (without keys: the receive times) -- a
+        restarted sender, not a counter error.
     """
 
     name: str
@@ -477,6 +485,7 @@ class MessageState:
     counter_errors: int = 0
     range_errors: int = 0
     lost: int = 0
+    restarts: int = 0
     last_fv: int = 0
     #: per-sender receive state of a message several senders share (``streams``)
     stream_fv: dict[int, int] = field(default_factory=dict)
@@ -504,11 +513,13 @@ class MessageState:
             "counter_errors": self.counter_errors,
             "range_errors": self.range_errors,
             "lost": self.lost,
+            "restarts": self.restarts,
         }
 
 
 _COUNT_KEYS = ("received", "accepted", "dlc_errors", "crc_errors", "mac_errors",
-               "freshness_errors", "late_errors", "counter_errors", "range_errors", "lost")
+               "freshness_errors", "late_errors", "counter_errors", "range_errors", "lost",
+               "restarts")
 
 
 class Parser:
@@ -619,7 +630,8 @@ class Parser:
         msg : can.Message
             The received frame.
         t : float
-            Receive time (the caller's clock; stored, never read here).
+            Receive time (the caller's clock; stored, and read only without keys, for a
+            sender's silence before a counter restart).
         now_us : int, optional
             The receiver's wall clock in microseconds since the epoch, the reference for
             the freshness value; default: the frame's own receive timestamp
@@ -667,8 +679,9 @@ class Parser:
         stream = self._streams.get(msg.arbitration_id)
         if stream is not None:
             stream = (int.from_bytes(data[:PAYLOAD_LEN], "little") >> stream[0]) & stream[1]
+        prev_fv = 0
         if fv is not None:
-            last_fv = st.last_fv if stream is None else st.stream_fv.get(stream, 0)
+            last_fv = prev_fv = st.last_fv if stream is None else st.stream_fv.get(stream, 0)
             if fv > last_fv and ref - fv > self.window_us:
                 st.late_errors += 1  # authentic, never seen, in order: held up on the way
                 self._reject(spec.name, "late", t, data)
@@ -691,6 +704,17 @@ class Parser:
                 del st.stream_counters[old]
                 st.stream_fv.pop(old, None)
         counter = data[1] & 0x0F
+        if counter == 0 and check.last is not None \
+                and not check.classify(check.last, 0).accepted:
+            # a restarted sender (its counter starts at 0) after a silence: the sequence
+            # starts afresh (E2E's re-initialisation after no data), it is not a counter error
+            silent = ((fv - prev_fv) * 1e-6 if fv is not None and prev_fv
+                      else None if fv is not None or st.last_good_t is None
+                      else t - st.last_good_t)
+            if silent is not None and silent > (1.5 * st.period_s if st.period_s
+                                                else RESTART_SILENCE_S):
+                check.last = None
+                st.restarts += 1
         previous = check.last
         status = check.update(counter)
         if not status.accepted:
