@@ -27,6 +27,7 @@ prints and exits 0.
 from __future__ import annotations
 
 import argparse
+import pickle
 import sys
 
 import numpy as np
@@ -54,8 +55,10 @@ def draw_gap(seed: int, duration_s: float) -> tuple[str, float, float]:
 
 
 def run_gap(seed: int, profile: str, duration_s: float, plant: PlantOptions, resync: bool,
-            gap: bool = True) -> dict:
-    """One run; ``gap`` False: the same run without the gap (the trajectory to come back to)."""
+            gap: bool = True, memory: bool = False) -> dict:
+    """One run; ``gap`` False: the same run without the gap (the trajectory to come back to);
+    ``memory``: a restart resumes with the core as saved at the last whole second before the
+    gap (the ECU's non-volatile memory, ecu/nvm.py: ``state_save_s`` 1 s), else a fresh one."""
     sc = random_scenario(seed, duration_s=duration_s, profile=profile)
     env = plant.model != "linear"
     cfg = told_hardware(EcuConfig(ecu_model="envelope") if env else EcuConfig(), plant, sc)
@@ -75,7 +78,10 @@ def run_gap(seed: int, profile: str, duration_s: float, plant: PlantOptions, res
     err = np.zeros(ticks)
     ref = np.zeros(ticks)
     alarms, failed = [], set()  # the ticks of false alarms; (tick, sensor) failed
+    saved = None  # the pickled core of the last save (memory)
     for k in range(ticks):
+        if memory and k % round(1.0 / TS) == 0 and not g0 <= k < g1:
+            saved = pickle.dumps(core, protocol=5)
         s = loop.sample
         ref[k] = sc.reference.at(k * TS)
         rpm[k] = s.x_true[0]
@@ -89,7 +95,8 @@ def run_gap(seed: int, profile: str, duration_s: float, plant: PlantOptions, res
             continue
         if k == g1 and gap:
             if kind == "restart":
-                core = EcuCore(model, sc.reference, cfg)
+                core = EcuCore(model, sc.reference, cfg) if saved is None else \
+                    pickle.loads(saved)
             if resync:
                 core.resync()
         u, st = core.step(s.y_meas.copy(), k * TS, float(s.fuel_applied), commanded=commanded)
@@ -128,34 +135,36 @@ def main(argv: list[str] | None = None) -> int:
     a = p.parse_args(argv)
     plant = PlantOptions(model="clm") if a.plant == "clm" else DEFAULT_PLANT
     print(f"gap recovery: {a.runs} runs, profile {a.profile}, {a.plant}, {a.duration:g} s")
-    print(f"{'seed':>6} {'gap':>22} {'no gap':>6} | {'without resync':^30} | "
-          f"{'with resync':^30}")
-    print(f"{'':>6} {'':>22} {'FA':>6} | {'FA':>3} {'failed':>10} {'over':>6} {'back':>6} "
-          f"| {'FA':>3} {'failed':>10} {'over':>6} {'back':>6}")
-    tot = {False: [], True: []}
+    variants = {"without resync": (False, False), "with resync": (True, False),
+                "resync + memory": (True, True)}
+    print(f"{'seed':>6} {'gap':>22} {'no gap':>6} | "
+          + " | ".join(f"{v:^30}" for v in variants))
+    print(f"{'':>6} {'':>22} {'FA':>6} | " + " | ".join(
+        f"{'FA':>3} {'failed':>10} {'over':>6} {'back':>6}" for _ in variants))
+    tot: dict[str, list] = {v: [] for v in variants}
     for seed in range(a.first_seed, a.first_seed + a.runs):
         row = {}
         base = run_gap(seed, a.profile, a.duration, plant, True, gap=False)
-        for rs in (False, True):
+        for v, (rs, mem) in variants.items():
             try:
-                row[rs] = recovery(run_gap(seed, a.profile, a.duration, plant, rs), base)
+                row[v] = recovery(run_gap(seed, a.profile, a.duration, plant, rs, memory=mem),
+                                  base)
             except Exception as exc:  # noqa: BLE001 - a benchmark lists a failing run
                 print(f"{seed:>6} error: {type(exc).__name__}: {exc}")
                 break
-            tot[rs].append(row[rs])
-        if len(row) < 2:
+            tot[v].append(row[v])
+        if len(row) < len(variants):
             continue
-        g = row[False]
+        g = row["without resync"]
         cells = " | ".join(f"{r['false_alarms']:>3} {','.join(r['failed']) or '-':>10} "
-                           f"{r['over']:>6} {r['back_s']:>6}" for r in (row[False], row[True]))
+                           f"{r['over']:>6} {r['back_s']:>6}" for r in row.values())
         print(f"{seed:>6} {g['kind']:>7} {g['start_s']:>6}s+{g['length_s']:<5} "
-              f"{g['base_alarms']:>6} | {cells}")
-    for rs in (False, True):
-        rows = tot[rs]
+              f"{g['base_alarms']:>6} | {cells}", flush=True)
+    for v, rows in tot.items():
         if not rows:
             continue
         fa = sum(r["false_alarms"] for r in rows)
-        print(f"{'with' if rs else 'without'} resync: false alarms {fa} in "
+        print(f"{v}: false alarms {fa} in "
               f"{sum(r['false_alarms'] > 0 for r in rows)} of {len(rows)} runs (the same runs "
               f"without the gap: {sum(r['base_alarms'] for r in rows)}); healthy "
               f"sensors failed in {sum(bool(r['failed']) for r in rows)}; overshoot max "

@@ -78,6 +78,7 @@ import can
 import numpy as np
 import structlog
 
+from ecu import nvm
 from ecu.core import EcuCore, design_model
 from ecu.frames import (
     SENSOR_MESSAGES,
@@ -206,6 +207,16 @@ class EcuProcess:
         self._overrun_flag = False  # an overrun not yet reported in an ECU_TIMING frame
         self._t_first_step: float | None = None
         self._t_last_step: float | None = None
+        # -- non-volatile memory (ecu/nvm.py): the record of a predecessor, until the plant's
+        # heartbeat says whether it is this run's; saves while in charge
+        self.keys = keys
+        self.nvm_saves = 0
+        self.nvm_restored: dict | None = None
+        self._nvm_pending: nvm.Record | None = None
+        self._nvm_next = 0.0
+        self._nvm_saved_k: int | None = None
+        if settings.state_file is not None and settings.state_file.exists():
+            self._nvm_pending = self._nvm_load(settings.state_file)
 
     # -- logging callbacks --------------------------------------------------------------
     def _on_reject(self, rej: Rejection) -> None:
@@ -241,6 +252,8 @@ class EcuProcess:
             if self.plant_session is not None and session != self.plant_session:
                 self._restart(session)
             self.plant_session = session
+            if self._nvm_pending is not None:
+                self._nvm_apply(session)
             self.plant_stopping = int(frame.signals["State"]) == HB_STOPPING
             if int(frame.signals["State"]) == HB_INIT:  # a plant waiting for us: answer now
                 self.heartbeat(now, force=True)
@@ -419,6 +432,63 @@ class EcuProcess:
         self.log.info("plant_new_run", tick=int(tick), last_k=last_k)
         return int(tick) % TICK_MODULUS
 
+    # -- non-volatile memory ------------------------------------------------------------
+    def _nvm_load(self, path) -> nvm.Record | None:
+        """A predecessor's record at ``path`` if it is usable by this design (else None, and
+        why in a ``nvm_rejected`` event; the file stays until this ECU saves its own)."""
+        try:
+            rec = nvm.load(path, self.keys)
+            why = nvm.design_mismatch(rec.core, self.core)
+        except nvm.NvmError as exc:
+            rec, why = None, str(exc)
+        if why is not None:
+            self.log.warning("nvm_rejected", path=str(path), reason=why)
+            return None
+        self.log.info("nvm_loaded", path=str(path), saved_k=rec.last_k,
+                      plant_session=rec.plant_session, age_s=round(nvm.age_s(rec), 3))
+        return rec
+
+    def _nvm_apply(self, session: int) -> None:
+        """The plant's heartbeat names its session: the predecessor's core if it was saved in
+        this one (``nvm_restored``; re-synchronised like after a stall, its decisions and
+        learned health standing), else the record is of another run (``nvm_discarded``)."""
+        rec, self._nvm_pending = self._nvm_pending, None
+        if rec.plant_session != session:
+            self.log.warning("nvm_discarded", reason="another plant session",
+                             saved_session=rec.plant_session, session=session)
+            return
+        steps_before = self.steps
+        self.core = rec.core
+        if self.last_k is not None:  # sets stepped meanwhile: the gap logic will not see one
+            self.core.resync()
+            self.resyncs += 1
+        self.nvm_restored = {"saved_k": rec.last_k, "age_s": round(nvm.age_s(rec), 3),
+                             "steps_before": steps_before}
+        self.log.info("nvm_restored", **self.nvm_restored, session=session)
+
+    def nvm_tick(self, now: float) -> None:
+        """Save the core every ``state_save_s`` while this ECU is in charge and stepping (not
+        a standby, not before a predecessor's record has been judged)."""
+        path = self.settings.state_file
+        if path is None or now < self._nvm_next:
+            return
+        self._nvm_next = now + self.settings.state_save_s
+        if (self._nvm_pending is not None or self.in_charge is False or self.last_k is None
+                or self.last_k == self._nvm_saved_k or self.keys is None
+                or not self.keys.has_bus_key):
+            return
+        try:
+            size = nvm.save(path, self.keys, nvm.Record(self.core, self.plant_session,
+                                                        self.last_k, time.time()))
+        except (OSError, nvm.NvmError) as exc:
+            if self._limited("nvm_save_failed"):
+                self.log.warning("nvm_save_failed", path=str(path), reason=str(exc))
+            return
+        if self.nvm_saves == 0:
+            self.log.info("nvm_saved", path=str(path), k=self.last_k, bytes=size)
+        self.nvm_saves += 1
+        self._nvm_saved_k = self.last_k
+
     def hold(self, now: float | None = None) -> None:
         """Realtime, stale input: hold the last command (CmdValid = 0), report
         DEGRADED_STALE_INPUT; after ``failsafe_s`` without input, request the fail-safe."""
@@ -473,6 +543,7 @@ class EcuProcess:
                           incomplete_ticks=self.assembler.incomplete,
                           stale_sets=self.stale_sets, late_sets=self.late_sets,
                           resyncs=self.resyncs,
+                          nvm={"saves": self.nvm_saves, "restored": self.nvm_restored},
                           control={"in_charge": self.in_charge,
                                    "standby_steps": self.standby_steps,
                                    "tag": command_tag(self.session)},
@@ -549,6 +620,7 @@ class EcuProcess:
             if max_steps is not None and self.steps >= max_steps:
                 break
             self.heartbeat(now)
+            self.nvm_tick(now)
 
     def _run_realtime(self, stop: StopFlag) -> None:
         s, bus = self.settings, self.bus
@@ -582,6 +654,7 @@ class EcuProcess:
                     and self.unusable):
                 self.hold(now)
             self.heartbeat(now)
+            self.nvm_tick(now)
             if deadline_s is not None and now >= deadline_s:
                 break
 

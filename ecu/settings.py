@@ -88,6 +88,13 @@ class EcuSettings(BaseSettings):
     max_dropped_sensors: int = Field(default=2, ge=0, le=5, description=(
         "a set with more samples dropped (plausibility) than this is unusable -> degraded, then "
         "fail-safe; fewer go to the core as NaN: the model stands in, sustained = failed sensor"))
+    state_file: Path | None = Field(default=None, description=(
+        "non-volatile memory (ecu/nvm.py): the core -- decisions, learned health, controller "
+        "-- saved here every state_save_s while this ECU is in charge, signed with the bus "
+        "key; a restarted ECU of the same design resumes with it in the same plant session. "
+        "None: no memory (a restart is a cold start)"))
+    state_save_s: float = Field(default=1.0, ge=0.1, le=3600.0, description=(
+        "how often the state_file is written (wall clock s)"))
     core: EcuConfig = EcuConfig()
 
     _file: ClassVar[Path | None] = None

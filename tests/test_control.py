@@ -385,6 +385,9 @@ def test_a_killed_ecu_restarted_by_the_rig_takes_over_in_lockstep(tmp_path):
     assert summary["ticks"] == 1200  # every sample answered
     plant = (out / "plant.log").read_text()
     assert "sample_republished" in plant and "control_handover" in plant
+    # the new ECU resumed with its predecessor's memory (ecu/nvm.py), in the same plant session
+    assert '"nvm_saved"' in (out / "ecu.log").read_text()
+    assert '"nvm_restored"' in (out / "ecu.1.log").read_text()
     assert "lockstep_timeout" not in plant
     ctl = json.loads((out / "metrics.json").read_text())["control"]
     assert ctl["sessions"] == 2 and len(ctl["handovers"]) == 1

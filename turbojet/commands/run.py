@@ -18,7 +18,8 @@ them there.
 When the ECU dies during the run the rig keeps the plant running through its fail-safe (until
 the plant logs ``fail_safe_idle``, at most ``FAILSAFE_WAIT_S`` after the loss; lockstep: plus
 the lockstep timeout), then stops, names the ECU's exit code and exits 1 -- or, with
-``--restart-ecu S``, starts it again S s later (``DIR/ecu.N.log``). A plant that exits with a
+``--restart-ecu S``, starts it again S s later (``DIR/ecu.N.log``), resuming with the core the
+dead one last saved (``DIR/ecu-state.nvm``, :mod:`ecu.nvm`). A plant that exits with a
 non-zero code before the run's end is a failed run (exit 1) -- or, with ``--restart-plant S``,
 started again S s later (``DIR/plant.N.log``) resuming the run (``plant_sim --start-tick``) at
 the sample the run has reached: the last sample heard + 1, plus the periods since then in
@@ -83,6 +84,8 @@ HB_STOPPING = 2
 FAILSAFE_WAIT_S = 10.0
 MAX_ECU_RESTARTS = 5
 MAX_PLANT_RESTARTS = 5
+#: the ECU's non-volatile memory in the output folder (a new run starts without one)
+NVM_FILE = "ecu-state.nvm"
 #: --duration 0: the scenario's length as far as the plant is concerned (it runs until stopped)
 UNTIL_STOPPED_S = 1e6
 KEY_FILES = {"bus": "secoc.key", "drill": "drill.key"}
@@ -288,7 +291,7 @@ def run(args: argparse.Namespace) -> int:
             raise ScenarioError(f"--cpu wants N or N,M,..., got {args.cpu!r}") from None
 
     log_path = out / "bus.log"
-    for name in ("bus.log", "ecu.log", "plant.log", "broker.log"):
+    for name in ("bus.log", "ecu.log", "plant.log", "broker.log", NVM_FILE):
         (out / name).unlink(missing_ok=True)
     for old in (*out.glob("ecu.[0-9]*.log"), *out.glob("plant.[0-9]*.log")):
         old.unlink()  # an earlier run's restarted processes
@@ -342,6 +345,8 @@ def run(args: argparse.Namespace) -> int:
                 "core": config.model_dump(mode="json"), "log_level": "info",
                 "realtime_priority": args.realtime_priority, "cpus": cpus,
                 "key_file": str(key_paths["bus"]),
+                # its memory: a restarted ECU (--restart-ecu) resumes with it (ecu/nvm.py)
+                "state_file": str(out / NVM_FILE),
             }
             settings_path = out / "ecu-settings.json"
             settings_path.write_text(json.dumps(settings, indent=2) + "\n")
@@ -396,7 +401,8 @@ def run(args: argparse.Namespace) -> int:
                     if args.mode == "realtime" and watch.last_truth is not None:
                         k += round((now - watch.last_truth) / DT)
                     if k >= round(scenario.duration_s / DT):
-                        break  # nothing of the run left to resume
+                        plant_exits.pop()  # nothing of the run left to resume: no restart
+                        break
                     plant_log = out / f"plant.{len(plant_exits)}.log"
                     watch.truth_by_plant.append(0)
                     watch.state[PLANT_HB] = None

@@ -166,6 +166,19 @@ class KeyRing:
                  + (fv & 0xFFFF_FFFF_FFFF_FFFF).to_bytes(8, "big"))
         return c.finalize()[:MAC_BYTES]
 
+    def record_mac(self, label: bytes, data: bytes) -> bytes | None:
+        """The full 16-byte AES-CMAC, with the bus key, of a record that is no frame (e.g. the
+        ECU's non-volatile memory, :mod:`ecu.nvm`): over ``label`` (the record's kind, >= 4
+        bytes), its length and ``data``, so no record's input is ever a frame's (those are
+        18 bytes, starting with the data ID); None without the bus key."""
+        if self._bus is None:
+            return None
+        if len(label) < 4:
+            raise ValueError("a record label is at least 4 bytes")
+        c = self._bus.copy()
+        c.update(bytes(label) + len(data).to_bytes(8, "big") + bytes(data))
+        return c.finalize()
+
     def seal(self, data_id: int, payload: bytes, fv: int) -> bytes:
         """The 16-byte secured frame: payload, truncated FV, truncated MAC."""
         mac = self.mac(data_id, payload, fv)
