@@ -154,9 +154,9 @@ def one_run(scenario: str, fault: str, duration: float, at: float, out: Path,
     big = max(rs, key=lambda e: e.get("gap_periods") or 0, default=None)
     k_resume = int(big["k"]) if big is not None and stopped_at is not None else None
     if fault == "kill9-plant":  # from the resumed plant's first sample
-        started = last_event(out / "plant.1.log", "started") if (out / "plant.1.log").exists() \
-            else {}
-        k_resume = started.get("start_k")
+        log1 = out / "plant.1.log"
+        k_resume = ((last_event(log1, "resumed") or last_event(log1, "started")).get("start_k")
+                    if log1.exists() else None)
         pstop = last_event(out / "plant.1.log", "stopped") if k_resume is not None else pstop
         res["late_commands"] = pstop.get("late_commands")
     if fault == "second":

@@ -297,6 +297,7 @@ class EcuCore:
         self._resync_now = False  # this tick re-synchronises
         self._resync_hold = 0  # ticks the fault decisions still wait (at a steady speed)
         self._resync_cap = 0  # ... and at most
+        self._beta_hold: float | None = None  # the loss in use before the gap, held meanwhile
         self._commanded = True  # this tick's fuel answers our commands
         self._t_start: float | None = None  # sample time of the core's first step
         self._t_age = 0.0  # this tick's time since then (what the health learning counts)
@@ -571,6 +572,9 @@ class EcuCore:
         valve applied over the last interval, the lag completion from a steady start, the
         rate and reading checks without a last sample."""
         u = self._u_prev if u_applied is None or not np.isfinite(u_applied) else float(u_applied)
+        if not self.settling:  # (a gap within a hold-off keeps the loss held before the first)
+            self._beta_hold = None
+            self._beta_hold = self._beta_confirmed(self.supervisor.out)
         self.fuel_system.reset(u)
         self._fuel_eff.reset((1.0 - self._beta_confirmed(self.supervisor.out)) * u)
         if self._lag_state:
@@ -814,7 +818,13 @@ class EcuCore:
     def _beta_confirmed(self, dec) -> float:
         """beta_hat once the supervisor confirmed the actuator fault, else 0 (envelope: the
         learned baseline); bounded to [0, smc.beta_max] (envelope: [health.beta_min,
-        smc.beta_max]) for the estimators and the controller alike."""
+        smc.beta_max]) for the estimators and the controller alike. During a
+        re-synchronisation's hold-off the loss in use before the gap (:meth:`resync`): the
+        estimate re-converges from the measurement then -- from a point below idle it ran to
+        beta_hat 9 within 0.1 s, the accommodation opened the valve to its limit and the
+        engine blew out."""
+        if self._beta_hold is not None and (self._resync_pending or self.settling):
+            return self._beta_hold
         if self.health is None:
             if not dec.act_detected:
                 return 0.0

@@ -292,17 +292,23 @@ class EcuProcess:
         """The sample index k of ``tick`` if it is inside the Tick window, else None."""
         if self.last_k is None:
             if self._before_restart is not None:  # a restarted plant's first set
-                return self._join_plant(tick)
+                return self._join_plant(tick, now, fv)
             return int(tick) % TICK_MODULUS
         d = (int(tick) - self.last_tick) % TICK_MODULUS
-        if fv is not None and self.last_fv is not None:
-            elapsed = max(0.0, (fv - self.last_fv) * 1e-6)  # the plant's clock, authenticated
-        else:
-            elapsed = 0.0 if self.last_set_t is None else max(0.0, now - self.last_set_t)
-        allowed = JUMP_TICKS + 2 * math.ceil(elapsed / DT)
-        if 0 < d <= min(allowed, TICK_MODULUS // 2):
+        if 0 < d <= self._allowed_jump(now, fv):
             return self.last_k + d
         return None
+
+    def _allowed_jump(self, now: float, fv: int | None) -> int:
+        """How far ahead of the last step a set's Tick may be: JUMP_TICKS + 2 x the periods
+        since it (the plant's authenticated clock when both sets carry one -- across a plant
+        restart too: the freshness value is wall-clock time --, else the receive times), at
+        most half the Tick range."""
+        if fv is not None and self.last_fv is not None:
+            elapsed = max(0.0, (fv - self.last_fv) * 1e-6)
+        else:
+            elapsed = 0.0 if self.last_set_t is None else max(0.0, now - self.last_set_t)
+        return min(JUMP_TICKS + 2 * math.ceil(elapsed / DT), TICK_MODULUS // 2 - 1)
 
     def _measurement(self, y: np.ndarray, k: int) -> np.ndarray | None:
         """The plausibility-checked measurement for the core, or None if it is unusable."""
@@ -414,16 +420,17 @@ class EcuProcess:
         self.mode = None
         self.restarts += 1
 
-    def _join_plant(self, tick: int) -> int:
+    def _join_plant(self, tick: int, now: float, fv: int | None) -> int:
         """The first set of a restarted plant: its sample index k. A plant that resumes the
-        run (``plant_sim --start-tick``: its Tick ahead of the last one stepped, within half
-        the Tick range) is a gap to the core -- it keeps its decisions and learned health and
-        re-synchronises (``sample_gap`` reason ``plant_resumed``); one whose Tick went back (a
-        new run from Tick 0) gets a fresh core (estimators, controller)."""
+        run (``plant_sim --start-tick``: its Tick ahead of the last one stepped by no more
+        than the Tick window allows for the time since then) is a gap to the core -- it keeps
+        its decisions and learned health and re-synchronises (``sample_gap`` reason
+        ``plant_resumed``); any other (a new run from Tick 0, whatever Tick the last one had
+        reached) gets a fresh core (estimators, controller)."""
         last_k, last_tick = self._before_restart
         self._before_restart = None
         d = (int(tick) - last_tick) % TICK_MODULUS
-        if 0 < d < TICK_MODULUS // 2:
+        if 0 < d <= self._allowed_jump(now, fv):
             self.log.info("plant_resumed", k=last_k + d, last_k=last_k)
             self.last_k = last_k  # the gap (and its resync) is counted from here
             self._resumed = True

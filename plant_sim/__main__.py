@@ -69,6 +69,10 @@ def build_parser() -> argparse.ArgumentParser:
                    "run --restart-plant`): the faults in force then, the engine trimmed at "
                    "the reference of that time with the loss in force; its Ticks go on from "
                    "K (default 0: the run's start)")
+    p.add_argument("--start-tick-at", type=positive_float_arg, default=None, metavar="UNIX_S",
+                   help="realtime, with --start-tick: the wall-clock time (s since the epoch) "
+                   "at which K was the run's sample; the plant resumes that many periods "
+                   "later (the run goes on while it starts: about 1.6 s here)")
     p.add_argument("--lockstep-timeout", type=positive_float_arg, default=5.0, metavar="S",
                    help="lockstep: stop when no fuel command answers a sample within S")
     p.add_argument("--startup-timeout", type=positive_float_arg, default=60.0, metavar="S",
@@ -190,7 +194,7 @@ def main(argv: list[str] | None = None) -> int:
                             stale_periods=args.stale_periods, log=log, keys=keys,
                             failsafe_s=args.failsafe_s, failsafe_rate=args.failsafe_rate,
                             bus_quiet_periods=args.bus_quiet_periods,
-                            handover_s=args.handover_s,
+                            handover_s=args.handover_s, start_at=args.start_tick_at,
                             **({} if args.cmd_deadline_periods is None else
                                {"cmd_deadline_periods": args.cmd_deadline_periods}))
         return proc.run(stop)

@@ -140,7 +140,9 @@ class PlantLoop:
             raise ValueError(f"start_k must be >= 0, got {start_k}")
         self.scenario = scenario
         self.start_k = int(start_k)  # > 0: a restarted plant resuming the run (start())
-        rng = np.random.default_rng(scenario.seed if seed is None else seed)
+        seed = scenario.seed if seed is None else seed
+        # a resumed run draws its own noise (not the run's first samples' again)
+        rng = np.random.default_rng(seed if not start_k else [seed, int(start_k)])
         # the plant's truth model, configured apart from the ECU's design model
         self.core = build_plant(plant, scenario, rng)
         self.faults = FaultSchedule(scenario.faults)
@@ -232,8 +234,12 @@ class PlantProcess:
         cmd_deadline_periods: int = CMD_DEADLINE_PERIODS,
         bus_quiet_periods: int = 10,
         handover_s: float = HANDOVER_S,
+        start_at: float | None = None,
     ) -> None:
         self.loop = loop
+        #: realtime, a resumed run: the wall-clock time (s since the epoch) its start sample
+        #: was the run's; the plant resumes that many periods later (its own start-up time)
+        self.start_at = start_at
         self.bus = bus
         self.mode = mode
         self.ticks = ticks
@@ -682,7 +688,18 @@ class PlantProcess:
         rk = Ratekeeper(DT)
         stale_after = self.stale_periods * DT
         self.last_cmd_t = time.monotonic()
-        loop.start()
+        if self.start_at is not None and loop.start_k:  # the run went on while we started
+            loop.start_k += max(0, round((time.time() - self.start_at) / DT))
+            if self.ticks is not None and loop.start_k >= self.ticks:
+                self.log.warning("resume_too_late", start_k=loop.start_k, ticks=self.ticks)
+                return 0
+        try:
+            loop.start()
+        except ValueError as exc:  # no steady state to resume at (ClmError is one)
+            self.log.error("resume_failed", start_k=loop.start_k, reason=str(exc))
+            return 2
+        if loop.start_k:
+            self.log.info("resumed", start_k=loop.start_k)
         self.u = float(loop.sample.fuel_applied)  # a resumed plant's valve: where it stands
         self.publish(time.monotonic(), defer=True)
         n = self.ticks

@@ -431,5 +431,9 @@ def test_lockstep_rig_restarts_a_killed_plant_and_the_ecu_resumes_with_it(tmp_pa
     assert last_event(out / "plant.1.log", "started")["start_k"] == k0
     with open(out / "trace.csv") as f:
         rows = [r for r in csv.DictReader(f) if int(r["k"]) >= k0]
-    err = np.array([float(r["rpm_true"]) - float(r["rpm_ref"]) for r in rows])
-    assert np.nanmax(np.abs(err)) < 1000.0  # the reference steps of nominal included
+    ref = np.array([float(r["rpm_ref"]) for r in rows])
+    err = np.array([float(r["rpm_true"]) for r in rows]) - ref
+    steps = np.flatnonzero(np.diff(ref) != 0.0)  # up to the next reference step (its own
+    end = int(steps[0]) + 1 if steps.size else len(rows)  # transient is no recovery)
+    assert np.nanmax(np.abs(err[:end]), initial=0.0) < 300.0
+    assert m["tracking"]["rpm_max_abs_error"] < 1100.0  # nominal's 1 000 rpm step and no more

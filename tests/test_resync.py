@@ -218,3 +218,29 @@ def test_the_frames_jump_at_resync_is_no_acceleration():
               commanded=False)
     assert abs(core.schedule.rho - stale) > 2000.0  # the frame did jump
     assert abs(core._rpm_rate) < 500.0
+
+
+def test_the_loss_in_use_is_held_while_the_estimate_reconverges():
+    """benchmarks/gap_recovery.py seed 2011 (CLM, wear, lags, a loss ramping to 24 % from 14 s,
+    confirmed at 15.3 s): a 1.9 s stall ran the engine down to 6 700 rpm, below idle; from
+    there the re-synchronised actuator filter's beta_hat ran to 9 within 0.1 s, the
+    accommodation opened the valve to its limit and the engine blew out (13 800 rpm short of
+    the run without the gap for the 8 s observed). The loss in use before the gap is held
+    through the hold-off: back within 2 % of the run without the gap in under 4 s."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    import gap_recovery as gr
+
+    plant = PlantOptions(model="clm")
+    draw = gr.draw_gap
+    try:
+        gr.draw_gap = lambda seed, d: ("stall", *draw(seed, d)[1:])
+        run = gr.run_gap(2011, "mixed", 30.0, plant, True)
+    finally:
+        gr.draw_gap = draw
+    assert (run["start_s"], run["length_s"]) == (19.61, 1.88)
+    assert run["rpm"][run["g1"]] < 8000.0  # the gap's run-down: below idle
+    back = gr.recovery(run, gr.run_gap(2011, "mixed", 30.0, plant, True, gap=False))
+    assert back["back_s"] < 4.0 and back["false_alarms"] == 0

@@ -436,9 +436,16 @@ def test_ecu_serves_a_restarted_plant():
         core, resyncs = proc.core, proc.resyncs
         heartbeat(9)
         assert proc.restarts == 2 and proc.last_k is None
-        assert proc.step(SensorSet(60, y0.copy(), 0.0, 0.0), 0.0)
+        assert proc.step(SensorSet(60, y0.copy(), 0.0, 0.0), 1.0)  # 1 s on: 59 ahead is fine
         assert proc.core is core and proc.last_k == 60 and proc.resyncs == resyncs + 1
-        assert proc.step(SensorSet(61, y0.copy(), 0.0, 0.0), 0.0)
+        assert proc.step(SensorSet(61, y0.copy(), 0.0, 0.0), 1.0)
+        # ... but not further ahead than the time since allows: a new run from Tick 0 after
+        # the last one reached k = 40 000 is "ahead" modulo 65 536, and still a new run
+        proc.last_k, proc.last_tick = 40000, 40000
+        heartbeat(10)
+        core = proc.core
+        assert proc.step(SensorSet(0, y0.copy(), 0.0, 0.0), 3.0)
+        assert proc.core is not core and proc.last_k == 0
     finally:
         cleanup()
 

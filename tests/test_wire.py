@@ -328,9 +328,16 @@ def test_a_restarted_sender_without_keys_restarts_by_the_receive_times():
     again = Packer()  # the sender restarted: its counter starts at 0
     assert parser.update(sensor(again, 5), 0.045) is None  # 5 ms on: a counter error
     again = Packer()
-    assert parser.update(sensor(again, 6), 0.07) is not None  # 25 ms silent: a restart
+    assert parser.update(sensor(again, 9), 0.09) is None  # 50 ms: a loss, still an error
+    again = Packer()
+    assert parser.update(sensor(again, 60), 0.6) is not None  # 0.56 s silent: a restart
     st = parser.stats()["messages"]["PLANT_SENS_RPM"]
-    assert (st["counter_errors"], st["restarts"]) == (1, 1)
+    assert (st["counter_errors"], st["restarts"]) == (2, 1)
+    # a counter stuck at 0 every 20 ms is no restart: repeated, dropped
+    for i in range(5):
+        parser.update(sensor(Packer(), 61 + i), 0.62 + 0.02 * i)
+    st = parser.stats()["messages"]["PLANT_SENS_RPM"]
+    assert (st["counter_errors"], st["restarts"]) == (7, 1)
 
 
 def test_repeated_skipped_corrupt_and_short_frames_are_dropped_and_counted():

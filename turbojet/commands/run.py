@@ -50,6 +50,7 @@ import can
 from turbojet.commands.guard import guarded
 from turbojet.commands.report import outputs_from_log, summary, truncate_scenario
 from turbojet.commands.simulate import add_ecu_options, add_plant_options
+from turbojet.proclog import last_event
 from turbojet_shared.bus import (
     SPEC_HELP,
     Broker,
@@ -301,6 +302,7 @@ def run(args: argparse.Namespace) -> int:
     plant_exits: list[int | None] = []  # ... of the plants --restart-plant replaced
     plant_restarts: list[int] = []  # the sample each restarted plant resumed at
     plant_log = out / "plant.log"
+    resume_late: int | None = None  # the sample a restart would have resumed at, past the end
     restart_at: float | None = None
     broker: Broker | None = None
     rec_bus = rec_cleanup = notifier = writer = watch = None
@@ -387,7 +389,9 @@ def run(args: argparse.Namespace) -> int:
             while True:
                 now = time.monotonic()
                 if plant_restart_at is None and plant.poll() is not None:
-                    if plant.returncode == 0 or args.restart_plant is None or \
+                    # exit 2 is bad input (e.g. no steady state to resume at): a restart
+                    # would fail the same way (systemd: RestartPreventExitStatus=2)
+                    if plant.returncode in (0, 2) or args.restart_plant is None or \
                             len(plant_exits) >= MAX_PLANT_RESTARTS or ecu_death is not None:
                         break
                     plant_exits.append(plant.returncode)
@@ -402,11 +406,15 @@ def run(args: argparse.Namespace) -> int:
                         k += round((now - watch.last_truth) / DT)
                     if k >= round(scenario.duration_s / DT):
                         plant_exits.pop()  # nothing of the run left to resume: no restart
+                        resume_late = k
                         break
                     plant_log = out / f"plant.{len(plant_exits)}.log"
                     watch.truth_by_plant.append(0)
                     watch.state[PLANT_HB] = None
-                    plant = _spawn([*plant_cmd, "--start-tick", str(k)], plant_log)
+                    resume = ["--start-tick", str(k)]
+                    if args.mode == "realtime":  # ... and on while the new plant starts
+                        resume += ["--start-tick-at", repr(time.time())]
+                    plant = _spawn([*plant_cmd, *resume], plant_log)
                     plant_restarts.append(k)
                     plant_restart_at = None
                 if broker is not None and broker.proc.poll() is not None:
@@ -441,6 +449,10 @@ def run(args: argparse.Namespace) -> int:
                 error = (ecu_death + (" down to idle fuel" if reached else
                                       " (idle fuel not reached before the rig stopped it)")
                          + ", then the rig stopped:\n" + _tail(out / "ecu.log", 4))
+            elif resume_late is not None:
+                error = (f"the plant exited with code {plant.returncode} and the run's end "
+                         f"(sample {round(scenario.duration_s / DT)}) came before its restart "
+                         f"could resume (sample {resume_late}): the last samples are missing")
             elif plant.returncode != 0:
                 error = (f"the plant exited with code {plant.returncode}"
                          + (f" (after {len(plant_exits)} restart(s))" if plant_exits else "")
@@ -483,7 +495,10 @@ def run(args: argparse.Namespace) -> int:
             **({"ecu_restarts": len(ecu_exits), "ecu_exits": ecu_exits}
                if args.restart_ecu is not None else {}),
             **({"plant_restarts": len(plant_exits), "plant_exits": plant_exits,
-                "plant_resumed_at": plant_restarts}
+                # where each resumed (realtime: later than asked by its start-up time)
+                "plant_resumed_at": [
+                    last_event(out / f"plant.{i + 1}.log", "resumed").get("start_k", k)
+                    for i, k in enumerate(plant_restarts)]}
                if args.restart_plant is not None else {})}
     if interrupted and until_stopped:  # the way a run until stopped ends
         interrupted = False
@@ -524,20 +539,18 @@ def _recorder_figures(writer: CandumpLogWriter, watch: _Watch | None, out: Path)
     as heard) against the ones the recorder heard (authentic PLANT_TRUTH_RPM frames; a
     silence at the end shows only there). ``samples_missed`` None: the plant logged no
     count."""
-    from turbojet.proclog import last_event
-
     gaps = [] if watch is None else watch.gaps
     heard = None if watch is None else watch.truth_frames
     logs = [out / "plant.log", *sorted(out.glob("plant.[0-9]*.log"),
                                        key=lambda p: int(p.name.split(".")[1]))]
-    sent = last_event(logs[-1], "stopped").get("samples")
-    if sent is not None and len(logs) > 1 and watch is not None:
+    counts = [last_event(log, "stopped").get("samples") for log in logs]
+    sent = counts[0] if len(logs) == 1 else None
+    if len(logs) > 1 and watch is not None:
         # a plant that was killed logged no count: what was heard of it is what it sent (a
-        # loss in its last milliseconds is not seen); a restarted one that stopped did
-        for i, log in enumerate(logs[:-1]):
-            n = last_event(log, "stopped").get("samples")
-            sent += n if n is not None else (watch.truth_by_plant[i]
-                                             if i < len(watch.truth_by_plant) else 0)
+        # loss in its last milliseconds is not seen); one that stopped logged it
+        sent = sum(n if n is not None else (watch.truth_by_plant[i]
+                                            if i < len(watch.truth_by_plant) else 0)
+                   for i, n in enumerate(counts))
     return {
         "frames": writer.count, "stamps_replaced": writer.replaced,
         "error_frames": writer.error_frames,

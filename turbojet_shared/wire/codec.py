@@ -69,9 +69,12 @@ __all__ = [
 
 MAX_STREAMS = 16
 """Senders remembered per message with a stream signal (see :class:`Parser` ``streams``)."""
-#: An event-driven message's silence after which a frame with counter 0 starts its sequence
-#: afresh (a restarted sender; cyclic messages: 1.5 periods), s
-RESTART_SILENCE_S = 1.0
+#: The silence after which a frame with counter 0 starts its sequence afresh (a restarted
+#: sender: a process takes longer than this to come back), s; at least 1.5 periods. Shorter
+#: silences are losses: a counter 0 after them is judged as a counter (attack review: at 1.5
+#: periods a loss of 3 frames ending at counter 0, or a counter stuck at 0 every 20 ms, went
+#: through as restarts)
+RESTART_SILENCE_S = 0.5
 ECU_STREAMS = {"ECU_FUEL_CMD": "SessionTag", "ECU_HEARTBEAT": "Session"}
 """The messages two ECUs on one bus both send, with the signal naming the sender: the
 ``streams`` of every receiver of them (plant, recorder, monitor, log decoder)."""
@@ -464,9 +467,9 @@ class MessageState:
         Frames missed inside accepted OK_SOME_LOST steps (counter delta - 1).
     restarts : int
         Counter sequences started afresh: a frame with counter 0 after the stream was silent
-        for more than 1.5 periods (:data:`RESTART_SILENCE_S` for event-driven messages) by
-        the sender's authenticated freshness values (without keys: the receive times) -- a
-        restarted sender, not a counter error.
+        for more than :data:`RESTART_SILENCE_S` (and 1.5 periods) by the sender's
+        authenticated freshness values (without keys: the receive times) -- a restarted
+        sender, not a counter error.
     """
 
     name: str
@@ -711,8 +714,7 @@ class Parser:
             silent = ((fv - prev_fv) * 1e-6 if fv is not None and prev_fv
                       else None if fv is not None or st.last_good_t is None
                       else t - st.last_good_t)
-            if silent is not None and silent > (1.5 * st.period_s if st.period_s
-                                                else RESTART_SILENCE_S):
+            if silent is not None and silent > max(RESTART_SILENCE_S, 1.5 * (st.period_s or 0)):
                 check.last = None
                 st.restarts += 1
         previous = check.last
