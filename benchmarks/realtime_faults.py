@@ -16,8 +16,15 @@ first is continued; the second runs to the end of the run. ``kill9``: the ECU is
 and back from the plant's handover to it. ``kill9-plant``: the plant is killed and the rig
 restarts it 0.5 s later (``--restart-plant 0.5``; ``plant.1.log``), resuming the run at the
 sample reached, trimmed at the reference with the faults in force; over and back from the
-resumed plant's first sample (no fail-safe: the plant was the one gone). From the run's
-outputs:
+resumed plant's first sample (no fail-safe: the plant was the one gone). ``flood``: from
+``--at`` a CRC-valid flood (valid CRC and counter, no valid MAC: what anyone on the bus can
+send) of ``--flood-rate`` frames/s into the rig's broker, ``--flood-s`` s on 0x200
+(ECU_FUEL_CMD), then as long on 0x500 (TESTER_DRILL), then on every ID the plant or the ECU
+listens to; the run is lengthened to cover it, and a line below the row gives what the flood
+did: frames sent and the rate reached, the oldest command the plant saw and the late ones it
+refused, the plant's fail-safes and the ECU's degraded modes, the false alarms, the speed,
+T4 and surge margin against limits.toml (metrics.json ``protection.per_limit``), plant.log's
+lines. From the run's outputs:
 
 * **fail-safe s** -- the plant's ``fail_safe`` event's command age (how long after the last
   command it acted; must be <= 0.2 s);
@@ -58,7 +65,9 @@ import numpy as np
 from turbojet.proclog import events, last_event
 
 FAULTS = {"none": 0.0, "stop0.5": 0.5, "stop3": 3.0, "second": 6.0, "kill9": 0.0,
-          "kill9-plant": 0.0}
+          "kill9-plant": 0.0, "flood": 0.0}
+#: the flood's phases: ECU_FUEL_CMD, TESTER_DRILL, then every ID the plant or the ECU hears
+FLOOD_PHASES = ("0x200", "0x500", "listened")
 
 
 def _find(out: Path, module: str, timeout: float) -> int | None:
@@ -78,11 +87,66 @@ def _find(out: Path, module: str, timeout: float) -> int | None:
     return None
 
 
+def _flood(out: Path, phase_s: float, rate: float) -> dict:
+    """The CRC-valid flood of the ``flood`` fault into the broker of the rig writing ``out``
+    (its bus from ecu-settings.json): each phase's IDs in turn, frames packed with a valid
+    CRC and alive counter and a zero SecOC trailer, ``rate`` per second in 5 ms batches."""
+    import can
+
+    from ecu.process import receive_ids as ecu_ids
+    from plant_sim.process import receive_ids as plant_ids
+    from turbojet_shared.bus import open_bus
+    from turbojet_shared.wire.codec import Packer, load_database
+
+    db = load_database()
+    packer = Packer(db)
+
+    def frames_of(frame_id: int) -> can.Message:
+        m = db.get_message_by_frame_id(frame_id)
+        values = {sig.name: (sig.minimum if sig.minimum is not None and sig.minimum > 0 else 0)
+                  for sig in m.signals if sig.name not in ("Crc", "Counter", "Freshness", "Mac")}
+        return packer.pack(m.name, {k: v for k, v in values.items()
+                                    if k in {s.name for s in m.signals}})
+
+    spec = json.loads((out / "ecu-settings.json").read_text())["bus"]
+    bus, cleanup = open_bus(spec)
+    sent: dict[str, int] = {}
+    t0 = time.monotonic()
+    try:
+        for phase in FLOOD_PHASES:
+            ids = ([0x200] if phase == "0x200" else [0x500] if phase == "0x500"
+                   else sorted(set(ecu_ids()) | set(plant_ids())))
+            end, n, i, refused = time.monotonic() + phase_s, 0, 0, 0
+            batch = max(1, round(rate * 0.005))
+            next_t = time.monotonic()
+            while time.monotonic() < end:
+                for _ in range(batch):
+                    try:
+                        bus.send(frames_of(ids[i % len(ids)]))
+                        n += 1
+                    except Exception:  # noqa: BLE001 - a refused frame is the flood's loss
+                        refused += 1
+                    i += 1
+                next_t += batch / rate
+                time.sleep(max(0.0, next_t - time.monotonic()))
+            sent[phase] = n
+            if refused:
+                sent[phase + " refused"] = refused
+    finally:
+        cleanup()
+    return {"sent": sent, "rate": round(sum(sent.values()) / (time.monotonic() - t0))}
+
+
 def one_run(scenario: str, fault: str, duration: float, at: float, out: Path,
-            hogs: int = 0, priority: int | None = None, rig_args: tuple[str, ...] = ()) -> dict:
+            hogs: int = 0, priority: int | None = None, rig_args: tuple[str, ...] = (),
+            flood_s: float = 10.0, flood_rate: float = 3000.0) -> dict:
+    if fault == "flood":  # the run covers the flood and 5 s after it
+        duration = max(duration, at + len(FLOOD_PHASES) * flood_s + 5.0)
     cmd = [sys.executable, "-m", "turbojet", "run", "--scenario", scenario, "--mode",
            "realtime", "--bus", "remote", "--duration", str(duration), "--out", str(out),
            *rig_args]
+    if fault == "flood":
+        cmd.append("--extend")
     if priority:
         cmd += ["--realtime-priority", str(priority)]
     if fault == "kill9":  # the rig restarts its ECU 0.5 s after it died
@@ -95,10 +159,15 @@ def one_run(scenario: str, fault: str, duration: float, at: float, out: Path,
     rig = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     stopped_at = None
     second = None
+    flood: dict = {}
     try:
         ecu = _find(out, "ecu", 120.0)
         plant = _find(out, "plant_sim", 120.0)
-        if ecu is not None and plant is not None and fault.startswith("kill9"):
+        if ecu is not None and plant is not None and fault == "flood":
+            time.sleep(at)
+            stopped_at = time.monotonic()
+            flood = _flood(out, flood_s, flood_rate)
+        elif ecu is not None and plant is not None and fault.startswith("kill9"):
             time.sleep(at)
             os.kill(plant if fault == "kill9-plant" else ecu, signal.SIGKILL)
             stopped_at = time.monotonic()
@@ -159,6 +228,9 @@ def one_run(scenario: str, fault: str, duration: float, at: float, out: Path,
                     if log1.exists() else None)
         pstop = last_event(out / "plant.1.log", "stopped") if k_resume is not None else pstop
         res["late_commands"] = pstop.get("late_commands")
+    if fault == "flood":
+        res["flood"] = _flooded(out, m, pstop, flood, rows, stopped_at is not None)
+        k_resume = None
     if fault == "second":
         res["second"] = _second(out, m, pstop)
         k_resume = res["second"].get("k_handover")
@@ -178,6 +250,24 @@ def one_run(scenario: str, fault: str, duration: float, at: float, out: Path,
         res["back_s"] = round((out_[-1] + 1) * 0.01, 2) if out_.size else 0.0
     res["stopped"] = stopped_at is not None
     return res
+
+
+def _flooded(out: Path, m: dict, pstop: dict, flood: dict, rows: list, ran: bool) -> dict:
+    """What the flood did (see the module docstring)."""
+    plant = events(out / "plant.log")
+    modes = [e.get("mode") for e in events(out / "ecu.log") if e.get("event") == "mode_changed"]
+    per = (m.get("protection") or {}).get("per_limit") or {}
+    return {"flooded": ran, **flood,
+            "cmd_age_max_periods": pstop.get("cmd_age_max_periods"),
+            "late_refused": pstop.get("late_commands"),
+            "plant_fail_safes": sum(e.get("event") == "fail_safe" for e in plant),
+            "ecu_degraded": sum(1 for x in modes if x and x.startswith("DEGRADED")),
+            "false_alarms": m.get("false_alarms"),
+            "limits_held": {k: (v or {}).get("allowance_held") for k, v in per.items()},
+            "peaks": {k: (v or {}).get("peak") for k, v in per.items()},
+            "max_abs_err": (m.get("tracking") or {}).get("rpm_max_abs_error"),
+            "plant_log_lines": len((out / "plant.log").read_text().splitlines()),
+            "rejected": (m.get("frames") or {}).get("rejected")}
 
 
 def _second(out: Path, m: dict, pstop: dict) -> dict:
@@ -212,6 +302,10 @@ def main(argv: list[str] | None = None) -> int:
                    help="N CPU hogs (busy loops at nice 0) for each whole run")
     p.add_argument("--priority", type=int, default=None, metavar="P",
                    help="run the rig with --realtime-priority P (SCHED_FIFO)")
+    p.add_argument("--flood-s", type=float, default=10.0, metavar="S",
+                   help="flood: seconds of each phase (0x200, 0x500, every listened ID)")
+    p.add_argument("--flood-rate", type=float, default=3000.0, metavar="N",
+                   help="flood: frames per second")
     p.add_argument("--rig-args", default="", metavar="ARGS",
                    help="more `turbojet run` arguments, e.g. '--plant-model clm "
                         "--plant-b-scale 0.9' (split like a shell)")
@@ -233,7 +327,7 @@ def main(argv: list[str] | None = None) -> int:
             for i in range(a.runs):
                 r = one_run(sc, fault, a.duration, a.at,
                             base / f"{Path(sc).stem}-{fault}-{i}", a.hogs, a.priority,
-                            tuple(shlex.split(a.rig_args)))
+                            tuple(shlex.split(a.rig_args)), a.flood_s, a.flood_rate)
                 if "error" in r:
                     print(f"{sc:>15} {fault:>8} {i:>3} {r['rc']:>3} error: {r['error']}")
                     continue
@@ -243,6 +337,9 @@ def main(argv: list[str] | None = None) -> int:
                       f"{','.join(map(str, r['resyncs'])) or '-':>10} "
                       f"{r.get('over', '-')!s:>6} {r.get('back_s', '-')!s:>6} "
                       f"{r['late_fraction']!s:>9} {r['late_commands']!s:>9}", flush=True)
+                if "flood" in r:
+                    print(f"{'':>15} {'':>8} {'':>3} flood: {json.dumps(r['flood'])}",
+                          flush=True)
                 if "second" in r:
                     print(f"{'':>15} {'':>8} {'':>3} two ECUs: {json.dumps(r['second'])}",
                           flush=True)

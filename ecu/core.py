@@ -40,6 +40,11 @@ from turbojet_shared.scenario import Reference
 #: the limit loops that hold the fuel below the speed loop's demand (SATURATED's evidence)
 _UPPER_LOOPS = (Limiter.ACCEL, Limiter.OVERSPEED, Limiter.T4, Limiter.ACCOMMODATION)
 
+#: after a re-synchronisation's hold-off, for this long an actuator decision (a loss found
+#: or cleared) re-solves the speed loop's integrator for the fuel applied (s): a loss present
+#: at the resync is decided as the hold-off ends (act_confirm ticks)
+RETRACK_AFTER_S = 0.2
+
 __all__ = ["EcuCore", "Estimators", "design_model", "make_estimators", "make_failure",
            "with_design_values"]
 
@@ -298,6 +303,8 @@ class EcuCore:
         self._resync_hold = 0  # ticks the fault decisions still wait (at a steady speed)
         self._resync_cap = 0  # ... and at most
         self._beta_hold: float | None = None  # the loss in use before the gap, held meanwhile
+        self._retrack_left = 0  # ticks after a hold-off in which a loss decided re-tracks
+        self._retrack_now = False
         self._commanded = True  # this tick's fuel answers our commands
         self._t_start: float | None = None  # sample time of the core's first step
         self._t_age = 0.0  # this tick's time since then (what the health learning counts)
@@ -443,6 +450,9 @@ class EcuCore:
                 self._resync_hold -= 1
             if not self.settling:
                 st.events.append(("resync_settled", "supervisor"))
+                self._retrack_left = round(RETRACK_AFTER_S / self.model.ts)
+        elif self._retrack_left > 0:
+            self._retrack_left -= 1
         dec = self.supervisor.step(
             self.actuator_fd.d_beta, self.glr.ratio,
             self.mu_ref if self.refine else self.mu_acc, self.pam.d_tau,
@@ -450,6 +460,14 @@ class EcuCore:
             beta_rel=beta_hat if health is None else health.relative(beta_hat),
             fast=abs(self._rpm_rate) > self.config.health.steady_rate_rpm_s,
         )
+        # the loss the speed loop is reconfigured with changes as the hold-off of a
+        # re-synchronisation ends: the fuel applied at the resync already held it (the loss
+        # was there, accommodated by whoever commanded then), so the integrator is solved for
+        # that fuel again with the new loss -- not doubled by it (a joined core with the paper's
+        # 50 % loss on the valve: 436 g/s demanded, 880 rpm over the reference at the T4 limit
+        # for 6 s while e_r unwound)
+        self._retrack_now = (self._retrack_left > 0 or settling) and any(
+            t == "actuator" for _, t in dec.events)
         if dec.accept_glr >= 0:
             self._accept_glr(dec.accept_glr)
         if health is not None and ("fault_detected", "actuator") in dec.events:
@@ -511,7 +529,7 @@ class EcuCore:
                                             1.0 - beta_now, self._healthy())
         # reconfiguration (Eq. 29, 34): beta_hat only once the supervisor confirmed it
         beta_c = beta_now if ftc else 0.0
-        if self._resync_now or (not self._commanded and self._k > 0):
+        if self._resync_now or self._retrack_now or (not self._commanded and self._k > 0):
             # bumpless: after a gap, and while the valve applies the plant's own fuel (hold,
             # fail-safe), the speed loop's integrator tracks the fuel applied (not at the
             # first step: nothing has been integrated yet, the controller starts at the trim

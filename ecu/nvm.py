@@ -17,16 +17,20 @@ overspeed regulator of the healthy engine) and then overshot.
 
 The record (a file, written by the process shell, never by the core):
 
-    MAGIC (8 bytes) | CMAC (16 bytes) | pickle of {"plant_session", "last_k", "saved_unix",
-                                                   "core"}
+    MAGIC (8 bytes) | CMAC (16 bytes) | pickle of {"code", "plant_session", "last_k",
+                                                   "saved_unix", "core"}
 
 The CMAC is the bus key's (:meth:`KeyRing.record_mac`, label ``LABEL``) over the pickle:
 nothing is unpickled that a holder of the bus key did not write (and such a holder could
 command the engine anyway). It is written to a temporary file in the same folder (mode 0600)
 and renamed over the old one, so a crash mid-write leaves the previous record. A record is
-used only by an ECU of the same design (configuration, reference, model) and only for the
-plant session it was saved in (the plant's authenticated ``PLANT_HEARTBEAT`` Session): a
-record of another run is discarded, never applied.
+used only by the same ECU code (``CODE_ID``: a digest of the ``ecu`` package's sources -- an
+object pickled by other code may lack what this code expects), of the same design
+(configuration, reference, model), saved at most ``max_age_s`` ago (the process shell's
+``state_max_age_s``), and only in the plant session it was saved in (the plant's
+authenticated ``PLANT_HEARTBEAT`` Session): the ECU applies it at once -- a restarted ECU
+must command at once, and the plant's heartbeat comes once a second -- and replaces it by a
+fresh core if that heartbeat names another session.
 """
 
 from __future__ import annotations
@@ -44,11 +48,26 @@ import numpy as np
 from ecu.core import EcuCore
 from turbojet_shared.wire.secoc import KeyRing
 
-__all__ = ["LABEL", "MAGIC", "NvmError", "Record", "design_mismatch", "load", "save"]
+__all__ = ["CODE_ID", "LABEL", "MAGIC", "NvmError", "Record", "design_mismatch", "load",
+           "save"]
 
 MAGIC = b"TJNVM01\n"
 LABEL = b"turbojet-ecu-nvm-1"
 _MAC = 16
+
+
+def _code_id() -> str:
+    """A digest of the ``ecu`` package's Python sources (what a pickled core is made of)."""
+    import hashlib
+
+    root = Path(__file__).resolve().parent
+    h = hashlib.sha256()
+    for p in sorted(root.rglob("*.py")):
+        h.update(str(p.relative_to(root)).encode() + b"\0" + p.read_bytes())
+    return h.hexdigest()[:16]
+
+
+CODE_ID = _code_id()
 
 
 class NvmError(ValueError):
@@ -70,7 +89,8 @@ def save(path: Path, keys: KeyRing, record: Record) -> int:
     the bus key (an unauthenticated ECU keeps no memory) or for a record that cannot be
     pickled; OSError from the file system (the previous record then stays)."""
     try:
-        data = pickle.dumps({"plant_session": record.plant_session, "last_k": record.last_k,
+        data = pickle.dumps({"code": CODE_ID, "plant_session": record.plant_session,
+                             "last_k": record.last_k,
                              "saved_unix": record.saved_unix, "core": record.core}, protocol=5)
     except (pickle.PicklingError, AttributeError, TypeError) as exc:
         raise NvmError(f"the record cannot be saved ({type(exc).__name__}: {exc})") from None
@@ -92,9 +112,10 @@ def save(path: Path, keys: KeyRing, record: Record) -> int:
     return len(MAGIC) + _MAC + len(data)
 
 
-def load(path: Path, keys: KeyRing) -> Record:
+def load(path: Path, keys: KeyRing, max_age_s: float | None = None) -> Record:
     """The record at ``path``; NvmError naming why it cannot be used (unreadable, not a
-    record, its CMAC wrong -- another key, a corrupt or forged file --, unpicklable)."""
+    record, its CMAC wrong -- another key, a corrupt or forged file --, unpicklable, saved by
+    other code, older than ``max_age_s`` or from the future)."""
     try:
         raw = Path(path).read_bytes()
     except OSError as exc:
@@ -111,13 +132,21 @@ def load(path: Path, keys: KeyRing) -> Record:
         raise NvmError(f"{path}: its CMAC does not verify (another key, or corrupt)")
     try:
         d = pickle.loads(data)  # authenticated above
+        if not isinstance(d, dict) or d.get("code") != CODE_ID:
+            raise NvmError(f"{path}: saved by another version of the ECU code")
         rec = Record(core=d["core"], plant_session=d["plant_session"], last_k=d["last_k"],
                      saved_unix=float(d["saved_unix"]))
+    except NvmError:
+        raise
     except (pickle.UnpicklingError, EOFError, AttributeError, ImportError, IndexError,
             KeyError, TypeError, ValueError) as exc:  # another version's layout
         raise NvmError(f"{path}: cannot be restored ({type(exc).__name__}: {exc})") from None
     if not isinstance(rec.core, EcuCore):
         raise NvmError(f"{path}: holds no ECU core")
+    age = age_s(rec)
+    if max_age_s is not None and not -5.0 <= age <= max_age_s:
+        raise NvmError(f"{path}: saved {age:.1f} s ago (a record is used up to "
+                       f"{max_age_s:g} s after its save)")
     return rec
 
 

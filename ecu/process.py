@@ -207,16 +207,17 @@ class EcuProcess:
         self._overrun_flag = False  # an overrun not yet reported in an ECU_TIMING frame
         self._t_first_step: float | None = None
         self._t_last_step: float | None = None
-        # -- non-volatile memory (ecu/nvm.py): the record of a predecessor, until the plant's
-        # heartbeat says whether it is this run's; saves while in charge
+        # -- non-volatile memory (ecu/nvm.py): a predecessor's core, applied at once; the
+        # plant's heartbeat then says whether it is this run's. Saves while in charge
         self.keys = keys
         self.nvm_saves = 0
         self.nvm_restored: dict | None = None
-        self._nvm_pending: nvm.Record | None = None
+        #: the plant session the applied record was saved in, until a heartbeat confirms it
+        self._nvm_check: int | None = None
         self._nvm_next = 0.0
         self._nvm_saved_k: int | None = None
         if settings.state_file is not None and settings.state_file.exists():
-            self._nvm_pending = self._nvm_load(settings.state_file)
+            self._nvm_restore(settings.state_file)
 
     # -- logging callbacks --------------------------------------------------------------
     def _on_reject(self, rej: Rejection) -> None:
@@ -252,7 +253,7 @@ class EcuProcess:
             if self.plant_session is not None and session != self.plant_session:
                 self._restart(session)
             self.plant_session = session
-            if self._nvm_pending is not None:
+            if self._nvm_check is not None:
                 self._nvm_apply(session)
             self.plant_stopping = int(frame.signals["State"]) == HB_STOPPING
             if int(frame.signals["State"]) == HB_INIT:  # a plant waiting for us: answer now
@@ -440,47 +441,51 @@ class EcuProcess:
         return int(tick) % TICK_MODULUS
 
     # -- non-volatile memory ------------------------------------------------------------
-    def _nvm_load(self, path) -> nvm.Record | None:
-        """A predecessor's record at ``path`` if it is usable by this design (else None, and
-        why in a ``nvm_rejected`` event; the file stays until this ECU saves its own)."""
+    def _nvm_restore(self, path) -> None:
+        """A predecessor's record at ``path``: its core replaces the fresh one at once if the
+        record is usable here (same code, design and key, recent: ``nvm_restored``), else
+        why not (``nvm_rejected``; the file stays until this ECU saves its own). The first
+        set then joins the engine (a gap: the core re-synchronises)."""
         try:
-            rec = nvm.load(path, self.keys)
+            rec = nvm.load(path, self.keys, self.settings.state_max_age_s)
             why = nvm.design_mismatch(rec.core, self.core)
         except nvm.NvmError as exc:
             rec, why = None, str(exc)
         if why is not None:
             self.log.warning("nvm_rejected", path=str(path), reason=why)
-            return None
-        self.log.info("nvm_loaded", path=str(path), saved_k=rec.last_k,
-                      plant_session=rec.plant_session, age_s=round(nvm.age_s(rec), 3))
-        return rec
+            return
+        self.core = rec.core
+        self._nvm_check = -1 if rec.plant_session is None else int(rec.plant_session)
+        self.nvm_restored = {"saved_k": rec.last_k, "age_s": round(nvm.age_s(rec), 3),
+                             "plant_session": rec.plant_session}
+        self.log.info("nvm_restored", path=str(path), **self.nvm_restored)
 
     def _nvm_apply(self, session: int) -> None:
-        """The plant's heartbeat names its session: the predecessor's core if it was saved in
-        this one (``nvm_restored``; re-synchronised like after a stall, its decisions and
-        learned health standing), else the record is of another run (``nvm_discarded``)."""
-        rec, self._nvm_pending = self._nvm_pending, None
-        if rec.plant_session != session:
-            self.log.warning("nvm_discarded", reason="another plant session",
-                             saved_session=rec.plant_session, session=session)
+        """The plant's first heartbeat: the restored core was saved in this session
+        (``nvm_confirmed``) or in another run (``nvm_discarded``: a fresh core, re-synchronised
+        if sets were stepped meanwhile)."""
+        saved, self._nvm_check = self._nvm_check, None
+        if saved == session:
+            self.log.info("nvm_confirmed", session=session)
             return
-        steps_before = self.steps
-        self.core = rec.core
-        if self.last_k is not None:  # sets stepped meanwhile: the gap logic will not see one
+        cfg = self.settings.core
+        self.core = EcuCore(self.core.model, self.core.reference, cfg)
+        if self.last_k is not None:
             self.core.resync()
             self.resyncs += 1
-        self.nvm_restored = {"saved_k": rec.last_k, "age_s": round(nvm.age_s(rec), 3),
-                             "steps_before": steps_before}
-        self.log.info("nvm_restored", **self.nvm_restored, session=session)
+        self.log.warning("nvm_discarded", reason="another plant session", steps=self.steps,
+                         saved_session=None if saved == -1 else saved, session=session)
+        self.nvm_restored = None
 
     def nvm_tick(self, now: float) -> None:
-        """Save the core every ``state_save_s`` while this ECU is in charge and stepping (not
-        a standby, not before a predecessor's record has been judged)."""
+        """Save the core every ``state_save_s`` while this ECU is in charge (the plant's
+        PLANT_CONTROL said so: not a standby, nor one not yet told) and stepping, not before
+        a restored record has been confirmed."""
         path = self.settings.state_file
         if path is None or now < self._nvm_next:
             return
         self._nvm_next = now + self.settings.state_save_s
-        if (self._nvm_pending is not None or self.in_charge is False or self.last_k is None
+        if (self._nvm_check is not None or self.in_charge is not True or self.last_k is None
                 or self.last_k == self._nvm_saved_k or self.keys is None
                 or not self.keys.has_bus_key):
             return

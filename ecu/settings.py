@@ -95,6 +95,9 @@ class EcuSettings(BaseSettings):
         "None: no memory (a restart is a cold start)"))
     state_save_s: float = Field(default=1.0, ge=0.1, le=3600.0, description=(
         "how often the state_file is written (wall clock s)"))
+    state_max_age_s: float = Field(default=30.0, gt=0.0, le=86400.0, description=(
+        "a state_file saved longer ago than this is not resumed with (a restart after a "
+        "supervisor's RestartSec is seconds; an older record is of an engine that has moved on)"))
     core: EcuConfig = EcuConfig()
 
     _file: ClassVar[Path | None] = None

@@ -78,6 +78,16 @@ def test_a_record_is_refused_unless_signed_with_this_bus_key(tmp_path):
         nvm.save(tmp_path / "gone" / "x.nvm", KeyRing(KEY), nvm.Record(core, 2, 49, 0.0))
     assert nvm.load(path, KeyRing(KEY)).plant_session == 2
     assert [p.name for p in tmp_path.iterdir()] == ["ecu-state.nvm"]
+    # a record pickled by other ECU code is refused before it is used
+    import ecu.nvm as mod
+
+    code, mod.CODE_ID = mod.CODE_ID, "0" * 16
+    try:
+        nvm.save(path, KeyRing(KEY), nvm.Record(core, 2, 49, 0.0))
+    finally:
+        mod.CODE_ID = code
+    with pytest.raises(nvm.NvmError, match="another version of the ECU code"):
+        nvm.load(path, KeyRing(KEY))
 
 
 def test_a_core_of_another_design_is_named():
@@ -119,9 +129,12 @@ def _heartbeat(proc, session: int) -> None:
 
 def test_a_restarted_ecu_resumes_with_its_predecessors_core_in_the_same_plant_session(
         tmp_path):
-    """The process shell: saves while in charge; a new process loads the record and applies
-    it at the plant's heartbeat of the same session (re-synchronised at its first set), a
-    record of another session is discarded; a standby never saves."""
+    """The process shell: saves while in charge; a new process applies the record at once
+    (it must command at once; the plant's heartbeat comes once a second), the heartbeat of
+    the same session confirms it, of another one replaces it by a fresh core; a standby, or
+    an ECU the plant has not yet said it obeys, never saves; a stale record is refused."""
+    import time
+
     from ecu.frames import SensorSet
 
     path = tmp_path / "ecu-state.nvm"
@@ -133,20 +146,23 @@ def test_a_restarted_ecu_resumes_with_its_predecessors_core_in_the_same_plant_se
         s = loop.sample
         assert first.step(SensorSet(900, s.y_meas.copy(), float(s.fuel_applied), 0.0), 0.0)
         first.nvm_tick(1e9)
+        assert first.nvm_saves == 0  # not told it is in charge yet (PLANT_CONTROL)
+        first.in_charge = True
+        first.nvm_tick(2e9)
         assert first.nvm_saves == 1 and path.exists()
-        first.nvm_tick(2e9)  # no new step since: nothing written
+        first.nvm_tick(3e9)  # no new step since: nothing written
         assert first.nvm_saves == 1
     finally:
         cleanup()
     second, cleanup = _process(path)
     try:
-        fresh = second.core
-        assert second._nvm_pending is not None
-        second.nvm_tick(1e9)  # the predecessor's record is not judged yet: not overwritten
+        assert second.nvm_restored["saved_k"] == 900  # applied at once ...
+        assert second.core.supervisor.out.act_detected  # ... the confirmed loss stands
+        second.in_charge = True
+        second.nvm_tick(1e9)  # not confirmed by the plant yet: not overwritten
         assert second.nvm_saves == 0
-        _heartbeat(second, 7)
-        assert second.core is not fresh and second.nvm_restored["saved_k"] == 900
-        assert second.core.supervisor.out.act_detected  # the confirmed loss stands
+        _heartbeat(second, 7)  # the same plant session: confirmed
+        assert second.core.supervisor.out.act_detected and second._nvm_check is None
         resyncs = second.resyncs
         loop.step(218.0)
         s = loop.sample
@@ -156,12 +172,11 @@ def test_a_restarted_ecu_resumes_with_its_predecessors_core_in_the_same_plant_se
         cleanup()
     third, cleanup = _process(path)
     try:
-        fresh = third.core
-        _heartbeat(third, 8)  # another plant session: another run
-        assert third.core is fresh and third.nvm_restored is None
-        third.in_charge = False  # a standby keeps no memory
         s = loop.sample
-        assert third.step(SensorSet(0, s.y_meas.copy(), float(s.fuel_applied), 0.0), 0.0)
+        assert third.step(SensorSet(961, s.y_meas.copy(), float(s.fuel_applied), 0.0), 0.0)
+        _heartbeat(third, 8)  # another plant session: another run -- a fresh core
+        assert not third.core.supervisor.out.act_detected and third.nvm_restored is None
+        third.in_charge = False  # a standby keeps no memory
         third.nvm_tick(1e9)
         assert third.nvm_saves == 0
         assert nvm.load(path, KeyRing(KEY)).last_k == 900  # the record untouched
@@ -169,7 +184,15 @@ def test_a_restarted_ecu_resumes_with_its_predecessors_core_in_the_same_plant_se
         cleanup()
     fourth, cleanup = _process(path, keys=OTHER)  # another key: refused at load
     try:
-        assert fourth._nvm_pending is None
+        assert fourth.nvm_restored is None
+    finally:
+        cleanup()
+    nvm.save(path, KeyRing(KEY), nvm.Record(core, 7, 900, time.time() - 100.0))
+    fifth, cleanup = _process(path)  # saved 100 s ago: an engine that has moved on
+    try:
+        assert fifth.nvm_restored is None
+        with pytest.raises(nvm.NvmError, match="saved 100"):
+            nvm.load(path, KeyRing(KEY), max_age_s=30.0)
     finally:
         cleanup()
 

@@ -294,8 +294,9 @@ def run(args: argparse.Namespace) -> int:
     log_path = out / "bus.log"
     for name in ("bus.log", "ecu.log", "plant.log", "broker.log", NVM_FILE):
         (out / name).unlink(missing_ok=True)
-    for old in (*out.glob("ecu.[0-9]*.log"), *out.glob("plant.[0-9]*.log")):
-        old.unlink()  # an earlier run's restarted processes
+    for old in (*out.glob("ecu.[0-9]*.log"), *out.glob("plant.[0-9]*.log"),
+                *out.glob(f".{NVM_FILE}.*")):
+        old.unlink()  # an earlier run's restarted processes, a memory write cut short
     key_paths, keys = _make_keys(out)
     ecu_death: str | None = None
     ecu_exits: list[int | None] = []  # exit codes of the ECUs --restart-ecu replaced
