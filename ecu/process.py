@@ -97,7 +97,14 @@ from ecu.status import Mode
 from turbojet_shared.bus import Sender
 from turbojet_shared.keys import new_session_id
 from turbojet_shared.model import TS
-from turbojet_shared.realtime import DT, TICK_MODULUS, QuietWatch, Ratekeeper, StopFlag
+from turbojet_shared.realtime import (
+    DT,
+    TICK_MODULUS,
+    QuietWatch,
+    Ratekeeper,
+    RateLimited,
+    StopFlag,
+)
 from turbojet_shared.scenario import Scenario, load_scenario
 from turbojet_shared.timing import UsHistogram
 from turbojet_shared.wire.codec import Parser, Rejection, frame_counts, load_database
@@ -120,19 +127,6 @@ def receive_ids() -> list[int]:
 
 
 
-class _RateLimited:
-    """Log the first ``first`` occurrences of a kind, then every ``every``-th."""
-
-    def __init__(self, first: int = 20, every: int = 1000) -> None:
-        self.first, self.every = first, every
-        self.counts: dict[str, int] = {}
-
-    def __call__(self, key: str) -> bool:
-        n = self.counts.get(key, 0) + 1
-        self.counts[key] = n
-        return n <= self.first or n % self.every == 0
-
-
 class EcuProcess:
     """ECU loop on ``bus`` with ``settings``; :meth:`run` until stopped or the duration ends."""
 
@@ -147,7 +141,7 @@ class EcuProcess:
         self.settings = settings
         self.bus = bus
         self.log = log or structlog.get_logger()
-        self._limited = _RateLimited()
+        self._limited = RateLimited()
         scenario = scenario or load_scenario(settings.scenario)
         cfg = settings.core
         self.core = EcuCore(design_model(cfg, TS), scenario.reference, cfg)

@@ -98,7 +98,14 @@ from plant_sim.frames import (
 )
 from turbojet_shared.bus import Sender
 from turbojet_shared.keys import new_session_id, session_tag
-from turbojet_shared.realtime import DT, TICK_MODULUS, QuietWatch, Ratekeeper, StopFlag
+from turbojet_shared.realtime import (
+    DT,
+    TICK_MODULUS,
+    QuietWatch,
+    Ratekeeper,
+    RateLimited,
+    StopFlag,
+)
 from turbojet_shared.scenario import FaultSchedule, Scenario
 from turbojet_shared.timing import UsHistogram
 from turbojet_shared.wire.codec import (
@@ -279,6 +286,7 @@ class PlantProcess:
         self._next_hb = 0.0
         self._hb_state = HB_INIT
         self._rejects = 0
+        self._limited = RateLimited()  # every rejection's log: bounded
         self._fixes: set[tuple[str, str]] = set()
         self.ecu_seen = False
         self.u = float(loop.core.u_trim)  # fuel applied when no command ever came (the trim)
@@ -307,10 +315,11 @@ class PlantProcess:
     def _on_reject(self, rej: Rejection) -> None:
         if rej.name == "TESTER_DRILL":  # a forged, replayed or corrupted drill: refused
             self.drill_frames_refused += 1
-            self.log.warning("drill_refused", reason=f"frame {rej.reason}", data=rej.data.hex(),
-                             refused_frames=self.drill_frames_refused)
+            if self._limited("drill_refused"):  # (a flood on 0x500 wrote 32 727 lines)
+                self.log.warning("drill_refused", reason=f"frame {rej.reason}",
+                                 data=rej.data.hex(), refused_frames=self.drill_frames_refused)
         self._rejects += 1
-        if self._rejects <= 20 or self._rejects % 1000 == 0:
+        if self._limited("frame_rejected"):
             self.log.warning("frame_rejected", message=rej.name, reason=rej.reason,
                              data=rej.data.hex(), rejected=self._rejects)
 
@@ -413,7 +422,7 @@ class PlantProcess:
             self.announce(now)
             if verdict is Verdict.ADMIT:
                 return frame
-            if self.session_refused <= 20 or self.session_refused % 1000 == 0:
+            if self._limited("command_refused"):
                 self.log.warning("command_refused", reason=verdict.name.lower(),
                                  tag=int(frame.signals["SessionTag"]),
                                  in_charge=self.control.in_charge, k=self.loop.k,
@@ -478,7 +487,7 @@ class PlantProcess:
                       "reason": res.reason, "armed": d.armed, "k": self.loop.k}
         if res.result is Result.ACCEPTED:
             self.log.info("drill", **fields)
-        else:
+        elif self._limited("drill_refused"):
             self.log.warning("drill_refused", **fields)
 
     def tick_age(self, tick: int) -> int:
@@ -501,7 +510,7 @@ class PlantProcess:
         if 0 <= age <= self.cmd_deadline_periods and (held is None or age <= held):
             return False
         self.late_commands += 1
-        if self.late_commands <= 20 or self.late_commands % 1000 == 0:
+        if self._limited("command_late"):
             self.log.warning("command_late", tick=int(tick), k=self.loop.k, age_periods=age,
                              deadline_periods=self.cmd_deadline_periods,
                              late_commands=self.late_commands)

@@ -199,3 +199,33 @@ def test_plant_flags_stale_fuel_commands_when_no_ecu_answers():
         err = proc.communicate(timeout=10)[1]
     assert len(flags) == 20 and flags[-1] == 1, flags
     assert '"fuel_cmd_stale"' in err
+
+
+def test_a_flood_of_forged_drills_leaves_the_plant_log_bounded():
+    """realtime_faults.py's CRC-valid flood on 0x500 (valid CRC and counter, no drill key's
+    MAC): 30 000 frames wrote 32 727 ``drill_refused`` lines into plant.log. Every rejection's
+    log is rate-limited (the first 20, then every 1000th); the counts stay whole."""
+    import structlog
+
+    from plant_sim.process import PlantLoop, PlantProcess
+    from turbojet_shared.bus import open_bus
+    from turbojet_shared.scenario import load_scenario
+    from turbojet_shared.wire.codec import Packer
+    from turbojet_shared.wire.secoc import KeyRing
+
+    bus, cleanup = open_bus("virtual")
+    try:
+        sc = load_scenario("nominal")
+        proc = PlantProcess(PlantLoop(sc, sc.seed), bus=bus, mode="realtime",
+                            keys=KeyRing(bytes(range(16)), bytes(range(1, 17))))
+        forged = Packer()  # CRC and counter right, the trailer zero
+        with structlog.testing.capture_logs() as logs:
+            for _ in range(5000):
+                proc.receive(forged.pack("TESTER_DRILL", {"Command": 1, "Target": 0, "Kind": 0,
+                                                          "Magnitude": 0.0}), 0.0)
+        assert proc.drill_frames_refused == 5000
+        kinds = [e["event"] for e in logs]
+        assert kinds.count("drill_refused") == 20 + 5
+        assert kinds.count("frame_rejected") == 20 + 5
+    finally:
+        cleanup()

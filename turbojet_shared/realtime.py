@@ -27,6 +27,7 @@ __all__ = [
     "DT",
     "TICK_MODULUS",
     "QuietWatch",
+    "RateLimited",
     "Ratekeeper",
     "StopFlag",
     "TickUnwrapper",
@@ -202,6 +203,20 @@ class StopFlag:
 
 
 TICK_MODULUS = 65536
+
+
+class RateLimited:
+    """Whether to log an occurrence of a kind: the first ``first`` of each, then every
+    ``every``-th -- a flood of rejections leaves a bounded log (the counts are kept)."""
+
+    def __init__(self, first: int = 20, every: int = 1000) -> None:
+        self.first, self.every = first, every
+        self.counts: dict[str, int] = {}
+
+    def __call__(self, key: str) -> bool:
+        n = self.counts.get(key, 0) + 1
+        self.counts[key] = n
+        return n <= self.first or n % self.every == 0
 
 
 class TickUnwrapper:
