@@ -223,6 +223,15 @@ def _spawn(cmd: list[str], log_path: Path) -> subprocess.Popen:
         log.close()
 
 
+def _restart_due(what: str, proc: subprocess.Popen, exits: list, delay_s: float) -> float:
+    """``proc`` (the ECU or the plant) died: its exit code onto ``exits``, one line, and
+    when its successor is due (monotonic s); the successor's log is ``<what>.N.log``."""
+    exits.append(proc.returncode)
+    print(f"turbojet run: the {what} exited (exit code {proc.returncode}); restarting it in "
+          f"{delay_s:g} s ({what.lower()}.{len(exits)}.log)", file=sys.stderr, flush=True)
+    return time.monotonic() + delay_s
+
+
 def _stop(proc: subprocess.Popen | None, timeout: float = 5.0) -> int | None:
     """SIGTERM, wait, SIGKILL if it does not go. Returns the exit code."""
     if proc is None:
@@ -395,11 +404,8 @@ def run(args: argparse.Namespace) -> int:
                     if plant.returncode in (0, 2) or args.restart_plant is None or \
                             len(plant_exits) >= MAX_PLANT_RESTARTS or ecu_death is not None:
                         break
-                    plant_exits.append(plant.returncode)
-                    plant_restart_at = now + args.restart_plant
-                    print(f"turbojet run: the plant exited (exit code {plant.returncode}); "
-                          f"restarting it in {args.restart_plant:g} s "
-                          f"(plant.{len(plant_exits)}.log)", file=sys.stderr, flush=True)
+                    plant_restart_at = _restart_due("plant", plant, plant_exits,
+                                                    args.restart_plant)
                 if plant_restart_at is not None and now >= plant_restart_at:
                     # resume at the sample the run has reached (realtime: its clock went on)
                     k = 0 if watch.last_k is None else watch.last_k + 1
@@ -426,11 +432,7 @@ def run(args: argparse.Namespace) -> int:
                 now = time.monotonic()
                 if restart_at is None and ecu.poll() is not None and \
                         args.restart_ecu is not None and len(ecu_exits) < MAX_ECU_RESTARTS:
-                    ecu_exits.append(ecu.returncode)
-                    restart_at = now + args.restart_ecu
-                    print(f"turbojet run: the ECU exited (exit code {ecu.returncode}); "
-                          f"restarting it in {args.restart_ecu:g} s "
-                          f"(ecu.{len(ecu_exits)}.log)", file=sys.stderr, flush=True)
+                    restart_at = _restart_due("ECU", ecu, ecu_exits, args.restart_ecu)
                 if restart_at is not None and now >= restart_at:
                     ecu = _spawn(ecu_cmd, out / f"ecu.{len(ecu_exits)}.log")
                     watch.ecu_session, watch.state[ECU_HB] = None, None  # the new one's
