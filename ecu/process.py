@@ -13,7 +13,8 @@ anything else looks at it. A plant restart is recognised from the authenticated 
 next set: a plant resuming the run -- its Tick ahead of the last step, ``plant_resumed`` -- is
 a gap to the core, which keeps its decisions and learned health and re-synchronises; a new run
 -- the Tick went back -- gets a fresh core, ``plant_new_run``), never from a Tick jump. A
-sensor set whose Tick is not ahead of the last step, or further ahead than the time since then allows (``Tick window``: 10 + 2 x elapsed/10 ms), is
+sensor set whose Tick is not ahead of the last step, or further ahead than the time since then
+allows (``Tick window``: 10 + 2 x elapsed/10 ms), is
 rejected (``stale``): a spoofed or replayed Tick can neither reset the core nor move it. The
 elapsed time is the plant's own, from the authenticated freshness values of the sets (so a
 backlog arriving at once after a delay on the bus is not refused), else the receive times.
@@ -288,6 +289,11 @@ class EcuProcess:
         if self.last_k is None:
             if self._before_restart is not None:  # a restarted plant's first set
                 return self._join_plant(tick, now, fv)
+            base = None if self.nvm_restored is None else self.nvm_restored["saved_k"]
+            if base is not None:  # a restored core: its run's k, past any Tick wrap
+                d = (int(tick) - base) % TICK_MODULUS
+                if d < TICK_MODULUS // 2:
+                    return base + d
             return int(tick) % TICK_MODULUS
         d = (int(tick) - self.last_tick) % TICK_MODULUS
         if 0 < d <= self._allowed_jump(now, fv):

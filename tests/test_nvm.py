@@ -187,6 +187,17 @@ def test_a_restarted_ecu_resumes_with_its_predecessors_core_in_the_same_plant_se
         assert fourth.nvm_restored is None
     finally:
         cleanup()
+    # a run past the Tick's wrap (k > 65 535): the restored core goes on at its run's k
+    nvm.save(path, KeyRing(KEY), nvm.Record(core, 7, 70_000, time.time()))
+    sixth, cleanup = _process(path)
+    try:
+        _heartbeat(sixth, 7)
+        s = loop.sample
+        assert sixth.step(SensorSet(70_010 % 65_536, s.y_meas.copy(), float(s.fuel_applied),
+                                    0.0), 0.0)
+        assert sixth.last_k == 70_010
+    finally:
+        cleanup()
     nvm.save(path, KeyRing(KEY), nvm.Record(core, 7, 900, time.time() - 100.0))
     fifth, cleanup = _process(path)  # saved 100 s ago: an engine that has moved on
     try:
