@@ -421,6 +421,10 @@ class EcuProcess:
         self.mode = None
         self.restarts += 1
 
+    def _fresh_core(self) -> EcuCore:
+        """A new core of this ECU's design (its model, reference and configuration)."""
+        return EcuCore(self.core.model, self.core.reference, self.settings.core)
+
     def _join_plant(self, tick: int, now: float, fv: int | None) -> int:
         """The first set of a restarted plant: its sample index k. A plant that resumes the
         run (``plant_sim --start-tick``: its Tick ahead of the last one stepped by no more
@@ -436,7 +440,7 @@ class EcuProcess:
             self.last_k = last_k  # the gap (and its resync) is counted from here
             self._resumed = True
             return last_k + d
-        self.core = EcuCore(self.core.model, self.core.reference, self.settings.core)
+        self.core = self._fresh_core()
         self.log.info("plant_new_run", tick=int(tick), last_k=last_k)
         return int(tick) % TICK_MODULUS
 
@@ -468,8 +472,7 @@ class EcuProcess:
         if saved == session:
             self.log.info("nvm_confirmed", session=session)
             return
-        cfg = self.settings.core
-        self.core = EcuCore(self.core.model, self.core.reference, cfg)
+        self.core = self._fresh_core()
         if self.last_k is not None:
             self.core.resync()
             self.resyncs += 1
@@ -591,8 +594,7 @@ class EcuProcess:
         starts (first calls into numpy, LAPACK and every nominal code path are slow: one took
         13 ms at the 9th live step); the live core is untouched. Returns the seconds spent."""
         t0 = time.perf_counter()
-        cfg = self.settings.core
-        core = EcuCore(self.core.model, self.core.reference, cfg)
+        core = self._fresh_core()
         y = np.array(self.core.model.y0, dtype=float)
         u = float(self.core.model.u0)
         for k in range(ticks):

@@ -285,7 +285,6 @@ class PlantProcess:
         self._started = time.monotonic()
         self._next_hb = 0.0
         self._hb_state = HB_INIT
-        self._rejects = 0
         self._limited = RateLimited()  # every rejection's log: bounded
         self._fixes: set[tuple[str, str]] = set()
         self.ecu_seen = False
@@ -318,10 +317,9 @@ class PlantProcess:
             if self._limited("drill_refused"):  # (a flood on 0x500 wrote 32 727 lines)
                 self.log.warning("drill_refused", reason=f"frame {rej.reason}",
                                  data=rej.data.hex(), refused_frames=self.drill_frames_refused)
-        self._rejects += 1
         if self._limited("frame_rejected"):
             self.log.warning("frame_rejected", message=rej.name, reason=rej.reason,
-                             data=rej.data.hex(), rejected=self._rejects)
+                             data=rej.data.hex(), rejected=self._limited.counts["frame_rejected"])
 
     def _on_fix(self, message: str, signal: str, value: float) -> None:
         if (message, signal) not in self._fixes:
@@ -624,14 +622,32 @@ class PlantProcess:
                 self.receive(msg, time.monotonic())
         return self.ecu_seen
 
+    def _start_loop(self) -> int | None:
+        """The run's first sample (a resumed run's at ``start_k``) and the valve where it
+        stands; an exit code instead when there is nothing to run: 0 the resume is past the
+        run's end, 2 no steady state to resume at."""
+        loop = self.loop
+        if self.ticks is not None and loop.start_k >= self.ticks:
+            self.log.warning("resume_too_late", start_k=loop.start_k, ticks=self.ticks)
+            return 0
+        try:
+            loop.start()
+        except ValueError as exc:  # (ClmError is one)
+            self.log.error("resume_failed", start_k=loop.start_k, reason=str(exc))
+            return 2
+        if loop.start_k:
+            self.log.info("resumed", start_k=loop.start_k)
+        self.u = float(loop.sample.fuel_applied)  # a resumed plant's valve: where it stands
+        return None
+
     def _run_lockstep(self, stop: StopFlag) -> int:
         self.heartbeat(time.monotonic(), HB_INIT, force=True)
         if not self._wait_for_ecu(stop):
             return 0 if stop.set else 3
         self.heartbeat(time.monotonic(), HB_RUNNING, force=True)
         loop, bus = self.loop, self.bus
-        loop.start()
-        self.u = float(loop.sample.fuel_applied)  # a resumed plant's valve: where it stands
+        if (rc := self._start_loop()) is not None:
+            return rc
         n = self.ticks
         while not stop.set:
             self.publish(time.monotonic())
@@ -699,17 +715,8 @@ class PlantProcess:
         self.last_cmd_t = time.monotonic()
         if self.start_at is not None and loop.start_k:  # the run went on while we started
             loop.start_k += max(0, round((time.time() - self.start_at) / DT))
-            if self.ticks is not None and loop.start_k >= self.ticks:
-                self.log.warning("resume_too_late", start_k=loop.start_k, ticks=self.ticks)
-                return 0
-        try:
-            loop.start()
-        except ValueError as exc:  # no steady state to resume at (ClmError is one)
-            self.log.error("resume_failed", start_k=loop.start_k, reason=str(exc))
-            return 2
-        if loop.start_k:
-            self.log.info("resumed", start_k=loop.start_k)
-        self.u = float(loop.sample.fuel_applied)  # a resumed plant's valve: where it stands
+        if (rc := self._start_loop()) is not None:
+            return rc
         self.publish(time.monotonic(), defer=True)
         n = self.ticks
         reported = 0
