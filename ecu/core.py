@@ -248,6 +248,8 @@ class EcuCore:
         self._lagged = np.flatnonzero(taus > 0.0)
         self._lag_a = np.array([first_order_coefficient(model.ts, tau) for tau in taus])
         self._s_pred = np.zeros(model.p)  # the model's prediction of the lagging readings
+        self._held = np.zeros(model.p)  # what the lags held back last tick (y_hat - s_hat)
+        self._s_rebase = False  # the estimates were re-based: s_hat keeps what is held back
         self._kappa = config.dynamics.completion_error
         self._consider = (config.glr.health_uncertainty
                           if self.components is not None and self._own_estimators else 0.0)
@@ -305,6 +307,8 @@ class EcuCore:
         self._beta_hold: float | None = None  # the loss in use before the gap, held meanwhile
         self._retrack_left = 0  # ticks after a hold-off in which a loss decided re-tracks
         self._retrack_now = False
+        self._rebase_pending = False  # a sensor decided just after a hold-off: re-base (step)
+        self._rebase_now = False
         self._commanded = True  # this tick's fuel answers our commands
         self._t_start: float | None = None  # sample time of the core's first step
         self._t_age = 0.0  # this tick's time since then (what the health learning counts)
@@ -344,9 +348,10 @@ class EcuCore:
         if resync:  # the histories of the last interval's fuel, before prepare uses them
             self._resync_inputs(u_applied)
         y_use = self.prepare(y, t, u_applied, commanded)
-        if resync:
-            self._resync_estimators()
-            self._resync_pending = False
+        self._rebase_now = self._rebase_pending and not resync
+        if resync or self._rebase_now:
+            self._resync_estimators("resync" if resync else "rebase")
+            self._resync_pending = self._rebase_pending = False
         if refuted:  # control resumes bumpless (after prepare: the tick's events and fuel)
             self._resume_after_flameout(t)
         if self.schedule.scheduled:
@@ -470,6 +475,13 @@ class EcuCore:
             t == "actuator" for _, t in dec.events)
         if dec.accept_glr >= 0:
             self._accept_glr(dec.accept_glr)
+            # a bias found or cleared as a hold-off ends was there (or gone) through it: the
+            # estimators' states took it in for seconds, which the GLR's correction over its
+            # window of L ticks does not undo (its onset is older than the window): they are
+            # set from the corrected measurement again at the next step (seed 102 of the
+            # generated `mixed` profile: a P2 bias found at the end of a 3.8 s hold-off, the
+            # filter's residual then named T4 0.06 s later)
+            self._rebase_pending = self._retrack_left > 0
         if health is not None and ("fault_detected", "actuator") in dec.events:
             health.rollback()  # what the baseline absorbed of the loss before it was found
         if self._was_transient and not dec.act_transient:
@@ -529,7 +541,8 @@ class EcuCore:
                                             1.0 - beta_now, self._healthy())
         # reconfiguration (Eq. 29, 34): beta_hat only once the supervisor confirmed it
         beta_c = beta_now if ftc else 0.0
-        if self._resync_now or self._retrack_now or (not self._commanded and self._k > 0):
+        if (self._resync_now or self._retrack_now or self._rebase_now
+                or (not self._commanded and self._k > 0)):
             # bumpless: after a gap, and while the valve applies the plant's own fuel (hold,
             # fail-safe), the speed loop's integrator tracks the fuel applied (not at the
             # first step: nothing has been integrated yet, the controller starts at the trim
@@ -627,24 +640,34 @@ class EcuCore:
             x[rest] = np.linalg.solve(a, phi[np.ix_(rest, m)] @ x[m] + gamma[rest] * du)
         return x
 
-    def _resync_estimators(self) -> None:
+    def _resync_estimators(self, event: str = "resync") -> None:
         """Phase 1b of a re-synchronising step (after :meth:`prepare`, before the
         estimators' steps): each estimator's state from this tick's measurement, in the frame
-        its step moves from (``dx0``: the frame's shift this tick)."""
-        self.status.events.append(("resync", "estimators"))
+        its step moves from (``dx0``: the frame's shift this tick). ``event``: "resync" (after
+        a gap) or "rebase" (a sensor decided as a hold-off ended: the states again, with the
+        new compensation)."""
+        self.status.events.append((event, "estimators"))
         sched = self.schedule
         dx0 = sched.dx0 if sched.scheduled else 0.0
         dy0 = sched.dy0 if sched.scheduled else 0.0
         du = self._du_eff
-        self.actuator_fd.resync(self._resync_state(self._y_fd, du) - dx0)
-        self.rkf.resync(self._resync_state(self._y_glr, du) - dx0)
+        keep = event == "rebase"
+        self.actuator_fd.resync(self._resync_state(self._y_fd, du) - dx0, keep)
+        self.rkf.resync(self._resync_state(self._y_glr, du) - dx0, keep)
         self.glr.restart()
         tau = self.pam.tau_hat * self._y0
         xf = np.where(np.isfinite(self._y_dev), self._y_dev, 0.0)
-        self.pam.resync(self._resync_state(self._y_dev - tau, du) - dx0, xf - dy0, du)
+        self.pam.resync(self._resync_state(self._y_dev - tau, du) - dx0, xf - dy0, du, keep)
         # this tick's lag completion ran on the old estimate (as a steady start: nothing held
-        # back); the next one starts steady again, from the re-synchronised prediction
-        self._s_started = False
+        # back); the next one starts steady again, from the re-synchronised prediction. Not at
+        # a rebase: what the lag holds back is the engine's transient, which the new estimate
+        # does not change -- a steady start there put the held-back 18 degC of a recovery back
+        # on T4, and the lagged image kept as it was turned the estimate's jump into one of the
+        # completed reading; both were named a T4 bias (generated seed 102)
+        if event == "resync":
+            self._s_started = False
+        else:
+            self._s_rebase = True
 
     def _track_applied(self, rpm_fb: float, rpm_ref: float, beta: float) -> None:
         """The speed loop bumpless at the fuel the valve applied: its next command, with this
@@ -888,11 +911,15 @@ class EcuCore:
             # the engine the lag would hold back
             self._s_pred[lag] = yh[lag]
             self._s_started = True
+        elif self._s_rebase:  # the estimate moved, not the engine: the lag holds what it held
+            self._s_pred[lag] = yh[lag] - self._held[lag]
         else:
             self._s_pred[lag] = a * self._s_pred[lag] + (1.0 - a) * yh[lag]
+        self._s_rebase = False
         out = self._y_lag
         out[:] = y
         held = yh[lag] - self._s_pred[lag]
+        self._held[lag] = held
         out[lag] += held
         if self._own_estimators and (self._kappa > 0.0 or self._slow_var.any()):
             # the completion is the model's: trust it to kappa of what it adds, held at its
@@ -971,7 +998,12 @@ class EcuCore:
         self.rkf.x -= mu * self.glr.state_signature(i + 1)
         self.glr.restart()
         if self.refine:
-            if abs(self.mu_acc[i]) >= self.config.supervisor.bias_floor:
+            # refined while it could be named: at the floor, or -- a sensor named now -- down
+            # to the supervisor's hysteresis level (a clear accepted at 0.11 % of a 2.15 % bias
+            # stopped refining below the floor and named P2 for the rest of the run: seed 102)
+            sv = self.supervisor
+            level = sv.bias_floor * (sv.floor_hysteresis if sv.out.sensor_faulty[i] else 1.0)
+            if abs(self.mu_acc[i]) >= level:
                 self.glr.start_refinement(i)
             else:
                 self.glr.stop_refinement(i)

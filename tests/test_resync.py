@@ -90,6 +90,26 @@ def test_a_lagging_thermocouple_is_waited_for():
     assert r["alarms"] == [] and r["failed"] == set()
 
 
+def test_a_bias_that_began_in_the_gap_is_found_and_cleared_alone():
+    """Generated seed 102 (mixed: a worn CLM, a 0.78 s thermocouple, a 30 ms fuel lag; a
+    -2.15 % P2 bias from 7.40 s to 12.5 s): the core stalls 6.48-7.44 s, so the bias begins
+    unseen and is there through the whole hold-off (3.8 s: the reference ramps down). It is
+    found as the hold-off ends -- and nothing else: the estimators had taken the bias in for
+    seconds, beyond what the GLR's correction over its window undoes, and their residual named
+    T4 0.06 s later (then the lag completion's jump at the re-base did); they are set from the
+    corrected measurement again, the lag holding back what it held. The bias clears at
+    12.5 s: the clear is accepted at 0.11 % and refined on to nothing (it stopped refining
+    below the floor and named P2 for the rest of the run)."""
+    from turbojet.scengen import random_scenario
+
+    sc = random_scenario(102, duration_s=30.0, profile="mixed")
+    assert [(f.target, f.onset_s) for f in sc.faults] == [("P2", 7.4), ("P2", 12.5)]
+    r = _stall(sc, 6.48, 0.96, resync=True, duration_s=14.0, plant=PlantOptions(model="clm"))
+    assert [(e, t) for _, e, t in r["alarms"]] == [("fault_detected", "P2")]
+    assert "rebase" in r["events"] and r["failed"] == set()
+    assert r["events"].index("fault_cleared") > r["events"].index("rebase")
+
+
 def test_a_fault_found_before_the_gap_stands_after_it():
     """paper-actuator: the 50 % loss of 7 s is known when the core stalls at 10 s; after the
     re-synchronisation it is still the loss in use -- not re-detected, no other alarm."""
