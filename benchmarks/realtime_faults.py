@@ -70,10 +70,11 @@ FAULTS = {"none": 0.0, "stop0.5": 0.5, "stop3": 3.0, "second": 6.0, "kill9": 0.0
 FLOOD_PHASES = ("0x200", "0x500", "listened")
 
 
-def _find(out: Path, module: str, timeout: float) -> int | None:
-    """The pid of ``python -m module`` started for the rig writing ``out``."""
+def _find(out: Path, module: str, timeout: float, rig: subprocess.Popen) -> int | None:
+    """The pid of ``python -m module`` started for the rig writing ``out`` (None when the rig
+    has exited first: a bad scenario must not hold the benchmark for the timeout)."""
     end = time.monotonic() + timeout
-    while time.monotonic() < end:
+    while time.monotonic() < end and rig.poll() is None:
         for d in Path("/proc").iterdir():
             if not d.name.isdigit():
                 continue
@@ -161,8 +162,8 @@ def one_run(scenario: str, fault: str, duration: float, at: float, out: Path,
     second = None
     flood: dict = {}
     try:
-        ecu = _find(out, "ecu", 120.0)
-        plant = _find(out, "plant_sim", 120.0)
+        ecu = _find(out, "ecu", 120.0, rig)
+        plant = _find(out, "plant_sim", 120.0, rig)
         if ecu is not None and plant is not None and fault == "flood":
             time.sleep(at)
             stopped_at = time.monotonic()

@@ -44,6 +44,9 @@ _UPPER_LOOPS = (Limiter.ACCEL, Limiter.OVERSPEED, Limiter.T4, Limiter.ACCOMMODAT
 #: or cleared) re-solves the speed loop's integrator for the fuel applied (s): a loss present
 #: at the resync is decided as the hold-off ends (act_confirm ticks)
 RETRACK_AFTER_S = 0.2
+#: the change of the loss in use, as a hold-off lets the held one go, that re-solves the speed
+#: loop's integrator for the applied fuel (below it the loop absorbs the change itself)
+RELEASE_RETRACK_BETA = 0.01
 
 __all__ = ["EcuCore", "Estimators", "design_model", "make_estimators", "make_failure",
            "with_design_values"]
@@ -308,6 +311,8 @@ class EcuCore:
         self._retrack_left = 0  # ticks after a hold-off in which a loss decided re-tracks
         self._retrack_now = False
         self._rebase_pending = False  # a sensor decided just after a hold-off: re-base (step)
+        self._bias_was = np.zeros(model.p)  # the compensation before this tick's decisions
+        self._rebase_mask = np.zeros(model.p, dtype=bool)  # the sensors a rebase concerns
         self._rebase_now = False
         self._commanded = True  # this tick's fuel answers our commands
         self._t_start: float | None = None  # sample time of the core's first step
@@ -347,11 +352,15 @@ class EcuCore:
         resync = self._resync_now = self._resync_pending
         if resync:  # the histories of the last interval's fuel, before prepare uses them
             self._resync_inputs(u_applied)
-        y_use = self.prepare(y, t, u_applied, commanded)
         self._rebase_now = self._rebase_pending and not resync
-        if resync or self._rebase_now:
-            self._resync_estimators("resync" if resync else "rebase")
-            self._resync_pending = self._rebase_pending = False
+        if resync or self._rebase_now:  # before prepare: the robust KF's input carries it
+            self._restart_refinement(fold=resync)
+        y_use = self.prepare(y, t, u_applied, commanded)
+        if resync:
+            self._resync_estimators()
+        elif self._rebase_now:
+            self._rebase_estimators()
+        self._resync_pending = self._rebase_pending = False
         if refuted:  # control resumes bumpless (after prepare: the tick's events and fuel)
             self._resume_after_flameout(t)
         if self.schedule.scheduled:
@@ -448,6 +457,7 @@ class EcuCore:
         # -- supervisor
         beta_hat = self.actuator_fd.beta_hat
         settling = self.settling
+        released = False  # the hold-off ends this tick (the held loss is let go)
         if settling:
             self._resync_cap -= 1
             if not (sched.scheduled
@@ -455,6 +465,7 @@ class EcuCore:
                 self._resync_hold -= 1
             if not self.settling:
                 st.events.append(("resync_settled", "supervisor"))
+                released = True
                 self._retrack_left = round(RETRACK_AFTER_S / self.model.ts)
         elif self._retrack_left > 0:
             self._retrack_left -= 1
@@ -475,13 +486,6 @@ class EcuCore:
             t == "actuator" for _, t in dec.events)
         if dec.accept_glr >= 0:
             self._accept_glr(dec.accept_glr)
-            # a bias found or cleared as a hold-off ends was there (or gone) through it: the
-            # estimators' states took it in for seconds, which the GLR's correction over its
-            # window of L ticks does not undo (its onset is older than the window): they are
-            # set from the corrected measurement again at the next step (seed 102 of the
-            # generated `mixed` profile: a P2 bias found at the end of a 3.8 s hold-off, the
-            # filter's residual then named T4 0.06 s later)
-            self._rebase_pending = self._retrack_left > 0
         if health is not None and ("fault_detected", "actuator") in dec.events:
             health.rollback()  # what the baseline absorbed of the loss before it was found
         if self._was_transient and not dec.act_transient:
@@ -490,6 +494,8 @@ class EcuCore:
             self.pam.reset_tau(~dec.sensor_faulty)
             self.glr.restart()
         self._was_transient = dec.act_transient
+        if settling or self._retrack_left > 0:  # a filter re-converging is no evidence about
+            self._restart_refinement(fold=False)  # an accepted bias (nor just after: above)
         if self.refine:
             np.add(self.mu_acc, self.glr.residual(self._delta), out=self.mu_ref)
         else:
@@ -518,10 +524,22 @@ class EcuCore:
             glr_biased = np.abs(self.mu_acc) >= self.config.supervisor.bias_floor
             self.pam.hold_bias(dec.sensor_faulty & ~self.failure.failed & ~self._pam_moving
                                & glr_biased)
+        np.copyto(self._bias_was, self._bias_sel)
         if self.config.sensor_fd == "glr":
             self._bias_sel[:] = self.mu_ref
         else:
             np.multiply(self.pam.tau_hat, dec.sensor_faulty, out=self._bias_sel)
+        # a bias found or cleared as a hold-off ends was there (or gone) through it: the
+        # estimators' states took it in for seconds, which the GLR's correction over its window
+        # of L ticks does not undo (its onset is older than the window), and the compensation's
+        # step moved their predictions at once (the T4 completion by 9 degC in one tick): any
+        # step of the compensation then sets them from the corrected measurement again at the
+        # next step, before they see it (seed 102 of the generated `mixed` profile: a P2 bias
+        # found at the end of a 3.8 s hold-off, the filter's residual named T4 0.06 s later)
+        if self._retrack_left > 0:
+            np.greater_equal(np.abs(self._bias_sel - self._bias_was),
+                             self.config.supervisor.bias_floor, out=self._rebase_mask)
+            self._rebase_pending = bool(self._rebase_mask.any())
         # -- reconstruction (Eq. 57 / 64) and control
         np.multiply(self._bias_sel, y0, out=st.y_corrected)
         np.subtract(y, st.y_corrected, out=st.y_corrected)
@@ -541,6 +559,12 @@ class EcuCore:
                                             1.0 - beta_now, self._healthy())
         # reconfiguration (Eq. 29, 34): beta_hat only once the supervisor confirmed it
         beta_c = beta_now if ftc else 0.0
+        # the loss in use moves when the hold-off lets the held one go (a loss that ramped on
+        # through the gap: 0.10 -> 0.20, the command 82 -> 94 g/s at once and 570 rpm over the
+        # reference, generated seed 2011): the integrator is solved for the applied fuel again
+        if (released and self._beta_hold is not None
+                and abs(beta_now - self._beta_hold) > RELEASE_RETRACK_BETA):
+            self._retrack_now = True
         if (self._resync_now or self._retrack_now or self._rebase_now
                 or (not self._commanded and self._k > 0)):
             # bumpless: after a gap, and while the valve applies the plant's own fuel (hold,
@@ -622,6 +646,26 @@ class EcuCore:
                                   / self.model.ts)  # (95 % in three time constants)
         self._resync_cap = round(sv.resync_max_s / self.model.ts)
 
+    def _restart_refinement(self, fold: bool) -> None:
+        """Each refining sensor's refinement starts again (``fold``: its refined bias becomes
+        the accepted one first). The refinement's signature is the filter's response to the
+        bias since its acceptance, which a state set anew from the measurement (a resync, a
+        rebase) no longer carries, and a filter re-converging through a hold-off is no
+        evidence about a bias: continued across a resync, the least squares took the recovery
+        for the bias (seed 102: a -2.15 % P2 bias refined to -4.5 % through a 5 s hold-off;
+        restarted at the resync but run through it, to -7.4 %). So a resync folds what was
+        refined before the gap, and the refinement restarts every tick of the hold-off and of
+        the ``RETRACK_AFTER_S`` after it, where the compensation moves by the GLR's decisions
+        only (restarted at the hold-off's end, its first one-tick estimates of a filter still
+        re-converging stepped the compensation by 0.2 % and more: seed 2011 named T4)."""
+        if not self.refine or not self.glr.refining.any():
+            return
+        if fold:
+            self.mu_acc += self.glr.residual(self._delta)
+        for i in np.flatnonzero(self.glr.refining):
+            self.glr.start_refinement(int(i))
+        self.mu_ref[:] = self.mu_acc
+
     def _resync_state(self, y_dev: NDArray[np.float64], du: float) -> NDArray[np.float64]:
         """The state deviation (n,) in this tick's frame that the samples used, ``y_dev``
         (deviation, corrected for an estimator's biases), and the fuel deviation ``du`` make
@@ -640,34 +684,43 @@ class EcuCore:
             x[rest] = np.linalg.solve(a, phi[np.ix_(rest, m)] @ x[m] + gamma[rest] * du)
         return x
 
-    def _resync_estimators(self, event: str = "resync") -> None:
+    def _resync_estimators(self) -> None:
         """Phase 1b of a re-synchronising step (after :meth:`prepare`, before the
         estimators' steps): each estimator's state from this tick's measurement, in the frame
-        its step moves from (``dx0``: the frame's shift this tick). ``event``: "resync" (after
-        a gap) or "rebase" (a sensor decided as a hold-off ended: the states again, with the
-        new compensation)."""
-        self.status.events.append((event, "estimators"))
+        its step moves from (``dx0``: the frame's shift this tick)."""
+        self.status.events.append(("resync", "estimators"))
         sched = self.schedule
         dx0 = sched.dx0 if sched.scheduled else 0.0
         dy0 = sched.dy0 if sched.scheduled else 0.0
         du = self._du_eff
-        keep = event == "rebase"
-        self.actuator_fd.resync(self._resync_state(self._y_fd, du) - dx0, keep)
-        self.rkf.resync(self._resync_state(self._y_glr, du) - dx0, keep)
+        self.actuator_fd.resync(self._resync_state(self._y_fd, du) - dx0)
+        self.rkf.resync(self._resync_state(self._y_glr, du) - dx0)
         self.glr.restart()
         tau = self.pam.tau_hat * self._y0
         xf = np.where(np.isfinite(self._y_dev), self._y_dev, 0.0)
-        self.pam.resync(self._resync_state(self._y_dev - tau, du) - dx0, xf - dy0, du, keep)
+        self.pam.resync(self._resync_state(self._y_dev - tau, du) - dx0, xf - dy0, du)
         # this tick's lag completion ran on the old estimate (as a steady start: nothing held
-        # back); the next one starts steady again, from the re-synchronised prediction. Not at
-        # a rebase: what the lag holds back is the engine's transient, which the new estimate
-        # does not change -- a steady start there put the held-back 18 degC of a recovery back
-        # on T4, and the lagged image kept as it was turned the estimate's jump into one of the
-        # completed reading; both were named a T4 bias (generated seed 102)
-        if event == "resync":
-            self._s_started = False
-        else:
-            self._s_rebase = True
+        # back); the next one starts steady again, from the re-synchronised prediction
+        self._s_started = False
+
+    def _rebase_estimators(self) -> None:
+        """Phase 1b of a step after a step of the compensation just after a hold-off
+        (``_rebase_pending``, docs/fd.md "A step of the compensation as the hold-off ends"):
+        the states the changed sensors measure, in each estimator, from this tick's corrected
+        measurement (as :meth:`_resync_estimators` sets them); every other state, the
+        covariances and the lag completion as they are -- set wholly from the measurement, an
+        on-board model a few degrees off the engine relaxed T4 by 7 degC within 3 ticks and
+        named it; the completion restarted put back what the lag held (18 degC)."""
+        self.status.events.append(("rebase", "estimators"))
+        dx0 = self.schedule.dx0 if self.schedule.scheduled else 0.0
+        du = self._du_eff
+        m = self._sel[self._rebase_mask]
+        tau = self.pam.tau_hat * self._y0
+        for y_dev, x in ((self._y_fd, self.actuator_fd.x_hat), (self._y_glr, self.rkf.x),
+                         (self._y_dev - tau, self.pam.z[:self.model.n])):
+            x[m] = (self._resync_state(y_dev, du) - dx0)[m]
+        self.glr.restart()
+        self._s_rebase = True  # the prediction moved, not the engine
 
     def _track_applied(self, rpm_fb: float, rpm_ref: float, beta: float) -> None:
         """The speed loop bumpless at the fuel the valve applied: its next command, with this
@@ -1009,6 +1062,10 @@ class EcuCore:
                 self.glr.stop_refinement(i)
         if not self.supervisor.out.act_detected:
             self.actuator_fd.reset_beta()
+            # the prediction jumps with the estimate, the engine does not: a lag completion
+            # holds back what it held (a beta_hat gone to -5.6 % through a hold-off, reset
+            # here, dropped the completed T4 by 7 degC and named it: seed 102)
+            self._s_rebase = True
 
     def _fill_status(self, st: EcuStatus, dec, u: float) -> None:
         st.fuel_cmd = u

@@ -90,23 +90,31 @@ def test_a_lagging_thermocouple_is_waited_for():
     assert r["alarms"] == [] and r["failed"] == set()
 
 
-def test_a_bias_that_began_in_the_gap_is_found_and_cleared_alone():
+@pytest.mark.parametrize("at_s, gap_s, until_s", [(6.48, 0.96, 14.0), (8.42, 3.05, 19.0)])
+def test_a_bias_that_changed_in_the_gap_is_decided_alone(at_s, gap_s, until_s):
     """Generated seed 102 (mixed: a worn CLM, a 0.78 s thermocouple, a 30 ms fuel lag; a
-    -2.15 % P2 bias from 7.40 s to 12.5 s): the core stalls 6.48-7.44 s, so the bias begins
-    unseen and is there through the whole hold-off (3.8 s: the reference ramps down). It is
-    found as the hold-off ends -- and nothing else: the estimators had taken the bias in for
-    seconds, beyond what the GLR's correction over its window undoes, and their residual named
-    T4 0.06 s later (then the lag completion's jump at the re-base did); they are set from the
-    corrected measurement again, the lag holding back what it held. The bias clears at
-    12.5 s: the clear is accepted at 0.11 % and refined on to nothing (it stopped refining
-    below the floor and named P2 for the rest of the run)."""
+    -2.15 % P2 bias from 7.40 s to 12.5 s). A stall of 6.48-7.44 s: the bias begins unseen
+    and is there through the whole hold-off (3.8 s: the reference ramps down); it is found as
+    the hold-off ends -- and nothing else: the estimators had taken it in for seconds, beyond
+    what the GLR's correction over its window undoes, and their residual named T4 0.06 s
+    later. A stall of 8.42-11.47 s (as a live rig's SIGSTOP of 3 s gave): the bias, found
+    before, clears in the 5 s hold-off; its refinement ran on through it to -4.5 % (the
+    re-converging filter taken for the bias), and at its end the clear re-armed beta_hat
+    (-5.6 % through the hold-off) and the jump of the predicted T4 went into the completed
+    reading: T4 named. Re-based at every step of the compensation just after a hold-off, the
+    refinement held through it, the completion keeping what the lag holds back when an
+    estimate is reset: the bias alone, found and cleared (the clear refined on to nothing:
+    accepted at 0.11 % it stopped refining below the floor and named P2 for the rest of the
+    run)."""
     from turbojet.scengen import random_scenario
 
     sc = random_scenario(102, duration_s=30.0, profile="mixed")
     assert [(f.target, f.onset_s) for f in sc.faults] == [("P2", 7.4), ("P2", 12.5)]
-    r = _stall(sc, 6.48, 0.96, resync=True, duration_s=14.0, plant=PlantOptions(model="clm"))
-    assert [(e, t) for _, e, t in r["alarms"]] == [("fault_detected", "P2")]
-    assert "rebase" in r["events"] and r["failed"] == set()
+    r = _stall(sc, at_s, gap_s, resync=True, duration_s=until_s,
+               plant=PlantOptions(model="clm"))
+    alarms = [t for _, e, t in r["alarms"]]
+    assert set(alarms) <= {"P2"} and r["failed"] == set()
+    assert "rebase" in r["events"]
     assert r["events"].index("fault_cleared") > r["events"].index("rebase")
 
 

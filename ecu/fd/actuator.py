@@ -336,17 +336,15 @@ class ActuatorFD:
         self.P[:, ls] = 0.0
         self.P[ls, ls] = self._p_lag
 
-    def resync(self, x: Array, keep_cov: bool = False) -> None:
+    def resync(self, x: Array) -> None:
         """Re-initialise the state deviation to ``x`` (n,), in the frame of the last tick (the
         step moves it into this tick's), with its initial covariance and no correlation with
-        the rest (``keep_cov``: the covariance as it is); beta and component health keep their
-        estimates and variances (:meth:`ecu.core.EcuCore.resync`). One run only."""
+        the rest; beta and component health keep their estimates and variances
+        (:meth:`ecu.core.EcuCore.resync`). One run only."""
         if self.batch is not None:
             raise ValueError("resync is one run's: ActuatorFD(batch=None)")
         n = self.n
         self.z[:n] = x
-        if keep_cov:
-            return
         self.P[:n, :] = 0.0
         self.P[:, :n] = 0.0
         self.P[:n, :n] = self._q[:n, :n] * 10.0

@@ -125,15 +125,12 @@ class RobustKF:
         self._r[idx, idx] = values
         self._r_inv[idx, idx] = 1.0 / np.asarray(values)
 
-    def resync(self, x: Array, keep_cov: bool = False) -> None:
+    def resync(self, x: Array) -> None:
         """Re-initialise the estimate to ``x`` (n,), in the last tick's frame, with the initial
-        covariance and the nominal innovation scale (``keep_cov``: both as they are;
-        :meth:`ecu.core.EcuCore.resync`)."""
+        covariance and the nominal innovation scale (:meth:`ecu.core.EcuCore.resync`)."""
         if self.batch is not None:
             raise ValueError("resync is one run's: RobustKF(batch=None)")
         self.x[:] = x
-        if keep_cov:
-            return
         self.P[...] = self._q * 10.0
         self.scale = 1.0
 

@@ -167,12 +167,11 @@ class PAMFilter:
         np.sum(self._ring, axis=0, out=self.d_tau)
         return self.d_tau
 
-    def resync(self, x: Array, xf: Array, du: float, keep_cov: bool = False) -> None:
+    def resync(self, x: Array, xf: Array, du: float) -> None:
         """Re-initialise x to ``x`` (n,) and the low-pass x_f (the ECU's and the filter's) to
         ``xf`` (p,), both in the last tick's frame, with their initial covariance and no
-        correlation with tau (``keep_cov``: the covariance as it is), which keeps its estimate
-        and variance; the feed-through's last fuel deviation is ``du``
-        (:meth:`ecu.core.EcuCore.resync`). One run only."""
+        correlation with tau, which keeps its estimate and variance; the feed-through's last
+        fuel deviation is ``du`` (:meth:`ecu.core.EcuCore.resync`). One run only."""
         if self.batch is not None:
             raise ValueError("resync is one run's: PAMFilter(batch=None)")
         n, p = self.n, self.p
@@ -180,12 +179,10 @@ class PAMFilter:
         self.z[:n] = x
         self.z[n:n + p] = xf
         self.xf[:] = xf
-        self._du_prev = float(du)
-        if keep_cov:
-            return
         self.P[b, :] = 0.0
         self.P[:, b] = 0.0
         self.P[b, b] = self._Q_free[b, b] * 10.0
+        self._du_prev = float(du)
 
     def _runs(self, mask: Array) -> list[tuple[object, Array]]:
         """(index, per-sensor mask) of each run ``mask`` ((p,) or (N, p)) concerns."""
