@@ -253,6 +253,7 @@ class EcuCore:
         self._s_pred = np.zeros(model.p)  # the model's prediction of the lagging readings
         self._held = np.zeros(model.p)  # what the lags held back last tick (y_hat - s_hat)
         self._s_rebase = False  # the estimates were re-based: s_hat keeps what is held back
+        self._completion_released = False  # a hold-off just ended: distrust the completion once
         self._kappa = config.dynamics.completion_error
         self._consider = (config.glr.health_uncertainty
                           if self.components is not None and self._own_estimators else 0.0)
@@ -466,6 +467,7 @@ class EcuCore:
             if not self.settling:
                 st.events.append(("resync_settled", "supervisor"))
                 released = True
+                self._completion_released = True
                 self._retrack_left = round(RETRACK_AFTER_S / self.model.ts)
         elif self._retrack_left > 0:
             self._retrack_left -= 1
@@ -974,7 +976,16 @@ class EcuCore:
         held = yh[lag] - self._s_pred[lag]
         self._held[lag] = held
         out[lag] += held
-        if self._own_estimators and (self._kappa > 0.0 or self._slow_var.any()):
+        # through a resync's hold-off the model is far from its envelope (a recovery from
+        # fail-safe idle) and the lag keeps the memory of its errors: as the hold-off ends, what
+        # the completion adds then is trusted not at all (kappa 1 once: held at that peak and
+        # decaying with the lag) -- on generated seed 103 (a 0.96 s thermocouple, a 3 s stall
+        # from 23.8 krpm to 7.2) it still added 17 degC for 5 of the lag's as the 5 s hold-off
+        # ended, and T4 was named. (Through the whole hold-off, it cost the estimators T4's
+        # information: seed 111's loss found at the hold-off's end, then T2 and P2 named.)
+        kappa = 1.0 if self._completion_released else self._kappa
+        self._completion_released = False
+        if self._own_estimators and (kappa > 0.0 or self._slow_var.any()):
             # the completion is the model's: trust it to kappa of what it adds, held at its
             # peak and decaying with the lag (what it adds crosses zero in a transient, the
             # lag's memory of the model's error does not), plus a slow lag's coloured
@@ -982,7 +993,7 @@ class EcuCore:
             # normalises with it)
             r = self.actuator_fd._r
             v = self._held_var
-            np.maximum((self._kappa * held) ** 2, self._lag_a2 * v, out=v)
+            np.maximum((kappa * held) ** 2, self._lag_a2 * v, out=v)
             self._r_base[lag] = self._r_fixed + v
             r[lag, lag] = self._r_base[lag]
             self.rkf.set_r_diagonal(lag, r[lag, lag])

@@ -118,6 +118,22 @@ def test_a_bias_that_changed_in_the_gap_is_decided_alone(at_s, gap_s, until_s):
     assert r["events"].index("fault_cleared") > r["events"].index("rebase")
 
 
+def test_a_slow_thermocouple_completed_through_a_long_recovery_names_nothing():
+    """Generated seed 103 (mixed, 25 s, no fault: a worn CLM, a 0.96 s thermocouple): a 3 s
+    stall from 8.0 s runs the engine from 23.8 to 7.2 krpm; through the recovery the on-board
+    model is far from its envelope and the T4 completion (reading + what the lag holds back,
+    by the model) swung by -200 ... +450 degC; the lag kept that memory, still 17 degC (the
+    engine's own lag: 5) as the 5 s hold-off ended, and T4 was named. As a hold-off ends what
+    the completion adds is trusted not at all: nothing is named."""
+    from turbojet.scengen import random_scenario
+
+    sc = random_scenario(103, duration_s=25.0, profile="mixed")
+    assert sc.faults == [] and sc.plant.t4_lag_s > 0.9
+    r = _stall(sc, 8.0, 3.0, resync=True, duration_s=19.0, plant=PlantOptions(model="clm"))
+    assert r["alarms"] == [] and r["failed"] == set()
+    assert "resync_settled" in r["events"]
+
+
 def test_a_fault_found_before_the_gap_stands_after_it():
     """paper-actuator: the 50 % loss of 7 s is known when the core stalls at 10 s; after the
     re-synchronisation it is still the loss in use -- not re-detected, no other alarm."""
