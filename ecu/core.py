@@ -251,6 +251,7 @@ class EcuCore:
         self._lagged = np.flatnonzero(taus > 0.0)
         self._lag_a = np.array([first_order_coefficient(model.ts, tau) for tau in taus])
         self._s_pred = np.zeros(model.p)  # the model's prediction of the lagging readings
+        self._y_moved = np.zeros((2, model.p))  # the prediction before/after an estimate reset
         self._held = np.zeros(model.p)  # what the lags held back last tick (y_hat - s_hat)
         self._s_rebase = False  # the estimates were re-based: s_hat keeps what is held back
         self._completion_released = False  # a hold-off just ended: distrust the completion once
@@ -722,7 +723,29 @@ class EcuCore:
                          (self._y_dev - tau, self.pam.z[:self.model.n])):
             x[m] = (self._resync_state(y_dev, du) - dx0)[m]
         self.glr.restart()
-        self._s_rebase = True  # the prediction moved, not the engine
+        # the next prediction moves with the re-based states (and the filters' reaction to
+        # them, which is the rebase's too: it comes only after a hold-off), the engine does not
+        # -- measured, only the states' own effect left T4 named on seed 102's 3 s stall
+        self._s_rebase = True
+
+    def _estimate_moves(self, change) -> None:
+        """Apply ``change`` (a reset of the actuator filter's estimate: a beta re-armed) and
+        move a lag completion's lagged image by the change's own effect on the prediction:
+        the prediction jumps with the estimate, the engine does not, so what the lag holds
+        back stays what it held. Only the change's own effect: the whole next-tick
+        change of the prediction also carries the filter's reaction to a bias it has not
+        compensated yet, which it undoes within 0.1 s -- moved by it, the completion swung to
+        -9 and -20 degC on ordinary runs and named T4 (generated seeds 304, 422, attack
+        review). Before: a beta_hat gone to -5.6 % through a hold-off, re-armed at a clear,
+        dropped the completed T4 by 7 degC and named it (seed 102)."""
+        lagged = self._lagged.size and self._s_started
+        if lagged:
+            self.actuator_fd.predict_outputs(self._u_in, self._y_moved[0])
+        change()
+        if lagged:
+            self.actuator_fd.predict_outputs(self._u_in, self._y_moved[1])
+            lag = self._lagged
+            self._s_pred[lag] += self._y_moved[1, lag] - self._y_moved[0, lag]
 
     def _track_applied(self, rpm_fb: float, rpm_ref: float, beta: float) -> None:
         """The speed loop bumpless at the fuel the valve applied: its next command, with this
@@ -966,7 +989,7 @@ class EcuCore:
             # the engine the lag would hold back
             self._s_pred[lag] = yh[lag]
             self._s_started = True
-        elif self._s_rebase:  # the estimate moved, not the engine: the lag holds what it held
+        elif self._s_rebase:  # re-based: the lag holds back what it held (_rebase_estimators)
             self._s_pred[lag] = yh[lag] - self._held[lag]
         else:
             self._s_pred[lag] = a * self._s_pred[lag] + (1.0 - a) * yh[lag]
@@ -1072,11 +1095,7 @@ class EcuCore:
             else:
                 self.glr.stop_refinement(i)
         if not self.supervisor.out.act_detected:
-            self.actuator_fd.reset_beta()
-            # the prediction jumps with the estimate, the engine does not: a lag completion
-            # holds back what it held (a beta_hat gone to -5.6 % through a hold-off, reset
-            # here, dropped the completed T4 by 7 degC and named it: seed 102)
-            self._s_rebase = True
+            self._estimate_moves(self.actuator_fd.reset_beta)
 
     def _fill_status(self, st: EcuStatus, dec, u: float) -> None:
         st.fuel_cmd = u

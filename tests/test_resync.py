@@ -134,6 +134,20 @@ def test_a_slow_thermocouple_completed_through_a_long_recovery_names_nothing():
     assert "resync_settled" in r["events"]
 
 
+def test_a_re_armed_loss_estimate_moves_the_completion_by_its_own_effect_only():
+    """Generated seed 304 (mixed, no gap at all): when an RPM bias is accepted the loss
+    estimate is re-armed, and keeping the whole next-tick change of the T4 prediction (the
+    filter's reaction to the bias it had not compensated yet too) swung the completion to
+    -9 degC and named T4 at 5.16 s for the rest of the run (attack review). Moved by the
+    re-arm's own effect only, T4 is never named."""
+    from turbojet.scengen import random_scenario
+
+    sc = random_scenario(304, duration_s=30.0, profile="mixed")
+    assert "T4" not in {f.target for f in sc.faults} and sc.plant.t4_lag_s > 0.0
+    r = _stall(sc, 0.0, 0.0, resync=False, duration_s=8.0, plant=PlantOptions(model="clm"))
+    assert not [a for a in r["alarms"] if a[2] == "T4"]
+
+
 def test_a_fault_found_before_the_gap_stands_after_it():
     """paper-actuator: the 50 % loss of 7 s is known when the core stalls at 10 s; after the
     re-synchronisation it is still the loss in use -- not re-detected, no other alarm."""
