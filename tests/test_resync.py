@@ -102,8 +102,8 @@ def test_a_bias_that_changed_in_the_gap_is_decided_alone(at_s, gap_s, until_s):
     re-converging filter taken for the bias), and at its end the clear re-armed beta_hat
     (-5.6 % through the hold-off) and the jump of the predicted T4 went into the completed
     reading: T4 named. Re-based at every step of the compensation just after a hold-off, the
-    refinement held through it, the completion keeping what the lag holds back when an
-    estimate is reset: the bias alone, found and cleared (the clear refined on to nothing:
+    refinement held through it, the completion moved by an estimate reset's own effect on
+    the prediction: the bias alone, found and cleared (the clear refined on to nothing:
     accepted at 0.11 % it stopped refining below the floor and named P2 for the rest of the
     run)."""
     from turbojet.scengen import random_scenario
