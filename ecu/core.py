@@ -312,7 +312,7 @@ class EcuCore:
         self._beta_hold: float | None = None  # the loss in use before the gap, held meanwhile
         self._retrack_left = 0  # ticks after a hold-off in which a loss decided re-tracks
         self._retrack_now = False
-        self._rebase_pending = False  # a sensor decided just after a hold-off: re-base (step)
+        self._rebase_pending = False  # the compensation stepped just after a hold-off: re-base
         self._bias_was = np.zeros(model.p)  # the compensation before this tick's decisions
         self._rebase_mask = np.zeros(model.p, dtype=bool)  # the sensors a rebase concerns
         self._rebase_now = False
@@ -527,7 +527,8 @@ class EcuCore:
             glr_biased = np.abs(self.mu_acc) >= self.config.supervisor.bias_floor
             self.pam.hold_bias(dec.sensor_faulty & ~self.failure.failed & ~self._pam_moving
                                & glr_biased)
-        np.copyto(self._bias_was, self._bias_sel)
+        if self._retrack_left > 0:  # (only there is a step of it looked at: below)
+            np.copyto(self._bias_was, self._bias_sel)
         if self.config.sensor_fd == "glr":
             self._bias_sel[:] = self.mu_ref
         else:
@@ -728,11 +729,11 @@ class EcuCore:
         # -- measured, only the states' own effect left T4 named on seed 102's 3 s stall
         self._s_rebase = True
 
-    def _estimate_moves(self, change) -> None:
-        """Apply ``change`` (a reset of the actuator filter's estimate: a beta re-armed) and
-        move a lag completion's lagged image by the change's own effect on the prediction:
-        the prediction jumps with the estimate, the engine does not, so what the lag holds
-        back stays what it held. Only the change's own effect: the whole next-tick
+    def _rearm_beta(self) -> None:
+        """Re-arm beta_hat at its baseline (``ActuatorFD.reset_beta``) and move a lag
+        completion's lagged image by the re-arm's own effect on the prediction: the
+        prediction jumps with the estimate, the engine does not, so what the lag holds back
+        stays what it held. Only the re-arm's own effect: the whole next-tick
         change of the prediction also carries the filter's reaction to a bias it has not
         compensated yet, which it undoes within 0.1 s -- moved by it, the completion swung to
         -9 and -20 degC on ordinary runs and named T4 (generated seeds 304, 422, attack
@@ -741,7 +742,7 @@ class EcuCore:
         lagged = self._lagged.size and self._s_started
         if lagged:
             self.actuator_fd.predict_outputs(self._u_in, self._y_moved[0])
-        change()
+        self.actuator_fd.reset_beta()
         if lagged:
             self.actuator_fd.predict_outputs(self._u_in, self._y_moved[1])
             lag = self._lagged
@@ -1095,7 +1096,7 @@ class EcuCore:
             else:
                 self.glr.stop_refinement(i)
         if not self.supervisor.out.act_detected:
-            self._estimate_moves(self.actuator_fd.reset_beta)
+            self._rearm_beta()
 
     def _fill_status(self, st: EcuStatus, dec, u: float) -> None:
         st.fuel_cmd = u
