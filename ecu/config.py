@@ -65,6 +65,10 @@ class GLRConfig(_Strict):
     scale_floor: float = Field(default=1.0, gt=0.0, description="lower bound of S_k (Eq. 44)")
     refine: bool | None = Field(default=None, description="keep refining an accepted estimate "
                                 "(ecu/fd/glr.py; None: in envelope mode only)")
+    compensate_actuator_filter: bool | None = Field(
+        default=None, description="an accepted estimate corrects the actuator filter's state "
+        "too, by its own Willsky-Jones signature (ecu/fd/actuator.py bias_signature; None: in "
+        "envelope mode only)")
     health_uncertainty: float = Field(
         default=0.02, ge=0.0, le=0.2, description="std of the learned component health in the "
         "directions steady running cannot tell apart (fraction): the robust KF's innovation "
@@ -356,8 +360,8 @@ class EcuConfig(_Strict):
         env = self.ecu_model == "envelope"
         pam = self.pam if self.pam.window is not None else self.pam.model_copy(
             update={"window": 10 if env else 5})
-        glr = self.glr if self.glr.refine is not None else self.glr.model_copy(
-            update={"refine": env})
+        glr = self.glr.model_copy(update={
+            k: env for k in ("refine", "compensate_actuator_filter") if getattr(self.glr, k) is None})
         sv = self.supervisor
         defaults = {"clear_beta": 0.01 if env else 0.0,
                     "act_veto_max": 20.0 if env else float("inf"),

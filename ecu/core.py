@@ -225,6 +225,13 @@ class EcuCore:
         self._rpm_rate = 0.0
         self.mu_acc = np.zeros(model.p)  # accepted GLR biases, fraction of nominal
         self.refine = bool(config.glr.refine)
+        # the actuator filter is fed the GLR's compensation (sensor_fd glr): an acceptance
+        # corrects its state as the robust KF's (_accept_glr)
+        self._compensate_act = (bool(config.glr.compensate_actuator_filter)
+                                and config.sensor_fd == "glr" and self.actuator_fd.batch is None)
+        if self._compensate_act:
+            self.actuator_fd.record_gains(self.glr.L + 1)
+        self._f_unit = np.zeros(model.p)  # a unit bias of one sensor (fraction of nominal)
         self.mu_ref = np.zeros(model.p)  # accepted + refined (= mu_acc without refinement)
         self._delta = np.zeros(model.p)
         self._y_dev = np.zeros(model.p)
@@ -1084,6 +1091,19 @@ class EcuCore:
         mu = float(self.glr.mu[i + 1])
         self.mu_acc[i] += mu
         self.rkf.x -= mu * self.glr.state_signature(i + 1)
+        if self._compensate_act and self._retrack_left == 0:
+            # the actuator filter took the bias in since its onset too, with its own gains: the
+            # same correction by its own signature -- else its prediction swings back over the
+            # next ticks, no engine transient (seed 1035: a +2.8 % RPM bias, the completed T4
+            # 26 degC low for two ticks, a -3.7 % T4 "bias" accepted and named for 23 s). Not
+            # just after a hold-off: a change found then is older than the window, and the
+            # rebase that follows sets the states from the measurement (_rebase_estimators;
+            # corrected twice, seed 102's 3 s stall named T4)
+            f = self._f_unit
+            f.fill(0.0)
+            f[i] = self._y0[i]
+            age = int(self.glr.age[self.glr.best_slot[i + 1]])
+            self.actuator_fd.z -= mu * self.actuator_fd.bias_signature(f, age)
         self.glr.restart()
         if self.refine:
             # refined while it could be named: at the floor, or -- a sensor named now -- down

@@ -239,3 +239,40 @@ def test_actuator_kf_with_a_vanishing_lag_is_the_plain_filter(dm):
     assert lagged.beta_hat == pytest.approx(0.2, abs=1e-4)
     with pytest.raises(ValueError, match="one run"):
         ActuatorFD(dm, q, r, q_beta=2.5e-3, lam=0.9, window=5, batch=2, fuel_lag_s=0.05)
+
+
+@pytest.mark.parametrize("lag", [0.0, 0.04])
+@pytest.mark.parametrize("sensor,ticks", [(0, 1), (0, 4), (4, 6), (1, 6)])
+def test_actuator_filter_bias_signature_is_what_the_bias_did_to_it(dm, lag, sensor, ticks):
+    """The Willsky-Jones signature of the actuator filter (ecu/fd/actuator.py
+    ``bias_signature``, used when a GLR estimate is accepted): on the fixed model the filter is
+    linear in the data and its gains do not depend on them, so the state of a run whose sensor
+    carried a bias b for the last ``ticks`` steps differs from the run without it by exactly
+    b times the signature -- checked against that independent second run."""
+    q, r = covs(dm)
+    rng = np.random.default_rng(24)
+    n = 40
+    ys, us = simulate(dm, n, u_of_k=lambda k: 100.0 + 5 * np.sin(k / 7))
+    ys = ys + rng.normal(0.0, 1e-3, ys.shape) * dm.y0
+    kw = {"q_beta": 2.5e-3, "lam": 0.9, "window": 5, "fuel_lag_s": lag,
+          "fuel_delay_s": 0.005 if lag else 0.0}
+    clean, biased = ActuatorFD(dm, q, r, **kw), ActuatorFD(dm, q, r, **kw)
+    clean.record_gains(8)
+    b = 0.02
+    for k in range(n):
+        y = ys[k].copy()
+        yb = y.copy()
+        if k >= n - ticks:
+            yb[sensor] += b * dm.y0[sensor]
+        for fd, yy in ((clean, y), (biased, yb)):
+            if lag:
+                fd.fuel_input(us[k])
+            fd.step(yy, us[k])
+    f = np.zeros(dm.p)
+    f[sensor] = dm.y0[sensor]
+    sig = clean.bias_signature(f, ticks)
+    scale = np.maximum(np.abs(biased.z - clean.z).max(), 1e-12)
+    assert np.abs(sig).max() > 0.0
+    np.testing.assert_allclose(b * sig, biased.z - clean.z, atol=1e-9 * scale, rtol=1e-7)
+    with pytest.raises(ValueError, match="record_gains"):
+        biased.bias_signature(f, ticks)

@@ -182,6 +182,10 @@ class ActuatorFD:
         self._jw = JosephWork(nz, p, lead)
         #: the learned health baseline the statistic tests against (ecu/fd/health.py; 0: none)
         self.beta_ref = 0.0
+        # the last ticks' Phi_z, C_z and gain, for bias_signature (record_gains; None: off)
+        self._g_phi: Array | None = None
+        self._g_cz = self._g_k = self._g_e = np.zeros(0)
+        self._g_i = 0
 
     @property
     def beta_hat(self) -> float | Array:
@@ -271,6 +275,10 @@ class ActuatorFD:
         mv(k_gain, eps, out=self._tz)
         np.add(zp, self._tz, out=self.z)
         joseph_update(self.P, pp, k_gain, cz, self._r, self._jw)  # Eq. 26, Joseph form
+        if self._g_phi is not None:
+            i = self._g_i
+            self._g_phi[i], self._g_cz[i], self._g_k[i] = phi, cz, k_gain
+            self._g_i = (i + 1) % self._g_phi.shape[0]
         # Eq. 27
         self._ring[self._i] = (self.z[..., -1] - self.beta_ref) ** 2 / self.P[..., -1, -1]
         self._i = (self._i + 1) % self.window
@@ -279,6 +287,35 @@ class ActuatorFD:
         else:
             np.sum(self._ring, axis=0, out=self.d_beta)
         return self.d_beta
+
+    def record_gains(self, ticks: int) -> None:
+        """Keep the last ``ticks`` ticks' transition Phi_z, output matrix C_z and gain K (one
+        run): what :meth:`bias_signature` propagates a sensor bias through."""
+        if self.batch is not None:
+            raise ValueError("record_gains is one run's: ActuatorFD(batch=None)")
+        nz, p = self.z.shape[-1], self.p
+        self._g_phi = np.zeros((ticks, nz, nz))
+        self._g_cz = np.zeros((ticks, p, nz))
+        self._g_k = np.zeros((ticks, nz, p))
+        self._g_e = np.zeros(nz)
+        self._g_i = 0
+
+    def bias_signature(self, f: Array, ticks: int) -> Array:
+        """The estimate's response (nz,) to an output bias ``f`` (p,) present over the last
+        ``ticks`` steps -- the Willsky-Jones signature of this filter, with its own gains:
+        e_k = Phi_k e_{k-1} + K_k (f - C_k Phi_k e_{k-1}), e = 0 before the onset (as the GLR's
+        J, :mod:`ecu.fd.glr`, for the robust KF). Linear in the recorded matrices (the hybrid
+        prediction's offset is taken as the tick's Phi). A view, valid until the next call."""
+        if self._g_phi is None:
+            raise ValueError("bias_signature needs record_gains() first")
+        m = self._g_phi.shape[0]
+        e = self._g_e
+        e.fill(0.0)
+        for j in range(min(max(ticks, 0), m), 0, -1):
+            i = (self._g_i - j) % m
+            pe = self._g_phi[i] @ e
+            e[:] = pe + self._g_k[i] @ (f - self._g_cz[i] @ pe)
+        return e
 
     def fuel_input(self, valve: float) -> None:
         """The valve position over [k-1, k), once a tick before :meth:`predict_outputs` and
