@@ -503,6 +503,16 @@ class EcuCore:
             # actuator's, not evidence about the sensors
             self.pam.reset_tau(~dec.sensor_faulty)
             self.glr.restart()
+        if self.refine and dec.act_transient and not settling:
+            # an actuator transient's innovations are the actuator's (Assumption 1): no
+            # evidence about an accepted bias either -- refined up to the tick before the hold,
+            # restarted through it (seed 1240: a 39 % loss and a -1.71 % T2 bias in one tick,
+            # T2 accepted at -1.86 %, refined on the loss's residual to -4.8 % within 0.14 s,
+            # and the compensation's error named T4 for 19 s)
+            if not self._was_transient:
+                held = self.glr.refining
+                self.mu_acc[held] = self.mu_ref[held]
+            self._restart_refinement(fold=False)
         self._was_transient = dec.act_transient
         if settling or self._retrack_left > 0:  # a filter re-converging is no evidence about
             self._restart_refinement(fold=False)  # an accepted bias (nor just after: above)

@@ -326,6 +326,22 @@ def test_an_accepted_bias_is_taken_out_of_every_filter_that_saw_it(seed, target)
                          for f in found), found
 
 
+@pytest.mark.parametrize("seed, target", [(1240, "T2"), (1222, "T2"), (1040, "P2")])
+def test_a_bias_accepted_as_a_loss_begins_is_not_refined_on_the_losss_residual(seed, target):
+    """Generated hold-out seeds (mixed): a 35-42 % loss and a 1.7-2.2 % sensor bias in one
+    tick. The bias is accepted first (its ratio leads in the onset tick), then the actuator
+    hypothesis leads and the sensor decisions are held -- but the refinement ran on through the
+    hold and took the loss's residual for the bias (1240: T2 accepted at -1.86 %, refined to
+    -4.8 % within 0.14 s), and the compensation's error named other sensors for the rest of
+    the run (19-24 s: T4, RPM). Refined up to the hold, restarted through it: the two faults
+    alone, the bias estimate within 0.5 % of nominal of the truth while it stands."""
+    m = _generated(seed, "mixed")
+    assert sum(m["wrongly_named_s"].values()) < 0.5, m["wrongly_named_s"]
+    found = [f for f in m["faults"] if f["target"] == target and f["magnitude"] != 0.0]
+    assert found and all(f["isolated_as"] == target and f["detection_delay_s"] <= 0.2
+                         and f["estimate_rmse"] < 0.005 for f in found), found
+
+
 def test_valve_monitor_judges_the_servo_error_not_a_late_command():
     from ecu.fd.valve import ValveMonitor
     v = ValveMonitor(tol_abs=0.5, tol_rel=0.01, window=3, confirm=3, clear=4)
