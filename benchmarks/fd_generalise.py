@@ -161,6 +161,7 @@ def _entries(sc: Scenario, cols: dict, m: dict, method: str, truth: dict) -> lis
             idx = np.flatnonzero(flagged(cols, f.target)[k0:k_end])
             delay = round(float(idx[0]) * TS, 3) if idx.size else None
             e.update(category="other", detected=delay is not None, delay_s=delay,
+                     deadline_s=STATED_DELAY_S[g],
                      in_time=delay is not None and delay <= STATED_DELAY_S[g] + 1e-9)
         if e["category"] != "clear" and not e.get("in_time"):
             e["named_within_1s"] = [t for t in _named(cols, k0, min(k_end, k0 + 100))
@@ -186,7 +187,7 @@ def evaluate_run(seed: int, method: str = "glr", profile: str = "mixed",
                                         "ecu_model": "envelope"})
         cols = offline_run(sc, cfg, seed=sc.seed, plant=PlantOptions(model=plant_model))
         m = compute_metrics(cols, scenario=sc.name, seed=sc.seed, faults=list(sc.faults),
-                            method=method)
+                            method=method, controller=cfg.controller, ftc=cfg.ftc)
         n = len(cols["t"])
         valve_stuck = _valve_stuck(list(sc.faults), n)
         truth = truly_faulty(list(sc.faults), n)
@@ -276,7 +277,7 @@ def table(method: str, results: list[dict], profile: str, duration_s: float) -> 
     for s, e in bad:
         what = (f"{e['kind']} {e['magnitude']:+g}" + (f" from {e['previous']:+g}"
                 if e.get("previous") else "") + (f" ramp {e['ramp_s']:g}s" if e["ramp_s"] else ""))
-        got = (f"late {e['delay_s']:.2f} s > {e.get('deadline_s', 0.2):.2f}" if e["detected"]
+        got = (f"late {e['delay_s']:.2f} s > {e['deadline_s']:.2f}" if e["detected"]
                else f"missed, named {e.get('named')}")
         lines.append(f"  seed {s:>4} t {e['onset_s']:>6.2f} {e['target']:<8} {what:<32} "
                      f"[{e['category']}] {got}; others named in 1 s {e['named_within_1s']}")
