@@ -1099,6 +1099,9 @@ class EcuCore:
     def _accept_glr(self, i: int) -> None:
         """Compensation after a confirmed GLR detection on sensor i (docs/fd.md)."""
         mu = float(self.glr.mu[i + 1])
+        # the actuator filter is fed the refined estimate: what it saw unseen is mu less the
+        # refinement of sensor i in use (a change of a refined bias)
+        mu_act = mu - (self.mu_ref[i] - self.mu_acc[i])
         self.mu_acc[i] += mu
         self.rkf.x -= mu * self.glr.state_signature(i + 1)
         if self._compensate_act and self._retrack_left == 0:
@@ -1113,7 +1116,7 @@ class EcuCore:
             f.fill(0.0)
             f[i] = self._y0[i]
             age = int(self.glr.age[self.glr.best_slot[i + 1]])
-            self.actuator_fd.z -= mu * self.actuator_fd.bias_signature(f, age)
+            self.actuator_fd.z -= mu_act * self.actuator_fd.bias_signature(f, age)
         self.glr.restart()
         if self.refine:
             # refined while it could be named: at the floor, or -- a sensor named now -- down

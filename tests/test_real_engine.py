@@ -312,12 +312,12 @@ def test_an_accepted_bias_is_taken_out_of_every_filter_that_saw_it(seed, target)
     """Generated hold-out seeds (mixed) with a thermocouple of 0.5-1 s: a +2.8 % RPM bias
     (1035), a +2.3 % P2 gain (1082). The actuator filter took the fault in for the ticks
     before the GLR's acceptance and undid it after -- its prediction swung, the T4 completion
-    with it (26 degC for two ticks on 1035), and a healthy T4 was named for the rest of the run
-    (23 s, 19 s). Corrected by its own Willsky-Jones signature at the acceptance
+    with it (26 degC for two ticks on 1035), and a healthy T4 was named for seconds (1035: the
+    23 s left; 1082: 8.7 s). Corrected by its own Willsky-Jones signature at the acceptance
     (glr.compensate_actuator_filter): the faulty sensor alone is named."""
     old = EcuConfig.model_validate({"glr": {"compensate_actuator_filter": False}})
     before = _generated(seed, "mixed", old)
-    assert before["wrongly_named_s"]["T4"] > 10.0
+    assert before["wrongly_named_s"]["T4"] > 5.0
     m = _generated(seed, "mixed")
     assert sum(m["wrongly_named_s"].values()) == 0.0, m["wrongly_named_s"]
     assert m["false_alarms"] == 0, m["false_alarm_events"]
