@@ -1104,19 +1104,22 @@ class EcuCore:
         mu_act = mu - (self.mu_ref[i] - self.mu_acc[i])
         self.mu_acc[i] += mu
         self.rkf.x -= mu * self.glr.state_signature(i + 1)
-        if self._compensate_act and self._retrack_left == 0:
+        slot_age = int(self.glr.age[self.glr.best_slot[i + 1]])
+        if self._compensate_act and self._retrack_left == 0 and slot_age <= self.glr.L:
             # the actuator filter took the bias in since its onset too, with its own gains: the
             # same correction by its own signature -- else its prediction swings back over the
             # next ticks, no engine transient (seed 1035: a +2.8 % RPM bias, the completed T4
             # 26 degC low for two ticks, a -3.7 % T4 "bias" accepted and named for 23 s). Not
             # just after a hold-off: a change found then is older than the window, and the
             # rebase that follows sets the states from the measurement (_rebase_estimators;
-            # corrected twice, seed 102's 3 s stall named T4)
+            # corrected twice, seed 102's 3 s stall named T4). Only for an onset inside the
+            # window: at its oldest slot the change may be older (a drift's increments, a
+            # mismatch, accepted there every time), its signature truncated, and a correction
+            # by it a guess (generated seed 3006: a P4 drift's increments corrected so named T2)
             f = self._f_unit
             f.fill(0.0)
             f[i] = self._y0[i]
-            age = int(self.glr.age[self.glr.best_slot[i + 1]])
-            self.actuator_fd.z -= mu_act * self.actuator_fd.bias_signature(f, age)
+            self.actuator_fd.z -= mu_act * self.actuator_fd.bias_signature(f, slot_age)
         self.glr.restart()
         if self.refine:
             # refined while it could be named: at the floor, or -- a sensor named now -- down
