@@ -503,16 +503,17 @@ class EcuCore:
             # actuator's, not evidence about the sensors
             self.pam.reset_tau(~dec.sensor_faulty)
             self.glr.restart()
-        if self.refine and dec.act_transient and not settling:
+        if self.refine:
             # an actuator transient's innovations are the actuator's (Assumption 1): no
-            # evidence about an accepted bias either -- refined up to the tick before the hold,
-            # restarted through it (seed 1240: a 39 % loss and a -1.71 % T2 bias in one tick,
-            # T2 accepted at -1.86 %, refined on the loss's residual to -4.8 % within 0.14 s,
-            # and the compensation's error named T4 for 19 s)
-            if not self._was_transient:
-                held = self.glr.refining
-                self.mu_acc[held] = self.mu_ref[held]
-            self._restart_refinement(fold=False)
+            # evidence about an accepted bias either -- the refinement sums nothing through
+            # the hold, its first tick taken out again (seed 1240: a 39 % loss and a -1.71 % T2
+            # bias in one tick, T2 accepted at -1.86 %, refined on the loss's residual to
+            # -4.8 % within 0.14 s, and the compensation's error named T4 for 19 s). Paused,
+            # not restarted: restarted at every hold (each reference step) the refinement had
+            # a short memory and followed a worn engine's local mismatch (seed 3006: T2 named)
+            if dec.act_transient and not self._was_transient:
+                self.glr.unrefine_last_tick()
+            self.glr.refine_paused = dec.act_transient
         self._was_transient = dec.act_transient
         if settling or self._retrack_left > 0:  # a filter re-converging is no evidence about
             self._restart_refinement(fold=False)  # an accepted bias (nor just after: above)
@@ -1104,8 +1105,9 @@ class EcuCore:
         mu_act = mu - (self.mu_ref[i] - self.mu_acc[i])
         self.mu_acc[i] += mu
         self.rkf.x -= mu * self.glr.state_signature(i + 1)
-        slot_age = int(self.glr.age[self.glr.best_slot[i + 1]])
-        if self._compensate_act and self._retrack_left == 0 and slot_age <= self.glr.L:
+        slot_age = (int(self.glr.age[self.glr.best_slot[i + 1]]) if self._compensate_act
+                    else -1)  # (a batch's row view has no onsets: never compensated there)
+        if self._compensate_act and self._retrack_left == 0 and 0 <= slot_age <= self.glr.L:
             # the actuator filter took the bias in since its onset too, with its own gains: the
             # same correction by its own signature -- else its prediction swings back over the
             # next ticks, no engine transient (seed 1035: a +2.8 % RPM bias, the completed T4

@@ -244,6 +244,11 @@ class GLRBank:
         self._jr = np.zeros((*lead, self.p, self.n))
         self._ar = np.zeros((*lead, self.p))
         self._br = np.zeros((*lead, self.p))
+        #: the refinement's evidence is not summed while True (its signature runs on): ticks
+        #: that are no evidence about a bias (the core's actuator transients)
+        self.refine_paused = False
+        self._dar = np.zeros((*lead, self.p))  # the last tick's terms of a_r, b_r
+        self._dbr = np.zeros((*lead, self.p))
         self._gr = np.zeros((*lead, self.p, self.p))
         self._fr = self._f[1:].copy()  # (p, p): unit bias of sensor i on the outputs
         if self.schedule is not None:
@@ -353,8 +358,14 @@ class GLRBank:
             np.subtract(self._fr, self._jr @ self._cphi.T, out=self._gr)
             self._gr[~self.refining] = 0.0
             gv = self._gr @ kf.v_inv
-            self._ar += np.einsum("...ip,...ip->...i", gv, self._gr)
-            self._br += gv @ kf.eps if self.batch is None else np.matvec(gv, kf.eps)
+            if self.refine_paused:
+                self._dar.fill(0.0)
+                self._dbr.fill(0.0)
+            else:
+                np.einsum("...ip,...ip->...i", gv, self._gr, out=self._dar)
+                self._dbr[...] = gv @ kf.eps if self.batch is None else np.matvec(gv, kf.eps)
+                self._ar += self._dar
+                self._br += self._dbr
             self._jr = self._jr @ self._phi.T + self._gr @ tr(kf.K)
 
     def start_refinement(self, i: int, runs: Array | None = None) -> None:
@@ -364,6 +375,16 @@ class GLRBank:
         self._jr[sel, i] = 0.0
         self._ar[sel, i] = 0.0
         self._br[sel, i] = 0.0
+        self._dar[sel, i] = 0.0
+        self._dbr[sel, i] = 0.0
+
+    def unrefine_last_tick(self) -> None:
+        """Take the last step's evidence out of the refinement sums again (its signature
+        stays propagated): that tick turned out to be no evidence about a bias."""
+        self._ar -= self._dar
+        self._br -= self._dbr
+        self._dar.fill(0.0)
+        self._dbr.fill(0.0)
 
     def stop_refinement(self, i: int, runs: Array | None = None) -> None:
         self.refining[... if runs is None else runs, i] = False
