@@ -119,6 +119,34 @@ def test_glr_actuator_hypothesis_wins_for_an_actuator_fault(dm):
     assert bank.mu[0] == pytest.approx(0.3, rel=1e-6)
 
 
+def test_glr_refinement_takes_nothing_in_while_paused(dm):
+    """``GLRBank.refine_paused`` (the core's actuator transients): the refinement's estimate
+    stands through paused ticks whatever their innovations, ``unrefine_last_tick`` takes the
+    last step's evidence out again, and unpaused it goes on from what it had."""
+    q, r = covs(dm)
+    kf = RobustKF(dm, q, r, scale_floor=1.0, gate=chi2.ppf(0.999, 5))
+    bank = GLRBank(dm, window=5)
+    ys, us = simulate(dm, 230, bias_at=(100, 3, 0.01))
+    out = np.zeros(dm.p)
+    for k in range(230):
+        y = ys[k].copy()
+        if k == 101:
+            bank.start_refinement(3)  # refined from here on (no compensation: delta -> bias)
+        if 150 <= k < 160:
+            y[3] += 0.05 * dm.y0[3]  # ten ticks that are no evidence about the bias
+        bank.refine_paused = 151 <= k < 160
+        kf.step(y, us[k] - dm.u0)
+        bank.step(kf, us[k])
+        if k == 149:
+            before = bank.residual(out)[3]
+        if k == 150:
+            bank.unrefine_last_tick()  # the first disturbed tick, decided after its step
+        if 150 <= k < 160:
+            assert bank.residual(out)[3] == pytest.approx(before, rel=1e-12)
+    assert before == pytest.approx(0.01, rel=1e-3)
+    assert bank.residual(out)[3] == pytest.approx(0.01, rel=1e-3)  # the bias, still
+
+
 def test_pam_estimates_bias_noise_free(dm):
     q, r = covs(dm)
     pam = PAMFilter(dm, q, r, a_f=0.45, q_tau=2.5e-3, lam=0.9, window=5)

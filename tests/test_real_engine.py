@@ -333,7 +333,7 @@ def test_a_bias_accepted_as_a_loss_begins_is_not_refined_on_the_losss_residual(s
     hypothesis leads and the sensor decisions are held -- but the refinement ran on through the
     hold and took the loss's residual for the bias (1240: T2 accepted at -1.86 %, refined to
     -4.8 % within 0.14 s), and the compensation's error named other sensors for the rest of
-    the run (19-24 s: T4, RPM). Refined up to the hold, restarted through it: the two faults
+    the run (19-24 s: T4, RPM). The refinement paused through the hold: the two faults
     alone, the bias estimate within 0.5 % of nominal of the truth while it stands."""
     m = _generated(seed, "mixed")
     assert sum(m["wrongly_named_s"].values()) < 0.5, m["wrongly_named_s"]
