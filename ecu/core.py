@@ -257,6 +257,7 @@ class EcuCore:
         taus = np.array([0.0, p_lag, 0.0, p_lag, t4_lag])
         self._lagged = np.flatnonzero(taus > 0.0)
         self._lag_a = np.array([first_order_coefficient(model.ts, tau) for tau in taus])
+        self._lag_a_sig = np.where(taus > 0.0, self._lag_a, 0.0)  # completed channels' a
         self._s_pred = np.zeros(model.p)  # the model's prediction of the lagging readings
         self._y_moved = np.zeros((2, model.p))  # the prediction before/after an estimate reset
         self._held = np.zeros(model.p)  # what the lags held back last tick (y_hat - s_hat)
@@ -1121,7 +1122,16 @@ class EcuCore:
             f = self._f_unit
             f.fill(0.0)
             f[i] = self._y0[i]
-            self.actuator_fd.z -= mu_act * self.actuator_fd.bias_signature(f, slot_age)
+            completing = self._lagged.size and self._s_started and not (
+                self.health is not None and self._t_age < self.config.health.learn_s)
+            fd = self.actuator_fd
+            fd.z -= mu_act * fd.bias_signature(f, slot_age,
+                                               self._lag_a_sig if completing else None)
+            if completing:
+                # and the completion's image by what the bias did to it: the lags hold back
+                # what they held (attack review, seed 3041: a T4 clear's correction stepped the
+                # completed T4 by 2 degC and the refinement named it)
+                self._s_pred[self._lagged] -= mu_act * fd.lag_signature[self._lagged]
         self.glr.restart()
         if self.refine:
             # refined while it could be named: at the floor, or -- a sensor named now -- down

@@ -269,14 +269,19 @@ def test_actuator_kf_with_a_vanishing_lag_is_the_plain_filter(dm):
         ActuatorFD(dm, q, r, q_beta=2.5e-3, lam=0.9, window=5, batch=2, fuel_lag_s=0.05)
 
 
+@pytest.mark.parametrize("complete", [False, True])
 @pytest.mark.parametrize("lag", [0.0, 0.04])
 @pytest.mark.parametrize("sensor,ticks", [(0, 1), (0, 4), (4, 6), (1, 6)])
-def test_actuator_filter_bias_signature_is_what_the_bias_did_to_it(dm, lag, sensor, ticks):
+def test_actuator_filter_bias_signature_is_what_the_bias_did_to_it(dm, lag, sensor, ticks,
+                                                                    complete):
     """The Willsky-Jones signature of the actuator filter (ecu/fd/actuator.py
     ``bias_signature``, used when a GLR estimate is accepted): on the fixed model the filter is
     linear in the data and its gains do not depend on them, so the state of a run whose sensor
     carried a bias b for the last ``ticks`` steps differs from the run without it by exactly
-    b times the signature -- checked against that independent second run."""
+    b times the signature -- checked against that independent second run. ``complete``: T4 is
+    completed from the filter's own prediction as the core does (y + y_hat - s_hat, s_hat
+    through a 0.5 s lag): the innovation there is y - s_hat, and the image's own error is
+    ``lag_signature``."""
     q, r = covs(dm)
     rng = np.random.default_rng(24)
     n = 40
@@ -287,6 +292,9 @@ def test_actuator_filter_bias_signature_is_what_the_bias_did_to_it(dm, lag, sens
     clean, biased = ActuatorFD(dm, q, r, **kw), ActuatorFD(dm, q, r, **kw)
     clean.record_gains(8)
     b = 0.02
+    a4 = float(np.exp(-TS / 0.5))
+    s_img = {}  # each run's lagged image of the predicted T4
+    yh = np.zeros(dm.p)
     for k in range(n):
         y = ys[k].copy()
         yb = y.copy()
@@ -295,12 +303,22 @@ def test_actuator_filter_bias_signature_is_what_the_bias_did_to_it(dm, lag, sens
         for fd, yy in ((clean, y), (biased, yb)):
             if lag:
                 fd.fuel_input(us[k])
+            if complete:
+                fd.predict_outputs(us[k], yh)
+                s_img[id(fd)] = (yh[4] if k == 0
+                                 else a4 * s_img[id(fd)] + (1.0 - a4) * yh[4])
+                yy = yy.copy()
+                yy[4] += yh[4] - s_img[id(fd)]
             fd.step(yy, us[k])
     f = np.zeros(dm.p)
     f[sensor] = dm.y0[sensor]
-    sig = clean.bias_signature(f, ticks)
+    lag_a = np.array([0.0, 0.0, 0.0, 0.0, a4]) if complete else None
+    sig = clean.bias_signature(f, ticks, lag_a)
     scale = np.maximum(np.abs(biased.z - clean.z).max(), 1e-12)
     assert np.abs(sig).max() > 0.0
     np.testing.assert_allclose(b * sig, biased.z - clean.z, atol=1e-9 * scale, rtol=1e-7)
+    if complete:
+        ds = s_img[id(biased)] - s_img[id(clean)]
+        assert b * clean.lag_signature[4] == pytest.approx(ds, rel=1e-7, abs=1e-9 * abs(ds))
     with pytest.raises(ValueError, match="record_gains"):
         biased.bias_signature(f, ticks)

@@ -184,7 +184,7 @@ class ActuatorFD:
         self.beta_ref = 0.0
         # the last ticks' Phi_z, C_z and gain, for bias_signature (record_gains; None: off)
         self._g_phi: Array | None = None
-        self._g_cz = self._g_k = self._g_e = np.zeros(0)
+        self._g_cz = self._g_k = self._g_e = self.lag_signature = np.zeros(0)
         self._g_i = 0
 
     @property
@@ -298,23 +298,34 @@ class ActuatorFD:
         self._g_cz = np.zeros((ticks, p, nz))
         self._g_k = np.zeros((ticks, nz, p))
         self._g_e = np.zeros(nz)
+        #: what the bias of the last bias_signature did to a lag completion's image s_hat (p,)
+        self.lag_signature = np.zeros(p)
         self._g_i = 0
 
-    def bias_signature(self, f: Array, ticks: int) -> Array:
+    def bias_signature(self, f: Array, ticks: int, lag_a: Array | None = None) -> Array:
         """The estimate's response (nz,) to an output bias ``f`` (p,) present over the last
         ``ticks`` steps -- the Willsky-Jones signature of this filter, with its own gains:
         e_k = Phi_k e_{k-1} + K_k (f - C_k Phi_k e_{k-1}), e = 0 before the onset (as the GLR's
         J, :mod:`ecu.fd.glr`, for the robust KF). Linear in the recorded matrices (the hybrid
-        prediction's offset is taken as the tick's Phi). A view, valid until the next call."""
+        prediction's offset is taken as the tick's Phi). A view, valid until the next call.
+
+        ``lag_a`` (p,): the channels completed from this filter's prediction (the core's
+        y_c = y + y_hat - s_hat, s_hat its image through a first-order lag of coefficient a; 0:
+        not completed). There the innovation is y - s_hat, so the state error reaches it through
+        the image only: s_k = a s_{k-1} + (1 - a) C_k Phi_k e_{k-1}, the innovation's part
+        f - s_k (s = C Phi e where a = 0); ``lag_signature`` is s at the end."""
         if self._g_phi is None:
             raise ValueError("bias_signature needs record_gains() first")
         m = self._g_phi.shape[0]
-        e = self._g_e
+        e, es = self._g_e, self.lag_signature
         e.fill(0.0)
+        es.fill(0.0)
+        a = np.zeros(self.p) if lag_a is None else lag_a
         for j in range(min(max(ticks, 0), m), 0, -1):
             i = (self._g_i - j) % m
             pe = self._g_phi[i] @ e
-            e[:] = pe + self._g_k[i] @ (f - self._g_cz[i] @ pe)
+            es[:] = a * es + (1.0 - a) * (self._g_cz[i] @ pe)
+            e[:] = pe + self._g_k[i] @ (f - es)
         return e
 
     def fuel_input(self, valve: float) -> None:
