@@ -211,6 +211,11 @@ class EcuBatch:
         if config.flameout.enabled:
             raise ValueError("a batch runs the paper's linear model, which has no combustor to "
                              "go out: set flameout.enabled false (or leave it None)")
+        if config.resolved().glr.compensate_actuator_filter and config.sensor_fd == "glr":
+            raise ValueError("a batch does not correct the actuator filter at a GLR acceptance "
+                             "(glr.compensate_actuator_filter: its gain history is one run's); "
+                             "set it false (or leave it None) or run them one at a time "
+                             "(batch 1)")
         if isinstance(references, Reference):
             references = [references] * n
         if len(references) != n:

@@ -228,7 +228,7 @@ class EcuCore:
         # the actuator filter is fed the GLR's compensation (sensor_fd glr): an acceptance
         # corrects its state as the robust KF's (_accept_glr)
         self._compensate_act = (bool(config.glr.compensate_actuator_filter)
-                                and config.sensor_fd == "glr" and self.actuator_fd.batch is None)
+                                and config.sensor_fd == "glr" and self._own_estimators)
         if self._compensate_act:
             self.actuator_fd.record_gains(self.glr.L + 1)
         self._f_unit = np.zeros(model.p)  # a unit bias of one sensor (fraction of nominal)

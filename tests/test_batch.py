@@ -261,6 +261,20 @@ def test_montecarlo_batched_equals_one_by_one():
     assert many["batch"] == 3
 
 
+def test_a_batch_refuses_the_actuator_filter_correction():
+    """The actuator filter's Willsky-Jones correction (glr.compensate_actuator_filter) keeps a
+    gain history per run: a batch refuses it by name rather than run it differently from one
+    run at a time."""
+    from ecu.batch import EcuBatch
+    from ecu.config import EcuConfig
+    from ecu.core import design_model
+    from turbojet_shared.scenario import load_scenario
+
+    cfg = EcuConfig.model_validate({"glr": {"compensate_actuator_filter": True}})
+    with pytest.raises(ValueError, match="compensate_actuator_filter"):
+        EcuBatch(design_model(cfg, TS), load_scenario("nominal").reference, cfg, 2)
+
+
 def test_montecarlo_batch_needs_the_paper_model(capsys):
     from turbojet.cli import main
 
