@@ -1118,7 +1118,7 @@ class EcuCore:
             # corrected twice, seed 102's 3 s stall named T4). Only for an onset inside the
             # window: at its oldest slot the change may be older (a drift's increments, a
             # mismatch, accepted there every time), its signature truncated, and a correction
-            # by it a guess (generated seed 3006: a P4 drift's increments corrected so named T2)
+            # by it a guess
             f = self._f_unit
             f.fill(0.0)
             f[i] = self._y0[i]

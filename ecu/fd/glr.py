@@ -245,7 +245,8 @@ class GLRBank:
         self._ar = np.zeros((*lead, self.p))
         self._br = np.zeros((*lead, self.p))
         #: the refinement's evidence is not summed while True (its signature runs on): ticks
-        #: that are no evidence about a bias (the core's actuator transients)
+        #: that are no evidence about a bias (the core's actuator transients; a batch: all
+        #: its runs at once)
         self.refine_paused = False
         self._dar = np.zeros((*lead, self.p))  # the last tick's terms of a_r, b_r
         self._dbr = np.zeros((*lead, self.p))
@@ -387,7 +388,10 @@ class GLRBank:
         self._dbr.fill(0.0)
 
     def stop_refinement(self, i: int, runs: Array | None = None) -> None:
-        self.refining[... if runs is None else runs, i] = False
+        sel = ... if runs is None else runs
+        self.refining[sel, i] = False
+        self._dar[sel, i] = 0.0
+        self._dbr[sel, i] = 0.0
 
     def residual(self, out: Array) -> Array:
         """delta_i = b_r / a_r per refining sensor (0 elsewhere), fractions of nominal."""
