@@ -257,11 +257,11 @@ class EcuCore:
         taus = np.array([0.0, p_lag, 0.0, p_lag, t4_lag])
         self._lagged = np.flatnonzero(taus > 0.0)
         self._lag_a = np.array([first_order_coefficient(model.ts, tau) for tau in taus])
-        self._lag_a_sig = np.where(taus > 0.0, self._lag_a, 0.0)  # completed channels' a
         self._s_pred = np.zeros(model.p)  # the model's prediction of the lagging readings
         self._y_moved = np.zeros((2, model.p))  # the prediction before/after an estimate reset
         self._held = np.zeros(model.p)  # what the lags held back last tick (y_hat - s_hat)
         self._s_rebase = False  # the estimates were re-based: s_hat keeps what is held back
+        self._completing = False  # this tick's lag completion added what the lags hold back
         self._completion_released = False  # a hold-off just ended: distrust the completion once
         self._kappa = config.dynamics.completion_error
         self._consider = (config.glr.health_uncertainty
@@ -1003,7 +1003,9 @@ class EcuCore:
         yh = self.actuator_fd.predict_outputs(u_in, self._y_hat)
         yh += self._y_frame
         lag, a = self._lagged, self._lag_a[self._lagged]
-        if not self._s_started or (self.health is not None and t < self.config.health.learn_s):
+        self._completing = self._s_started and not (
+            self.health is not None and t < self.config.health.learn_s)
+        if not self._completing:
             # from a steady start, and while the baseline is learned: the model converging on
             # the engine (a worn one runs T4 tens of degrees off the design) is no transient of
             # the engine the lag would hold back
@@ -1098,6 +1100,34 @@ class EcuCore:
         self._y_pred += self._y_frame
         st.events.append(("sensor_failed", SENSORS[i]))
 
+    def _compensate_actuator_filter(self, i: int, mu_act: float) -> None:
+        """Correct the actuator filter (and a lag completion's image) for a bias of sensor i
+        it saw unseen, ``mu_act``, by its own Willsky-Jones signature (docs/fd.md item 7)."""
+        age = int(self.glr.age[self.glr.best_slot[i + 1]])
+        if age > self.glr.L:
+            return
+        # the actuator filter took the bias in since its onset too, with its own gains: the
+        # same correction by its own signature -- else its prediction swings back over the
+        # next ticks, no engine transient (seed 1035: a +2.8 % RPM bias, the completed T4
+        # 26 degC low for two ticks, a -3.7 % T4 "bias" accepted and named for 23 s). Not
+        # just after a hold-off: a change found then is older than the window, and the
+        # rebase that follows sets the states from the measurement (_rebase_estimators;
+        # corrected twice, seed 102's 3 s stall named T4). Only for an onset inside the
+        # window: at its oldest slot the change may be older (a drift's increments, a
+        # mismatch, accepted there every time), its signature truncated, and a correction
+        # by it a guess
+        f = self._f_unit
+        f.fill(0.0)
+        f[i] = self._y0[i]
+        completing = self._lagged.size and self._completing
+        fd = self.actuator_fd
+        fd.z -= mu_act * fd.bias_signature(f, age, self._lag_a if completing else None)
+        if completing:
+            # and the completion's image by what the bias did to it: the lags hold back
+            # what they held (attack review, seed 3041: a T4 clear's correction stepped the
+            # completed T4 by 2 degC and the refinement named it)
+            self._s_pred[self._lagged] -= mu_act * fd.lag_signature[self._lagged]
+
     def _accept_glr(self, i: int) -> None:
         """Compensation after a confirmed GLR detection on sensor i (docs/fd.md)."""
         mu = float(self.glr.mu[i + 1])
@@ -1106,32 +1136,8 @@ class EcuCore:
         mu_act = mu - (self.mu_ref[i] - self.mu_acc[i])
         self.mu_acc[i] += mu
         self.rkf.x -= mu * self.glr.state_signature(i + 1)
-        slot_age = (int(self.glr.age[self.glr.best_slot[i + 1]]) if self._compensate_act
-                    else -1)  # (a batch's row view has no onsets: never compensated there)
-        if self._compensate_act and self._retrack_left == 0 and 0 <= slot_age <= self.glr.L:
-            # the actuator filter took the bias in since its onset too, with its own gains: the
-            # same correction by its own signature -- else its prediction swings back over the
-            # next ticks, no engine transient (seed 1035: a +2.8 % RPM bias, the completed T4
-            # 26 degC low for two ticks, a -3.7 % T4 "bias" accepted and named for 23 s). Not
-            # just after a hold-off: a change found then is older than the window, and the
-            # rebase that follows sets the states from the measurement (_rebase_estimators;
-            # corrected twice, seed 102's 3 s stall named T4). Only for an onset inside the
-            # window: at its oldest slot the change may be older (a drift's increments, a
-            # mismatch, accepted there every time), its signature truncated, and a correction
-            # by it a guess
-            f = self._f_unit
-            f.fill(0.0)
-            f[i] = self._y0[i]
-            completing = self._lagged.size and self._s_started and not (
-                self.health is not None and self._t_age < self.config.health.learn_s)
-            fd = self.actuator_fd
-            fd.z -= mu_act * fd.bias_signature(f, slot_age,
-                                               self._lag_a_sig if completing else None)
-            if completing:
-                # and the completion's image by what the bias did to it: the lags hold back
-                # what they held (attack review, seed 3041: a T4 clear's correction stepped the
-                # completed T4 by 2 degC and the refinement named it)
-                self._s_pred[self._lagged] -= mu_act * fd.lag_signature[self._lagged]
+        if self._compensate_act and self._retrack_left == 0:  # (a batch's rows: never)
+            self._compensate_actuator_filter(i, mu_act)
         self.glr.restart()
         if self.refine:
             # refined while it could be named: at the floor, or -- a sensor named now -- down
