@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import subprocess
 import sys
 import time
@@ -130,7 +131,7 @@ def test_drill_arm_window_and_counts():
 def _keyring(out: Path) -> KeyRing:
     from turbojet_shared.keys import read_key_file
 
-    return KeyRing(read_key_file(out / "secoc.key")[0], read_key_file(out / "drill.key")[0])
+    return KeyRing(read_key_file(out / "secoc.key"), read_key_file(out / "drill.key"))
 
 
 def test_ecu_killed_plant_runs_its_fail_safe_and_the_rig_reports_it(tmp_path):
@@ -220,7 +221,9 @@ def _dbc_with_fuel_range(tmp_path: Path, hi: str) -> Path:
 
 @pytest.mark.parametrize("case", [
     "ecu-model-path-empty", "ecu-duration-1e400", "ecu-env-misspelled", "ecu-bus-notaport",
-    "ecu-bad-key-file", "plant-duration-nan", "plant-duration-inf", "plant-stale-negative",
+    "ecu-bad-key-file", "ecu-key-0666", "ecu-key-env-empty", "ecu-key-fifo", "plant-key-0644",
+    "plant-key-env-empty", "plant-key-fifo", "plant-key-dev-zero", "plant-credentials-without-key",
+    "plant-duration-nan", "plant-duration-inf", "plant-stale-negative",
     "plant-deadline-negative", "plant-quiet-zero",
     "plant-lockstep-timeout-negative", "plant-bus-space", "plant-env-unknown",
     "plant-dbc-missing", "plant-dbc-truncated", "plant-dbc-fuel-range", "ecu-dbc-fuel-range",
@@ -243,8 +246,29 @@ def test_bad_input_is_one_line_naming_the_field(case, tmp_path):
         argv, words = [PY, "-m", "ecu", "--bus", "remote:ws://127.0.0.1:notaport"], "bus"
     elif case == "ecu-bad-key-file":
         (tmp_path / "k").write_text("xyz\n")
+        (tmp_path / "k").chmod(0o600)
         argv = [PY, "-m", "ecu", "--bus", "virtual", "--key-file", str(tmp_path / "k")]
         words = "32 hex digits"
+    elif "-key-" in case or case.endswith("without-key"):
+        # fail closed (turbojet_shared/keys.py): each refused before the process touches a bus
+        prog, what = case.split("-", 1)
+        argv = [PY, "-m", {"ecu": "ecu", "plant": "plant_sim"}[prog], "--bus", "virtual"]
+        key = tmp_path / "k"
+        if what in ("key-0666", "key-0644"):
+            key.write_text("00" * 16 + "\n")
+            key.chmod(int(what[-4:], 8))
+            env_extra, words = {"TURBOJET_KEY_FILE": str(key)}, "accessible to group or others"
+        elif what == "key-env-empty":
+            env_extra, words = {"TURBOJET_KEY_FILE": ""}, "$TURBOJET_KEY_FILE is set but empty"
+        elif what == "key-fifo":
+            os.mkfifo(key, 0o600)
+            env_extra, words = {"TURBOJET_KEY_FILE": str(key)}, "is a FIFO"
+        elif what == "key-dev-zero":
+            env_extra, words = {"TURBOJET_KEY_FILE": "/dev/zero"}, "is a character device"
+        else:
+            (tmp_path / "creds").mkdir()
+            env_extra = {"CREDENTIALS_DIRECTORY": str(tmp_path / "creds")}
+            words = "holds no turbojet-secoc.key"
     elif case.startswith("plant-duration-"):
         argv, words = [PY, "-m", "plant_sim", "--duration", case.rsplit("-", 1)[1]], "--duration"
     elif case == "plant-stale-negative":
@@ -285,9 +309,9 @@ def test_bad_input_is_one_line_naming_the_field(case, tmp_path):
         words = "--lockstep-timeout"
     else:
         raise AssertionError(case)
-    import os
-
-    env = {**os.environ, **env_extra}
+    env = {k: v for k, v in os.environ.items()
+           if k not in ("TURBOJET_KEY_FILE", "CREDENTIALS_DIRECTORY")}
+    env.update(env_extra)
     r = subprocess.run(argv, cwd=REPO, capture_output=True, text=True, timeout=120, env=env,
                        check=False)
     err = r.stderr

@@ -234,13 +234,16 @@ def test_freshness_counter_strictly_increases(clock):
 
 
 def test_key_files(tmp_path, monkeypatch):
+    monkeypatch.delenv("TURBOJET_KEY_FILE", raising=False)
+    monkeypatch.delenv("CREDENTIALS_DIRECTORY", raising=False)
     path = tmp_path / "k"
     key = write_key_file(path)
     assert stat.S_IMODE(path.stat().st_mode) == 0o600
-    assert read_key_file(path) == (key, False)
+    assert read_key_file(path) == key
     with pytest.raises(FileExistsError):
         write_key_file(path)
     (tmp_path / "bad").write_text("not hex\n")
+    (tmp_path / "bad").chmod(0o600)
     with pytest.raises(KeyFileError, match="32 hex digits"):
         read_key_file(tmp_path / "bad")
     with pytest.raises(KeyFileError, match="does not exist"):
@@ -253,6 +256,123 @@ def test_key_files(tmp_path, monkeypatch):
     write_key_file(creds / "turbojet-secoc.key")
     monkeypatch.setenv("CREDENTIALS_DIRECTORY", str(creds))
     assert find_key("bus").origin == "credentials"
+
+
+@pytest.mark.parametrize("mode", [0o644, 0o666, 0o640, 0o604, 0o620, 0o700 | 0o001])
+def test_a_key_file_group_or_others_can_reach_is_refused(tmp_path, mode):
+    path = tmp_path / "k"
+    write_key_file(path)
+    path.chmod(mode)
+    with pytest.raises(KeyFileError, match=f"accessible to group or others \\(mode "
+                                           f"{mode:04o}\\): chmod 600"):
+        read_key_file(path)
+    with pytest.raises(KeyFileError, match="accessible to group or others"):
+        find_key("bus", path)
+
+
+@pytest.mark.skipif(os.geteuid() != 0, reason="chown to another user needs root")
+def test_a_key_file_of_another_user_is_refused(tmp_path):
+    path = tmp_path / "k"
+    write_key_file(path)
+    os.chown(path, 54321, 54321)
+    with pytest.raises(KeyFileError, match="owned by uid 54321"):
+        read_key_file(path)
+
+
+def test_a_systemd_credential_granted_by_an_acl_is_accepted_only_as_a_credential(
+        tmp_path, monkeypatch):
+    """systemd leaves a credential root's (0400) and grants the service's user read by a POSIX
+    ACL where the file system has them: the mode's group bits are then the ACL mask (0440)."""
+    import struct
+
+    creds = tmp_path / "creds"
+    creds.mkdir()
+    path = creds / "turbojet-secoc.key"
+    key = write_key_file(path)
+    path.chmod(0o400)
+    entries = [(0x01, 4, 0xFFFFFFFF), (0x02, 4, 54321), (0x04, 0, 0xFFFFFFFF),
+               (0x10, 4, 0xFFFFFFFF), (0x20, 0, 0xFFFFFFFF)]  # user::r, user:54321:r, mask::r
+    try:
+        os.setxattr(path, "system.posix_acl_access", struct.pack("<I", 2) + b"".join(
+            struct.pack("<HHI", *e) for e in entries))
+    except OSError as exc:
+        pytest.skip(f"no POSIX ACLs on {tmp_path}: {exc}")
+    assert stat.S_IMODE(path.stat().st_mode) == 0o440
+    monkeypatch.delenv("TURBOJET_KEY_FILE", raising=False)
+    monkeypatch.setenv("CREDENTIALS_DIRECTORY", str(creds))
+    assert find_key("bus").key == key
+    with pytest.raises(KeyFileError, match="mode 0440"):
+        find_key("bus", path)  # named as a plain file, the same bits are a group's
+    path.chmod(0o444)  # others may read: refused as a credential too
+    with pytest.raises(KeyFileError, match="accessible to group or others"):
+        find_key("bus", None)
+
+
+def test_a_key_file_that_is_not_a_regular_file_is_refused_at_once(tmp_path):
+    """A FIFO would block a reader for ever (no writer) and /dev/zero never ends: both are
+    refused by type before anything is read (the call returns, the FIFO still has no writer)."""
+    import threading
+
+    fifo = tmp_path / "fifo"
+    os.mkfifo(fifo, 0o600)
+    seen: list[Exception] = []
+
+    def read_fifo():
+        try:
+            read_key_file(fifo)
+        except Exception as exc:  # noqa: BLE001 -- judged below
+            seen.append(exc)
+
+    reader = threading.Thread(target=read_fifo, daemon=True)
+    reader.start()
+    reader.join(10.0)
+    assert not reader.is_alive(), "reading a FIFO key file blocked"
+    assert isinstance(seen[0], KeyFileError) and "is a FIFO, not a regular file" in str(seen[0])
+    with pytest.raises(KeyFileError, match="is a character device, not a regular file"):
+        read_key_file("/dev/zero")
+    with pytest.raises(KeyFileError, match="is a directory, not a regular file"):
+        read_key_file(tmp_path)
+
+
+def test_a_key_file_is_never_read_beyond_a_keys_size(tmp_path):
+    big = tmp_path / "big"
+    fd = os.open(big, os.O_WRONLY | os.O_CREAT, 0o600)
+    os.write(fd, b"00" * 16 + b" " * 10_000)
+    os.close(fd)
+    with pytest.raises(KeyFileError, match="holds 10032 bytes, more than a key file"):
+        read_key_file(big)
+    spaced = tmp_path / "spaced"
+    write_key_file(spaced, bytes(range(16)))
+    spaced.write_text("  " + bytes(range(16)).hex() + "\n\n")  # white space is allowed
+    assert read_key_file(spaced) == bytes(range(16))
+
+
+def test_a_named_key_never_falls_back_to_the_development_key(tmp_path, monkeypatch):
+    """Fail closed: an empty variable, an empty path or a credential directory without the
+    credential is an error naming it -- the development key exists and is not used."""
+    monkeypatch.setenv("XDG_CONFIG_HOME", str(tmp_path / "cfg"))
+    monkeypatch.delenv("TURBOJET_KEY_FILE", raising=False)
+    monkeypatch.delenv("CREDENTIALS_DIRECTORY", raising=False)
+    assert find_key("bus").development  # it exists: a fallback would find it
+    monkeypatch.setenv("TURBOJET_KEY_FILE", "")
+    with pytest.raises(KeyFileError, match=r"\$TURBOJET_KEY_FILE is set but empty"):
+        find_key("bus")
+    monkeypatch.setenv("TURBOJET_KEY_FILE", "  ")
+    with pytest.raises(KeyFileError, match="set but empty"):
+        find_key("bus")
+    monkeypatch.delenv("TURBOJET_KEY_FILE")
+    with pytest.raises(KeyFileError, match="an empty path was named"):
+        find_key("bus", "")
+    creds = tmp_path / "creds"
+    creds.mkdir()
+    write_key_file(creds / "turbojet-secoc.key")
+    monkeypatch.setenv("CREDENTIALS_DIRECTORY", str(creds))
+    assert find_key("bus").origin == "credentials"
+    with pytest.raises(KeyFileError, match="holds no turbojet-drill.key .*LoadCredential="):
+        find_key("drill")
+    monkeypatch.setenv("CREDENTIALS_DIRECTORY", "")
+    with pytest.raises(KeyFileError, match="CREDENTIALS_DIRECTORY"):
+        find_key("bus")
 
 
 def test_development_key_created_once_0600_and_shared(tmp_path, monkeypatch):

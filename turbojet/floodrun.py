@@ -57,7 +57,7 @@ def flood_rig(out: Path, *, duration_s: float, frames: int | None, rate: float,
     finally:
         if rig.poll() is None:
             rig.kill()
-    keys = KeyRing(read_key_file(out / "secoc.key")[0], read_key_file(out / "drill.key")[0])
+    keys = KeyRing(read_key_file(out / "secoc.key"), read_key_file(out / "drill.key"))
     parser = Parser(keys=keys, max_rejections=0, streams=ECU_STREAMS)
     accepted_spoofed = 0
     accepted_twice: Counter = Counter()

@@ -17,6 +17,12 @@ Where a process finds a key, first match wins (:func:`find_key`):
    ``dev-drill.key``, created on first use with mode 0600. Two processes started by hand by the
    same user thus meet; the caller logs a warning (``development_key``): a deployment names
    its own key.
+
+Fail closed (:func:`read_key_file`, :func:`find_key`): once a key is named at 1-3 -- even by
+an empty variable, or by a credential directory without the credential -- it is that key or a
+:class:`KeyFileError` (one line; the processes exit 2), never the development key. A key file
+must be a regular file of at most :data:`MAX_KEY_FILE_BYTES`, owned by the process's user or
+root, and not accessible to group or others (the development key's own file included).
 """
 
 from __future__ import annotations
@@ -31,6 +37,7 @@ from turbojet_shared.wire.secoc import KEY_BYTES
 
 __all__ = [
     "KEY_ENV",
+    "MAX_KEY_FILE_BYTES",
     "KeyFileError",
     "KeySource",
     "dev_key_path",
@@ -57,38 +64,86 @@ class KeySource:
     key: bytes
     path: Path
     origin: str  # "settings", "environment", "credentials", "development"
-    loose_permissions: bool = False  # group/other may read it
 
     @property
     def development(self) -> bool:
         return self.origin == "development"
 
 
-def read_key_file(path: str | Path, what: str = "key file") -> tuple[bytes, bool]:
-    """The key in ``path`` and whether group/other can read the file.
+#: a key file holds 32 hex digits and white space; anything longer is not one (and is never
+#: read whole: ``/dev/zero`` or a multi-GB file named by mistake)
+MAX_KEY_FILE_BYTES = 256
+
+_FILE_TYPES = ((stat.S_ISFIFO, "a FIFO"), (stat.S_ISCHR, "a character device"),
+               (stat.S_ISBLK, "a block device"), (stat.S_ISDIR, "a directory"),
+               (stat.S_ISSOCK, "a socket"))
+
+
+def _kind_of(mode: int) -> str:
+    return next((name for test, name in _FILE_TYPES if test(mode)), "not a regular file")
+
+
+def _has_acl(fd: int) -> bool:
+    try:
+        return bool(os.getxattr(fd, "system.posix_acl_access"))
+    except OSError:  # no ACL, or a file system without them
+        return False
+
+
+def read_key_file(path: str | Path, what: str = "key file", *, credential: bool = False) -> bytes:
+    """The key in ``path``, refused (fail closed) unless the file is one a deployment can
+    trust: a regular file (never a FIFO, which would block for ever, or a device, read
+    without end), at most :data:`MAX_KEY_FILE_BYTES`, owned by this process's user or root,
+    and not accessible to group or others.
+
+    ``credential``: a file systemd placed in ``$CREDENTIALS_DIRECTORY``. Where that file
+    system has POSIX ACLs, systemd leaves the credential root's (0400) and grants the
+    service's user read by an ACL entry; the mode's group bits then show the ACL's mask, not a
+    group. For such a file (an ACL present) only the others bits are judged.
 
     Raises
     ------
     KeyFileError
-        One line naming the file and what is expected.
+        One line naming the file, what is wrong and what is expected.
     """
     p = Path(path)
     try:
-        raw = p.read_bytes()
-        mode = p.stat().st_mode
+        # O_NONBLOCK: opening a FIFO without a writer returns at once instead of blocking
+        fd = os.open(p, os.O_RDONLY | os.O_NONBLOCK | os.O_NOCTTY | os.O_CLOEXEC)
     except FileNotFoundError:
         raise KeyFileError(f"{what} {p} does not exist") from None
     except OSError as exc:
         raise KeyFileError(f"{what} {p} cannot be read: {exc.strerror or exc}") from None
+    try:
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode):
+            raise KeyFileError(f"{what} {p} is {_kind_of(st.st_mode)}, not a regular file")
+        if st.st_size > MAX_KEY_FILE_BYTES:
+            raise KeyFileError(f"{what} {p} holds {st.st_size} bytes, more than a key file "
+                               f"({2 * KEY_BYTES} hex digits, at most {MAX_KEY_FILE_BYTES} "
+                               "bytes with white space)")
+        if st.st_uid not in (os.geteuid(), 0):
+            raise KeyFileError(f"{what} {p} is owned by uid {st.st_uid}, not by this "
+                               f"process's user (uid {os.geteuid()}) or root")
+        judged = stat.S_IRWXO if credential and _has_acl(fd) else stat.S_IRWXG | stat.S_IRWXO
+        if st.st_mode & judged:
+            raise KeyFileError(f"{what} {p} is accessible to group or others (mode "
+                               f"{stat.S_IMODE(st.st_mode):04o}): chmod 600 {p}")
+        try:
+            raw = os.read(fd, MAX_KEY_FILE_BYTES + 1)
+        except OSError as exc:
+            raise KeyFileError(f"{what} {p} cannot be read: {exc.strerror or exc}") from None
+    finally:
+        os.close(fd)
     text = b"".join(raw.split())
     try:
         key = bytes.fromhex(text.decode("ascii"))
     except (UnicodeDecodeError, ValueError):
         key = b""
-    if len(key) != KEY_BYTES:
+    if len(raw) > MAX_KEY_FILE_BYTES or len(key) != KEY_BYTES:
         raise KeyFileError(f"{what} {p} must hold {2 * KEY_BYTES} hex digits (one AES-128 "
                            f"key), found {len(text)} characters that are not that")
-    return key, bool(mode & (stat.S_IRWXG | stat.S_IRWXO))
+    return key
 
 
 def write_key_file(path: str | Path, key: bytes | None = None) -> bytes:
@@ -118,29 +173,38 @@ def _dev_key(kind: str) -> KeySource:
             pass
         finally:
             tmp.unlink(missing_ok=True)
-    key, loose = read_key_file(path, f"development {kind} key")
-    return KeySource(key, path, "development", loose)
+    return KeySource(read_key_file(path, f"development {kind} key"), path, "development")
 
 
 def find_key(kind: str, explicit: str | Path | None = None) -> KeySource:
     """The ``kind`` ("bus" or "drill") key of this process, in the order of the module
-    docstring. Raises :class:`KeyFileError` for a named file that is missing or malformed
-    (a named key never silently falls back to the development key)."""
+    docstring. Fails closed: a key a deployment names -- a file in the settings or on the
+    command line, ``$TURBOJET_KEY_FILE`` (set, even empty), or a ``$CREDENTIALS_DIRECTORY``
+    -- is that key or a :class:`KeyFileError`, never the development key."""
     if kind not in KEY_ENV:
         raise ValueError(f"key kind must be 'bus' or 'drill', got {kind!r}")
     what = f"{kind} key file"
-    if explicit is not None and str(explicit) != "":
-        key, loose = read_key_file(explicit, what)
-        return KeySource(key, Path(explicit), "settings", loose)
-    env = os.environ.get(KEY_ENV[kind])
-    if env:
-        key, loose = read_key_file(env, f"{what} (${KEY_ENV[kind]})")
-        return KeySource(key, Path(env), "environment", loose)
+    if explicit is not None:
+        if str(explicit).strip() == "":
+            raise KeyFileError(f"{what}: an empty path was named; name the file or leave the "
+                               "setting out")
+        return KeySource(read_key_file(explicit, what), Path(explicit), "settings")
+    var = KEY_ENV[kind]
+    env = os.environ.get(var)
+    if env is not None:
+        if env.strip() == "":
+            raise KeyFileError(f"${var} is set but empty: name the {kind} key file in it, or "
+                               "unset it")
+        return KeySource(read_key_file(env, f"{what} (${var})"), Path(env), "environment")
     creds = os.environ.get("CREDENTIALS_DIRECTORY")
-    if creds and (Path(creds) / CREDENTIAL[kind]).exists():
+    if creds is not None:
         path = Path(creds) / CREDENTIAL[kind]
-        key, loose = read_key_file(path, f"{what} (systemd credential)")
-        return KeySource(key, path, "credentials", loose)
+        if creds.strip() == "" or not path.exists():
+            raise KeyFileError(f"{what}: $CREDENTIALS_DIRECTORY ({creds or 'empty'}) holds no "
+                               f"{CREDENTIAL[kind]} (the unit needs LoadCredential="
+                               f"{CREDENTIAL[kind]}:...)")
+        return KeySource(read_key_file(path, f"{what} (systemd credential)", credential=True),
+                         path, "credentials")
     return _dev_key(kind)
 
 
@@ -152,9 +216,6 @@ def log_key(log, source: KeySource, kind: str) -> None:
                     f"systemd LoadCredential={CREDENTIAL[kind]}:...)")
     else:
         log.info("key_loaded", kind=kind, origin=source.origin, path=str(source.path))
-    if source.loose_permissions:
-        log.warning("key_file_permissions", kind=kind, path=str(source.path),
-                    hint="group or others can read it: chmod 600")
 
 
 def new_session_id(tagged: bool = False) -> int:

@@ -76,7 +76,7 @@ def log_keys(log: Path, key_file: Path | None, drill_key_file: Path | None) -> K
         if drill_key_file is None and (log.parent / "drill.key").is_file():
             drill_key_file = log.parent / "drill.key"
         if drill_key_file is not None:
-            drill = read_key_file(drill_key_file, "drill key file")[0]
+            drill = read_key_file(drill_key_file, "drill key file")
     except KeyFileError as exc:
         raise ScenarioError(str(exc)) from None
     return KeyRing(bus, drill)
