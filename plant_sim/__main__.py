@@ -12,7 +12,9 @@ opened or runtime error, 2 bad arguments, scenario, key file, DBC or ``TURBOJET_
 from __future__ import annotations
 
 import argparse
+import os
 import sys
+from pathlib import Path
 
 from pydantic import ValidationError
 
@@ -30,6 +32,7 @@ from turbojet_shared.cliargs import (
     positive_float_arg,
     seed_arg,
 )
+from turbojet_shared.scenario import DRILL_MAX_BIAS, DRILL_MAX_LOSS, MAX_BIAS
 
 __all__ = ["build_parser", "main"]
 
@@ -99,7 +102,23 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--failsafe-rate", type=positive_float_arg, default=50.0, metavar="G_S2",
                    help="fail-safe ramp towards idle fuel, g/s per s (default 50)")
     p.add_argument("--arm-window", type=positive_float_arg, default=60.0, metavar="S",
-                   help="an INJECT must follow its ARM within S seconds (default 60)")
+                   help="an INJECT or CLEAR must follow its ARM within S seconds (default 60)")
+    p.add_argument("--drill-injects-per-arm", type=periods_arg(1, 1000), default=1,
+                   metavar="N", help="INJECTs one ARM allows (default 1: ARM before each)")
+    p.add_argument("--drill-max-loss", type=nonnegative_float_arg, default=DRILL_MAX_LOSS,
+                   metavar="X", help="largest actuator loss a drill may inject, 0..1 "
+                   f"(default {DRILL_MAX_LOSS})")
+    p.add_argument("--drill-max-bias", type=nonnegative_float_arg, default=DRILL_MAX_BIAS,
+                   metavar="X", help=f"largest |sensor bias| a drill may inject, 0..{MAX_BIAS} "
+                   f"(default {DRILL_MAX_BIAS})")
+    p.add_argument("--drill-audit", type=Path, default=None, metavar="FILE",
+                   help="append a JSON line per drill to FILE (0600): the drill key's id, the "
+                   "command, the answer, UTC time and sample (every accepted drill; also in "
+                   "the log as 'drill' events)")
+    p.add_argument("--no-drill-receiver", action="store_true",
+                   help="production bench: no drill receiver at all -- TESTER_DRILL is not "
+                   "subscribed, parsed, answered or logged, no drill key is loaded (excludes "
+                   "--drills, --drill-key-file, --drill-audit)")
     p.add_argument("--key-file", default=None, metavar="FILE",
                    help="SecOC bus key (default $TURBOJET_KEY_FILE, systemd credential "
                    "turbojet-secoc.key, else the per-user development key)")
@@ -125,8 +144,14 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     if args.duration == 0 and args.mode == "lockstep":
         parser.error("--duration 0 (run until signalled) is for realtime mode")
+    if args.no_drill_receiver:
+        given = [f for f, v in (("--drills", args.drills),
+                                ("--drill-key-file", args.drill_key_file),
+                                ("--drill-audit", args.drill_audit)) if v]
+        if given:
+            parser.error(f"--no-drill-receiver excludes {', '.join(given)}")
 
-    from turbojet_shared.keys import KeyFileError, find_key, log_key
+    from turbojet_shared.keys import KeyFileError, find_key, key_id, log_key
     from turbojet_shared.model import ModelError
     from turbojet_shared.realtime import DT, StopFlag, config_realtime_process, configure_logging
     from turbojet_shared.scenario import ScenarioError, load_scenario
@@ -143,8 +168,13 @@ def main(argv: list[str] | None = None) -> int:
 
         duration = scenario.duration_s if args.duration is None else args.duration
         ticks = None if duration == 0 else max(1, round(duration / DT))
-        loop = PlantLoop(scenario, args.seed,
-                         DrillState(enabled=args.drills, arm_window_s=args.arm_window),
+        try:
+            drills = DrillState(enabled=args.drills, arm_window_s=args.arm_window,
+                                injects_per_arm=args.drill_injects_per_arm,
+                                max_loss=args.drill_max_loss, max_bias=args.drill_max_bias)
+        except ValueError as exc:
+            raise ScenarioError(f"drill policy: {exc}") from None
+        loop = PlantLoop(scenario, args.seed, drills,
                          plant=PlantOptions(model=args.model, b_scale=args.b_scale,
                                             b_drift_per_min=args.b_drift,
                                             conditions=hardware_conditions(args)),
@@ -158,7 +188,7 @@ def main(argv: list[str] | None = None) -> int:
                 loop.start()
             except ValueError as exc:  # (ClmError is one)
                 raise ScenarioError(f"--start-tick {args.start_tick}: {exc}") from None
-        ids = receive_ids()
+        ids = receive_ids(not args.no_drill_receiver)
     except (ScenarioError, ModelError, DbcError) as exc:
         print(f"plant_sim: {exc}", file=sys.stderr)
         return 2
@@ -170,18 +200,33 @@ def main(argv: list[str] | None = None) -> int:
     try:
         bus_key = find_key("bus", args.key_file)
         log_key(log, bus_key, "bus")
-        try:
-            drill_key = find_key("drill", args.drill_key_file)
-            log_key(log, drill_key, "drill")
-        except KeyFileError:
-            if args.drills or args.drill_key_file:
-                raise
-            drill_key = None  # drills disabled and no drill key to be had: drills unverifiable
-            log.warning("no_drill_key", hint="drill frames will be refused as unauthentic")
+        drill_key = None
+        if args.no_drill_receiver:
+            log.info("drill_receiver_removed", hint="TESTER_DRILL is neither subscribed nor "
+                     "handled; no drill key loaded")
+        else:
+            try:
+                drill_key = find_key("drill", args.drill_key_file)
+                log_key(log, drill_key, "drill")
+            except KeyFileError:
+                if args.drills or args.drill_key_file:
+                    raise
+                # drills disabled and no drill key to be had: drills unverifiable
+                log.warning("no_drill_key", hint="drill frames will be refused as unauthentic")
     except KeyFileError as exc:
         print(f"plant_sim: {exc}", file=sys.stderr)
         return 2
     keys = KeyRing(bus_key.key, None if drill_key is None else drill_key.key)
+    audit = None
+    if args.drill_audit is not None:
+        try:
+            fd = os.open(args.drill_audit, os.O_WRONLY | os.O_APPEND | os.O_CREAT | os.O_CLOEXEC,
+                         0o600)
+        except OSError as exc:
+            print(f"plant_sim: --drill-audit {args.drill_audit} cannot be written: "
+                  f"{exc.strerror or exc}", file=sys.stderr)
+            return 2
+        audit = os.fdopen(fd, "a", encoding="utf-8")
     stop = StopFlag().install()
     config_realtime_process(args.cpu, args.realtime_priority, log)
 
@@ -195,11 +240,17 @@ def main(argv: list[str] | None = None) -> int:
                             failsafe_s=args.failsafe_s, failsafe_rate=args.failsafe_rate,
                             bus_quiet_periods=args.bus_quiet_periods,
                             handover_s=args.handover_s, start_at=args.start_tick_at,
+                            drill_receiver=not args.no_drill_receiver, drill_audit=audit,
+                            drill_key_id=None if drill_key is None else key_id(drill_key.key),
                             **({} if args.cmd_deadline_periods is None else
                                {"cmd_deadline_periods": args.cmd_deadline_periods}))
         return proc.run(stop)
 
-    return run_on_bus("plant_sim", args.bus, ids, log, body)
+    try:
+        return run_on_bus("plant_sim", args.bus, ids, log, body)
+    finally:
+        if audit is not None:
+            audit.close()
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -28,7 +28,7 @@ from numpy.typing import NDArray
 from plant_sim.core import EngineFlags, PlantSample
 from turbojet_shared.model import SENSORS
 from turbojet_shared.realtime import TICK_MODULUS
-from turbojet_shared.scenario import MAX_BIAS
+from turbojet_shared.scenario import DRILL_MAX_BIAS, DRILL_MAX_LOSS, MAX_BIAS
 from turbojet_shared.timing import us_field
 from turbojet_shared.wire.view import SENSOR_SIGNALS
 
@@ -184,13 +184,17 @@ class DrillResult:
 class DrillState:
     """Drill handling: enabled at start (``--drills``), armed/disarmed over the bus.
 
-    * ARM: arms (accepted whenever drills are enabled) for ``arm_window_s`` (60 s): an INJECT
-      later than that is REFUSED_NOT_ARMED ("arm expired"); a new ARM re-arms.
-    * INJECT target/kind/magnitude: only when armed; sets an override of that target's fault
-      level (actuator: kind LOSS, 0..1; sensors: kind BIAS, |m| <= 0.3 of nominal), else
-      REFUSED_INVALID. Overrides win over the scenario's schedule until cleared.
-    * CLEAR: removes all overrides (the schedule's levels apply again); accepted armed or not.
-    * DISARM: clears and disarms.
+    * ARM: arms (accepted whenever drills are enabled) for ``arm_window_s`` (60 s) and
+      ``injects_per_arm`` INJECTs (1: one ARM per INJECT); a new ARM re-arms afresh.
+    * INJECT target/kind/magnitude: only while armed, within the window and with an INJECT
+      left; sets an override of that target's fault level (actuator: kind LOSS,
+      0..``max_loss``; sensors: kind BIAS, ``|m| <= max_bias``), else REFUSED_INVALID.
+      Overrides win over the scenario's schedule until cleared.
+    * CLEAR: removes all overrides (the schedule's levels apply again): only while armed and
+      within the window, as an INJECT (it changes the plant's fault levels too), but it uses
+      no INJECT.
+    * DISARM: clears and disarms, armed or not: the one command that only ever ends a drill is
+      never refused (a bench must always be able to stop one; it is audited like the others).
     * Drills disabled: every command is answered REFUSED_DRILLS_DISABLED and changes nothing.
 
     Every frame reaching :meth:`handle` was authenticated with the drill key (SecOC, fresh):
@@ -203,9 +207,25 @@ class DrillState:
     beta: float | None = None
     bias: dict[int, float] = field(default_factory=dict)
     arm_window_s: float = 60.0
+    injects_per_arm: int = 1
+    max_loss: float = DRILL_MAX_LOSS
+    max_bias: float = DRILL_MAX_BIAS
     armed_at: float | None = None
+    injects_left: int = 0
     accepted: int = 0
     refused: int = 0
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.arm_window_s) and self.arm_window_s > 0):
+            raise ValueError(f"arm window must be > 0 s, got {self.arm_window_s}")
+        if int(self.injects_per_arm) != self.injects_per_arm or self.injects_per_arm < 1:
+            raise ValueError(f"INJECTs per ARM must be a whole number >= 1, got "
+                             f"{self.injects_per_arm}")
+        if not 0.0 <= self.max_loss <= 1.0:
+            raise ValueError(f"largest drill loss must be in [0, 1], got {self.max_loss}")
+        if not 0.0 <= self.max_bias <= MAX_BIAS:
+            raise ValueError(f"largest drill bias must be in [0, {MAX_BIAS}], got "
+                             f"{self.max_bias}")
 
     @property
     def active(self) -> bool:
@@ -221,6 +241,20 @@ class DrillState:
             self.refused += 1
         return res
 
+    def _arm_refusal(self, cmd: Command, now: float) -> DrillResult | None:
+        """Why ``cmd`` may not use the arm now (None: it may)."""
+        if not self.armed:
+            return DrillResult(Result.REFUSED_NOT_ARMED, cmd, "not armed (send ARM first)")
+        if self.armed_at is not None and now - self.armed_at > self.arm_window_s:
+            self.armed = False
+            return DrillResult(Result.REFUSED_NOT_ARMED, cmd,
+                               f"arm expired ({self.arm_window_s:g} s after ARM; send ARM again)")
+        if cmd is Command.INJECT and self.injects_left <= 0:
+            return DrillResult(Result.REFUSED_NOT_ARMED, cmd,
+                               f"this ARM's {self.injects_per_arm} INJECT(s) are spent (send "
+                               "ARM again)")
+        return None
+
     def _handle(self, command: int, target: int, kind: int, magnitude: float,
                 now: float) -> DrillResult:
         if not self.enabled:
@@ -233,23 +267,22 @@ class DrillState:
         if cmd is Command.ARM:
             self.armed = True
             self.armed_at = now
-            return DrillResult(Result.ACCEPTED, cmd, f"armed for {self.arm_window_s:g} s")
+            self.injects_left = int(self.injects_per_arm)
+            return DrillResult(Result.ACCEPTED, cmd, f"armed for {self.arm_window_s:g} s and "
+                               f"{self.injects_per_arm} INJECT(s)")
         if cmd is Command.DISARM:
             had = self.active
             self.clear()
             self.armed = False
+            self.injects_left = 0
             return DrillResult(Result.ACCEPTED, cmd, "disarmed (drill faults cleared)", had)
+        if (refusal := self._arm_refusal(cmd, now)) is not None:
+            return refusal
         if cmd is Command.CLEAR:
             had = self.active
             self.clear()
             return DrillResult(Result.ACCEPTED, cmd, "drill faults cleared", had)
         # INJECT
-        if not self.armed:
-            return DrillResult(Result.REFUSED_NOT_ARMED, cmd, "not armed (send ARM first)")
-        if self.armed_at is not None and now - self.armed_at > self.arm_window_s:
-            self.armed = False
-            return DrillResult(Result.REFUSED_NOT_ARMED, cmd,
-                               f"arm expired ({self.arm_window_s:g} s after ARM; send ARM again)")
         if not 0 <= int(target) < len(DRILL_TARGETS):
             return DrillResult(Result.REFUSED_INVALID, cmd, f"unknown target {target}")
         name = DRILL_TARGETS[int(target)]
@@ -257,15 +290,18 @@ class DrillState:
         if not math.isfinite(m):
             return DrillResult(Result.REFUSED_INVALID, cmd, "magnitude not finite")
         if name == "actuator":
-            if int(kind) != KIND_LOSS or not 0.0 <= m <= 1.0:
+            if int(kind) != KIND_LOSS or not 0.0 <= m <= self.max_loss + 1e-12:
                 return DrillResult(Result.REFUSED_INVALID, cmd,
-                                   "actuator takes kind LOSS with magnitude in [0, 1]")
+                                   f"actuator takes kind LOSS with magnitude in "
+                                   f"[0, {self.max_loss:g}] (--drill-max-loss)")
             self.beta = m
         else:
-            if int(kind) != KIND_BIAS or abs(m) > MAX_BIAS + 1e-12:
+            if int(kind) != KIND_BIAS or abs(m) > self.max_bias + 1e-12:
                 return DrillResult(Result.REFUSED_INVALID, cmd,
-                                   f"sensor {name} takes kind BIAS with |magnitude| <= {MAX_BIAS}")
+                                   f"sensor {name} takes kind BIAS with |magnitude| <= "
+                                   f"{self.max_bias:g} (--drill-max-bias)")
             self.bias[int(target) - 1] = m
+        self.injects_left -= 1
         return DrillResult(Result.ACCEPTED, cmd, f"injected {name} {m:g}", True)
 
     def clear(self) -> None:

@@ -74,7 +74,10 @@ Hz with this run's ``Session``; structlog JSON events on stderr.
 
 from __future__ import annotations
 
+import datetime
+import json
 import time
+from typing import TextIO
 
 import can
 import numpy as np
@@ -88,6 +91,7 @@ from plant_sim.frames import (
     DRILL_TARGETS,
     SET_FRAME_COUNT,
     Applied,
+    Command,
     DrillState,
     Result,
     ack_frame,
@@ -127,10 +131,26 @@ CMD_DEADLINE_PERIODS = 2
 _RECEIVES = ("ECU_FUEL_CMD", "TESTER_DRILL", "ECU_HEARTBEAT")
 
 
-def receive_ids() -> list[int]:
-    """What the plant listens to (bus filters)."""
+def _utc_now() -> str:
+    return datetime.datetime.now(datetime.UTC).isoformat(timespec="milliseconds")
+
+
+def _enum_name(enum, value: int) -> str | None:
+    try:
+        return enum(int(value)).name
+    except ValueError:
+        return None
+
+
+def _receives(drill_receiver: bool = True) -> tuple[str, ...]:
+    return _RECEIVES if drill_receiver else tuple(n for n in _RECEIVES if n != "TESTER_DRILL")
+
+
+def receive_ids(drill_receiver: bool = True) -> list[int]:
+    """What the plant listens to (bus filters); without the drill receiver (``--no-drill-
+    receiver``) not ``TESTER_DRILL``."""
     db = load_database()
-    return [db.get_message_by_name(n).frame_id for n in _RECEIVES]
+    return [db.get_message_by_name(n).frame_id for n in _receives(drill_receiver)]
 
 
 class LockstepTimeout(RuntimeError):
@@ -242,8 +262,19 @@ class PlantProcess:
         bus_quiet_periods: int = 10,
         handover_s: float = HANDOVER_S,
         start_at: float | None = None,
+        drill_receiver: bool = True,
+        drill_key_id: str | None = None,
+        drill_audit: TextIO | None = None,
     ) -> None:
         self.loop = loop
+        #: False (``--no-drill-receiver``): no drill is ever parsed, answered or logged; a
+        #: TESTER_DRILL frame that reaches the plant anyway (a bus without filters) is dropped
+        #: unread and counted (``drill_frames_ignored``)
+        self.drill_receiver = bool(drill_receiver)
+        if not self.drill_receiver and loop.drills.enabled:
+            raise ValueError("drills enabled without a drill receiver")
+        self.drill_key_id = drill_key_id  # the drill key's public name (audit "key_id")
+        self.drill_audit = drill_audit  # a JSON-lines stream: every accepted drill
         #: realtime, a resumed run: the wall-clock time (s since the epoch) its start sample
         #: was the run's; the plant resumes that many periods later (its own start-up time)
         self.start_at = start_at
@@ -255,7 +286,8 @@ class PlantProcess:
         self.stale_periods = stale_periods
         self.log = log or structlog.get_logger()
         self.authenticated = keys is not None and keys.has_bus_key
-        self.parser = Parser(names=_RECEIVES, keys=keys if self.authenticated else None,
+        self.parser = Parser(names=_receives(self.drill_receiver),
+                             keys=keys if self.authenticated else None,
                              window_us=round(freshness_window_s * 1e6), on_reject=self._on_reject,
                              streams=ECU_STREAMS)  # two ECUs: two senders
         self.sender = Sender(bus, on_fix=self._on_fix, keys=keys if self.authenticated else None)
@@ -281,7 +313,10 @@ class PlantProcess:
         self.fail_safe_ticks = 0
         self.ecu_stopping = False
         self.drill_frames_refused = 0
-        self._drill_check = self.parser.state("TESTER_DRILL").counter_check
+        self.drill_frames_ignored = 0
+        self._drill_id = load_database().get_message_by_name("TESTER_DRILL").frame_id
+        self._drill_check = (self.parser.state("TESTER_DRILL").counter_check
+                             if self.drill_receiver else None)
         self._started = time.monotonic()
         self._next_hb = 0.0
         self._hb_state = HB_INIT
@@ -411,7 +446,12 @@ class PlantProcess:
         """Check one frame; drills are handled here; returns accepted fuel-command frames."""
         if (ev := self.quiet.heard(now)) is not None:
             self.log.info(ev[0], **ev[1], k=self.loop.k)
-        self._drill_check.reset()  # any counter accepted on drills (MAC + freshness checked)
+        if self._drill_check is None:
+            if msg.arbitration_id == self._drill_id:  # no drill receiver: dropped unread
+                self.drill_frames_ignored += 1
+                return None
+        else:
+            self._drill_check.reset()  # any counter accepted on drills (MAC + freshness)
         frame = self.parser.update(msg, now, time.time_ns() // 1000)
         if frame is None:
             return None
@@ -484,9 +524,27 @@ class PlantProcess:
                       "magnitude": float(sg["Magnitude"]), "result": res.result.name,
                       "reason": res.reason, "armed": d.armed, "k": self.loop.k}
         if res.result is Result.ACCEPTED:
-            self.log.info("drill", **fields)
+            self.log.info("drill", **fields, key_id=self.drill_key_id)
+            self._audit(frame, res, fields)
         elif self._limited("drill_refused"):
-            self.log.warning("drill_refused", **fields)
+            self.log.warning("drill_refused", **fields, key_id=self.drill_key_id)
+            self._audit(frame, res, fields)
+
+    def _audit(self, frame: Frame, res, fields: dict) -> None:
+        """One JSON line in the drill audit trail (``--drill-audit``): who (the drill key's
+        :func:`~turbojet_shared.keys.key_id`), what (the command as decoded and the plant's
+        answer), when (UTC wall clock, the plant's sample k, the frame's freshness value).
+        Every accepted drill; refused ones at the rate the log allows. Flushed per line."""
+        if self.drill_audit is None:
+            return
+        names = {"command": _enum_name(Command, fields["command"]),
+                 "target": (DRILL_TARGETS[fields["target"]]
+                            if 0 <= fields["target"] < len(DRILL_TARGETS) else None)}
+        rec = {"utc": _utc_now(), "k": fields["k"], "key_id": self.drill_key_id,
+               "freshness": frame.fv, "plant_session": self.session, **fields, **names,
+               "injects_left": self.loop.drills.injects_left}
+        self.drill_audit.write(json.dumps(rec, sort_keys=True) + "\n")
+        self.drill_audit.flush()
 
     def tick_age(self, tick: int) -> int:
         """How many periods ago the sample that ``tick`` answers was published (0: the
@@ -598,8 +656,10 @@ class PlantProcess:
             self.log.info("stopped", samples=self.published, k=self.loop.k,
                           stale_ticks=self.stale_ticks, fail_safe_ticks=self.fail_safe_ticks,
                           signal=stop.signal, session=self.session,
-                          drills={"accepted": d.accepted, "refused": d.refused,
-                                  "frames_refused": self.drill_frames_refused},
+                          drills={"receiver": self.drill_receiver, "accepted": d.accepted,
+                                  "refused": d.refused,
+                                  "frames_refused": self.drill_frames_refused,
+                                  "frames_ignored": self.drill_frames_ignored},
                           frames=frame_counts(self.parser.stats(), late=self.late_commands,
                                               session=self.session_refused),
                           late_commands=self.late_commands,

@@ -447,3 +447,52 @@ def test_units_load_the_secoc_keys_as_credentials():
 def test_vcan0_carries_can_fd():
     text = (SYSTEMD / "vcan0.netdev").read_text()
     assert "MTUBytes=72" in text
+
+
+# --- the production bench: the plant without its drill receiver (issue 23 item 5) -------
+
+PRODUCTION_DROPIN = SYSTEMD / "production" / "turbojet-plant.service.d" / "no-drill-receiver.conf"
+
+
+def _after_reset(values: list[str]) -> list[str]:
+    """A list setting as systemd applies assignments in order: an empty one resets it."""
+    out: list[str] = []
+    for v in values:
+        out = [] if v == "" else [*out, v]
+    return out
+
+
+def test_the_production_dropin_removes_the_drill_receiver_and_its_key(tmp_path):
+    """The shipped plant unit with the production drop-in passes `systemd-analyze verify`
+    (drop-ins found through SYSTEMD_UNIT_PATH), starts the plant with --no-drill-receiver and
+    no --drills, and loads only the bus key: no drill key need exist on the host."""
+    import plant_sim.__main__ as plant_main
+    from turbojet_shared.keys import CREDENTIAL
+
+    base = parse_unit((SYSTEMD / "turbojet-plant.service").read_text())
+    drop = parse_unit(PRODUCTION_DROPIN.read_text())
+    merged = {k: [*base["Service"].get(k, []), *drop["Service"].get(k, [])]
+              for k in ("ExecStart", "LoadCredential")}
+    exec_start = _after_reset(merged["ExecStart"])
+    assert len(exec_start) == 1 and exec_start[0].split()[0] == DEPLOY_PY
+    ns = plant_main.build_parser().parse_args(exec_start[0].split()[3:])
+    assert ns.no_drill_receiver and not ns.drills and ns.drill_key_file is None
+    creds = _after_reset(merged["LoadCredential"])
+    assert [c.split(":")[0] for c in creds] == [CREDENTIAL["bus"]]
+    # what systemd itself says of the pair
+    units = tmp_path / "units"
+    copy = deployable_copy("turbojet-plant.service", units)
+    (units / "turbojet-plant.service.d").mkdir()
+    (units / "turbojet-plant.service.d" / PRODUCTION_DROPIN.name).write_text(
+        PRODUCTION_DROPIN.read_text().replace(DEPLOY_PY, sys.executable))
+    env = {**os.environ, "SYSTEMD_UNIT_PATH": f"{units}:"}
+    proc = subprocess.run([systemd_analyze(), "verify", "--man=no", str(copy)],
+                          capture_output=True, text=True, timeout=60, env=env, check=False)
+    assert proc.returncode == 0 and "no-drill-receiver.conf" not in proc.stdout + proc.stderr, (
+        proc.stdout + proc.stderr)
+    # and it would notice a broken drop-in
+    (units / "turbojet-plant.service.d" / PRODUCTION_DROPIN.name).write_text(
+        PRODUCTION_DROPIN.read_text().replace(DEPLOY_PY, sys.executable) + "Restartt=always\n")
+    proc = subprocess.run([systemd_analyze(), "verify", "--man=no", str(copy)],
+                          capture_output=True, text=True, timeout=60, env=env, check=False)
+    assert "no-drill-receiver.conf" in proc.stdout + proc.stderr

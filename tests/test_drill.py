@@ -30,7 +30,7 @@ def test_drill_state_machine():
     d = DrillState(enabled=False)
     assert d.handle(1, 0, 0, 0.0).result is Result.REFUSED_DRILLS_DISABLED
     assert not d.armed
-    d = DrillState(enabled=True)
+    d = DrillState(enabled=True, injects_per_arm=2)
     assert d.handle(2, 0, 0, 0.5).result is Result.REFUSED_NOT_ARMED
     assert d.handle(1, 0, 0, 0.0).result is Result.ACCEPTED and d.armed
     assert d.handle(2, 0, 1, 0.5).result is Result.REFUSED_INVALID  # actuator with BIAS
@@ -46,6 +46,45 @@ def test_drill_state_machine():
     assert d.handle(3, 0, 0, 0.0).result is Result.ACCEPTED and not d.active and d.armed
     assert d.effective_beta(0.2) == 0.2
     assert d.handle(4, 0, 0, 0.0).result is Result.ACCEPTED and not d.armed
+
+
+def test_one_arm_one_inject_and_clear_needs_an_arm():
+    """Issue 23 item 5: one ARM allowed any number of INJECTs for 60 s and CLEAR needed none.
+    Now an ARM allows ``injects_per_arm`` (1) INJECTs and CLEARs within its window; DISARM,
+    which only ends a drill, is never refused."""
+    d = DrillState(enabled=True)
+    assert d.handle(3, 0, 0, 0.0, now=0.0).result is Result.REFUSED_NOT_ARMED  # CLEAR unarmed
+    assert d.handle(1, 0, 0, 0.0, now=1.0).result is Result.ACCEPTED
+    assert d.handle(2, 0, 0, 0.5, now=1.1).result is Result.ACCEPTED
+    res = d.handle(2, 1, 1, 0.02, now=1.2)  # a second INJECT on the same ARM
+    assert res.result is Result.REFUSED_NOT_ARMED and "spent" in res.reason
+    assert d.bias == {} and d.beta == 0.5
+    assert d.handle(3, 0, 0, 0.0, now=2.0).result is Result.ACCEPTED and not d.active
+    assert d.handle(1, 0, 0, 0.0, now=3.0).result is Result.ACCEPTED
+    assert d.handle(2, 1, 1, 0.02, now=3.1).result is Result.ACCEPTED  # ARM again: one more
+    res = d.handle(3, 0, 0, 0.0, now=64.0)  # the window is over: CLEAR refused
+    assert res.result is Result.REFUSED_NOT_ARMED and "expired" in res.reason and d.active
+    assert d.handle(4, 0, 0, 0.0, now=65.0).result is Result.ACCEPTED  # DISARM ends it
+    assert not d.active and not d.armed
+
+
+def test_drill_magnitudes_are_capped_by_configuration():
+    """A total loss (1.0) was allowed to anyone with the drill key; the defaults are 0.7 and a
+    10 % bias, a bench that needs more says so (``--drill-max-loss`` / ``--drill-max-bias``)."""
+    d = DrillState(enabled=True, injects_per_arm=10)
+    d.handle(1, 0, 0, 0.0)
+    res = d.handle(2, 0, 0, 1.0)
+    assert res.result is Result.REFUSED_INVALID and "[0, 0.7]" in res.reason
+    assert d.handle(2, 0, 0, 0.7).result is Result.ACCEPTED
+    assert d.handle(2, 2, 1, -0.11).result is Result.REFUSED_INVALID
+    assert d.handle(2, 2, 1, -0.1).result is Result.ACCEPTED
+    wide = DrillState(enabled=True, max_loss=1.0, max_bias=0.3)
+    wide.handle(1, 0, 0, 0.0)
+    assert wide.handle(2, 0, 0, 1.0).result is Result.ACCEPTED
+    for bad in ({"max_loss": 1.01}, {"max_bias": 0.31}, {"injects_per_arm": 0},
+                {"injects_per_arm": 1.5}, {"arm_window_s": 0.0}):
+        with pytest.raises(ValueError):
+            DrillState(**bad)
 
 
 def test_drill_values_and_cansend_lines():
@@ -229,3 +268,102 @@ def test_a_flood_of_forged_drills_leaves_the_plant_log_bounded():
         assert kinds.count("frame_rejected") == 20 + 5
     finally:
         cleanup()
+
+
+def _plant_process(bus, drill_key: bytes | None, **kw):
+    from plant_sim.process import PlantLoop, PlantProcess
+    from turbojet_shared.scenario import load_scenario
+    from turbojet_shared.wire.secoc import KeyRing
+
+    sc = load_scenario("nominal")
+    return PlantProcess(PlantLoop(sc, sc.seed, DrillState(enabled=drill_key is not None)),
+                        bus=bus, mode="realtime", keys=KeyRing(bytes(range(16)), drill_key),
+                        **kw)
+
+
+def _authentic_drills(drill_key: bytes, commands) -> list:
+    from turbojet.commands.drill import drill_packer
+    from turbojet_shared.wire.secoc import KeyRing
+
+    packer = drill_packer(KeyRing(None, drill_key))
+    return [packer.pack("TESTER_DRILL", {**drill_values(c, list(a)), "Counter": i % 15})
+            for i, (c, a) in enumerate(commands)]
+
+
+def test_a_plant_without_the_drill_receiver_handles_no_0x500_frame():
+    """Issue 23 item 5: ``--no-drill-receiver`` removes the receiver -- TESTER_DRILL is not in
+    the bus filter, and an authentic drill that reaches the plant anyway (a bus without
+    filters) is dropped unread: no ACK, no log line, no fault, only a count."""
+    import structlog
+
+    from plant_sim.process import receive_ids
+
+    drill_id = 0x500
+    assert drill_id in receive_ids() and drill_id not in receive_ids(drill_receiver=False)
+    key = bytes(range(1, 17))
+    frames = _authentic_drills(key, [("arm", []), ("actuator-loss", ["0.5"])] * 50)
+    assert {m.arbitration_id for m in frames} == {drill_id}
+    bus, cleanup = open_bus("virtual")
+    listener, cleanup2 = open_bus("virtual")
+    try:
+        proc = _plant_process(bus, None, drill_receiver=False)
+        while listener.recv(0) is not None:
+            pass
+        with structlog.testing.capture_logs() as logs:
+            for m in frames:
+                assert proc.receive(m, 0.0) is None
+        assert proc.drill_frames_ignored == 100 and proc.drill_frames_refused == 0
+        d = proc.loop.drills
+        assert (d.accepted, d.refused, d.active, d.armed) == (0, 0, False, False)
+        assert logs == []
+        assert listener.recv(0.1) is None  # nothing answered
+        # the same frames to a plant with the receiver (drills disabled, no drill key) are
+        # seen: refused and logged
+        seen = _plant_process(bus, None)
+        with structlog.testing.capture_logs() as logs:
+            for m in frames[:4]:
+                seen.receive(m, 0.0)
+        assert seen.drill_frames_refused == 4 and logs
+    finally:
+        cleanup2()
+        cleanup()
+
+
+def test_every_accepted_drill_is_in_the_audit_trail_with_its_key():
+    """Who (the drill key's id, never the key), what (command, target, magnitude, answer),
+    when (UTC, sample, freshness value): one JSON line per drill."""
+    import datetime
+    import io
+    import json
+
+    from turbojet_shared.keys import key_id
+
+    key = bytes(range(1, 17))
+    frames = _authentic_drills(key, [("arm", []), ("actuator-loss", ["0.5"]),
+                                     ("sensor-bias", ["T4", "0.02"]), ("clear", []),
+                                     ("disarm", [])])
+    bus, cleanup = open_bus("virtual")
+    try:
+        trail = io.StringIO()
+        proc = _plant_process(bus, key, drill_audit=trail, drill_key_id=key_id(key))
+        for m in frames:
+            proc.receive(m, 0.0)
+    finally:
+        cleanup()
+    recs = [json.loads(ln) for ln in trail.getvalue().splitlines()]
+    assert [(r["command"], r["result"]) for r in recs] == [
+        ("ARM", "ACCEPTED"), ("INJECT", "ACCEPTED"), ("INJECT", "REFUSED_NOT_ARMED"),
+        ("CLEAR", "ACCEPTED"), ("DISARM", "ACCEPTED")]
+    assert recs[1]["target"] == "actuator" and recs[1]["magnitude"] == 0.5
+    assert recs[2]["target"] == "T4" and "spent" in recs[2]["reason"]
+    assert {r["key_id"] for r in recs} == {key_id(key)} and key.hex() not in trail.getvalue()
+    assert len(key_id(key)) == 16 and key_id(key) != key_id(bytes(16))
+    assert all(r["freshness"] > 0 and r["plant_session"] == proc.session for r in recs)
+    assert datetime.datetime.fromisoformat(recs[0]["utc"]).tzinfo is not None
+
+
+def test_the_no_drill_receiver_switch_excludes_drills():
+    r = subprocess.run([PY, "-m", "plant_sim", "--bus", "virtual", "--no-drill-receiver",
+                        "--drills"], cwd=REPO, capture_output=True, text=True, timeout=120,
+                       check=False)
+    assert r.returncode == 2 and "--no-drill-receiver excludes --drills" in r.stderr

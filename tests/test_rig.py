@@ -467,6 +467,31 @@ def test_report_never_overwrites_a_runs_outputs(lockstep_run, capsys):
                 "--force"]) == 0
 
 
+def test_a_runs_outputs_are_signed_and_an_edited_bus_log_fails_verify(lockstep_run, tmp_path,
+                                                                        capsys):
+    """Issue 23 item 6: the run signs its outputs (manifest.json, HMAC with record.key); an
+    edited bus.log -- one frame dropped -- fails `report --verify`, named."""
+    import shutil
+
+    from turbojet.evidence import verify_run
+
+    out, _ = lockstep_run
+    run_dir = out / "run"
+    v = verify_run(run_dir)
+    assert v.ok and v.covered >= 4, v
+    signed = json.loads((run_dir / "manifest.json").read_text())["files"]
+    assert {"bus.log", "metrics.json", "trace.csv", "ecu.log", "plant.log"} <= set(signed)
+    assert not {"secoc.key", "drill.key", "record.key"} & set(signed)
+    copy = tmp_path / "copy"
+    shutil.copytree(run_dir, copy)  # copy2: the keys stay 0600
+    assert cli(["report", "--verify", str(copy)]) == 0
+    lines = (copy / "bus.log").read_text().splitlines(keepends=True)
+    (copy / "bus.log").write_text("".join(lines[:100] + lines[101:]))
+    capsys.readouterr()
+    assert cli(["report", "--verify", str(copy)]) == 1
+    assert f"{copy / 'bus.log'}: changed since the run signed it" in capsys.readouterr().out
+
+
 def test_replay_paces_a_lockstep_log_at_100_hz(lockstep_run):
     """A lockstep bus.log (wall-stamped at several hundred ticks/s) is scheduled by its Ticks:
     tick k at k x 10 ms, every frame in its recorded order."""

@@ -42,6 +42,7 @@ __all__ = [
     "KeySource",
     "dev_key_path",
     "find_key",
+    "key_id",
     "new_session_id",
     "read_key_file",
     "session_tag",
@@ -216,6 +217,15 @@ def log_key(log, source: KeySource, kind: str) -> None:
                     f"systemd LoadCredential={CREDENTIAL[kind]}:...)")
     else:
         log.info("key_loaded", kind=kind, origin=source.origin, path=str(source.path))
+
+
+def key_id(key: bytes) -> str:
+    """A key's public name: 16 hex digits of HMAC-SHA256(key, "turbojet key id"). It says
+    which key a sender held (audit records, logs) and reveals nothing of the key."""
+    import hashlib
+    import hmac
+
+    return hmac.new(key, b"turbojet key id", hashlib.sha256).hexdigest()[:16]
 
 
 def new_session_id(tagged: bool = False) -> int:

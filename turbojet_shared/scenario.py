@@ -77,6 +77,12 @@ SENSOR_KINDS = ("bias", "gain", "stuck", "noise")
 FAULT_KINDS = {"actuator": ACTUATOR_KINDS, **{s: SENSOR_KINDS for s in SENSORS}}
 #: Largest |bias| a scenario may ask for (the wire carries biases as int16 * 1e-5).
 MAX_BIAS = 0.3
+#: drill magnitudes the plant accepts unless configured otherwise (``--drill-max-loss``,
+#: ``--drill-max-bias``): a loss that leaves the valve 30 % of its effectiveness (the paper's
+#: and the FTC table's largest, 70 %), a bias of 10 % (the ECU's largest estimate before it
+#: fails the sensor): a total loss (1.0) or a 30 % bias only when the bench asks for it
+DRILL_MAX_LOSS = 0.7
+DRILL_MAX_BIAS = 0.1
 #: Largest |gain error| and extra noise (fractions) a sensor fault may have.
 MAX_GAIN = 0.3
 MAX_NOISE = 0.1

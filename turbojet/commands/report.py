@@ -17,6 +17,10 @@ The log alone gives the columns (:mod:`turbojet.logdecode`). For the metrics:
 and ``frames`` (``rx``, ``accepted``, ``rejected`` by reason, counts per message, lost frames,
 missing ticks).
 
+``turbojet report --verify DIR`` checks a ``turbojet run`` folder against the manifest the run
+signed (:mod:`turbojet.evidence`): one line per file that changed, went missing or is not
+covered; exit 0 when every signed file is as the run wrote it, 1 otherwise.
+
 Every frame is authenticated (SecOC) before it is used: with ``--key-file`` (and
 ``--drill-key-file``), else the keys ``turbojet run`` left beside the log (``secoc.key``,
 ``drill.key``), else ``$TURBOJET_KEY_FILE`` / the per-user development key. A log none of whose
@@ -47,7 +51,13 @@ __all__ = ["add_parser", "outputs_from_log", "run", "summary", "truncate_scenari
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("report", help="metrics, trace and figures from a recorded bus log")
-    p.add_argument("log", type=Path, help="bus log (candump -l format, e.g. DIR/bus.log)")
+    p.add_argument("log", type=Path, nargs="?", default=None,
+                   help="bus log (candump -l format, e.g. DIR/bus.log)")
+    p.add_argument("--verify", type=Path, default=None, metavar="DIR",
+                   help="instead of a report: check a `turbojet run` folder against its signed "
+                   "manifest and name every file that changed (exit 0 intact, 1 changed)")
+    p.add_argument("--record-key-file", type=Path, default=None, metavar="FILE",
+                   help="with --verify: the run's record key (default DIR/record.key)")
     p.add_argument("--out", type=Path, default=None,
                    help="output folder (default: report/ beside the log); a folder that already "
                         "holds outputs is refused without --force")
@@ -181,8 +191,31 @@ def summary(metrics: dict[str, Any], **more: Any) -> str:
     }, indent=2)
 
 
+def verify(folder: Path, key_file: Path | None) -> int:
+    """``report --verify DIR``: one line per finding (stdout), 0 intact, 1 not."""
+    from turbojet.evidence import verify_run
+
+    if not folder.is_dir():
+        raise ScenarioError(f"--verify {folder}: not a folder")
+    try:
+        verdict = verify_run(folder, key_file)
+    except ValueError as exc:
+        raise ScenarioError(str(exc)) from None
+    for line in verdict.lines(folder):
+        print(line)
+    return 0 if verdict.ok else 1
+
+
 def run(args: argparse.Namespace) -> int:
-    log: Path = args.log
+    if args.verify is not None:
+        if args.log is not None:
+            raise ScenarioError("--verify DIR checks a run folder: give it without a LOG")
+        return verify(args.verify, args.record_key_file)
+    if args.record_key_file is not None:
+        raise ScenarioError("--record-key-file is for --verify")
+    log: Path | None = args.log
+    if log is None:
+        raise ScenarioError("give a bus LOG to report on (or --verify DIR)")
     if not log.is_file():
         raise ScenarioError(f"bus log {log} does not exist")
     from turbojet.logdecode import decode_bus_log

@@ -31,6 +31,8 @@ it sent) makes the run exit 1 too, with one line: its outputs cover only part of
 Then ``DIR/metrics.json`` (the keys of ``turbojet simulate`` plus ``timing``, ``frames`` and
 ``recorder``),
 ``DIR/trace.csv`` and the figures are computed from ``DIR/bus.log`` (see ``turbojet report``).
+With ``--drills``, ``DIR/drill-audit.jsonl``: one JSON line per drill the plant answered (every
+accepted one), with the drill key's id, the command and answer, UTC time and sample.
 """
 
 from __future__ import annotations
@@ -50,6 +52,7 @@ import can
 from turbojet.commands.guard import guarded
 from turbojet.commands.report import outputs_from_log, summary, truncate_scenario
 from turbojet.commands.simulate import add_ecu_options, add_plant_options
+from turbojet.evidence import MANIFEST, RECORD_KEY, sign_run
 from turbojet.proclog import last_event
 from turbojet_shared.bus import (
     SPEC_HELP,
@@ -90,6 +93,8 @@ NVM_FILE = "ecu-state.nvm"
 #: --duration 0: the scenario's length as far as the plant is concerned (it runs until stopped)
 UNTIL_STOPPED_S = 1e6
 KEY_FILES = {"bus": "secoc.key", "drill": "drill.key"}
+#: with --drills: the plant's audit trail of the run's drills (plant_sim --drill-audit)
+DRILL_AUDIT = "drill-audit.jsonl"
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -301,12 +306,15 @@ def run(args: argparse.Namespace) -> int:
             raise ScenarioError(f"--cpu wants N or N,M,..., got {args.cpu!r}") from None
 
     log_path = out / "bus.log"
-    for name in ("bus.log", "ecu.log", "plant.log", "broker.log", NVM_FILE):
+    started = time.time()  # the manifest signs what the run wrote from now on
+    for name in ("bus.log", "ecu.log", "plant.log", "broker.log", NVM_FILE, MANIFEST):
         (out / name).unlink(missing_ok=True)
     for old in (*out.glob("ecu.[0-9]*.log"), *out.glob("plant.[0-9]*.log"),
                 *out.glob(f".{NVM_FILE}.*")):
         old.unlink()  # an earlier run's restarted processes, a memory write cut short
     key_paths, keys = _make_keys(out)
+    (out / RECORD_KEY).unlink(missing_ok=True)
+    record_key = write_key_file(out / RECORD_KEY)
     ecu_death: str | None = None
     ecu_exits: list[int | None] = []  # exit codes of the ECUs --restart-ecu replaced
     plant_exits: list[int | None] = []  # ... of the plants --restart-plant replaced
@@ -381,8 +389,9 @@ def run(args: argparse.Namespace) -> int:
                          "--startup-timeout", repr(args.startup_timeout),
                          "--key-file", str(key_paths["bus"]),
                          "--drill-key-file", str(key_paths["drill"])]
-            if args.drills:
-                plant_cmd.append("--drills")
+            if args.drills:  # every drill of the run audited beside its keys
+                (out / DRILL_AUDIT).unlink(missing_ok=True)
+                plant_cmd += ["--drills", "--drill-audit", str(out / DRILL_AUDIT)]
             if args.realtime_priority:
                 plant_cmd += ["--realtime-priority", str(args.realtime_priority)]
             if args.plant_model != "linear":
@@ -520,6 +529,7 @@ def run(args: argparse.Namespace) -> int:
     except ScenarioError as exc:
         print(f"turbojet run: no outputs: {exc}", file=sys.stderr)
         return 130 if interrupted else 1
+    sign_run(out, record_key, since=started)  # turbojet report --verify DIR
     print(summary(metrics, **info))
     if recorder is not None and (recorder["stamps_replaced"] or recorder["error_frames"]):
         print(f"turbojet run: the recorder replaced {recorder['stamps_replaced']} receive "
