@@ -109,6 +109,7 @@ from turbojet_shared.realtime import (
 from turbojet_shared.scenario import Scenario, load_scenario
 from turbojet_shared.timing import UsHistogram
 from turbojet_shared.wire.codec import Parser, Rejection, frame_counts, load_database
+from turbojet_shared.wire.ids import SecurityMonitor, report_security_event
 from turbojet_shared.wire.secoc import KeyRing
 
 __all__ = ["HB_INIT", "HB_RUNNING", "HB_STOPPING", "EcuProcess", "receive_ids"]
@@ -143,6 +144,7 @@ class EcuProcess:
         self.bus = bus
         self.log = log or structlog.get_logger()
         self._limited = RateLimited()
+        self.ids = SecurityMonitor()  # rejections qualified into security events
         scenario = scenario or load_scenario(settings.scenario)
         cfg = settings.core
         self.core = EcuCore(design_model(cfg, TS), scenario.reference, cfg)
@@ -219,6 +221,9 @@ class EcuProcess:
         if self._limited("reject:" + rej.name + rej.reason):
             self.log.warning("frame_rejected", message=rej.name, reason=rej.reason,
                              data=rej.data.hex())
+        if (ev := self.ids.record(rej.name, rej.reason, rej.t)) is not None:
+            report_security_event(ev, self.ids, self.log, self._limited,
+                                  lambda v: self._send("ECU_SECURITY_EVENT", v))
 
     def _on_fix(self, message: str, signal: str, value: float) -> None:
         if self._limited("fix:" + message + signal):
@@ -566,6 +571,7 @@ class EcuProcess:
                           unusable_sets=self.unusable,
                           samples_dropped=self.plausibility.drops,
                           signal=stop.signal, frames=self.frames(),
+                          security=self.ids.summary(),
                           parser=self.parser.stats(), timing=self.timing())
         return 0
 

@@ -120,6 +120,7 @@ from turbojet_shared.wire.codec import (
     frame_counts,
     load_database,
 )
+from turbojet_shared.wire.ids import SecurityMonitor, report_security_event
 from turbojet_shared.wire.secoc import KeyRing
 
 __all__ = ["CMD_DEADLINE_PERIODS", "LockstepTimeout", "PlantLoop", "PlantProcess",
@@ -321,6 +322,7 @@ class PlantProcess:
         self._next_hb = 0.0
         self._hb_state = HB_INIT
         self._limited = RateLimited()  # every rejection's log: bounded
+        self.ids = SecurityMonitor()  # rejections qualified into security events
         self._fixes: set[tuple[str, str]] = set()
         self.ecu_seen = False
         self.u = float(loop.core.u_trim)  # fuel applied when no command ever came (the trim)
@@ -355,6 +357,9 @@ class PlantProcess:
         if self._limited("frame_rejected"):
             self.log.warning("frame_rejected", message=rej.name, reason=rej.reason,
                              data=rej.data.hex(), rejected=self._limited.counts["frame_rejected"])
+        if (ev := self.ids.record(rej.name, rej.reason, rej.t)) is not None:
+            report_security_event(ev, self.ids, self.log, self._limited,
+                                  lambda v: self.sender.send("PLANT_SECURITY_EVENT", v))
 
     def _on_fix(self, message: str, signal: str, value: float) -> None:
         if (message, signal) not in self._fixes:
@@ -662,7 +667,7 @@ class PlantProcess:
                                   "frames_ignored": self.drill_frames_ignored},
                           frames=frame_counts(self.parser.stats(), late=self.late_commands,
                                               session=self.session_refused),
-                          late_commands=self.late_commands,
+                          late_commands=self.late_commands, security=self.ids.summary(),
                           control=self.control.summary(), republished=self.republished,
                           bus_quiet=self.quiet.summary(time.monotonic()),
                           cmd_age_max_periods=self.cmd_age_max,

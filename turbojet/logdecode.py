@@ -57,7 +57,14 @@ from turbojet_shared.model import SENSORS, TS
 from turbojet_shared.realtime import TICK_MODULUS, TickUnwrapper
 from turbojet_shared.scenario import MAX_BIAS, Fault, Reference, Scenario
 from turbojet_shared.timing import summarize_us
-from turbojet_shared.wire.codec import ECU_STREAMS, Parser, decode_log, frame_counts
+from turbojet_shared.wire.codec import (
+    ECU_STREAMS,
+    Parser,
+    decode_log,
+    frame_counts,
+    load_database,
+)
+from turbojet_shared.wire.ids import KIND_CODES, SecurityMonitor
 from turbojet_shared.wire.secoc import KeyRing
 from turbojet_shared.wire.view import COLUMN_SIGNALS, CONTROLLERS, HEALTH_COLUMNS, HEALTH_SIGNALS
 
@@ -65,6 +72,9 @@ __all__ = ["DecodedLog", "decode_bus_log", "log_to_columns", "scenario_from_colu
 
 _SENS = {f"PLANT_SENS_{s}": (f"{s.lower()}_meas", sig)
          for s, (_, sig) in zip(SENSORS, [COLUMN_SIGNALS[f"{s.lower()}_meas"] for s in SENSORS])}
+_SECURITY_EVENTS = {"ECU_SECURITY_EVENT": "ecu", "PLANT_SECURITY_EVENT": "plant"}
+_KIND_REASON = {code: reason for reason, code in KIND_CODES.items()}
+_NAME_BY_ID = {m.frame_id: m.name for m in load_database().messages}
 _FD = {}
 for _s in SENSORS:
     _FD[f"ECU_GLR_{_s}"] = (f"bias_hat_glr_{_s}", f"stat_glr_{_s}")
@@ -129,6 +139,9 @@ class DecodedLog:
     drills: list[dict[str, Any]] = field(default_factory=list)
     #: which ECU sessions commanded, which one the plant obeyed (PLANT_CONTROL), alarms
     control: dict[str, Any] = field(default_factory=dict)
+    #: the security events the processes reported (``*_SECURITY_EVENT``) and the ones this
+    #: log's own rejections qualify (the recorder's view, the same rule)
+    security: dict[str, Any] = field(default_factory=dict)
 
 
 def _fill_cmd(rows: dict, k: int | None, fuel: float, valid: int) -> None:
@@ -146,8 +159,18 @@ def decode_bus_log(path: str | Path, keys: KeyRing | None = None,
     ``keys``: authenticate every frame (None: payload checks only -- not for a run's
     metrics). ``max_ticks``: at most this many rows (the scenario's ticks)."""
     # two ECUs on one bus are two streams of commands and heartbeats, as the plant sees them
-    parser = Parser(max_rejections=100_000, keys=keys,
+    ids = SecurityMonitor()
+    seen_events: list[dict[str, Any]] = []
+
+    def qualify(rej) -> None:
+        if (ev := ids.record(rej.name, rej.reason, rej.t)) is not None and len(seen_events) < 100:
+            seen_events.append({"t": round(ev.t, 6), "message": ev.message,
+                                "reason": ev.reason, "failures": ev.failures})
+
+    parser = Parser(max_rejections=100_000, keys=keys, on_reject=qualify,
                     streams=ECU_STREAMS)
+    reported: list[dict[str, Any]] = []
+    reported_total = 0
     gate = _TickGate(max_ticks)
     rows: dict[str, dict[int, float]] = {c: {} for c in (*ECU_COLS, *PLANT_COLS)}
     status_ticks: set[int] = set()
@@ -353,6 +376,15 @@ def decode_bus_log(path: str | Path, keys: KeyRing | None = None,
             elif name in ("TESTER_DRILL", "PLANT_DRILL_ACK"):
                 drills.append({"t": f.t, "message": name,
                                **{k: v for k, v in sg.items() if k not in ("Crc", "Counter")}})
+            elif name in _SECURITY_EVENTS:
+                reported_total += 1
+                if len(reported) < 100:
+                    cid = int(sg["CanId"])
+                    reported.append({"t": round(f.t, 6), "sender": _SECURITY_EVENTS[name],
+                                     "reason": _KIND_REASON.get(int(sg["Kind"]), "unknown"),
+                                     "message": _NAME_BY_ID.get(cid, f"0x{cid:03X}"),
+                                     "failures": int(sg["Failures"]),
+                                     "events": int(sg["Events"])})
 
     both = status_ticks & truth_ticks
     if both:
@@ -447,7 +479,9 @@ def decode_bus_log(path: str | Path, keys: KeyRing | None = None,
         "applied_switches": applied_switches,
         "applied_unattributed": applied_unknown,
     }
-    return DecodedLog(cols, timing, frames, ecu, drills, control)
+    security = {"events": reported, "events_total": reported_total,
+                "in_log": {**ids.summary(), "first": seen_events}}
+    return DecodedLog(cols, timing, frames, ecu, drills, control, security)
 
 
 def log_to_columns(path: str | Path) -> dict[str, np.ndarray]:

@@ -19,11 +19,13 @@ from ecu.status import Isolated, Mode
 from plant_sim.frames import Applied
 from turbojet_shared.model import SENSORS
 from turbojet_shared.timing import UsHistogram
+from turbojet_shared.wire.codec import load_database
 from turbojet_shared.wire.view import CONTROLLERS, HEALTH_SIGNALS
 
 __all__ = ["MonitorState", "render", "render_text"]
 
 UNITS = {"RPM": "rpm", "P2": "hPa", "T2": "degC", "P4": "hPa", "T4": "degC"}
+_MESSAGE_NAMES = {m.frame_id: m.name for m in load_database().messages}
 _SENS_SIG = {f"PLANT_SENS_{s}": (s, sig) for s, sig in zip(SENSORS, ("Rpm", "P2", "T2", "P4",
                                                                     "T4"))}
 
@@ -76,6 +78,8 @@ class MonitorState:
                                    "plant lateness", "command->apply")})
     saturated_fields: int = 0
     frames: int = 0
+    #: *_SECURITY_EVENT frames heard (qualified MAC/freshness failures a process reported)
+    security_events: int = 0
 
     def add(self, name: str, sg: dict[str, Any], t: float) -> None:
         """One frame that passed the checks (decoded signals), received at ``t``."""
@@ -136,6 +140,13 @@ class MonitorState:
                 self.plant_state = state
         elif name == "PLANT_CONTROL":
             self._control(sg)
+        elif name in ("ECU_SECURITY_EVENT", "PLANT_SECURITY_EVENT"):
+            self.security_events += 1
+            reason = {1: "MAC", 2: "freshness"}.get(int(sg["Kind"]), f"kind {int(sg['Kind'])}")
+            cid = int(sg["CanId"])
+            self._event(f"SECURITY EVENT ({name.split('_')[0].lower()}): {reason} failures on "
+                        f"{_MESSAGE_NAMES.get(cid, f'0x{cid:03X}')} ({int(sg['Failures'])} "
+                        f"so far, event {int(sg['Events'])})")
         elif name == "PLANT_DRILL_ACK":
             self._event(f"drill ack {('ACCEPTED', 'REFUSED_DRILLS_DISABLED', 'REFUSED_NOT_ARMED', 'REFUSED_INVALID')[int(sg['Result']) & 3]}")
 
@@ -223,6 +234,7 @@ def render(state: MonitorState, counts: dict[str, Any], source: str):
              f"ECU {st.ecu_state}", f"plant {st.plant_state}",
              "[red]FAIL-SAFE[/red]" if st.fail_safe else "",
              "[yellow]drill active[/yellow]" if st.drill_active else "",
+             f"[red]{st.security_events} security event(s)[/red]" if st.security_events else "",
              "[red]TWO CONTROLLERS[/red]" if st.control_alarm
              else "[red]TAG COLLISION[/red]" if st.collision
              else f"valve obeys ECU tag {st.in_charge}" if st.in_charge else ""]

@@ -158,7 +158,8 @@ def outputs_from_log(
     seed = scenario.seed if seed is None else seed
     metrics = write_outputs(dec.cols, scenario, config, seed, out,
                             {"timing": dec.timing, "frames": dec.frames,
-                             "control": dec.control, **(extra or {})})
+                             "control": dec.control, "security": dec.security,
+                             **(extra or {})})
     return metrics, dec
 
 

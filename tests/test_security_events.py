@@ -1,0 +1,156 @@
+"""Qualified security events (issue 23 item 3): a threshold on MAC/freshness failures raises
+an event -- a SECURITY_EVENT frame, a log line, metrics.json ``security`` -- with every log
+bounded."""
+
+from __future__ import annotations
+
+import json
+
+import can
+import pytest
+import structlog
+
+from turbojet_shared.bus import open_bus
+from turbojet_shared.wire.codec import Packer, Parser
+from turbojet_shared.wire.ids import FRAMES_PER_WINDOW, SecurityMonitor
+from turbojet_shared.wire.secoc import KeyRing
+
+BUS_KEY = bytes(range(16))
+RATE = 3000  # frames/s, the issue's flood
+
+
+def test_a_flood_raises_one_event_per_window_and_a_lone_failure_none():
+    m = SecurityMonitor(threshold=10, window_s=1.0)
+    events = [ev for i in range(10 * RATE)
+              if (ev := m.record("ECU_FUEL_CMD", "mac", i / RATE)) is not None]
+    assert len(events) == 10  # 10 s: one per window, however many frames
+    assert [round(e.window_start, 6) for e in events] == [float(s) for s in range(10)]
+    assert [e.sequence for e in events] == list(range(1, 11))
+    assert events[-1].failures == 9 * RATE + 10
+    quiet = SecurityMonitor()
+    assert all(quiet.record("PLANT_SENS_RPM", "mac", t) is None for t in range(100))  # 1/s
+    assert all(quiet.record("PLANT_SENS_RPM", "mac", 200 + t / 10) is None for t in range(9))
+    assert quiet.events == 0
+    for reason in ("crc", "counter_repeated", "range", "late"):  # the E2E layer's, not security
+        assert all(quiet.record("ECU_FUEL_CMD", reason, i / RATE) is None for i in range(100))
+    both = SecurityMonitor()
+    hits = [both.record(msg, why, i / RATE) for i in range(RATE)
+            for msg, why in (("A", "mac"), ("B", "mac"), ("A", "freshness"))]
+    assert sum(h is not None for h in hits) == 3 and both.by == {
+        "freshness:A": 1, "mac:A": 1, "mac:B": 1}
+    assert sum(both.may_send(0.5) for _ in range(10)) == FRAMES_PER_WINDOW
+    assert both.may_send(1.6)
+    with pytest.raises(ValueError):
+        SecurityMonitor(threshold=0)
+    with pytest.raises(ValueError):
+        SecurityMonitor(window_s=0.0)
+
+
+def _forged(name: str, values: dict, n: int) -> list[can.Message]:
+    """Frames with a right CRC and counter but the trailer of no key (a flood's)."""
+    p = Packer()
+    return [p.pack(name, values) for _ in range(n)]
+
+
+def _flood(receive, frames, now0: float = 100.0) -> None:
+    for i, msg in enumerate(frames):
+        receive(msg, now0 + i / RATE)
+
+
+def _events_on(bus, name: str) -> list[dict]:
+    parser = Parser(names=[name], keys=KeyRing(BUS_KEY))
+    out = []
+    while (msg := bus.recv(0)) is not None:
+        f = parser.update(msg, 0.0)
+        if f is not None:
+            out.append(f.signals)
+    return out
+
+
+def _log_bytes(logs: list[dict]) -> int:
+    return sum(len(json.dumps(e, default=str)) for e in logs)
+
+
+def test_the_ecu_under_a_mac_flood_sends_one_event_per_window_and_logs_bounded():
+    from ecu.process import EcuProcess
+    from ecu.settings import load_settings
+
+    bus, cleanup = open_bus("virtual")
+    listener, cleanup2 = open_bus("virtual")
+    try:
+        ecu = EcuProcess(load_settings(None), bus, keys=KeyRing(BUS_KEY))
+        frames = _forged("PLANT_SENS_RPM", {"Tick": 1, "Rpm": 25000.0, "FuelCmdStale": 0,
+                                            "DrillActive": 0, "FailSafe": 0}, 10 * RATE)
+        with structlog.testing.capture_logs() as logs:
+            _flood(lambda m, t: ecu.receive(m, t, round(t * 1e6)), frames)
+        events = _events_on(listener, "ECU_SECURITY_EVENT")
+    finally:
+        cleanup2()
+        cleanup()
+    assert len(events) == 10, events  # 30 000 forged frames in 10 s
+    assert {e["Kind"] for e in events} == {1} and {e["CanId"] for e in events} == {0x110}
+    assert [e["Events"] for e in events] == list(range(1, 11))
+    kinds = [e["event"] for e in logs]
+    assert kinds.count("security_event") == 10
+    assert kinds.count("frame_rejected") == 20 + 30  # the first 20, then every 1000th
+    assert _log_bytes(logs) < 20_000  # stated: docs/can.md "Security events"
+    assert ecu.ids.summary()["by"] == {"mac:PLANT_SENS_RPM": 10}
+
+
+def test_the_plant_under_a_forged_command_flood_does_the_same():
+    from plant_sim.process import PlantLoop, PlantProcess
+    from turbojet_shared.scenario import load_scenario
+
+    bus, cleanup = open_bus("virtual")
+    listener, cleanup2 = open_bus("virtual")
+    try:
+        sc = load_scenario("nominal")
+        proc = PlantProcess(PlantLoop(sc, sc.seed), bus=bus, mode="realtime",
+                            keys=KeyRing(BUS_KEY))
+        frames = _forged("ECU_FUEL_CMD", {"Tick": 1, "FuelCmd": 80.0, "CmdValid": 1,
+                                          "FailSafe": 0, "SessionTag": 7}, 5 * RATE)
+        with structlog.testing.capture_logs() as logs:
+            _flood(proc.receive, frames)
+        events = _events_on(listener, "PLANT_SECURITY_EVENT")
+    finally:
+        cleanup2()
+        cleanup()
+    assert len(events) == 5 and {e["CanId"] for e in events} == {0x200}
+    assert [e["event"] for e in logs].count("security_event") == 5
+    assert _log_bytes(logs) < 20_000
+
+
+def test_metrics_carry_the_reported_events_and_the_logs_own(tmp_path):
+    """metrics.json ``security``: the events the processes sent, decoded from bus.log, and
+    those the log's own rejections qualify (the recorder saw the flood too)."""
+    import time
+
+    from turbojet.logdecode import decode_bus_log
+    from turbojet_shared.wire.ids import event_signals
+
+    t0 = time.time()  # the log's time base: the freshness values are judged against it
+    good = Packer(keys=KeyRing(BUS_KEY), freshness=lambda: round(t0 * 1e6))
+    ev = SecurityMonitor(threshold=1).record("ECU_FUEL_CMD", "mac", 0.0)
+    lines = [(t0, good.pack("PLANT_SECURITY_EVENT", event_signals(ev)))]
+    lines += [(t0 + i / RATE, m) for i, m in enumerate(_forged(
+        "ECU_FUEL_CMD", {"Tick": 1, "FuelCmd": 80.0, "CmdValid": 1, "FailSafe": 0,
+                         "SessionTag": 7}, 2 * RATE))]
+    path = tmp_path / "bus.log"
+    path.write_text("".join(f"({t:.6f}) vcan0 {m.arbitration_id:03X}##0"
+                            f"{bytes(m.data).hex().upper()}\n" for t, m in lines))
+    dec = decode_bus_log(path, keys=KeyRing(BUS_KEY))
+    sec = dec.security
+    assert sec["events_total"] == 1 and sec["events"][0]["sender"] == "plant"
+    assert sec["events"][0]["message"] == "ECU_FUEL_CMD" and sec["events"][0]["reason"] == "mac"
+    assert sec["in_log"]["events"] == 2 and sec["in_log"]["by"] == {"mac:ECU_FUEL_CMD": 2}
+
+
+def test_the_monitor_shows_a_security_event():
+    from turbojet.monitor import MonitorState, render_text
+
+    st = MonitorState()
+    st.add("PLANT_SENS_RPM", {"Rpm": 25000.0, "Tick": 700, "FailSafe": 0, "DrillActive": 0}, 7.0)
+    st.add("ECU_SECURITY_EVENT", {"Kind": 1, "CanId": 0x110, "Failures": 10, "Events": 1}, 7.0)
+    assert "SECURITY EVENT (ecu): MAC failures on PLANT_SENS_RPM (10 so far, event 1)" in \
+        st.events[-1]
+    assert "1 security event(s)" in render_text(st, {}, "test")
