@@ -111,6 +111,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--drill-max-bias", type=nonnegative_float_arg, default=DRILL_MAX_BIAS,
                    metavar="X", help=f"largest |sensor bias| a drill may inject, 0..{MAX_BIAS} "
                    f"(default {DRILL_MAX_BIAS})")
+    p.add_argument("--drill-max-rate", type=periods_arg(1, 1000), default=5, metavar="N",
+                   help="accepted drills per second at most (default 5; more are refused: "
+                   "each is an audit line)")
     p.add_argument("--drill-audit", type=Path, default=None, metavar="FILE",
                    help="append a JSON line per drill to FILE (0600): the drill key's id, the "
                    "command, the answer, UTC time and sample (every accepted drill; also in "
@@ -131,6 +134,26 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--log-level", choices=("debug", "info", "warning", "error"), default="info",
                    help="structlog level")
     return p
+
+
+def _open_audit(path: Path):
+    """The drill audit trail, appended: a regular file of this user, made 0600 (a link, a FIFO
+    or a device is refused: an audit must land in a file nobody else reads)."""
+    import stat
+
+    fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT | os.O_CLOEXEC | os.O_NOFOLLOW
+                 | os.O_NONBLOCK, 0o600)
+    try:
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode):
+            raise ValueError("not a regular file")
+        if stat.S_IMODE(st.st_mode) & 0o077:
+            os.fchmod(fd, 0o600)
+        os.set_blocking(fd, True)
+        return os.fdopen(fd, "a", encoding="utf-8")
+    except BaseException:
+        os.close(fd)
+        raise
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -171,7 +194,8 @@ def main(argv: list[str] | None = None) -> int:
         try:
             drills = DrillState(enabled=args.drills, arm_window_s=args.arm_window,
                                 injects_per_arm=args.drill_injects_per_arm,
-                                max_loss=args.drill_max_loss, max_bias=args.drill_max_bias)
+                                max_loss=args.drill_max_loss, max_bias=args.drill_max_bias,
+                                max_per_s=args.drill_max_rate)
         except ValueError as exc:
             raise ScenarioError(f"drill policy: {exc}") from None
         loop = PlantLoop(scenario, args.seed, drills,
@@ -196,37 +220,29 @@ def main(argv: list[str] | None = None) -> int:
         print(f"plant_sim: {format_validation_error('invalid plant options:', exc)}",
               file=sys.stderr)
         return 2
-    log = configure_logging(args.log_level, "plant")
-    try:
+    try:  # both keys before anything is logged: a refusal is the one line on stderr
         bus_key = find_key("bus", args.key_file)
-        log_key(log, bus_key, "bus")
-        drill_key = None
-        if args.no_drill_receiver:
-            log.info("drill_receiver_removed", hint="TESTER_DRILL is neither subscribed nor "
-                     "handled; no drill key loaded")
-        else:
-            try:
-                drill_key = find_key("drill", args.drill_key_file)
-                log_key(log, drill_key, "drill")
-            except KeyFileError:
-                if args.drills or args.drill_key_file:
-                    raise
-                # drills disabled and no drill key to be had: drills unverifiable
-                log.warning("no_drill_key", hint="drill frames will be refused as unauthentic")
+        # fail closed: a named drill key that cannot be used is an error, drills on or off
+        drill_key = None if args.no_drill_receiver else find_key("drill", args.drill_key_file)
     except KeyFileError as exc:
         print(f"plant_sim: {exc}", file=sys.stderr)
         return 2
+    log = configure_logging(args.log_level, "plant")
+    log_key(log, bus_key, "bus")
+    if drill_key is None:
+        log.info("drill_receiver_removed", hint="TESTER_DRILL is neither subscribed nor "
+                 "handled; no drill key loaded")
+    else:
+        log_key(log, drill_key, "drill")
     keys = KeyRing(bus_key.key, None if drill_key is None else drill_key.key)
     audit = None
     if args.drill_audit is not None:
         try:
-            fd = os.open(args.drill_audit, os.O_WRONLY | os.O_APPEND | os.O_CREAT | os.O_CLOEXEC,
-                         0o600)
-        except OSError as exc:
+            audit = _open_audit(args.drill_audit)
+        except (OSError, ValueError) as exc:
             print(f"plant_sim: --drill-audit {args.drill_audit} cannot be written: "
-                  f"{exc.strerror or exc}", file=sys.stderr)
+                  f"{getattr(exc, 'strerror', None) or exc}", file=sys.stderr)
             return 2
-        audit = os.fdopen(fd, "a", encoding="utf-8")
     stop = StopFlag().install()
     config_realtime_process(args.cpu, args.realtime_priority, log)
 
@@ -250,7 +266,10 @@ def main(argv: list[str] | None = None) -> int:
         return run_on_bus("plant_sim", args.bus, ids, log, body)
     finally:
         if audit is not None:
-            audit.close()
+            try:
+                audit.close()
+            except OSError as exc:  # a full disk: said, not a traceback
+                log.error("drill_audit_failed", error=str(exc))
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -210,14 +210,21 @@ class DrillState:
     injects_per_arm: int = 1
     max_loss: float = DRILL_MAX_LOSS
     max_bias: float = DRILL_MAX_BIAS
+    #: accepted drills per second at most (each is an audit line: a drill-key holder's flood
+    #: of ARMs must not fill the disk); more in one second are refused, at the log's rate
+    max_per_s: int = 5
     armed_at: float | None = None
     injects_left: int = 0
     accepted: int = 0
     refused: int = 0
+    _rate: tuple[float, int] = (float("-inf"), 0)  # (second's start, drills accepted in it)
 
     def __post_init__(self) -> None:
-        if not (math.isfinite(self.arm_window_s) and self.arm_window_s > 0):
-            raise ValueError(f"arm window must be > 0 s, got {self.arm_window_s}")
+        if not (math.isfinite(self.arm_window_s) and 0 < self.arm_window_s <= 3600):
+            raise ValueError(f"arm window must be in (0, 3600] s, got {self.arm_window_s}")
+        if int(self.max_per_s) != self.max_per_s or self.max_per_s < 1:
+            raise ValueError(f"drills per second must be a whole number >= 1, got "
+                             f"{self.max_per_s}")
         if int(self.injects_per_arm) != self.injects_per_arm or self.injects_per_arm < 1:
             raise ValueError(f"INJECTs per ARM must be a whole number >= 1, got "
                              f"{self.injects_per_arm}")
@@ -231,12 +238,31 @@ class DrillState:
     def active(self) -> bool:
         return self.beta is not None or bool(self.bias)
 
+    def snapshot(self) -> tuple:
+        """What :meth:`handle` may change, to :meth:`restore` a drill the caller cannot
+        account for (its audit line failed)."""
+        return (self.armed, self.beta, dict(self.bias), self.armed_at, self.injects_left,
+                self.accepted, self.refused, self._rate)
+
+    def restore(self, snap: tuple) -> None:
+        (self.armed, self.beta, bias, self.armed_at, self.injects_left, self.accepted,
+         self.refused, self._rate) = snap
+        self.bias = dict(bias)
+
     def handle(self, command: int, target: int, kind: int, magnitude: float,
                now: float = 0.0) -> DrillResult:
         """Apply one decoded TESTER_DRILL; return what to acknowledge (counted)."""
+        start, n = self._rate
+        if not now - start < 1.0:
+            start, n = now, 0
+        if self.enabled and n >= self.max_per_s and int(command) != Command.DISARM:
+            self.refused += 1
+            return DrillResult(Result.REFUSED_INVALID, command,
+                               f"more than {self.max_per_s} drills in one second")
         res = self._handle(command, target, kind, magnitude, now)
         if res.result is Result.ACCEPTED:
             self.accepted += 1
+            self._rate = (start, n + 1)
         else:
             self.refused += 1
         return res

@@ -92,6 +92,7 @@ from plant_sim.frames import (
     SET_FRAME_COUNT,
     Applied,
     Command,
+    DrillResult,
     DrillState,
     Result,
     ack_frame,
@@ -449,14 +450,14 @@ class PlantProcess:
 
     def receive(self, msg: can.Message, now: float) -> Frame | None:
         """Check one frame; drills are handled here; returns accepted fuel-command frames."""
-        if (ev := self.quiet.heard(now)) is not None:
-            self.log.info(ev[0], **ev[1], k=self.loop.k)
         if self._drill_check is None:
-            if msg.arbitration_id == self._drill_id:  # no drill receiver: dropped unread
-                self.drill_frames_ignored += 1
-                return None
+            if msg.arbitration_id == self._drill_id:  # no drill receiver: dropped unread,
+                self.drill_frames_ignored += 1    # before anything notices it (not even the
+                return None                       # bus-quiet watch)
         else:
             self._drill_check.reset()  # any counter accepted on drills (MAC + freshness)
+        if (ev := self.quiet.heard(now)) is not None:
+            self.log.info(ev[0], **ev[1], k=self.loop.k)
         frame = self.parser.update(msg, now, time.time_ns() // 1000)
         if frame is None:
             return None
@@ -522,34 +523,50 @@ class PlantProcess:
     def _drill(self, frame: Frame, now: float) -> None:
         sg = frame.signals
         d = self.loop.drills
+        before = d.snapshot()
         res = d.handle(int(sg["Command"]), int(sg["Target"]), int(sg["Kind"]),
                        float(sg["Magnitude"]), now)
-        self.sender.send(*ack_frame(res.result, res.command, d.armed))
         fields = {"command": int(sg["Command"]), "target": int(sg["Target"]), "kind": int(sg["Kind"]),
                       "magnitude": float(sg["Magnitude"]), "result": res.result.name,
                       "reason": res.reason, "armed": d.armed, "k": self.loop.k}
-        if res.result is Result.ACCEPTED:
+        accepted = res.result is Result.ACCEPTED
+        shown = accepted or self._limited("drill_refused")  # refusals: at the log's rate
+        if shown and not self._audit(frame, fields) and accepted:
+            d.restore(before)  # no drill without its audit line: undone, refused
+            d.refused += 1
+            res = DrillResult(Result.REFUSED_INVALID, res.command,
+                              "the drill audit trail cannot be written")
+            fields.update(result=res.result.name, reason=res.reason, armed=d.armed)
+            accepted = False
+        self.sender.send(*ack_frame(res.result, res.command, d.armed))
+        if accepted:
             self.log.info("drill", **fields, key_id=self.drill_key_id)
-            self._audit(frame, res, fields)
-        elif self._limited("drill_refused"):
+        elif shown:
             self.log.warning("drill_refused", **fields, key_id=self.drill_key_id)
-            self._audit(frame, res, fields)
 
-    def _audit(self, frame: Frame, res, fields: dict) -> None:
+    def _audit(self, frame: Frame, fields: dict) -> bool:
         """One JSON line in the drill audit trail (``--drill-audit``): who (the drill key's
-        :func:`~turbojet_shared.keys.key_id`), what (the command as decoded and the plant's
-        answer), when (UTC wall clock, the plant's sample k, the frame's freshness value).
-        Every accepted drill; refused ones at the rate the log allows. Flushed per line."""
+        :func:`~turbojet_shared.keys.key_id`), what (the command as decoded -- the raw values
+        and their names -- and the plant's answer), when (UTC wall clock, the plant's sample
+        k, the frame's freshness value). Every accepted drill; refused ones at the rate the
+        log allows. Flushed per line; False when the line could not be written (a full disk:
+        the caller refuses the drill rather than run one nobody can account for)."""
         if self.drill_audit is None:
-            return
-        names = {"command": _enum_name(Command, fields["command"]),
-                 "target": (DRILL_TARGETS[fields["target"]]
-                            if 0 <= fields["target"] < len(DRILL_TARGETS) else None)}
-        rec = {"utc": _utc_now(), "k": fields["k"], "key_id": self.drill_key_id,
-               "freshness": frame.fv, "plant_session": self.session, **fields, **names,
+            return True
+        target = fields["target"]
+        rec = {"utc": _utc_now(), "key_id": self.drill_key_id, "freshness": frame.fv,
+               "plant_session": self.session, **fields,
+               "command_name": _enum_name(Command, fields["command"]),
+               "target_name": DRILL_TARGETS[target] if 0 <= target < len(DRILL_TARGETS) else None,
                "injects_left": self.loop.drills.injects_left}
-        self.drill_audit.write(json.dumps(rec, sort_keys=True) + "\n")
-        self.drill_audit.flush()
+        try:
+            self.drill_audit.write(json.dumps(rec, sort_keys=True) + "\n")
+            self.drill_audit.flush()
+        except (OSError, ValueError) as exc:  # ValueError: a closed stream
+            if self._limited("drill_audit_failed"):
+                self.log.error("drill_audit_failed", error=str(exc), k=self.loop.k)
+            return False
+        return True
 
     def tick_age(self, tick: int) -> int:
         """How many periods ago the sample that ``tick`` answers was published (0: the

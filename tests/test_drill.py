@@ -351,11 +351,12 @@ def test_every_accepted_drill_is_in_the_audit_trail_with_its_key():
     finally:
         cleanup()
     recs = [json.loads(ln) for ln in trail.getvalue().splitlines()]
-    assert [(r["command"], r["result"]) for r in recs] == [
+    assert [(r["command_name"], r["result"]) for r in recs] == [
         ("ARM", "ACCEPTED"), ("INJECT", "ACCEPTED"), ("INJECT", "REFUSED_NOT_ARMED"),
         ("CLEAR", "ACCEPTED"), ("DISARM", "ACCEPTED")]
-    assert recs[1]["target"] == "actuator" and recs[1]["magnitude"] == 0.5
-    assert recs[2]["target"] == "T4" and "spent" in recs[2]["reason"]
+    assert recs[1]["target_name"] == "actuator" and recs[1]["magnitude"] == 0.5
+    assert recs[1]["command"] == 2 and recs[1]["target"] == 0  # the raw values too
+    assert recs[2]["target_name"] == "T4" and "spent" in recs[2]["reason"]
     assert {r["key_id"] for r in recs} == {key_id(key)} and key.hex() not in trail.getvalue()
     assert len(key_id(key)) == 16 and key_id(key) != key_id(bytes(16))
     assert all(r["freshness"] > 0 and r["plant_session"] == proc.session for r in recs)
@@ -367,3 +368,59 @@ def test_the_no_drill_receiver_switch_excludes_drills():
                         "--drills"], cwd=REPO, capture_output=True, text=True, timeout=120,
                        check=False)
     assert r.returncode == 2 and "--no-drill-receiver excludes --drills" in r.stderr
+
+
+def test_a_drill_whose_audit_line_cannot_be_written_is_refused_and_undone():
+    """A full disk under --drill-audit: the drill is not run unaccounted for -- answered
+    REFUSED_INVALID, the plant's drill state as before -- and the plant goes on."""
+
+    class Full:
+        def write(self, _text):
+            raise OSError(28, "No space left on device")
+
+        def flush(self):
+            pass
+
+    key = bytes(range(1, 17))
+    frames = _authentic_drills(key, [("arm", []), ("actuator-loss", ["0.5"])])
+    bus, cleanup = open_bus("virtual")
+    try:
+        proc = _plant_process(bus, key, drill_audit=Full())
+        for m in frames:
+            proc.receive(m, 0.0)
+        d = proc.loop.drills
+        assert (d.armed, d.active, d.accepted, d.refused) == (False, False, 0, 2)
+    finally:
+        cleanup()
+
+
+def test_a_flood_of_authentic_drills_is_capped_per_second():
+    d = DrillState(enabled=True, max_per_s=5)
+    results = [d.handle(1, 0, 0, 0.0, now=10.0 + i / 1000).result for i in range(20)]
+    assert results.count(Result.ACCEPTED) == 5
+    assert d.handle(4, 0, 0, 0.0, now=10.5).result is Result.ACCEPTED  # DISARM: never refused
+    assert d.handle(1, 0, 0, 0.0, now=11.1).result is Result.ACCEPTED  # the next second
+    with pytest.raises(ValueError):
+        DrillState(arm_window_s=1e308)
+
+
+def test_the_audit_trail_must_be_a_private_regular_file(tmp_path):
+    import os
+
+    fifo = tmp_path / "fifo"
+    os.mkfifo(fifo)
+    link = tmp_path / "link"
+    link.symlink_to(tmp_path / "target")
+    for path, words in ((fifo, "cannot be written"), (link, "cannot be written")):
+        r = subprocess.run([PY, "-m", "plant_sim", "--bus", "virtual", "--drills",
+                            "--drill-audit", str(path), "--duration", "0.05"], cwd=REPO,
+                           capture_output=True, text=True, timeout=60, check=False)
+        assert r.returncode == 2 and words in r.stderr, (path, r.stderr[-500:])
+    loose = tmp_path / "audit.jsonl"
+    loose.write_text("")
+    loose.chmod(0o644)
+    from plant_sim.__main__ import _open_audit
+
+    with _open_audit(loose) as f:
+        f.write("x\n")
+    assert (loose.stat().st_mode & 0o777) == 0o600

@@ -99,16 +99,80 @@ def test_a_folder_without_manifest_or_key_is_bad_input(tmp_path, capsys):
     assert cli(["report", "--verify", str(out), str(out / "bus.log")]) == 2
 
 
-def test_only_what_the_run_wrote_is_signed(tmp_path):
-    """A file an earlier run or report left in the folder is not this run's evidence."""
+def test_only_what_the_run_wrote_is_signed(tmp_path, capsys):
+    """A file an earlier run or report left in the folder untouched is not this run's
+    evidence: named as there before, not signed -- known from a snapshot, not from clocks."""
     out = tmp_path / "run"
     out.mkdir()
     (out / "stale.csv").write_text("old")
-    os.utime(out / "stale.csv", (time.time() - 100, time.time() - 100))
-    started = time.time()
+    (out / "metrics.json").write_text("{}")
+    os.utime(out / "stale.csv", (time.time() + 3600, time.time() + 3600))  # a skewed clock
+    from turbojet.evidence import snapshot
+
+    before = snapshot(out)
     (out / "bus.log").write_text("new")
+    (out / "metrics.json").write_text('{"a": 1}')  # rewritten in place: the run's
     key = write_key_file(out / RECORD_KEY)
-    sign_run(out, key, since=started)
+    sign_run(out, key, before)
     v = verify_run(out)
-    assert v.ok and v.covered == 1 and v.not_covered == ["stale.csv"]
+    assert v.ok and v.covered == 2 and v.preexisting == ["stale.csv"] and not v.not_covered
+    assert cli(["report", "--verify", str(out)]) == 0
+    assert "stale.csv: there before the run, not its output" in capsys.readouterr().out
     shutil.rmtree(out)
+
+
+def test_a_key_put_in_the_folder_after_the_run_is_caught_by_the_printed_id(tmp_path, capsys):
+    """A folder writer needs no key to re-sign when the key lives in the folder: replace it.
+    The id the run printed (``--expect-key-id``) catches it; a key kept outside the folder is
+    out of the writer's reach."""
+    from turbojet.evidence import REQUIRED
+    from turbojet_shared.keys import key_id
+
+    out, key = _run_folder(tmp_path)
+    printed = key_id(key)
+    (out / "metrics.json").write_text(json.dumps({"false_alarms": 0, "forged": True}))
+    (out / RECORD_KEY).unlink()
+    sign_run(out, write_key_file(out / RECORD_KEY))  # the forger's
+    assert cli(["report", "--verify", str(out)]) == 0  # without the id: cannot tell
+    capsys.readouterr()
+    assert cli(["report", "--verify", str(out), "--expect-key-id", printed]) == 1
+    assert f"not the expected {printed}" in capsys.readouterr().out
+    with pytest.raises(SystemExit) as bad:
+        cli(["report", "--verify", str(out), "--expect-key-id", "xyz"])
+    assert bad.value.code == 2
+    # an external key: the folder holds none
+    out2 = tmp_path / "run2"
+    out2.mkdir()
+    for name in REQUIRED:
+        (out2 / name).write_text(name)
+    outside = tmp_path / "keys" / "record.key"
+    outside.parent.mkdir()
+    ext = write_key_file(outside)
+    sign_run(out2, ext)
+    assert cli(["report", "--verify", str(out2)]) == 2  # no DIR/record.key
+    assert cli(["report", "--verify", str(out2), "--record-key-file", str(outside)]) == 0
+    capsys.readouterr()
+
+
+def test_a_manifest_that_leaves_out_the_evidence_fails(tmp_path, capsys):
+    from turbojet.evidence import snapshot
+
+    out = tmp_path / "run"
+    out.mkdir()
+    (out / "bus.log").write_text("x")
+    (out / "metrics.json").write_text("{}")
+    key = write_key_file(out / RECORD_KEY)
+    sign_run(out, key, snapshot(out))  # everything was there before: nothing signed
+    assert cli(["report", "--verify", str(out)]) == 1
+    text = capsys.readouterr().out
+    assert "bus.log: not in the manifest, which must sign it" in text
+    assert "metrics.json: not in the manifest" in text
+
+
+def test_a_file_name_cannot_forge_a_verdict_line(tmp_path, capsys):
+    out, _ = _run_folder(tmp_path)
+    (out / "x\nall fine").write_text("")
+    assert cli(["report", "--verify", str(out)]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert not any(ln.startswith("all fine") for ln in lines)
+    assert any("'" in ln and "not covered" in ln for ln in lines)

@@ -6,6 +6,7 @@ from __future__ import annotations
 import itertools
 import os
 import stat
+from pathlib import Path
 
 import can
 import numpy as np
@@ -290,11 +291,15 @@ def test_a_systemd_credential_granted_by_an_acl_is_accepted_only_as_a_credential
     path = creds / "turbojet-secoc.key"
     key = write_key_file(path)
     path.chmod(0o400)
-    entries = [(0x01, 4, 0xFFFFFFFF), (0x02, 4, 54321), (0x04, 0, 0xFFFFFFFF),
-               (0x10, 4, 0xFFFFFFFF), (0x20, 0, 0xFFFFFFFF)]  # user::r, user:54321:r, mask::r
-    try:
+    def set_acl(*named):  # user::r, the named entries, group::-, mask::r, other::-
+        entries = sorted([(0x01, 4, 0xFFFFFFFF), *named, (0x04, 0, 0xFFFFFFFF),
+                          (0x10, 4, 0xFFFFFFFF), (0x20, 0, 0xFFFFFFFF)],
+                         key=lambda e: (e[0], e[2]))  # the kernel wants them in order
         os.setxattr(path, "system.posix_acl_access", struct.pack("<I", 2) + b"".join(
             struct.pack("<HHI", *e) for e in entries))
+
+    try:
+        set_acl((0x02, 4, os.geteuid()))  # read for this process's user: systemd's grant
     except OSError as exc:
         pytest.skip(f"no POSIX ACLs on {tmp_path}: {exc}")
     assert stat.S_IMODE(path.stat().st_mode) == 0o440
@@ -303,6 +308,13 @@ def test_a_systemd_credential_granted_by_an_acl_is_accepted_only_as_a_credential
     assert find_key("bus").key == key
     with pytest.raises(KeyFileError, match="mode 0440"):
         find_key("bus", path)  # named as a plain file, the same bits are a group's
+    set_acl((0x02, 4, os.geteuid()), (0x02, 6, 54321))  # and another user may read and write
+    with pytest.raises(KeyFileError, match="by its ACL"):
+        find_key("bus")
+    set_acl((0x02, 4, os.geteuid()), (0x08, 4, 100))  # and a group may read
+    with pytest.raises(KeyFileError, match="by its ACL"):
+        find_key("bus")
+    set_acl((0x02, 4, os.geteuid()))
     path.chmod(0o444)  # others may read: refused as a credential too
     with pytest.raises(KeyFileError, match="accessible to group or others"):
         find_key("bus", None)
@@ -332,6 +344,30 @@ def test_a_key_file_that_is_not_a_regular_file_is_refused_at_once(tmp_path):
         read_key_file("/dev/zero")
     with pytest.raises(KeyFileError, match="is a directory, not a regular file"):
         read_key_file(tmp_path)
+    import socket
+
+    sock = socket.socket(socket.AF_UNIX)
+    try:
+        sock.bind(str(tmp_path / "sock"))
+        with pytest.raises(KeyFileError, match="is a socket, not a regular file"):
+            read_key_file(tmp_path / "sock")
+    finally:
+        sock.close()
+    with pytest.raises(KeyFileError, match="cannot be read"):
+        read_key_file("a\x00b")  # a NUL in a settings file's path
+
+
+def test_the_fallbacks_never_raise_anything_but_a_key_error(tmp_path, monkeypatch):
+    monkeypatch.delenv("TURBOJET_KEY_FILE", raising=False)
+    monkeypatch.delenv("CREDENTIALS_DIRECTORY", raising=False)
+    monkeypatch.setenv("XDG_CONFIG_HOME", "/dev/null")
+    with pytest.raises(KeyFileError, match="development bus key .* cannot be made"):
+        find_key("bus")
+    monkeypatch.setenv("CREDENTIALS_DIRECTORY", "a" * 5000)
+    with pytest.raises(KeyFileError, match="cannot be read"):
+        find_key("bus")
+    with pytest.raises(KeyFileError, match="an empty path"):
+        find_key("bus", Path(""))
 
 
 def test_a_key_file_is_never_read_beyond_a_keys_size(tmp_path):

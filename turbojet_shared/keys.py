@@ -30,6 +30,7 @@ from __future__ import annotations
 import os
 import secrets
 import stat
+import struct
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -84,23 +85,49 @@ def _kind_of(mode: int) -> str:
     return next((name for test, name in _FILE_TYPES if test(mode)), "not a regular file")
 
 
-def _has_acl(fd: int) -> bool:
+_ACL_USER_OBJ, _ACL_USER, _ACL_GROUP_OBJ, _ACL_GROUP, _ACL_MASK, _ACL_OTHER = (
+    0x01, 0x02, 0x04, 0x08, 0x10, 0x20)
+
+
+def _acl_entries(fd: int) -> list[tuple[int, int, int]] | None:
+    """The POSIX access ACL of ``fd`` as (tag, perm, id), or None without one."""
     try:
-        return bool(os.getxattr(fd, "system.posix_acl_access"))
+        raw = os.getxattr(fd, "system.posix_acl_access")
     except OSError:  # no ACL, or a file system without them
-        return False
+        return None
+    if len(raw) < 4 or (len(raw) - 4) % 8:
+        return []  # unreadable: judged as a plain mode (refused if the bits say so)
+    return [struct.unpack_from("<HHI", raw, off) for off in range(4, len(raw), 8)]
+
+
+def _acl_reaches_only_me(entries: list[tuple[int, int, int]]) -> bool:
+    """systemd's credential ACL (root's file, 0400, ``user:<service uid>:r``): besides the
+    owner, at most this process's own uid may read, no group keeps a permission after the mask,
+    others none."""
+    mask = next((perm for tag, perm, _ in entries if tag == _ACL_MASK), 0o7)
+    me = os.geteuid()
+    for tag, perm, ident in entries:
+        if tag == _ACL_USER and perm & mask and ident != me:
+            return False
+        if tag in (_ACL_GROUP_OBJ, _ACL_GROUP) and perm & mask:
+            return False
+        if tag == _ACL_OTHER and perm:
+            return False
+    return True
 
 
 def read_key_file(path: str | Path, what: str = "key file", *, credential: bool = False) -> bytes:
     """The key in ``path``, refused (fail closed) unless the file is one a deployment can
     trust: a regular file (never a FIFO, which would block for ever, or a device, read
-    without end), at most :data:`MAX_KEY_FILE_BYTES`, owned by this process's user or root,
-    and not accessible to group or others.
+    without end -- judged by its type before it is opened), at most
+    :data:`MAX_KEY_FILE_BYTES`, owned by this process's user or root, and not accessible to
+    group or others.
 
     ``credential``: a file systemd placed in ``$CREDENTIALS_DIRECTORY``. Where that file
     system has POSIX ACLs, systemd leaves the credential root's (0400) and grants the
     service's user read by an ACL entry; the mode's group bits then show the ACL's mask, not a
-    group. For such a file (an ACL present) only the others bits are judged.
+    group. Such a file is accepted when its ACL lets only the owner and this process's own
+    user read it (no group permission after the mask, others none).
 
     Raises
     ------
@@ -109,7 +136,16 @@ def read_key_file(path: str | Path, what: str = "key file", *, credential: bool 
     """
     p = Path(path)
     try:
-        # O_NONBLOCK: opening a FIFO without a writer returns at once instead of blocking
+        first = os.stat(p)  # the type before any open: a device is never opened
+    except FileNotFoundError:
+        raise KeyFileError(f"{what} {p} does not exist") from None
+    except (OSError, ValueError) as exc:  # ValueError: a NUL byte in the path
+        raise KeyFileError(f"{what} {p} cannot be read: "
+                           f"{getattr(exc, 'strerror', None) or exc}") from None
+    if not stat.S_ISREG(first.st_mode):
+        raise KeyFileError(f"{what} {p} is {_kind_of(first.st_mode)}, not a regular file")
+    try:
+        # O_NONBLOCK: were it swapped for a FIFO since the stat, the open returns at once
         fd = os.open(p, os.O_RDONLY | os.O_NONBLOCK | os.O_NOCTTY | os.O_CLOEXEC)
     except FileNotFoundError:
         raise KeyFileError(f"{what} {p} does not exist") from None
@@ -117,8 +153,10 @@ def read_key_file(path: str | Path, what: str = "key file", *, credential: bool 
         raise KeyFileError(f"{what} {p} cannot be read: {exc.strerror or exc}") from None
     try:
         st = os.fstat(fd)
-        if not stat.S_ISREG(st.st_mode):
-            raise KeyFileError(f"{what} {p} is {_kind_of(st.st_mode)}, not a regular file")
+        if not stat.S_ISREG(st.st_mode) or (st.st_dev, st.st_ino) != (first.st_dev,
+                                                                      first.st_ino):
+            raise KeyFileError(f"{what} {p} changed while it was opened (now "
+                               f"{_kind_of(st.st_mode) if not stat.S_ISREG(st.st_mode) else 'another file'})")
         if st.st_size > MAX_KEY_FILE_BYTES:
             raise KeyFileError(f"{what} {p} holds {st.st_size} bytes, more than a key file "
                                f"({2 * KEY_BYTES} hex digits, at most {MAX_KEY_FILE_BYTES} "
@@ -126,10 +164,13 @@ def read_key_file(path: str | Path, what: str = "key file", *, credential: bool 
         if st.st_uid not in (os.geteuid(), 0):
             raise KeyFileError(f"{what} {p} is owned by uid {st.st_uid}, not by this "
                                f"process's user (uid {os.geteuid()}) or root")
-        judged = stat.S_IRWXO if credential and _has_acl(fd) else stat.S_IRWXG | stat.S_IRWXO
-        if st.st_mode & judged:
+        acl = _acl_entries(fd) if credential else None
+        loose = (not _acl_reaches_only_me(acl) if acl
+                 else st.st_mode & (stat.S_IRWXG | stat.S_IRWXO))
+        if loose:
             raise KeyFileError(f"{what} {p} is accessible to group or others (mode "
-                               f"{stat.S_IMODE(st.st_mode):04o}): chmod 600 {p}")
+                               f"{stat.S_IMODE(st.st_mode):04o}"
+                               f"{', by its ACL' if acl else ''}): chmod 600 {p}")
         try:
             raw = os.read(fd, MAX_KEY_FILE_BYTES + 1)
         except OSError as exc:
@@ -164,7 +205,16 @@ def dev_key_path(kind: str = "bus") -> Path:
 
 def _dev_key(kind: str) -> KeySource:
     path = dev_key_path(kind)
-    if not path.exists():
+    try:
+        _make_dev_key(path)
+    except OSError as exc:  # XDG_CONFIG_HOME=/dev/null, a read-only home, ...
+        raise KeyFileError(f"development {kind} key {path} cannot be made: "
+                           f"{exc.strerror or exc} (name a key file)") from None
+    return KeySource(read_key_file(path, f"development {kind} key"), path, "development")
+
+
+def _make_dev_key(path: Path) -> None:
+    if not os.path.lexists(path):
         path.parent.mkdir(parents=True, exist_ok=True, mode=0o700)
         tmp = path.with_name(f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}")
         write_key_file(tmp)
@@ -174,7 +224,6 @@ def _dev_key(kind: str) -> KeySource:
             pass
         finally:
             tmp.unlink(missing_ok=True)
-    return KeySource(read_key_file(path, f"development {kind} key"), path, "development")
 
 
 def find_key(kind: str, explicit: str | Path | None = None) -> KeySource:
@@ -186,7 +235,7 @@ def find_key(kind: str, explicit: str | Path | None = None) -> KeySource:
         raise ValueError(f"key kind must be 'bus' or 'drill', got {kind!r}")
     what = f"{kind} key file"
     if explicit is not None:
-        if str(explicit).strip() == "":
+        if str(explicit).strip() in ("", "."):  # (Path("") is ".")
             raise KeyFileError(f"{what}: an empty path was named; name the file or leave the "
                                "setting out")
         return KeySource(read_key_file(explicit, what), Path(explicit), "settings")
@@ -199,13 +248,17 @@ def find_key(kind: str, explicit: str | Path | None = None) -> KeySource:
         return KeySource(read_key_file(env, f"{what} (${var})"), Path(env), "environment")
     creds = os.environ.get("CREDENTIALS_DIRECTORY")
     if creds is not None:
-        path = Path(creds) / CREDENTIAL[kind]
-        if creds.strip() == "" or not path.exists():
-            raise KeyFileError(f"{what}: $CREDENTIALS_DIRECTORY ({creds or 'empty'}) holds no "
-                               f"{CREDENTIAL[kind]} (the unit needs LoadCredential="
+        missing = KeyFileError(f"{what}: $CREDENTIALS_DIRECTORY ({creds[:200] or 'empty'}) "
+                               f"holds no {CREDENTIAL[kind]} (the unit needs LoadCredential="
                                f"{CREDENTIAL[kind]}:...)")
-        return KeySource(read_key_file(path, f"{what} (systemd credential)", credential=True),
-                         path, "credentials")
+        if creds.strip() == "":
+            raise missing
+        path = Path(creds) / CREDENTIAL[kind]
+        try:
+            key = read_key_file(path, f"{what} (systemd credential)", credential=True)
+        except KeyFileError as exc:
+            raise (missing if str(exc).endswith("does not exist") else exc) from None
+        return KeySource(key, path, "credentials")
     return _dev_key(kind)
 
 

@@ -49,9 +49,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 def _keys(args: argparse.Namespace):
     from turbojet.commands.report import log_keys
 
-    anchor = (args.key_dir / "bus.log" if args.key_dir is not None
-              else args.replay if args.replay is not None else Path("/nonexistent/bus.log"))
-    return log_keys(anchor, args.key_file, None)
+    anchor = args.replay if args.replay is not None else Path("/nonexistent/bus.log")
+    return log_keys(anchor, args.key_file, None, key_dir=args.key_dir)
 
 
 def run(args: argparse.Namespace) -> int:

@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -49,6 +50,13 @@ if TYPE_CHECKING:  # the decoding and the figures load when a report is made, no
 __all__ = ["add_parser", "outputs_from_log", "run", "summary", "truncate_scenario"]
 
 
+def _key_id_arg(text: str) -> str:
+    t = text.strip().lower()
+    if len(t) != 16 or any(c not in "0123456789abcdef" for c in t):
+        raise argparse.ArgumentTypeError(f"a record key id is 16 hex digits, got {text!r}")
+    return t
+
+
 def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("report", help="metrics, trace and figures from a recorded bus log")
     p.add_argument("log", type=Path, nargs="?", default=None,
@@ -58,6 +66,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    "manifest and name every file that changed (exit 0 intact, 1 changed)")
     p.add_argument("--record-key-file", type=Path, default=None, metavar="FILE",
                    help="with --verify: the run's record key (default DIR/record.key)")
+    p.add_argument("--expect-key-id", type=_key_id_arg, default=None, metavar="ID",
+                   help="with --verify: the record_key_id the run printed (16 hex digits); "
+                   "a manifest signed with any other key fails")
     p.add_argument("--out", type=Path, default=None,
                    help="output folder (default: report/ beside the log); a folder that already "
                         "holds outputs is refused without --force")
@@ -76,15 +87,21 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
-def log_keys(log: Path, key_file: Path | None, drill_key_file: Path | None) -> KeyRing:
-    """The keys to authenticate ``log`` with (see the module docstring)."""
+def log_keys(log: Path, key_file: Path | None, drill_key_file: Path | None,
+             key_dir: Path | None = None) -> KeyRing:
+    """The keys to authenticate ``log`` with (see the module docstring). A ``secoc.key`` /
+    ``drill.key`` beside the log, or in ``key_dir``, is that run's key: anything there by
+    that name (a FIFO, a dangling link) is read -- and refused -- never passed over for the
+    development key; ``key_dir`` must hold its ``secoc.key``."""
+    where = log.parent if key_dir is None else key_dir
     try:
-        if key_file is None and (log.parent / "secoc.key").is_file():
-            key_file = log.parent / "secoc.key"
+        if key_file is None and (key_dir is not None
+                                 or os.path.lexists(where / "secoc.key")):
+            key_file = where / "secoc.key"
         bus = find_key("bus", key_file).key
         drill = None
-        if drill_key_file is None and (log.parent / "drill.key").is_file():
-            drill_key_file = log.parent / "drill.key"
+        if drill_key_file is None and os.path.lexists(where / "drill.key"):
+            drill_key_file = where / "drill.key"
         if drill_key_file is not None:
             drill = read_key_file(drill_key_file, "drill key file")
     except KeyFileError as exc:
@@ -192,14 +209,14 @@ def summary(metrics: dict[str, Any], **more: Any) -> str:
     }, indent=2)
 
 
-def verify(folder: Path, key_file: Path | None) -> int:
+def verify(folder: Path, key_file: Path | None, expect_key_id: str | None = None) -> int:
     """``report --verify DIR``: one line per finding (stdout), 0 intact, 1 not."""
     from turbojet.evidence import verify_run
 
     if not folder.is_dir():
         raise ScenarioError(f"--verify {folder}: not a folder")
     try:
-        verdict = verify_run(folder, key_file)
+        verdict = verify_run(folder, key_file, expect_key_id)
     except ValueError as exc:
         raise ScenarioError(str(exc)) from None
     for line in verdict.lines(folder):
@@ -211,9 +228,9 @@ def run(args: argparse.Namespace) -> int:
     if args.verify is not None:
         if args.log is not None:
             raise ScenarioError("--verify DIR checks a run folder: give it without a LOG")
-        return verify(args.verify, args.record_key_file)
-    if args.record_key_file is not None:
-        raise ScenarioError("--record-key-file is for --verify")
+        return verify(args.verify, args.record_key_file, args.expect_key_id)
+    if args.record_key_file is not None or args.expect_key_id is not None:
+        raise ScenarioError("--record-key-file and --expect-key-id are for --verify")
     log: Path | None = args.log
     if log is None:
         raise ScenarioError("give a bus LOG to report on (or --verify DIR)")

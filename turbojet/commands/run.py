@@ -52,7 +52,7 @@ import can
 from turbojet.commands.guard import guarded
 from turbojet.commands.report import outputs_from_log, summary, truncate_scenario
 from turbojet.commands.simulate import add_ecu_options, add_plant_options
-from turbojet.evidence import MANIFEST, RECORD_KEY, sign_run
+from turbojet.evidence import MANIFEST, RECORD_KEY, sign_run, snapshot
 from turbojet.proclog import last_event
 from turbojet_shared.bus import (
     SPEC_HELP,
@@ -72,7 +72,7 @@ from turbojet_shared.cliargs import (
     positive_float_arg,
     seed_arg,
 )
-from turbojet_shared.keys import write_key_file
+from turbojet_shared.keys import KeyFileError, key_id, read_key_file, write_key_file
 from turbojet_shared.realtime import DT, TickUnwrapper
 from turbojet_shared.scenario import ScenarioError, load_scenario
 from turbojet_shared.wire.codec import ECU_STREAMS, Parser, load_database
@@ -102,6 +102,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                                    "metrics from the log")
     p.add_argument("--scenario", required=True, help="built-in name or path to a scenario TOML")
     p.add_argument("--out", type=Path, default=None, help="output folder (default out/<scenario>)")
+    p.add_argument("--record-key-file", type=Path, default=None, metavar="FILE",
+                   help="sign the run's outputs (manifest.json) with this key, kept outside the "
+                   "folder (default: a fresh DIR/record.key, which a folder writer could "
+                   "replace: check the printed record_key_id with --expect-key-id)")
     p.add_argument("--bus", default=environ_bus_default(),
                    help=f"{SPEC_HELP} (default $TURBOJET_BUS or auto)")
     p.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep",
@@ -198,12 +202,20 @@ class _Watch(can.Listener):
         time.sleep(0.05)
 
 
+def _remove_file(path: Path) -> None:
+    """Remove an earlier run's ``path``; anything but a file or link there is bad input."""
+    if os.path.lexists(path) and not (path.is_symlink() or path.is_file()):
+        raise ScenarioError(f"{path} is not a file (a key or output of an earlier run was "
+                            "expected there): move it away or choose another --out")
+    path.unlink(missing_ok=True)
+
+
 def _make_keys(out: Path) -> tuple[dict[str, Path], KeyRing]:
     """Fresh per-run keys in ``out`` (0600), replacing those of an earlier run."""
     paths = {kind: out / name for kind, name in KEY_FILES.items()}
     keys = {}
     for kind, path in paths.items():
-        path.unlink(missing_ok=True)
+        _remove_file(path)
         keys[kind] = write_key_file(path)
     return paths, KeyRing(keys["bus"], keys["drill"])
 
@@ -218,7 +230,11 @@ def _logged(path: Path, event: str) -> bool:
 def _spawn(cmd: list[str], log_path: Path) -> subprocess.Popen:
     log = open(log_path, "ab")  # noqa: SIM115 -- handed to the child, closed below
     # one BLAS thread: the loops' matrices are small, and a BLAS thread pool only adds wake-ups
-    env = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", **os.environ,
+    # the rig names everything its processes use (the ECU's settings file, the plant's
+    # arguments): a TURBOJET_ECU_* variable would win over the settings file (pydantic-settings'
+    # order) and, e.g., point the ECU at another key than the run's
+    env = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1",
+           **{k: v for k, v in os.environ.items() if not k.startswith("TURBOJET_ECU_")},
            "PYTHONUNBUFFERED": "1"}
     kwargs: dict = {"preexec_fn": die_with_parent} if sys.platform.startswith("linux") else {}
     try:
@@ -306,15 +322,21 @@ def run(args: argparse.Namespace) -> int:
             raise ScenarioError(f"--cpu wants N or N,M,..., got {args.cpu!r}") from None
 
     log_path = out / "bus.log"
-    started = time.time()  # the manifest signs what the run wrote from now on
+    before = snapshot(out)  # the manifest signs what the run writes from now on
     for name in ("bus.log", "ecu.log", "plant.log", "broker.log", NVM_FILE, MANIFEST):
         (out / name).unlink(missing_ok=True)
     for old in (*out.glob("ecu.[0-9]*.log"), *out.glob("plant.[0-9]*.log"),
                 *out.glob(f".{NVM_FILE}.*")):
         old.unlink()  # an earlier run's restarted processes, a memory write cut short
     key_paths, keys = _make_keys(out)
-    (out / RECORD_KEY).unlink(missing_ok=True)
-    record_key = write_key_file(out / RECORD_KEY)
+    _remove_file(out / RECORD_KEY)
+    if args.record_key_file is not None:  # kept outside the folder: no folder writer re-signs
+        try:
+            record_key = read_key_file(args.record_key_file, "record key file")
+        except KeyFileError as exc:
+            raise ScenarioError(str(exc)) from None
+    else:
+        record_key = write_key_file(out / RECORD_KEY)
     ecu_death: str | None = None
     ecu_exits: list[int | None] = []  # exit codes of the ECUs --restart-ecu replaced
     plant_exits: list[int | None] = []  # ... of the plants --restart-plant replaced
@@ -529,7 +551,10 @@ def run(args: argparse.Namespace) -> int:
     except ScenarioError as exc:
         print(f"turbojet run: no outputs: {exc}", file=sys.stderr)
         return 130 if interrupted else 1
-    sign_run(out, record_key, since=started)  # turbojet report --verify DIR
+    sign_run(out, record_key, before)  # turbojet report --verify DIR
+    info["evidence"] = {"manifest": str(out / MANIFEST), "record_key_id": key_id(record_key),
+                        "verify": f"turbojet report --verify {out} --expect-key-id "
+                                  f"{key_id(record_key)}"}
     print(summary(metrics, **info))
     if recorder is not None and (recorder["stamps_replaced"] or recorder["error_frames"]):
         print(f"turbojet run: the recorder replaced {recorder['stamps_replaced']} receive "
