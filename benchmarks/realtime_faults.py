@@ -105,7 +105,7 @@ def _flood(out: Path, phase_s: float, rate: float) -> dict:
     def frames_of(frame_id: int) -> can.Message:
         m = db.get_message_by_frame_id(frame_id)
         values = {sig.name: (sig.minimum if sig.minimum is not None and sig.minimum > 0 else 0)
-                  for sig in m.signals if sig.name not in ("Crc", "Counter", "Freshness", "Mac")}
+                  for sig in m.signals if sig.name not in ("Crc", "Counter", "Freshness", "KeyId", "Mac")}
         return packer.pack(m.name, {k: v for k, v in values.items()
                                     if k in {s.name for s in m.signals}})
 

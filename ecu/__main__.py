@@ -119,7 +119,7 @@ def main(argv: list[str] | None = None) -> int:
 
     log = configure_logging(settings.log_level, "ecu")
     try:
-        keys = load_keyring(settings.key_file, bus=True, log=log)
+        keys = load_keyring(settings.key_file, bus=True, log=log, node="ECU")
     except KeyFileError as exc:
         print(f"ecu: {exc}", file=sys.stderr)
         return 2

@@ -234,7 +234,7 @@ def main(argv: list[str] | None = None) -> int:
                  "handled; no drill key loaded")
     else:
         log_key(log, drill_key, "drill")
-    keys = KeyRing(bus_key.key, None if drill_key is None else drill_key.key)
+    keys = KeyRing(bus_key.keys, None if drill_key is None else drill_key.keys, node="PLANT")
     audit = None
     if args.drill_audit is not None:
         try:

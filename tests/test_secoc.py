@@ -98,6 +98,79 @@ def test_mac_binds_id_and_key():
     assert parser().update(sensor(other, 1), 0.0, T0) is None  # another deployment's key
 
 
+def _frame(data_id: int, data: bytes) -> can.Message:
+    return can.Message(arbitration_id=data_id, data=data, is_fd=True, is_extended_id=False)
+
+
+def test_each_id_is_accepted_only_under_its_senders_key():
+    """Issue 23 item 1: one key for every sender let the plant seal ECU_FUEL_CMD. Each message
+    is sealed with its sender's key (HKDF from the master, per DBC sender): a fuel command
+    sealed with the plant's key is refused as ``mac``; the plant's ring cannot seal one."""
+    plant = KeyRing(KEY, DRILL_KEY, node="PLANT")
+    cmd = Packer().pack("ECU_FUEL_CMD", {"Tick": 1, "FuelCmd": 80.0, "CmdValid": 1,
+                                         "FailSafe": 0, "SessionTag": 7})
+    forged = plant.sealed_as("PLANT", 0x200, bytes(cmd.data[:8]), T0)
+    rx = parser()
+    assert rx.update(_frame(0x200, forged), 0.0, T0) is None
+    assert rx.stats()["messages"]["ECU_FUEL_CMD"]["mac_errors"] == 1
+    genuine = KeyRing(KEY, node="ECU").seal(0x200, bytes(cmd.data[:8]), T0 + 1)
+    assert rx.update(_frame(0x200, genuine), 0.0, T0 + 1) is not None
+    with pytest.raises(KeyError, match="sent by ECU, this ring is PLANT's"):
+        plant.seal(0x200, bytes(cmd.data[:8]), T0 + 2)
+    assert plant.can_sign(0x110) and plant.can_sign(0x501) and not plant.can_sign(0x500)
+    tester = KeyRing(None, DRILL_KEY, node="TESTER")
+    assert tester.can_sign(0x500) and not tester.can_sign(0x501)
+    # the drill tool's key on a plant drill ACK, the ECU's on a sensor frame: refused too
+    ack = Packer().pack("PLANT_DRILL_ACK", {"Result": 0, "EchoCommand": 1, "Armed": 1})
+    assert not parser().update(_frame(0x501, tester.sealed_as("TESTER", 0x501, bytes(
+        ack.data[:8]), T0)), 0.0, T0)
+    rpm = sensor(Packer(), 1)
+    assert not parser().update(_frame(0x110, KeyRing(KEY).sealed_as("ECU", 0x110, bytes(
+        rpm.data[:8]), T0)), 0.0, T0)
+
+
+def test_sender_keys_are_rfc5869_hkdf_of_the_master():
+    """Checked against an independent HKDF-SHA256 (RFC 5869) written out with hmac."""
+    import hashlib
+    import hmac as hm
+
+    from turbojet_shared.wire.secoc import derive_sender_key
+
+    prk = hm.new(b"turbojet-secoc-v2", KEY, hashlib.sha256).digest()
+    okm = hm.new(prk, b"turbojet-secoc/bus/ECU" + b"\x01", hashlib.sha256).digest()[:16]
+    assert derive_sender_key(KEY, "bus", "ECU") == okm
+    assert len({derive_sender_key(KEY, d, n) for d in ("bus", "drill")
+                for n in ("ECU", "PLANT", "TESTER")}) == 6
+
+
+def test_a_key_rotates_with_the_old_and_the_new_valid_at_once(tmp_path):
+    """KeyId names the sender key's generation: a receiver holding both accepts frames of
+    either while the senders switch over; one holding only the old refuses the new."""
+    from turbojet_shared.keys import read_key_set
+    from turbojet_shared.wire.secoc import KeySet
+
+    new = bytes(range(100, 116))
+    path = tmp_path / "rot.key"
+    path.write_text(f"0: {KEY.hex()}\n1: {new.hex()}\n")
+    path.chmod(0o600)
+    both = read_key_set(path)
+    assert both == KeySet({0: KEY, 1: new}, current=1)
+    old_sender, _ = keyed()
+    new_sender, _ = keyed(T0 + 5_000, KeyRing(both))
+    sensor(new_sender, 0)  # (its alive counter one on: the receiver sees one stream)
+    a, b = sensor(old_sender, 1), sensor(new_sender, 2)
+    assert a.data[11] & 3 == 0 and b.data[11] & 3 == 1
+    rx_both = Parser(keys=KeyRing(both))
+    assert rx_both.update(a, 0.0, T0) is not None and rx_both.update(b, 0.0, T0 + 5_000)
+    assert Parser(keys=KeyRing(KEY)).update(b, 0.0, T0 + 5_000) is None  # old only
+    assert Parser(keys=KeyRing(KeySet({1: new}, 1))).update(a, 0.0, T0) is None  # new only
+    for bad in ("0: " + KEY.hex() + "\n0: " + new.hex(), "7: " + KEY.hex(),
+                "0: " + KEY.hex() + "\n1: " + new.hex() + "\n2: " + KEY.hex(), "1: nothex"):
+        path.write_text(bad + "\n")
+        with pytest.raises(KeyFileError):
+            read_key_set(path)
+
+
 def test_forged_counter_plus_one_never_desyncs_the_receiver():
     """The issue's attack: a frame with counter + 1 and a valid CRC right after each genuine
     frame made the next genuine one 'repeated'. Now it fails the MAC and touches nothing."""
@@ -467,7 +540,7 @@ def test_every_decoder_on_arbitrary_authentic_payloads(name, payload):
     for s in m.signals:
         v = f.signals[s.name]
         assert np.isfinite(v), (name, s.name)
-        if s.minimum is not None and s.name not in ("Freshness", "Mac"):
+        if s.minimum is not None and s.name not in ("Freshness", "KeyId", "Mac"):
             assert s.minimum - abs(s.scale) <= v <= s.maximum + abs(s.scale), (name, s.name, v)
 
 

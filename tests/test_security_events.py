@@ -154,3 +154,26 @@ def test_the_monitor_shows_a_security_event():
     assert "SECURITY EVENT (ecu): MAC failures on PLANT_SENS_RPM (10 so far, event 1)" in \
         st.events[-1]
     assert "1 security event(s)" in render_text(st, {}, "test")
+
+
+def test_every_test_the_threat_model_names_exists():
+    """docs/threat-model.md points each control at a test: each must be there (a renamed or
+    removed test would leave a claim without its proof)."""
+    import re
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    text = (root / "docs" / "threat-model.md").read_text()
+    refs = re.findall(r"(test_\w+\.py)(?:::(test_\w+\*?))?", text)
+    assert len(refs) >= 15
+    for path, name in refs:
+        src = (root / "tests" / path).read_text()
+        if name:
+            pattern = rf"def {re.escape(name.rstrip('*'))}" + (r"\w*" if name.endswith("*") else r"\(")
+            assert re.search(pattern, src), f"{path}::{name} named in docs/threat-model.md"
+    # the bare names in a row ("`test_x`, `test_y`" after a file) are tests of that file too
+    for row in text.splitlines():
+        files = re.findall(r"(test_\w+\.py)", row)
+        for bare in re.findall(r"`(test_\w+\*?)`", row):
+            assert files and any(re.search(rf"def {re.escape(bare.rstrip('*'))}",
+                                           (root / "tests" / f).read_text()) for f in files), bare

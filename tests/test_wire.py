@@ -49,7 +49,7 @@ EVENT_MESSAGES = {"TESTER_DRILL", "PLANT_DRILL_ACK", "PLANT_CONTROL", "ECU_SECUR
 HEARTBEATS = {"ECU_HEARTBEAT", "PLANT_HEARTBEAT"}
 UNBOUNDED_FLOAT_TEST = (-1.0e30, 1.0e30, 1.2345)
 
-TRAILER = ("Freshness", "Mac")  # filled by the Packer (SecOC), never given
+TRAILER = ("Freshness", "KeyId", "Mac")  # filled by the Packer (SecOC), never given
 ALL_SIGNALS = [(m.name, s.name) for m in DB.messages for s in m.signals if s.name not in TRAILER]
 
 
@@ -105,8 +105,10 @@ def test_dbc_e2e_header_and_signal_metadata(message):
     crc, counter = m.get_signal_by_name("Crc"), m.get_signal_by_name("Counter")
     assert (crc.start, crc.length, counter.start, counter.length) == (0, 8, 8, 4)
     assert (counter.minimum, counter.maximum) == (0, e2e.COUNTER_MAX)
-    fresh, mac = m.get_signal_by_name("Freshness"), m.get_signal_by_name("Mac")
-    assert (fresh.start, fresh.length, mac.start, mac.length) == (64, 24, 88, 40)
+    fresh, kid = m.get_signal_by_name("Freshness"), m.get_signal_by_name("KeyId")
+    mac = m.get_signal_by_name("Mac")
+    assert (fresh.start, fresh.length, kid.start, kid.length, mac.start, mac.length) == (
+        64, 24, 88, 2, 90, 38)
     for s in m.signals:
         if s.name not in TRAILER:
             assert s.start + s.length <= 64, f"{message}.{s.name} must stay in bytes 0..7"

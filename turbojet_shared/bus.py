@@ -53,7 +53,7 @@ from typing import IO, Any
 
 import can
 
-from turbojet_shared.wire.codec import Packer, load_database
+from turbojet_shared.wire.codec import SECOC_SIGNALS, Packer, load_database
 from turbojet_shared.wire.secoc import FreshnessCounter, KeyRing
 
 __all__ = [
@@ -472,7 +472,7 @@ class Sender:
         for m in db.messages:
             lim = {}
             for s in m.signals:
-                if s.name in ("Crc", "Counter", "Freshness", "Mac"):
+                if s.name in ("Crc", "Counter", *SECOC_SIGNALS):
                     continue
                 if s.is_float:
                     lo, hi = -FLT32_MAX, FLT32_MAX

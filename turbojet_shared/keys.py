@@ -34,7 +34,7 @@ import struct
 from dataclasses import dataclass
 from pathlib import Path
 
-from turbojet_shared.wire.secoc import KEY_BYTES
+from turbojet_shared.wire.secoc import KEY_BYTES, KeySet
 
 __all__ = [
     "KEY_ENV",
@@ -46,6 +46,7 @@ __all__ = [
     "key_id",
     "new_session_id",
     "read_key_file",
+    "read_key_set",
     "session_tag",
     "write_key_file",
 ]
@@ -63,9 +64,14 @@ class KeyFileError(ValueError):
 class KeySource:
     """A key and where it came from."""
 
-    key: bytes
+    keys: KeySet  # one generation, or two during a rotation
     path: Path
     origin: str  # "settings", "environment", "credentials", "development"
+
+    @property
+    def key(self) -> bytes:
+        """The current generation's key."""
+        return self.keys.keys[self.keys.current]
 
     @property
     def development(self) -> bool:
@@ -117,7 +123,15 @@ def _acl_reaches_only_me(entries: list[tuple[int, int, int]]) -> bool:
 
 
 def read_key_file(path: str | Path, what: str = "key file", *, credential: bool = False) -> bytes:
-    """The key in ``path``, refused (fail closed) unless the file is one a deployment can
+    """The current key in ``path`` (:func:`read_key_set`)."""
+    ks = read_key_set(path, what, credential=credential)
+    return ks.keys[ks.current]
+
+
+def read_key_set(path: str | Path, what: str = "key file", *,
+                 credential: bool = False) -> KeySet:
+    """The key (or its two generations, :class:`~turbojet_shared.wire.secoc.KeySet`) in
+    ``path``, refused (fail closed) unless the file is one a deployment can
     trust: a regular file (never a FIFO, which would block for ever, or a device, read
     without end -- judged by its type before it is opened), at most
     :data:`MAX_KEY_FILE_BYTES`, owned by this process's user or root, and not accessible to
@@ -177,15 +191,46 @@ def read_key_file(path: str | Path, what: str = "key file", *, credential: bool 
             raise KeyFileError(f"{what} {p} cannot be read: {exc.strerror or exc}") from None
     finally:
         os.close(fd)
-    text = b"".join(raw.split())
+    if len(raw) > MAX_KEY_FILE_BYTES:
+        raise KeyFileError(f"{what} {p} holds more than {MAX_KEY_FILE_BYTES} bytes: not a key "
+                           "file")
+    return _parse_key_set(raw, f"{what} {p}")
+
+
+def _hex_key(text: bytes) -> bytes | None:
     try:
-        key = bytes.fromhex(text.decode("ascii"))
+        key = bytes.fromhex(b"".join(text.split()).decode("ascii"))
     except (UnicodeDecodeError, ValueError):
-        key = b""
-    if len(raw) > MAX_KEY_FILE_BYTES or len(key) != KEY_BYTES:
-        raise KeyFileError(f"{what} {p} must hold {2 * KEY_BYTES} hex digits (one AES-128 "
-                           f"key), found {len(text)} characters that are not that")
-    return key
+        return None
+    return key if len(key) == KEY_BYTES else None
+
+
+def _parse_key_set(raw: bytes, where: str) -> KeySet:
+    """One key (32 hex digits: generation 0), or one or two lines ``G: <32 hex digits>``
+    (G 0..3, distinct; the last line the current generation)."""
+    lines = [ln.strip() for ln in raw.splitlines() if ln.strip()]
+    if not any(b":" in ln for ln in lines):
+        key = _hex_key(raw)
+        if key is None:
+            text = b"".join(raw.split())
+            raise KeyFileError(f"{where} must hold {2 * KEY_BYTES} hex digits (one AES-128 "
+                               f"key), found {len(text)} characters that are not that")
+        return KeySet({0: key}, 0)
+    keys: dict[int, bytes] = {}
+    current = -1
+    for ln in lines:
+        head, _, body = ln.partition(b":")
+        key = _hex_key(body)
+        gen = head.strip().decode("ascii", "replace")
+        if key is None or gen not in ("0", "1", "2", "3") or int(gen) in keys:
+            raise KeyFileError(f"{where}: each line must be 'G: <{2 * KEY_BYTES} hex digits>' "
+                               "with a generation G of 0..3, each once (the last line is the "
+                               "current key)")
+        keys[current := int(gen)] = key
+    if len(keys) > 2:
+        raise KeyFileError(f"{where} holds {len(keys)} generations: at most two (the old and "
+                           "the new while a rotation goes on)")
+    return KeySet(keys, current)
 
 
 def write_key_file(path: str | Path, key: bytes | None = None) -> bytes:
@@ -210,7 +255,7 @@ def _dev_key(kind: str) -> KeySource:
     except OSError as exc:  # XDG_CONFIG_HOME=/dev/null, a read-only home, ...
         raise KeyFileError(f"development {kind} key {path} cannot be made: "
                            f"{exc.strerror or exc} (name a key file)") from None
-    return KeySource(read_key_file(path, f"development {kind} key"), path, "development")
+    return KeySource(read_key_set(path, f"development {kind} key"), path, "development")
 
 
 def _make_dev_key(path: Path) -> None:
@@ -238,14 +283,14 @@ def find_key(kind: str, explicit: str | Path | None = None) -> KeySource:
         if str(explicit).strip() in ("", "."):  # (Path("") is ".")
             raise KeyFileError(f"{what}: an empty path was named; name the file or leave the "
                                "setting out")
-        return KeySource(read_key_file(explicit, what), Path(explicit), "settings")
+        return KeySource(read_key_set(explicit, what), Path(explicit), "settings")
     var = KEY_ENV[kind]
     env = os.environ.get(var)
     if env is not None:
         if env.strip() == "":
             raise KeyFileError(f"${var} is set but empty: name the {kind} key file in it, or "
                                "unset it")
-        return KeySource(read_key_file(env, f"{what} (${var})"), Path(env), "environment")
+        return KeySource(read_key_set(env, f"{what} (${var})"), Path(env), "environment")
     creds = os.environ.get("CREDENTIALS_DIRECTORY")
     if creds is not None:
         missing = KeyFileError(f"{what}: $CREDENTIALS_DIRECTORY ({creds[:200] or 'empty'}) "
@@ -255,7 +300,7 @@ def find_key(kind: str, explicit: str | Path | None = None) -> KeySource:
             raise missing
         path = Path(creds) / CREDENTIAL[kind]
         try:
-            key = read_key_file(path, f"{what} (systemd credential)", credential=True)
+            key = read_key_set(path, f"{what} (systemd credential)", credential=True)
         except KeyFileError as exc:
             raise (missing if str(exc).endswith("does not exist") else exc) from None
         return KeySource(key, path, "credentials")
@@ -298,9 +343,10 @@ def session_tag(session: int) -> int:
 
 
 def load_keyring(bus_file=None, drill_file=None, *, bus: bool = True, drill: bool = False,
-                 log=None):
+                 log=None, node: str | None = None):
     """A :class:`~turbojet_shared.wire.secoc.KeyRing` with the keys this process needs
-    (found with :func:`find_key`, logged with :func:`log_key`). Raises KeyFileError."""
+    (found with :func:`find_key`, logged with :func:`log_key`), sealing only ``node``'s
+    messages. Raises KeyFileError."""
     from turbojet_shared.wire.secoc import KeyRing
 
     sources = {}
@@ -311,5 +357,5 @@ def load_keyring(bus_file=None, drill_file=None, *, bus: bool = True, drill: boo
     if log is not None:
         for kind, src in sources.items():
             log_key(log, src, kind)
-    return KeyRing(sources["bus"].key if bus else None,
-                   sources["drill"].key if drill else None)
+    return KeyRing(sources["bus"].keys if bus else None,
+                   sources["drill"].keys if drill else None, node=node)

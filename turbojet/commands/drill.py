@@ -103,7 +103,7 @@ def drill_keys(args: argparse.Namespace) -> KeyRing:
     if explicit is None and args.key_dir is not None:
         explicit = args.key_dir / "drill.key"
     try:
-        return KeyRing(None, find_key("drill", explicit).key)
+        return KeyRing(None, find_key("drill", explicit).keys, node="TESTER")
     except KeyFileError as exc:
         raise ScenarioError(str(exc)) from None
 

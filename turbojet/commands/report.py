@@ -37,7 +37,7 @@ from typing import TYPE_CHECKING, Any
 
 from turbojet.commands.guard import guarded
 from turbojet_shared.cliargs import seed_arg
-from turbojet_shared.keys import KeyFileError, find_key, read_key_file
+from turbojet_shared.keys import KeyFileError, find_key, read_key_set
 from turbojet_shared.model import TS
 from turbojet_shared.scenario import Scenario, ScenarioError, load_scenario
 from turbojet_shared.wire.secoc import KeyRing
@@ -98,12 +98,12 @@ def log_keys(log: Path, key_file: Path | None, drill_key_file: Path | None,
         if key_file is None and (key_dir is not None
                                  or os.path.lexists(where / "secoc.key")):
             key_file = where / "secoc.key"
-        bus = find_key("bus", key_file).key
+        bus = find_key("bus", key_file).keys
         drill = None
         if drill_key_file is None and os.path.lexists(where / "drill.key"):
             drill_key_file = where / "drill.key"
         if drill_key_file is not None:
-            drill = read_key_file(drill_key_file, "drill key file")
+            drill = read_key_set(drill_key_file, "drill key file")
     except KeyFileError as exc:
         raise ScenarioError(str(exc)) from None
     return KeyRing(bus, drill)

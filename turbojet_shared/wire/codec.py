@@ -80,7 +80,7 @@ ECU_STREAMS = {"ECU_FUEL_CMD": "SessionTag", "ECU_HEARTBEAT": "Session"}
 ``streams`` of every receiver of them (plant, recorder, monitor, log decoder)."""
 DLC = FRAME_LEN
 """Every frame of the contract is a 16-byte CAN FD frame: 8 payload bytes + the SecOC trailer."""
-SECOC_SIGNALS = ("Freshness", "Mac")
+SECOC_SIGNALS = ("Freshness", "KeyId", "Mac")
 """The trailer's signals: filled by the Packer, never given by callers."""
 _HEADER = frozenset({"Crc", "Counter", *SECOC_SIGNALS})
 
@@ -397,8 +397,8 @@ class Packer:
         data = dict(values)
         counter = data.setdefault("Counter", self._counters[name])
         data["Crc"] = 0
-        data["Freshness"] = 0
-        data["Mac"] = 0
+        for trailer in SECOC_SIGNALS:
+            data[trailer] = 0
         try:
             payload = spec.message.encode(data, scaling=True, padding=False, strict=True)
         except _ENCODE_ERRORS as exc:
