@@ -492,6 +492,17 @@ def test_a_runs_outputs_are_signed_and_an_edited_bus_log_fails_verify(lockstep_r
     assert f"{copy / 'bus.log'}: changed since the run signed it" in capsys.readouterr().out
 
 
+def test_a_lockstep_log_is_on_simulation_time(lockstep_run):
+    """Issue 23 item 7: a lockstep run's bus.log carried compressed wall-clock time (median
+    RPM frame spacing 7.6 ms); now sample k is stamped at the run's start + k x 10 ms."""
+    out, _ = lockstep_run
+    msgs = list(can.LogReader(str(out / "run" / "bus.log")))
+    rpm = np.array([m.timestamp for m in msgs if m.arbitration_id == 0x110])
+    spacing = np.diff(rpm)
+    assert np.allclose(spacing, 0.01, atol=1e-4), (spacing.min(), spacing.max())
+    assert np.all(np.diff([m.timestamp for m in msgs]) >= 0)  # never back
+
+
 def test_replay_paces_a_lockstep_log_at_100_hz(lockstep_run):
     """A lockstep bus.log (wall-stamped at several hundred ticks/s) is scheduled by its Ticks:
     tick k at k x 10 ms, every frame in its recorded order."""

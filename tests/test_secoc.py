@@ -171,6 +171,28 @@ def test_a_key_rotates_with_the_old_and_the_new_valid_at_once(tmp_path):
             read_key_set(path)
 
 
+def test_a_log_on_simulation_time_is_read_by_each_senders_chain():
+    """A lockstep log's times are simulation time: 10 ms a sample while the senders' freshness
+    values run on the wall clock (here 3x slower than the log): beyond 8.39 s the time-window
+    receiver loses them; a log reader (window_us=None) rebuilds each value near its sender's
+    last and still refuses a duplicated or forged line."""
+    p = Packer(keys=KeyRing(KEY), freshness=iter(range(T0, T0 + 10**10, 30_000)).__next__)
+    msgs = [sensor(p, k) for k in range(1000)]  # 30 s of freshness, 10 s of log
+    for k, m in enumerate(msgs):
+        m.timestamp = T0 / 1e6 + 0.01 * k
+    live = Parser(keys=KeyRing(KEY))
+    assert sum(live.update(m, m.timestamp) is not None for m in msgs) < 300
+    log = Parser(keys=KeyRing(KEY), window_us=None)
+    assert all(log.update(m, m.timestamp) is not None for m in msgs)
+    dup = msgs[500]
+    assert log.update(dup, dup.timestamp) is None  # a line twice: not newer than the last
+    assert log.stats()["freshness_errors"] == 1
+    bad = bytearray(msgs[-1].data)
+    bad[12] ^= 1
+    assert log.update(_frame(0x110, bytes(bad)), 0.0) is None
+    assert log.stats()["mac_errors"] == 1
+
+
 def test_forged_counter_plus_one_never_desyncs_the_receiver():
     """The issue's attack: a frame with counter + 1 and a valid CRC right after each genuine
     frame made the next genuine one 'repeated'. Now it fails the MAC and touches nothing."""

@@ -58,7 +58,7 @@ def flood_rig(out: Path, *, duration_s: float, frames: int | None, rate: float,
         if rig.poll() is None:
             rig.kill()
     keys = KeyRing(read_key_file(out / "secoc.key"), read_key_file(out / "drill.key"))
-    parser = Parser(keys=keys, max_rejections=0, streams=ECU_STREAMS)
+    parser = Parser(keys=keys, max_rejections=0, streams=ECU_STREAMS, window_us=None)  # a log
     accepted_spoofed = 0
     accepted_twice: Counter = Counter()
     past_deadline = 0  # intervals a command drove although it answered a sample too old

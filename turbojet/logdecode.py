@@ -167,8 +167,10 @@ def decode_bus_log(path: str | Path, keys: KeyRing | None = None,
             seen_events.append({"t": round(ev.t, 6), "message": ev.message,
                                 "reason": ev.reason, "failures": ev.failures})
 
+    # a log's times are the recorder's (simulation time in lockstep), not the senders'
+    # clocks: each frame's freshness is judged by its sender's chain (Parser window_us=None)
     parser = Parser(max_rejections=100_000, keys=keys, on_reject=qualify,
-                    streams=ECU_STREAMS)
+                    streams=ECU_STREAMS, window_us=None)
     reported: list[dict[str, Any]] = []
     reported_total = 0
     gate = _TickGate(max_ticks)

@@ -554,8 +554,12 @@ class CandumpLogWriter(can.Listener):
     #: ... or further behind (a frame queued this long is stamped when it is recorded)
     BEHIND_S = 5.0
 
-    def __init__(self, path: str | Path, channel: str = "vcan0") -> None:
+    def __init__(self, path: str | Path, channel: str = "vcan0",
+                 clock: Callable[[], float] | None = None) -> None:
         self.channel = channel
+        #: the stamp of each frame, instead of the receive time (a lockstep rig: simulation
+        #: time, turbojet run's _Watch.sim_clock); times still never go backwards
+        self.stamp = clock
         self._file = open(path, "w", encoding="ascii", buffering=1 << 16)  # noqa: SIM115
         self._last = 0.0
         self._wall0, self._mono0 = time.time(), time.monotonic()
@@ -568,12 +572,15 @@ class CandumpLogWriter(can.Listener):
         return self._wall0 + (time.monotonic() - self._mono0)
 
     def on_message_received(self, msg: can.Message) -> None:
-        own = self.clock()
-        ts = msg.timestamp
-        if not (isinstance(ts, (int, float)) and math.isfinite(ts)
-                and own - self.BEHIND_S <= ts <= own + self.AHEAD_S):
-            ts = own
-            self.replaced += 1
+        if self.stamp is not None:
+            ts = self.stamp()
+        else:
+            own = self.clock()
+            ts = msg.timestamp
+            if not (isinstance(ts, (int, float)) and math.isfinite(ts)
+                    and own - self.BEHIND_S <= ts <= own + self.AHEAD_S):
+                ts = own
+                self.replaced += 1
         ts = max(float(ts), self._last)
         self._last = ts
         if msg.is_error_frame:  # candump -l: the error class in the ID, CAN_ERR_FLAG set

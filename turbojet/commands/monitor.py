@@ -64,7 +64,10 @@ def run(args: argparse.Namespace) -> int:
         raise ScenarioError(f"--rate must be > 0, got {args.rate}")
     if args.replay is not None and not args.replay.is_file():
         raise ScenarioError(f"bus log {args.replay} does not exist")
-    parser = Parser(keys=_keys(args), max_rejections=1000, streams=ECU_STREAMS)
+    # a log's times are not the senders' clocks (a lockstep log is on simulation time): its
+    # frames are judged by their freshness chain, not a time window
+    parser = Parser(keys=_keys(args), max_rejections=1000, streams=ECU_STREAMS,
+                    **({"window_us": None} if args.replay is not None else {}))
     state = MonitorState()
     source = f"replay {args.replay}" if args.replay is not None else f"bus {args.bus}"
 

@@ -2,9 +2,10 @@
 
     turbojet replay out/pa/bus.log [--bus SPEC] [--speed 1.0] [--loop]
 
-A lockstep run's ``bus.log`` is stamped with wall time, and lockstep runs as fast as the
-processes answer (~250 ticks/s): ``canplayer`` or ``python -m can.player`` replay it that fast.
-``turbojet replay`` paces the frames by the plant's sample index instead (the ``Tick`` of the
+A lockstep run's ``bus.log`` is stamped on simulation time (k x 10 ms), so ``canplayer`` and
+``python -m can.player`` replay it at 100 Hz too; a log recorded otherwise (``candump`` of a
+lockstep rig, wall time: as fast as the processes answered) is not. ``turbojet replay`` paces
+the frames by the plant's sample index (the ``Tick`` of the
 frames that carry one; the others keep their place after them): tick k goes out at
 k x 10 ms / ``--speed``, so any log replays at 100 Hz. A realtime log comes out at its own
 pace either way.

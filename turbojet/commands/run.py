@@ -163,10 +163,28 @@ class _Watch(can.Listener):
         #: authentic truth frames heard from each plant process of the run (--restart-plant)
         self.truth_by_plant: list[int] = [0]
         self.bus_error: str | None = None
-        self._parser = Parser(names=["ECU_HEARTBEAT", "PLANT_HEARTBEAT", "PLANT_TRUTH_RPM"],
+        self._parser = Parser(names=["ECU_HEARTBEAT", "PLANT_HEARTBEAT", "PLANT_TRUTH_RPM",
+                                     "PLANT_APPLIED"],
                               keys=keys, max_rejections=0,
                               streams=ECU_STREAMS)  # a second ECU: apart
         self._truth_id = load_database().get_message_by_name("PLANT_TRUTH_RPM").frame_id
+        self._applied_id = load_database().get_message_by_name("PLANT_APPLIED").frame_id
+        #: the sample the bus is at: the Tick of the latest authentic PLANT_APPLIED (the first
+        #: frame of each sample), for :meth:`sim_clock`
+        self.sample_k: int | None = None
+        self._sample_unwrap = TickUnwrapper()
+        self._t0 = time.time()
+        self._stamp = (None, 0)  # (the sample's time, frames stamped in it)
+
+    def sim_clock(self) -> float:
+        """A lockstep log's stamp: the run's start (wall clock) + k x 10 ms of the sample the
+        bus is at, frames within a sample 1 us apart in their order (canplayer, SavvyCAN and
+        ``cantools plot`` then see the plant's 100 Hz; issue 23 item 7)."""
+        base = self._t0 + (self.sample_k or 0) * DT
+        at, n = self._stamp
+        n = n + 1 if at == base else 0
+        self._stamp = (base, n)
+        return base + min(n, 9_000) * 1e-6
 
     def on_message_received(self, msg: can.Message) -> None:
         now = time.monotonic()
@@ -175,6 +193,11 @@ class _Watch(can.Listener):
         aid = msg.arbitration_id
         if aid == ECU_STATUS_ID:
             self.status_frames += 1
+        elif aid == self._applied_id:
+            f = self._parser.update(msg, now, time.time_ns() // 1000)
+            if f is not None:
+                k = self._sample_unwrap(int(f.signals["Tick"]))
+                self.sample_k = k if self.sample_k is None else max(self.sample_k, k)
         elif aid == self._truth_id:
             f = self._parser.update(msg, now, time.time_ns() // 1000)
             if f is not None:
@@ -378,9 +401,12 @@ def run(args: argparse.Namespace) -> int:
                   file=sys.stderr, flush=True)
             rec_bus, rec_cleanup = open_bus(child_spec)
             channel = spec.channel if spec.kind == "socketcan" else "vcan0"
-            writer = CandumpLogWriter(log_path, channel=channel)
             watch = _Watch(keys)
-            notifier = can.Notifier(rec_bus, [writer, watch], timeout=0.1)
+            # lockstep: the log on simulation time (the watch sees a sample's first frame
+            # before the writer stamps it); realtime: the recorder's clock
+            writer = CandumpLogWriter(log_path, channel=channel,
+                                      clock=watch.sim_clock if args.mode == "lockstep" else None)
+            notifier = can.Notifier(rec_bus, [watch, writer], timeout=0.1)
 
             settings = {
                 "bus": child_spec, "mode": args.mode, "scenario": str(args.scenario),

@@ -43,11 +43,14 @@ from turbojet_shared.wire.e2e import (
 )
 from turbojet_shared.wire.secoc import (
     FRAME_LEN,
+    FV_BITS,
     PAYLOAD_LEN,
     WINDOW_US,
     KeyRing,
     reconstruct,
 )
+
+FV_SPAN = 1 << FV_BITS  # the freshness values one truncated value stands for, apart
 
 __all__ = [
     "DLC",
@@ -541,8 +544,13 @@ class Parser:
         Largest accepted counter step (2 tolerates one lost frame).
     keys : KeyRing, optional
         Verify the SecOC trailer with these keys. None: no authentication (tests, tools).
-    window_us : int, default :data:`~turbojet_shared.wire.secoc.WINDOW_US` (2 s)
-        Largest distance between a frame's freshness value and the receiver's clock.
+    window_us : int or None, default :data:`~turbojet_shared.wire.secoc.WINDOW_US` (2 s)
+        Largest distance between a frame's freshness value and the receiver's clock. None:
+        *a log's reading* -- its times are not the senders' clocks (a lockstep log is stamped
+        on simulation time): a frame's freshness value is rebuilt near the last one accepted
+        from its sender (the DBC's node; the frame's time only for a sender's first frame, or
+        when that fails), no time window applies, and a frame must still be newer than the
+        last accepted of its message (a duplicated or replayed line is refused).
     unchecked_ranges : iterable of str
         Messages whose DBC ranges the caller checks itself (the ECU's plausibility checker
         drops one sensor sample, not a frame): not range-checked here.
@@ -578,7 +586,7 @@ class Parser:
         max_counter_delta: int = 2,
         *,
         keys: KeyRing | None = None,
-        window_us: int = WINDOW_US,
+        window_us: int | None = WINDOW_US,
         unchecked_ranges: Iterable[str] = (),
         on_reject: Callable[[Rejection], None] | None = None,
         max_rejections: int = 1024,
@@ -587,7 +595,8 @@ class Parser:
         self.db = db if db is not None else load_database()
         self._max_delta = int(max_counter_delta)
         self.keys = keys
-        self.window_us = int(window_us)
+        self.window_us = None if window_us is None else int(window_us)
+        self._sender_fv: dict[str, int] = {}  # window_us None: the last FV of each sender
         self._unchecked = frozenset(unchecked_ranges)
         all_ids = {m.frame_id for m in self.db.messages}
         wanted = None if names is None else set(names)
@@ -618,6 +627,24 @@ class Parser:
         self.not_subscribed = 0
         self.on_reject = on_reject
         self.rejections: deque[Rejection] = deque(maxlen=max_rejections)
+
+    def _log_fv(self, keys: KeyRing, frame_id: int, data: bytes, trunc: int, stamp_us: int,
+                sender: str) -> int | None:
+        """A log's frame: the freshness value its MAC verifies under, tried near the last
+        value accepted from its sender, near the line's time, then one span (2^24 us) either
+        side of the chain -- so an old line written again is told as ``freshness`` (older
+        than its message's last) rather than ``mac``. None: no candidate verifies (forged)."""
+        chain = self._sender_fv.get(sender)
+        refs = [stamp_us] if chain is None else [chain, stamp_us, chain - FV_SPAN,
+                                                 chain + FV_SPAN]
+        seen = set()
+        for r in refs:
+            fv = reconstruct(trunc, r)
+            if fv not in seen:
+                seen.add(fv)
+                if keys.verify(frame_id, data, fv):
+                    return fv
+        return None
 
     def _reject(self, name: str, reason: str, t: float, data: bytes) -> None:
         rej = Rejection(name, reason, t, data)
@@ -674,8 +701,14 @@ class Parser:
         keys = self.keys
         if keys is not None:
             ref = int(now_us) if now_us is not None else round(float(msg.timestamp) * 1e6)
-            fv = reconstruct(keys.truncated_fv(data), ref)
-            if not keys.verify(spec.frame_id, data, fv):
+            trunc = keys.truncated_fv(data)
+            fv = reconstruct(trunc, ref)
+            sender = spec.message.senders[0] if spec.message.senders else ""
+            if self.window_us is None:  # a log: near the sender's chain, then the line's time
+                fv = self._log_fv(keys, spec.frame_id, data, trunc, ref, sender)
+            elif not keys.verify(spec.frame_id, data, fv):
+                fv = None
+            if fv is None:
                 st.mac_errors += 1
                 self._reject(spec.name, "mac", t, data)
                 return None
@@ -685,15 +718,18 @@ class Parser:
         prev_fv = 0
         if fv is not None:
             last_fv = prev_fv = st.last_fv if stream is None else st.stream_fv.get(stream, 0)
-            if fv > last_fv and ref - fv > self.window_us:
+            window = self.window_us
+            if window is not None and fv > last_fv and ref - fv > window:
                 st.late_errors += 1  # authentic, never seen, in order: held up on the way
                 self._reject(spec.name, "late", t, data)
                 return None
-            if fv <= last_fv or fv - ref > self.window_us:
+            if fv <= last_fv or (window is not None and fv - ref > window):
                 st.freshness_errors += 1
                 self._reject(spec.name, "freshness", t, data)
                 return None
             st.last_fv = max(st.last_fv, fv)
+            if window is None:
+                self._sender_fv[sender] = max(self._sender_fv.get(sender, 0), fv)
             if stream is not None:
                 st.stream_fv.pop(stream, None)
                 st.stream_fv[stream] = fv
