@@ -123,12 +123,9 @@ def load(path: Path, keys: KeyRing, max_age_s: float | None = None) -> Record:
     if not raw.startswith(MAGIC) or len(raw) < len(MAGIC) + _MAC + 1:
         raise NvmError(f"{path} is not an ECU memory record")
     mac, data = raw[len(MAGIC):len(MAGIC) + _MAC], raw[len(MAGIC) + _MAC:]
-    want = keys.record_mac(LABEL, data)
-    if want is None:
+    if keys.record_mac(LABEL, data) is None:
         raise NvmError("no bus key to check the record with")
-    import hmac
-
-    if not hmac.compare_digest(mac, want):
+    if not keys.record_verifies(LABEL, data, mac):
         raise NvmError(f"{path}: its CMAC does not verify (another key, or corrupt)")
     try:
         d = pickle.loads(data)  # authenticated above

@@ -222,7 +222,7 @@ class EcuProcess:
             self.log.warning("frame_rejected", message=rej.name, reason=rej.reason,
                              data=rej.data.hex())
         if (ev := self.ids.record(rej.name, rej.reason, rej.t)) is not None:
-            report_security_event(ev, self.ids, self.log, self._limited,
+            report_security_event(ev, self.log,
                                   lambda v: self._send("ECU_SECURITY_EVENT", v))
 
     def _on_fix(self, message: str, signal: str, value: float) -> None:

@@ -359,7 +359,7 @@ class PlantProcess:
             self.log.warning("frame_rejected", message=rej.name, reason=rej.reason,
                              data=rej.data.hex(), rejected=self._limited.counts["frame_rejected"])
         if (ev := self.ids.record(rej.name, rej.reason, rej.t)) is not None:
-            report_security_event(ev, self.ids, self.log, self._limited,
+            report_security_event(ev, self.log,
                                   lambda v: self.sender.send("PLANT_SECURITY_EVENT", v))
 
     def _on_fix(self, message: str, signal: str, value: float) -> None:

@@ -117,6 +117,9 @@ def test_each_id_is_accepted_only_under_its_senders_key():
     assert rx.update(_frame(0x200, genuine), 0.0, T0 + 1) is not None
     with pytest.raises(KeyError, match="sent by ECU, this ring is PLANT's"):
         plant.seal(0x200, bytes(cmd.data[:8]), T0 + 2)
+    assert plant.mac(0x200, bytes(cmd.data[:8]), T0 + 2) is None  # every way in is guarded
+    with pytest.raises(KeyError, match="seals as PLANT only"):
+        plant.sealed_as("ECU", 0x200, bytes(cmd.data[:8]), T0 + 2)
     assert plant.can_sign(0x110) and plant.can_sign(0x501) and not plant.can_sign(0x500)
     tester = KeyRing(None, DRILL_KEY, node="TESTER")
     assert tester.can_sign(0x500) and not tester.can_sign(0x501)
@@ -164,6 +167,15 @@ def test_a_key_rotates_with_the_old_and_the_new_valid_at_once(tmp_path):
     assert rx_both.update(a, 0.0, T0) is not None and rx_both.update(b, 0.0, T0 + 5_000)
     assert Parser(keys=KeyRing(KEY)).update(b, 0.0, T0 + 5_000) is None  # old only
     assert Parser(keys=KeyRing(KeySet({1: new}, 1))).update(a, 0.0, T0) is None  # new only
+    # the memory record: sealed with the current generation, verified with either
+    rec_old = KeyRing(KEY).record_mac(b"NVMR", b"state")
+    assert KeyRing(both).record_verifies(b"NVMR", b"state", rec_old)
+    assert not KeyRing(KeySet({1: new}, 1)).record_verifies(b"NVMR", b"state", rec_old)
+    # the documented first step: both held, the old still sealing -- the old-only node accepts
+    step1 = KeySet({1: new, 0: KEY}, current=0)
+    s1, _ = keyed(T0 + 9_000, KeyRing(step1))
+    sensor(s1, 0)
+    assert Parser(keys=KeyRing(KEY)).update(sensor(s1, 3), 0.0, T0 + 9_010) is not None
     for bad in ("0: " + KEY.hex() + "\n0: " + new.hex(), "7: " + KEY.hex(),
                 "0: " + KEY.hex() + "\n1: " + new.hex() + "\n2: " + KEY.hex(), "1: nothex"):
         path.write_text(bad + "\n")

@@ -12,7 +12,7 @@ import structlog
 
 from turbojet_shared.bus import open_bus
 from turbojet_shared.wire.codec import Packer, Parser
-from turbojet_shared.wire.ids import FRAMES_PER_WINDOW, SecurityMonitor
+from turbojet_shared.wire.ids import SecurityMonitor
 from turbojet_shared.wire.secoc import KeyRing
 
 BUS_KEY = bytes(range(16))
@@ -28,7 +28,7 @@ def test_a_flood_raises_one_event_per_window_and_a_lone_failure_none():
     assert [e.sequence for e in events] == list(range(1, 11))
     assert events[-1].failures == 9 * RATE + 10
     quiet = SecurityMonitor()
-    assert all(quiet.record("PLANT_SENS_RPM", "mac", t) is None for t in range(100))  # 1/s
+    assert all(quiet.record("PLANT_SENS_RPM", "mac", t) is None for t in range(50))  # 1/s
     assert all(quiet.record("PLANT_SENS_RPM", "mac", 200 + t / 10) is None for t in range(9))
     assert quiet.events == 0
     for reason in ("crc", "counter_repeated", "range", "late"):  # the E2E layer's, not security
@@ -38,12 +38,20 @@ def test_a_flood_raises_one_event_per_window_and_a_lone_failure_none():
             for msg, why in (("A", "mac"), ("B", "mac"), ("A", "freshness"))]
     assert sum(h is not None for h in hits) == 3 and both.by == {
         "freshness:A": 1, "mac:A": 1, "mac:B": 1}
-    assert sum(both.may_send(0.5) for _ in range(10)) == FRAMES_PER_WINDOW
-    assert both.may_send(1.6)
     with pytest.raises(ValueError):
         SecurityMonitor(threshold=0)
     with pytest.raises(ValueError):
         SecurityMonitor(window_s=0.0)
+
+
+def test_a_slow_attack_under_the_rate_is_an_event_a_minute():
+    """9 forgeries a second never reach 10 in a 1 s window; the slow rule (60 in 60 s) makes
+    them an event a minute -- and a fast flood, already an event each second, adds none."""
+    m = SecurityMonitor()
+    slow = [ev for i in range(9 * 180) if (ev := m.record("ECU_FUEL_CMD", "mac", i / 9))]
+    assert len(slow) == 3 and {e.window_s for e in slow} == {60.0}
+    fast = SecurityMonitor()
+    assert sum(fast.record("X", "mac", i / RATE) is not None for i in range(60 * RATE)) == 60
 
 
 def _forged(name: str, values: dict, n: int) -> list[can.Message]:
@@ -95,6 +103,69 @@ def test_the_ecu_under_a_mac_flood_sends_one_event_per_window_and_logs_bounded()
     assert kinds.count("frame_rejected") == 20 + 30  # the first 20, then every 1000th
     assert _log_bytes(logs) < 20_000  # stated: docs/can.md "Security events"
     assert ecu.ids.summary()["by"] == {"mac:PLANT_SENS_RPM": 10}
+
+
+def test_a_flood_on_other_ids_cannot_hide_the_one_under_attack():
+    """The attack review's masking: decoy bursts on four other IDs ahead of a flood on
+    PLANT_SENS_RPM each window. Every ID still gets its own event frame each window."""
+    from ecu.process import EcuProcess
+    from ecu.settings import load_settings
+
+    decoys = {name: _forged(name, vals, 10 * 5) for name, vals in (
+        ("PLANT_SENS_P2", {"Tick": 1, "P2": 1000.0, "FuelCmdStale": 0, "DrillActive": 0,
+                           "FailSafe": 0}),
+        ("PLANT_SENS_T2", {"Tick": 1, "T2": 288.0, "FuelCmdStale": 0, "DrillActive": 0,
+                           "FailSafe": 0}),
+        ("PLANT_HEARTBEAT", {"State": 1, "UptimeS": 1, "DrillsEnabled": 0, "Session": 5}),
+        ("PLANT_CONTROL", {"Alarm": 0, "Collision": 0, "InCharge": 1, "Other": 0,
+                           "Refused": 0, "Handovers": 0}))}
+    target = _forged("PLANT_SENS_RPM", {"Tick": 1, "Rpm": 25000.0, "FuelCmdStale": 0,
+                                        "DrillActive": 0, "FailSafe": 0}, 5 * RATE)
+    bus, cleanup = open_bus("virtual")
+    listener, cleanup2 = open_bus("virtual")
+    try:
+        ecu = EcuProcess(load_settings(None), bus, keys=KeyRing(BUS_KEY))
+        for w in range(5):  # each window: 10 forged frames on each decoy first, then the flood
+            t0 = 100.0 + w
+            for frames in decoys.values():
+                for i, m in enumerate(frames[w * 10:(w + 1) * 10]):
+                    ecu.receive(m, t0 + i * 1e-5, round((t0 + i * 1e-5) * 1e6))
+            for i, m in enumerate(target[w * RATE:(w + 1) * RATE]):
+                t = t0 + 0.001 + i / RATE * 0.99
+                ecu.receive(m, t, round(t * 1e6))
+        events = _events_on(listener, "ECU_SECURITY_EVENT")
+    finally:
+        cleanup2()
+        cleanup()
+    assert sum(e["CanId"] == 0x110 for e in events) == 5
+    assert len(events) == 5 * 5
+
+
+def test_every_log_stream_is_bounded_per_kind():
+    """EventBudget: at most 30 lines a minute per (event, message, reason, target); the next
+    line says how many were dropped; a flood on one message leaves another's lines alone."""
+    import structlog
+
+    from turbojet_shared.realtime import EventBudget
+
+    now = [0.0]
+    budget = EventBudget(per_window=30, window_s=60.0, clock=lambda: now[0])
+    kept = []
+    for i in range(10_000):
+        now[0] = i * 0.01  # 100 s of flapping at 100 lines a second
+        for ev in ({"event": "fail_safe"}, {"event": "security_event", "message": "A",
+                                            "reason": "mac"}):
+            try:
+                kept.append(budget(None, "warning", dict(ev)))
+            except structlog.DropEvent:
+                pass
+    assert sum(e["event"] == "fail_safe" for e in kept) == 60  # two windows of 30
+    second = [e for e in kept if e["event"] == "fail_safe"][30]
+    assert second["suppressed"] == 6000 - 30
+    assert budget(None, "info", {"event": "stopped"}) == {"event": "stopped"}
+    now[0] = 1000.0
+    assert budget(None, "info", {"event": "security_event", "message": "B",
+                                 "reason": "mac"})  # another message: its own budget
 
 
 def test_the_plant_under_a_forged_command_flood_does_the_same():

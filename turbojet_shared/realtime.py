@@ -42,14 +42,59 @@ _LEVELS = {"debug": logging.DEBUG, "info": logging.INFO, "warning": logging.WARN
            "error": logging.ERROR}
 
 
+class EventBudget:
+    """A structlog processor that bounds every log stream: per event kind -- the event's name
+    with its ``message``, ``reason`` and ``target`` fields where it has them (so a flood on one
+    ID cannot spend another's budget) -- at most ``per_window`` lines a ``window_s`` window of
+    the monotonic clock; the rest are dropped and counted, and the kind's next line carries
+    ``suppressed`` (how many were dropped since its last line). Measured before it: a 20 s
+    forgery flood on a realtime rig wrote 99 kB of fail-safe / stale / mode-change flapping
+    (~18 MB an hour); now at most ``per_window`` lines a minute per kind. ``stopped`` and
+    ``started`` are never dropped."""
+
+    ALWAYS = frozenset({"started", "stopped"})
+
+    def __init__(self, per_window: int = 30, window_s: float = 60.0,
+                 clock=time.monotonic) -> None:
+        self.per_window, self.window_s, self.clock = per_window, window_s, clock
+        self._state: dict[tuple, list] = {}  # kind -> [window start, lines in it, dropped]
+        self.dropped = 0
+
+    def __call__(self, _logger, _method: str, event_dict: dict) -> dict:
+        name = event_dict.get("event")
+        if name in self.ALWAYS:
+            return event_dict
+        kind = (name, event_dict.get("message"), event_dict.get("reason"),
+                event_dict.get("target"))
+        now = self.clock()
+        st = self._state.get(kind)
+        if st is None:
+            if len(self._state) >= 4096:  # (kinds are bounded by the code and the DBC)
+                self._state.clear()
+            st = self._state[kind] = [now, 0, 0]
+        if now - st[0] >= self.window_s:
+            st[0], st[1] = now, 0
+        if st[1] >= self.per_window:
+            st[2] += 1
+            self.dropped += 1
+            raise structlog.DropEvent
+        st[1] += 1
+        if st[2]:
+            event_dict["suppressed"] = st[2]
+            st[2] = 0
+        return event_dict
+
+
 def configure_logging(level: str = "info", process: str | None = None) -> structlog.BoundLogger:
     """structlog: one JSON object per line on stderr (``event``, ``level``, ``timestamp``,
-    ``process`` and the event's keys). Returns a logger bound to ``process``."""
+    ``process`` and the event's keys), every stream bounded (:class:`EventBudget`). Returns a
+    logger bound to ``process``."""
     lvl = _LEVELS.get(level.lower())
     if lvl is None:
         raise ValueError(f"log level must be one of {', '.join(_LEVELS)}, got {level!r}")
     structlog.configure(
         processors=[
+            EventBudget(),
             structlog.processors.add_log_level,
             structlog.processors.TimeStamper(fmt="iso", utc=True),
             structlog.processors.format_exc_info,

@@ -11,27 +11,30 @@ failure after the window opens a new one. A 3 000 frames/s forgery flood on one 
 raises exactly one event per second however long it lasts; a lone corrupted frame none.
 CRC and counter errors are the E2E layer's (a noisy bus), not qualified here.
 
+A slow attack stays under that rate: the same key's ``slow_threshold``-th failure (60) within
+a ``slow_window_s`` window (60 s) raises one event too, unless the fast rule raised one in that
+window already -- 9 forgeries a second are an event a minute, not silence.
+
 What a process does with an event (``SECURITY_EVENT`` frames, its log, metrics.json
 ``security``) is its own: :mod:`ecu.process`, :mod:`plant_sim.process`,
-:mod:`turbojet.logdecode`. The bounds (docs/can.md "Security events"): one event per (message,
-reason) per window; a process sends at most :data:`FRAMES_PER_WINDOW` event frames per window
-and logs events at its rate limit.
+:mod:`turbojet.logdecode`. The bounds (docs/can.md "Security events"): at most one event per
+(message, reason) per window, so at most one event frame a second per message and reason a
+process receives -- a flood on other IDs cannot use up the frames or the log lines of the one
+under attack; the log lines are bounded per (event, message, reason) by
+:class:`turbojet_shared.realtime.EventBudget`.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
-__all__ = ["FRAMES_PER_WINDOW", "KIND_CODES", "SECURITY_REASONS", "SecurityEvent",
-           "SecurityMonitor", "event_signals", "report_security_event"]
+__all__ = ["KIND_CODES", "SECURITY_REASONS", "SecurityEvent", "SecurityMonitor",
+           "event_signals", "report_security_event"]
 
 #: the rejection reasons that qualify (codec.Rejection.reason)
 SECURITY_REASONS = ("mac", "freshness")
 #: SECURITY_EVENT.Kind of each reason (0 is never sent)
 KIND_CODES = {"mac": 1, "freshness": 2}
-#: SECURITY_EVENT frames one process sends per window at most (events beyond: counted, and the
-#: next frame's ``Events`` sequence shows how many were not sent)
-FRAMES_PER_WINDOW = 4
 
 
 @dataclass(frozen=True, slots=True)
@@ -42,6 +45,7 @@ class SecurityEvent:
     reason: str  # "mac" or "freshness"
     t: float  # the receive time of the failure that qualified it
     window_start: float  # the first failure of its window
+    window_s: float  # the rule that qualified it: the fast window or the slow one
     failures: int  # failures of this message and reason since the monitor started
     sequence: int  # events this monitor has raised, this one included (1, 2, ...)
 
@@ -57,19 +61,23 @@ class SecurityMonitor:
         The window, seconds of the caller's clock (the receive times it passes).
     """
 
-    def __init__(self, threshold: int = 10, window_s: float = 1.0) -> None:
-        if int(threshold) != threshold or threshold < 1:
-            raise ValueError(f"security event threshold must be a whole number >= 1, got "
-                             f"{threshold}")
-        if not window_s > 0:
-            raise ValueError(f"security event window must be > 0 s, got {window_s}")
+    def __init__(self, threshold: int = 10, window_s: float = 1.0, slow_threshold: int = 60,
+                 slow_window_s: float = 60.0) -> None:
+        for name, n in (("threshold", threshold), ("slow_threshold", slow_threshold)):
+            if int(n) != n or n < 1:
+                raise ValueError(f"security event {name} must be a whole number >= 1, got {n}")
+        for name, w in (("window", window_s), ("slow window", slow_window_s)):
+            if not w > 0:
+                raise ValueError(f"security event {name} must be > 0 s, got {w}")
         self.threshold = int(threshold)
         self.window_s = float(window_s)
-        self._window: dict[tuple[str, str], tuple[float, int]] = {}  # -> (start, in window)
+        self.slow_threshold = int(slow_threshold)
+        self.slow_window_s = float(slow_window_s)
+        # key -> [fast start, in fast window, slow start, in slow window, raised in slow window]
+        self._window: dict[tuple[str, str], list] = {}
         self.failures: dict[tuple[str, str], int] = {}
         self.events = 0
         self.by: dict[str, int] = {}  # "reason:message" -> events
-        self._frame_window = (float("-inf"), 0)  # (start, frames sent in it)
 
     def record(self, message: str, reason: str, t: float) -> SecurityEvent | None:
         """One rejected frame of ``message`` for ``reason`` received at ``t``; the event it
@@ -78,35 +86,34 @@ class SecurityMonitor:
             return None
         key = (message, reason)
         self.failures[key] = self.failures.get(key, 0) + 1
-        start, n = self._window.get(key, (float("-inf"), 0))
-        if not t - start < self.window_s:  # (a NaN time opens a window too)
-            start, n = t, 0
-        n += 1
-        self._window[key] = (start, n)
-        if n != self.threshold:
+        w = self._window.get(key)
+        if w is None:
+            w = self._window[key] = [float("-inf"), 0, float("-inf"), 0, False]
+        if not t - w[0] < self.window_s:  # (a NaN time opens a window too)
+            w[0], w[1] = t, 0
+        if not t - w[2] < self.slow_window_s:
+            w[2], w[3], w[4] = t, 0, False
+        w[1] += 1
+        w[3] += 1
+        if w[1] == self.threshold:
+            start, span = w[0], self.window_s
+        elif w[3] == self.slow_threshold and not w[4]:
+            start, span = w[2], self.slow_window_s
+        else:
             return None
+        w[4] = True
         self.events += 1
         name = f"{reason}:{message}"
         self.by[name] = self.by.get(name, 0) + 1
-        return SecurityEvent(message, reason, t, start, self.failures[key], self.events)
-
-    def may_send(self, t: float) -> bool:
-        """Whether a process may send one more SECURITY_EVENT frame at ``t`` (at most
-        :data:`FRAMES_PER_WINDOW` a window); counts it when it may."""
-        start, n = self._frame_window
-        if not t - start < self.window_s:
-            start, n = t, 0
-        if n >= FRAMES_PER_WINDOW:
-            return False
-        self._frame_window = (start, n + 1)
-        return True
+        return SecurityEvent(message, reason, t, start, span, self.failures[key], self.events)
 
     def summary(self) -> dict:
         """For a process's ``stopped`` event and metrics.json: events by reason and message,
         failures by reason and message, the qualification rule."""
         return {"events": self.events, "by": dict(sorted(self.by.items())),
                 "failures": {f"{r}:{m}": n for (m, r), n in sorted(self.failures.items())},
-                "threshold": self.threshold, "window_s": self.window_s}
+                "threshold": self.threshold, "window_s": self.window_s,
+                "slow_threshold": self.slow_threshold, "slow_window_s": self.slow_window_s}
 
 
 def event_signals(ev: SecurityEvent) -> dict[str, int]:
@@ -118,15 +125,11 @@ def event_signals(ev: SecurityEvent) -> dict[str, int]:
             "Failures": min(ev.failures, 0xFFFF), "Events": min(ev.sequence, 0xFFFF)}
 
 
-def report_security_event(ev: SecurityEvent, monitor: SecurityMonitor, log, limited,
-                          send) -> None:
-    """What a process does with a qualified event: a ``security_event`` warning at the log's
-    rate limit (``limited``: :class:`turbojet_shared.realtime.RateLimited`) and, within
-    :data:`FRAMES_PER_WINDOW`, a ``*_SECURITY_EVENT`` frame (``send(signals)``)."""
-    if limited("security_event"):
-        log.warning("security_event", message=ev.message, reason=ev.reason,
-                    failures=ev.failures, events=ev.sequence,
-                    window_s=monitor.window_s, threshold=monitor.threshold,
-                    window_start=round(ev.window_start, 6), t=round(ev.t, 6))
-    if monitor.may_send(ev.t):
-        send(event_signals(ev))
+def report_security_event(ev: SecurityEvent, log, send) -> None:
+    """What a process does with a qualified event: a ``security_event`` warning (its stream
+    bounded per message and reason by the log's :class:`~turbojet_shared.realtime.EventBudget`)
+    and a ``*_SECURITY_EVENT`` frame (``send(signals)``)."""
+    log.warning("security_event", message=ev.message, reason=ev.reason,
+                failures=ev.failures, events=ev.sequence, window_s=ev.window_s,
+                window_start=round(ev.window_start, 6), t=round(ev.t, 6))
+    send(event_signals(ev))

@@ -232,7 +232,11 @@ class KeyRing:
         bus, drill = KeySet.of(bus_key), KeySet.of(drill_key)
         self._bus = None if bus is None else _Domain(bus)
         self._drill = None if drill is None else _Domain(drill)
-        self._bus_record = None if bus is None else _ctx(bus.keys[bus.current])
+        #: the record keys: the current generation seals, any verifies (a record written
+        #: before a rotation still loads)
+        self._bus_record = (None if bus is None else
+                            {g: _ctx(k) for g, k in bus.keys.items()})
+        self._bus_current = None if bus is None else bus.current
         self.node = node
         self.has_bus_key = self._bus is not None
         self.has_drill_key = self._drill is not None
@@ -269,27 +273,38 @@ class KeyRing:
         fv : int
             The full 64-bit freshness value.
         """
-        sender = _senders().get(data_id)
-        dom = self._domain(data_id)[1]
-        if sender is None or dom is None:
+        if not self.can_sign(data_id):  # (the node guard: only this node's messages)
             return None
+        sender = _senders()[data_id]
+        dom = self._domain(data_id)[1]
         gen = dom.keys.current
         raw = self._raw_mac(data_id, payload, fv, sender, gen)
         return None if raw is None else _trailer(raw, gen)
 
-    def record_mac(self, label: bytes, data: bytes) -> bytes | None:
-        """The full 16-byte AES-CMAC, with the bus key, of a record that is no frame (e.g. the
-        ECU's non-volatile memory, :mod:`ecu.nvm`): over ``label`` (the record's kind, >= 4
-        bytes), its length and ``data``, so no record's input is ever a frame's (those are
-        18 bytes, starting with the data ID, and under a derived key); None without the bus
-        key."""
+    def record_mac(self, label: bytes, data: bytes, generation: int | None = None
+                   ) -> bytes | None:
+        """The full 16-byte AES-CMAC, with the bus key (``generation``, default the current
+        one), of a record that is no frame (e.g. the ECU's non-volatile memory,
+        :mod:`ecu.nvm`): over ``label`` (the record's kind, >= 4 bytes), its length and
+        ``data``, so no record's input is ever a frame's (those are 18 bytes, starting with the
+        data ID, and under a derived key); None without that key."""
         if self._bus_record is None:
             return None
         if len(label) < 4:
             raise ValueError("a record label is at least 4 bytes")
-        c = self._bus_record.copy()
+        ctx = self._bus_record.get(self._bus_current if generation is None else generation)
+        if ctx is None:
+            return None
+        c = ctx.copy()
         c.update(bytes(label) + len(data).to_bytes(8, "big") + bytes(data))
         return c.finalize()
+
+    def record_verifies(self, label: bytes, data: bytes, tag: bytes) -> bool:
+        """Whether ``tag`` is the record MAC of ``data`` under any generation of the bus key
+        this ring holds."""
+        return self._bus_record is not None and any(
+            hmac.compare_digest(self.record_mac(label, data, g), bytes(tag))
+            for g in self._bus_record)
 
     def seal(self, data_id: int, payload: bytes, fv: int) -> bytes:
         """The 16-byte secured frame: payload, truncated FV, KeyId and truncated MAC."""
@@ -308,6 +323,8 @@ class KeyRing:
         name, dom = self._domain(data_id)
         if dom is None:
             raise KeyError(f"no {name} key")
+        if self.node is not None and sender != self.node:
+            raise KeyError(f"this ring is {self.node}'s: it seals as {self.node} only")
         gen = dom.keys.current
         raw = self._raw_mac(data_id, payload, fv, sender, gen)
         return (bytes(payload[:PAYLOAD_LEN]) + (fv & _FV_MASK).to_bytes(FV_BYTES, "little")
