@@ -108,7 +108,13 @@ from turbojet_shared.realtime import (
 )
 from turbojet_shared.scenario import Scenario, load_scenario
 from turbojet_shared.timing import UsHistogram
-from turbojet_shared.wire.codec import Parser, Rejection, frame_counts, load_database
+from turbojet_shared.wire.codec import (
+    Parser,
+    Rejection,
+    frame_counts,
+    live_floor_us,
+    load_database,
+)
 from turbojet_shared.wire.ids import SecurityMonitor, report_security_event
 from turbojet_shared.wire.secoc import KeyRing
 
@@ -154,6 +160,7 @@ class EcuProcess:
         self.parser = Parser(names=[*SET_MESSAGES, _PLANT_HB, _PLANT_CONTROL], keys=keys if
                              keys.has_bus_key else None,
                              window_us=round(settings.freshness_window_s * 1e6),
+                             sender_clock=True, floor_us=live_floor_us(),
                              unchecked_ranges=SENSOR_MESSAGES, on_reject=self._on_reject)
         self.sender = Sender(bus, on_fix=self._on_fix, keys=keys if keys.has_bus_key else None)
         self.session = new_session_id(tagged=True)

@@ -119,6 +119,7 @@ from turbojet_shared.wire.codec import (
     Parser,
     Rejection,
     frame_counts,
+    live_floor_us,
     load_database,
 )
 from turbojet_shared.wire.ids import SecurityMonitor, report_security_event
@@ -291,6 +292,7 @@ class PlantProcess:
         self.parser = Parser(names=_receives(self.drill_receiver),
                              keys=keys if self.authenticated else None,
                              window_us=round(freshness_window_s * 1e6), on_reject=self._on_reject,
+                             sender_clock=True, floor_us=live_floor_us(),
                              streams=ECU_STREAMS)  # two ECUs: two senders
         self.sender = Sender(bus, on_fix=self._on_fix, keys=keys if self.authenticated else None)
         self.session = new_session_id()

@@ -205,6 +205,62 @@ def test_a_log_on_simulation_time_is_read_by_each_senders_chain():
     assert log.stats()["mac_errors"] == 1
 
 
+def _clocked_stream(step_at: int, step_us: int, n: int = 600):
+    """n frames every 10 ms on a faked wall clock that steps by ``step_us`` at frame
+    ``step_at``; the sender's FV = max(previous + 1, clock) as Sender's; (msg, receiver now)."""
+    fv = FreshnessCounter()
+    clock = [T0]
+    p = Packer(keys=KeyRing(KEY), freshness=lambda: fv.next(clock[0]))
+    out = []
+    for i in range(n):
+        clock[0] = T0 + 10_000 * i + (step_us if i >= step_at else 0)
+        out.append((sensor(p, i), clock[0]))
+    return out
+
+
+@pytest.mark.parametrize("step_s", [-5.0, +5.0, -30.0])
+def test_a_wall_clock_step_costs_a_live_receiver_at_most_one_period(step_s):
+    """Issue 23 item 2: a backward step of S s made every receiver refuse every frame for
+    S - 2 s. A live receiver (sender_clock) judges a frame by its sender's newest, not its own
+    clock: a step on the host while both run refuses nothing."""
+    frames = _clocked_stream(300, round(step_s * 1e6))
+    live = Parser(keys=KeyRing(KEY), sender_clock=True, floor_us=T0 - 250_000)
+    refused = sum(live.update(m, 0.0, now) is None for m, now in frames)
+    assert refused <= 1, refused
+    if step_s < 0:  # the time-window receiver, for comparison: seconds of refusals
+        old = Parser(keys=KeyRing(KEY))
+        assert sum(old.update(m, 0.0, now) is None for m, now in frames) > 100
+
+
+def test_a_restarted_receiver_refuses_a_recording_made_before_it():
+    """The restart window: a receiver that has just started accepted any authentic frame up to
+    2 s old once (a restarted plant could apply 2 s of recorded commands). Its floor (its
+    start less 0.25 s) refuses a 1 s-old recording; the sender's next frames are accepted."""
+    p, _ = keyed()
+    recording = [sensor(p, k) for k in range(100)]  # FVs T0 .. T0 + 0.99 s
+    start = T0 + 2_000_000  # the receiver starts 1 s after the recording's end
+    rx = Parser(keys=KeyRing(KEY), sender_clock=True, floor_us=start - 250_000)
+    assert all(rx.update(m, 0.0, start) is None for m in recording)
+    assert rx.stats()["freshness_errors"] == 100 and rx.stats()["mac_errors"] == 0
+    fresh = Packer(keys=KeyRing(KEY), freshness=iter(range(start, start + 10**9, 10_000))
+                   .__next__)
+    sensor(fresh, 0)
+    assert rx.update(sensor(fresh, 200), 0.0, start + 10_000) is not None
+
+
+def test_a_replay_far_off_the_clock_is_freshness_not_forgery():
+    """A genuine frame replayed 12 s later was rebuilt 16.8 s off and counted as ``mac``
+    (forgery); a live receiver tries one span either side and says ``freshness``/``late``."""
+    p, _ = keyed()
+    frames = [sensor(p, k) for k in range(1300)]  # 13 s of frames
+    rx = Parser(keys=KeyRing(KEY), sender_clock=True)
+    for i, m in enumerate(frames):
+        assert rx.update(m, 0.0, now_of(i)) is not None
+    assert rx.update(frames[50], 0.0, now_of(1300)) is None  # 12.5 s old
+    st_ = rx.stats()
+    assert st_["mac_errors"] == 0 and st_["freshness_errors"] + st_["late_errors"] == 1
+
+
 def test_forged_counter_plus_one_never_desyncs_the_receiver():
     """The issue's attack: a frame with counter + 1 and a valid CRC right after each genuine
     frame made the next genuine one 'repeated'. Now it fails the MAC and touches nothing."""

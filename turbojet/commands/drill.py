@@ -36,7 +36,7 @@ from turbojet_shared.cliargs import positive_float_arg
 from turbojet_shared.keys import KeyFileError, find_key
 from turbojet_shared.model import SENSORS
 from turbojet_shared.scenario import ScenarioError
-from turbojet_shared.wire.codec import Packer, Parser, load_database
+from turbojet_shared.wire.codec import Packer, Parser, live_floor_us, load_database
 from turbojet_shared.wire.secoc import FreshnessCounter, KeyRing
 
 __all__ = ["add_parser", "cansend_line", "drill_values", "run"]
@@ -141,7 +141,8 @@ def run(args: argparse.Namespace) -> int:
     except BusSpecError as exc:
         raise ScenarioError(str(exc)) from None
     try:
-        parser = Parser(names=["PLANT_DRILL_ACK"], keys=keys)
+        parser = Parser(names=["PLANT_DRILL_ACK"], keys=keys, sender_clock=True,
+                        floor_us=live_floor_us())
         bus.send(drill_packer(keys).pack("TESTER_DRILL", values))
         deadline = time.monotonic() + args.timeout
         while (left := deadline - time.monotonic()) > 0:

@@ -58,7 +58,7 @@ def run(args: argparse.Namespace) -> int:
 
     from turbojet.monitor import MonitorState, render, render_text
     from turbojet_shared.scenario import ScenarioError
-    from turbojet_shared.wire.codec import ECU_STREAMS, Parser, frame_counts
+    from turbojet_shared.wire.codec import ECU_STREAMS, Parser, frame_counts, live_floor_us
 
     if not args.rate > 0:
         raise ScenarioError(f"--rate must be > 0, got {args.rate}")
@@ -67,7 +67,8 @@ def run(args: argparse.Namespace) -> int:
     # a log's times are not the senders' clocks (a lockstep log is on simulation time): its
     # frames are judged by their freshness chain, not a time window
     parser = Parser(keys=_keys(args), max_rejections=1000, streams=ECU_STREAMS,
-                    **({"window_us": None} if args.replay is not None else {}))
+                    **({"window_us": None} if args.replay is not None else
+                       {"sender_clock": True, "floor_us": live_floor_us()}))
     state = MonitorState()
     source = f"replay {args.replay}" if args.replay is not None else f"bus {args.bus}"
 

@@ -75,7 +75,7 @@ from turbojet_shared.cliargs import (
 from turbojet_shared.keys import KeyFileError, key_id, read_key_file, write_key_file
 from turbojet_shared.realtime import DT, TickUnwrapper
 from turbojet_shared.scenario import ScenarioError, load_scenario
-from turbojet_shared.wire.codec import ECU_STREAMS, Parser, load_database
+from turbojet_shared.wire.codec import ECU_STREAMS, Parser, live_floor_us, load_database
 from turbojet_shared.wire.secoc import KeyRing
 
 __all__ = ["add_parser", "run"]
@@ -165,7 +165,8 @@ class _Watch(can.Listener):
         self.bus_error: str | None = None
         self._parser = Parser(names=["ECU_HEARTBEAT", "PLANT_HEARTBEAT", "PLANT_TRUTH_RPM",
                                      "PLANT_APPLIED"],
-                              keys=keys, max_rejections=0,
+                              keys=keys, max_rejections=0, sender_clock=True,
+                              floor_us=live_floor_us(),
                               streams=ECU_STREAMS)  # a second ECU: apart
         self._truth_id = load_database().get_message_by_name("PLANT_TRUTH_RPM").frame_id
         self._applied_id = load_database().get_message_by_name("PLANT_APPLIED").frame_id

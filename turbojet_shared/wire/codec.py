@@ -51,12 +51,23 @@ from turbojet_shared.wire.secoc import (
 )
 
 FV_SPAN = 1 << FV_BITS  # the freshness values one truncated value stands for, apart
+#: a live receiver's floor is its start less this (frames a few ms in flight at its start,
+#: clocks of hosts a little apart); a recording older than that is refused
+START_GRACE_US = 250_000
+
+
+def live_floor_us() -> int:
+    """A live receiver's ``floor_us``: now (the wall clock, us) less :data:`START_GRACE_US`."""
+    import time
+
+    return time.time_ns() // 1000 - START_GRACE_US
 
 __all__ = [
     "DLC",
     "ECU_STREAMS",
     "MAX_STREAMS",
     "SECOC_SIGNALS",
+    "START_GRACE_US",
     "DbcError",
     "EncodeValueError",
     "Frame",
@@ -67,6 +78,7 @@ __all__ = [
     "dbc_path",
     "decode_log",
     "frame_counts",
+    "live_floor_us",
     "load_database",
 ]
 
@@ -551,6 +563,19 @@ class Parser:
         from its sender (the DBC's node; the frame's time only for a sender's first frame, or
         when that fails), no time window applies, and a frame must still be newer than the
         last accepted of its message (a duplicated or replayed line is refused).
+    sender_clock : bool, default False
+        *A live receiver's reading* (the ECU, the plant, the recorder, the monitor, the drill
+        tool): a frame's freshness value is rebuilt near the last one accepted from its sender
+        (the DBC's node) once there is one, and judged against it -- ``late`` when older than
+        that by more than the window (held up), no limit ahead -- so a wall-clock step on any
+        host after the processes started changes nothing (the receiver's clock is only the
+        reference for a sender's first frame, which must be within the window of it). A frame
+        that fails the MAC is tried one span (2^24 us) either side, so one 8.4-25 s off is
+        ``freshness``/``late``, not ``mac``.
+    floor_us : int, optional
+        Refuse (``freshness``) every authentic frame with a freshness value below this: a live
+        receiver passes its start (less :data:`START_GRACE_US`), so a receiver that has just
+        started refuses a recording made before it -- the restart window closed.
     unchecked_ranges : iterable of str
         Messages whose DBC ranges the caller checks itself (the ECU's plausibility checker
         drops one sensor sample, not a frame): not range-checked here.
@@ -587,6 +612,8 @@ class Parser:
         *,
         keys: KeyRing | None = None,
         window_us: int | None = WINDOW_US,
+        sender_clock: bool = False,
+        floor_us: int | None = None,
         unchecked_ranges: Iterable[str] = (),
         on_reject: Callable[[Rejection], None] | None = None,
         max_rejections: int = 1024,
@@ -596,7 +623,9 @@ class Parser:
         self._max_delta = int(max_counter_delta)
         self.keys = keys
         self.window_us = None if window_us is None else int(window_us)
-        self._sender_fv: dict[str, int] = {}  # window_us None: the last FV of each sender
+        self._sender_fv: dict[str, int] = {}  # the last FV accepted from each sender node
+        self.sender_clock = bool(sender_clock)
+        self.floor_us = floor_us
         self._unchecked = frozenset(unchecked_ranges)
         all_ids = {m.frame_id for m in self.db.messages}
         wanted = None if names is None else set(names)
@@ -704,8 +733,15 @@ class Parser:
             trunc = keys.truncated_fv(data)
             fv = reconstruct(trunc, ref)
             sender = spec.message.senders[0] if spec.message.senders else ""
+            chain = self._sender_fv.get(sender)
             if self.window_us is None:  # a log: near the sender's chain, then the line's time
                 fv = self._log_fv(keys, spec.frame_id, data, trunc, ref, sender)
+            elif self.sender_clock:
+                base = ref if chain is None else chain
+                fv = next((c for c in (reconstruct(trunc, base),
+                                       reconstruct(trunc, base - FV_SPAN),
+                                       reconstruct(trunc, base + FV_SPAN))
+                           if keys.verify(spec.frame_id, data, c)), None)
             elif not keys.verify(spec.frame_id, data, fv):
                 fv = None
             if fv is None:
@@ -719,17 +755,22 @@ class Parser:
         if fv is not None:
             last_fv = prev_fv = st.last_fv if stream is None else st.stream_fv.get(stream, 0)
             window = self.window_us
-            if window is not None and fv > last_fv and ref - fv > window:
+            # the clock a frame is judged by: the receiver's, or (sender_clock) its sender's
+            # newest once known; a log has none
+            judge = chain if self.sender_clock and chain is not None else ref
+            ahead = window is not None and not (self.sender_clock and chain is not None)
+            if window is not None and fv > last_fv and judge - fv > window:
                 st.late_errors += 1  # authentic, never seen, in order: held up on the way
                 self._reject(spec.name, "late", t, data)
                 return None
-            if fv <= last_fv or (window is not None and fv - ref > window):
+            if (fv <= last_fv or (ahead and fv - ref > window)
+                    or (self.floor_us is not None and fv < self.floor_us)):
                 st.freshness_errors += 1
                 self._reject(spec.name, "freshness", t, data)
                 return None
             st.last_fv = max(st.last_fv, fv)
-            if window is None:
-                self._sender_fv[sender] = max(self._sender_fv.get(sender, 0), fv)
+            if chain is None or fv > chain:
+                self._sender_fv[sender] = fv
             if stream is not None:
                 st.stream_fv.pop(stream, None)
                 st.stream_fv[stream] = fv
