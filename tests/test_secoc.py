@@ -232,6 +232,51 @@ def test_a_wall_clock_step_costs_a_live_receiver_at_most_one_period(step_s):
         assert sum(old.update(m, 0.0, now) is None for m, now in frames) > 100
 
 
+@pytest.mark.parametrize("gap_s", [10.0, 30.0, 60.0, 3600.0])
+def test_a_sender_silent_for_any_time_is_accepted_again(gap_s):
+    """The attack review: judged only near its sender's newest, a sender back after 25.2 s or
+    more was refused for ever (every frame 'mac'); the receiver's clock is tried too."""
+    clock = [T0]
+    fv = FreshnessCounter()
+    p = Packer(keys=KeyRing(KEY), freshness=lambda: fv.next(clock[0]))
+    rx = Parser(keys=KeyRing(KEY), sender_clock=True)
+    for i in range(10):
+        clock[0] = T0 + 10_000 * i
+        assert rx.update(sensor(p, i), 0.0, clock[0]) is not None
+    clock[0] += round(gap_s * 1e6)
+    assert rx.update(sensor(p, 10), 0.0, clock[0]) is not None
+    assert rx.stats()["mac_errors"] == 0
+
+
+def test_a_sender_held_up_as_a_whole_is_late():
+    """Every frame of a sender 3 s late (a jammed or queued link): ``late`` by the receiver's
+    own clock, as before -- the sender's newest alone would never show it."""
+    p, _ = keyed()
+    rx = Parser(keys=KeyRing(KEY), sender_clock=True)
+    frames = [sensor(p, k) for k in range(400)]
+    got = [rx.update(m, 0.0, now_of(i) + 3_000_000) for i, m in enumerate(frames)]
+    assert not any(got) and rx.stats()["late_errors"] == 400
+
+
+def test_two_ecus_with_clocks_apart_are_both_accepted():
+    """Two ECU processes (SessionTag streams), their hosts 1.5 s either side of the plant's:
+    both within the window, both accepted (a chain per DBC node judged late would refuse one)."""
+    def ecu(offset_us: int, tag: int):
+        f = FreshnessCounter()
+        clk = iter(range(T0 + offset_us, T0 + offset_us + 10**9, 10_000))
+        return Packer(keys=KeyRing(KEY), freshness=lambda: f.next(next(clk))), tag
+
+    a, b = ecu(-1_500_000, 7), ecu(+1_500_000, 9)
+    rx = Parser(keys=KeyRing(KEY), sender_clock=True, streams={"ECU_FUEL_CMD": "SessionTag"})
+    ok = 0
+    for i in range(200):
+        for packer, tag in (a, b):
+            m = packer.pack("ECU_FUEL_CMD", {"Tick": i, "FuelCmd": 80.0, "CmdValid": 1,
+                                             "FailSafe": 0, "SessionTag": tag})
+            ok += rx.update(m, 0.0, now_of(i)) is not None
+    assert ok == 400
+
+
 def test_a_restarted_receiver_refuses_a_recording_made_before_it():
     """The restart window: a receiver that has just started accepted any authentic frame up to
     2 s old once (a restarted plant could apply 2 s of recorded commands). Its floor (its

@@ -21,6 +21,7 @@ from __future__ import annotations
 import functools
 import importlib.resources
 import math
+import time
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator, Mapping
 from dataclasses import dataclass, field
@@ -58,8 +59,6 @@ START_GRACE_US = 250_000
 
 def live_floor_us() -> int:
     """A live receiver's ``floor_us``: now (the wall clock, us) less :data:`START_GRACE_US`."""
-    import time
-
     return time.time_ns() // 1000 - START_GRACE_US
 
 __all__ = [
@@ -565,13 +564,15 @@ class Parser:
         last accepted of its message (a duplicated or replayed line is refused).
     sender_clock : bool, default False
         *A live receiver's reading* (the ECU, the plant, the recorder, the monitor, the drill
-        tool): a frame's freshness value is rebuilt near the last one accepted from its sender
-        (the DBC's node) once there is one, and judged against it -- ``late`` when older than
-        that by more than the window (held up), no limit ahead -- so a wall-clock step on any
-        host after the processes started changes nothing (the receiver's clock is only the
-        reference for a sender's first frame, which must be within the window of it). A frame
-        that fails the MAC is tried one span (2^24 us) either side, so one 8.4-25 s off is
-        ``freshness``/``late``, not ``mac``.
+        tool): ``late`` as always (older than the receiver's clock by more than the window),
+        but the limit *ahead* of that clock applies only to a sender's first frame: once a
+        sender (the DBC's node) has a frame accepted, a frame ahead of the receiver's clock is
+        accepted if it is newer than its message's last -- a backward step of the wall clock
+        on the host while the processes run then refuses nothing (the senders' values creep on
+        above their last until the clock passes them). The value is rebuilt near the sender's
+        newest, then near the receiver's clock, then one span (2^24 us) either side of each,
+        so a frame 8.4-25 s off is ``late``/``freshness``, not ``mac``, and a sender silent for
+        any time is accepted again with its next frame.
     floor_us : int, optional
         Refuse (``freshness``) every authentic frame with a freshness value below this: a live
         receiver passes its start (less :data:`START_GRACE_US`), so a receiver that has just
@@ -664,8 +665,10 @@ class Parser:
         side of the chain -- so an old line written again is told as ``freshness`` (older
         than its message's last) rather than ``mac``. None: no candidate verifies (forged)."""
         chain = self._sender_fv.get(sender)
-        refs = [stamp_us] if chain is None else [chain, stamp_us, chain - FV_SPAN,
-                                                 chain + FV_SPAN]
+        # a sender's first line: up to two spans either side of its time (a lockstep log's
+        # times drift from the senders' clocks by what the run saved: ~4 ms a sample)
+        refs = ([stamp_us + k * FV_SPAN for k in (0, -1, 1, -2, 2)] if chain is None else
+                [chain, stamp_us, chain - FV_SPAN, chain + FV_SPAN])
         seen = set()
         for r in refs:
             fv = reconstruct(trunc, r)
@@ -737,11 +740,13 @@ class Parser:
             if self.window_us is None:  # a log: near the sender's chain, then the line's time
                 fv = self._log_fv(keys, spec.frame_id, data, trunc, ref, sender)
             elif self.sender_clock:
-                base = ref if chain is None else chain
-                fv = next((c for c in (reconstruct(trunc, base),
-                                       reconstruct(trunc, base - FV_SPAN),
-                                       reconstruct(trunc, base + FV_SPAN))
-                           if keys.verify(spec.frame_id, data, c)), None)
+                refs = ((ref, ref - FV_SPAN, ref + FV_SPAN) if chain is None else
+                        (chain, ref, chain - FV_SPAN, chain + FV_SPAN))
+                fv = None
+                for cand in dict.fromkeys(reconstruct(trunc, r) for r in refs):
+                    if keys.verify(spec.frame_id, data, cand):
+                        fv = cand
+                        break
             elif not keys.verify(spec.frame_id, data, fv):
                 fv = None
             if fv is None:
@@ -755,11 +760,12 @@ class Parser:
         if fv is not None:
             last_fv = prev_fv = st.last_fv if stream is None else st.stream_fv.get(stream, 0)
             window = self.window_us
-            # the clock a frame is judged by: the receiver's, or (sender_clock) its sender's
-            # newest once known; a log has none
-            judge = chain if self.sender_clock and chain is not None else ref
+            # late: older than the receiver's clock by more than the window (held up). Ahead
+            # of it: refused at a sender's first frame; once a sender is known (sender_clock)
+            # not, so a receiver whose clock stepped back keeps its senders (their values
+            # creep on above their last). A log judges neither.
             ahead = window is not None and not (self.sender_clock and chain is not None)
-            if window is not None and fv > last_fv and judge - fv > window:
+            if window is not None and fv > last_fv and ref - fv > window:
                 st.late_errors += 1  # authentic, never seen, in order: held up on the way
                 self._reject(spec.name, "late", t, data)
                 return None

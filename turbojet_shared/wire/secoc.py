@@ -56,6 +56,7 @@ __all__ = [
     "FV_BITS",
     "KEY_BYTES",
     "KEY_GENERATIONS",
+    "MAC_BITS",
     "MAC_BYTES",
     "PAYLOAD_LEN",
     "WINDOW_US",
@@ -190,8 +191,9 @@ def _senders() -> dict[int, str]:
 
 
 def _trailer(raw_mac: bytes, gen: int) -> bytes:
-    """KeyId in bits 0..1, the MAC's first 40 bits shifted by 2 above it (5 bytes)."""
-    x = int.from_bytes(raw_mac[:MAC_BYTES], "little") >> 2
+    """KeyId in bits 0..1 and above it the CMAC's first 40 bits (little-endian) less their
+    lowest 2: :data:`MAC_BITS` of MAC (5 bytes)."""
+    x = int.from_bytes(raw_mac[:MAC_BYTES], "little") >> (8 * MAC_BYTES - MAC_BITS)
     return ((x << 2) | (gen % KEY_GENERATIONS)).to_bytes(MAC_BYTES, "little")
 
 
