@@ -306,6 +306,28 @@ def test_a_replay_far_off_the_clock_is_freshness_not_forgery():
     assert st_["mac_errors"] == 0 and st_["freshness_errors"] + st_["late_errors"] == 1
 
 
+def test_a_sender_first_seen_late_in_a_drifting_log_is_read_by_the_others_clock():
+    """A slow lockstep log (the vcan VM: 30 ms of wall clock a sample, stamped 10 ms apart):
+    an ECU whose first line comes 100 s of drift after the plant's is rebuilt near the plant's
+    newest value (the senders share a clock; the log's times do not)."""
+    wall = lambda k: T0 + 30_000 * k  # noqa: E731
+    plant = Packer(keys=KeyRing(KEY), freshness=iter(range(T0, T0 + 10**12, 30_000)).__next__)
+    ecu = Packer(keys=KeyRing(KEY), freshness=iter(range(wall(5000), T0 + 10**12, 30_000))
+                 .__next__)
+    lines = []
+    for k in range(5010):
+        m = sensor(plant, k)
+        m.timestamp = T0 / 1e6 + 0.01 * k
+        lines.append(m)
+        if k >= 5000:
+            c = ecu.pack("ECU_FUEL_CMD", {"Tick": k, "FuelCmd": 80.0, "CmdValid": 1,
+                                          "FailSafe": 0, "SessionTag": 7})
+            c.timestamp = T0 / 1e6 + 0.01 * k
+            lines.append(c)
+    log = Parser(keys=KeyRing(KEY), window_us=None)
+    assert all(log.update(m, m.timestamp) is not None for m in lines)
+
+
 def test_forged_counter_plus_one_never_desyncs_the_receiver():
     """The issue's attack: a frame with counter + 1 and a valid CRC right after each genuine
     frame made the next genuine one 'repeated'. Now it fails the MAC and touches nothing."""

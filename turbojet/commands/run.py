@@ -174,13 +174,19 @@ class _Watch(can.Listener):
         #: frame of each sample), for :meth:`sim_clock`
         self.sample_k: int | None = None
         self._sample_unwrap = TickUnwrapper()
-        self._t0 = time.time()
+        #: the wall time sample 0 stands at: set when the first sample is heard (a process
+        #: start-up of tens of seconds -- the vcan VM -- must not put the first samples'
+        #: stamps that far behind their senders' freshness values)
+        self._t0: float | None = None
         self._stamp = (None, 0)  # (the sample's time, frames stamped in it)
 
     def sim_clock(self) -> float:
-        """A lockstep log's stamp: the run's start (wall clock) + k x 10 ms of the sample the
-        bus is at, frames within a sample 1 us apart in their order (canplayer, SavvyCAN and
-        ``cantools plot`` then see the plant's 100 Hz; issue 23 item 7)."""
+        """A lockstep log's stamp: the wall time of the first sample + k x 10 ms of the sample
+        the bus is at, frames within a sample 1 us apart in their order (canplayer, SavvyCAN
+        and ``cantools plot`` then see the plant's 100 Hz; issue 23 item 7); before the first
+        sample the wall clock (the writer keeps times from going back)."""
+        if self._t0 is None:  # before the first sample (start-up heartbeats): the wall clock
+            return time.time()
         base = self._t0 + (self.sample_k or 0) * DT
         at, n = self._stamp
         n = n + 1 if at == base else 0
@@ -198,6 +204,8 @@ class _Watch(can.Listener):
             f = self._parser.update(msg, now, time.time_ns() // 1000)
             if f is not None:
                 k = self._sample_unwrap(int(f.signals["Tick"]))
+                if self._t0 is None:
+                    self._t0 = time.time() - k * DT
                 self.sample_k = k if self.sample_k is None else max(self.sample_k, k)
         elif aid == self._truth_id:
             f = self._parser.update(msg, now, time.time_ns() // 1000)

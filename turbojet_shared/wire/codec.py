@@ -665,9 +665,13 @@ class Parser:
         side of the chain -- so an old line written again is told as ``freshness`` (older
         than its message's last) rather than ``mac``. None: no candidate verifies (forged)."""
         chain = self._sender_fv.get(sender)
-        # a sender's first line: up to two spans either side of its time (a lockstep log's
-        # times drift from the senders' clocks by what the run saved: ~4 ms a sample)
-        refs = ([stamp_us + k * FV_SPAN for k in (0, -1, 1, -2, 2)] if chain is None else
+        # a sender's first line: near the newest value of any other sender (the senders'
+        # clocks agree, the log's times need not: a lockstep log drifts from them by what the
+        # run saved or lost, ~4 ms a sample here, more in the vcan VM), then up to two spans
+        # either side of its time
+        other = max(self._sender_fv.values(), default=None)
+        refs = ([*([other] if other is not None else []),
+                 *(stamp_us + k * FV_SPAN for k in (0, -1, 1, -2, 2))] if chain is None else
                 [chain, stamp_us, chain - FV_SPAN, chain + FV_SPAN])
         seen = set()
         for r in refs:
