@@ -310,7 +310,9 @@ def test_a_sender_first_seen_late_in_a_drifting_log_is_read_by_the_others_clock(
     """A slow lockstep log (the vcan VM: 30 ms of wall clock a sample, stamped 10 ms apart):
     an ECU whose first line comes 100 s of drift after the plant's is rebuilt near the plant's
     newest value (the senders share a clock; the log's times do not)."""
-    wall = lambda k: T0 + 30_000 * k  # noqa: E731
+    def wall(k: int) -> int:
+        return T0 + 30_000 * k
+
     plant = Packer(keys=KeyRing(KEY), freshness=iter(range(T0, T0 + 10**12, 30_000)).__next__)
     ecu = Packer(keys=KeyRing(KEY), freshness=iter(range(wall(5000), T0 + 10**12, 30_000))
                  .__next__)
