@@ -163,6 +163,8 @@ def test_every_log_stream_is_bounded_per_kind():
     second = [e for e in kept if e["event"] == "fail_safe"][30]
     assert second["suppressed"] == 6000 - 30
     assert budget(None, "info", {"event": "stopped"}) == {"event": "stopped"}
+    for _ in range(100):  # an accepted drill is an audit record: never dropped
+        assert budget(None, "info", {"event": "drill", "target": 0})
     now[0] = 1000.0
     assert budget(None, "info", {"event": "security_event", "message": "B",
                                  "reason": "mac"})  # another message: its own budget

@@ -49,10 +49,11 @@ class EventBudget:
     the monotonic clock; the rest are dropped and counted, and the kind's next line carries
     ``suppressed`` (how many were dropped since its last line). Measured before it: a 20 s
     forgery flood on a realtime rig wrote 99 kB of fail-safe / stale / mode-change flapping
-    (~18 MB an hour); now at most ``per_window`` lines a minute per kind. ``stopped`` and
-    ``started`` are never dropped."""
+    (~18 MB an hour); now at most ``per_window`` lines a minute per kind. ``stopped``,
+    ``started`` and ``drill`` (an accepted drill is an audit record; the plant accepts at
+    most 5 a second) are never dropped."""
 
-    ALWAYS = frozenset({"started", "stopped"})
+    ALWAYS = frozenset({"started", "stopped", "drill"})
 
     def __init__(self, per_window: int = 30, window_s: float = 60.0,
                  clock=time.monotonic) -> None:
