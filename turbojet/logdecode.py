@@ -62,9 +62,8 @@ from turbojet_shared.wire.codec import (
     Parser,
     decode_log,
     frame_counts,
-    load_database,
 )
-from turbojet_shared.wire.ids import KIND_CODES, SecurityMonitor
+from turbojet_shared.wire.ids import EVENT_MESSAGES, SecurityMonitor, decode_event
 from turbojet_shared.wire.secoc import KeyRing
 from turbojet_shared.wire.view import COLUMN_SIGNALS, CONTROLLERS, HEALTH_COLUMNS, HEALTH_SIGNALS
 
@@ -72,9 +71,6 @@ __all__ = ["DecodedLog", "decode_bus_log", "log_to_columns", "scenario_from_colu
 
 _SENS = {f"PLANT_SENS_{s}": (f"{s.lower()}_meas", sig)
          for s, (_, sig) in zip(SENSORS, [COLUMN_SIGNALS[f"{s.lower()}_meas"] for s in SENSORS])}
-_SECURITY_EVENTS = {"ECU_SECURITY_EVENT": "ecu", "PLANT_SECURITY_EVENT": "plant"}
-_KIND_REASON = {code: reason for reason, code in KIND_CODES.items()}
-_NAME_BY_ID = {m.frame_id: m.name for m in load_database().messages}
 _FD = {}
 for _s in SENSORS:
     _FD[f"ECU_GLR_{_s}"] = (f"bias_hat_glr_{_s}", f"stat_glr_{_s}")
@@ -378,13 +374,12 @@ def decode_bus_log(path: str | Path, keys: KeyRing | None = None,
             elif name in ("TESTER_DRILL", "PLANT_DRILL_ACK"):
                 drills.append({"t": f.t, "message": name,
                                **{k: v for k, v in sg.items() if k not in ("Crc", "Counter")}})
-            elif name in _SECURITY_EVENTS:
+            elif name in EVENT_MESSAGES:
                 reported_total += 1
                 if len(reported) < 100:
-                    cid = int(sg["CanId"])
-                    reported.append({"t": round(f.t, 6), "sender": _SECURITY_EVENTS[name],
-                                     "reason": _KIND_REASON.get(int(sg["Kind"]), "unknown"),
-                                     "message": _NAME_BY_ID.get(cid, f"0x{cid:03X}"),
+                    reason, message = decode_event(sg)
+                    reported.append({"t": round(f.t, 6), "sender": EVENT_MESSAGES[name],
+                                     "reason": reason or "unknown", "message": message,
                                      "failures": int(sg["Failures"]),
                                      "events": int(sg["Events"])})
 

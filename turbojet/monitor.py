@@ -19,13 +19,12 @@ from ecu.status import Isolated, Mode
 from plant_sim.frames import Applied
 from turbojet_shared.model import SENSORS
 from turbojet_shared.timing import UsHistogram
-from turbojet_shared.wire.codec import load_database
+from turbojet_shared.wire.ids import EVENT_MESSAGES, decode_event
 from turbojet_shared.wire.view import CONTROLLERS, HEALTH_SIGNALS
 
 __all__ = ["MonitorState", "render", "render_text"]
 
 UNITS = {"RPM": "rpm", "P2": "hPa", "T2": "degC", "P4": "hPa", "T4": "degC"}
-_MESSAGE_NAMES = {m.frame_id: m.name for m in load_database().messages}
 _SENS_SIG = {f"PLANT_SENS_{s}": (s, sig) for s, sig in zip(SENSORS, ("Rpm", "P2", "T2", "P4",
                                                                     "T4"))}
 
@@ -140,13 +139,12 @@ class MonitorState:
                 self.plant_state = state
         elif name == "PLANT_CONTROL":
             self._control(sg)
-        elif name in ("ECU_SECURITY_EVENT", "PLANT_SECURITY_EVENT"):
+        elif name in EVENT_MESSAGES:
             self.security_events += 1
-            reason = {1: "MAC", 2: "freshness"}.get(int(sg["Kind"]), f"kind {int(sg['Kind'])}")
-            cid = int(sg["CanId"])
-            self._event(f"SECURITY EVENT ({name.split('_')[0].lower()}): {reason} failures on "
-                        f"{_MESSAGE_NAMES.get(cid, f'0x{cid:03X}')} ({int(sg['Failures'])} "
-                        f"so far, event {int(sg['Events'])})")
+            reason, message = decode_event(sg)
+            what = {"mac": "MAC", None: f"kind {int(sg['Kind'])}"}.get(reason, reason)
+            self._event(f"SECURITY EVENT ({EVENT_MESSAGES[name]}): {what} failures on {message} "
+                        f"({int(sg['Failures'])} so far, event {int(sg['Events'])})")
         elif name == "PLANT_DRILL_ACK":
             self._event(f"drill ack {('ACCEPTED', 'REFUSED_DRILLS_DISABLED', 'REFUSED_NOT_ARMED', 'REFUSED_INVALID')[int(sg['Result']) & 3]}")
 

@@ -57,6 +57,16 @@ FV_SPAN = 1 << FV_BITS  # the freshness values one truncated value stands for, a
 START_GRACE_US = 250_000
 
 
+def _verifying_fv(keys: KeyRing, frame_id: int, data: bytes, trunc: int,
+                  refs: Iterable[int]) -> int | None:
+    """The first full freshness value, rebuilt near each reference in turn, under which the
+    frame's MAC verifies (each value tried once); None: none does (forged)."""
+    for fv in dict.fromkeys(reconstruct(trunc, r) for r in refs):
+        if keys.verify(frame_id, data, fv):
+            return fv
+    return None
+
+
 def live_floor_us() -> int:
     """A live receiver's ``floor_us``: now (the wall clock, us) less :data:`START_GRACE_US`."""
     return time.time_ns() // 1000 - START_GRACE_US
@@ -251,6 +261,7 @@ class _Spec:
     period_s: float | None
     signal_names: frozenset[str]
     ranges: tuple[tuple[str, float, float], ...]  # (signal, lo, hi) checked on receipt
+    sender: str  # the DBC's sending node: whose freshness chain a frame continues
 
     @classmethod
     def of(cls, message: Message) -> _Spec:
@@ -282,6 +293,7 @@ class _Spec:
             period_s=cycle / 1000.0 if cycle else None,
             signal_names=names,
             ranges=tuple(ranges),
+            sender=message.senders[0] if message.senders else "",
         )
 
 
@@ -673,14 +685,7 @@ class Parser:
         refs = ([*([other] if other is not None else []),
                  *(stamp_us + k * FV_SPAN for k in (0, -1, 1, -2, 2))] if chain is None else
                 [chain, stamp_us, chain - FV_SPAN, chain + FV_SPAN])
-        seen = set()
-        for r in refs:
-            fv = reconstruct(trunc, r)
-            if fv not in seen:
-                seen.add(fv)
-                if keys.verify(frame_id, data, fv):
-                    return fv
-        return None
+        return _verifying_fv(keys, frame_id, data, trunc, refs)
 
     def _reject(self, name: str, reason: str, t: float, data: bytes) -> None:
         rej = Rejection(name, reason, t, data)
@@ -739,18 +744,14 @@ class Parser:
             ref = int(now_us) if now_us is not None else round(float(msg.timestamp) * 1e6)
             trunc = keys.truncated_fv(data)
             fv = reconstruct(trunc, ref)
-            sender = spec.message.senders[0] if spec.message.senders else ""
+            sender = spec.sender
             chain = self._sender_fv.get(sender)
             if self.window_us is None:  # a log: near the sender's chain, then the line's time
                 fv = self._log_fv(keys, spec.frame_id, data, trunc, ref, sender)
             elif self.sender_clock:
-                refs = ((ref, ref - FV_SPAN, ref + FV_SPAN) if chain is None else
-                        (chain, ref, chain - FV_SPAN, chain + FV_SPAN))
-                fv = None
-                for cand in dict.fromkeys(reconstruct(trunc, r) for r in refs):
-                    if keys.verify(spec.frame_id, data, cand):
-                        fv = cand
-                        break
+                fv = _verifying_fv(keys, spec.frame_id, data, trunc,
+                                   (ref, ref - FV_SPAN, ref + FV_SPAN) if chain is None else
+                                   (chain, ref, chain - FV_SPAN, chain + FV_SPAN))
             elif not keys.verify(spec.frame_id, data, fv):
                 fv = None
             if fv is None:

@@ -28,13 +28,15 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-__all__ = ["KIND_CODES", "SECURITY_REASONS", "SecurityEvent", "SecurityMonitor",
-           "event_signals", "report_security_event"]
+__all__ = ["EVENT_MESSAGES", "KIND_CODES", "SECURITY_REASONS", "SecurityEvent",
+           "SecurityMonitor", "decode_event", "event_signals", "report_security_event"]
 
 #: the rejection reasons that qualify (codec.Rejection.reason)
 SECURITY_REASONS = ("mac", "freshness")
 #: SECURITY_EVENT.Kind of each reason (0 is never sent)
 KIND_CODES = {"mac": 1, "freshness": 2}
+#: the event frames and the process that sends each
+EVENT_MESSAGES = {"ECU_SECURITY_EVENT": "ecu", "PLANT_SECURITY_EVENT": "plant"}
 
 
 @dataclass(frozen=True, slots=True)
@@ -114,6 +116,18 @@ class SecurityMonitor:
                 "failures": {f"{r}:{m}": n for (m, r), n in sorted(self.failures.items())},
                 "threshold": self.threshold, "window_s": self.window_s,
                 "slow_threshold": self.slow_threshold, "slow_window_s": self.slow_window_s}
+
+
+def decode_event(signals) -> tuple[str | None, str]:
+    """What a received ``*_SECURITY_EVENT`` says: the reason (None for a Kind this code does
+    not know) and the failing message's name (its hex ID when the DBC has none)."""
+    from turbojet_shared.wire.codec import load_database
+
+    kind, cid = int(signals["Kind"]), int(signals["CanId"])
+    reason = next((r for r, code in KIND_CODES.items() if code == kind), None)
+    name = next((m.name for m in load_database().messages if m.frame_id == cid),
+                f"0x{cid:03X}")
+    return reason, name
 
 
 def event_signals(ev: SecurityEvent) -> dict[str, int]:
