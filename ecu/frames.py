@@ -72,7 +72,7 @@ class SensorSet:
     t_last: float  # ... and of the last
     fuel_cmd_stale: bool = False
     drill_active: bool = False
-    fv: int | None = None  # newest SecOC freshness value of its frames: the plant's send time, us
+    sent_us: int | None = None  # when the plant sent its newest frame, on this ECU's clock, us
     u_applied: float = float("nan")  # PLANT_APPLIED.FuelApplied: the valve over [k-1, k), g/s
     applied_source: int = 0  # PLANT_APPLIED.Source: 0 COMMAND, 1 LATE, 2 HOLD, 3 FAIL_SAFE
     cmd_age: int = 0  # PLANT_APPLIED.CmdAge: samples the applied command is older than due
@@ -94,7 +94,7 @@ class _Pending:
     stale: bool = False
     drill: bool = False
     fail_safe: bool = False
-    fv: int | None = None
+    sent_us: int | None = None
     u_applied: float = float("nan")
     source: int = 0
     cmd_age: int = 0
@@ -141,8 +141,8 @@ class SensorAssembler:
             p.stale |= bool(sg["FuelCmdStale"])
             p.drill |= bool(sg["DrillActive"])
             p.fail_safe |= bool(sg["FailSafe"])
-        if frame.fv is not None:
-            p.fv = frame.fv if p.fv is None else max(p.fv, frame.fv)
+        if frame.sent_us is not None:
+            p.sent_us = frame.sent_us if p.sent_us is None else max(p.sent_us, frame.sent_us)
         if p.have != self.FULL:
             return None
         del self._pending[tick]
@@ -150,7 +150,7 @@ class SensorAssembler:
         for old in [t for t in self._pending if (tick - t) % TICK_MODULUS < TICK_MODULUS // 2]:
             del self._pending[old]
             self.incomplete += 1
-        return SensorSet(tick, p.y, p.t_first, frame.t, p.stale, p.drill, p.fv, p.u_applied,
+        return SensorSet(tick, p.y, p.t_first, frame.t, p.stale, p.drill, p.sent_us, p.u_applied,
                          p.source, p.cmd_age, p.fail_safe)
 
 

@@ -95,7 +95,7 @@ from ecu.frames import (
 from ecu.plausibility import PlausibilityChecker
 from ecu.settings import EcuSettings
 from ecu.status import Mode
-from turbojet_shared.bus import Sender
+from turbojet_shared.bus import Sender, monotonic_us, synchronise_at_start
 from turbojet_shared.keys import new_session_id
 from turbojet_shared.model import TS
 from turbojet_shared.realtime import (
@@ -109,12 +109,13 @@ from turbojet_shared.realtime import (
 from turbojet_shared.scenario import Scenario, load_scenario
 from turbojet_shared.timing import UsHistogram
 from turbojet_shared.wire.codec import (
+    SYNC_MESSAGES,
     Parser,
     Rejection,
     frame_counts,
-    live_floor_us,
     load_database,
 )
+from turbojet_shared.wire.fvm import ReceiverFvm
 from turbojet_shared.wire.ids import SecurityMonitor, report_security_event
 from turbojet_shared.wire.secoc import KeyRing
 
@@ -128,10 +129,11 @@ JUMP_TICKS = 10
 
 
 def receive_ids() -> list[int]:
-    """What the ECU listens to (bus filters): a sample's set and the plant heartbeat."""
+    """What the ECU listens to (bus filters): a sample's set, the plant heartbeat and
+    control, and the freshness synchronisation."""
     db = load_database()
     return [db.get_message_by_name(n).frame_id
-            for n in (*SET_MESSAGES, _PLANT_HB, _PLANT_CONTROL)]
+            for n in (*SET_MESSAGES, _PLANT_HB, _PLANT_CONTROL, *sorted(SYNC_MESSAGES))]
 
 
 
@@ -160,10 +162,13 @@ class EcuProcess:
         self.parser = Parser(names=[*SET_MESSAGES, _PLANT_HB, _PLANT_CONTROL], keys=keys if
                              keys.has_bus_key else None,
                              window_us=round(settings.freshness_window_s * 1e6),
-                             sender_clock=True, floor_us=live_floor_us(),
+                             fvm=ReceiverFvm("ECU", peers=["PLANT"], window_us=round(
+                                 settings.freshness_window_s * 1e6)) if keys.has_bus_key
+                             else None,
                              unchecked_ranges=SENSOR_MESSAGES, on_reject=self._on_reject)
-        self.sender = Sender(bus, on_fix=self._on_fix, keys=keys if keys.has_bus_key else None)
-        self.session = new_session_id(tagged=True)
+        self.session = new_session_id(tagged=True)  # the heartbeat's Session: the FV's trip
+        self.sender = Sender(bus, on_fix=self._on_fix, keys=keys if keys.has_bus_key else None,
+                             trip=self.session)
         self.plant_session: int | None = None
         #: what the plant's PLANT_CONTROL last said: True (it obeys this ECU), False (another
         #: session is in charge: this one is a standby whose commands are refused), None
@@ -181,7 +186,7 @@ class EcuProcess:
         self.plant_stopping = False  # its STOPPING heartbeat: a quiet bus is then expected
         self.unusable = 0
         self.fail_safe = False
-        self.last_fv: int | None = None
+        self.last_sent_us: int | None = None
         self.last_k: int | None = None
         self.last_tick = 0
         self.last_set_t: float | None = None
@@ -225,6 +230,10 @@ class EcuProcess:
 
     # -- logging callbacks --------------------------------------------------------------
     def _on_reject(self, rej: Rejection) -> None:
+        if rej.reason == "unsynced":  # before the sender answered a challenge: a start
+            if self._limited("unsynced:" + rej.name):
+                self.log.info("frame_unsynced", message=rej.name)
+            return
         if self._limited("reject:" + rej.name + rej.reason):
             self.log.warning("frame_rejected", message=rej.name, reason=rej.reason,
                              data=rej.data.hex())
@@ -251,8 +260,8 @@ class EcuProcess:
         """Check one received frame; completed sensor sets are queued for stepping."""
         if (ev := self.quiet.heard(now)) is not None:
             self.log.info(ev[0], **ev[1])
-        frame = self.parser.update(msg, now, time.time_ns() // 1000 if now_us is None
-                                   else now_us)
+        frame = self.parser.update(msg, now, monotonic_us() if now_us is None else now_us)
+        self.sender.service(self.parser)  # challenges it raised, answers to challenges
         if frame is None:
             return
         if frame.name == _PLANT_HB:
@@ -296,11 +305,11 @@ class EcuProcess:
         self.in_charge = now_in
 
     # -- stepping -----------------------------------------------------------------------
-    def _tick_window(self, tick: int, now: float, fv: int | None = None) -> int | None:
+    def _tick_window(self, tick: int, now: float, sent_us: int | None = None) -> int | None:
         """The sample index k of ``tick`` if it is inside the Tick window, else None."""
         if self.last_k is None:
             if self._before_restart is not None:  # a restarted plant's first set
-                return self._join_plant(tick, now, fv)
+                return self._join_plant(tick, now, sent_us)
             base = None if self.nvm_restored is None else self.nvm_restored["saved_k"]
             if base is not None:  # a restored core: its run's k, past any Tick wrap
                 d = (int(tick) - base) % TICK_MODULUS
@@ -308,17 +317,17 @@ class EcuProcess:
                     return base + d
             return int(tick) % TICK_MODULUS
         d = (int(tick) - self.last_tick) % TICK_MODULUS
-        if 0 < d <= self._allowed_jump(now, fv):
+        if 0 < d <= self._allowed_jump(now, sent_us):
             return self.last_k + d
         return None
 
-    def _allowed_jump(self, now: float, fv: int | None) -> int:
+    def _allowed_jump(self, now: float, sent_us: int | None) -> int:
         """How far ahead of the last step a set's Tick may be: JUMP_TICKS + 2 x the periods
         since it (the plant's authenticated clock when both sets carry one -- across a plant
         restart too: the freshness value is wall-clock time --, else the receive times), at
         most half the Tick range."""
-        if fv is not None and self.last_fv is not None:
-            elapsed = max(0.0, (fv - self.last_fv) * 1e-6)
+        if sent_us is not None and self.last_sent_us is not None:
+            elapsed = max(0.0, (sent_us - self.last_sent_us) * 1e-6)
         else:
             elapsed = 0.0 if self.last_set_t is None else max(0.0, now - self.last_set_t)
         return min(JUMP_TICKS + 2 * math.ceil(elapsed / DT), TICK_MODULUS // 2 - 1)
@@ -343,7 +352,7 @@ class EcuProcess:
     def step(self, sset: SensorSet, now: float) -> bool:
         """Step the core on one sensor set and send the batch; False if the set is outside
         the Tick window (``stale``) or its measurement is unusable."""
-        k = self._tick_window(sset.tick, now, sset.fv)
+        k = self._tick_window(sset.tick, now, sset.sent_us)
         if k is None:
             self.stale_sets += 1
             self.stale_frames += len(SET_MESSAGES)
@@ -381,7 +390,7 @@ class EcuProcess:
             self.mode = st.mode
         self.u_hold = float(u)
         self.last_k, self.last_tick, self.last_set_t = k, int(sset.tick) % TICK_MODULUS, now
-        self.last_fv = sset.fv
+        self.last_sent_us = sset.sent_us
         if self.fail_safe:
             self.log.info("fail_safe_cleared", k=k)
             self.fail_safe = False
@@ -437,7 +446,7 @@ class EcuProcess:
         """A new core of this ECU's design (its model, reference and configuration)."""
         return EcuCore(self.core.model, self.core.reference, self.settings.core)
 
-    def _join_plant(self, tick: int, now: float, fv: int | None) -> int:
+    def _join_plant(self, tick: int, now: float, sent_us: int | None) -> int:
         """The first set of a restarted plant: its sample index k. A plant that resumes the
         run (``plant_sim --start-tick``: its Tick ahead of the last one stepped by no more
         than the Tick window allows for the time since then) is a gap to the core -- it keeps
@@ -447,7 +456,7 @@ class EcuProcess:
         last_k, last_tick = self._before_restart
         self._before_restart = None
         d = (int(tick) - last_tick) % TICK_MODULUS
-        if 0 < d <= self._allowed_jump(now, fv):
+        if 0 < d <= self._allowed_jump(now, sent_us):
             self.log.info("plant_resumed", k=last_k + d, last_k=last_k)
             self.last_k = last_k  # the gap (and its resync) is counted from here
             self._resumed = True
@@ -544,6 +553,12 @@ class EcuProcess:
         self.holds += 1
 
     # -- loops --------------------------------------------------------------------------
+    def _sync_start(self, stop: StopFlag) -> None:
+        """Challenge the plant, saying Hello, and wait (wire/fvm.py START_WAIT_US, 0.2 s)
+        until it answered and this ECU answered its challenge back: before the first frame,
+        so a restarted ECU's frames verify at once at a running plant."""
+        synchronise_at_start(self.parser, self.sender, self.bus, self.receive, stop)
+
     def run(self, stop: StopFlag | None = None) -> int:
         stop = stop or StopFlag()
         s = self.settings
@@ -555,7 +570,8 @@ class EcuProcess:
                       session=self.session, authenticated=self.authenticated)
         if s.mode == "realtime":
             self.log.info("warmed_up", seconds=round(self.warm_up(), 3))
-        self.heartbeat(time.monotonic(), HB_INIT, force=True)
+        self._sync_start(stop)
+        self.heartbeat(time.monotonic(), HB_INIT, force=True)  # its Session: this trip
         try:
             if s.mode == "lockstep":
                 self._run_lockstep(stop)
@@ -710,10 +726,10 @@ class EcuProcess:
         newest freshness value) against this ECU's wall clock. A command computed from them
         would answer a sample the plant no longer applies commands for. Unauthenticated sets
         carry no send time: only their arrival is judged (``fresh_s``)."""
-        if sset.fv is None:
+        if sset.sent_us is None:
             return False
-        now_us = time.time_ns() // 1000 if now_us is None else now_us
-        age_s = (now_us - sset.fv) * 1e-6
+        now_us = monotonic_us() if now_us is None else now_us
+        age_s = (now_us - sset.sent_us) * 1e-6
         if age_s <= self.settings.sample_deadline_periods * DT:
             return False
         self.late_sets += 1

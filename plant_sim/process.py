@@ -101,7 +101,7 @@ from plant_sim.frames import (
     plant_timing_frame,
     sample_frames,
 )
-from turbojet_shared.bus import Sender
+from turbojet_shared.bus import Sender, monotonic_us, synchronise_at_start
 from turbojet_shared.keys import new_session_id, session_tag
 from turbojet_shared.realtime import (
     DT,
@@ -115,13 +115,14 @@ from turbojet_shared.scenario import FaultSchedule, Scenario
 from turbojet_shared.timing import UsHistogram
 from turbojet_shared.wire.codec import (
     ECU_STREAMS,
+    SYNC_MESSAGES,
     Frame,
     Parser,
     Rejection,
     frame_counts,
-    live_floor_us,
     load_database,
 )
+from turbojet_shared.wire.fvm import ReceiverFvm
 from turbojet_shared.wire.ids import SecurityMonitor, report_security_event
 from turbojet_shared.wire.secoc import KeyRing
 
@@ -153,7 +154,8 @@ def receive_ids(drill_receiver: bool = True) -> list[int]:
     """What the plant listens to (bus filters); without the drill receiver (``--no-drill-
     receiver``) not ``TESTER_DRILL``."""
     db = load_database()
-    return [db.get_message_by_name(n).frame_id for n in _receives(drill_receiver)]
+    return [db.get_message_by_name(n).frame_id
+            for n in (*_receives(drill_receiver), *sorted(SYNC_MESSAGES))]
 
 
 class LockstepTimeout(RuntimeError):
@@ -292,10 +294,15 @@ class PlantProcess:
         self.parser = Parser(names=_receives(self.drill_receiver),
                              keys=keys if self.authenticated else None,
                              window_us=round(freshness_window_s * 1e6), on_reject=self._on_reject,
-                             sender_clock=True, floor_us=live_floor_us(),
+                             fvm=ReceiverFvm("PLANT", peers=["ECU", *(
+                                 ["TESTER"] if self.drill_receiver and keys is not None
+                                 and keys.has_drill_key else [])],
+                                 window_us=round(freshness_window_s * 1e6))
+                             if self.authenticated else None,
                              streams=ECU_STREAMS)  # two ECUs: two senders
-        self.sender = Sender(bus, on_fix=self._on_fix, keys=keys if self.authenticated else None)
-        self.session = new_session_id()
+        self.session = new_session_id()  # the heartbeat's Session: the FV's trip
+        self.sender = Sender(bus, on_fix=self._on_fix, keys=keys if self.authenticated else None,
+                             trip=self.session)
         self.ecu_session: int | None = None  # the latest heard of the ECU in charge
         self.control = ControlLock(handover_s=handover_s)
         self._control_sent: tuple | None = None
@@ -352,6 +359,10 @@ class PlantProcess:
 
     # -- callbacks -------------------------------------------------------------------------
     def _on_reject(self, rej: Rejection) -> None:
+        if rej.reason == "unsynced" and rej.name != "TESTER_DRILL":  # before a challenge's
+            if self._limited("unsynced:" + rej.name):                 # answer: a start
+                self.log.info("frame_unsynced", message=rej.name)
+            return
         if rej.name == "TESTER_DRILL":  # a forged, replayed or corrupted drill: refused
             self.drill_frames_refused += 1
             if self._limited("drill_refused"):  # (a flood on 0x500 wrote 32 727 lines)
@@ -460,7 +471,8 @@ class PlantProcess:
             self._drill_check.reset()  # any counter accepted on drills (MAC + freshness)
         if (ev := self.quiet.heard(now)) is not None:
             self.log.info(ev[0], **ev[1], k=self.loop.k)
-        frame = self.parser.update(msg, now, time.time_ns() // 1000)
+        frame = self.parser.update(msg, now, monotonic_us())
+        self.sender.service(self.parser)  # challenges it raised, answers to challenges
         if frame is None:
             return None
         if frame.name == "ECU_FUEL_CMD":
@@ -724,7 +736,14 @@ class PlantProcess:
         self.u = float(loop.sample.fuel_applied)  # a resumed plant's valve: where it stands
         return None
 
+    def sync_start(self, stop: StopFlag) -> None:
+        """Challenge the peers, saying Hello, and wait (wire/fvm.py START_WAIT_US, 0.2 s)
+        until they answered and this plant answered their challenge back: before its first
+        frame, so a restarted plant's frames verify at once at a running ECU."""
+        synchronise_at_start(self.parser, self.sender, self.bus, self.receive, stop)
+
     def _run_lockstep(self, stop: StopFlag) -> int:
+        self.sync_start(stop)
         self.heartbeat(time.monotonic(), HB_INIT, force=True)
         if not self._wait_for_ecu(stop):
             return 0 if stop.set else 3
@@ -793,6 +812,7 @@ class PlantProcess:
 
     def _run_realtime(self, stop: StopFlag) -> int:
         loop, bus = self.loop, self.bus
+        self.sync_start(stop)
         self.heartbeat(time.monotonic(), HB_RUNNING, force=True)
         rk = Ratekeeper(DT)
         stale_after = self.stale_periods * DT

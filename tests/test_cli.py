@@ -187,8 +187,8 @@ def test_scenarios_lists_the_built_ins_and_names_are_case_insensitive(capsys):
 
 
 def test_the_command_line_starts_without_scipy_or_matplotlib(tmp_path):
-    """`turbojet --help` and `turbojet drill --cansend` need neither (they cost 1.4 s idle and
-    23 s on a loaded host); a command that computes imports them itself."""
+    """`turbojet --help` and `turbojet drill` need neither (they cost 1.4 s idle and 23 s on a
+    loaded host); a command that computes imports them itself."""
     import os
     import subprocess
     import sys
@@ -196,7 +196,7 @@ def test_the_command_line_starts_without_scipy_or_matplotlib(tmp_path):
     code = ("import sys\n"
             "from turbojet.cli import build_parser, main\n"
             "build_parser().format_help()\n"
-            "assert main(['drill', '--cansend', 'actuator-loss', '0.5']) == 0\n"
+            "assert main(['drill', '--bus', 'virtual', '--timeout', '0.05', 'arm']) == 3\n"
             "print(sorted(m for m in ('scipy', 'matplotlib') if m in sys.modules))\n")
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                           timeout=120, check=False,

@@ -1,5 +1,5 @@
 """Drills over CAN: the drill state machine, `turbojet drill` against a realtime plant on the
-loopback broker (refusals, arm, inject, clear), and the documented cansend lines."""
+loopback broker (refusals, arm, inject, clear), and the drills' payloads."""
 
 from __future__ import annotations
 
@@ -11,13 +11,14 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from fvmutil import sync
 
 from plant_sim.frames import DrillState, Result
 from turbojet.cli import main as cli
-from turbojet.commands.drill import cansend_line, drill_values
+from turbojet.commands.drill import drill_values
 from turbojet_shared.bus import open_bus, start_broker
 from turbojet_shared.scenario import ScenarioError
-from turbojet_shared.wire.codec import Parser
+from turbojet_shared.wire.codec import Packer, Parser
 
 PY = sys.executable
 REPO = Path(__file__).resolve().parents[1]
@@ -87,12 +88,10 @@ def test_drill_magnitudes_are_capped_by_configuration():
             DrillState(**bad)
 
 
-def test_drill_values_and_cansend_lines():
+def test_drill_values():
     # unkeyed: the payload of the classic contract (bytes 0..7) and a zero SecOC trailer
-    assert cansend_line(drill_values("arm", [])) == (
-        "cansend vcan0 500##0FB10000000000000" + "00" * 8)
-    line = cansend_line(drill_values("actuator-loss", ["0.5"]))
-    assert line.startswith("cansend vcan0 500##0") and len(line.split("##")[1]) == 33
+    msg = Packer().pack("TESTER_DRILL", drill_values("arm", []))
+    assert bytes(msg.data).hex().upper() == "FB10000000000000" + "00" * 8
     v = drill_values("sensor-bias", ["rpm", "0.02"])
     assert v == {"Command": 2, "Target": 1, "Kind": 1, "Magnitude": 0.02}
     for cmd, args in (("actuator-loss", ["1.5"]), ("sensor-bias", ["EGT", "0.1"]),
@@ -101,18 +100,22 @@ def test_drill_values_and_cansend_lines():
             drill_values(cmd, args)
 
 
-def test_cansend_lines_parse_back():
-    """The documented lines decode, CRC-checked, to the intended drill (any counter)."""
-    import can
-
+def test_drill_payloads_parse_back():
+    """Each drill's payload decodes, CRC-checked, to the intended drill."""
     for cmd, args in (("arm", []), ("actuator-loss", ["0.5"]), ("sensor-bias", ["RPM", "0.02"]),
                       ("clear", []), ("disarm", [])):
-        line = cansend_line(drill_values(cmd, args))
-        data = bytes.fromhex(line.split("##")[1][1:])
-        frame = Parser(names=["TESTER_DRILL"]).update(
-            can.Message(arbitration_id=0x500, data=data, is_extended_id=False), 0.0)
-        assert frame is not None, line
+        msg = Packer().pack("TESTER_DRILL", drill_values(cmd, args))
+        frame = Parser(names=["TESTER_DRILL"]).update(msg, 0.0)
+        assert frame is not None, cmd
         assert frame.signals["Command"] == drill_values(cmd, args)["Command"]
+
+
+def test_cansend_is_refused_with_the_reason(capsys):
+    """A drill written down beforehand cannot be fresh: its freshness needs the plant's
+    challenge of the tool's trip (issue 23 item 2). One line, exit 2."""
+    assert cli(["drill", "--cansend", "arm"]) == 2
+    err = capsys.readouterr().err
+    assert "challenge" in err and err.count("\n") == 1
 
 
 # --- against a running plant ---------------------------------------------------------------
@@ -207,7 +210,8 @@ def test_drill_without_plant_times_out(capsys):
     try:
         rc = cli(["drill", "--bus", broker.spec, "--timeout", "0.3", "arm"])
         assert rc == 3
-        assert "no PLANT_DRILL_ACK" in capsys.readouterr().err
+        err = capsys.readouterr().err
+        assert "no answer to the drill tool's freshness challenge" in err and "drill key" in err
     finally:
         broker.stop()
 
@@ -281,13 +285,14 @@ def _plant_process(bus, drill_key: bytes | None, **kw):
                         **kw)
 
 
-def _authentic_drills(drill_key: bytes, commands) -> list:
-    from turbojet.commands.drill import drill_packer
-    from turbojet_shared.wire.secoc import KeyRing
+def _authentic_drills(drill_key: bytes, commands) -> tuple[list, object]:
+    """The drill frames a drill tool sends, and the tool (to synchronise a plant with:
+    :func:`fvmutil.sync`)."""
+    from fvmutil import tester
 
-    packer = drill_packer(KeyRing(None, drill_key))
-    return [packer.pack("TESTER_DRILL", {**drill_values(c, list(a)), "Counter": i % 15})
-            for i, (c, a) in enumerate(commands)]
+    tool = tester(drill_key)
+    return [tool.pack("TESTER_DRILL", {**drill_values(c, list(a)), "Counter": i % 15})
+            for i, (c, a) in enumerate(commands)], tool
 
 
 def test_a_plant_without_the_drill_receiver_handles_no_0x500_frame():
@@ -301,7 +306,7 @@ def test_a_plant_without_the_drill_receiver_handles_no_0x500_frame():
     drill_id = 0x500
     assert drill_id in receive_ids() and drill_id not in receive_ids(drill_receiver=False)
     key = bytes(range(1, 17))
-    frames = _authentic_drills(key, [("arm", []), ("actuator-loss", ["0.5"])] * 50)
+    frames, _tool = _authentic_drills(key, [("arm", []), ("actuator-loss", ["0.5"])] * 50)
     assert {m.arbitration_id for m in frames} == {drill_id}
     bus, cleanup = open_bus("virtual")
     listener, cleanup2 = open_bus("virtual")
@@ -339,13 +344,14 @@ def test_every_accepted_drill_is_in_the_audit_trail_with_its_key():
     from turbojet_shared.keys import key_id
 
     key = bytes(range(1, 17))
-    frames = _authentic_drills(key, [("arm", []), ("actuator-loss", ["0.5"]),
-                                     ("sensor-bias", ["T4", "0.02"]), ("clear", []),
-                                     ("disarm", [])])
+    frames, tool = _authentic_drills(key, [("arm", []), ("actuator-loss", ["0.5"]),
+                                           ("sensor-bias", ["T4", "0.02"]), ("clear", []),
+                                           ("disarm", [])])
     bus, cleanup = open_bus("virtual")
     try:
         trail = io.StringIO()
         proc = _plant_process(bus, key, drill_audit=trail, drill_key_id=key_id(key))
+        sync(proc.parser, tool)
         for m in frames:
             proc.receive(m, 0.0)
     finally:
@@ -382,10 +388,11 @@ def test_a_drill_whose_audit_line_cannot_be_written_is_refused_and_undone():
             pass
 
     key = bytes(range(1, 17))
-    frames = _authentic_drills(key, [("arm", []), ("actuator-loss", ["0.5"])])
+    frames, tool = _authentic_drills(key, [("arm", []), ("actuator-loss", ["0.5"])])
     bus, cleanup = open_bus("virtual")
     try:
         proc = _plant_process(bus, key, drill_audit=Full())
+        sync(proc.parser, tool)
         for m in frames:
             proc.receive(m, 0.0)
         d = proc.loop.drills

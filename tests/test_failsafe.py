@@ -326,7 +326,8 @@ def test_bad_input_is_one_line_naming_the_field(case, tmp_path):
 
 def test_tick_window_uses_the_plants_authenticated_clock():
     """A backlog that arrives at once after a delay on the bus is stepped (the plant's
-    freshness values say 150 ms passed); a Tick far ahead of the plant's clock is refused."""
+    send times -- its freshness ticks on this ECU's clock -- say 150 ms passed); a Tick far
+    ahead of the plant's clock is refused."""
     from ecu.frames import SensorSet
     from ecu.process import EcuProcess
     from ecu.settings import load_settings
@@ -334,12 +335,12 @@ def test_tick_window_uses_the_plants_authenticated_clock():
     bus, cleanup = open_bus("virtual")
     try:
         proc = EcuProcess(load_settings(None, bus="virtual", mode="realtime"), bus)
-        fv0 = 1_800_000_000_000_000
-        assert proc.step(SensorSet(100, Y0.copy(), 0.0, 0.0, fv=fv0), 5.0)
+        t0 = 1_800_000_000_000
+        assert proc.step(SensorSet(100, Y0.copy(), 0.0, 0.0, sent_us=t0), 5.0)
         # 15 ticks later by the plant's clock, received at the same instant: accepted
-        assert proc.step(SensorSet(115, Y0.copy(), 0.0, 0.0, fv=fv0 + 150_000), 5.0)
+        assert proc.step(SensorSet(115, Y0.copy(), 0.0, 0.0, sent_us=t0 + 150_000), 5.0)
         # 500 ticks ahead while the plant's clock moved 10 ms: refused
-        assert not proc.step(SensorSet(615, Y0.copy(), 0.0, 0.0, fv=fv0 + 160_000), 5.0)
+        assert not proc.step(SensorSet(615, Y0.copy(), 0.0, 0.0, sent_us=t0 + 160_000), 5.0)
         assert proc.last_k == 115 and proc.stale_sets == 1
     finally:
         cleanup()

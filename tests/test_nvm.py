@@ -114,16 +114,22 @@ def _process(path, keys=KEY):
     return proc, cleanup
 
 
+_PLANTS: dict[int, object] = {}  # session -> the plant process of that run (its trip)
+
+
 def _heartbeat(proc, session: int) -> None:
-    """An authentic PLANT_HEARTBEAT naming ``session`` (freshness: now)."""
-    import time
+    """An authentic PLANT_HEARTBEAT of the plant run ``session`` (its trip), the ECU
+    synchronised with that run first (its challenge, the plant's answer)."""
+    from fvmutil import sync
 
-    from turbojet_shared.wire.codec import Packer
+    from turbojet_shared.bus import Sender
 
-    now_us = time.time_ns() // 1000
-    packer = Packer(keys=KeyRing(KEY), freshness=lambda: now_us)
-    proc.receive(packer.pack("PLANT_HEARTBEAT", {"State": 1, "UptimeS": 0,
-                                                 "DrillsEnabled": 0, "Session": session}),
+    plant = _PLANTS.setdefault(session, Sender(None, keys=KeyRing(KEY, node="PLANT"),
+                                               trip=session))
+    if plant.fvm.trip not in proc.parser.fvm.trips["PLANT"]:
+        sync(proc.parser, plant)
+    proc.receive(plant.pack("PLANT_HEARTBEAT", {"State": 1, "UptimeS": 0,
+                                                "DrillsEnabled": 0, "Session": session}),
                  0.0)
 
 

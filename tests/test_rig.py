@@ -674,7 +674,13 @@ def test_the_rig_knows_what_its_recorder_missed(lockstep_run, tmp_path, monkeypa
     keys = KeyRing(bytes(range(16)), bytes(range(16, 32)))
     watch = _Watch(keys)
     good, forged = Sender(None, keys=keys), Sender(None, keys=KeyRing(bytes(16), bytes(16)))
-    watch.on_message_received(good.pack("ECU_HEARTBEAT", {"State": 1, "Session": 7, "UptimeS": 0}))
+    ecu = Sender(None, keys=keys)
+    watch.on_message_received(ecu.pack("ECU_HEARTBEAT", {"State": 1, "UptimeS": 0,
+                                                         "Session": ecu.fvm.trip}))
+    # the plant's first frame, its heartbeat: the recorder learns its trip from it
+    watch.on_message_received(good.pack("PLANT_HEARTBEAT", {"State": 0, "UptimeS": 0,
+                                                            "DrillsEnabled": 0,
+                                                            "Session": good.fvm.trip}))
     clock[0] += 1.0  # a heartbeat, then the plant starting: no sample lost, no gap
     for k in range(30):
         clock[0] += 0.01 if k != 20 else 2.5  # the bus silent for 2.5 s after sample 19

@@ -9,6 +9,7 @@ import json
 import can
 import pytest
 import structlog
+from fvmutil import answered_at_once, sync
 
 from turbojet_shared.bus import open_bus
 from turbojet_shared.wire.codec import Packer, Parser
@@ -65,14 +66,26 @@ def _flood(receive, frames, now0: float = 100.0) -> None:
         receive(msg, now0 + i / RATE)
 
 
-def _events_on(bus, name: str) -> list[dict]:
-    parser = Parser(names=[name], keys=KeyRing(BUS_KEY))
+def _events_on(bus, name: str, sender) -> list[dict]:
+    """The event frames ``sender`` (its Sender) sent on ``bus``: read under its trip."""
+    from turbojet_shared.wire.fvm import ReceiverFvm
+
+    fvm = ReceiverFvm(log=True)  # (no time window: a test's clock is its own)
+    fvm.assume(name.split("_")[0], sender.fvm.trip)
+    parser = Parser(names=[name], keys=KeyRing(BUS_KEY), fvm=fvm, window_us=None)
     out = []
     while (msg := bus.recv(0)) is not None:
         f = parser.update(msg, 0.0)
-        if f is not None:
+        if f is not None and f.name == name:
             out.append(f.signals)
     return out
+
+
+def _genuine(node: str, now_us: int):
+    """A genuine sender of ``node``, its clock at ``now_us``."""
+    from turbojet_shared.bus import Sender
+
+    return Sender(None, keys=KeyRing(BUS_KEY, node=node), clock_us=lambda: now_us)
 
 
 def _log_bytes(logs: list[dict]) -> int:
@@ -87,11 +100,14 @@ def test_the_ecu_under_a_mac_flood_sends_one_event_per_window_and_logs_bounded()
     listener, cleanup2 = open_bus("virtual")
     try:
         ecu = EcuProcess(load_settings(None), bus, keys=KeyRing(BUS_KEY))
+        plant = _genuine("PLANT", 0)
+        sync(ecu.parser, plant, now_us=round(99.9e6))  # the plant is known
+        answered_at_once(ecu, plant)  # and answers every challenge the forgeries raise
         frames = _forged("PLANT_SENS_RPM", {"Tick": 1, "Rpm": 25000.0, "FuelCmdStale": 0,
                                             "DrillActive": 0, "FailSafe": 0}, 10 * RATE)
         with structlog.testing.capture_logs() as logs:
             _flood(lambda m, t: ecu.receive(m, t, round(t * 1e6)), frames)
-        events = _events_on(listener, "ECU_SECURITY_EVENT")
+        events = _events_on(listener, "ECU_SECURITY_EVENT", ecu.sender)
     finally:
         cleanup2()
         cleanup()
@@ -125,6 +141,9 @@ def test_a_flood_on_other_ids_cannot_hide_the_one_under_attack():
     listener, cleanup2 = open_bus("virtual")
     try:
         ecu = EcuProcess(load_settings(None), bus, keys=KeyRing(BUS_KEY))
+        plant = _genuine("PLANT", 0)
+        sync(ecu.parser, plant, now_us=round(99.9e6))
+        answered_at_once(ecu, plant)
         for w in range(5):  # each window: 10 forged frames on each decoy first, then the flood
             t0 = 100.0 + w
             for frames in decoys.values():
@@ -133,7 +152,7 @@ def test_a_flood_on_other_ids_cannot_hide_the_one_under_attack():
             for i, m in enumerate(target[w * RATE:(w + 1) * RATE]):
                 t = t0 + 0.001 + i / RATE * 0.99
                 ecu.receive(m, t, round(t * 1e6))
-        events = _events_on(listener, "ECU_SECURITY_EVENT")
+        events = _events_on(listener, "ECU_SECURITY_EVENT", ecu.sender)
     finally:
         cleanup2()
         cleanup()
@@ -180,11 +199,14 @@ def test_the_plant_under_a_forged_command_flood_does_the_same():
         sc = load_scenario("nominal")
         proc = PlantProcess(PlantLoop(sc, sc.seed), bus=bus, mode="realtime",
                             keys=KeyRing(BUS_KEY))
+        ecu = _genuine("ECU", 0)
+        sync(proc.parser, ecu)  # (the plant reads its own monotonic clock)
+        answered_at_once(proc, ecu)
         frames = _forged("ECU_FUEL_CMD", {"Tick": 1, "FuelCmd": 80.0, "CmdValid": 1,
                                           "FailSafe": 0, "SessionTag": 7}, 5 * RATE)
         with structlog.testing.capture_logs() as logs:
             _flood(proc.receive, frames)
-        events = _events_on(listener, "PLANT_SECURITY_EVENT")
+        events = _events_on(listener, "PLANT_SECURITY_EVENT", proc.sender)
     finally:
         cleanup2()
         cleanup()
@@ -201,10 +223,15 @@ def test_metrics_carry_the_reported_events_and_the_logs_own(tmp_path):
     from turbojet.logdecode import decode_bus_log
     from turbojet_shared.wire.ids import event_signals
 
-    t0 = time.time()  # the log's time base: the freshness values are judged against it
-    good = Packer(keys=KeyRing(BUS_KEY), freshness=lambda: round(t0 * 1e6))
+    t0 = time.time()  # the log's time base (a log's reader judges the trips' chains)
+    plant, ecu = _genuine("PLANT", 0), _genuine("ECU", 0)
     ev = SecurityMonitor(threshold=1).record("ECU_FUEL_CMD", "mac", 0.0)
-    lines = [(t0, good.pack("PLANT_SECURITY_EVENT", event_signals(ev)))]
+    # a run's log: each process's first heartbeat (its trip), then the traffic
+    lines = [(t0, plant.pack("PLANT_HEARTBEAT", {"State": 0, "UptimeS": 0, "DrillsEnabled": 0,
+                                                  "Session": plant.fvm.trip})),
+             (t0, ecu.pack("ECU_HEARTBEAT", {"State": 0, "UptimeS": 0,
+                                             "Session": ecu.fvm.trip})),
+             (t0, plant.pack("PLANT_SECURITY_EVENT", event_signals(ev)))]
     lines += [(t0 + i / RATE, m) for i, m in enumerate(_forged(
         "ECU_FUEL_CMD", {"Tick": 1, "FuelCmd": 80.0, "CmdValid": 1, "FailSafe": 0,
                          "SessionTag": 7}, 2 * RATE))]

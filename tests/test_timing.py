@@ -307,10 +307,10 @@ def test_ecu_steps_only_on_current_samples(monkeypatch):
     try:
         proc = EcuProcess(load_settings(None, bus="virtual", mode="realtime"), bus)
         y0 = np.array(proc.core.model.y0, dtype=float)
-        now_us = 1_800_000_000_000_000
-        monkeypatch.setattr(ecu.process.time, "time_ns", lambda: now_us * 1000)
-        old = SensorSet(10, y0.copy(), 0.0, 0.0, fv=now_us - 31_000)  # 3.1 periods ago
-        current = SensorSet(11, y0.copy(), 0.0, 0.0, fv=now_us - 29_000)
+        now_us = 1_800_000_000_000
+        monkeypatch.setattr(ecu.process, "monotonic_us", lambda: now_us)
+        old = SensorSet(10, y0.copy(), 0.0, 0.0, sent_us=now_us - 31_000)  # 3.1 periods ago
+        current = SensorSet(11, y0.copy(), 0.0, 0.0, sent_us=now_us - 29_000)
         proc._ready = [old, current]
         assert proc._step_ready(0.0, fresh_s=0.1)
         assert proc.steps == 1 and proc.last_tick == 11 and proc.late_sets == 1

@@ -43,9 +43,19 @@ EXPECTED_IDS = {
     "PLANT_CONTROL": 0x702,
     "ECU_SECURITY_EVENT": 0x7F0,
     "PLANT_SECURITY_EVENT": 0x7F1,
+    "ECU_SYNC_REQ": 0x7E0,
+    "PLANT_SYNC_REQ": 0x7E1,
+    "TESTER_SYNC_REQ": 0x7E2,
+    "PLANT_DRILL_REQ": 0x7E3,
+    "ECU_SYNC_RESP": 0x7E8,
+    "PLANT_SYNC_RESP": 0x7E9,
+    "TESTER_SYNC_RESP": 0x7EA,
+    "PLANT_DRILL_SYNC": 0x7EB,
 }
+SYNC = {"ECU_SYNC_REQ", "PLANT_SYNC_REQ", "TESTER_SYNC_REQ", "PLANT_DRILL_REQ", "ECU_SYNC_RESP",
+        "PLANT_SYNC_RESP", "TESTER_SYNC_RESP", "PLANT_DRILL_SYNC"}
 EVENT_MESSAGES = {"TESTER_DRILL", "PLANT_DRILL_ACK", "PLANT_CONTROL", "ECU_SECURITY_EVENT",
-                  "PLANT_SECURITY_EVENT"}
+                  "PLANT_SECURITY_EVENT", *SYNC}
 HEARTBEATS = {"ECU_HEARTBEAT", "PLANT_HEARTBEAT"}
 UNBOUNDED_FLOAT_TEST = (-1.0e30, 1.0e30, 1.2345)
 
@@ -316,6 +326,7 @@ def test_long_sequence_accepted_and_counter_wraps():
         "dlc_errors": 0,
         "crc_errors": 0,
         "mac_errors": 0,
+        "unsynced": 0,
         "freshness_errors": 0,
         "late_errors": 0,
         "counter_errors": 0,
@@ -372,6 +383,7 @@ def test_repeated_skipped_corrupt_and_short_frames_are_dropped_and_counted():
         "dlc_errors": 1,
         "crc_errors": 1,
         "mac_errors": 0,
+        "unsynced": 0,
         "freshness_errors": 0,
         "late_errors": 0,
         "counter_errors": 2,

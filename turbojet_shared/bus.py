@@ -53,8 +53,9 @@ from typing import IO, Any
 
 import can
 
-from turbojet_shared.wire.codec import SECOC_SIGNALS, Packer, load_database
-from turbojet_shared.wire.secoc import FreshnessCounter, KeyRing
+from turbojet_shared.wire.codec import SECOC_SIGNALS, Packer, Parser, load_database
+from turbojet_shared.wire.fvm import REQUESTS, RESPONSES, SenderFvm
+from turbojet_shared.wire.secoc import KeyRing
 
 __all__ = [
     "EXIT_BUS_LOST",
@@ -66,11 +67,13 @@ __all__ = [
     "Sender",
     "bus_context",
     "free_port",
+    "monotonic_us",
     "open_bus",
     "parse_bus_spec",
     "resolve_spec",
     "run_on_bus",
     "start_broker",
+    "synchronise_at_start",
     "vcan_up",
 ]
 
@@ -441,6 +444,17 @@ class _Limit:
     is_int: bool
 
 
+ANSWER_RATE = 20.0
+"""Synchronisation answers a sender sends at most per second (:meth:`Sender.service`)."""
+ANSWER_BURST = 8
+
+
+def monotonic_us() -> int:
+    """The monotonic clock in microseconds: what freshness values count (a wall-clock step
+    moves nothing)."""
+    return time.monotonic_ns() // 1000
+
+
 class Sender:
     """Packs and sends contract frames; every value made finite and in range first.
 
@@ -451,6 +465,12 @@ class Sender:
     on_fix:
         Called as ``on_fix(message, signal, original_value)`` whenever a value had to be
         replaced (non-finite) or clipped (outside the DBC range), e.g. to log it.
+    keys:
+        The node's keys (they seal its answers too, :meth:`service`).
+    trip:
+        This process's trip (:class:`~turbojet_shared.wire.fvm.SenderFvm`; default random).
+    clock_us:
+        The monotonic clock the freshness values count (default :func:`monotonic_us`).
     """
 
     def __init__(
@@ -459,9 +479,16 @@ class Sender:
         packer: Packer | None = None,
         on_fix: Callable[[str, str, float], None] | None = None,
         keys: KeyRing | None = None,
+        trip: int | None = None,
+        clock_us: Callable[[], int] | None = None,
     ) -> None:
         self.bus = bus
-        self.freshness = FreshnessCounter()
+        self.clock_us = monotonic_us if clock_us is None else clock_us
+        self.fvm = SenderFvm(trip, start_us=self.clock_us())
+        self.keys = keys
+        self.answers = 0
+        self.answers_refused = 0  # challenges not answered: over ANSWER_RATE
+        self._tokens: dict[str, tuple[float, int]] = {}  # per challenger node: (tokens, at)
         if packer is None:
             packer = Packer(keys=keys, freshness=self._next_fv)
         self.packer = packer
@@ -490,8 +517,51 @@ class Sender:
             self._limits[m.name] = lim
 
     def _next_fv(self) -> int:
-        """Freshness value of the next frame: wall-clock microseconds, strictly increasing."""
-        return self.freshness.next(time.time_ns() // 1000)
+        """Freshness value of the next frame: this trip and its monotonic tick."""
+        return self.fvm.next(self.clock_us())
+
+    def service(self, parser: Parser) -> None:
+        """Send what the parser's freshness manager asks for: first the answers to the
+        challenges to this node (at most :data:`ANSWER_RATE` a second per challenging node,
+        bursts of :data:`ANSWER_BURST`: a key holder gone wrong costs a bounded answer rate,
+        and cannot spend another node's; forged and replayed challenges the parser refuses),
+        then its own challenges, each sealed over this trip's next FV (named in its Trip and
+        TickHi) and reported back to the parser (:meth:`ReceiverFvm.sent`)."""
+        fvm = parser.fvm
+        if fvm is None or self.bus is None or (not fvm.asked and not fvm.outbox):
+            return
+        now = self.clock_us()
+        node = fvm.node
+        while fvm.asked:  # answers first: a peer then knows this trip before its challenge
+            challenge, challenger = fvm.asked.popleft()
+            name = RESPONSES.get((node, challenger))
+            if name is None or self.keys is None or not self.keys.can_sign(
+                    self.packer.db.get_message_by_name(name).frame_id):
+                continue
+            tokens, t_last = self._tokens.get(challenger, (float(ANSWER_BURST), now))
+            tokens = min(float(ANSWER_BURST), tokens + (now - t_last) * 1e-6 * ANSWER_RATE)
+            if tokens < 1.0:
+                self._tokens[challenger] = (tokens, now)
+                self.answers_refused += 1
+                continue
+            self._tokens[challenger] = (tokens - 1.0, now)
+            values, fv, extra = self.fvm.answer(challenge, now)
+            self._put(name, self.packer.pack(name, values, freshness=fv, extra=extra))
+            self.answers += 1
+        while fvm.outbox:
+            target, values = fvm.outbox.popleft()
+            name = REQUESTS[(node, target)]
+            fv = self.fvm.next(now)
+            self._put(name, self.packer.pack(name, {**values, **self.fvm.self_described(fv)},
+                                             freshness=fv))
+            fvm.sent(target, fv, now)
+
+    def _put(self, name: str, msg: can.Message) -> None:
+        try:
+            self.bus.send(msg)
+        except (can.CanError, OSError) as exc:
+            raise BusLost(f"sending {name} failed: {exc}") from exc
+        self.sent += 1
 
     def safe(self, name: str, values: Mapping[str, float | int | bool]) -> dict[str, float | int]:
         """``values`` made finite and clipped to the DBC range (integers stay integers)."""
@@ -528,6 +598,28 @@ class Sender:
             raise BusLost(f"sending {name} failed: {exc}") from exc
         self.sent += 1
         return msg
+
+
+def synchronise_at_start(parser: Parser, sender: Sender, bus: can.BusABC,
+                         receive: Callable[[can.Message, float], object], stop) -> None:
+    """A process's start (wire/fvm.py): challenge its peers, saying Hello, and wait -- taking
+    every frame through ``receive(msg, now)`` -- until a peer answered and it answered a
+    challenge back, or START_WAIT_US (0.2 s), repeating the Hello every 100 ms; before its
+    first frame, so a restarted process's frames verify at once at a running peer. ``stop``:
+    anything with a ``set`` attribute (a StopFlag)."""
+    fvm = parser.fvm
+    if fvm is None:
+        return
+    t0 = monotonic_us()
+    fvm.start(t0)
+    sender.service(parser)
+    while not stop.set and not fvm.wait_over(sender.answers, t0, monotonic_us()):
+        for peer in fvm.peers:  # (a lost Hello: again)
+            if not fvm.knows(peer) and fvm.challenge(peer, monotonic_us(), hello=True):
+                sender.service(parser)
+        msg = bus.recv(timeout=0.01)
+        if msg is not None:
+            receive(msg, time.monotonic())
 
 
 class CandumpLogWriter(can.Listener):

@@ -5,9 +5,12 @@
     turbojet drill --bus socketcan:vcan0 sensor-bias RPM 0.02
     turbojet drill --bus socketcan:vcan0 clear
     turbojet drill --bus socketcan:vcan0 disarm
-    turbojet drill --cansend actuator-loss 0.5      # print the equivalent cansend line only
 
-Waits up to ``--timeout`` (1 s) for PLANT_DRILL_ACK. Exit code 0 when ACCEPTED, 1 when
+First the freshness synchronisation with the plant (:mod:`turbojet_shared.wire.fvm`): the tool
+challenges the plant (TESTER_SYNC_REQ, in the drill domain, saying Hello), the plant answers
+(PLANT_DRILL_SYNC) and challenges the tool back (PLANT_SYNC_REQ), the tool answers
+(TESTER_SYNC_RESP); then the drill. Waits up to ``--timeout`` (1 s) for all of it and the
+PLANT_DRILL_ACK. Exit code 0 when ACCEPTED, 1 when
 refused (REFUSED_DRILLS_DISABLED, REFUSED_NOT_ARMED, REFUSED_INVALID), 3 when no answer came
 (also what a plant answers to a drill that is not authentic: nothing).
 ``--bus remote`` joins the shared broker (``ws://127.0.0.1:54701``) where processes started
@@ -16,9 +19,9 @@ the plant is on: ``remote:ws://...``, as ``turbojet run`` prints).
 
 Drill frames and their ACKs are authenticated with the *drill key*: ``--drill-key-file``, else
 ``--key-dir DIR/drill.key`` (what ``turbojet run`` writes), else ``$TURBOJET_DRILL_KEY_FILE``,
-else the per-user development drill key (the one a hand-started plant uses too). A
-``--cansend`` line carries a freshness value of *now*: it is accepted within 2 s only, and
-once (a replay is refused).
+else the per-user development drill key (the one a hand-started plant uses too).
+``--cansend`` is refused: no frame written down beforehand is a drill any more (its freshness
+needs the plant's challenge of this tool's trip).
 """
 
 from __future__ import annotations
@@ -26,20 +29,28 @@ from __future__ import annotations
 import argparse
 import sys
 import time
-import time as _time
 from pathlib import Path
 
 from plant_sim.frames import DRILL_TARGETS, KIND_BIAS, KIND_LOSS, Command, Result
 from turbojet.commands.guard import guarded
-from turbojet_shared.bus import SPEC_HELP, BusSpecError, environ_bus_default, open_bus, resolve_spec
+from turbojet_shared.bus import (
+    SPEC_HELP,
+    BusSpecError,
+    Sender,
+    environ_bus_default,
+    monotonic_us,
+    open_bus,
+    resolve_spec,
+)
 from turbojet_shared.cliargs import positive_float_arg
 from turbojet_shared.keys import KeyFileError, find_key
 from turbojet_shared.model import SENSORS
 from turbojet_shared.scenario import ScenarioError
-from turbojet_shared.wire.codec import Packer, Parser, live_floor_us, load_database
-from turbojet_shared.wire.secoc import FreshnessCounter, KeyRing
+from turbojet_shared.wire.codec import SYNC_MESSAGES, Parser, load_database
+from turbojet_shared.wire.fvm import ReceiverFvm
+from turbojet_shared.wire.secoc import KeyRing
 
-__all__ = ["add_parser", "cansend_line", "drill_values", "run"]
+__all__ = ["add_parser", "drill_values", "run"]
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -54,8 +65,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--key-dir", type=Path, default=None, metavar="DIR",
                    help="a `turbojet run --drills` output folder: use its drill.key")
     p.add_argument("--cansend", action="store_true",
-                   help="only print the equivalent `cansend` line (nothing is sent)")
-    p.add_argument("--channel", default="vcan0", help="interface name for --cansend")
+                   help="refused: a drill needs the plant's freshness challenge (docs/can.md)")
+    p.add_argument("--channel", default="vcan0", help=argparse.SUPPRESS)
     p.add_argument("command", choices=("arm", "actuator-loss", "sensor-bias", "clear", "disarm"))
     p.add_argument("args", nargs="*", help="actuator-loss BETA | sensor-bias SENSOR FRACTION")
     p.set_defaults(func=run)
@@ -108,59 +119,82 @@ def drill_keys(args: argparse.Namespace) -> KeyRing:
         raise ScenarioError(str(exc)) from None
 
 
-def drill_packer(keys: KeyRing | None) -> Packer:
-    fv = FreshnessCounter()
-    return Packer(keys=keys, freshness=lambda: fv.next(_time.time_ns() // 1000))
-
-
-def cansend_line(values: dict[str, float | int], channel: str = "vcan0", counter: int = 0,
-                 keys: KeyRing | None = None) -> str:
-    """``cansend CHANNEL 500##0<bytes>`` for a TESTER_DRILL (CAN FD; CRC computed, Counter as
-    given; with ``keys``, the SecOC trailer for a freshness value of now)."""
-    msg = drill_packer(keys).pack("TESTER_DRILL", {**values, "Counter": counter})
-    return f"cansend {channel} {msg.arbitration_id:03X}##0{bytes(msg.data).hex().upper()}"
-
-
 def run(args: argparse.Namespace) -> int:
     from turbojet_shared.environ import environment_error
 
     if (env_error := environment_error()) is not None:
         raise ScenarioError(env_error)
+    if args.cansend:
+        raise ScenarioError("--cansend: no frame written down beforehand is a drill any more -- "
+                            "its freshness needs the plant's challenge of this tool's trip "
+                            "(docs/can.md, freshness synchronisation); send it with "
+                            "`turbojet drill --bus ...`")
     values = drill_values(args.command, args.args)
     keys = drill_keys(args)
-    if args.cansend:
-        print(cansend_line(values, args.channel, keys=keys))
-        return 0
     try:
         spec = resolve_spec(args.bus)
     except BusSpecError as exc:
         raise ScenarioError(str(exc)) from None
-    ack_id = load_database().get_message_by_name("PLANT_DRILL_ACK").frame_id
+    db = load_database()
+    ids = [db.get_message_by_name(n).frame_id for n in ("PLANT_DRILL_ACK", *sorted(SYNC_MESSAGES))]
     try:  # --bus remote joins the shared broker, never starts an empty one
-        bus, cleanup = open_bus(str(spec), receive=[ack_id], start_broker_if_missing=False)
+        bus, cleanup = open_bus(str(spec), receive=ids, start_broker_if_missing=False)
     except BusSpecError as exc:
         raise ScenarioError(str(exc)) from None
     try:
-        parser = Parser(names=["PLANT_DRILL_ACK"], keys=keys, sender_clock=True,
-                        floor_us=live_floor_us())
-        bus.send(drill_packer(keys).pack("TESTER_DRILL", values))
-        deadline = time.monotonic() + args.timeout
-        while (left := deadline - time.monotonic()) > 0:
-            msg = bus.recv(timeout=left)
-            if msg is None:
-                continue
-            frame = parser.update(msg, time.monotonic(), time.time_ns() // 1000)
-            if frame is None or int(frame.signals["EchoCommand"]) != values["Command"]:
-                continue
-            result = Result(int(frame.signals["Result"]))
-            armed = bool(frame.signals["Armed"])
-            print(f"{args.command}: {result.name} (plant {'armed' if armed else 'not armed'})")
-            return 0 if result is Result.ACCEPTED else 1
-        print(f"{args.command}: no PLANT_DRILL_ACK within {args.timeout:g} s "
-              f"(is a plant running on {spec}?)", file=sys.stderr)
-        return 3
+        return _exchange(args, values, keys, bus, spec)
     finally:
         cleanup()
+
+
+#: after the plant's answer, how long the tool waits for the plant's challenge of its own trip
+#: (a plant without drills, or without the drill key, never sends one: the drill goes anyway
+#: and is refused or unanswered, as it would be)
+CHALLENGE_WAIT_S = 0.3
+
+
+def _exchange(args, values, keys: KeyRing, bus, spec) -> int:
+    fvm = ReceiverFvm("TESTER", peers=["PLANT"])
+    parser = Parser(names=["PLANT_DRILL_ACK"], keys=keys, fvm=fvm)
+    sender = Sender(bus, keys=keys)
+    fvm.start(monotonic_us())
+    sender.service(parser)
+    deadline = time.monotonic() + args.timeout
+    synced_at: float | None = None
+    sent = False
+    answers_at_send = 0
+    resent = False
+    while (left := deadline - time.monotonic()) > 0:
+        if not sent and synced_at is not None and (
+                sender.answers > 0 or time.monotonic() - synced_at > CHALLENGE_WAIT_S):
+            sender.send("TESTER_DRILL", values)
+            sent, answers_at_send = True, sender.answers
+        if synced_at is None and fvm.challenge("PLANT", monotonic_us(), hello=True):
+            sender.service(parser)  # (again every 100 ms until the plant answers)
+        msg = bus.recv(timeout=min(left, 0.02))
+        if msg is None:
+            continue
+        frame = parser.update(msg, time.monotonic(), monotonic_us())
+        sender.service(parser)
+        if sent and not resent and sender.answers > answers_at_send:
+            # the plant challenged this tool after its drill: the drill came under a trip the
+            # plant did not know, and was dropped unanswered -- once more, now it knows it
+            sender.send("TESTER_DRILL", values)
+            resent = True
+        if synced_at is None and fvm.knows("PLANT"):
+            synced_at = time.monotonic()
+        if (not sent or frame is None or frame.name != "PLANT_DRILL_ACK"
+                or int(frame.signals["EchoCommand"]) != values["Command"]):
+            continue
+        result = Result(int(frame.signals["Result"]))
+        armed = bool(frame.signals["Armed"])
+        print(f"{args.command}: {result.name} (plant {'armed' if armed else 'not armed'})")
+        return 0 if result is Result.ACCEPTED else 1
+    what = ("no answer to the drill tool's freshness challenge" if synced_at is None else
+            "no PLANT_DRILL_ACK")
+    print(f"{args.command}: {what} within {args.timeout:g} s (is a plant with the same drill "
+          f"key running on {spec}?)", file=sys.stderr)
+    return 3
 
 
 run = guarded(run)

@@ -57,18 +57,20 @@ def run(args: argparse.Namespace) -> int:
     import can
 
     from turbojet.monitor import MonitorState, render, render_text
+    from turbojet_shared.bus import monotonic_us
     from turbojet_shared.scenario import ScenarioError
-    from turbojet_shared.wire.codec import ECU_STREAMS, Parser, frame_counts, live_floor_us
+    from turbojet_shared.wire.codec import ECU_STREAMS, Parser, frame_counts
+    from turbojet_shared.wire.secoc import WINDOW_US
 
     if not args.rate > 0:
         raise ScenarioError(f"--rate must be > 0, got {args.rate}")
     if args.replay is not None and not args.replay.is_file():
         raise ScenarioError(f"bus log {args.replay} does not exist")
     # a log's times are not the senders' clocks (a lockstep log is on simulation time): its
-    # frames are judged by their freshness chain, not a time window
+    # frames are judged by their trips' chains, not a time window. Live, a passive reader: it
+    # learns the trips from the heartbeats and the exchanges it sees (wire/fvm.py)
     parser = Parser(keys=_keys(args), max_rejections=1000, streams=ECU_STREAMS,
-                    **({"window_us": None} if args.replay is not None else
-                       {"sender_clock": True, "floor_us": live_floor_us()}))
+                    window_us=None if args.replay is not None else WINDOW_US)
     state = MonitorState()
     source = f"replay {args.replay}" if args.replay is not None else f"bus {args.bus}"
 
@@ -105,7 +107,7 @@ def run(args: argparse.Namespace) -> int:
             while (left := end - time.monotonic()) > 0:
                 msg = bus.recv(timeout=min(left, 0.1))
                 if msg is not None:
-                    feed(msg, time.time(), time.time_ns() // 1000)
+                    feed(msg, time.time(), monotonic_us())
             print(render_text(state, counts(), source, args.width))
             return 0
 
@@ -113,7 +115,7 @@ def run(args: argparse.Namespace) -> int:
             while (left := until - time.monotonic()) > 0:
                 msg = bus.recv(timeout=left)
                 if msg is not None:
-                    feed(msg, time.time(), time.time_ns() // 1000)
+                    feed(msg, time.time(), monotonic_us())
             return True
 
         return _live(args, state, counts, source, render, pump)

@@ -62,6 +62,7 @@ from turbojet_shared.bus import (
     die_with_parent,
     environ_bus_default,
     fifo_priority,
+    monotonic_us,
     open_bus,
     resolve_spec,
     start_broker,
@@ -75,7 +76,7 @@ from turbojet_shared.cliargs import (
 from turbojet_shared.keys import KeyFileError, key_id, read_key_file, write_key_file
 from turbojet_shared.realtime import DT, TickUnwrapper
 from turbojet_shared.scenario import ScenarioError, load_scenario
-from turbojet_shared.wire.codec import ECU_STREAMS, Parser, live_floor_us, load_database
+from turbojet_shared.wire.codec import ECU_STREAMS, SYNC_MESSAGES, Parser, load_database
 from turbojet_shared.wire.secoc import KeyRing
 
 __all__ = ["add_parser", "run"]
@@ -165,11 +166,12 @@ class _Watch(can.Listener):
         self.bus_error: str | None = None
         self._parser = Parser(names=["ECU_HEARTBEAT", "PLANT_HEARTBEAT", "PLANT_TRUTH_RPM",
                                      "PLANT_APPLIED"],
-                              keys=keys, max_rejections=0, sender_clock=True,
-                              floor_us=live_floor_us(),
+                              keys=keys, max_rejections=0,  # passive: learns the trips
                               streams=ECU_STREAMS)  # a second ECU: apart
         self._truth_id = load_database().get_message_by_name("PLANT_TRUTH_RPM").frame_id
         self._applied_id = load_database().get_message_by_name("PLANT_APPLIED").frame_id
+        self._sync_ids = frozenset(load_database().get_message_by_name(n).frame_id
+                                   for n in SYNC_MESSAGES)
         #: the sample the bus is at: the Tick of the latest authentic PLANT_APPLIED (the first
         #: frame of each sample), for :meth:`sim_clock`
         self.sample_k: int | None = None
@@ -200,15 +202,17 @@ class _Watch(can.Listener):
         aid = msg.arbitration_id
         if aid == ECU_STATUS_ID:
             self.status_frames += 1
+        elif aid in self._sync_ids:  # the trips, from the exchanges (and the heartbeats)
+            self._parser.update(msg, now, monotonic_us())
         elif aid == self._applied_id:
-            f = self._parser.update(msg, now, time.time_ns() // 1000)
+            f = self._parser.update(msg, now, monotonic_us())
             if f is not None:
                 k = self._sample_unwrap(int(f.signals["Tick"]))
                 if self._t0 is None:
                     self._t0 = time.time() - k * DT
                 self.sample_k = k if self.sample_k is None else max(self.sample_k, k)
         elif aid == self._truth_id:
-            f = self._parser.update(msg, now, time.time_ns() // 1000)
+            f = self._parser.update(msg, now, monotonic_us())
             if f is not None:
                 self.truth_frames += 1
                 self.truth_by_plant[-1] += 1
@@ -218,7 +222,7 @@ class _Watch(can.Listener):
                     self.gaps.append((self.last_truth, now - self.last_truth))
                 self.last_truth = now
         elif aid in self.state:
-            f = self._parser.update(msg, self.last_rx, time.time_ns() // 1000)
+            f = self._parser.update(msg, self.last_rx, monotonic_us())
             if f is not None:
                 if aid == ECU_HB:  # the rig's own ECU is the first one heard; another
                     session = int(f.signals["Session"])  # (started by hand) is not it

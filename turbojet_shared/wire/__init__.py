@@ -2,6 +2,8 @@
 
 * :mod:`turbojet_shared.wire.e2e` -- CRC-8 SAE J1850 and the 0..14 alive counter (pure functions).
 * :mod:`turbojet_shared.wire.codec` -- :class:`Packer` / :class:`Parser` over ``dbc/turbojet.dbc``.
+* :mod:`turbojet_shared.wire.secoc` / :mod:`turbojet_shared.wire.fvm` -- the SecOC-style trailer
+  and the freshness manager (trips, monotonic ticks, challenge-response synchronisation).
 * :mod:`turbojet_shared.wire.quantize` -- the numbers the wire carries, without building frames
   (its scalar ``quantize`` function is not re-exported here: the name is the submodule's).
 """

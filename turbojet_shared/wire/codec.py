@@ -21,7 +21,6 @@ from __future__ import annotations
 import functools
 import importlib.resources
 import math
-import time
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator, Mapping
 from dataclasses import dataclass, field
@@ -42,41 +41,33 @@ from turbojet_shared.wire.e2e import (
     crc8_update,
     data_id_bytes,
 )
+from turbojet_shared.wire.fvm import (
+    HEARTBEATS,
+    REQUESTS,
+    RESPONSES,
+    ReceiverFvm,
+    self_described,
+    split,
+)
 from turbojet_shared.wire.secoc import (
     FRAME_LEN,
-    FV_BITS,
     PAYLOAD_LEN,
     WINDOW_US,
     KeyRing,
-    reconstruct,
 )
 
-FV_SPAN = 1 << FV_BITS  # the freshness values one truncated value stands for, apart
-#: a live receiver's floor is its start less this (frames a few ms in flight at its start,
-#: clocks of hosts a little apart); a recording older than that is refused
-START_GRACE_US = 250_000
-
-
-def _verifying_fv(keys: KeyRing, frame_id: int, data: bytes, trunc: int,
-                  refs: Iterable[int]) -> int | None:
-    """The first full freshness value, rebuilt near each reference in turn, under which the
-    frame's MAC verifies (each value tried once); None: none does (forged)."""
-    for fv in dict.fromkeys(reconstruct(trunc, r) for r in refs):
-        if keys.verify(frame_id, data, fv):
-            return fv
-    return None
-
-
-def live_floor_us() -> int:
-    """A live receiver's ``floor_us``: now (the wall clock, us) less :data:`START_GRACE_US`."""
-    return time.time_ns() // 1000 - START_GRACE_US
+SYNC_REQUESTS = frozenset(REQUESTS.values())
+SYNC_RESPONSES = frozenset(RESPONSES.values())
+SYNC_MESSAGES = SYNC_REQUESTS | SYNC_RESPONSES
+"""The freshness synchronisation's messages (:mod:`turbojet_shared.wire.fvm`): every keyed
+parser tracks them."""
 
 __all__ = [
     "DLC",
     "ECU_STREAMS",
     "MAX_STREAMS",
     "SECOC_SIGNALS",
-    "START_GRACE_US",
+    "SYNC_MESSAGES",
     "DbcError",
     "EncodeValueError",
     "Frame",
@@ -87,7 +78,6 @@ __all__ = [
     "dbc_path",
     "decode_log",
     "frame_counts",
-    "live_floor_us",
     "load_database",
 ]
 
@@ -210,7 +200,11 @@ class Frame:
     counter : int
         E2E alive counter of the frame.
     fv : int or None
-        The full SecOC freshness value (None when the parser does not authenticate).
+        The full SecOC freshness value, trip and tick (None when the parser does not
+        authenticate).
+    sent_us : int or None
+        When the sender sent it, on the receiver's clock (the tick less the trip's offset);
+        None without authentication.
     """
 
     name: str
@@ -218,6 +212,7 @@ class Frame:
     t: float
     counter: int
     fv: int | None = None
+    sent_us: int | None = None
 
 
 @dataclass(frozen=True, slots=True)
@@ -261,7 +256,8 @@ class _Spec:
     period_s: float | None
     signal_names: frozenset[str]
     ranges: tuple[tuple[str, float, float], ...]  # (signal, lo, hi) checked on receipt
-    sender: str  # the DBC's sending node: whose freshness chain a frame continues
+    sender: str  # the DBC's sending node: whose trips a frame is verified under
+    sync: str | None = None  # "req" / "resp": a freshness synchronisation frame
 
     @classmethod
     def of(cls, message: Message) -> _Spec:
@@ -294,6 +290,8 @@ class _Spec:
             signal_names=names,
             ranges=tuple(ranges),
             sender=message.senders[0] if message.senders else "",
+            sync=("req" if message.name in SYNC_REQUESTS else
+                  "resp" if message.name in SYNC_RESPONSES else None),
         )
 
 
@@ -387,6 +385,7 @@ class Packer:
         values: Mapping[str, float | int | str],
         timestamp: float | None = None,
         freshness: int | None = None,
+        extra: bytes = b"",
     ) -> can.Message:
         """Encode one frame.
 
@@ -402,6 +401,8 @@ class Packer:
             Stored in the returned message (default 0.0).
         freshness : int, optional
             The full freshness value of this frame (default: the packer's source).
+        extra : bytes
+            Bytes the MAC covers beyond the frame (a synchronisation answer's challenge).
 
         Returns
         -------
@@ -442,7 +443,7 @@ class Packer:
                 if self.freshness is None:
                     raise ValueError("a keyed Packer needs a freshness source")
                 freshness = self.freshness()
-            data_out = self.keys.seal(spec.frame_id, bytes(buf), freshness)
+            data_out = self.keys.seal(spec.frame_id, bytes(buf), freshness, extra)
         else:
             fv = 0 if freshness is None else freshness
             data_out = bytes(buf) + (fv & 0xFFFFFF).to_bytes(3, "little") + bytes(5)
@@ -479,16 +480,20 @@ class MessageState:
         Receive time of `last`.
     received, accepted : int
         Frames seen / accepted.
-    dlc_errors, crc_errors, mac_errors, freshness_errors, late_errors, counter_errors, range_errors : int
-        Frames dropped per reason: ``freshness`` a freshness value already seen (a replay or
-        a duplicate) or ahead of the receiver's clock by more than the window; ``late`` one
-        never seen, in order, but older than the window (a genuine frame held up on the way).
-    last_fv : int
-        Freshness value of the last authentic, fresh frame (0: none yet; with streams the
-        newest over all streams).
-    stream_fv, stream_counters : dict
-        For a message with a stream signal: the last freshness value and the alive-counter
-        check of each stream (each sender), keyed by the signal's raw value.
+    dlc_errors, crc_errors, mac_errors, unsynced, freshness_errors, late_errors, counter_errors, range_errors : int
+        Frames dropped per reason: ``mac`` no known trip of its sender verifies it (forged,
+        altered, sealed with another key; or of a sender that has not answered a challenge
+        for :data:`~turbojet_shared.wire.fvm.UNSYNCED_US`); ``unsynced`` of a sender this
+        receiver has not synchronised with yet (at a start; a passive reader's before it saw
+        the sender's trip); ``freshness`` a freshness value already seen (a replay or a
+        duplicate), sent before the receiver's challenge (a recording), or ahead of the
+        sender's clock by more than the window; ``late`` one never seen, in order, but older
+        than the window (a genuine frame held up on the way).
+    trip_last : dict
+        The newest tick accepted of this message per trip (per sender run).
+    stream_counters : dict
+        For a message with a stream signal: the alive-counter check of each stream (each
+        sender), keyed by the signal's raw value.
     lost : int
         Frames missed inside accepted OK_SOME_LOST steps (counter delta - 1).
     restarts : int
@@ -509,15 +514,15 @@ class MessageState:
     dlc_errors: int = 0
     crc_errors: int = 0
     mac_errors: int = 0
+    unsynced: int = 0
     freshness_errors: int = 0
     late_errors: int = 0
     counter_errors: int = 0
     range_errors: int = 0
     lost: int = 0
     restarts: int = 0
-    last_fv: int = 0
+    trip_last: dict[int, int] = field(default_factory=dict)
     #: per-sender receive state of a message several senders share (``streams``)
-    stream_fv: dict[int, int] = field(default_factory=dict)
     stream_counters: dict[int, CounterCheck] = field(default_factory=dict)
 
     def fresh(self, t: float) -> bool:
@@ -537,6 +542,7 @@ class MessageState:
             "dlc_errors": self.dlc_errors,
             "crc_errors": self.crc_errors,
             "mac_errors": self.mac_errors,
+            "unsynced": self.unsynced,
             "freshness_errors": self.freshness_errors,
             "late_errors": self.late_errors,
             "counter_errors": self.counter_errors,
@@ -546,7 +552,7 @@ class MessageState:
         }
 
 
-_COUNT_KEYS = ("received", "accepted", "dlc_errors", "crc_errors", "mac_errors",
+_COUNT_KEYS = ("received", "accepted", "dlc_errors", "crc_errors", "mac_errors", "unsynced",
                "freshness_errors", "late_errors", "counter_errors", "range_errors", "lost",
                "restarts")
 
@@ -568,27 +574,18 @@ class Parser:
     keys : KeyRing, optional
         Verify the SecOC trailer with these keys. None: no authentication (tests, tools).
     window_us : int or None, default :data:`~turbojet_shared.wire.secoc.WINDOW_US` (2 s)
-        Largest distance between a frame's freshness value and the receiver's clock. None:
-        *a log's reading* -- its times are not the senders' clocks (a lockstep log is stamped
-        on simulation time): a frame's freshness value is rebuilt near the last one accepted
-        from its sender (the DBC's node; the frame's time only for a sender's first frame, or
-        when that fails), no time window applies, and a frame must still be newer than the
-        last accepted of its message (a duplicated or replayed line is refused).
-    sender_clock : bool, default False
-        *A live receiver's reading* (the ECU, the plant, the recorder, the monitor, the drill
-        tool): ``late`` as always (older than the receiver's clock by more than the window),
-        but the limit *ahead* of that clock applies only to a sender's first frame: once a
-        sender (the DBC's node) has a frame accepted, a frame ahead of the receiver's clock is
-        accepted if it is newer than its message's last -- a backward step of the wall clock
-        on the host while the processes run then refuses nothing (the senders' values creep on
-        above their last until the clock passes them). The value is rebuilt near the sender's
-        newest, then near the receiver's clock, then one span (2^24 us) either side of each,
-        so a frame 8.4-25 s off is ``late``/``freshness``, not ``mac``, and a sender silent for
-        any time is accepted again with its next frame.
-    floor_us : int, optional
-        Refuse (``freshness``) every authentic frame with a freshness value below this: a live
-        receiver passes its start (less :data:`START_GRACE_US`), so a receiver that has just
-        started refuses a recording made before it -- the restart window closed.
+        Largest distance between a frame's tick and where its sender's tick is now (the
+        receiver's clock plus the trip's offset): older is ``late``, ahead ``freshness``.
+        None: *a log's reading* -- a log's times are not the senders' clocks (a lockstep log
+        is stamped on simulation time): a frame's tick is rebuilt near the newest accepted of
+        its trip, no time window applies, and a frame must still be newer than the last
+        accepted of its message and trip (a duplicated or replayed line is refused).
+    fvm : ReceiverFvm, optional
+        The freshness manager (:mod:`turbojet_shared.wire.fvm`): the senders' trips this
+        receiver knows and the challenges it sends. Default with keys: a passive one (it
+        learns trips from the challenges, answers and heartbeats it sees; a log's with
+        ``window_us=None``). A live receiver that gates anything (the ECU, the plant, the
+        drill tool) passes an active one and sends its :attr:`ReceiverFvm.outbox`.
     unchecked_ranges : iterable of str
         Messages whose DBC ranges the caller checks itself (the ECU's plausibility checker
         drops one sensor sample, not a frame): not range-checked here.
@@ -607,13 +604,17 @@ class Parser:
 
     Notes
     -----
-    Order of checks: ID (unknown: ignored, counted), length (16), CRC, MAC, freshness,
-    counter, DBC ranges. A frame failing any check is dropped whole. Receive state -- the
-    last freshness value, the alive counter -- is only ever changed by a frame whose MAC and
-    freshness passed: a forged, corrupted or replayed frame cannot disturb the acceptance of
-    the next genuine one. The counter re-synchronises on every authentic frame (see
-    :class:`~turbojet_shared.wire.e2e.CounterCheck`). Without keys, the CRC is the only
-    gate in front of the counter.
+    Order of checks: ID (unknown: ignored, counted), length (16), CRC, MAC (under each trip
+    of its sender the receiver knows), freshness, counter, DBC ranges. Synchronisation frames
+    (:data:`SYNC_MESSAGES`) go to the freshness manager: both name their own FV (Trip, TickHi);
+    a challenge is verified over it and must be fresh, an answer is verified over it and the
+    challenge it answers (one not for this receiver is counted with ``not_subscribed``);
+    neither has its counter checked (two ECUs answer on one ID). A frame failing any check
+    is dropped whole. Receive state -- the last freshness value, the alive counter -- is only
+    ever changed by a frame whose MAC and freshness passed: a forged, corrupted or replayed
+    frame cannot disturb the acceptance of the next genuine one. The counter re-synchronises
+    on every authentic frame (see :class:`~turbojet_shared.wire.e2e.CounterCheck`). Without
+    keys, the CRC is the only gate in front of the counter.
     """
 
     def __init__(
@@ -625,8 +626,7 @@ class Parser:
         *,
         keys: KeyRing | None = None,
         window_us: int | None = WINDOW_US,
-        sender_clock: bool = False,
-        floor_us: int | None = None,
+        fvm: ReceiverFvm | None = None,
         unchecked_ranges: Iterable[str] = (),
         on_reject: Callable[[Rejection], None] | None = None,
         max_rejections: int = 1024,
@@ -636,12 +636,18 @@ class Parser:
         self._max_delta = int(max_counter_delta)
         self.keys = keys
         self.window_us = None if window_us is None else int(window_us)
-        self._sender_fv: dict[str, int] = {}  # the last FV accepted from each sender node
-        self.sender_clock = bool(sender_clock)
-        self.floor_us = floor_us
+        if keys is not None and fvm is None:
+            fvm = ReceiverFvm(log=window_us is None)
+        if fvm is not None and fvm.log != (window_us is None):
+            raise ValueError("a log's freshness manager goes with window_us=None, and only")
+        self.fvm = fvm
         self._unchecked = frozenset(unchecked_ranges)
         all_ids = {m.frame_id for m in self.db.messages}
         wanted = None if names is None else set(names)
+        if wanted is not None and keys is not None:  # it takes part in the synchronisation:
+            wanted |= (SYNC_MESSAGES if fvm.passive else  # an active one in its peers' part
+                       {m for p in fvm.peers for m in (REQUESTS[(p, fvm.node)],
+                                                       RESPONSES[(p, fvm.node)])})
         if wanted is not None:
             missing = wanted - {m.name for m in self.db.messages}
             if missing:
@@ -670,23 +676,6 @@ class Parser:
         self.on_reject = on_reject
         self.rejections: deque[Rejection] = deque(maxlen=max_rejections)
 
-    def _log_fv(self, keys: KeyRing, frame_id: int, data: bytes, trunc: int, stamp_us: int,
-                sender: str) -> int | None:
-        """A log's frame: the freshness value its MAC verifies under, tried near the last
-        value accepted from its sender, near the line's time, then one span (2^24 us) either
-        side of the chain -- so an old line written again is told as ``freshness`` (older
-        than its message's last) rather than ``mac``. None: no candidate verifies (forged)."""
-        chain = self._sender_fv.get(sender)
-        # a sender's first line: near the newest value of any other sender (the senders'
-        # clocks agree, the log's times need not: a lockstep log drifts from them by what the
-        # run saved or lost, ~4 ms a sample here, more in the vcan VM), then up to two spans
-        # either side of its time
-        other = max(self._sender_fv.values(), default=None)
-        refs = ([*([other] if other is not None else []),
-                 *(stamp_us + k * FV_SPAN for k in (0, -1, 1, -2, 2))] if chain is None else
-                [chain, stamp_us, chain - FV_SPAN, chain + FV_SPAN])
-        return _verifying_fv(keys, frame_id, data, trunc, refs)
-
     def _reject(self, name: str, reason: str, t: float, data: bytes) -> None:
         rej = Rejection(name, reason, t, data)
         self.rejections.append(rej)
@@ -704,9 +693,9 @@ class Parser:
             Receive time (the caller's clock; stored, and read only without keys, for a
             sender's silence before a counter restart).
         now_us : int, optional
-            The receiver's wall clock in microseconds since the epoch, the reference for
-            the freshness value; default: the frame's own receive timestamp
-            (``msg.timestamp``, set by the receiving bus, or the log's time).
+            The receiver's clock in microseconds (the processes pass their monotonic clock):
+            where each known trip's tick should be is this plus the trip's offset; default:
+            the frame's own receive timestamp (``msg.timestamp``).
 
         Returns
         -------
@@ -738,53 +727,79 @@ class Parser:
             st.crc_errors += 1
             self._reject(spec.name, "crc", t, data)
             return None
-        fv = None
+        fv = sent_us = None
         keys = self.keys
-        if keys is not None:
-            ref = int(now_us) if now_us is not None else round(float(msg.timestamp) * 1e6)
-            trunc = keys.truncated_fv(data)
-            fv = reconstruct(trunc, ref)
-            sender = spec.sender
-            chain = self._sender_fv.get(sender)
-            if self.window_us is None:  # a log: near the sender's chain, then the line's time
-                fv = self._log_fv(keys, spec.frame_id, data, trunc, ref, sender)
-            elif self.sender_clock:
-                fv = _verifying_fv(keys, spec.frame_id, data, trunc,
-                                   (ref, ref - FV_SPAN, ref + FV_SPAN) if chain is None else
-                                   (chain, ref, chain - FV_SPAN, chain + FV_SPAN))
-            elif not keys.verify(spec.frame_id, data, fv):
-                fv = None
-            if fv is None:
-                st.mac_errors += 1
-                self._reject(spec.name, "mac", t, data)
-                return None
         stream = self._streams.get(msg.arbitration_id)
         if stream is not None:
             stream = (int.from_bytes(data[:PAYLOAD_LEN], "little") >> stream[0]) & stream[1]
-        prev_fv = 0
-        if fv is not None:
-            last_fv = prev_fv = st.last_fv if stream is None else st.stream_fv.get(stream, 0)
-            window = self.window_us
-            # late: older than the receiver's clock by more than the window (held up). Ahead
-            # of it: refused at a sender's first frame; once a sender is known (sender_clock)
-            # not, so a receiver whose clock stepped back keeps its senders (their values
-            # creep on above their last). A log judges neither.
-            ahead = window is not None and not (self.sender_clock and chain is not None)
-            if window is not None and fv > last_fv and ref - fv > window:
-                st.late_errors += 1  # authentic, never seen, in order: held up on the way
-                self._reject(spec.name, "late", t, data)
+        prev_tick = None
+        if keys is not None:
+            fvm = self.fvm
+            ref = int(now_us) if now_us is not None else round(float(msg.timestamp) * 1e6)
+            fvm.tick(ref)  # (held challenges, a challenge back owed, a peer's periodic one)
+            trunc = keys.truncated_fv(data)
+            sender = spec.sender
+            if spec.sync is not None:
+                return self._sync(spec, st, msg, data, t, trunc, ref)
+            found = None
+            for trip, cand in fvm.candidates(sender, trunc, ref):
+                if keys.verify(spec.frame_id, data, cand):
+                    found = trip, cand
+                    break
+            if found is None and spec.name in HEARTBEATS and fvm.passive:
+                signals = spec.message.decode(data, decode_choices=False, scaling=True)
+                cand = fvm.on_heartbeat_candidate(sender, signals, trunc)
+                if cand is not None and keys.verify(spec.frame_id, data, cand):
+                    found = fvm.learn_seen(sender, cand, ref, "heartbeat"), cand
+            if found is None and any(keys.verify(spec.frame_id, data, cand) for cand in
+                                     fvm.announced_candidates(sender, trunc)):
+                st.unsynced += 1  # under the trip its Hello announced: the answer is coming
+                self._reject(spec.name, "unsynced", t, data)
                 return None
-            if (fv <= last_fv or (ahead and fv - ref > window)
-                    or (self.floor_us is not None and fv < self.floor_us)):
+            if found is None:
+                if fvm.unsynced(sender, ref):
+                    st.unsynced += 1
+                    self._reject(spec.name, "unsynced", t, data)
+                else:
+                    st.mac_errors += 1
+                    self._reject(spec.name, "mac", t, data)
+                if sender in fvm.peers:  # a restarted sender? (rate-limited; passive: none)
+                    fvm.challenge(sender, ref)
+                return None
+            trip, fv = found
+            tick = split(fv)[1]
+            prev_tick = st.trip_last.get(trip.trip)
+            window = self.window_us
+            # late: older than where the sender's clock is now by more than the window (held
+            # up on the way); ahead of it, or sent before the challenge, or not newer than
+            # the last of this message and trip: freshness. A log judges no time.
+            where = ref + trip.offset_us
+            if (window is not None and (prev_tick is None or tick > prev_tick)
+                    and where - tick > window):
+                st.late_errors += 1
+                self._reject(spec.name, "late", t, data)
+                if sender in fvm.peers:  # held up -- or its clock drifted: measure it again
+                    fvm.challenge(sender, ref)
+                return None
+            if ((prev_tick is not None and tick <= prev_tick) or tick < trip.floor
+                    or (window is not None and tick - where > window)):
                 st.freshness_errors += 1
                 self._reject(spec.name, "freshness", t, data)
+                if sender in fvm.peers and tick > trip.floor:  # ahead: its clock drifted?
+                    fvm.challenge(sender, ref)
                 return None
-            st.last_fv = max(st.last_fv, fv)
-            if chain is None or fv > chain:
-                self._sender_fv[sender] = fv
-            if stream is not None:
-                st.stream_fv.pop(stream, None)
-                st.stream_fv[stream] = fv
+            st.trip_last.pop(trip.trip, None)
+            st.trip_last[trip.trip] = tick
+            if len(st.trip_last) > MAX_STREAMS:
+                del st.trip_last[next(iter(st.trip_last))]
+            fvm.accepted(sender, trip, tick)
+            sent_us = None if window is None else fvm.sent_us(trip, tick)
+            if prev_tick is None and len(st.trip_last) > 1 and stream is None \
+                    and st.counter_check.last is not None:
+                # the first frame of a new trip of its sender (it restarted): the counter
+                # starts afresh, whatever the silence
+                st.counter_check.last = None
+                st.restarts += 1
         if stream is None:
             check = st.counter_check
         else:  # authentic and fresh: this sender is the most recent (dicts keep that order)
@@ -793,13 +808,12 @@ class Parser:
             if len(st.stream_counters) > MAX_STREAMS:  # forget the longest-silent sender
                 old = next(iter(st.stream_counters))
                 del st.stream_counters[old]
-                st.stream_fv.pop(old, None)
         counter = data[1] & 0x0F
         if counter == 0 and check.last is not None \
                 and not check.classify(check.last, 0).accepted:
             # a restarted sender (its counter starts at 0) after a silence: the sequence
             # starts afresh (E2E's re-initialisation after no data), it is not a counter error
-            silent = ((fv - prev_fv) * 1e-6 if fv is not None and prev_fv
+            silent = ((tick - prev_tick) * 1e-6 if prev_tick is not None
                       else None if fv is not None or st.last_good_t is None
                       else t - st.last_good_t)
             if silent is not None and silent > max(RESTART_SILENCE_S, 1.5 * (st.period_s or 0)):
@@ -821,7 +835,45 @@ class Parser:
                     st.range_errors += 1
                     self._reject(spec.name, "range", t, data)
                     return None
-        frame = Frame(spec.name, signals, t, counter, fv)
+        frame = Frame(spec.name, signals, t, counter, fv, sent_us)
+        st.last = frame
+        st.last_good_t = t
+        st.accepted += 1
+        return frame
+
+    def _sync(self, spec: _Spec, st: MessageState, msg: can.Message, data: bytes, t: float,
+              trunc: int, ref: int) -> Frame | None:
+        """A synchronisation frame (CRC checked), self-describing (Trip, TickHi): a challenge
+        is verified with its sender's key over the FV it names and must be fresh
+        (:meth:`ReceiverFvm.on_request`), then noted (and, to this node, queued to be
+        answered); an answer is verified over the challenge it answers."""
+        fvm = self.fvm
+        signals = spec.message.decode(data, decode_choices=False, scaling=True)
+        for sig, lo, hi in spec.ranges:
+            if not lo <= signals[sig] <= hi:
+                st.range_errors += 1
+                self._reject(spec.name, "range", t, data)
+                return None
+        fv = self_described(signals, trunc)
+        if spec.sync == "req":
+            if not self.keys.verify(spec.frame_id, data, fv):
+                st.mac_errors += 1
+                self._reject(spec.name, "mac", t, data)
+                return None
+            if not fvm.on_request(spec.sender, signals, fv, ref):  # a replayed challenge
+                st.freshness_errors += 1
+                self._reject(spec.name, "freshness", t, data)
+                return None
+            if fvm.passive and not fvm.trips[spec.sender].get(split(fv)[0]):
+                fvm.learn_seen(spec.sender, fv, ref, "seen")  # (self-described: a trip)
+        else:
+            trip = fvm.on_response(spec.sender, spec.frame_id, data, signals, trunc, ref,
+                                   self.keys.verify)
+            if trip is None:  # an answer to another's challenge (or forged): not taken --
+                st.received -= 1  # a frame not for this receiver, counted with not_subscribed
+                self.not_subscribed += 1
+                return None
+        frame = Frame(spec.name, signals, t, data[1] & 0x0F, fv)
         st.last = frame
         st.last_good_t = t
         st.accepted += 1
@@ -889,7 +941,8 @@ def decode_log(
         Use this parser (e.g. to read its ``stats()`` and ``rejections``
         afterwards); `db`, `names`, `max_counter_delta` and `keys` are then ignored.
     keys : KeyRing, optional
-        Authenticate with these keys; the freshness reference is each frame's timestamp.
+        Authenticate with these keys: a log's reading (``window_us=None``: the trips learned
+        from the log's heartbeats and exchanges, no time window).
 
     Yields
     ------
@@ -900,7 +953,8 @@ def decode_log(
     p = (
         parser
         if parser is not None
-        else Parser(db, names, max_counter_delta=max_counter_delta, keys=keys, max_rejections=0)
+        else Parser(db, names, max_counter_delta=max_counter_delta, keys=keys, max_rejections=0,
+                    window_us=None)  # a log: its times are not the senders' clocks
     )
     for msg in messages:
         frame = p.update(msg, msg.timestamp)
@@ -910,8 +964,8 @@ def decode_log(
 
 def frame_counts(stats: dict, *, stale: int = 0, range_samples: int = 0,
                  late: int = 0, session: int = 0) -> dict:
-    """``{rx, accepted, rejected: {unknown_id, dlc, crc, mac, freshness, late, counter,
-    range, stale, session}}`` from a Parser's stats plus what the receiver dropped after the
+    """``{rx, accepted, rejected: {unknown_id, dlc, crc, mac, unsynced, freshness, late,
+    counter, range, stale, session}}`` from a Parser's stats plus what the receiver dropped after the
     parser: ``stale`` (authentic frames outside the Tick window), ``range_samples`` (samples
     the plausibility check dropped), ``late`` (authentic frames past the receiver's deadline in
     control periods, added to the parser's late ones) and ``session`` (authentic commands of
@@ -922,6 +976,7 @@ def frame_counts(stats: dict, *, stale: int = 0, range_samples: int = 0,
         "dlc": stats["dlc_errors"],
         "crc": stats["crc_errors"],
         "mac": stats["mac_errors"],
+        "unsynced": stats.get("unsynced", 0),
         "freshness": stats["freshness_errors"],
         "late": stats.get("late_errors", 0) + late,
         "counter": stats["counter_errors"],

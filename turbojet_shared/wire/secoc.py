@@ -11,19 +11,18 @@ Secured frame (CAN FD, 16 bytes)::
 
 * ``data_id`` is the 11-bit CAN ID as two bytes, low byte first (as the E2E CRC's data ID):
   a frame authentic under one ID fails under every other.
-* ``FV`` is 8 bytes big-endian. The sender's FV is *microseconds since the Unix epoch*, made
-  strictly increasing per sender (``max(previous + 1, clock)``, :class:`FreshnessCounter`): it
-  cannot wrap (2^64 us is 584 000 years) and a restarted sender continues above its previous
-  run without any stored state.
-* The receiver rebuilds the full FV from the 24 transmitted bits as the value nearest its own
-  clock (:func:`reconstruct`, unambiguous within +-8.39 s), verifies the MAC over that full FV,
-  and accepts only if FV is newer than the last FV it accepted for that message (a replay,
-  even a fast one, is refused) and within ``window_us`` of its clock (an old recording is
-  refused even by a receiver that just started). Resynchronisation needs no message and no
-  state: a restarted sender or receiver, or a bus that was silent, is accepted again with the
-  next genuine frame. What it needs is clocks that agree within the window (one host: one
-  clock; several hosts: NTP/PTP); a sender whose clock is off by more is refused and counted
-  (``freshness``), never silently accepted.
+* ``FV`` is 8 bytes big-endian: the sender's *trip* (bits 40..63, random, chosen at its
+  start) and *tick* (bits 0..39, its monotonic microseconds since the trip began, strictly
+  increasing), :mod:`turbojet_shared.wire.fvm` (issue 23 item 2; before, it was wall-clock
+  time, and a clock step refused every frame for its length).
+* The receiver learns each sender's trip and clock offset from an authenticated
+  challenge-response exchange, rebuilds the full tick from the 24 transmitted bits as the
+  value nearest where the sender's clock is now (:func:`reconstruct`, unambiguous within
+  +-8.39 s), verifies the MAC over the full FV, and accepts only if it is newer than the last
+  accepted of that message and trip, not sent before the receiver's challenge, and within
+  ``window_us`` of where the sender is.
+* A synchronisation answer's MAC also covers the challenge's full FV (``extra``, 8 bytes after
+  the FV): no recorded answer verifies for a new challenge.
 
 **A key per sender** (issue 23 item 1). Two masters: the *bus key* for every message, the
 *drill key* for ``TESTER_DRILL`` and ``PLANT_DRILL_ACK`` (so a node holding only the bus key --
@@ -85,8 +84,9 @@ KEY_BYTES = 16
 WINDOW_US = 2_000_000
 """Default acceptance window: a frame's freshness value may be at most 2 s from the
 receiver's clock (either way)."""
-DRILL_IDS = frozenset({0x500, 0x501})
-"""TESTER_DRILL and PLANT_DRILL_ACK: keyed with the drill key."""
+DRILL_IDS = frozenset({0x500, 0x501, 0x7E2, 0x7E3, 0x7EA, 0x7EB})
+"""TESTER_DRILL, PLANT_DRILL_ACK and the drill domain's synchronisation (TESTER_SYNC_REQ,
+PLANT_DRILL_REQ, TESTER_SYNC_RESP, PLANT_DRILL_SYNC): keyed with the drill key."""
 
 _FV_SPAN = 1 << FV_BITS
 _FV_MASK = _FV_SPAN - 1
@@ -253,13 +253,13 @@ class KeyRing:
                 and (self.node is None or _senders()[data_id] == self.node))
 
     def _raw_mac(self, data_id: int, payload: bytes, fv: int, sender: str,
-                 gen: int) -> bytes | None:
+                 gen: int, extra: bytes = b"") -> bytes | None:
         name, dom = self._domain(data_id)
         if dom is None or gen not in dom.keys.keys:
             return None
         c = dom.context(name, sender, gen).copy()
         c.update(bytes((data_id & 0xFF, data_id >> 8)) + bytes(payload[:PAYLOAD_LEN])
-                 + (fv & 0xFFFF_FFFF_FFFF_FFFF).to_bytes(8, "big"))
+                 + (fv & 0xFFFF_FFFF_FFFF_FFFF).to_bytes(8, "big") + bytes(extra))
         return c.finalize()
 
     def mac(self, data_id: int, payload: bytes, fv: int) -> bytes | None:
@@ -308,17 +308,20 @@ class KeyRing:
             hmac.compare_digest(self.record_mac(label, data, g), bytes(tag))
             for g in self._bus_record)
 
-    def seal(self, data_id: int, payload: bytes, fv: int) -> bytes:
-        """The 16-byte secured frame: payload, truncated FV, KeyId and truncated MAC."""
+    def seal(self, data_id: int, payload: bytes, fv: int, extra: bytes = b"") -> bytes:
+        """The 16-byte secured frame: payload, truncated FV, KeyId and truncated MAC.
+        ``extra``: bytes the MAC covers that the frame does not carry (a synchronisation
+        response's challenge, :mod:`turbojet_shared.wire.fvm`)."""
         if not self.can_sign(data_id):
             name, dom = self._domain(data_id)
             why = (f"{name} key missing" if dom is None else
                    "not in the DBC" if data_id not in _senders() else
                    f"sent by {_senders()[data_id]}, this ring is {self.node}'s")
             raise KeyError(f"no key to seal data ID {data_id:#x} ({why})")
-        return self.sealed_as(_senders()[data_id], data_id, payload, fv)
+        return self.sealed_as(_senders()[data_id], data_id, payload, fv, extra)
 
-    def sealed_as(self, sender: str, data_id: int, payload: bytes, fv: int) -> bytes:
+    def sealed_as(self, sender: str, data_id: int, payload: bytes, fv: int,
+                  extra: bytes = b"") -> bytes:
         """``data_id``'s frame sealed with ``sender``'s key whoever the DBC says sends it: what
         a node holding that key could put on the bus (tests and attack tools; :meth:`seal`
         is the sender's own)."""
@@ -328,7 +331,7 @@ class KeyRing:
         if self.node is not None and sender != self.node:
             raise KeyError(f"this ring is {self.node}'s: it seals as {self.node} only")
         gen = dom.keys.current
-        raw = self._raw_mac(data_id, payload, fv, sender, gen)
+        raw = self._raw_mac(data_id, payload, fv, sender, gen, extra)
         return (bytes(payload[:PAYLOAD_LEN]) + (fv & _FV_MASK).to_bytes(FV_BYTES, "little")
                 + _trailer(raw, gen))
 
@@ -337,7 +340,7 @@ class KeyRing:
         """The 24 freshness bits of a secured frame."""
         return int.from_bytes(frame[PAYLOAD_LEN:PAYLOAD_LEN + FV_BYTES], "little")
 
-    def verify(self, data_id: int, frame: bytes, fv: int) -> bool:
+    def verify(self, data_id: int, frame: bytes, fv: int, extra: bytes = b"") -> bool:
         """True if the MAC of the 16-byte ``frame`` is right for the full ``fv`` under the key
         of the ID's sender in the generation the frame's KeyId names.
 
@@ -352,7 +355,7 @@ class KeyRing:
         gen = dom.by_id.get(got[0] % KEY_GENERATIONS)
         if gen is None:
             return False
-        raw = self._raw_mac(data_id, frame, fv, sender, gen)
+        raw = self._raw_mac(data_id, frame, fv, sender, gen, extra)
         return raw is not None and hmac.compare_digest(_trailer(raw, gen), got)
 
     def describe(self) -> Mapping[str, object]:
