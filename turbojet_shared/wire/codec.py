@@ -354,8 +354,8 @@ class Packer:
     keys : KeyRing, optional
         The sender's keys. None: the trailer is zero (unauthenticated; tests and tools only).
     freshness : callable, optional
-        Returns the next freshness value (``FreshnessCounter.next`` over a clock, see
-        :class:`turbojet_shared.bus.Sender`). Required with ``keys`` unless every
+        Returns the next full freshness value (``SenderFvm.next`` over the monotonic clock,
+        see :class:`turbojet_shared.bus.Sender`). Required with ``keys`` unless every
         :meth:`pack` call passes ``freshness=``.
 
     Notes

@@ -59,7 +59,6 @@ __all__ = [
     "MAC_BYTES",
     "PAYLOAD_LEN",
     "WINDOW_US",
-    "FreshnessCounter",
     "KeyRing",
     "KeySet",
     "derive_sender_key",
@@ -113,24 +112,6 @@ def reconstruct(truncated: int, reference_us: int) -> int:
     if d >= _FV_HALF:
         d -= _FV_SPAN
     return reference_us + d
-
-
-class FreshnessCounter:
-    """The sender's freshness value: microseconds since the epoch, strictly increasing.
-
-    ``next(now_us)`` returns ``max(previous + 1, now_us)``. One instance per sending process
-    (shared by all its messages); the caller supplies the clock reading.
-    """
-
-    __slots__ = ("last",)
-
-    def __init__(self) -> None:
-        self.last = 0
-
-    def next(self, now_us: int) -> int:
-        fv = now_us if now_us > self.last else self.last + 1
-        self.last = fv
-        return fv
 
 
 @dataclass(frozen=True)
