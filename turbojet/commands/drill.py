@@ -163,12 +163,13 @@ def _exchange(args, values, keys: KeyRing, bus, spec) -> int:
     synced_at: float | None = None
     sent = False
     answers_at_send = 0
+    sent_at = 0.0
     resent = False
     while (left := deadline - time.monotonic()) > 0:
         if not sent and synced_at is not None and (
                 sender.answers > 0 or time.monotonic() - synced_at > CHALLENGE_WAIT_S):
             sender.send("TESTER_DRILL", values)
-            sent, answers_at_send = True, sender.answers
+            sent, answers_at_send, sent_at = True, sender.answers, time.monotonic()
         if synced_at is None and fvm.challenge("PLANT", monotonic_us(), hello=True):
             sender.service(parser)  # (again every 100 ms until the plant answers)
         msg = bus.recv(timeout=min(left, 0.02))
@@ -176,9 +177,12 @@ def _exchange(args, values, keys: KeyRing, bus, spec) -> int:
             continue
         frame = parser.update(msg, time.monotonic(), monotonic_us())
         sender.service(parser)
-        if sent and not resent and sender.answers > answers_at_send:
-            # the plant challenged this tool after its drill: the drill came under a trip the
-            # plant did not know, and was dropped unanswered -- once more, now it knows it
+        if (sent and not resent and sender.answers > answers_at_send
+                and time.monotonic() - sent_at < CHALLENGE_WAIT_S):
+            # the plant challenged this tool right after its drill: the drill came under a
+            # trip the plant did not know, and was dropped unanswered -- once more, now it
+            # knows it (a forged TESTER frame can make the plant challenge too: then a second
+            # drill frame, which the plant's one-INJECT-per-ARM refuses if the first took)
             sender.send("TESTER_DRILL", values)
             resent = True
         if synced_at is None and fvm.knows("PLANT"):
