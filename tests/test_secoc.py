@@ -519,12 +519,10 @@ def test_challenges_are_fresh_and_answers_bounded():
     rx = Parser(keys=KeyRing(KEY), fvm=ReceiverFvm("PLANT", peers=["ECU"]))
     forged = hello(node_sender("ECU", clock, keys=KeyRing(OTHER, node="ECU")), "PLANT", clock)
     assert rx.update(forged, 0.0, clock.now) is None and rx.stats()["mac_errors"] == 1
-    first = hello(ecu, "PLANT", clock)  # an early Hello of a trip it does not know: taken
+    first = hello(ecu, "PLANT", clock)  # a Hello of a trip it does not know: held
     assert rx.update(first, 0.0, clock.now) is not None
-    assert rx.update(first, 0.0, clock.now) is None  # replayed: that trip was taken
-    late = node_sender("ECU", clock)
-    late.fvm.last = 6_000_000  # a trip 6 s old the plant never heard: no early Hello
-    assert rx.update(hello(late, "PLANT", clock), 0.0, clock.now) is None
+    assert rx.update(first, 0.0, clock.now) is None  # replayed while held: refused
+    assert rx.update(hello(ecu, "PLANT", clock, hello_=0), 0.0, clock.now) is None  # no Hello
     assert rx.stats()["freshness_errors"] == 2 and not rx.fvm.asked  # the Hello: held
     plant.service(rx)  # the challenge back
     sync(rx, ecu, clock.now)  # (the ECU's answer: its trip is known to the plant now)
@@ -591,13 +589,56 @@ def test_recorded_hellos_of_dead_trips_spend_no_answer():
             clock.now += 10_000
             rx.update(m, 0.0, clock.now)
             rx.fvm.outbox.clear()  # (challenges back: nobody answers them)
-    assert not rx.fvm.asked and rx.stats()["freshness_errors"] == 2 * 65
+    assert not rx.fvm.asked  # held, challenged back, never answered
     genuine = node_sender("TESTER", clock, keys=KeyRing(None, DRILL_KEY, node="TESTER"))
     assert rx.update(hello(genuine, "PLANT", clock), 0.0, clock.now) is not None
     assert rx.fvm.challenge("TESTER", clock.now, force=True)
     _msg, fv = challenge(rx, clock.now)
     assert rx.update(answer(genuine, fv, "PLANT"), 0.0, clock.now) is not None
     assert len(rx.fvm.asked) == 1  # its Hello, answered
+
+
+def test_a_start_whose_exchange_came_too_late_recovers():
+    """A slow peer (the vcan VM): the plant took 1 s to challenge the ECU's Hello back, after
+    the ECU's start wait; the ECU refused the challenge back (its Hello long past) and the
+    plant's held Hello expired. The plant's next frames fail at the ECU, whose challenge to a
+    peer it knows no trip of says Hello: the exchange runs again and completes."""
+    clock = Clock()
+
+    class Wire:
+        def __init__(self):
+            self.sent = []
+
+        def send(self, m):
+            self.sent.append(m)
+
+    def deliver(wire, parser, sender):
+        msgs, wire.sent = wire.sent, []
+        for m in msgs:
+            parser.update(m, 0.0, clock.now)
+        sender.service(parser)
+
+    ecu_s = Sender(Wire(), keys=KeyRing(KEY, node="ECU"), clock_us=clock)
+    plant_s = Sender(Wire(), keys=KeyRing(KEY, node="PLANT"), clock_us=clock)
+    ecu = Parser(keys=KeyRing(KEY), fvm=ReceiverFvm("ECU", peers=["PLANT"]))
+    plant = Parser(keys=KeyRing(KEY), fvm=ReceiverFvm("PLANT", peers=["ECU"]))
+    ecu.fvm.start(clock.now)
+    ecu_s.service(ecu)
+    clock.now += 1_000_000
+    deliver(ecu_s.bus, plant, plant_s)  # the Hello, 1 s late: held, challenged back
+    clock.now += 1_000_000
+    deliver(plant_s.bus, ecu, ecu_s)  # the challenge back, 1 s late: refused
+    assert ecu.stats()["freshness_errors"] == 1 and not ecu.fvm.knows("PLANT")
+    clock.now += 1_000_000  # the held Hello expired
+    plant_s.bus.send(sensor(plant_s, 1))
+    deliver(plant_s.bus, ecu, ecu_s)  # mac (3 s after its challenge), and a Hello again
+    for _ in range(3):
+        clock.now += 1_000
+        deliver(ecu_s.bus, plant, plant_s)
+        deliver(plant_s.bus, ecu, ecu_s)
+    assert ecu.fvm.knows("PLANT") and plant.fvm.knows("ECU")
+    clock.now += 10_000
+    assert ecu.update(sensor(plant_s, 2), 0.0, clock.now) is not None
 
 
 def test_a_replayed_hello_hides_replays_only_while_it_is_held():

@@ -763,8 +763,8 @@ class Parser:
                 else:
                     st.mac_errors += 1
                     self._reject(spec.name, "mac", t, data)
-                if sender in fvm.peers:  # a restarted sender? (rate-limited; passive: none)
-                    fvm.challenge(sender, ref)
+                if sender in fvm.peers:  # a restarted sender? (rate-limited; passive: none;
+                    fvm.challenge(sender, ref, hello=not fvm.knows(sender))  # lost: Hello)
                 return None
             trip, fv = found
             tick = split(fv)[1]

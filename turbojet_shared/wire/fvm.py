@@ -35,10 +35,11 @@ receiver takes
 
 **A challenge is fresh** (:meth:`ReceiverFvm.on_request`) when it comes from a trip the node
 asked knows and is newer than that trip's last challenge and within the window of where that
-trip is now; from a trip it does not know (each such trip once): within :data:`ANSWER_US` of
-the node's own start Hello to the challenger (the mutual start), or as a Hello early in its
-trip (tick under :data:`HELLO_TICK_US`), which is *held* until that trip answers the node's
-challenge back. Anything else (a replayed challenge) is refused and not answered.
+trip is now; from a trip it does not know: within :data:`ANSWER_US` of the node's own Hello
+to the challenger (the mutual start; each such trip once), or as a Hello, which is *held*
+until that trip answers the node's challenge back. Anything else (a replayed challenge) is
+refused and not answered. A receiver that knows no trip of a peer says Hello in every
+challenge to it (so a peer that lost it answers again).
 
 A receiver challenges its peers at its start (with ``Hello``: each challenges it back, and it
 waits for that, :meth:`ReceiverFvm.wait_over`, so a restarted sender is known before its
@@ -68,7 +69,6 @@ SPAN = 1 << FV_BITS  # the ticks one truncated value stands for, apart
 __all__ = [
     "ANSWER_US",
     "HEARTBEATS",
-    "HELLO_TICK_US",
     "MAX_TRIPS",
     "NODES",
     "NODE_CODES",
@@ -114,8 +114,6 @@ RETRY_US = 100_000
 HELLO_RETRY_US = 20_000
 """At most one challenge per node in this time when the node says Hello (a new drill tool
 right after the last)."""
-HELLO_TICK_US = 5_000_000
-"""A Hello from a trip the node asked does not know is fresh only this early in its trip."""
 UNSYNCED_US = 2_000_000
 """How long after its first challenge to a node an active receiver counts that node's frames
 as ``unsynced`` while it knows no trip of it (then ``mac``)."""
@@ -350,11 +348,12 @@ class ReceiverFvm:
 
         From a known trip: fresh if newer than that trip's last challenge and within the
         window of where the trip is; answered at once. From a trip this node does not know
-        (each such trip once): a challenge while this receiver's own start Hello to that node
-        is out (< :data:`ANSWER_US`) is answered at once (the mutual start: each side is new to
-        the other); a Hello early in its trip (tick < :data:`HELLO_TICK_US`) is *held* and the
-        node is challenged back -- it is answered only when that trip has answered the
-        challenge back (a recorded Hello of a dead trip spends no answer)."""
+        a challenge while this receiver's own Hello to that node is out (< :data:`ANSWER_US`)
+        is answered at once, each such trip once (the mutual start: each side is new to the
+        other); a Hello (not already held) is *held* and the node is challenged back -- it is
+        answered only when that trip has answered the challenge back (a recorded Hello of a
+        dead trip spends no answer: it costs a challenge back, at most one per
+        :data:`HELLO_RETRY_US`, and makes its trip's frames ``unsynced`` while held)."""
         trip, tick = split(fv)
         now = int(now_us)
         target = _NODE_OF.get(int(signals["Target"]))
@@ -373,19 +372,18 @@ class ReceiverFvm:
             known.last_challenge = tick
             self.asked.append((fv, sender))
             return True
-        if trip in self._unknown:
-            return False
-        self._unknown.add(trip)
-        self._unknown_order.append(trip)
-        if len(self._unknown_order) > UNKNOWN_MEMORY:
-            self._unknown.discard(self._unknown_order.popleft())
-        if now - self._start_hello.get(sender, -(1 << 62)) < ANSWER_US:
+        if (now - self._start_hello.get(sender, -(1 << 62)) < ANSWER_US
+                and trip not in self._unknown):
+            self._unknown.add(trip)  # (each such trip answered once)
+            self._unknown_order.append(trip)
+            if len(self._unknown_order) > UNKNOWN_MEMORY:
+                self._unknown.discard(self._unknown_order.popleft())
             self.asked.append((fv, sender))  # the mutual start: answer; it answers ours
             return True
-        if not (signals["Hello"] and tick < HELLO_TICK_US):
+        held = self.held[sender]
+        if not signals["Hello"] or trip in held:
             return False
         self.hellos += 1
-        held = self.held[sender]
         held[trip] = (fv, tick, now)
         while len(held) > MAX_HELD:
             held.popitem(last=False)
