@@ -599,10 +599,12 @@ def test_recorded_hellos_of_dead_trips_spend_no_answer():
 
 
 def test_a_start_whose_exchange_came_too_late_recovers():
-    """A slow peer (the vcan VM): the plant took 1 s to challenge the ECU's Hello back, after
-    the ECU's start wait; the ECU refused the challenge back (its Hello long past) and the
-    plant's held Hello expired. The plant's next frames fail at the ECU, whose challenge to a
-    peer it knows no trip of says Hello: the exchange runs again and completes."""
+    """A slow peer (the vcan VM): the plant took 1 s to challenge the ECU's start Hello back,
+    long after the ECU's start wait. While it knows no trip of its first peer the ECU says
+    Hello again every second -- its own timer, which (unlike a Hello a received frame
+    raised, which an attacker could) reopens its answer-at-once window -- so the late
+    challenge back is answered and the exchange completes; a frame that fails meanwhile asks
+    with a Hello the plant holds, but opens nothing."""
     clock = Clock()
 
     class Wire:
@@ -624,14 +626,12 @@ def test_a_start_whose_exchange_came_too_late_recovers():
     plant = Parser(keys=KeyRing(KEY), fvm=ReceiverFvm("PLANT", peers=["ECU"]))
     ecu.fvm.start(clock.now)
     ecu_s.service(ecu)
+    before = ecu.fvm.challenges
     clock.now += 1_000_000
     deliver(ecu_s.bus, plant, plant_s)  # the Hello, 1 s late: held, challenged back
     clock.now += 1_000_000
-    deliver(plant_s.bus, ecu, ecu_s)  # the challenge back, 1 s late: refused
-    assert ecu.stats()["freshness_errors"] == 1 and not ecu.fvm.knows("PLANT")
-    clock.now += 1_000_000  # the held Hello expired
-    plant_s.bus.send(sensor(plant_s, 1))
-    deliver(plant_s.bus, ecu, ecu_s)  # mac (3 s after its challenge), and a Hello again
+    deliver(plant_s.bus, ecu, ecu_s)  # the challenge back, 1 s late
+    assert ecu.fvm.challenges > before  # (the timer's Hello, before the challenge back)
     for _ in range(3):
         clock.now += 1_000
         deliver(ecu_s.bus, plant, plant_s)
@@ -639,6 +639,33 @@ def test_a_start_whose_exchange_came_too_late_recovers():
     assert ecu.fvm.knows("PLANT") and plant.fvm.knows("ECU")
     clock.now += 10_000
     assert ecu.update(sensor(plant_s, 2), 0.0, clock.now) is not None
+    assert ecu.stats()["mac_errors"] == 0
+
+
+def test_forged_frames_open_no_answer_window():
+    """The third review: a forged frame made a receiver that knew no trip of the peer
+    challenge it with a Hello, which opened the window in which challenges of unknown trips
+    are answered at once -- recorded ones too. A Hello a frame raises opens nothing now."""
+    clock = Clock()
+    rx = Parser(keys=KeyRing(KEY, DRILL_KEY), fvm=ReceiverFvm("PLANT", peers=["ECU", "TESTER"]))
+    old_tools = [node_sender("TESTER", clock, keys=KeyRing(None, DRILL_KEY, node="TESTER"))
+                 for _ in range(5)]
+    recorded = [hello(t, "PLANT", clock, hello_=0) for t in old_tools]
+    clock.now += 60_000_000
+    forged = _frame(0x500, bytes(Packer().pack("TESTER_DRILL", {
+        "Command": 1, "Target": 0, "Kind": 0, "Magnitude": 0.0}).data))
+    assert rx.update(forged, 0.0, clock.now) is None  # raises a challenge with Hello
+    assert rx.fvm.outbox and rx.fvm.outbox[-1][1]["Hello"] == 1
+    for m in recorded:
+        assert rx.update(m, 0.0, clock.now) is None
+    assert not rx.fvm.asked
+    # a recorded Hello replayed after its hold expired is not held again (not newer)
+    tool = old_tools[0]
+    h = hello(tool, "PLANT", clock)
+    assert rx.update(h, 0.0, clock.now) is not None
+    clock.now += 1_000_000
+    rx.fvm.tick(clock.now)
+    assert rx.update(h, 0.0, clock.now) is None and not rx.fvm.held["TESTER"]
 
 
 def test_a_replayed_hello_hides_replays_only_while_it_is_held():

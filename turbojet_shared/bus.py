@@ -615,7 +615,8 @@ def synchronise_at_start(parser: Parser, sender: Sender, bus: can.BusABC,
     sender.service(parser)
     while not stop.set and not fvm.wait_over(sender.answers, t0, monotonic_us()):
         for peer in fvm.peers:  # (a lost Hello: again)
-            if not fvm.knows(peer) and fvm.challenge(peer, monotonic_us(), hello=True):
+            if not fvm.knows(peer) and fvm.challenge(peer, monotonic_us(), hello=True,
+                                                     opens=True):
                 sender.service(parser)
         msg = bus.recv(timeout=0.01)
         if msg is not None:

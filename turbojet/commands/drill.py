@@ -170,7 +170,8 @@ def _exchange(args, values, keys: KeyRing, bus, spec) -> int:
                 sender.answers > 0 or time.monotonic() - synced_at > CHALLENGE_WAIT_S):
             sender.send("TESTER_DRILL", values)
             sent, answers_at_send, sent_at = True, sender.answers, time.monotonic()
-        if synced_at is None and fvm.challenge("PLANT", monotonic_us(), hello=True):
+        if synced_at is None and fvm.challenge("PLANT", monotonic_us(), hello=True,
+                                               opens=True):
             sender.service(parser)  # (again every 100 ms until the plant answers)
         msg = bus.recv(timeout=min(left, 0.02))
         if msg is None:

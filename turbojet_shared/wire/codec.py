@@ -764,7 +764,8 @@ class Parser:
                     st.mac_errors += 1
                     self._reject(spec.name, "mac", t, data)
                 if sender in fvm.peers:  # a restarted sender? (rate-limited; passive: none;
-                    fvm.challenge(sender, ref, hello=not fvm.knows(sender))  # lost: Hello)
+                    fvm.challenge(sender, ref, hello=not fvm.knows(sender))  # lost: Hello,
+                    # which the peer holds: it does not open this receiver -- tick() does)
                 return None
             trip, fv = found
             tick = split(fv)[1]

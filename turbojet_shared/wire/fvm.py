@@ -120,6 +120,11 @@ as ``unsynced`` while it knows no trip of it (then ``mac``)."""
 START_WAIT_US = 200_000
 """After its Hello a process sends no data frame until a peer answered and it answered a
 challenge, or this long (a restarted sender's first frames then verify at its receivers)."""
+OPEN_US = 500_000
+"""After its own start (or timer) Hello to a node, how long a receiver answers that node's
+challenges from trips it does not know at once."""
+REHELLO_US = 1_000_000
+"""How often a receiver says Hello again to its first peer while it knows no trip of it."""
 ANSWER_US = 200_000
 """An answer more than this after its challenge is not taken (held up: the offset it gives
 would be that far off)."""
@@ -292,15 +297,15 @@ class ReceiverFvm:
         self.pending: dict[str, list[_Pending]] = {}  # its last challenges per node
         self._last_challenge: dict[str, int] = {}
         self._first_challenge: dict[str, int] = {}
-        #: trips of unknown challengers seen (each taken once): a set and its order
-        self._unknown: set[int] = set()
-        self._unknown_order: deque[int] = deque()
+        #: trips of unknown challengers answered at once -> the newest tick answered
+        self._answered_tick: OrderedDict[int, int] = OrderedDict()
         #: Hellos of unknown trips held until the trip answers this node's challenge back:
         #: node -> {trip: (challenge FV, its tick, when)}; their trips are "announced"
         self.held: dict[str, OrderedDict[int, tuple[int, int, int]]] = {
             n: OrderedDict() for n in NODES}
         self._deferred: set[str] = set()  # nodes owed a challenge back (the Hello gap)
-        self._start_hello: dict[str, int] = {}  # when this receiver's Hello went to each
+        self._start_hello: dict[str, int] = {}  # when its last opening Hello went to each
+        self._held_tick: OrderedDict[int, int] = OrderedDict()  # trip -> its newest Hello held
         self._seen: deque[int] = deque(maxlen=_MEMORY)  # challenge FVs seen (a passive's)
         self._answered: deque[tuple[int, int]] = deque(maxlen=_MEMORY)  # (challenge, trip)
         self.outbox: deque[tuple[str, dict[str, int]]] = deque(maxlen=16)
@@ -308,23 +313,29 @@ class ReceiverFvm:
         self.challenges = 0
         self.synced = 0
         self.hellos = 0
+        self.started = False  # start() called: the timer Hello to the first peer runs
 
     # ------------------------------------------------------------------ challenges
     def start(self, now_us: int) -> None:
         """Challenge every peer, saying Hello (active receivers; a passive one: nothing)."""
+        self.started = True
         for peer in self.peers:
-            self.challenge(peer, now_us, hello=True, force=True)
+            self.challenge(peer, now_us, hello=True, force=True, opens=True)
 
     def challenge(self, node: str, now_us: int, *, hello: bool = False,
-                  force: bool = False, min_gap_us: int = RETRY_US) -> bool:
+                  force: bool = False, min_gap_us: int = RETRY_US,
+                  opens: bool = False) -> bool:
         """Queue a challenge to ``node`` unless one went out less than ``min_gap_us`` ago
-        (``force``: regardless). True if queued."""
+        (``force``: regardless). True if queued. ``opens``: a Hello of this receiver's own
+        start or timer (never one a received frame raised -- an attacker could raise it), which
+        opens :data:`OPEN_US` in which ``node``'s challenges from trips it does not know are
+        answered at once (the mutual start)."""
         if self.passive or node not in self.peers:
             return False
         last = self._last_challenge.get(node)
         if not force and last is not None and now_us - last < min_gap_us:
             return False
-        if hello:
+        if hello and opens:
             self._start_hello[node] = int(now_us)
         self._first_challenge.setdefault(node, int(now_us))
         self._last_challenge[node] = int(now_us)
@@ -348,9 +359,10 @@ class ReceiverFvm:
 
         From a known trip: fresh if newer than that trip's last challenge and within the
         window of where the trip is; answered at once. From a trip this node does not know
-        a challenge while this receiver's own Hello to that node is out (< :data:`ANSWER_US`)
-        is answered at once, each such trip once (the mutual start: each side is new to the
-        other); a Hello (not already held) is *held* and the node is challenged back -- it is
+        a challenge within :data:`OPEN_US` of this receiver's own start (or timer) Hello to
+        that node is answered at once if newer than any answered so of its trip (the mutual
+        start: each side is new to the other); a Hello (not held now, and newer than any held before of its trip)
+        is *held* and the node is challenged back -- it is
         answered only when that trip has answered the challenge back (a recorded Hello of a
         dead trip spends no answer: it costs a challenge back, at most one per
         :data:`HELLO_RETRY_US`, and makes its trip's frames ``unsynced`` while held)."""
@@ -372,17 +384,21 @@ class ReceiverFvm:
             known.last_challenge = tick
             self.asked.append((fv, sender))
             return True
-        if (now - self._start_hello.get(sender, -(1 << 62)) < ANSWER_US
-                and trip not in self._unknown):
-            self._unknown.add(trip)  # (each such trip answered once)
-            self._unknown_order.append(trip)
-            if len(self._unknown_order) > UNKNOWN_MEMORY:
-                self._unknown.discard(self._unknown_order.popleft())
+        if (now - self._start_hello.get(sender, -(1 << 62)) < OPEN_US
+                and tick > self._answered_tick.get(trip, -1)):
+            self._answered_tick.pop(trip, None)  # (each such challenge answered once: a
+            self._answered_tick[trip] = tick     # replay repeats its tick)
+            while len(self._answered_tick) > UNKNOWN_MEMORY:
+                self._answered_tick.popitem(last=False)
             self.asked.append((fv, sender))  # the mutual start: answer; it answers ours
             return True
         held = self.held[sender]
-        if not signals["Hello"] or trip in held:
-            return False
+        if not signals["Hello"] or trip in held or tick <= self._held_tick.get(trip, -1):
+            return False  # (a Hello held before is held again only if newer: not a replay)
+        self._held_tick.pop(trip, None)
+        self._held_tick[trip] = tick
+        while len(self._held_tick) > UNKNOWN_MEMORY:
+            self._held_tick.popitem(last=False)
         self.hellos += 1
         held[trip] = (fv, tick, now)
         while len(held) > MAX_HELD:
@@ -393,10 +409,17 @@ class ReceiverFvm:
 
     def tick(self, now_us: int) -> None:
         """Per frame: held challenges that waited too long are dropped; a deferred challenge
-        back goes out; a known peer not challenged for :data:`RESYNC_US` is challenged."""
+        back goes out; a known peer not challenged for :data:`RESYNC_US` is challenged; the
+        first peer (the one a process cannot run without), while no trip of it is known, is
+        said Hello again every :data:`REHELLO_US` (an opening one: a start whose exchange
+        came too late completes)."""
         if self.passive:
             return
         now = int(now_us)
+        first = self.peers[0] if self.peers and self.started else None
+        if (first is not None and not self.trips[first]
+                and now - self._start_hello.get(first, -(1 << 62)) >= REHELLO_US):
+            self.challenge(first, now, hello=True, force=True, opens=True)
         for node in self.peers:
             held = self.held[node]
             while held and now - next(iter(held.values()))[2] > 2 * ANSWER_US:
