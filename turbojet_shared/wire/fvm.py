@@ -35,11 +35,12 @@ receiver takes
 
 **A challenge is fresh** (:meth:`ReceiverFvm.on_request`) when it comes from a trip the node
 asked knows and is newer than that trip's last challenge and within the window of where that
-trip is now; from a trip it does not know: within :data:`ANSWER_US` of the node's own Hello
-to the challenger (the mutual start; each such trip once), or as a Hello, which is *held*
-until that trip answers the node's challenge back. Anything else (a replayed challenge) is
-refused and not answered. A receiver that knows no trip of a peer says Hello in every
-challenge to it (so a peer that lost it answers again).
+trip is now; from a trip it does not know: within :data:`OPEN_US` of the node's own start
+or timer Hello to the challenger -- never one a received frame raised -- (the mutual start;
+each challenge once: newer than the last answered of its trip), or as a Hello (newer than
+any held before of its trip), which is *held* until that trip answers the node's challenge
+back. Anything else (a replayed challenge) is refused and not answered. A receiver that
+knows no trip of its first peer says Hello to it again every :data:`REHELLO_US`.
 
 A receiver challenges its peers at its start (with ``Hello``: each challenges it back, and it
 waits for that, :meth:`ReceiverFvm.wait_over`, so a restarted sender is known before its
