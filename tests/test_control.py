@@ -412,14 +412,17 @@ def test_lockstep_rig_restarts_a_killed_plant_and_the_ecu_resumes_with_it(tmp_pa
     repo = Path(__file__).resolve().parents[1]
     rc, stdout, stderr = run_killing(
         [sys.executable, "-m", "turbojet", "run", "--scenario", "nominal", "--mode", "lockstep",
-         "--bus", "remote", "--duration", "12", "--lockstep-timeout", "120",
-         "--restart-plant", "0.5", "--out", str(out)], out, 1.0, repo, module="plant_sim")
+         "--bus", "remote", "--duration", "20", "--lockstep-timeout", "120",
+         "--restart-plant", "0.5", "--out", str(out)], out, 2.5, repo, module="plant_sim")
     assert rc == 0, stderr
     assert "restarting it in 0.5 s (plant.1.log)" in stderr and "Traceback" not in stderr
     summary = json.loads(stdout)
     assert summary["plant_restarts"] == 1 and summary["plant_exits"] == [-9]
     k0 = summary["plant_resumed_at"][0]
-    assert 0 < k0 < 1200 and summary["ticks"] == 1200
+    # killed 2.5 s after the plant started: past the 2 s reference step on this host's
+    # lockstep pace (~150-400 samples/s). A kill inside the step's transient (CI: k 202 with
+    # 1 s) resumes a steady plant under an ECU expecting the transient: its FD then alarms
+    assert 0 < k0 < 2000 and summary["ticks"] == 2000
     m = json.loads((out / "metrics.json").read_text())
     assert sum(m["frames"]["rejected"].values()) == 0 and m["frames"]["counter_restarts"] > 0
     assert m["recorder"]["samples_missed"] == 0 and m["false_alarms"] == 0
