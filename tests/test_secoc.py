@@ -47,6 +47,16 @@ class Clock:
         return self.now
 
 
+class Wire:
+    """A bus that keeps what is sent on it."""
+
+    def __init__(self) -> None:
+        self.sent: list[can.Message] = []
+
+    def send(self, m: can.Message) -> None:
+        self.sent.append(m)
+
+
 def node_sender(node: str = "PLANT", clock: Clock | None = None, offset_us: int = 0,
                 keys: KeyRing | None = None, trip: int | None = None) -> Sender:
     """A sender of ``node`` whose clock reads ``clock + offset_us`` (another host's)."""
@@ -507,13 +517,6 @@ def test_challenges_are_fresh_and_answers_bounded():
     0.2 s, is not taken."""
     clock = Clock()
 
-    class Wire:
-        def __init__(self):
-            self.sent = []
-
-        def send(self, m):
-            self.sent.append(m)
-
     plant = Sender(Wire(), keys=KeyRing(KEY, node="PLANT"), clock_us=clock)
     ecu = node_sender("ECU", clock)
     rx = Parser(keys=KeyRing(KEY), fvm=ReceiverFvm("PLANT", peers=["ECU"]))
@@ -606,13 +609,6 @@ def test_a_start_whose_exchange_came_too_late_recovers():
     challenge back is answered and the exchange completes; a frame that fails meanwhile asks
     with a Hello the plant holds, but opens nothing."""
     clock = Clock()
-
-    class Wire:
-        def __init__(self):
-            self.sent = []
-
-        def send(self, m):
-            self.sent.append(m)
 
     def deliver(wire, parser, sender):
         msgs, wire.sent = wire.sent, []
